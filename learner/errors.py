@@ -1,0 +1,27 @@
+"""Errors of the learner: bad input (exit code 2) or a planning failure (exit code 1)."""
+
+from __future__ import annotations
+
+
+class LearnerError(Exception):
+    """Root of every error raised by learner."""
+
+
+class LearnerInputError(LearnerError, ValueError):
+    """A demonstration, arena or parameter that cannot be used; the message names file, line or field."""
+
+
+class DemoFormatError(LearnerInputError):
+    """A demonstration file or array that is not a valid path."""
+
+
+class ArenaFormatError(LearnerInputError):
+    """An arena file that is not valid, or start/goal not in free space."""
+
+
+class ParameterError(LearnerInputError):
+    """A learner parameter out of range or unknown."""
+
+
+class PlanningError(LearnerError):
+    """PRRT-Connect did not connect start and goal within its iteration cap."""
