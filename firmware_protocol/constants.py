@@ -72,3 +72,6 @@ EPUCK2 = DialectSpec(
     reset_replies=False,
 )
 DIALECTS: dict[str, DialectSpec] = {EPUCK1.name: EPUCK1, EPUCK2.name: EPUCK2}
+
+HW_VERSION_EPUCK1 = "HW version: FFF7"
+"""Second V line of asercom 1.2.2 / Webots 1.5.3 on an e-puck1 HW 1.3 (EEPROM word 0xFFF7)."""

@@ -1,0 +1,485 @@
+"""The Zenoh bus: the one builder of Zenoh configs and sessions, and a per-robot wrapper.
+
+Rules (``docs/zenoh-mcap.md``): never the default config; peer mode; no multicast scouting, no
+gossip; explicit loopback listen/connect endpoints (or unix sockets); adminspace off; a 1 s lease.
+Every config is read back with ``get_json`` before ``zenoh.open``. A user's own config file
+(``--zenoh-config``) is used as given, with what it enables logged. Sessions are opened inside the
+process that uses them (spawn, never fork) and closed explicitly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import logging
+import os
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from epuck_hil import messages
+from epuck_hil.messages import Fault, MessageError
+
+log = logging.getLogger(__name__)
+
+LEASE_MS = 1000
+"""Transport lease: a hung peer is noticed in about a second."""
+
+TCP = "tcp"
+UNIX = "unixsock-stream"
+
+
+class BusError(Exception):
+    """Root error of the bus."""
+
+
+class BusConfigError(BusError, ValueError):
+    """A Zenoh config that breaks the loopback-only rules, or a bad endpoint."""
+
+
+# ------------------------------------------------------------------------------------ configs
+
+
+def _check_endpoint(endpoint: str) -> str:
+    """Accept ``tcp/<loopback>:PORT`` or ``unixsock-stream/PATH``; return the protocol."""
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or not rest:
+        raise BusConfigError(f"endpoint {endpoint!r}: expected 'tcp/127.0.0.1:PORT' or "
+                             "'unixsock-stream/PATH'")
+    if proto == UNIX:
+        return UNIX
+    if proto != TCP:
+        raise BusConfigError(f"endpoint {endpoint!r}: only tcp and unixsock-stream are allowed")
+    host, _, port = rest.rpartition(":")
+    host = host.strip("[]")
+    try:
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = False
+    if not loopback:
+        raise BusConfigError(f"endpoint {endpoint!r} is not a loopback address; "
+                             "use --zenoh-config for multi-host set-ups")
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise BusConfigError(f"endpoint {endpoint!r}: bad port")
+    return TCP
+
+
+def loopback_document(
+    listen_port: int | None = None,
+    connect: Sequence[str | int] = (),
+    unix_socket: str | os.PathLike[str] | None = None,
+) -> dict[str, Any]:
+    """The explicit config document of :func:`loopback_config` (a plain dict, for inspection)."""
+    listen: list[str] = []
+    if listen_port is not None:
+        listen.append(f"tcp/127.0.0.1:{int(listen_port)}")
+    if unix_socket is not None:
+        listen.append(f"{UNIX}/{os.fspath(unix_socket)}")
+    connects = [f"tcp/127.0.0.1:{c}" if isinstance(c, int) else c for c in connect]
+    protocols = sorted({_check_endpoint(e) for e in listen + connects}) or [TCP]
+    if len(protocols) > 1:
+        raise BusConfigError("mixing tcp and unix-socket endpoints in one session is not supported")
+    return {
+        "mode": "peer",
+        "scouting": {
+            "multicast": {"enabled": False, "listen": False},
+            "gossip": {"enabled": False},
+        },
+        "listen": {"endpoints": listen},
+        "connect": {"endpoints": connects},
+        "transport": {"link": {"protocols": protocols, "tx": {"lease": LEASE_MS}}},
+        "adminspace": {"enabled": False},
+    }
+
+
+def loopback_config(
+    listen_port: int | None = None,
+    connect: Sequence[str | int] = (),
+    unix_socket: str | os.PathLike[str] | None = None,
+) -> zenoh.Config:
+    """Build the loopback-only Zenoh config.
+
+    ``listen_port`` listens on ``tcp/127.0.0.1:PORT``; ``unix_socket`` listens on that socket path
+    instead (``unixsock-stream``, no IP socket at all); ``connect`` lists endpoints to connect to
+    (``"tcp/127.0.0.1:PORT"``, ``"unixsock-stream/PATH"`` or a bare port number). With neither
+    listen option the listen list is an explicit ``[]``.
+    """
+    doc = loopback_document(listen_port, connect, unix_socket)
+    config = zenoh.Config.from_json5(json.dumps(doc))
+    check_loopback(config)
+    return config
+
+
+def _read(config: zenoh.Config, path: str) -> Any:
+    try:
+        return json.loads(config.get_json(path))
+    except Exception:  # a key never set is an error in get_json: it means "the default"
+        return None
+
+
+def check_loopback(config: zenoh.Config) -> None:
+    """Read the config back and raise :class:`BusConfigError` unless it obeys the loopback rules."""
+    expected: dict[str, Any] = {
+        "mode": "peer",
+        "scouting/multicast/enabled": False,
+        "scouting/multicast/listen": False,
+        "scouting/gossip/enabled": False,
+        "adminspace/enabled": False,
+        "transport/link/tx/lease": LEASE_MS,
+    }
+    for path, want in expected.items():
+        got = _read(config, path)
+        if got != want:
+            raise BusConfigError(f"zenoh config {path} reads {got!r}, must be {want!r}")
+    protocols = _read(config, "transport/link/protocols")
+    if protocols not in ([TCP], [UNIX]):
+        raise BusConfigError(f"zenoh config transport/link/protocols reads {protocols!r}")
+    for path in ("listen/endpoints", "connect/endpoints"):
+        endpoints = _read(config, path)
+        if not isinstance(endpoints, list):
+            raise BusConfigError(f"zenoh config {path} reads {endpoints!r}, must be a list")
+        for endpoint in endpoints:
+            _check_endpoint(endpoint)
+
+
+def config_from_file(path: str | os.PathLike[str]) -> zenoh.Config:
+    """Load a user's own Zenoh config (``--zenoh-config``): used as given, its choices logged."""
+    try:
+        config = zenoh.Config.from_file(os.fspath(path))
+    except Exception as err:
+        raise BusConfigError(f"{os.fspath(path)}: cannot load zenoh config: {err}") from err
+    log.info(
+        "zenoh config %s: mode=%s multicast=%s gossip=%s listen=%s connect=%s",
+        os.fspath(path),
+        _read(config, "mode"),
+        _read(config, "scouting/multicast/enabled"),
+        _read(config, "scouting/gossip/enabled"),
+        _read(config, "listen/endpoints"),
+        _read(config, "connect/endpoints"),
+    )
+    if _read(config, "scouting/multicast/enabled") is not False:
+        log.warning("zenoh config %s leaves multicast scouting on", os.fspath(path))
+    return config
+
+
+def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Session:
+    """Open a Zenoh session; refuses a config that is not loopback-only unless ``user_config``.
+
+    ``user_config=True`` is for a config from :func:`config_from_file`: the user is in charge of it.
+    """
+    if not user_config:
+        check_loopback(config)
+    return zenoh.open(config)
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0 and release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """Where one session listens and the others connect; picklable, so it crosses spawn.
+
+    ``locator`` is ``tcp/127.0.0.1:PORT`` or ``unixsock-stream/PATH``.
+    """
+
+    locator: str
+
+    @classmethod
+    def tcp(cls, port: int | None = None) -> Endpoint:
+        """A loopback TCP endpoint (a free port unless given)."""
+        return cls(f"tcp/127.0.0.1:{port if port is not None else free_tcp_port()}")
+
+    @classmethod
+    def unix(cls, path: str | os.PathLike[str]) -> Endpoint:
+        """A unix-socket endpoint at ``path`` (keep it short: sun_path holds ~107 bytes)."""
+        return cls(f"{UNIX}/{os.fspath(path)}")
+
+    def listen_config(self) -> zenoh.Config:
+        """Config for the session that listens on this endpoint."""
+        proto = _check_endpoint(self.locator)
+        if proto == UNIX:
+            return loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
+        return loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+
+    def connect_config(self) -> zenoh.Config:
+        """Config for a session that connects to this endpoint (and listens nowhere)."""
+        return loopback_config(connect=[self.locator])
+
+
+# ---------------------------------------------------------------------------------------- Bus
+
+RawHandler = Callable[[str, bytes], None]
+"""A raw subscriber: ``handler(key, payload_bytes)``."""
+
+
+class Bus:
+    """A Zenoh session seen by one robot: keys are ``epuck/<robot>/<suffix>``.
+
+    Everything published goes through declared publishers with ``CongestionControl.BLOCK`` (never
+    dropped: what is published must reach the log). ``published`` counts messages per suffix and
+    ``malformed`` counts payloads that failed to decode in :meth:`subscribe_typed`.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        robot: str = "epuck",
+        *,
+        source: str = "bus",
+        owns_session: bool = True,
+    ) -> None:
+        messages.key(robot, "x")  # validates the robot name
+        self.session = session
+        self.robot = robot
+        self.source = source
+        self.published: Counter[str] = Counter()
+        self.malformed = 0
+        self._owns_session = owns_session
+        self._lock = threading.Lock()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._entities: list[Any] = []
+        self._closed = False
+
+    @classmethod
+    def open(
+        cls,
+        config: zenoh.Config,
+        robot: str = "epuck",
+        *,
+        source: str = "bus",
+        user_config: bool = False,
+    ) -> Bus:
+        """Open a session from ``config`` (see :func:`open_session`) and wrap it."""
+        return cls(open_session(config, user_config=user_config), robot, source=source)
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran."""
+        return self._closed
+
+    def key(self, suffix: str) -> str:
+        """The full key of a suffix for this robot."""
+        return messages.key(self.robot, suffix)
+
+    def publisher(self, suffix: str) -> zenoh.Publisher:
+        """The (cached) publisher of ``suffix``, declared with ``CongestionControl.BLOCK``."""
+        with self._lock:
+            pub = self._publishers.get(suffix)
+            if pub is None:
+                pub = self.session.declare_publisher(
+                    self.key(suffix),
+                    encoding=zenoh.Encoding.APPLICATION_JSON,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+                self._publishers[suffix] = pub
+            return pub
+
+    def publish_raw(self, suffix: str, data: bytes) -> None:
+        """Publish already-encoded bytes on ``suffix``."""
+        self.publisher(suffix).put(data)
+        with self._lock:
+            self.published[suffix] += 1
+
+    def publish(self, suffix: str, msg: Any) -> bytes:
+        """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes sent."""
+        expected = messages.KEYS.get(suffix)
+        if expected is not None and type(msg) is not expected:
+            raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
+        data = messages.encode(msg)
+        self.publish_raw(suffix, data)
+        return data
+
+    def publish_fault(self, kind: str, detail: str) -> None:
+        """Publish a :class:`Fault` from this bus's ``source``; never raises."""
+        try:
+            self.publish("fault", Fault(source=self.source, kind=kind, detail=detail,
+                                        t_ns=time.time_ns()))
+        except Exception:  # a closed session must not turn a fault into a crash
+            log.exception("could not publish fault %s: %s", kind, detail)
+
+    def subscribe(self, suffix_or_glob: str, handler: RawHandler) -> zenoh.Subscriber[None]:
+        """Subscribe to ``epuck/<robot>/<suffix_or_glob>`` with a plain callback (no drops).
+
+        ``handler(key, payload)`` runs on a Zenoh thread; an exception in it is logged, not raised.
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            try:
+                handler(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:
+                log.exception("subscriber of %s failed", sample.key_expr)
+
+        sub = self.session.declare_subscriber(self.key(suffix_or_glob), on_sample)
+        with self._lock:
+            self._entities.append(sub)
+        return sub
+
+    def subscribe_typed(
+        self, suffix: str, handler: Callable[[Any], None]
+    ) -> zenoh.Subscriber[None]:
+        """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
+
+        A payload that fails to decode increments ``malformed`` and is published as a ``fault``
+        (kind ``malformed_message``); the handler never sees it and the node keeps running.
+        """
+
+        def on_raw(full_key: str, data: bytes) -> None:
+            parts = messages.split_key(full_key)
+            key_suffix = parts[1] if parts else full_key
+            try:
+                msg = messages.decode(key_suffix, data)
+            except MessageError as err:
+                with self._lock:
+                    self.malformed += 1
+                log.warning("malformed message on %s: %s", full_key, err)
+                self.publish_fault("malformed_message", f"{full_key}: {err}")
+                return
+            handler(msg)
+
+        return self.subscribe(suffix, on_raw)
+
+    def declare_liveliness(self, name: str) -> zenoh.LivelinessToken:
+        """Declare the liveliness token ``epuck/<robot>/alive/<name>``."""
+        token = self.session.liveliness().declare_token(self.key(f"alive/{name}"))
+        with self._lock:
+            self._entities.append(token)
+        return token
+
+    def watch_liveliness(
+        self, name: str, on_change: Callable[[bool], None]
+    ) -> zenoh.Subscriber[None]:
+        """Call ``on_change(True)`` when ``alive/<name>`` appears (also if already present) and
+        ``on_change(False)`` when it disappears."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            try:
+                on_change(sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness watcher of %s failed", name)
+
+        sub = self.session.liveliness().declare_subscriber(
+            self.key(f"alive/{name}"), on_sample, history=True
+        )
+        with self._lock:
+            self._entities.append(sub)
+        return sub
+
+    def watch_liveliness_all(
+        self, on_change: Callable[[str, bool], None]
+    ) -> zenoh.Subscriber[None]:
+        """Call ``on_change(name, alive)`` for every ``alive/<name>`` token of this robot."""
+        prefix = self.key("alive/")
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key_text = str(sample.key_expr)
+            name = key_text[len(prefix):] if key_text.startswith(prefix) else key_text
+            try:
+                on_change(name, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("liveliness watcher of %s failed", key_text)
+
+        sub = self.session.liveliness().declare_subscriber(
+            self.key("alive/**"), on_sample, history=True
+        )
+        with self._lock:
+            self._entities.append(sub)
+        return sub
+
+    def close(self) -> None:
+        """Undeclare everything and close the session (if this bus owns it); idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            entities = list(self._entities) + list(self._publishers.values())
+            self._entities.clear()
+            self._publishers.clear()
+        for entity in reversed(entities):
+            with contextlib.suppress(Exception):
+                entity.undeclare()
+        if self._owns_session:
+            with contextlib.suppress(Exception):
+                self.session.close()
+
+
+@contextlib.contextmanager
+def open_bus(
+    config: zenoh.Config, robot: str = "epuck", *, source: str = "bus", user_config: bool = False
+) -> Iterator[Bus]:
+    """Context manager: a :class:`Bus` on a fresh session, always closed on exit."""
+    bus = Bus.open(config, robot, source=source, user_config=user_config)
+    try:
+        yield bus
+    finally:
+        bus.close()
+
+
+# ---------------------------------------------------------------------- spawnable test endpoint
+
+
+def wait_for_subscriber(publisher: zenoh.Publisher, timeout: float = 5.0) -> bool:
+    """Wait until a publisher has a matching subscriber (connections take a few ms to settle)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        status = publisher.matching_status
+        if getattr(status, "matching", status) is True:
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def echo_node(
+    locator: str,
+    robot: str,
+    in_suffix: str,
+    out_suffix: str,
+    ready: Any,
+    stop: Any,
+    listen: bool = False,
+) -> None:
+    """Spawn target for tests and benchmarks: republish every payload of ``in_suffix`` unchanged on
+    ``out_suffix`` until ``stop`` (an Event) is set. ``ready`` (an Event) is set once subscribed.
+
+    Connects to ``locator`` (or listens on it with ``listen=True``); the session is closed on exit.
+    """
+    endpoint = Endpoint(locator)
+    config = endpoint.listen_config() if listen else endpoint.connect_config()
+    with open_bus(config, robot, source="echo") as bus:
+        pub = bus.publisher(out_suffix)
+
+        def on_raw(_key: str, data: bytes) -> None:
+            pub.put(data)
+
+        bus.subscribe(in_suffix, on_raw)
+        bus.declare_liveliness("echo")
+        ready.set()
+        while not stop.wait(0.05):
+            pass
+
+
+def unix_socket_path(directory: str | os.PathLike[str], name: str = "zenoh.sock") -> str:
+    """A unix-socket path in ``directory``, checked against the ~107-byte sun_path limit."""
+    path = str(Path(directory) / name)
+    if len(path.encode()) > 100:
+        raise BusConfigError(f"unix socket path too long ({len(path)} bytes): {path}")
+    return path

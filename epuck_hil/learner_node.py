@@ -1,0 +1,279 @@
+"""The learner node: takes jobs, learns the path, then drives the robot along it.
+
+A job (``job/request``) is learned with :func:`learner.eda.learn`, publishing one
+``learner/generation`` per generation and a ``learner/result``. The learned path is mapped to the
+floor by the job's ``scale`` (metres per unit), rotated so it starts along the robot's heading, and
+executed: each ``link/encoders`` reading updates the odometry (unwrapped step counters and the
+dialect's constants), the path follower answers with a ``cmd/wheels`` command, and the pose goes
+out on ``exec/pose``. At the goal the robot is stopped and ``exec/result`` carries the executed path
+(odometry) scored against the demonstration by the learner's own fitness.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from epuck_hil.bus import Bus
+from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, Pose, floor_frame
+from epuck_hil.messages import (
+    DemoSpec,
+    Encoders,
+    ExecResult,
+    Generation,
+    JobRequest,
+    LearnerResult,
+    LinkStatus,
+    WheelCommand,
+)
+from epuck_hil.messages import Pose as PoseMessage
+from firmware_protocol.constants import DIALECTS, DialectSpec
+from learner.arena import arena_from_dict
+from learner.demos import Demonstration, builtin_demo
+from learner.eda import learn
+from learner.errors import LearnerError
+from learner.fitness import fitness as path_fitness
+from learner.params import LearnerParameters
+
+log = logging.getLogger(__name__)
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass
+class LearnerNodeConfig:
+    """Settings of the learner node (the ``epuck-hil learner`` / ``run`` flags)."""
+
+    once: bool = False
+    """Exit after the first job (job mode of ``epuck-hil run``)."""
+    max_speed: float = 600.0
+    link_wait_s: float = 15.0
+    reading_timeout_s: float = 1.5
+    """A gap without step counters longer than this (and no reconnect under way) fails the job."""
+    link_lost_grace_s: float = 30.0
+    parent_pid: int | None = None
+
+
+class JobFailed(Exception):
+    """A job could not be executed; the message says why."""
+
+
+def demonstrations_of(job: JobRequest) -> list[Demonstration]:
+    """The job's demonstrations as learner objects (built-in names or explicit points)."""
+    demos = []
+    for i, spec in enumerate(job.demonstrations):
+        if spec.points is not None:
+            demos.append(Demonstration(np.asarray(spec.points, dtype=float),
+                                       name=spec.name or f"demo{i}", units=spec.units or "unit"))
+        else:
+            demos.append(builtin_demo(str(spec.name)))
+    return demos
+
+
+def demo_spec(demo: Demonstration, builtin: bool) -> DemoSpec:
+    """A :class:`DemoSpec` for a job request: the name for built-ins, else the points."""
+    if builtin:
+        return DemoSpec(name=demo.name)
+    return DemoSpec(name=demo.name, points=demo.points.tolist(), units=demo.units)
+
+
+class LearnerNode:
+    """Runs jobs from ``job/request``; :meth:`run` returns the node's exit code."""
+
+    def __init__(self, config: LearnerNodeConfig, bus: Bus,
+                 stop_event: threading.Event | None = None) -> None:
+        self.config = config
+        self.bus = bus
+        self.stop_event = stop_event or threading.Event()
+        self.jobs: queue.Queue[JobRequest] = queue.Queue()
+        self._status: LinkStatus | None = None
+        self._reading: Encoders | None = None
+        self._reading_cv = threading.Condition()
+        self._seq = 0
+        self.outcomes: list[str] = []
+
+    # ------------------------------------------------------------------------------ bus side
+
+    def _on_job(self, job: JobRequest) -> None:
+        self.jobs.put(job)
+
+    def _on_status(self, status: LinkStatus) -> None:
+        with self._reading_cv:
+            self._status = status
+            self._reading_cv.notify_all()
+
+    def _on_encoders(self, reading: Encoders) -> None:
+        with self._reading_cv:
+            self._reading = reading
+            self._reading_cv.notify_all()
+
+    def _command(self, left: int, right: int) -> None:
+        self.bus.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=self._seq,
+                                                    left=float(left), right=float(right)))
+        self._seq += 1
+
+    # ------------------------------------------------------------------------------ jobs
+
+    def run(self) -> int:
+        """Serve jobs until stopped (or after one job with ``once``); return an exit code."""
+        self.bus.subscribe_typed("job/request", self._on_job)
+        self.bus.subscribe_typed("link/status", self._on_status)
+        self.bus.subscribe_typed("link/encoders", self._on_encoders)
+        self.bus.declare_liveliness("learner")
+        code = 0
+        while not self.stop_event.is_set():
+            if self.config.parent_pid is not None and _parent_gone(self.config.parent_pid):
+                break
+            try:
+                job = self.jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            outcome = self.run_job(job)
+            self.outcomes.append(outcome)
+            code = 0 if outcome == "reached" else 1
+            if self.config.once:
+                break
+        return code
+
+    def run_job(self, job: JobRequest) -> str:
+        """Learn and execute one job; return its outcome (``reached``, ``failed``, ``lost``…)."""
+        started = time.monotonic()
+        try:
+            demos = demonstrations_of(job)
+            arena = arena_from_dict(job.arena, f"job {job.job} arena") if job.arena else None
+            params = LearnerParameters.from_dict({**job.parameters, "mode": job.mode})
+        except LearnerError as err:
+            self.bus.publish_fault("bad_job", f"job {job.job}: {err}")
+            self._publish_exec(job, [], 0.0, math.inf, 0.0, "failed")
+            return "failed"
+
+        def on_generation(stats: Any) -> None:
+            self.bus.publish("learner/generation", Generation(
+                job=job.job, generation=int(stats.generation), best=float(stats.best),
+                mean_selected=float(stats.mean_selected),
+                mean_population=float(stats.mean_population),
+                area_fraction=float(stats.area_fraction), elapsed_ms=float(stats.elapsed_ms)))
+
+        try:
+            result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
+        except LearnerError as err:
+            self.bus.publish_fault("learning_failed", f"job {job.job}: {err}")
+            self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "failed")
+            return "failed"
+        best_path = np.asarray(result.best_path, dtype=float)
+        self.bus.publish("learner/result", LearnerResult(
+            job=job.job, path=best_path.tolist(), fitness=float(result.best_fitness),
+            generations=len(result.history), parameters=result.parameters.to_dict(),
+            seed=int(result.seed), mean_distance=float(result.mean_distance)))
+        try:
+            return self.execute(job, best_path, demos)
+        except JobFailed as err:
+            self.bus.publish_fault("execution_failed", f"job {job.job}: {err}")
+            self._command(0, 0)
+            return "lost" if "lost" in str(err) else "failed"
+
+    # ------------------------------------------------------------------------------ driving
+
+    def _wait_link(self) -> tuple[DialectSpec, Encoders]:
+        deadline = time.monotonic() + self.config.link_wait_s
+        with self._reading_cv:
+            while True:
+                status, reading = self._status, self._reading
+                if status is not None and status.connected and reading is not None:
+                    dialect = DIALECTS.get(status.dialect or "")
+                    if dialect is None:
+                        raise JobFailed(f"unknown dialect {status.dialect!r} on link/status")
+                    return dialect, reading
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self.stop_event.is_set():
+                    raise JobFailed("no connected link with step counters: is the link node up?")
+                self._reading_cv.wait(min(remaining, 0.2))
+
+    def _next_reading(self, after_seq: int, after_t_ns: int) -> Encoders:
+        """The next reading newer than the last; tolerates reconnects within the grace period."""
+        deadline = time.monotonic() + self.config.reading_timeout_s
+        with self._reading_cv:
+            while True:
+                reading = self._reading
+                if reading is not None and (reading.t_ns > after_t_ns):
+                    return reading
+                if self.stop_event.is_set():
+                    raise JobFailed("stopped")
+                status = self._status
+                if status is not None and status.state == "lost":
+                    raise JobFailed("robot lost: link gave up reconnecting")
+                if status is not None and status.state == "reconnecting":
+                    deadline = max(deadline, time.monotonic() + 0.5)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise JobFailed(
+                        f"no step counters for {self.config.reading_timeout_s:.1f} s: link lost")
+                self._reading_cv.wait(min(remaining, 0.1))
+
+    def execute(self, job: JobRequest, path_units: np.ndarray,
+                demos: Sequence[Demonstration]) -> str:
+        """Drive the robot along ``path_units`` (demo units); publish poses, commands, the result."""
+        dialect, first = self._wait_link()
+        frame = floor_frame(path_units[:, :2], job.scale, start_pose=Pose(0.0, 0.0, 0.0, 0))
+        path_m = frame.to_floor(path_units[:, :2])
+        odometry = Odometry(dialect)
+        odometry.rebase(first.left, first.right)
+        follower = PathFollower(path_m, dialect, max_speed_steps=self.config.max_speed)
+        executed = ExecutedPath()
+        started = time.monotonic()
+        reading = first
+        # a generous budget: the path at a third of the top speed, plus the approach
+        top_speed_m_s = self.config.max_speed * dialect.metres_per_step
+        length_m = float(np.linalg.norm(np.diff(path_m, axis=0), axis=1).sum())
+        budget_s = 30.0 + 3.0 * length_m / max(top_speed_m_s, 1e-6)
+        pose = odometry.update(reading.left, reading.right, reading.t_ns)
+        executed.add(pose)
+        while True:
+            follower.observe_counters(reading.left, reading.right, reading.t_ns)
+            wheels = follower.command(pose, time.time_ns())
+            self._command(wheels.left, wheels.right)
+            if wheels.done:
+                break
+            if time.monotonic() - started > budget_s:
+                self._command(0, 0)
+                raise JobFailed(f"did not reach the goal within {budget_s:.0f} s")
+            reading = self._next_reading(reading.seq, reading.t_ns)
+            pose = odometry.update(reading.left, reading.right, reading.t_ns)
+            executed.add(pose)
+            self.bus.publish("exec/pose", PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y,
+                                                     theta=pose.theta))
+        executed.finish(pose)
+        points_m = executed.points
+        final_error = float(np.hypot(*(points_m[-1] - path_m[-1])))
+        units = executed.to_units(frame)
+        score = float(path_fitness(units, [d.points[:, :2] for d in demos])) \
+            if len(units) >= 2 else 0.0
+        self._publish_exec(job, points_m.tolist(), score, final_error,
+                           time.monotonic() - started, "reached")
+        return "reached"
+
+    def _publish_exec(self, job: JobRequest, path: list[list[float]], score: float,
+                      final_error: float, duration: float, outcome: str) -> None:
+        self.bus.publish("exec/result", ExecResult(
+            job=job.job, executed_path=path, fitness=score,
+            final_error_m=final_error if math.isfinite(final_error) else -1.0,
+            duration_s=duration, outcome=outcome))
+
+    def report(self) -> dict[str, Any]:
+        """What this node did, for the supervisor's comparison with the log."""
+        return {"node": "learner", "published": dict(self.bus.published),
+                "malformed": self.bus.malformed, "outcomes": list(self.outcomes)}
+
+
+def _parent_gone(pid: int) -> bool:
+    """True once the process that started this node is gone (we were re-parented)."""
+    return os.getppid() != pid

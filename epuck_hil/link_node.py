@@ -1,0 +1,363 @@
+"""The link node: owns the serial port, applies the newest wheel command, publishes step counters.
+
+It is the only process that talks to the robot, and it carries the safety rules of the design (the
+e-puck has no watchdog and keeps driving when the host goes silent): it sends ``S`` on start and
+after every (re)connect, on shutdown, on any unhandled error, when no wheel command arrived for
+``command_timeout_s`` while the wheels turn, and when the learner's liveliness token disappears.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from epuck_hil import exitcodes
+from epuck_hil.bus import Bus
+from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
+from firmware_protocol.errors import LinkError, PortError
+from firmware_protocol.link import EpuckLink, Transaction
+
+log = logging.getLogger(__name__)
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass
+class LinkNodeConfig:
+    """Settings of the link node (the ``epuck-hil link`` / ``run`` flags)."""
+
+    port: str = "epucksim://"
+    rate_hz: float = 20.0
+    command_timeout_s: float = 0.5
+    max_speed: int | None = None
+    reconnect_budget_s: float = 20.0
+    reconnect_backoff_s: tuple[float, float] = (0.2, 2.0)
+    learner_name: str = "learner"
+    record_wire: bool = True
+    link_timeout_s: float = 0.5
+    link_retries: int = 3
+    parent_pid: int | None = None
+    """Exit (stopping the robot) when this process is gone: the supervisor died."""
+
+
+@dataclass
+class _CommandSlot:
+    """The newest wheel command, written by the bus thread and read by the control loop."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    left: float = 0.0
+    right: float = 0.0
+    received_ns: int = 0
+    seq: int = -1
+    fresh: bool = False
+
+
+class LinkNode:
+    """The control loop of the link process; :meth:`run` returns the node's exit code."""
+
+    def __init__(
+        self,
+        config: LinkNodeConfig,
+        bus: Bus,
+        *,
+        link_factory: Callable[..., EpuckLink] = EpuckLink,
+        stop_event: threading.Event | None = None,
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.link_factory = link_factory
+        self.stop_event = stop_event or threading.Event()
+        self.link: EpuckLink | None = None
+        self.firmware: Any = None
+        self.dialect: Any = None
+        self.stats: Counter[str] = Counter()
+        self._slot = _CommandSlot()
+        self._learner_alive = False
+        self._learner_seen = False
+        self._applied: tuple[int, int] = (0, 0)
+        self._seq = 0
+        self._state = "connecting"
+        self._offset = (0, 0)  # added to the link's counters so a robot reset keeps them continuous
+        self._last_counters: tuple[int, int] | None = None
+        self.sim_truth: dict[str, Any] | None = None
+
+    # ------------------------------------------------------------------------------ bus side
+
+    def _on_command(self, msg: WheelCommand) -> None:
+        if not (math.isfinite(msg.left) and math.isfinite(msg.right)):
+            self.stats["rejected_commands"] += 1
+            return
+        with self._slot.lock:
+            self._slot.left = msg.left
+            self._slot.right = msg.right
+            self._slot.seq = msg.seq
+            self._slot.received_ns = time.monotonic_ns()
+            self._slot.fresh = True
+        self.stats["received_commands"] += 1
+
+    def _on_learner_liveliness(self, alive: bool) -> None:
+        self._learner_alive = alive
+        if alive:
+            self._learner_seen = True
+        else:
+            # stop at once from this thread's point of view: the control loop sends S next cycle
+            with self._slot.lock:
+                self._slot.left = self._slot.right = 0.0
+                self._slot.fresh = False
+            self.stats["learner_lost"] += 1
+            self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
+
+    def _on_transaction(self, tx: Transaction) -> None:
+        if not self.config.record_wire:
+            return
+        self.bus.publish(
+            "link/wire",
+            Wire(
+                t_ns=tx.t_ns,
+                tx=_escape(tx.tx),
+                rx=_escape(tx.rx),
+                rtt_ms=float(tx.rtt_ms),
+                retries=int(tx.retries),
+                ok=bool(tx.ok),
+            ),
+        )
+
+    def publish_status(self, state: str) -> None:
+        """Publish ``link/status`` with the link's counters."""
+        self._state = state
+        link_stats = self.link.stats if self.link is not None else None
+        self.bus.publish(
+            "link/status",
+            LinkStatus(
+                connected=state == "connected",
+                port=self.config.port,
+                dialect=getattr(self.firmware, "dialect", None),
+                firmware=getattr(self.firmware, "firmware", None),
+                retries=int(getattr(link_stats, "retries", 0)),
+                timeouts=int(getattr(link_stats, "timeouts", 0)),
+                reconnects=int(getattr(link_stats, "reconnects", 0)),
+                resyncs=int(getattr(link_stats, "resyncs", 0)),
+                transactions=int(getattr(link_stats, "transactions", 0)),
+                state=state,
+                t_ns=time.time_ns(),
+            ),
+        )
+
+    # ------------------------------------------------------------------------------ robot side
+
+    def _desired_speeds(self, now_ns: int) -> tuple[int, int]:
+        """The speeds to apply this cycle: the newest command unless a safety rule says stop."""
+        with self._slot.lock:
+            left, right, received = self._slot.left, self._slot.right, self._slot.received_ns
+        if not self._learner_alive:
+            return (0, 0)
+        turning = left != 0 or right != 0
+        if turning and now_ns - received > self.config.command_timeout_s * NS_PER_S:
+            with self._slot.lock:
+                if self._slot.received_ns == received:
+                    self._slot.left = self._slot.right = 0.0
+            self.stats["command_timeouts"] += 1
+            self.bus.publish_fault(
+                "command_timeout",
+                f"no wheel command for {self.config.command_timeout_s:.2f} s: robot stopped",
+            )
+            return (0, 0)
+        return self._clamp(left), self._clamp(right)
+
+    def _clamp(self, speed: float) -> int:
+        limit = self.dialect.speed_limit if self.dialect is not None else 1000
+        if self.config.max_speed is not None:
+            limit = min(limit, int(self.config.max_speed))
+        value = int(round(speed))
+        if abs(value) > limit:
+            self.stats["clamped_commands"] += 1
+            value = max(-limit, min(limit, value))
+        return value
+
+    def _connect(self) -> None:
+        self.link = self.link_factory(
+            self.config.port,
+            timeout=self.config.link_timeout_s,
+            retries=self.config.link_retries,
+            on_transaction=self._on_transaction,
+        )
+        self.firmware = self.link.open()
+        self.dialect = self.link.dialect
+        self._stop_robot("start")
+        self.publish_status("connected")
+
+    def _stop_robot(self, why: str) -> bool:
+        """Send ``S`` (best effort); True if the robot confirmed."""
+        if self.link is None:
+            return False
+        try:
+            self.link.stop()
+        except LinkError as err:
+            log.warning("stop on %s failed: %s", why, err)
+            return False
+        self._applied = (0, 0)
+        self.stats[f"stops_{why}"] += 1
+        return True
+
+    def _reconnect(self, err: Exception) -> None:
+        """Reconnect with backoff within the budget; raises the last error when it is spent."""
+        assert self.link is not None
+        self.bus.publish_fault("link_error", f"{type(err).__name__}: {err}")
+        self.publish_status("reconnecting")
+        deadline = time.monotonic() + self.config.reconnect_budget_s
+        delay, max_delay = self.config.reconnect_backoff_s
+        last: Exception = err
+        while time.monotonic() < deadline and not self.stop_event.is_set():
+            try:
+                self.link.reconnect()
+            except LinkError as again:
+                last = again
+                self.stop_event.wait(min(delay, max(0.0, deadline - time.monotonic())))
+                delay = min(max_delay, delay * 2)
+                continue
+            self.firmware = self.link.firmware
+            self._stop_robot("reconnect")
+            self.stats["reconnects"] += 1
+            self.publish_status("connected")
+            self.bus.publish_fault("reconnected", "link back: robot stopped, commands resume")
+            return
+        self.publish_status("lost")
+        raise last
+
+    def _read_and_publish(self) -> None:
+        assert self.link is not None
+        reading = self.link.read_steps()
+        left, right = reading.left, reading.right
+        if getattr(self.link.stats, "resets_detected", 0) > self.stats["resets_seen"]:
+            # the robot reset (counters back to ~0): keep published counters continuous
+            self.stats["resets_seen"] = self.link.stats.resets_detected
+            if self._last_counters is not None:
+                self._offset = (
+                    self._last_counters[0] - left,
+                    self._last_counters[1] - right,
+                )
+            self.bus.publish_fault("robot_reset", "robot reset detected: counters re-based")
+            self._stop_robot("reset")
+        left += self._offset[0]
+        right += self._offset[1]
+        self._last_counters = (left, right)
+        self.bus.publish(
+            "link/encoders",
+            Encoders(
+                t_ns=reading.t_ns,
+                seq=self._seq,
+                left=left,
+                right=right,
+                raw_left=reading.raw_left,
+                raw_right=reading.raw_right,
+            ),
+        )
+        self._seq += 1
+
+    def _cycle(self) -> None:
+        assert self.link is not None
+        desired = self._desired_speeds(time.monotonic_ns())
+        if desired != self._applied:
+            if desired == (0, 0):
+                self.link.stop()
+            else:
+                self.link.set_speeds(*desired)
+            self._applied = desired
+            self.stats["applied_commands"] += 1
+        self._read_and_publish()
+
+    def _parent_gone(self) -> bool:
+        pid = self.config.parent_pid
+        if pid is None:
+            return False
+        if os.getppid() != pid:
+            return True
+        return False
+
+    def run(self) -> int:
+        """Connect, run the control loop until stopped, stop the robot; return an exit code."""
+        self.bus.subscribe_typed("cmd/wheels", self._on_command)
+        self.bus.watch_liveliness(self.config.learner_name, self._on_learner_liveliness)
+        self.publish_status("connecting")
+        try:
+            self._connect()
+        except PortError as err:
+            self.bus.publish_fault("port_error", str(err))
+            self.publish_status("closed")
+            raise
+        self.bus.declare_liveliness("link")
+        period = 1.0 / self.config.rate_hz
+        next_t = time.monotonic()
+        code = exitcodes.OK
+        try:
+            while not self.stop_event.is_set():
+                if self._parent_gone():
+                    self.bus.publish_fault("supervisor_lost", "supervisor gone: robot stopped")
+                    code = exitcodes.JOB_FAILED
+                    break
+                try:
+                    self._cycle()
+                except LinkError as err:
+                    self._applied = (-1, -1)  # unknown: re-apply after the reconnect
+                    self._reconnect(err)
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    self.stop_event.wait(delay)
+                else:
+                    self.stats["overruns"] += 1
+                    next_t = time.monotonic()
+        except LinkError as err:
+            self.bus.publish_fault("link_lost", f"robot unreachable: {err}")
+            code = exitcodes.JOB_FAILED
+        finally:
+            self._shutdown()
+        return code
+
+    def _shutdown(self) -> None:
+        stopped = self._stop_robot("shutdown")
+        if not stopped:
+            self.bus.publish_fault("stop_failed", "could not confirm the robot stopped")
+        self.sim_truth = _simulator_truth(self.link)
+        with contextlib.suppress(Exception):
+            self.publish_status("closed")
+        if self.link is not None:
+            self.link.close()
+
+    def report(self) -> dict[str, Any]:
+        """What this node did, for the supervisor's comparison with the log."""
+        return {
+            "node": "link",
+            "published": dict(self.bus.published),
+            "malformed": self.bus.malformed,
+            "stats": dict(self.stats),
+            "sim_truth": self.sim_truth,
+        }
+
+
+def _escape(data: bytes) -> str:
+    """Bytes as escaped text: printable ASCII as is, everything else as ``\\xNN``/``\\r``/``\\n``."""
+    return repr(bytes(data))[2:-1]
+
+
+def _simulator_truth(link: EpuckLink | None) -> dict[str, Any] | None:
+    """Ground truth of a simulated robot behind the link (``epucksim://``), else None."""
+    simulator = getattr(getattr(link, "port", None), "simulator", None) if link else None
+    if simulator is None:
+        return None
+    x, y, theta = simulator.pose
+    left, right = simulator.actual_speeds
+    return {
+        "pose": [float(x), float(y), float(theta)],
+        "actual_speeds": [float(left), float(right)],
+        "commanded_speeds": [float(v) for v in simulator.commanded_speeds],
+        "step_counters": [int(v) for v in simulator.step_counters],
+    }

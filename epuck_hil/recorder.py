@@ -1,0 +1,414 @@
+"""The MCAP recorder: every message on ``epuck/<robot>/**`` into one crash-safe MCAP file.
+
+One channel per key (topic = the key, message encoding ``json``, schema ``epuck_hil.<Type>``
+encoded as ``jsonschema``), log time at receipt, publish time from the payload's ``t_ns`` when it
+has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene``
+(``foxglove.SceneUpdate``: the demonstration, learned and executed paths), ``/viz/pose``
+(``foxglove.PoseInFrame``) and ``/viz/log`` (``foxglove.Log``: faults, link state changes,
+liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
+
+Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` every 0.2 s, so a
+``kill -9`` loses at most the last ~0.2 s; :func:`epuck_hil.recover.recover` salvages such a file.
+A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
+(Zenoh callbacks run on their own threads); nothing is ever dropped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import logging
+import os
+import platform
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from importlib import metadata as _importlib_metadata
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+import epuck_hil
+from epuck_hil import foxglove, messages
+from epuck_hil.messages import MessageError
+
+log = logging.getLogger(__name__)
+
+PROFILE = "epuck_hil"
+"""MCAP header profile of our logs (the reader refuses others)."""
+
+METADATA_NAME = "epuck_hil"
+"""Name of the metadata records."""
+
+CHUNK_SIZE = 64 * 1024
+"""Chunk size: small enough that a chunk is never more than a fraction of a second of traffic."""
+
+FLUSH_INTERVAL_S = 0.2
+"""Period of the flush + fsync thread (the bound on what a ``kill -9`` loses)."""
+
+MALFORMED_METADATA_KEY = "epuck_hil.malformed"
+"""Channel metadata flag of a channel holding payloads that failed validation."""
+
+_OCTET_STREAM = "application/octet-stream"
+
+
+def package_version(name: str) -> str:
+    """Installed version of a distribution, or ``"unknown"``."""
+    try:
+        return _importlib_metadata.version(name)
+    except _importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def default_log_path(log_dir: str | os.PathLike[str], robot: str = "epuck") -> Path:
+    """``<log_dir>/<utc-time>-<robot>.mcap`` (e.g. ``logs/20250101T120000Z-epuck.mcap``)."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+    return Path(log_dir) / f"{stamp}-{robot}.mcap"
+
+
+def _metadata_value(value: Any) -> str:
+    if isinstance(value, str):
+        return value
+    return json.dumps(value, separators=(",", ":"), sort_keys=True, default=str)
+
+
+class Recorder:
+    """Write every bus message of one robot into one MCAP file.
+
+    Use :meth:`attach` to subscribe to a :class:`epuck_hil.bus.Bus`, or :meth:`record_message`
+    directly (tests, replay). ``counts`` holds messages written per topic (``/viz/*`` included);
+    ``malformed`` counts payloads that failed validation (recorded on a schema-less channel).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        robot: str = "epuck",
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        chunk_size: int = CHUNK_SIZE,
+        flush_interval: float = FLUSH_INTERVAL_S,
+        compression: str = "zstd",
+        clock_ns: Callable[[], int] = time.time_ns,
+    ) -> None:
+        messages.key(robot, "x")  # validates the robot name
+        self.path = Path(path)
+        self.robot = robot
+        self.counts: Counter[str] = Counter()
+        self.malformed = 0
+        self.metadata: dict[str, str] = {}
+        self._clock_ns = clock_ns
+        self._lock = threading.RLock()
+        self._prefix = f"{messages.KEY_ROOT}/{robot}/"
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._sequences: Counter[int] = Counter()
+        self._closed = False
+        self._subscriptions: list[Any] = []
+        # scene state, in floor coordinates (metres, odometry frame)
+        self._demo_points: list[list[float]] | None = None
+        self._demo_from_supervisor = False
+        self._learned_raw: list[list[float]] | None = None
+        self._executed: list[list[float]] | None = None
+        self._scale: float | None = None
+        self._origin: list[float] | None = None
+        self._link_state: tuple[bool, str] | None = None
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        codec = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                 "none": CompressionType.NONE}[compression]
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=codec,
+                              enable_data_crcs=True)
+        self._writer.start(profile=PROFILE, library=f"epuck-hil/{epuck_hil.__version__}")
+        base = {
+            "robot": robot,
+            "epuck_hil_version": epuck_hil.__version__,
+            "zenoh_version": package_version("eclipse-zenoh"),
+            "mcap_version": package_version("mcap"),
+            "python_version": platform.python_version(),
+            "started_utc": _dt.datetime.now(_dt.UTC).isoformat(),
+        }
+        base.update({k: v for k, v in (metadata or {}).items() if v is not None})
+        self.add_metadata(base)
+        self.flush()
+        self._stop = threading.Event()
+        self._flusher = threading.Thread(
+            target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
+        )
+        self._flusher.start()
+
+    # ------------------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran."""
+        return self._closed
+
+    def attach(self, bus: Any) -> None:
+        """Subscribe to ``epuck/<robot>/**`` and the liveliness tokens on a :class:`Bus`.
+
+        The subscription uses a plain callback (runs on Zenoh's thread, never drops).
+        """
+        if bus.robot != self.robot:
+            raise ValueError(f"bus robot {bus.robot!r} is not the recorder's {self.robot!r}")
+        self._subscriptions.append(bus.subscribe("**", self._on_bus_message))
+        self._subscriptions.append(bus.watch_liveliness_all(self._on_liveliness))
+
+    def _on_bus_message(self, key: str, data: bytes) -> None:
+        self.record_message(key, data, self._clock_ns())
+
+    def _on_liveliness(self, name: str, alive: bool) -> None:
+        now = self._clock_ns()
+        level = foxglove.INFO if alive else foxglove.WARNING
+        text = f"{name} is alive" if alive else f"{name} lost its liveliness token"
+        with self._lock:
+            if not self._closed:
+                self._write_viz(foxglove.LOG_TOPIC, foxglove.log_entry(now, level, text, name),
+                                now, now)
+
+    def flush(self) -> None:
+        """Finish the chunk in progress, write it out and ``fsync`` the file."""
+        with self._lock:
+            if self._closed:
+                return
+            self._writer.flush()
+            fd = self._file.fileno()
+        with contextlib.suppress(OSError):  # fsync outside the lock: writers keep going
+            os.fsync(fd)
+
+    def _flush_loop(self, interval: float) -> None:
+        while not self._stop.wait(interval):
+            try:
+                self.flush()
+            except Exception:  # the file may be gone; keep the daemon alive, say so once
+                log.exception("periodic MCAP flush failed")
+                return
+
+    def close(self) -> None:
+        """Stop the flush thread, write the summary and footer, fsync and close; idempotent."""
+        self._stop.set()
+        if threading.current_thread() is not self._flusher:
+            self._flusher.join(timeout=2.0)
+        for sub in self._subscriptions:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subscriptions.clear()
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+                self._file.flush()
+                with contextlib.suppress(OSError):
+                    os.fsync(self._file.fileno())
+            finally:
+                self._file.close()
+
+    # ------------------------------------------------------------------------------ metadata
+
+    def add_metadata(self, values: Mapping[str, Any]) -> None:
+        """Merge ``values`` into the run's metadata and write an ``epuck_hil`` metadata record.
+
+        Readers merge the records in file order (later values win). Non-string values are stored
+        as JSON.
+        """
+        update = {k: _metadata_value(v) for k, v in values.items() if v is not None}
+        with self._lock:
+            if self._closed or not update:
+                return
+            self.metadata.update(update)
+            self._writer.add_metadata(METADATA_NAME, dict(self.metadata))
+
+    def _fill_metadata(self, values: Mapping[str, Any]) -> None:
+        missing = {k: v for k, v in values.items() if v is not None and k not in self.metadata}
+        if missing:
+            self.add_metadata(missing)
+
+    # ---------------------------------------------------------------------------- channels
+
+    def _schema_id(self, name: str, encoding: str, data: bytes) -> int:
+        sid = self._schemas.get(name)
+        if sid is None:
+            sid = self._schemas[name] = self._writer.register_schema(name, encoding, data)
+        return sid
+
+    def _channel_id(self, topic: str, kind: str) -> int:
+        """Channel of ``topic`` for ``kind``: a schema name, ``"unknown"`` or ``"malformed"``."""
+        cid = self._channels.get((topic, kind))
+        if cid is not None:
+            return cid
+        if kind in foxglove.SCHEMAS:
+            sid = self._schema_id(kind, "jsonschema", foxglove.schema_bytes(kind))
+            cid = self._writer.register_channel(topic, "json", sid)
+        elif kind in messages.SCHEMAS:
+            sid = self._schema_id(kind, "jsonschema", messages.schema_bytes(kind))
+            cid = self._writer.register_channel(topic, "json", sid)
+        elif kind == "malformed":
+            cid = self._writer.register_channel(topic, _OCTET_STREAM, 0,
+                                                {MALFORMED_METADATA_KEY: "true"})
+        else:  # a key outside the catalogue: kept, schema-less
+            cid = self._writer.register_channel(topic, "json", 0)
+        self._channels[(topic, kind)] = cid
+        return cid
+
+    def _write(self, topic: str, kind: str, data: bytes, log_time: int, publish_time: int) -> None:
+        cid = self._channel_id(topic, kind)
+        self._sequences[cid] += 1
+        self._writer.add_message(cid, log_time, data, publish_time,
+                                 self._sequences[cid] & 0xFFFFFFFF)
+        self.counts[topic] += 1
+
+    def _write_viz(self, topic: str, obj: dict[str, Any], log_time: int, publish_time: int) -> None:
+        self._write(topic, foxglove.TOPICS[topic], foxglove.encode(obj), log_time, publish_time)
+
+    # ----------------------------------------------------------------------------- recording
+
+    def record_message(self, key: str, data: bytes, log_time_ns: int | None = None) -> None:
+        """Record one bus payload received on ``key`` (full key or suffix) at ``log_time_ns``.
+
+        Valid payloads go on the key's typed channel; payloads that fail validation go on a
+        schema-less channel of the same topic (flagged ``epuck_hil.malformed``) and are counted in
+        ``malformed``. Messages arriving after :meth:`close` are ignored.
+        """
+        log_time = self._clock_ns() if log_time_ns is None else int(log_time_ns)
+        if not key.startswith(self._prefix):
+            key = messages.key(self.robot, key)
+        suffix = key[len(self._prefix):]
+        cls = messages.KEYS.get(suffix)
+        msg: Any = None
+        problem: str | None = None
+        if cls is not None:
+            try:
+                msg = messages.decode(cls, data)
+            except MessageError as err:
+                problem = str(err)
+        with self._lock:
+            if self._closed:
+                return
+            if cls is None:
+                kind = "unknown"
+                try:
+                    messages.parse_json(data)
+                except Exception:
+                    kind = "malformed"
+                self._write(key, kind, data, log_time, log_time)
+                return
+            if msg is None:
+                self.malformed += 1
+                self._write(key, "malformed", data, log_time, log_time)
+                text = f"malformed message on {key}: {problem}"
+                self._write_viz(foxglove.LOG_TOPIC,
+                                foxglove.log_entry(log_time, foxglove.WARNING, text, "recorder"),
+                                log_time, log_time)
+                return
+            t_ns = messages.publish_time_ns(msg)
+            publish_time = t_ns if t_ns is not None and t_ns >= 0 else log_time
+            self._write(key, messages.schema_name(cls), data, log_time, publish_time)
+            self._derive(msg, log_time, publish_time)
+
+    def _derive(self, msg: Any, log_time: int, publish_time: int) -> None:
+        """Foxglove messages and metadata derived from one recorded message (lock held)."""
+        if isinstance(msg, messages.Pose):
+            self._write_viz(foxglove.POSE_TOPIC,
+                            foxglove.pose_in_frame(msg.t_ns, msg.x, msg.y, msg.theta),
+                            log_time, publish_time)
+        elif isinstance(msg, messages.Fault):
+            text = f"{msg.kind}: {msg.detail}"
+            self._write_viz(foxglove.LOG_TOPIC,
+                            foxglove.log_entry(msg.t_ns, foxglove.ERROR, text, msg.source),
+                            log_time, publish_time)
+        elif isinstance(msg, messages.LinkStatus):
+            self._fill_metadata({"dialect": msg.dialect, "port": msg.port,
+                                 "firmware": msg.firmware})
+            state = (msg.connected, msg.state)
+            if state != self._link_state:
+                self._link_state = state
+                level = foxglove.INFO if msg.connected else foxglove.WARNING
+                text = (f"link {msg.state} ({'connected' if msg.connected else 'not connected'})"
+                        f" on {msg.port}, dialect {msg.dialect}, firmware {msg.firmware}")
+                self._write_viz(foxglove.LOG_TOPIC,
+                                foxglove.log_entry(msg.t_ns, level, text, "link"),
+                                log_time, publish_time)
+        elif isinstance(msg, messages.JobRequest):
+            self._fill_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed,
+                                 "mode": msg.mode, "scale": msg.scale})
+            if self._scale is None:
+                self._scale = msg.scale
+            if not self._demo_from_supervisor:
+                first = msg.demonstrations[0]
+                if first.points is not None:
+                    self._set_demo(first.points, None, None)
+        elif isinstance(msg, messages.LearnerResult):
+            self._fill_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed})
+            self._learned_raw = [list(p) for p in msg.path]
+            self._write_scene(log_time)
+        elif isinstance(msg, messages.ExecResult):
+            self._executed = [list(p) for p in msg.executed_path]
+            self._write_scene(log_time)
+
+    # --------------------------------------------------------------------------------- scene
+
+    def set_demonstration(
+        self,
+        points: Sequence[Sequence[float]],
+        *,
+        scale: float | None = None,
+        origin: Sequence[float] | None = None,
+    ) -> None:
+        """Give the recorder the demonstration to draw (demonstration units).
+
+        Demonstration and learned path are drawn on the floor as ``(p - origin) * scale`` metres:
+        ``scale`` defaults to the job's ``scale`` (else 1), ``origin`` to the first demonstration
+        point, matching an odometry frame that starts at the demonstration's start.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._demo_from_supervisor = True
+            self._set_demo(points, scale, origin)
+
+    def _set_demo(
+        self,
+        points: Sequence[Sequence[float]],
+        scale: float | None,
+        origin: Sequence[float] | None,
+    ) -> None:
+        self._demo_points = [[float(v) for v in p] for p in points]
+        if scale is not None:
+            self._scale = float(scale)
+        self._origin = [float(v) for v in (origin if origin is not None else points[0])]
+        self._write_scene(self._clock_ns())
+
+    def _to_floor(self, points: Sequence[Sequence[float]]) -> list[list[float]]:
+        scale = self._scale if self._scale is not None else 1.0
+        origin = self._origin if self._origin is not None else [0.0] * len(points[0])
+        return [[(p[i] - origin[i]) * scale for i in range(min(2, len(p)))] for p in points]
+
+    def _write_scene(self, t_ns: int) -> None:
+        entities = []
+        if self._demo_points:
+            entities.append(foxglove.scene_entity(
+                "demonstration", t_ns,
+                [foxglove.line_strip(self._to_floor(self._demo_points),
+                                     foxglove.DEMONSTRATION_COLOR)]))
+        if self._learned_raw:
+            entities.append(foxglove.scene_entity(
+                "learned_path", t_ns,
+                [foxglove.line_strip(self._to_floor(self._learned_raw), foxglove.LEARNED_COLOR)]))
+        if self._executed:
+            entities.append(foxglove.scene_entity(
+                "executed_path", t_ns,
+                [foxglove.line_strip(self._executed, foxglove.EXECUTED_COLOR)]))
+        if entities:
+            self._write_viz(foxglove.SCENE_TOPIC, foxglove.scene_update(entities), t_ns, t_ns)

@@ -1,0 +1,129 @@
+"""Salvage a killed MCAP log: copy every completed record into a fresh, finished file.
+
+Python's ``mcap`` has no recover. A file whose writer was killed has no summary and no footer, so
+its readers return nothing; but its records up to the last completed chunk are intact. We read it
+record by record (``StreamReader.records``, CRC-checked) until the first exception and write
+schemas, channels, messages and metadata into a new ``Writer`` that we finish properly.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
+from mcap.writer import CompressionType, Writer
+
+from epuck_hil.logreader import LogError, check_log_file, describe_stop, iter_records
+from epuck_hil.recorder import CHUNK_SIZE, PROFILE
+
+
+@dataclass(frozen=True)
+class RecoverReport:
+    """What :func:`recover` salvaged; ``stopped`` says why reading ended (None: a clean file)."""
+
+    messages: int
+    channels: int
+    schemas: int
+    metadata: int
+    source_complete: bool
+    stopped: str | None
+    first_log_time: int | None
+    last_log_time: int | None
+
+
+def recover(
+    source: str | os.PathLike[str], output: str | os.PathLike[str]
+) -> RecoverReport:
+    """Copy every completed record of ``source`` into a finished MCAP file at ``output``.
+
+    Raises :class:`~epuck_hil.logreader.LogError` if ``source`` is not an MCAP file at all, or if
+    ``output`` is the same file.
+    """
+    src, out = Path(source), Path(output)
+    check_log_file(src)
+    if out.exists() and out.resolve() == src.resolve():
+        raise LogError(f"{out}: the output must not be the log being recovered")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        report = _copy(src, out)
+    except BaseException:
+        out.unlink(missing_ok=True)
+        raise
+    return report
+
+
+def _copy(src: Path, out: Path) -> RecoverReport:
+    schema_map: dict[int, int] = {}
+    channel_map: dict[int, int] = {}
+    pending_channels: dict[int, Channel] = {}
+    n_messages = n_metadata = 0
+    first: int | None = None
+    last: int | None = None
+    complete = False
+    stopped: str | None = None
+    with open(out, "wb") as f:
+        writer = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
+        started = False
+        try:
+            for record in iter_records(src):
+                if isinstance(record, Header):
+                    writer.start(profile=record.profile or PROFILE, library=record.library)
+                    started = True
+                elif not started:
+                    raise LogError(f"{src}: not an MCAP file (no header record)")
+                elif isinstance(record, (DataEnd, Footer)):
+                    complete = True  # the rest is the summary: we write our own
+                    break
+                elif isinstance(record, Schema):
+                    if record.id not in schema_map:
+                        schema_map[record.id] = writer.register_schema(
+                            record.name, record.encoding, record.data
+                        )
+                elif isinstance(record, Channel):
+                    if record.id not in channel_map:
+                        pending_channels[record.id] = record
+                elif isinstance(record, Message):
+                    cid = channel_map.get(record.channel_id)
+                    if cid is None:
+                        channel = pending_channels.get(record.channel_id)
+                        if channel is None:
+                            continue  # a message whose channel never made it to disk
+                        cid = channel_map[record.channel_id] = writer.register_channel(
+                            channel.topic,
+                            channel.message_encoding,
+                            schema_map.get(channel.schema_id, 0),
+                            dict(channel.metadata),
+                        )
+                    writer.add_message(cid, record.log_time, record.data, record.publish_time,
+                                       record.sequence)
+                    n_messages += 1
+                    first = record.log_time if first is None else min(first, record.log_time)
+                    last = record.log_time if last is None else max(last, record.log_time)
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    n_metadata += 1
+                elif isinstance(record, Attachment):
+                    writer.add_attachment(record.create_time, record.log_time, record.name,
+                                          record.media_type, record.data)
+        except LogError:
+            raise
+        except Exception as err:  # the first broken record ends the salvage, whatever raised
+            stopped = describe_stop(err, n_messages)
+        if not started:
+            raise LogError(f"{src}: not an MCAP file (no readable header)")
+        writer.finish()
+        f.flush()
+        os.fsync(f.fileno())
+    return RecoverReport(
+        messages=n_messages,
+        channels=len(channel_map),
+        schemas=len(schema_map),
+        metadata=n_metadata,
+        source_complete=complete,
+        stopped=stopped,
+        first_log_time=first,
+        last_log_time=last,
+    )

@@ -1,0 +1,908 @@
+"""Host side of the e-puck link: request/response over any pyserial port (protocol doc §5, §7).
+
+:class:`EpuckLink` owns the port, the handshake, deadlines, bounded retries, resync after garbage,
+reply validation against protocol invariants, reconnects and the odometry counter unwrapping.
+The byte-level work (encoding, framing, parsing) is done by :mod:`firmware_protocol.codec`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+from types import TracebackType
+from typing import Any, Protocol
+
+import serial
+
+from firmware_protocol import codec
+from firmware_protocol.codec import (
+    Accelerometer,
+    Calibration,
+    CommandNotFound,
+    FirmwareInfo,
+    LineFramer,
+    Proximity,
+    Reply,
+    Selector,
+    Speeds,
+    StepCounters,
+    Version,
+)
+from firmware_protocol.constants import BAUD, DIALECTS, DialectSpec
+from firmware_protocol.errors import (
+    LinkError,
+    LinkLostError,
+    LinkTimeoutError,
+    NotAnEpuckError,
+    PortError,
+    ProtocolError,
+)
+from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
+
+__all__ = [
+    "EpuckLink",
+    "LinkStats",
+    "OdometerReading",
+    "PortFactory",
+    "ResetEvent",
+    "SerialLike",
+    "Transaction",
+    "open_serial_port",
+]
+
+_WELCOME = b"WELCOME to the SerCom protocol"
+_RATE_TOLERANCE = 1.05
+"""Allowed excess over the quantised speed limit (clock differences between host and robot)."""
+_STEP_SLACK = 3
+"""Steps of slack in the rate invariant (counter phase, e-puck2 microstep rounding)."""
+_MIN_REPLY_LEN = {"Q": 7, "E": 7, "N": 19, "A": 9, "C": 5, "V": 12, "K": 10}
+"""Shortest possible reply per command incl. CRLF: lets a read ask for that many bytes at once."""
+
+
+class SerialLike(Protocol):
+    """The part of a pyserial port the link uses (lets tests pass a scripted fake)."""
+
+    @property
+    def in_waiting(self) -> int:
+        """Bytes ready to read without blocking."""
+        ...
+
+    def read(self, size: int = 1) -> bytes:
+        """Read up to ``size`` bytes, blocking at most the port's timeout."""
+        ...
+
+    def write(self, data: bytes, /) -> int | None:
+        """Write all bytes."""
+        ...
+
+    def reset_input_buffer(self) -> None:
+        """Discard received, unread bytes."""
+        ...
+
+    def close(self) -> None:
+        """Close the port."""
+        ...
+
+
+PortFactory = Callable[[str, float], SerialLike]
+"""Opens ``url`` with a read timeout (seconds) and returns the port; raises PortError."""
+
+
+@dataclass
+class LinkStats:
+    """Counters of what the link had to do to keep the conversation going."""
+
+    transactions: int = 0
+    retries: int = 0
+    timeouts: int = 0
+    resyncs: int = 0
+    reconnects: int = 0
+    rejected_replies: int = 0
+    resets_detected: int = 0
+    discontinuities: int = 0
+    bytes_sent: int = 0
+    bytes_received: int = 0
+
+
+@dataclass(frozen=True)
+class Transaction:
+    """One wire exchange (one attempt): what was sent, what came back, how long it took.
+
+    ``retries`` is the attempt number within its request (0 for the first try); ``command`` is the
+    command letter, ``"-Q"`` for binary Q, ``"handshake"`` or ``"resync"``.
+    """
+
+    t_ns: int
+    tx: bytes
+    rx: bytes
+    rtt_ms: float
+    retries: int
+    ok: bool
+    command: str
+
+
+@dataclass(frozen=True)
+class OdometerReading:
+    """Step counters: unwrapped (monotonic, continuous across wraps and resets) and as reported."""
+
+    left: int
+    right: int
+    raw_left: int
+    raw_right: int
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class ResetEvent:
+    """The robot was reset (banner seen, or counters back near 0): speeds are 0 again."""
+
+    t_ns: int
+    reason: str
+    last_reading: OdometerReading | None
+
+
+class _Status(Enum):
+    OK = "ok"
+    TIMEOUT = "timeout"
+    GARBAGE = "garbage"
+    NOT_FOUND = "not found"
+    REJECTED = "rejected"
+
+
+@dataclass
+class _Outcome:
+    status: _Status
+    rx: bytes
+    reply: Any = None
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken."""
+
+    left: int
+    right: int
+    t_from: float
+    t_to: float
+
+
+_REASONS = {
+    errno.ENOENT: "no such device",
+    errno.ENODEV: "no such device",
+    errno.ENXIO: "no such device",
+    errno.EACCES: "permission denied (is the user in the dialout group?)",
+    errno.EPERM: "permission denied (is the user in the dialout group?)",
+    errno.EBUSY: "busy (another program has it open)",
+    errno.EAGAIN: "busy (another program has it open)",
+    errno.ECONNREFUSED: "connection refused",
+    errno.EHOSTUNREACH: "host unreachable",
+}
+
+
+def _reason(err: BaseException) -> str:
+    code = getattr(err, "errno", None)
+    text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    if isinstance(code, int) and code in _REASONS:
+        return f"{_REASONS[code]} ({text})"
+    return text
+
+
+def open_serial_port(url: str, timeout: float) -> SerialLike:
+    """Open ``url`` through ``serial.serial_for_url`` at 115200 8N1, exclusively where supported.
+
+    Raises PortError naming the port and the reason (missing, permission, busy, bad URL).
+    """
+    kwargs: dict[str, Any] = {
+        "baudrate": BAUD,
+        "bytesize": serial.EIGHTBITS,
+        "parity": serial.PARITY_NONE,
+        "stopbits": serial.STOPBITS_ONE,
+        "timeout": timeout,
+        "write_timeout": max(1.0, timeout),
+    }
+    try:
+        try:
+            return serial.serial_for_url(url, exclusive=True, **kwargs)  # type: ignore[no-any-return]
+        except TypeError:  # a handler whose constructor does not know 'exclusive'
+            return serial.serial_for_url(url, **kwargs)  # type: ignore[no-any-return]
+    except (serial.SerialException, OSError, ValueError) as err:
+        raise PortError(f"{url}: cannot open: {_reason(err)}") from err
+
+
+class EpuckLink:
+    """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
+
+    ``open()`` does the §5.2 handshake and detects the dialect. Every operation is a transaction
+    with a deadline (``timeout``), up to ``retries`` retries, resync after garbage, and
+    validation (right reply letter; step counters may not move faster than the speed limit
+    allows). I/O failure triggers a reconnect (``auto_reconnect``) with ``reconnect_attempts``
+    attempts, then :class:`LinkLostError`. Clocks, sleep and the port factory are injectable so
+    tests run on a scripted fake without sleeping.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        timeout: float = 0.5,
+        retries: int = 3,
+        on_transaction: Callable[[Transaction], None] | None = None,
+        expected_dialect: str | None = None,
+        max_speed: int | None = None,
+        on_reset: Callable[[ResetEvent], None] | None = None,
+        binary_steps: bool = False,
+        drain_s: float = 0.5,
+        resync_drain_s: float = 0.1,
+        calibrate_timeout: float = 3.0,
+        stop_on_connect: bool = True,
+        auto_reconnect: bool = True,
+        reconnect_attempts: int = 3,
+        reconnect_delay_s: float = 0.5,
+        poll_s: float = 0.01,
+        port_factory: PortFactory | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock_ns: Callable[[], int] = time.time_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if expected_dialect is not None and expected_dialect not in DIALECTS:
+            raise ValueError(f"unknown dialect {expected_dialect!r}")
+        if retries < 0 or timeout <= 0:
+            raise ValueError("retries must be >= 0 and timeout > 0")
+        self.url = url
+        self.timeout = timeout
+        self.retries = retries
+        self.on_transaction = on_transaction
+        self.on_reset = on_reset
+        self.expected_dialect = expected_dialect
+        self.max_speed = max_speed
+        self.binary_steps = binary_steps
+        self.drain_s = drain_s
+        self.resync_drain_s = resync_drain_s
+        self.calibrate_timeout = calibrate_timeout
+        self.stop_on_connect = stop_on_connect
+        self.auto_reconnect = auto_reconnect
+        self.reconnect_attempts = reconnect_attempts
+        self.reconnect_delay_s = reconnect_delay_s
+        self.poll_s = min(poll_s, timeout)
+        self._port_factory: PortFactory = port_factory or open_serial_port
+        self._clock = clock
+        self._wall_ns = wall_clock_ns
+        self._sleep = sleep
+        self._lock = threading.RLock()
+        self._port: SerialLike | None = None
+        self._framer = LineFramer()
+        self._lines: deque[bytes] = deque()
+        self._info: FirmwareInfo | None = None
+        self._spec: DialectSpec | None = None
+        self._in_handshake = False
+        self._binary_safe = False
+        self.stats = LinkStats()
+        self.last_commanded: tuple[int, int] = (0, 0)
+        # odometry state
+        self._unwrap = (CounterUnwrapper(16), CounterUnwrapper(16))
+        self._fresh = True
+        self._last_good: _Sample | None = None
+        self._last_reading: OdometerReading | None = None
+        self._candidate: _Sample | None = None
+        self._rebase_pending = False
+        self._reset_pending = False
+        self._events: list[ResetEvent] = []
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def info(self) -> FirmwareInfo | None:
+        """What the handshake found (None before ``open()``)."""
+        return self._info
+
+    @property
+    def spec(self) -> DialectSpec:
+        """Limits of the connected dialect (raises LinkError before ``open()``)."""
+        if self._spec is None:
+            raise LinkError(f"{self.url}: link is not open")
+        return self._spec
+
+    @property
+    def is_open(self) -> bool:
+        """True while a port is open."""
+        return self._port is not None
+
+    @property
+    def port(self) -> SerialLike | None:
+        """The underlying port object (e.g. ``port.simulator`` for ``epucksim://``)."""
+        return self._port
+
+    def open(self) -> FirmwareInfo:
+        """Open the port and do the handshake; returns the detected firmware."""
+        with self._lock:
+            if self._port is not None:
+                assert self._info is not None
+                return self._info
+            self._port = self._port_factory(self.url, self.poll_s)
+            try:
+                info = self._handshake()
+            except BaseException:
+                self._close_port()
+                raise
+        self._flush_events()
+        return info
+
+    def close(self) -> None:
+        """Close the port (idempotent). Does not stop the robot: call ``stop()`` first."""
+        with self._lock:
+            self._close_port()
+
+    def __enter__(self) -> EpuckLink:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def reconnect(self) -> FirmwareInfo:
+        """Close, reopen and handshake again (``reconnect_attempts`` tries), re-basing odometry.
+
+        Raises LinkLostError when every attempt failed.
+        """
+        with self._lock:
+            last_error: Exception | None = None
+            for attempt in range(max(1, self.reconnect_attempts)):
+                self._close_port()
+                if attempt:
+                    self._sleep(self.reconnect_delay_s)
+                try:
+                    self._port = self._port_factory(self.url, self.poll_s)
+                    self._rebase_pending = True
+                    info = self._handshake()
+                except LinkError as err:
+                    last_error = err
+                    continue
+                self.stats.reconnects += 1
+                break
+            else:
+                self._close_port()
+                raise LinkLostError(
+                    f"{self.url}: robot unreachable after {max(1, self.reconnect_attempts)} "
+                    f"reconnect attempts: {last_error}"
+                ) from last_error
+        self._flush_events()
+        return info
+
+    def _flush_events(self) -> None:
+        """Call ``on_reset`` for queued events, outside any read in progress."""
+        while self._events:
+            event = self._events.pop(0)
+            if self.on_reset is not None:
+                self.on_reset(event)
+
+    def _close_port(self) -> None:
+        port, self._port = self._port, None
+        self._framer.clear()
+        self._lines.clear()
+        self._binary_safe = False
+        if port is not None:
+            with contextlib.suppress(Exception):  # closing a dead port must not raise
+                port.close()
+
+    # ------------------------------------------------------------------ handshake
+
+    def _handshake(self) -> FirmwareInfo:
+        """§5.2: drain, ``\\r``, drain, ``V\\r``, read 1 or 2 lines, detect the dialect."""
+        self._in_handshake = True
+        try:
+            info = self._handshake_exchange()
+        except (serial.SerialException, OSError) as err:
+            raise PortError(f"{self.url}: port failed during handshake: {_reason(err)}") from err
+        finally:
+            self._in_handshake = False
+        if self.expected_dialect is not None and info.dialect != self.expected_dialect:
+            raise NotAnEpuckError(
+                f"{self.url}: expected an {self.expected_dialect} but the firmware is "
+                f"{info.version_text!r} ({info.dialect})"
+            )
+        self._info = info
+        spec = DIALECTS[info.dialect]
+        bits = 16 if self.binary_steps else spec.ascii_counter_bits
+        if self._spec is None or bits != self._unwrap[0].bits:
+            carried = (self._unwrap[0].value, self._unwrap[1].value)
+            self._unwrap = (CounterUnwrapper(bits), CounterUnwrapper(bits))
+            for unwrapper, value in zip(self._unwrap, carried, strict=True):
+                unwrapper.reset(0, unwrapped=value)
+            self._last_good = None
+        self._spec = spec
+        self._candidate = None
+        self._binary_safe = True
+        if self.stop_on_connect:
+            self._in_handshake = True
+            try:
+                self.stop()
+            except LinkError as err:
+                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            finally:
+                self._in_handshake = False
+        return info
+
+    def _handshake_exchange(self) -> FirmwareInfo:
+        port = self._require_port()
+        with contextlib.suppress(AttributeError, NotImplementedError):
+            port.reset_input_buffer()
+        self._framer.clear()
+        self._lines.clear()
+        self._resync(self.drain_s, count=False, label="handshake")
+        received = bytearray()
+        problem = "no reply"
+        tx = codec.encode_version()
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._resync(self.drain_s, count=False, label="handshake")
+            t0 = self._clock()
+            t_ns = self._wall_ns()
+            self._write(tx)
+            outcome = self._read_version(t0 + self.timeout)
+            received += outcome.rx
+            self._emit("handshake", tx, outcome.rx, t_ns, t0, attempt, outcome.status is _Status.OK)
+            if outcome.status is _Status.OK:
+                return outcome.reply  # type: ignore[no-any-return]
+            problem = outcome.detail or outcome.status.value
+        shown = bytes(received[:48])
+        got = f"; got {shown!r}" + ("…" if len(received) > 48 else "") if received else ""
+        raise NotAnEpuckError(
+            f"{self.url} does not answer like an e-puck ({problem} to V after "
+            f"{self.retries + 1} attempts{got})"
+        )
+
+    def _read_version(self, deadline: float) -> _Outcome:
+        rx = bytearray()
+        first: bytes | None = None
+        info: FirmwareInfo | None = None
+        while True:
+            while self._lines:
+                line = self._lines.popleft()
+                if codec.is_banner_line(line) or codec.is_command_not_found(line):
+                    continue
+                if first is None:
+                    if line.startswith(b"v,"):
+                        try:
+                            info = codec.detect_dialect([line])
+                        except ProtocolError as err:
+                            return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                        first = line
+                        if info.reply_lines == 1:
+                            return _Outcome(_Status.OK, bytes(rx), info)
+                        continue
+                    if _looks_like_reply(line):
+                        continue  # a late reply to something else
+                    return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                try:
+                    info = codec.detect_dialect([first, line])
+                except ProtocolError as err:
+                    return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                return _Outcome(_Status.OK, bytes(rx), info)
+            if self._clock() >= deadline:
+                return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no reply")
+            chunk = self._read_chunk(1)
+            rx += chunk
+            self._lines.extend(self._framer.feed(chunk))
+
+    # ------------------------------------------------------------------ transport helpers
+
+    def _require_port(self) -> SerialLike:
+        if self._port is None:
+            raise LinkError(f"{self.url}: link is not open")
+        return self._port
+
+    def _write(self, data: bytes) -> None:
+        self._require_port().write(data)
+        self.stats.bytes_sent += len(data)
+
+    def _read_chunk(self, want: int) -> bytes:
+        """Read what is waiting, or block (≤ poll_s) for at least ``want`` bytes."""
+        port = self._require_port()
+        waiting = port.in_waiting
+        data = port.read(max(waiting, want, 1))
+        if data:
+            self.stats.bytes_received += len(data)
+            if _WELCOME in data:
+                self._note_reset("banner")
+        return bytes(data)
+
+    def _drain(self, duration: float) -> bytes:
+        """Read and keep everything that arrives during ``duration`` seconds."""
+        received = bytearray()
+        end = self._clock() + duration
+        while True:
+            received += self._read_chunk(1)
+            if self._clock() >= end:
+                return bytes(received)
+
+    def _resync(self, duration: float, *, count: bool = True, label: str = "resync") -> None:
+        """Drain, send a single ``\\r`` (ends any half-received ASCII line), drain again."""
+        t0 = self._clock()
+        t_ns = self._wall_ns()
+        rx = self._drain(duration)
+        self._write(b"\r")
+        rx += self._drain(duration)
+        self._framer.clear()
+        self._lines.clear()
+        # after a bare \r the firmware takes the next byte as the start of an ASCII line (§5.1)
+        self._binary_safe = False
+        if count:
+            self.stats.resyncs += 1
+        self._emit(label, b"\r", rx, t_ns, t0, 0, True)
+
+    def _discard_stale(self) -> None:
+        """Before a request: drop leftover lines and bytes (late replies); note banners."""
+        port = self._require_port()
+        if port.in_waiting:
+            self._read_chunk(0)
+        self._lines.clear()
+        self._framer.clear()
+
+    def _emit(
+        self, command: str, tx: bytes, rx: bytes, t_ns: int, t0: float, attempt: int, ok: bool
+    ) -> None:
+        if self.on_transaction is not None:
+            rtt_ms = (self._clock() - t0) * 1000.0
+            self.on_transaction(Transaction(t_ns, tx, rx, rtt_ms, attempt, ok, command))
+
+    # ------------------------------------------------------------------ the transaction loop
+
+    def _exchange(
+        self,
+        command: str,
+        build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
+        *,
+        timeout: float | None = None,
+        judge: Callable[[_Outcome, float, float], _Outcome] | None = None,
+    ) -> Any:
+        """Run one request with deadline, retries, resync and reconnect; return the reply."""
+        try:
+            return self._exchange_locked(command, build, timeout=timeout, judge=judge)
+        finally:
+            self._flush_events()
+
+    def _exchange_locked(
+        self,
+        command: str,
+        build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
+        *,
+        timeout: float | None,
+        judge: Callable[[_Outcome, float, float], _Outcome] | None,
+    ) -> Any:
+        with self._lock:
+            self._require_port()
+            per_try = self.timeout if timeout is None else timeout
+            problems: list[str] = []
+            not_found = 0
+            t_first: float | None = None
+            attempts = self.retries + 1
+            attempt = 0
+            while attempt < attempts:
+                if attempt:
+                    self.stats.retries += 1
+                tx, label, reader = build()
+                t0 = self._clock()
+                t_first = t0 if t_first is None else t_first
+                t_ns = self._wall_ns()
+                try:
+                    self._discard_stale()
+                    self._write(tx)
+                    outcome = reader(t0 + per_try)
+                except (serial.SerialException, OSError) as err:
+                    self._emit(label, tx, b"", t_ns, t0, attempt, False)
+                    if self._in_handshake:
+                        raise
+                    if not self.auto_reconnect:
+                        raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
+                    self.reconnect()
+                    t_first = None
+                    attempt += 1
+                    problems.append("port lost")
+                    continue
+                if outcome.status is _Status.OK and judge is not None:
+                    outcome = judge(outcome, t_first, self._clock())
+                ok = outcome.status is _Status.OK
+                self._emit(label, tx, outcome.rx, t_ns, t0, attempt, ok)
+                if ok:
+                    self.stats.transactions += 1
+                    if label != "-Q":
+                        self._binary_safe = True
+                    return outcome.reply
+                problems.append(outcome.detail or outcome.status.value)
+                if outcome.status is _Status.TIMEOUT:
+                    self.stats.timeouts += 1
+                    self._resync(self.resync_drain_s)
+                elif outcome.status is _Status.GARBAGE:
+                    self.stats.rejected_replies += 1
+                    self._resync(self.resync_drain_s)
+                elif outcome.status is _Status.REJECTED:
+                    self.stats.rejected_replies += 1
+                elif outcome.status is _Status.NOT_FOUND:
+                    not_found += 1
+                attempt += 1
+            self.stats.transactions += 1
+            if not_found == attempts:
+                raise ProtocolError(
+                    f"{self.url}: firmware does not know {command}", b"z,Command not found"
+                )
+            raise LinkTimeoutError(
+                f"{self.url}: no valid reply to {command} after {attempts} attempts "
+                f"({', '.join(problems)})"
+            )
+
+    def _ascii_reader(self, command: str, n_lines: int) -> Callable[[float], _Outcome]:
+        letter = command.lower().encode()
+        min_len = _MIN_REPLY_LEN.get(command, 3)
+        dialect = self._info.dialect if self._info is not None else None
+
+        def read(deadline: float) -> _Outcome:
+            rx = bytearray()
+            got: list[bytes] = []
+            while True:
+                while self._lines:
+                    line = self._lines.popleft()
+                    if codec.is_banner_line(line):
+                        continue
+                    if not got:
+                        if codec.is_command_not_found(line):
+                            return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
+                        if line[:1] != letter or line[1:2] not in (b"", b","):
+                            if _looks_like_reply(line):
+                                self.stats.rejected_replies += 1
+                                continue  # a late reply to an earlier command
+                            return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                    got.append(line)
+                    if len(got) == n_lines:
+                        try:
+                            reply = codec.parse_reply(command, got, dialect=dialect)
+                        except ProtocolError as err:
+                            return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                        if isinstance(reply, CommandNotFound):
+                            return _Outcome(_Status.NOT_FOUND, bytes(rx), reply)
+                        return _Outcome(_Status.OK, bytes(rx), reply)
+                if self._clock() >= deadline:
+                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
+                chunk = self._read_chunk(max(1, min_len - len(rx)) if not got else 1)
+                rx += chunk
+                self._lines.extend(self._framer.feed(chunk))
+
+        return read
+
+    def _binary_reader(self, size: int) -> Callable[[float], _Outcome]:
+        def read(deadline: float) -> _Outcome:
+            rx = bytearray()
+            while len(rx) < size:
+                if self._clock() >= deadline:
+                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
+                rx += self._read_chunk(size - len(rx))
+            if len(rx) > size or _WELCOME in rx:
+                return _Outcome(_Status.GARBAGE, bytes(rx), detail="binary reply too long")
+            return _Outcome(_Status.OK, bytes(rx), bytes(rx))
+
+        return read
+
+    # ------------------------------------------------------------------ public requests
+
+    def request(self, command: str, *args: int, timeout: float | None = None) -> Reply:
+        """Send one ASCII command and return its validated reply (retried, resynced).
+
+        Raises LinkTimeoutError when no valid reply came within the retries, ProtocolError when
+        the firmware answered every attempt with ``z,Command not found``.
+        """
+        tx = codec.encode_ascii(command, *args)
+        n_lines = codec.expected_reply_lines(command, self._info)
+        if command == "K" and timeout is None:
+            timeout = self.calibrate_timeout
+        reader = self._ascii_reader(command, n_lines)
+        reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout)
+        return reply
+
+    def set_speeds(self, left: float, right: float) -> None:
+        """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
+        spec = self.spec
+        limit = spec.speed_limit
+        if self.max_speed is not None:
+            limit = min(limit, abs(int(self.max_speed)))
+        clamped = (
+            int(max(-limit, min(limit, round(left)))),
+            int(max(-limit, min(limit, round(right)))),
+        )
+        self.request("D", *clamped)
+        self.last_commanded = clamped
+
+    def stop(self) -> None:
+        """S: both motors to 0 (and the ring LEDs off)."""
+        self.request("S")
+        self.last_commanded = (0, 0)
+
+    def read_speeds(self) -> Speeds:
+        """E: the last commanded speeds as the firmware remembers them."""
+        reply = self.request("E")
+        assert isinstance(reply, Speeds)
+        return reply
+
+    def version(self) -> FirmwareInfo:
+        """V: ask the firmware version again."""
+        reply = self.request("V")
+        assert isinstance(reply, Version)
+        return reply.info
+
+    def read_proximity(self) -> Proximity:
+        """N: the eight IR proximity values."""
+        reply = self.request("N")
+        assert isinstance(reply, Proximity)
+        return reply
+
+    def read_accelerometer(self) -> Accelerometer:
+        """A: accelerometer counts x, y, z."""
+        reply = self.request("A")
+        assert isinstance(reply, Accelerometer)
+        return reply
+
+    def read_selector(self) -> int:
+        """C: selector position 0–15."""
+        reply = self.request("C")
+        assert isinstance(reply, Selector)
+        return reply.position
+
+    def calibrate(self) -> Calibration:
+        """K: calibrate the IR sensors (keep the robot unobstructed; takes about a second)."""
+        reply = self.request("K")
+        assert isinstance(reply, Calibration)
+        return reply
+
+    def zero_steps(self) -> None:
+        """P,0,0: zero the step counters; the unwrapped counters restart at 0 too."""
+        with self._lock:
+            t0 = self._clock()
+            self.request("P", 0, 0)
+            t1 = self._clock()
+            for unwrapper in self._unwrap:
+                unwrapper.reset(0, unwrapped=0)
+            self._fresh = False
+            self._last_good = _Sample(0, 0, t0, t1)
+            self._candidate = None
+            self._rebase_pending = False
+            self._reset_pending = False
+            self._last_reading = OdometerReading(0, 0, 0, 0, self._wall_ns())
+
+    def read_steps(self) -> OdometerReading:
+        """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
+        ascii_reader = self._ascii_reader("Q", 1)
+        binary_reader = self._binary_reader(4)
+        ascii_tx = codec.encode_get_steps()
+        binary_tx = codec.encode_binary_query("Q")
+
+        def build() -> tuple[bytes, str, Callable[[float], _Outcome]]:
+            if self.binary_steps and self._binary_safe:
+                return binary_tx, "-Q", binary_reader
+            return ascii_tx, "Q", ascii_reader
+
+        reading: OdometerReading = self._exchange("Q", build, judge=self._judge_steps)
+        return reading
+
+    @property
+    def last_reading(self) -> OdometerReading | None:
+        """The last accepted odometer reading."""
+        return self._last_reading
+
+    # ------------------------------------------------------------------ odometry invariants
+
+    def _note_reset(self, reason: str) -> None:
+        if self._in_handshake and self._last_good is None:
+            return  # a banner before we ever read the counters is just the robot booting
+        self._reset_pending = True
+        self.stats.resets_detected += 1
+        self._events.append(ResetEvent(self._wall_ns(), reason, self._last_reading))
+
+    def _max_steps(self, t_from: float, t_to: float) -> float:
+        spec = self.spec
+        rate = spec.quantise(spec.speed_limit) * _RATE_TOLERANCE
+        return rate * max(0.0, t_to - t_from) + _STEP_SLACK
+
+    def _consistent(self, before: _Sample, after: _Sample) -> bool:
+        bits = self._unwrap[0].bits
+        allowed = self._max_steps(before.t_from, after.t_to)
+        return (
+            abs(wrap_delta(before.left, after.left, bits)) <= allowed
+            and abs(wrap_delta(before.right, after.right, bits)) <= allowed
+        )
+
+    def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
+        t_from = since.t_from if since is not None else sample.t_from
+        allowed = self._max_steps(t_from, sample.t_to)
+        return abs(sample.left) <= allowed and abs(sample.right) <= allowed
+
+    def _judge_steps(self, outcome: _Outcome, t_first: float, t_rx: float) -> _Outcome:
+        reply = outcome.reply
+        if isinstance(reply, bytes):
+            try:
+                counters = codec.decode_binary_steps(reply)
+            except ProtocolError as err:
+                return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
+        else:
+            counters = reply
+        assert isinstance(counters, StepCounters)
+        bits = self._unwrap[0].bits
+        left, right = _to_width(counters.left, bits), _to_width(counters.right, bits)
+        sample = _Sample(left, right, t_first, t_rx)
+        prev = self._last_good
+        ul, ur = self._unwrap
+        if self._fresh:
+            ul.reset(left)
+            ur.reset(right)
+        elif prev is None or self._rebase_pending:
+            if prev is not None and self._consistent(prev, sample):
+                ul.update(left)
+                ur.update(right)
+            elif prev is not None and self._near_zero(prev, sample):
+                self._counted_reset(sample, from_banner=self._reset_pending)
+            else:  # unknown gap (new robot, long outage): keep the totals, lose the gap
+                self.stats.discontinuities += prev is not None
+                ul.reset(left, unwrapped=ul.value)
+                ur.reset(right, unwrapped=ur.value)
+        elif self._reset_pending and self._near_zero(prev, sample):
+            self._counted_reset(sample, from_banner=True)
+        elif self._consistent(prev, sample):
+            ul.update(left)
+            ur.update(right)
+        elif self._candidate is not None and self._consistent(self._candidate, sample):
+            candidate = self._candidate
+            if self._near_zero(prev, candidate):
+                self._counted_reset(candidate, from_banner=self._reset_pending)
+            else:
+                self.stats.discontinuities += 1
+                ul.reset(candidate.left, unwrapped=ul.value)
+                ur.reset(candidate.right, unwrapped=ur.value)
+            ul.update(left)
+            ur.update(right)
+        else:
+            self._candidate = sample
+            return _Outcome(_Status.REJECTED, outcome.rx, detail="counters moved too fast")
+        self._fresh = False
+        self._rebase_pending = False
+        self._reset_pending = False
+        self._candidate = None
+        self._last_good = sample
+        reading = OdometerReading(
+            ul.value, ur.value, counters.left, counters.right, self._wall_ns()
+        )
+        self._last_reading = reading
+        return _Outcome(_Status.OK, outcome.rx, reading)
+
+    def _counted_reset(self, sample: _Sample, *, from_banner: bool) -> None:
+        """Counters restarted from 0: continue the totals from where they were."""
+        ul, ur = self._unwrap
+        if not from_banner:
+            self._note_reset("counters")
+        ul.reset(0, unwrapped=ul.value)
+        ur.reset(0, unwrapped=ur.value)
+        ul.update(sample.left)
+        ur.update(sample.right)
+
+
+def _to_width(value: int, bits: int) -> int:
+    """Reduce a counter to a signed ``bits``-wide value (e-puck2 ASCII 32-bit mixed with binary)."""
+    full = 1 << bits
+    return (value + (full >> 1)) % full - (full >> 1)
+
+
+def _looks_like_reply(line: bytes) -> bool:
+    """A well-formed reply to some command: lowercase letter, then nothing or a comma."""
+    return len(line) >= 1 and 0x61 <= line[0] <= 0x7A and line[1:2] in (b"", b",")
+
+
+def _short(err: Exception) -> str:
+    return str(err).splitlines()[0][:80]

@@ -1,0 +1,1407 @@
+"""Simulated e-puck: the firmware's command loop, the robot and a Bluetooth-like wire, as a pure state machine.
+
+Nothing here sleeps, spawns threads or reads the real time: every call first advances the
+simulation to ``clock()`` (the injected clock), processing in time order the host bytes that have
+reached the robot, the firmware's busy periods and the scheduled faults. The parser follows the
+protocol document (§2.2, §3) byte for byte, including its traps (the CRLF-then-binary swallow, the
+``sscanf`` that leaves values unchanged, binary replies only after 0x00, the 64-byte RX ring of the
+e-puck1). The robot keeps driving at its last speed when the host goes silent.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+from collections import deque
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, fields
+from typing import Any
+from urllib.parse import parse_qsl
+
+from firmware_protocol.constants import (
+    BANNER,
+    COMMAND_NOT_FOUND,
+    DIALECTS,
+    HW_VERSION_EPUCK1,
+    HW_VERSION_EPUCK2,
+    VERSION_ASERCOM_2,
+    VERSION_ASERCOM_122,
+    VERSION_BTCOM_20,
+    VERSION_WEBOTS_153,
+    DialectSpec,
+)
+
+__all__ = [
+    "FIRMWARES",
+    "PROX_ANGLES_RAD",
+    "CircleObstacle",
+    "SimArena",
+    "SimConfig",
+    "SimEvent",
+    "SimOptions",
+    "SimulatedEpuck",
+    "parse_sim_query",
+]
+
+FIRMWARES = ("asercom", "btcom", "webots")
+"""Firmware families the simulator speaks (btcom and webots exist only on the e-puck1)."""
+
+PROX_ANGLES_RAD = (-0.3, -0.8, -1.57, -2.64, 2.64, 1.57, 0.8, 0.3)
+"""Directions of the eight IR proximity sensors (0 = forward, counter-clockwise positive)."""
+
+BODY_RADIUS_M = 0.035
+"""Radius of the e-puck body, where the proximity sensors sit."""
+
+SPEED_IR = 600
+"""Wheel speed used by the TV-remote handler of every firmware."""
+
+CAPTURE_S = 0.02
+"""Time the camera needs to capture one frame before a binary −'I' reply can be sent."""
+
+I2C_SCAN_S = 0.05
+"""Time of the ASCII Z I2C scan."""
+
+EPUCK2_ACTUATOR_SLEEP_S = 0.010
+"""Fixed sleep of AS2 after −0x09, −0x0F, −0x10, −0x11 (§5.3)."""
+
+SimEvent = tuple[float, str, dict[str, Any]]
+"""One ground-truth event: (clock time, kind, detail)."""
+
+_TERMINATORS = (0x0D, 0x0A)
+_WHITESPACE = b" \t\n\v\f\r"
+
+
+# --------------------------------------------------------------------------------------------
+# Options
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CircleObstacle:
+    """A round obstacle in the arena (metres)."""
+
+    center: tuple[float, float]
+    radius: float
+
+
+@dataclass(frozen=True)
+class SimArena:
+    """Walls (axis-aligned bounds) and round obstacles seen by the proximity sensors (metres)."""
+
+    bounds: tuple[tuple[float, float], tuple[float, float]]
+    circles: tuple[CircleObstacle, ...] = ()
+
+    def __post_init__(self) -> None:
+        (xmin, xmax), (ymin, ymax) = self.bounds
+        if not (xmin < xmax and ymin < ymax):
+            raise ValueError(f"arena: bounds {self.bounds!r} are empty")
+        for circle in self.circles:
+            if circle.radius <= 0:
+                raise ValueError(f"arena: obstacle radius {circle.radius!r} is not positive")
+
+    @classmethod
+    def parse(cls, text: str) -> SimArena:
+        """Parse ``xmin,xmax,ymin,ymax[;cx,cy,r]...`` (the URL/CLI form)."""
+        parts = [p for p in text.split(";") if p.strip()]
+        if not parts:
+            raise ValueError("arena: empty")
+        try:
+            box = [float(v) for v in parts[0].split(",")]
+            circles = []
+            for part in parts[1:]:
+                cx, cy, r = (float(v) for v in part.split(","))
+                circles.append(CircleObstacle((cx, cy), r))
+        except ValueError as err:
+            raise ValueError(f"arena: {text!r} is not xmin,xmax,ymin,ymax[;cx,cy,r]...") from err
+        if len(box) != 4:
+            raise ValueError(f"arena: {parts[0]!r} needs four numbers xmin,xmax,ymin,ymax")
+        return cls(((box[0], box[1]), (box[2], box[3])), tuple(circles))
+
+    def ray_distance(self, x: float, y: float, angle: float) -> float:
+        """Distance from (x, y) along ``angle`` to the first wall or obstacle (0 if inside one)."""
+        (xmin, xmax), (ymin, ymax) = self.bounds
+        if not (xmin <= x <= xmax and ymin <= y <= ymax):
+            return 0.0
+        ux, uy = math.cos(angle), math.sin(angle)
+        best = math.inf
+        if ux > 1e-12:
+            best = min(best, (xmax - x) / ux)
+        elif ux < -1e-12:
+            best = min(best, (xmin - x) / ux)
+        if uy > 1e-12:
+            best = min(best, (ymax - y) / uy)
+        elif uy < -1e-12:
+            best = min(best, (ymin - y) / uy)
+        for circle in self.circles:
+            dx, dy = x - circle.center[0], y - circle.center[1]
+            c = dx * dx + dy * dy - circle.radius * circle.radius
+            if c <= 0:
+                return 0.0
+            b = dx * ux + dy * uy
+            disc = b * b - c
+            if disc >= 0 and b < 0:
+                best = min(best, -b - math.sqrt(disc))
+        return max(best, 0.0)
+
+
+def _opt_float(name: str, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"simulator option {name!r}: {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"simulator option {name!r}: {text!r} is not finite")
+    return value
+
+
+def _opt_optional_float(name: str, text: str) -> float | None:
+    if text.strip().lower() in ("", "none", "off"):
+        return None
+    return _opt_float(name, text)
+
+
+def _opt_int(name: str, text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"simulator option {name!r}: {text!r} is not an integer") from None
+
+
+def _opt_optional_int(name: str, text: str) -> int | None:
+    if text.strip().lower() in ("", "none", "default"):
+        return None
+    return _opt_int(name, text)
+
+
+def _opt_str(name: str, text: str) -> str:
+    return text
+
+
+def _opt_arena(name: str, text: str) -> SimArena | None:
+    if text.strip().lower() in ("", "none"):
+        return None
+    return SimArena.parse(text)
+
+
+def _opt_pose(name: str, text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise ValueError(f"simulator option {name!r}: {text!r} is not x,y,theta")
+    x, y, theta = (_opt_float(name, p) for p in parts)
+    return (x, y, theta)
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """Wire realism, fault injection and world of a simulated e-puck; defaults match Bluetooth.
+
+    Every field is also a URL query parameter (``SimOptions.from_query``). Times ending in ``_at``
+    are seconds after the simulator was created.
+    """
+
+    firmware: str = "asercom"
+    """``asercom`` (AS1 on e-puck1, AS2 on e-puck2), ``btcom`` (BTcom 2.0) or ``webots`` (1.5.3)."""
+    baud: int = 115200
+    """UART speed: each byte takes 10/baud s on the wire in both directions; 0 = no byte time."""
+    latency_ms: float = 20.0
+    """One-way Bluetooth latency added to every chunk in both directions."""
+    jitter_ms: float = 5.0
+    """Extra one-way delay, uniform in [0, jitter_ms], drawn per chunk (order is kept)."""
+    drop: float = 0.0
+    """Probability that a whole reply (one firmware write) is lost."""
+    corrupt: float = 0.0
+    """Per-byte probability that a reply byte is altered."""
+    disconnect_at: float | None = None
+    """Seconds after start at which the Bluetooth link drops (the robot keeps driving)."""
+    reconnect_after: float | None = None
+    """Seconds after the disconnect at which the link is back; None = never."""
+    reset_at: float | None = None
+    """Seconds after start at which the robot resets (counters and speeds to 0, banner)."""
+    rx_buffer: int | None = None
+    """Size of the firmware's receive ring; None = dialect default (64 e-puck1, 0 e-puck2); 0 = unlimited."""
+    boot_s: float = 1.0
+    """Time from a reset to the banner; bytes arriving meanwhile are lost."""
+    calibration_s: float = 1.0
+    """Time the firmware is busy between the two lines of K."""
+    sensor_noise: float = 1.0
+    """Scale of the sensor noise (0 = exact, repeatable values)."""
+    arena: SimArena | None = None
+    """Walls and obstacles for the proximity sensors; None = open floor."""
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Initial (x, y, theta) of the robot in metres and radians."""
+
+    def __post_init__(self) -> None:
+        if self.firmware not in FIRMWARES:
+            raise ValueError(
+                f"simulator option 'firmware': {self.firmware!r} is not one of {', '.join(FIRMWARES)}"
+            )
+        for name in ("baud", "latency_ms", "jitter_ms", "boot_s", "calibration_s", "sensor_noise"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"simulator option {name!r}: {getattr(self, name)!r} is negative")
+        for name in ("drop", "corrupt"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(
+                    f"simulator option {name!r}: {getattr(self, name)!r} is not a probability in [0, 1]"
+                )
+        for name in ("disconnect_at", "reconnect_after", "reset_at"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise ValueError(f"simulator option {name!r}: {value!r} is negative")
+        if self.rx_buffer is not None and self.rx_buffer < 0:
+            raise ValueError(f"simulator option 'rx_buffer': {self.rx_buffer!r} is negative")
+
+    @classmethod
+    def instant(cls, **changes: Any) -> SimOptions:
+        """Options for tests: no latency, no jitter, no byte time (replies readable at once)."""
+        values: dict[str, Any] = {"baud": 0, "latency_ms": 0.0, "jitter_ms": 0.0}
+        values.update(changes)
+        return cls(**values)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        """Names of every option (the accepted URL query parameters)."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_query(cls, query: str) -> SimOptions:
+        """Build options from a URL query string like ``latency_ms=20&drop=0.05``.
+
+        Raises ValueError naming the unknown or invalid field.
+        """
+        return cls.from_mapping(dict(_parse_pairs(query)))
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, str]) -> SimOptions:
+        """Build options from field name → text value (as in a query string)."""
+        kwargs: dict[str, Any] = {}
+        for name, text in values.items():
+            parser = _OPTION_PARSERS.get(name)
+            if parser is None:
+                raise ValueError(
+                    f"unknown simulator option {name!r} (known: {', '.join(cls.field_names())})"
+                )
+            kwargs[name] = parser(name, text)
+        return cls(**kwargs)
+
+
+_OPTION_PARSERS: dict[str, Callable[[str, str], Any]] = {
+    "firmware": _opt_str,
+    "baud": _opt_int,
+    "latency_ms": _opt_float,
+    "jitter_ms": _opt_float,
+    "drop": _opt_float,
+    "corrupt": _opt_float,
+    "disconnect_at": _opt_optional_float,
+    "reconnect_after": _opt_optional_float,
+    "reset_at": _opt_optional_float,
+    "rx_buffer": _opt_optional_int,
+    "boot_s": _opt_float,
+    "calibration_s": _opt_float,
+    "sensor_noise": _opt_float,
+    "arena": _opt_arena,
+    "start_pose": _opt_pose,
+}
+
+
+def _parse_pairs(query: str) -> list[tuple[str, str]]:
+    query = query.lstrip("?")
+    pairs = parse_qsl(query, keep_blank_values=True)
+    seen: set[str] = set()
+    for name, _ in pairs:
+        if name in seen:
+            raise ValueError(f"simulator option {name!r} given twice")
+        seen.add(name)
+    return pairs
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything an ``epucksim://`` URL query selects: dialect, seed and options."""
+
+    dialect: str = "epuck1"
+    seed: int = 0
+    options: SimOptions = SimOptions()
+
+
+def parse_sim_query(query: str) -> SimConfig:
+    """Parse ``dialect=…&seed=…&<SimOptions fields>`` into a SimConfig (ValueError names the field)."""
+    values = dict(_parse_pairs(query))
+    dialect = values.pop("dialect", "epuck1")
+    if dialect not in DIALECTS:
+        raise ValueError(
+            f"simulator option 'dialect': {dialect!r} is not one of {', '.join(DIALECTS)}"
+        )
+    seed = _opt_int("seed", values.pop("seed")) if "seed" in values else 0
+    return SimConfig(dialect, seed, SimOptions.from_mapping(values))
+
+
+# --------------------------------------------------------------------------------------------
+# Small helpers mirroring C behaviour
+# --------------------------------------------------------------------------------------------
+
+
+def _wrap(value: int, bits: int) -> int:
+    """Two's complement wrap of an integer to ``bits`` bits (C ``int`` overflow)."""
+    mask = (1 << bits) - 1
+    value &= mask
+    return value - (1 << bits) if value >> (bits - 1) else value
+
+
+def c_sscanf_ints(data: bytes, pattern: str) -> list[int]:
+    """The integers a C ``sscanf(data, pattern)`` assigns before its first matching failure.
+
+    Only literal characters, whitespace and ``%d`` are supported (all the firmware uses). The data
+    ends at its first NUL byte, as a C string does.
+    """
+    nul = data.find(0)
+    if nul >= 0:
+        data = data[:nul]
+    out: list[int] = []
+    i = j = 0
+    n = len(data)
+    while j < len(pattern):
+        if pattern.startswith("%d", j):
+            while i < n and data[i] in _WHITESPACE:
+                i += 1
+            start = i
+            if i < n and data[i] in b"+-":
+                i += 1
+            digits = i
+            while i < n and 0x30 <= data[i] <= 0x39:
+                i += 1
+            if i == digits:
+                return out
+            out.append(int(data[start:i]))
+            j += 2
+        elif pattern[j].isspace():
+            while i < n and data[i] in _WHITESPACE:
+                i += 1
+            j += 1
+        else:
+            if i >= n or data[i] != ord(pattern[j]):
+                return out
+            i += 1
+            j += 1
+    return out
+
+
+class _RxRing:
+    """The firmware's UART receive buffer: a ring with no overflow protection (0 = unlimited)."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._queue: deque[tuple[float, int]] = deque()
+        self._slots: list[tuple[float, int]] = [(0.0, 0)] * size
+        self._write = 0
+        self._read = 0
+
+    def __len__(self) -> int:
+        if self.size == 0:
+            return len(self._queue)
+        return (self._write - self._read) % self.size
+
+    def push(self, t: float, byte: int) -> bool:
+        """Store one received byte; True if this made unread data vanish (overflow)."""
+        if self.size == 0:
+            self._queue.append((t, byte))
+            return False
+        had = len(self)
+        self._slots[self._write] = (t, byte)
+        self._write = (self._write + 1) % self.size
+        # write index caught up with the read index: the ring now looks empty, unread bytes are lost
+        return had == self.size - 1
+
+    def peek_time(self) -> float:
+        """Arrival time of the oldest unread byte."""
+        if self.size == 0:
+            return self._queue[0][0]
+        return self._slots[self._read][0]
+
+    def pop(self) -> tuple[float, int]:
+        """Take the oldest unread byte."""
+        if self.size == 0:
+            return self._queue.popleft()
+        item = self._slots[self._read]
+        self._read = (self._read + 1) % self.size
+        return item
+
+    def clear(self) -> None:
+        """Forget everything (MCU reset)."""
+        self._queue.clear()
+        self._write = self._read = 0
+
+
+# --------------------------------------------------------------------------------------------
+# The simulated robot
+# --------------------------------------------------------------------------------------------
+
+_HELP_ASERCOM = (
+    "\n",
+    '"A"               Accelerometer\r\n',
+    '"B,#"             Body led 0=off 1=on 2=inverse\r\n',
+    '"b"               Battery value\r\n',
+    '"C"               Selector position\r\n',
+    '"D,#,#"           Set motor speed left,right\r\n',
+    '"E"               Get motor speed left,right\r\n',
+    '"F,#"             Front led 0=off 1=on 2=inverse\r\n',
+    '"G"               IR receiver\r\n',
+    '"g"               Gyro\r\n',
+    '"H"               Help\r\n',
+    '"I"               Get camera parameter\r\n',
+    '"J,#,#,#,#,#,#"   Set camera parameter mode,width,heigth,zoom(1,4 or 8),x1,y1\r\n',
+    '"K"               Calibrate proximity sensors\r\n',
+    '"L,#,#"           Led number,0=off 1=on 2=inverse\r\n',
+    '"M"               Floor sensors\r\n',
+    '"N"               Proximity\r\n',
+    '"O"               Light sensors\r\n',
+    '"P,#,#"           Set motor position left,right\r\n',
+    '"Q"               Get motor position left,right\r\n',
+    '"R"               Reset e-puck\r\n',
+    '"S"               Stop e-puck and turn off leds\r\n',
+    '"T,#"             Play sound 1-5 else stop sound\r\n',
+    '"t"               Temperature\r\n',
+    '"U"               Get microphone amplitude\r\n',
+    '"V"               Version of SerCom\r\n',
+    '"W"               Write I2C (mod,reg,val)\r\n',
+    '"Y"               Read I2C val=(mod,reg)\r\n',
+)
+_HELP_BTCOM = (
+    "\n",
+    '"A"         Accelerometer\r\n',
+    '"B,#"       Body led 0=off 1=on 2=inverse\r\n',
+    '"C"         Selector position\r\n',
+    '"D,#,#"     Set motor speed left,right\r\n',
+    '"E"         Get motor speed left,right\r\n',
+    '"F,#"       Front led 0=off 1=on 2=inverse\r\n',
+    '"G"         IR receiver\r\n',
+    '"H"\t     Help\r\n',
+    '"I"         Get camera parameter\r\n',
+    '"J,#,#,#,#" Set camera parameter mode,width,heigth,zoom(1,4 or 8)\r\n',
+    '"K"         Calibrate proximity sensors\r\n',
+    '"L,#,#"     Led number,0=off 1=on 2=inverse\r\n',
+    '"N"         Proximity\r\n',
+    '"O"         Light sensors\r\n',
+    '"P,#,#"     Set motor position left,right\r\n',
+    '"Q"         Get motor position left,right\r\n',
+    '"R"         Reset e-puck\r\n',
+    '"S"         Stop e-puck and turn off leds\r\n',
+    '"T,#"       Play sound 1-5 else stop sound\r\n',
+    '"U"         Get microphone amplitude\r\n',
+    '"V"         Version of SerCom\r\n',
+)
+
+_AMBIENT_BASE = (3520, 3568, 3772, 3749, 3862, 3784, 3766, 3451)  # ELIB sample "o,…"
+_IR_BASELINE = 40.0  # reflected IR with nothing in range (raw − ambient)
+_FLOOR_BASE = (740, 760, 750, 620, 630)
+
+
+class SimulatedEpuck:
+    """A simulated e-puck: firmware parser, differential drive and wire, driven by an injected clock.
+
+    ``write`` feeds bytes from the host; ``read`` returns the reply bytes whose delivery time is
+    ≤ ``clock()``. All randomness comes from ``seed``; the same inputs at the same clock readings
+    give the same bytes.
+    """
+
+    def __init__(
+        self,
+        dialect: str = "epuck1",
+        *,
+        clock: Callable[[], float],
+        seed: int = 0,
+        options: SimOptions | None = None,
+    ) -> None:
+        if dialect not in DIALECTS:
+            raise ValueError(f"unknown dialect {dialect!r} (known: {', '.join(DIALECTS)})")
+        self.options = options if options is not None else SimOptions()
+        if dialect == "epuck2" and self.options.firmware != "asercom":
+            raise ValueError(
+                f"simulator option 'firmware': {self.options.firmware!r} exists only on the e-puck1"
+            )
+        self.spec: DialectSpec = DIALECTS[dialect]
+        self.dialect = dialect
+        self.firmware = self.options.firmware
+        self.seed = seed
+        self._clock = clock
+        self._asercom = self.firmware == "asercom"
+        self._epuck2 = dialect == "epuck2"
+        self._int_bits = 32 if self._epuck2 else 16
+        self._rng_link = random.Random(f"epucksim:{seed}:link")
+        self._rng_sensor = random.Random(f"epucksim:{seed}:sensor")
+        self._rng_memory = random.Random(f"epucksim:{seed}:memory")
+
+        opts = self.options
+        self._byte_time = 10.0 / opts.baud if opts.baud else 0.0
+        self._latency = opts.latency_ms / 1000.0
+        self._jitter = opts.jitter_ms / 1000.0
+        ring = opts.rx_buffer if opts.rx_buffer is not None else (0 if self._epuck2 else 64)
+
+        self.start_time = float(clock())
+        self._now = self.start_time
+        self.events: list[SimEvent] = []
+        """Ground-truth events ``(clock time, kind, detail)`` in time order."""
+
+        # wire
+        self._uplink: deque[tuple[float, int]] = deque()
+        self._uplink_last = -math.inf
+        self._downlink: deque[tuple[float, int]] = deque()
+        self._downlink_last = -math.inf
+        self._connected = True
+        self._rx = _RxRing(ring)
+        self._boot_until = -math.inf
+        self._scheduled: list[tuple[float, int, str]] = []
+        self._sched_seq = 0
+
+        # robot (pose is physical: a reset does not move it)
+        x, y, theta = opts.start_pose
+        self._seg_t0 = self.start_time
+        self._seg_pose = (float(x), float(y), float(theta))
+        self._seg_pos = [0.0, 0.0]
+        self._rates = [0.0, 0.0]
+        self._clamped = [0, 0]
+        self._fw_time = self.start_time
+        self._power_on(self.start_time)
+        self._firmware = self._firmware_loop()
+        next(self._firmware)
+
+        if opts.disconnect_at is not None:
+            self._schedule(self.start_time + opts.disconnect_at, "disconnect")
+        if opts.reset_at is not None:
+            self._schedule(self.start_time + opts.reset_at, "hardware_reset")
+
+    # ---------------------------------------------------------------- public API: wire
+
+    def write(self, data: bytes) -> int:
+        """Bytes from the host; they reach the firmware after latency and byte time. Returns len."""
+        data = bytes(data)
+        self._advance()
+        if not self._connected or not data:
+            return len(data)
+        jitter = self._rng_link.uniform(0.0, self._jitter) if self._jitter else 0.0
+        t = max(self._now + self._latency + jitter, self._uplink_last)
+        for byte in data:
+            t += self._byte_time
+            self._uplink.append((t, byte))
+        self._uplink_last = t
+        self._run_until(self._now)
+        return len(data)
+
+    def read(self, max_bytes: int = 1 << 20) -> bytes:
+        """Reply bytes whose delivery time is ≤ clock() (at most ``max_bytes``)."""
+        self._advance()
+        out = bytearray()
+        now = self._now
+        queue = self._downlink
+        while queue and len(out) < max_bytes and queue[0][0] <= now:
+            out.append(queue.popleft()[1])
+        return bytes(out)
+
+    @property
+    def in_waiting(self) -> int:
+        """Number of reply bytes readable now."""
+        self._advance()
+        count = 0
+        for t, _ in self._downlink:
+            if t > self._now:
+                break
+            count += 1
+        return count
+
+    def next_delivery_time(self) -> float | None:
+        """Clock time at which more bytes may become readable, or None if nothing is pending.
+
+        The delivery time of the next queued reply byte; when none is queued, the time of the
+        simulator's next internal step (a byte reaching the firmware, the end of a busy period, a
+        scheduled fault), which may or may not produce bytes. Adapters sleep until then.
+        """
+        self._advance()
+        if self._downlink:
+            return self._downlink[0][0]
+        nxt = self._next_internal_time()
+        return None if math.isinf(nxt) else nxt
+
+    def reset_input_buffer(self) -> None:
+        """Discard reply bytes already queued for the host (like tcflush of the host's input)."""
+        self._advance()
+        self._downlink.clear()
+
+    @property
+    def connected(self) -> bool:
+        """False while the simulated Bluetooth link is down."""
+        self._advance()
+        return self._connected
+
+    # ---------------------------------------------------------------- public API: ground truth
+
+    @property
+    def now(self) -> float:
+        """The clock reading the simulation has advanced to."""
+        self._advance()
+        return self._now
+
+    @property
+    def commanded_speeds(self) -> tuple[int, int]:
+        """Last commanded (unclamped) speeds, as E reports them."""
+        self._advance()
+        return (self._speedl, self._speedr)
+
+    @property
+    def clamped_speeds(self) -> tuple[int, int]:
+        """Speeds handed to the motors after the firmware's clamp (steps/s)."""
+        self._advance()
+        return (self._clamped[0], self._clamped[1])
+
+    @property
+    def actual_speeds(self) -> tuple[float, float]:
+        """The true, quantised step rates of the wheels (steps/s)."""
+        self._advance()
+        return (self._rates[0], self._rates[1])
+
+    @property
+    def step_counters(self) -> tuple[int, int]:
+        """The true, unwrapped step counters."""
+        self._advance()
+        return self._counters_at(self._now)
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """True pose (x m, y m, theta rad in (−π, π]) from the exact integration of the wheels."""
+        self._advance()
+        x, y, theta = self._pose_at(self._now)
+        return (x, y, math.atan2(math.sin(theta), math.cos(theta)))
+
+    @property
+    def leds(self) -> dict[str, Any]:
+        """LED state: ``ring`` (8 bools), ``body``, ``front``."""
+        self._advance()
+        return {"ring": list(self._ring_leds), "body": self._body_led, "front": self._front_led}
+
+    def proximity(self) -> list[int]:
+        """Calibrated proximity values (what N reports) at the current pose."""
+        self._advance()
+        return self._prox_values(self._now, calibrated=True)
+
+    def press_remote_key(self, key: int, address: int = 0) -> None:
+        """Inject a TV-remote (RC5) key: keys 1–9 drive the motors at ±600 as every firmware does."""
+        self._advance()
+        self._remote = (1, address & 0xFF, key & 0xFF)
+        if address not in (0, 8) or key == self._ir_last_move:
+            return
+        self._ir_last_move = key
+        table = {
+            1: (SPEED_IR // 2, SPEED_IR),
+            2: (SPEED_IR, SPEED_IR),
+            3: (SPEED_IR, SPEED_IR // 2),
+            4: (-SPEED_IR, SPEED_IR),
+            5: (0, 0),
+            6: (SPEED_IR, -SPEED_IR),
+            7: (-SPEED_IR // 2, -SPEED_IR),
+            8: (-SPEED_IR, -SPEED_IR),
+            9: (-SPEED_IR, -SPEED_IR // 2),
+        }
+        if key == 0:
+            return  # plays a sound
+        left, right = table.get(key, (0, 0))
+        self._speedl, self._speedr = left, right
+        self._set_motor_speeds(self._now, left, right, "remote")
+
+    def state(self) -> dict[str, Any]:
+        """A JSON-ready snapshot of the ground truth."""
+        self._advance()
+        x, y, theta = self.pose
+        return {
+            "t": self._now,
+            "dialect": self.dialect,
+            "firmware": self.firmware,
+            "connected": self._connected,
+            "pose": [x, y, theta],
+            "commanded_speeds": list(self.commanded_speeds),
+            "actual_speeds": list(self.actual_speeds),
+            "step_counters": list(self.step_counters),
+        }
+
+    # ---------------------------------------------------------------- scheduler
+
+    def _schedule(self, t: float, kind: str) -> None:
+        self._sched_seq += 1
+        self._scheduled.append((t, self._sched_seq, kind))
+        self._scheduled.sort()
+
+    def _advance(self) -> None:
+        now = float(self._clock())
+        if now > self._now:
+            self._now = now
+        self._run_until(self._now)
+
+    def _next_internal_time(self) -> float:
+        t = self._scheduled[0][0] if self._scheduled else math.inf
+        if self._uplink:
+            t = min(t, self._uplink[0][0])
+        if len(self._rx):
+            t = min(t, max(self._fw_time, self._rx.peek_time()))
+        return t
+
+    def _run_until(self, now: float) -> None:
+        while True:
+            t_sched = self._scheduled[0][0] if self._scheduled else math.inf
+            t_arrive = self._uplink[0][0] if self._uplink else math.inf
+            t_consume = max(self._fw_time, self._rx.peek_time()) if len(self._rx) else math.inf
+            t = min(t_sched, t_arrive, t_consume)
+            if t > now:
+                return
+            if t_sched <= t_consume and t_sched <= t_arrive:
+                _, _, kind = self._scheduled.pop(0)
+                self._handle_scheduled(t_sched, kind)
+            elif t_consume <= t_arrive:
+                arrival, byte = self._rx.pop()
+                self._fw_time = max(self._fw_time, arrival)
+                self._firmware.send(byte)
+            else:
+                arrival, byte = self._uplink.popleft()
+                if arrival < self._boot_until:
+                    continue  # MCU resetting: the UART is not listening
+                if self._rx.push(arrival, byte):
+                    self._log(arrival, "rx_overflow", {"size": self._rx.size})
+
+    def _handle_scheduled(self, t: float, kind: str) -> None:
+        if kind == "disconnect":
+            self._connected = False
+            self._uplink.clear()
+            self._downlink.clear()
+            self._log(t, "disconnect", {})
+            if self.options.reconnect_after is not None:
+                self._schedule(t + self.options.reconnect_after, "reconnect")
+        elif kind == "reconnect":
+            self._connected = True
+            self._uplink_last = self._downlink_last = -math.inf
+            self._log(t, "reconnect", {})
+        elif kind in ("reset", "hardware_reset"):
+            self._reset(t, kind)
+
+    def _reset(self, t: float, kind: str) -> None:
+        self._log(t, "reset", {"cause": "R" if kind == "reset" else "hardware"})
+        self._rx.clear()
+        self._power_on(t)
+        self._set_motor_speeds(t, 0, 0, "reset", log=False)
+        self._set_counters(t, 0, 0, "reset", log=False)
+        self._firmware = self._firmware_loop()
+        next(self._firmware)
+        self._boot_until = t + self.options.boot_s
+        self._fw_time = max(self._fw_time, self._boot_until)
+        self._emit(BANNER)
+
+    def _log(self, t: float, kind: str, detail: dict[str, Any]) -> None:
+        self.events.append((t, kind, detail))
+
+    # ---------------------------------------------------------------- wire out
+
+    def _emit(self, data: bytes) -> None:
+        """The firmware writes ``data`` and busy-waits until it is sent (§2.2 step 5)."""
+        if not data:
+            return
+        start = self._fw_time
+        self._fw_time = start + len(data) * self._byte_time
+        if not self._connected:
+            return
+        rng = self._rng_link
+        if self.options.drop and rng.random() < self.options.drop:
+            self._log(start, "drop", {"bytes": len(data)})
+            return
+        jitter = rng.uniform(0.0, self._jitter) if self._jitter else 0.0
+        corrupted = 0
+        last = self._downlink_last
+        for i, byte in enumerate(data):
+            deliver = max(start + (i + 1) * self._byte_time + self._latency + jitter, last)
+            if self.options.corrupt and rng.random() < self.options.corrupt:
+                byte ^= rng.randrange(1, 256)
+                corrupted += 1
+            self._downlink.append((deliver, byte))
+            last = deliver
+        self._downlink_last = last
+        if corrupted:
+            self._log(start, "corrupt", {"bytes": corrupted})
+
+    def _busy(self, seconds: float) -> None:
+        self._fw_time += seconds
+
+    # ---------------------------------------------------------------- robot state
+
+    def _power_on(self, t: float) -> None:
+        if self.firmware == "btcom":
+            # uninitialised locals until the first D (§2 E)
+            self._speedl = _wrap(self._rng_memory.randrange(1 << 16), 16)
+            self._speedr = _wrap(self._rng_memory.randrange(1 << 16), 16)
+        else:
+            self._speedl = self._speedr = 0
+        self._positionl = self._positionr = 0
+        self._led_nbr = self._led_action = self._sound = 0
+        self._mod = self._reg = self._val = 0
+        self._ring_leds = [False] * 8
+        self._body_led = self._front_led = False
+        self._cam_mode, self._cam_width, self._cam_height, self._cam_zoom = 1, 40, 40, 8
+        self._cam_size = 3200
+        self._ir_offsets = [_IR_BASELINE] * 8
+        self._ir_last_move = 0
+        self._remote = (0, 0, 0)
+
+    def _counters_at(self, t: float) -> tuple[int, int]:
+        dt = t - self._seg_t0
+        return (
+            math.floor(self._seg_pos[0] + self._rates[0] * dt + 1e-9),
+            math.floor(self._seg_pos[1] + self._rates[1] * dt + 1e-9),
+        )
+
+    def _pose_at(self, t: float) -> tuple[float, float, float]:
+        x, y, theta = self._seg_pose
+        dt = t - self._seg_t0
+        if dt <= 0 or (self._rates[0] == 0 and self._rates[1] == 0):
+            return (x, y, theta)
+        mps = self.spec.metres_per_step
+        dl = self._rates[0] * dt * mps
+        dr = self._rates[1] * dt * mps
+        ds = (dl + dr) / 2.0
+        dth = (dr - dl) / self.spec.axle_m
+        if abs(dth) < 1e-12:
+            return (x + ds * math.cos(theta), y + ds * math.sin(theta), theta)
+        radius = ds / dth
+        return (
+            x + radius * (math.sin(theta + dth) - math.sin(theta)),
+            y - radius * (math.cos(theta + dth) - math.cos(theta)),
+            theta + dth,
+        )
+
+    def _checkpoint(self, t: float) -> None:
+        dt = t - self._seg_t0
+        self._seg_pose = self._pose_at(t)
+        self._seg_pos = [self._seg_pos[i] + self._rates[i] * dt for i in (0, 1)]
+        self._seg_t0 = t
+
+    def _set_motor_speeds(
+        self, t: float, left: int, right: int, source: str, *, log: bool = True
+    ) -> None:
+        spec = self.spec
+        clamped = [spec.clamp(left), spec.clamp(right)]
+        rates = [spec.quantise(clamped[0]), spec.quantise(clamped[1])]
+        changed = clamped != self._clamped or rates != self._rates
+        self._checkpoint(t)
+        self._clamped = clamped
+        self._rates = rates
+        if log and changed:
+            self._log(
+                t,
+                "speeds",
+                {
+                    "source": source,
+                    "commanded": [self._speedl, self._speedr],
+                    "clamped": list(clamped),
+                    "actual": list(rates),
+                    "step_counters": list(self._counters_at(t)),
+                },
+            )
+
+    def _set_counters(self, t: float, left: int, right: int, source: str, *, log: bool = True) -> None:
+        self._checkpoint(t)
+        before = self._counters_at(t)
+        new = []
+        for i, value in enumerate((left, right)):
+            frac = self._seg_pos[i] - math.floor(self._seg_pos[i] + 1e-9)
+            new.append(value + max(frac, 0.0))
+        self._seg_pos = new
+        if log:
+            self._log(
+                t, "step_counters", {"source": source, "before": list(before), "after": [left, right]}
+            )
+
+    def _reported_counters(self, t: float, bits: int) -> tuple[int, int]:
+        left, right = self._counters_at(t)
+        return (_wrap(left, bits), _wrap(right, bits))
+
+    def _set_led(self, number: int, action: int) -> None:
+        def apply(state: bool) -> bool:
+            return False if action == 0 else True if action == 1 else not state
+
+        if 0 <= number <= 7:
+            self._ring_leds[number] = apply(self._ring_leds[number])
+        else:
+            self._ring_leds = [apply(s) for s in self._ring_leds]
+
+    @staticmethod
+    def _apply_led(state: bool, action: int) -> bool:
+        return False if action == 0 else True if action == 1 else not state
+
+    # ---------------------------------------------------------------- sensors
+
+    def _noise(self, sigma: float) -> float:
+        scale = self.options.sensor_noise
+        return self._rng_sensor.gauss(0.0, sigma * scale) if scale else 0.0
+
+    def _prox_reflected(self, t: float) -> list[float]:
+        arena = self.options.arena
+        if arena is None:
+            return [_IR_BASELINE] * 8
+        x, y, theta = self._pose_at(t)
+        out = []
+        for angle in PROX_ANGLES_RAD:
+            a = theta + angle
+            sx, sy = x + BODY_RADIUS_M * math.cos(a), y + BODY_RADIUS_M * math.sin(a)
+            d = arena.ray_distance(sx, sy, a)
+            out.append(_IR_BASELINE + 3800.0 * math.exp(-d / 0.01))
+        return out
+
+    def _prox_values(self, t: float, *, calibrated: bool) -> list[int]:
+        values = []
+        for i, raw in enumerate(self._prox_reflected(t)):
+            v = raw + self._noise(3.0) - (self._ir_offsets[i] if calibrated else 0.0)
+            values.append(int(min(4095, max(0, round(v)))))
+        return values
+
+    def _ambient(self) -> list[int]:
+        return [int(min(4095, max(0, round(b + self._noise(8.0))))) for b in _AMBIENT_BASE]
+
+    def _accelerometer(self) -> list[int]:
+        base = (2048, 2048, 2848) if self._epuck2 else (2000, 2000, 2800)
+        return [int(round(b + self._noise(4.0))) for b in base]
+
+    def _acc_spheric(self) -> tuple[float, float, float]:
+        ax, ay, az = self._accelerometer()
+        zero = 2048 if self._epuck2 else 2000
+        x, y, z = ax - zero, ay - zero, az - zero
+        magnitude = math.sqrt(x * x + y * y + z * z)
+        inclination = math.degrees(math.acos(max(-1.0, min(1.0, z / magnitude)))) if magnitude else 0.0
+        orientation = math.degrees(math.atan2(y, x)) % 360.0
+        return (magnitude, orientation, inclination)
+
+    def _gyro(self) -> list[int]:
+        return [int(round(self._noise(2.0))) for _ in range(3)]
+
+    def _mics(self, n: int = 3) -> list[int]:
+        return [int(max(0, round(10 + abs(self._noise(3.0))))) for _ in range(n)]
+
+    def _floor(self, n: int) -> list[int]:
+        return [int(max(0, round(b + self._noise(5.0)))) for b in _FLOOR_BASE[:n]]
+
+    def _battery_raw(self) -> int:
+        return 3195 if self._epuck2 else 2300
+
+    def _battery_percent(self) -> int:
+        if self._epuck2:
+            volts = self._battery_raw() / 819.2
+            return int(max(0, min(100, round((volts - 3.4) / 0.8 * 100))))
+        return int(max(0, min(100, round((self._battery_raw() - 2070) / (2500 - 2070) * 100))))
+
+    def _tof_mm(self, t: float) -> int:
+        arena = self.options.arena
+        if arena is None:
+            return 2000
+        x, y, theta = self._pose_at(t)
+        sx, sy = x + BODY_RADIUS_M * math.cos(theta), y + BODY_RADIUS_M * math.sin(theta)
+        return int(min(2000, round(arena.ray_distance(sx, sy, theta) * 1000)))
+
+    def _image(self) -> bytes:
+        size = max(0, min(self._cam_size, 65535))
+        width = max(1, self._cam_width)
+        out = bytearray(size)
+        if self._cam_mode == 0:
+            for i in range(size):
+                out[i] = (i % width) * 255 // width
+        else:
+            for px in range(size // 2):
+                x, y = px % width, px // width
+                value = ((x * 31 // width) << 11) | ((y * 63 // max(1, self._cam_height)) & 63) << 5 | 16
+                out[2 * px] = (value >> 8) & 0xFF
+                out[2 * px + 1] = value & 0xFF
+        return bytes(out)
+
+    # ---------------------------------------------------------------- the firmware
+
+    def _firmware_loop(self) -> Generator[None, int, None]:
+        """The main loop of BTcom/asercom: one received byte per ``send``."""
+        while True:
+            c = yield
+            if c == 0:
+                continue  # stray NUL while idle
+            if c >= 0x80:
+                block = bytearray()
+                while c != 0:
+                    yield from self._binary_command(c, block)
+                    c = yield
+                if block:
+                    self._emit(bytes(block))
+                continue
+            while c in _TERMINATORS:
+                c = yield  # leading terminators: block for the next byte, whatever it is
+            line = bytearray([c])
+            while True:
+                c = yield
+                line.append(c)
+                if c in _TERMINATORS:
+                    break
+            self._ascii_command(bytes(line))
+
+    # ---------------------------------------------------------------- ASCII
+
+    def _scan(self, line: bytes, pattern: str) -> list[int]:
+        return [_wrap(v, self._int_bits) for v in c_sscanf_ints(line, pattern)]
+
+    def _ascii_command(self, line: bytes) -> None:
+        first = line[0]
+        exempt = self._asercom and first in (ord("b"), ord("g"))
+        if not exempt and 0x61 <= first <= 0x7A:
+            first -= 0x20
+            line = bytes([first]) + line[1:]
+        letter = chr(first)
+        t = self._fw_time
+        handler = getattr(self, f"_ascii_{letter}", None) if letter.isalpha() else None
+        if handler is None or not handler(line, t):
+            self._emit(COMMAND_NOT_FOUND)
+
+    # Each _ascii_<letter> returns False when that firmware has no such command.
+
+    def _ascii_A(self, line: bytes, t: float) -> bool:  # noqa: N802
+        ax, ay, az = self._accelerometer()
+        self._emit(f"a,{ax},{ay},{az}\r\n".encode())
+        return True
+
+    def _ascii_B(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "B,%d\r")
+        if values:
+            self._led_action = values[0]
+        self._body_led = self._apply_led(self._body_led, self._led_action)
+        self._emit(b"b\r\n")
+        return True
+
+    def _ascii_b(self, line: bytes, t: float) -> bool:
+        self._emit(f"b,{self._battery_raw()} ({self._battery_percent()}%)\r\n".encode())
+        return True
+
+    def _ascii_C(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._emit(b"c,3\r\n")
+        return True
+
+    def _ascii_D(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "D,%d,%d\r")
+        if len(values) >= 1:
+            self._speedl = values[0]
+        if len(values) >= 2:
+            self._speedr = values[1]
+        self._set_motor_speeds(t, self._speedl, self._speedr, "D")
+        self._emit(b"d\r\n")
+        return True
+
+    def _ascii_E(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._emit(f"e,{self._speedl},{self._speedr}\r\n".encode())
+        return True
+
+    def _ascii_F(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "F,%d\r")
+        if values:
+            self._led_action = values[0]
+        self._front_led = self._apply_led(self._front_led, self._led_action)
+        self._emit(b"f\r\n")
+        return True
+
+    def _ascii_G(self, line: bytes, t: float) -> bool:  # noqa: N802
+        check, address, data = self._remote
+        self._emit(
+            f"g IR check : 0x{check:x}, address : 0x{address:x}, data : 0x{data:x}\r\n".encode()
+        )
+        return True
+
+    def _ascii_g(self, line: bytes, t: float) -> bool:
+        gx, gy, gz = self._gyro()
+        self._emit(f"g,{gx},{gy},{gz}\r\n".encode())
+        return True
+
+    def _ascii_H(self, line: bytes, t: float) -> bool:  # noqa: N802
+        text = _HELP_BTCOM if self.firmware == "btcom" else _HELP_ASERCOM
+        for help_line in text:
+            self._emit(help_line.encode())
+        return True
+
+    def _ascii_I(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._emit(
+            f"i,{self._cam_mode},{self._cam_width},{self._cam_height},{self._cam_zoom},"
+            f"{self._cam_size}\r\n".encode()
+        )
+        return True
+
+    def _ascii_J(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if self.firmware == "btcom":
+            values = self._scan(line, "J,%d,%d,%d,%d\r")
+        else:
+            values = self._scan(line, "J,%d,%d,%d,%d,%d,%d\r")
+        names = ["_cam_mode", "_cam_width", "_cam_height", "_cam_zoom"]
+        for name, value in zip(names, values, strict=False):
+            setattr(self, name, value)
+        pixels = self._cam_width * self._cam_height
+        size = _wrap(pixels if self._cam_mode == 0 else pixels * 2, self._int_bits)
+        limit = {"btcom": None, "webots": 2028}.get(self.firmware, 4136 if self._epuck2 else 3456)
+        if limit is not None and size > limit:
+            self._cam_mode, self._cam_width, self._cam_height = 1, 40, 40
+            size = 3200
+        self._cam_size = size
+        self._emit(b"j\r\n")
+        return True
+
+    def _ascii_K(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._emit(b"k, Starting calibration - Remove any object in sensors range\r\n")
+        self._busy(self.options.calibration_s)
+        self._ir_offsets = self._prox_reflected(self._fw_time)
+        self._log(t, "calibration", {"offsets": [round(v) for v in self._ir_offsets]})
+        self._emit(b"k, Calibration finished\r\n")
+        return True
+
+    def _ascii_L(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "L,%d,%d\r")
+        if len(values) >= 1:
+            self._led_nbr = values[0]
+        if len(values) >= 2:
+            self._led_action = values[1]
+        self._set_led(self._led_nbr, self._led_action)
+        self._emit(b"l\r\n")
+        return True
+
+    def _ascii_M(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if self.firmware == "btcom":
+            self._emit(b"m,0,0,0\r\n")
+        else:
+            values = self._floor(5 if self._asercom else 3)
+            self._emit(("m," + ",".join(str(v) for v in values) + "\r\n").encode())
+        return True
+
+    def _ascii_N(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._prox_values(t, calibrated=True)
+        self._emit(("n," + ",".join(str(v) for v in values) + "\r\n").encode())
+        return True
+
+    def _ascii_O(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._emit(("o," + ",".join(str(v) for v in self._ambient()) + "\r\n").encode())
+        return True
+
+    def _ascii_P(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "P,%d,%d\r")
+        if len(values) >= 1:
+            self._positionl = values[0]
+        if len(values) >= 2:
+            self._positionr = values[1]
+        self._set_counters(t, self._positionl, self._positionr, "P")
+        self._emit(b"p\r\n")
+        return True
+
+    def _ascii_Q(self, line: bytes, t: float) -> bool:  # noqa: N802
+        left, right = self._reported_counters(t, self.spec.ascii_counter_bits)
+        self._emit(f"q,{left},{right}\r\n".encode())
+        return True
+
+    def _ascii_R(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if not self.spec.reset_replies:
+            return True  # AS2: reply and reset are commented out
+        self._emit(b"r\r\n")
+        self._schedule(self._fw_time, "reset")
+        self._fw_time += self.options.boot_s  # nothing is processed until the reset happens
+        return True
+
+    def _ascii_S(self, line: bytes, t: float) -> bool:  # noqa: N802
+        self._set_motor_speeds(t, 0, 0, "S")
+        self._ring_leds = [False] * 8
+        self._emit(b"s\r\n")
+        return True
+
+    def _ascii_T(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "T,%d")
+        if values:
+            self._sound = values[0]
+        self._emit(b"t\r\n")
+        return True
+
+    def _ascii_U(self, line: bytes, t: float) -> bool:  # noqa: N802
+        m0, m1, m2 = self._mics(3)
+        self._emit(f"u,{m0},{m1},{m2}\r\n".encode())
+        return True
+
+    def _ascii_V(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if self._epuck2:
+            text = f"{VERSION_ASERCOM_2}\r\n{HW_VERSION_EPUCK2}\r\n"
+        elif self.firmware == "btcom":
+            text = f"{VERSION_BTCOM_20}\r\n"
+        elif self.firmware == "webots":
+            text = f"{VERSION_WEBOTS_153}\r\n{HW_VERSION_EPUCK1}\r\n"
+        else:
+            text = f"{VERSION_ASERCOM_122}\r\n{HW_VERSION_EPUCK1}\r\n"
+        self._emit(text.encode())
+        return True
+
+    def _ascii_W(self, line: bytes, t: float) -> bool:  # noqa: N802
+        values = self._scan(line, "W,%d,%d,%d\r")
+        for name, value in zip(("_mod", "_reg", "_val"), values, strict=False):
+            setattr(self, name, value)
+        if self._asercom:
+            self._emit(b"w\r\n")
+        return True  # BTcom without sensor turret and Webots: no reply at all
+
+    def _ascii_X(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if self._asercom:
+            return False
+        values = self._scan(line, "X,%d\r")
+        if values:
+            self._positionl = values[0]  # BTcom reuses the P variable
+        count = max(0, min(self._positionl, 4096))
+        self._emit(b"x," + b"1" * count + b"\r\n")
+        return True
+
+    def _ascii_Y(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if not self._asercom:
+            return False
+        values = self._scan(line, "Y,%d,%d\r")
+        for name, value in zip(("_mod", "_reg"), values, strict=False):
+            setattr(self, name, value)
+        self._emit(f"y,{self._mod},{self._reg}\r\n".encode())
+        self._emit(b"y,0\r\n")
+        return True
+
+    def _ascii_Z(self, line: bytes, t: float) -> bool:  # noqa: N802
+        if not self._asercom:
+            return False
+        self._busy(I2C_SCAN_S)
+        devices = (82, 208) if self._epuck2 else (60, 212, 220)
+        for address in devices:
+            self._emit(f"{address}: 0\r\n".encode())
+        return True
+
+    # ---------------------------------------------------------------- binary
+
+    def _payload(self, n: int) -> Generator[None, int, bytes]:
+        data = bytearray()
+        for _ in range(n):
+            data.append((yield))
+        return bytes(data)
+
+    def _binary_command(self, c: int, block: bytearray) -> Generator[None, int, None]:
+        """One binary command byte (≥ 0x80); reads its payload blockingly, appends its reply."""
+        cmd = 256 - c  # -c as the firmware's switch sees it
+        e2 = self._epuck2
+        fw = self.firmware
+        letter = chr(cmd) if cmd < 128 else ""
+        t = self._fw_time
+        if letter == "a":
+            block += struct.pack("<3h", *self._accelerometer())
+        elif letter == "A":
+            block += struct.pack("<3f", *self._acc_spheric())
+        elif letter == "b" and self._asercom:
+            block += struct.pack("<H", self._battery_raw())
+        elif letter == "D":
+            payload = yield from self._payload(4)
+            left, right = struct.unpack("<hh", payload)
+            self._speedl, self._speedr = left, right
+            self._set_motor_speeds(self._fw_time, left, right, "binary D")
+        elif letter == "E":
+            block += struct.pack("<HH", self._speedl & 0xFFFF, self._speedr & 0xFFFF)
+        elif letter == "g" and self._asercom:
+            block += struct.pack("<3h", *self._gyro())
+        elif letter == "I":
+            self._busy(CAPTURE_S)
+            block += bytes([self._cam_mode & 0xFF, self._cam_width & 0xFF, self._cam_height & 0xFF])
+            block += self._image()
+        elif letter == "L":
+            number, action = yield from self._payload(2)
+            if number == 8:
+                self._body_led = self._apply_led(self._body_led, action)
+            elif number == 9:
+                self._front_led = self._apply_led(self._front_led, action)
+            else:
+                self._set_led(number, action)
+        elif letter == "M":
+            count = {"btcom": 0, "webots": 3}.get(fw, 4 if e2 else 5)
+            if count == 0:
+                block += bytes(6)
+            else:
+                block += struct.pack(f"<{count}H", *self._floor(count))
+        elif letter == "N":
+            values = self._prox_values(t, calibrated=fw != "webots")
+            block += struct.pack("<8H", *values)
+        elif letter == "O":
+            block += struct.pack("<8H", *self._ambient())
+        elif letter == "P" and fw != "btcom":
+            payload = yield from self._payload(4)
+            left, right = struct.unpack("<hh", payload)
+            self._positionl, self._positionr = left, right
+            self._set_counters(self._fw_time, left, right, "binary P")
+        elif letter == "Q":
+            left, right = self._reported_counters(t, self.spec.binary_counter_bits)
+            block += struct.pack("<hh", left, right)
+        elif letter == "t" and self._asercom:
+            block.append(0 if e2 else 30)
+        elif letter == "u":
+            block += struct.pack("<3H", *self._mics(3))
+        elif letter == "U":
+            if not e2:
+                self._emit(bytes(600))  # raw mic buffer goes out at once, ahead of the block
+                block.append(0)
+        elif letter == "W" and self._asercom:
+            yield from self._payload(3)
+        elif letter == "Y" and e2:
+            yield from self._payload(2)
+            block.append(0)
+        elif letter == "w" and self._asercom:
+            yield from self._payload(35)
+        elif e2 and cmd == 0x08:
+            block += self._all_sensors(t)
+        elif e2 and cmd == 0x09:
+            payload = yield from self._payload(19)
+            self._set_all_actuators(payload)
+            self._busy(EPUCK2_ACTUATOR_SLEEP_S)
+        elif e2 and cmd == 0x0A:
+            yield from self._payload(12)
+        elif e2 and cmd == 0x0B:
+            block.append(0)
+        elif e2 and cmd == 0x0C:
+            block += struct.pack("<4H", *self._mics(4))
+        elif e2 and cmd == 0x0D:
+            block += struct.pack("<H", self._tof_mm(t))
+        elif e2 and cmd == 0x0E:
+            block.append(1)
+        elif e2 and cmd in (0x0F, 0x10, 0x11):
+            yield from self._payload(1)
+            self._busy(EPUCK2_ACTUATOR_SLEEP_S)
+            block.append(0)
+        # anything else: silently ignored (no bytes)
+
+    def _all_sensors(self, t: float) -> bytes:
+        out = bytearray()
+        out += struct.pack("<3h", *self._accelerometer())
+        out += struct.pack("<3f", *self._acc_spheric())
+        out += struct.pack("<3h", *self._gyro())
+        out += struct.pack("<3f", 0.0, 0.0, 0.0)
+        out.append(25)
+        out += struct.pack("<8H", *self._prox_values(t, calibrated=True))
+        out += struct.pack("<8H", *self._ambient())
+        out += struct.pack("<H", self._tof_mm(t))
+        out += struct.pack("<4H", *self._mics(4))
+        out += struct.pack("<hh", *self._reported_counters(t, 16))
+        out += struct.pack("<H", self._battery_raw())
+        out.append(1)
+        out += bytes(self._remote)
+        out.append(3)
+        out += struct.pack("<3H", *self._floor(3))
+        out += struct.pack("<3H", 900, 900, 900)
+        out.append(0)
+        return bytes(out)
+
+    def _set_all_actuators(self, payload: bytes) -> None:
+        flags = payload[0]
+        left, right = struct.unpack("<hh", payload[1:5])
+        t = self._fw_time
+        if flags & 0x04:
+            self._positionl, self._positionr = left, right
+            self._set_counters(t, left, right, "binary 0x09")
+        else:
+            self._speedl, self._speedr = left, right
+            self._set_motor_speeds(t, left, right, "binary 0x09")
+        leds = payload[5]
+        for bit, index in enumerate((0, 2, 4, 6)):
+            self._ring_leds[index] = bool(leds & (1 << bit))
+        self._body_led = bool(leds & 0x10)
+        self._front_led = bool(leds & 0x20)
+        if flags & 0x01:
+            self._ir_offsets = self._prox_reflected(t)

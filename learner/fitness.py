@@ -1,0 +1,109 @@
+"""The paper's fitness (eq. 1, 2): mean weighted distance after arc-length resampling, then exp(−·).
+
+Distance = (1/N) Σᵢ sqrt((dᵢ − gᵢ) W (dᵢ − gᵢ)ᵀ) with W diagonal (default the identity), both paths
+resampled to N points (default 100) equally spaced by arc length; Fitness = exp(−Distance). With
+several demonstrations the fitness is the mean of the per-demonstration fitness values (and the
+distance the mean of the distances). Reference (sine, W = I, N = 100): the straight start→goal line
+scores 0.550, a·sin x scores 0.750 (a = 0.5), 0.868 (0.75), 0.946 (0.9), the demo itself 1.0.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
+
+__all__ = [
+    "DemoSet",
+    "batch_distance",
+    "fitness",
+    "normalised_distance",
+    "path_distance",
+]
+
+DemoLike = Demonstration | np.ndarray
+
+
+def _points(demo: DemoLike) -> np.ndarray:
+    return demo.points if isinstance(demo, Demonstration) else np.asarray(demo, dtype=float)
+
+
+def _weights(weights: Sequence[float] | np.ndarray | None, m: int) -> np.ndarray:
+    if weights is None:
+        return np.ones(m)
+    w = np.asarray(weights, dtype=float)
+    if w.ndim == 2:
+        w = np.diag(w)
+    if w.shape != (m,):
+        raise ValueError(f"weights must have {m} entries (the diagonal of W), got shape {w.shape}")
+    return w
+
+
+def path_distance(
+    path: np.ndarray,
+    demo: DemoLike,
+    weights: Sequence[float] | np.ndarray | None = None,
+    points: int = 100,
+) -> float:
+    """Eq. 1: mean weighted Euclidean distance between path and demo, both resampled by arc length."""
+    g = resample_arc_length(np.asarray(path, dtype=float), points)
+    d = resample_arc_length(_points(demo), points)
+    w = _weights(weights, d.shape[1])
+    return float(np.sqrt((((d - g) ** 2) * w).sum(axis=1)).mean())
+
+
+def fitness(
+    path: np.ndarray,
+    demo: DemoLike | Sequence[DemoLike],
+    weights: Sequence[float] | np.ndarray | None = None,
+    points: int = 100,
+) -> float:
+    """Eq. 2: exp(−Distance); with a list of demonstrations, the mean fitness over them."""
+    demos = demo if isinstance(demo, (list, tuple)) else [demo]
+    return float(np.mean([np.exp(-path_distance(path, d, weights, points)) for d in demos]))
+
+
+def normalised_distance(
+    path: np.ndarray,
+    demo: DemoLike,
+    weights: Sequence[float] | np.ndarray | None = None,
+    points: int = 100,
+) -> float:
+    """Eq. 1's distance divided by the demonstration's arc length (a scale-free figure)."""
+    return path_distance(path, demo, weights, points) / path_length(_points(demo))
+
+
+def batch_distance(
+    paths: np.ndarray, demo_resampled: np.ndarray, weights: np.ndarray, points: int
+) -> np.ndarray:
+    """Distances (B, K) of a batch of paths (B, R, m) to K resampled demonstrations (K, points, m)."""
+    g = resample_batch(paths, points)  # (B, points, m)
+    diff = g[:, None, :, :] - demo_resampled[None]  # (B, K, points, m)
+    return np.sqrt(((diff * diff) * weights).sum(axis=3)).mean(axis=2)
+
+
+class DemoSet:
+    """Several demonstrations resampled once, for fast batch evaluation of a population."""
+
+    def __init__(
+        self,
+        demos: Sequence[DemoLike],
+        weights: Sequence[float] | np.ndarray | None = None,
+        points: int = 100,
+    ) -> None:
+        pts = [_points(d) for d in demos]
+        self.points = points
+        self.resampled = np.stack([resample_arc_length(p, points) for p in pts])
+        self.weights = _weights(weights, self.resampled.shape[2])
+        self.lengths = np.array([path_length(p) for p in pts])
+
+    def distances(self, paths: np.ndarray) -> np.ndarray:
+        """Per-demo distances (B, K)."""
+        return batch_distance(paths, self.resampled, self.weights, self.points)
+
+    def evaluate(self, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(fitness (B,), mean distance (B,)) of a batch of paths (B, R, m); fitness is mean over demos."""
+        d = self.distances(paths)
+        return np.exp(-d).mean(axis=1), d.mean(axis=1)
