@@ -388,7 +388,7 @@ class Bus:
         self, on_change: Callable[[str, bool], None]
     ) -> zenoh.Subscriber[None]:
         """Call ``on_change(name, alive)`` for every ``alive/<name>`` token of this robot."""
-        prefix = self.key("alive/")
+        prefix = self.key("alive") + "/"
 
         def on_sample(sample: zenoh.Sample) -> None:
             key_text = str(sample.key_expr)

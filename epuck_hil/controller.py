@@ -73,7 +73,7 @@ class Pose:
 
 @dataclass(frozen=True)
 class WheelSpeeds:
-    """A wheel command in integer steps/s; ``done`` is True once the robot is stopped at the goal."""
+    """A wheel command in integer steps/s; ``done``: the robot is stopped at the goal for good."""
 
     left: int
     right: int
@@ -91,10 +91,8 @@ def arc_step(
     ds = 0.5 * (left_m + right_m)
     dtheta = (right_m - left_m) / axle_m
     half = 0.5 * dtheta
-    if abs(half) < 1e-6:
-        chord = ds * (1.0 - half * half / 6.0)
-    else:
-        chord = ds * math.sin(half) / half
+    # sin(h)/h, with its series near 0 (straight motion) to avoid 0/0.
+    chord = ds * (1.0 - half * half / 6.0) if abs(half) < 1e-6 else ds * math.sin(half) / half
     heading = theta + half
     return x + chord * math.cos(heading), y + chord * math.sin(heading), wrap_angle(theta + dtheta)
 
@@ -240,13 +238,14 @@ class FloorFrame:
         """Map (n, 2) points from demonstration units to metres on the floor."""
         points = np.asarray(points_units, dtype=float)[:, :2]
         local = (points - np.asarray(self.origin_units)) * self.scale_m_per_unit
-        return local @ self._matrix().T + np.asarray(self.offset_m)
+        return np.asarray(local @ self._matrix().T + np.asarray(self.offset_m), dtype=float)
 
     def to_units(self, points_m: ArrayLike) -> NDArray[np.float64]:
         """Map (n, 2) floor points in metres back to demonstration units (for scoring)."""
         points = np.asarray(points_m, dtype=float)[:, :2]
         local = (points - np.asarray(self.offset_m)) @ self._matrix()
-        return local / self.scale_m_per_unit + np.asarray(self.origin_units)
+        return np.asarray(local / self.scale_m_per_unit + np.asarray(self.origin_units),
+                          dtype=float)
 
     @property
     def start_pose(self) -> Pose:
@@ -294,7 +293,7 @@ def start_pose_for(path_m: ArrayLike) -> Pose:
 
 
 def distances_to_path(points: ArrayLike, path: ArrayLike) -> NDArray[np.float64]:
-    """Distance from each of ``points`` (n, 2) to the polyline ``path`` (m, 2)."""
+    """Distance from each of ``points`` (n, 2) to the polyline ``path`` (m, 2); O(n·m) memory."""
     p = np.asarray(points, dtype=float)[:, :2]
     poly = _as_path(path)
     a = poly[:-1]
@@ -303,7 +302,8 @@ def distances_to_path(points: ArrayLike, path: ArrayLike) -> NDArray[np.float64]
     ap = p[:, None, :] - a[None, :, :]
     u = np.clip(np.einsum("nij,ij->ni", ap, ab) / length2, 0.0, 1.0)
     nearest = a[None, :, :] + u[:, :, None] * ab[None, :, :]
-    return np.sqrt(np.min(np.sum((p[:, None, :] - nearest) ** 2, axis=2), axis=1))
+    squared = np.min(np.sum((p[:, None, :] - nearest) ** 2, axis=2), axis=1)
+    return np.asarray(np.sqrt(squared), dtype=float)
 
 
 class ExecutedPath:
@@ -339,6 +339,7 @@ class ExecutedPath:
         """The kept poses, oldest first (a copy)."""
         return list(self._poses)
 
+    @property
     def points(self) -> NDArray[np.float64]:
         """The kept positions as an (n, 2) array in metres."""
         if not self._poses:
@@ -347,12 +348,12 @@ class ExecutedPath:
 
     def to_units(self, frame: FloorFrame) -> NDArray[np.float64]:
         """The positions mapped back to demonstration units, for scoring against the demo."""
-        return frame.to_units(self.points()) if self._poses else np.zeros((0, 2))
+        return frame.to_units(self.points) if self._poses else np.zeros((0, 2))
 
     @property
     def length_m(self) -> float:
         """Arc length of the executed path."""
-        pts = self.points()
+        pts = self.points
         return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum()) if len(pts) > 1 else 0.0
 
     @property
@@ -441,7 +442,7 @@ class _CommandHistory:
             if np.any(before):
                 value[before] = 0.0 if self.complete else (
                     rates[0] * ((t[before] - times[0]) / NS_PER_S)[:, None])
-            return value
+            return np.asarray(value, dtype=float)
 
         delta = primitive(np.asarray(ends_ns, dtype=float)) - primitive(
             np.asarray(starts_ns, dtype=float)
@@ -645,7 +646,8 @@ class PathFollower:
         grid_ns = t_ns - self._latency_grid * NS_PER_S
         start = float(anchor_sigma if anchor_sigma is not None else oldest - 1)
         pred_l, pred_r = self._history.integrals(np.full_like(grid_ns, start), grid_ns)
-        err = np.maximum(np.abs(pred_l - (left - anchor_left)), np.abs(pred_r - (right - anchor_right)))
+        err = np.maximum(np.abs(pred_l - (left - anchor_left)),
+                         np.abs(pred_r - (right - anchor_right)))
         best = float(err.min())
         if best > 2.0:
             self._mismatches += 1
@@ -661,10 +663,11 @@ class PathFollower:
         self._reading = (t_ns, delay)
         self._latency_samples.append(delay)
         self.latency_s = float(np.median(self._latency_samples))
-        if anchor_sigma is None or t_ns - anchor_sigma > 10 * NS_PER_S:
-            # Keep the anchor inside the kept history.
-            if anchor_sigma is not None or not self._history.complete:
-                self._anchor = (left, right, int(t_ns - delay * NS_PER_S))
+        # Keep the anchor inside the kept history.
+        if (anchor_sigma is None and not self._history.complete) or (
+            anchor_sigma is not None and t_ns - anchor_sigma > 10 * NS_PER_S
+        ):
+            self._anchor = (left, right, int(t_ns - delay * NS_PER_S))
 
     def predict(self, pose: Pose, t_ns: int) -> Pose:
         """Pose when a command issued at ``t_ns`` takes effect, from a (delayed) odometry pose."""
@@ -720,7 +723,8 @@ class PathFollower:
         timed_out = (t_ns - self._stop_t_ns) / NS_PER_S > self.settle_timeout_s + self.latency_s
         if seen_stop or timed_out:
             error = math.hypot(predicted.x - self.goal[0], predicted.y - self.goal[1])
-            if error <= self.goal_tolerance_m or self._approach_attempts >= self.max_approach_attempts:
+            gave_up = self._approach_attempts >= self.max_approach_attempts
+            if error <= self.goal_tolerance_m or gave_up:
                 self._phase = _DONE
                 return self._emit(0.0, 0.0, t_ns, dt, done=True)
             self._approach_attempts += 1
@@ -728,7 +732,7 @@ class PathFollower:
         return self._emit(0.0, 0.0, t_ns, dt)
 
     def _stopping_distance(self, v: float) -> float:
-        """Distance covered from now on if the stop is commanded now (half a period, then braking)."""
+        """Distance covered if the stop is commanded now (half a period, then braking)."""
         v = abs(v)
         brake = self.max_accel_steps * self._mps
         beyond_one_step = max(0.0, v - brake * self._period_s)
@@ -738,7 +742,8 @@ class PathFollower:
         window = max(0.05, 3.0 * self.lookahead_m)
         hi = int(np.searchsorted(self._s, self._s[self._index] + window, side="right"))
         hi = min(max(hi, self._index + 2), len(self._s))
-        d2 = (self._xy[self._index:hi, 0] - pose.x) ** 2 + (self._xy[self._index:hi, 1] - pose.y) ** 2
+        window_xy = self._xy[self._index:hi]
+        d2 = (window_xy[:, 0] - pose.x) ** 2 + (window_xy[:, 1] - pose.y) ** 2
         self._index += int(np.argmin(d2))
 
     def _projected_s(self, pose: Pose) -> float:
@@ -759,7 +764,8 @@ class PathFollower:
 
     def _point_at(self, s: float) -> tuple[float, float]:
         s = min(s, float(self._s[-1]))
-        return float(np.interp(s, self._s, self._xy[:, 0])), float(np.interp(s, self._s, self._xy[:, 1]))
+        return (float(np.interp(s, self._s, self._xy[:, 0])),
+                float(np.interp(s, self._s, self._xy[:, 1])))
 
     def _pursuit(self, pose: Pose, v_now: float) -> tuple[float, float]:
         s_here = self._projected_s(pose)
@@ -818,12 +824,14 @@ class PathFollower:
         right_cmd = self._integer(right, last_right, step)
         self._last_command = (left_cmd, right_cmd)
         self._last_t_ns = t_ns
-        self._history.append(t_ns, self.dialect.quantise(left_cmd), self.dialect.quantise(right_cmd))
+        self._history.append(
+            t_ns, self.dialect.quantise(left_cmd), self.dialect.quantise(right_cmd)
+        )
         return WheelSpeeds(left_cmd, right_cmd, done)
 
     def _integer(self, wanted: float, last: int, step: float) -> int:
         """Integer command within the speed and acceleration bands, closest in actual rate."""
-        limit = int(math.floor(self.max_wheel_steps))
+        limit = math.floor(self.max_wheel_steps)
         low = max(-limit, math.ceil(last - step - 1e-9))
         high = min(limit, math.floor(last + step + 1e-9))
         if low > high:  # only if ``last`` itself was out of band (cannot happen normally)

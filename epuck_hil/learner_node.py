@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from epuck_hil.bus import Bus
-from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, Pose, floor_frame
+from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, floor_frame
 from epuck_hil.messages import (
     DemoSpec,
     Encoders,
@@ -223,10 +223,11 @@ class LearnerNode:
                 demos: Sequence[Demonstration]) -> str:
         """Drive the robot along ``path_units`` (demo units); publish poses, commands, the result."""
         dialect, first = self._wait_link()
-        frame = floor_frame(path_units[:, :2], job.scale, start_pose=Pose(0.0, 0.0, 0.0, 0))
+        # the robot stands at the path's start, facing along it: the odometry frame has the
+        # demonstration's axes (metres), origin at the start (the recorder draws the same frame)
+        frame = floor_frame(path_units[:, :2], job.scale)
         path_m = frame.to_floor(path_units[:, :2])
-        odometry = Odometry(dialect)
-        odometry.rebase(first.left, first.right)
+        odometry = Odometry(dialect, frame.start_pose)
         follower = PathFollower(path_m, dialect, max_speed_steps=self.config.max_speed)
         executed = ExecutedPath()
         started = time.monotonic()

@@ -1,4 +1,4 @@
-"""Simulated e-puck: the firmware's command loop, the robot and a Bluetooth-like wire, as a pure state machine.
+"""Simulated e-puck: firmware command loop, robot and Bluetooth-like wire, as a pure state machine.
 
 Nothing here sleeps, spawns threads or reads the real time: every call first advances the
 simulation to ``clock()`` (the injected clock), processing in time order the host bytes that have
@@ -219,7 +219,7 @@ class SimOptions:
     reset_at: float | None = None
     """Seconds after start at which the robot resets (counters and speeds to 0, banner)."""
     rx_buffer: int | None = None
-    """Size of the firmware's receive ring; None = dialect default (64 e-puck1, 0 e-puck2); 0 = unlimited."""
+    """Firmware receive ring size; None = dialect default (64 e-puck1, 0 e-puck2); 0 = unlimited."""
     boot_s: float = 1.0
     """Time from a reset to the banner; bytes arriving meanwhile are lost."""
     calibration_s: float = 1.0
@@ -234,7 +234,8 @@ class SimOptions:
     def __post_init__(self) -> None:
         if self.firmware not in FIRMWARES:
             raise ValueError(
-                f"simulator option 'firmware': {self.firmware!r} is not one of {', '.join(FIRMWARES)}"
+                f"simulator option 'firmware': {self.firmware!r} is not one of "
+                f"{', '.join(FIRMWARES)}"
             )
         for name in ("baud", "latency_ms", "jitter_ms", "boot_s", "calibration_s", "sensor_noise"):
             if getattr(self, name) < 0:
@@ -242,7 +243,8 @@ class SimOptions:
         for name in ("drop", "corrupt"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(
-                    f"simulator option {name!r}: {getattr(self, name)!r} is not a probability in [0, 1]"
+                    f"simulator option {name!r}: {getattr(self, name)!r} "
+                    "is not a probability in [0, 1]"
                 )
         for name in ("disconnect_at", "reconnect_after", "reset_at"):
             value = getattr(self, name)
@@ -325,7 +327,10 @@ class SimConfig:
 
 
 def parse_sim_query(query: str) -> SimConfig:
-    """Parse ``dialect=…&seed=…&<SimOptions fields>`` into a SimConfig (ValueError names the field)."""
+    """Parse ``dialect=…&seed=…&<SimOptions fields>`` into a SimConfig.
+
+    Raises ValueError naming the unknown or invalid field.
+    """
     values = dict(_parse_pairs(query))
     dialect = values.pop("dialect", "epuck1")
     if dialect not in DIALECTS:
@@ -497,7 +502,7 @@ _FLOOR_BASE = (740, 760, 750, 620, 630)
 
 
 class SimulatedEpuck:
-    """A simulated e-puck: firmware parser, differential drive and wire, driven by an injected clock.
+    """A simulated e-puck: firmware parser, differential drive and wire, on an injected clock.
 
     ``write`` feeds bytes from the host; ``read`` returns the reply bytes whose delivery time is
     ≤ ``clock()``. All randomness comes from ``seed``; the same inputs at the same clock readings
@@ -557,7 +562,8 @@ class SimulatedEpuck:
         x, y, theta = opts.start_pose
         self._seg_t0 = self.start_time
         self._seg_pose = (float(x), float(y), float(theta))
-        self._seg_pos = [0.0, 0.0]
+        self._seg_count = [0, 0]  # integer step counters at the segment start
+        self._seg_phase = [0.0, 0.0]  # progress towards the next step, in [0, 1)
         self._rates = [0.0, 0.0]
         self._clamped = [0, 0]
         self._fw_time = self.start_time
@@ -683,7 +689,7 @@ class SimulatedEpuck:
         return self._prox_values(self._now, calibrated=True)
 
     def press_remote_key(self, key: int, address: int = 0) -> None:
-        """Inject a TV-remote (RC5) key: keys 1–9 drive the motors at ±600 as every firmware does."""
+        """Inject a TV-remote (RC5) key: keys 1–9 drive the motors at ±600, as on every firmware."""
         self._advance()
         self._remote = (1, address & 0xFF, key & 0xFF)
         if address not in (0, 8) or key == self._ir_last_move:
@@ -848,9 +854,18 @@ class SimulatedEpuck:
     def _counters_at(self, t: float) -> tuple[int, int]:
         dt = t - self._seg_t0
         return (
-            math.floor(self._seg_pos[0] + self._rates[0] * dt + 1e-9),
-            math.floor(self._seg_pos[1] + self._rates[1] * dt + 1e-9),
+            self._seg_count[0] + self._steps_since(0, dt)[0],
+            self._seg_count[1] + self._steps_since(1, dt)[0],
         )
+
+    def _steps_since(self, wheel: int, dt: float) -> tuple[int, float]:
+        """Signed whole steps a wheel made ``dt`` after the segment start, and its new phase."""
+        rate = self._rates[wheel]
+        if rate == 0 or dt <= 0:
+            return (0, self._seg_phase[wheel])
+        total = self._seg_phase[wheel] + abs(rate) * dt
+        steps = math.floor(total + 1e-9)
+        return (steps if rate > 0 else -steps, max(0.0, total - steps))
 
     def _pose_at(self, t: float) -> tuple[float, float, float]:
         x, y, theta = self._seg_pose
@@ -874,7 +889,10 @@ class SimulatedEpuck:
     def _checkpoint(self, t: float) -> None:
         dt = t - self._seg_t0
         self._seg_pose = self._pose_at(t)
-        self._seg_pos = [self._seg_pos[i] + self._rates[i] * dt for i in (0, 1)]
+        for i in (0, 1):
+            steps, phase = self._steps_since(i, dt)
+            self._seg_count[i] += steps
+            self._seg_phase[i] = phase
         self._seg_t0 = t
 
     def _set_motor_speeds(
@@ -900,17 +918,17 @@ class SimulatedEpuck:
                 },
             )
 
-    def _set_counters(self, t: float, left: int, right: int, source: str, *, log: bool = True) -> None:
+    def _set_counters(
+        self, t: float, left: int, right: int, source: str, *, log: bool = True
+    ) -> None:
         self._checkpoint(t)
         before = self._counters_at(t)
-        new = []
-        for i, value in enumerate((left, right)):
-            frac = self._seg_pos[i] - math.floor(self._seg_pos[i] + 1e-9)
-            new.append(value + max(frac, 0.0))
-        self._seg_pos = new
+        self._seg_count = [left, right]  # the step phase (agenda timing) carries on
         if log:
             self._log(
-                t, "step_counters", {"source": source, "before": list(before), "after": [left, right]}
+                t,
+                "step_counters",
+                {"source": source, "before": list(before), "after": [left, right]},
             )
 
     def _reported_counters(self, t: float, bits: int) -> tuple[int, int]:
@@ -961,19 +979,20 @@ class SimulatedEpuck:
 
     def _accelerometer(self) -> list[int]:
         base = (2048, 2048, 2848) if self._epuck2 else (2000, 2000, 2800)
-        return [int(round(b + self._noise(4.0))) for b in base]
+        return [round(b + self._noise(4.0)) for b in base]
 
     def _acc_spheric(self) -> tuple[float, float, float]:
         ax, ay, az = self._accelerometer()
         zero = 2048 if self._epuck2 else 2000
         x, y, z = ax - zero, ay - zero, az - zero
         magnitude = math.sqrt(x * x + y * y + z * z)
-        inclination = math.degrees(math.acos(max(-1.0, min(1.0, z / magnitude)))) if magnitude else 0.0
+        cos_incl = max(-1.0, min(1.0, z / magnitude)) if magnitude else 1.0
+        inclination = math.degrees(math.acos(cos_incl))
         orientation = math.degrees(math.atan2(y, x)) % 360.0
         return (magnitude, orientation, inclination)
 
     def _gyro(self) -> list[int]:
-        return [int(round(self._noise(2.0))) for _ in range(3)]
+        return [round(self._noise(2.0)) for _ in range(3)]
 
     def _mics(self, n: int = 3) -> list[int]:
         return [int(max(0, round(10 + abs(self._noise(3.0))))) for _ in range(n)]
@@ -1008,7 +1027,8 @@ class SimulatedEpuck:
         else:
             for px in range(size // 2):
                 x, y = px % width, px // width
-                value = ((x * 31 // width) << 11) | ((y * 63 // max(1, self._cam_height)) & 63) << 5 | 16
+                green = (y * 63 // max(1, self._cam_height)) & 63
+                value = ((x * 31 // width) << 11) | green << 5 | 16
                 out[2 * px] = (value >> 8) & 0xFF
                 out[2 * px + 1] = value & 0xFF
         return bytes(out)
@@ -1058,12 +1078,12 @@ class SimulatedEpuck:
 
     # Each _ascii_<letter> returns False when that firmware has no such command.
 
-    def _ascii_A(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_A(self, line: bytes, t: float) -> bool:
         ax, ay, az = self._accelerometer()
         self._emit(f"a,{ax},{ay},{az}\r\n".encode())
         return True
 
-    def _ascii_B(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_B(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "B,%d\r")
         if values:
             self._led_action = values[0]
@@ -1075,11 +1095,11 @@ class SimulatedEpuck:
         self._emit(f"b,{self._battery_raw()} ({self._battery_percent()}%)\r\n".encode())
         return True
 
-    def _ascii_C(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_C(self, line: bytes, t: float) -> bool:
         self._emit(b"c,3\r\n")
         return True
 
-    def _ascii_D(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_D(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "D,%d,%d\r")
         if len(values) >= 1:
             self._speedl = values[0]
@@ -1089,11 +1109,11 @@ class SimulatedEpuck:
         self._emit(b"d\r\n")
         return True
 
-    def _ascii_E(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_E(self, line: bytes, t: float) -> bool:
         self._emit(f"e,{self._speedl},{self._speedr}\r\n".encode())
         return True
 
-    def _ascii_F(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_F(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "F,%d\r")
         if values:
             self._led_action = values[0]
@@ -1101,7 +1121,7 @@ class SimulatedEpuck:
         self._emit(b"f\r\n")
         return True
 
-    def _ascii_G(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_G(self, line: bytes, t: float) -> bool:
         check, address, data = self._remote
         self._emit(
             f"g IR check : 0x{check:x}, address : 0x{address:x}, data : 0x{data:x}\r\n".encode()
@@ -1113,20 +1133,20 @@ class SimulatedEpuck:
         self._emit(f"g,{gx},{gy},{gz}\r\n".encode())
         return True
 
-    def _ascii_H(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_H(self, line: bytes, t: float) -> bool:
         text = _HELP_BTCOM if self.firmware == "btcom" else _HELP_ASERCOM
         for help_line in text:
             self._emit(help_line.encode())
         return True
 
-    def _ascii_I(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_I(self, line: bytes, t: float) -> bool:
         self._emit(
             f"i,{self._cam_mode},{self._cam_width},{self._cam_height},{self._cam_zoom},"
             f"{self._cam_size}\r\n".encode()
         )
         return True
 
-    def _ascii_J(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_J(self, line: bytes, t: float) -> bool:
         if self.firmware == "btcom":
             values = self._scan(line, "J,%d,%d,%d,%d\r")
         else:
@@ -1144,7 +1164,7 @@ class SimulatedEpuck:
         self._emit(b"j\r\n")
         return True
 
-    def _ascii_K(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_K(self, line: bytes, t: float) -> bool:
         self._emit(b"k, Starting calibration - Remove any object in sensors range\r\n")
         self._busy(self.options.calibration_s)
         self._ir_offsets = self._prox_reflected(self._fw_time)
@@ -1152,7 +1172,7 @@ class SimulatedEpuck:
         self._emit(b"k, Calibration finished\r\n")
         return True
 
-    def _ascii_L(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_L(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "L,%d,%d\r")
         if len(values) >= 1:
             self._led_nbr = values[0]
@@ -1162,7 +1182,7 @@ class SimulatedEpuck:
         self._emit(b"l\r\n")
         return True
 
-    def _ascii_M(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_M(self, line: bytes, t: float) -> bool:
         if self.firmware == "btcom":
             self._emit(b"m,0,0,0\r\n")
         else:
@@ -1170,16 +1190,16 @@ class SimulatedEpuck:
             self._emit(("m," + ",".join(str(v) for v in values) + "\r\n").encode())
         return True
 
-    def _ascii_N(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_N(self, line: bytes, t: float) -> bool:
         values = self._prox_values(t, calibrated=True)
         self._emit(("n," + ",".join(str(v) for v in values) + "\r\n").encode())
         return True
 
-    def _ascii_O(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_O(self, line: bytes, t: float) -> bool:
         self._emit(("o," + ",".join(str(v) for v in self._ambient()) + "\r\n").encode())
         return True
 
-    def _ascii_P(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_P(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "P,%d,%d\r")
         if len(values) >= 1:
             self._positionl = values[0]
@@ -1189,12 +1209,12 @@ class SimulatedEpuck:
         self._emit(b"p\r\n")
         return True
 
-    def _ascii_Q(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_Q(self, line: bytes, t: float) -> bool:
         left, right = self._reported_counters(t, self.spec.ascii_counter_bits)
         self._emit(f"q,{left},{right}\r\n".encode())
         return True
 
-    def _ascii_R(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_R(self, line: bytes, t: float) -> bool:
         if not self.spec.reset_replies:
             return True  # AS2: reply and reset are commented out
         self._emit(b"r\r\n")
@@ -1202,25 +1222,25 @@ class SimulatedEpuck:
         self._fw_time += self.options.boot_s  # nothing is processed until the reset happens
         return True
 
-    def _ascii_S(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_S(self, line: bytes, t: float) -> bool:
         self._set_motor_speeds(t, 0, 0, "S")
         self._ring_leds = [False] * 8
         self._emit(b"s\r\n")
         return True
 
-    def _ascii_T(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_T(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "T,%d")
         if values:
             self._sound = values[0]
         self._emit(b"t\r\n")
         return True
 
-    def _ascii_U(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_U(self, line: bytes, t: float) -> bool:
         m0, m1, m2 = self._mics(3)
         self._emit(f"u,{m0},{m1},{m2}\r\n".encode())
         return True
 
-    def _ascii_V(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_V(self, line: bytes, t: float) -> bool:
         if self._epuck2:
             text = f"{VERSION_ASERCOM_2}\r\n{HW_VERSION_EPUCK2}\r\n"
         elif self.firmware == "btcom":
@@ -1232,7 +1252,7 @@ class SimulatedEpuck:
         self._emit(text.encode())
         return True
 
-    def _ascii_W(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_W(self, line: bytes, t: float) -> bool:
         values = self._scan(line, "W,%d,%d,%d\r")
         for name, value in zip(("_mod", "_reg", "_val"), values, strict=False):
             setattr(self, name, value)
@@ -1240,7 +1260,7 @@ class SimulatedEpuck:
             self._emit(b"w\r\n")
         return True  # BTcom without sensor turret and Webots: no reply at all
 
-    def _ascii_X(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_X(self, line: bytes, t: float) -> bool:
         if self._asercom:
             return False
         values = self._scan(line, "X,%d\r")
@@ -1250,7 +1270,7 @@ class SimulatedEpuck:
         self._emit(b"x," + b"1" * count + b"\r\n")
         return True
 
-    def _ascii_Y(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_Y(self, line: bytes, t: float) -> bool:
         if not self._asercom:
             return False
         values = self._scan(line, "Y,%d,%d\r")
@@ -1260,7 +1280,7 @@ class SimulatedEpuck:
         self._emit(b"y,0\r\n")
         return True
 
-    def _ascii_Z(self, line: bytes, t: float) -> bool:  # noqa: N802
+    def _ascii_Z(self, line: bytes, t: float) -> bool:
         if not self._asercom:
             return False
         self._busy(I2C_SCAN_S)

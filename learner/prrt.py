@@ -91,119 +91,184 @@ def plan_paths(
     bias_points: np.ndarray | None = None,
     bias: float = 0.0,
     bias_sigma: float = 0.0,
+    speculation: int = 8,
+    needed: int | None = None,
     require_all: bool = False,
 ) -> tuple[list[np.ndarray | None], PlanStats]:
     """Run ``count`` PRRT-Connect planners in lockstep; return their node paths (k, m) and counters.
 
     ``area=None`` is the unconstrained initial generation (only bounds and obstacles apply).
+    ``needed``: stop as soon as that many planners are done (the others are returned as ``None``);
+    planning a few more than needed and keeping the first to finish cuts the straggler tail of the
+    lockstep (the slowest planner would otherwise set the time of the whole population).
+
+    Speculative lockstep: one vectorised step evaluates the next ``speculation`` iterations of every
+    planner (alternating trees, as Swap does) against the current trees. Up to the first accepted
+    extension they are exactly what the sequential algorithm would do, since a Trapped iteration
+    changes nothing; the iteration after it grows the other tree, which that extension did not
+    change, so it is kept too (its Reach test sees the new node); later ones are discarded and
+    their random draws never used. The result is the sequential algorithm's, in far fewer steps.
     """
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
     m = start.shape[0]
     n_trees = 2 * count
+    spec = max(1, int(speculation))
     lo, hi = arena.bounds[:, 0], arena.bounds[:, 1]
     obstacles = arena.has_obstacles
     roots = np.stack((start, goal))
     cap = 256
     nodes = np.full((n_trees, cap, m), _FAR)
+    norms = np.full((n_trees, cap), m * _FAR * _FAR)
     parent = np.full((n_trees, cap), -1, dtype=np.int64)
     nodes[0::2, 0] = start
     nodes[1::2, 0] = goal
+    norms[0::2, 0] = start @ start
+    norms[1::2, 0] = goal @ goal
     size = np.ones(n_trees, dtype=np.int64)
-    kmax = 1
     sigma = np.full(n_trees, float(np.linalg.norm(goal - start)))
     grow = np.zeros(count, dtype=np.int64)
+    used = np.zeros(count, dtype=np.int64)  # iterations consumed per planner
     joint = np.full((count, 2), -1, dtype=np.int64)
-    # Closest pair of nodes between the two trees (for extend_from="other-tree").
-    pair = np.zeros((count, 2), dtype=np.int64)
+    pair = np.zeros((count, 2), dtype=np.int64)  # closest pair between the trees (other-tree rule)
     pair_d = np.full(count, float(np.linalg.norm(goal - start)))
     use_bias = bias > 0 and bias_points is not None and len(bias_points) > 0
+    keep_second = extend_from == "sample" and spec > 1
+    parity = np.arange(spec) & 1
     active = np.arange(count)
     stats = PlanStats()
     reach_tol = step * (1.0 + 1e-9)
-    for _ in range(max_iterations):
-        if active.size == 0:
-            break
+
+    def add(planners: np.ndarray, trees: np.ndarray, q: np.ndarray, near: np.ndarray) -> np.ndarray:
+        nonlocal nodes, norms, parent, cap
+        pos = size[trees]
+        if int(pos.max()) + 1 > cap:
+            nodes = np.concatenate((nodes, np.full((n_trees, cap, m), _FAR)), axis=1)
+            norms = np.concatenate((norms, np.full((n_trees, cap), m * _FAR * _FAR)), axis=1)
+            parent = np.concatenate((parent, np.full((n_trees, cap), -1, dtype=np.int64)), axis=1)
+            cap *= 2
+        nodes[trees, pos] = q
+        norms[trees, pos] = (q * q).sum(axis=1)
+        parent[trees, pos] = near
+        size[trees] = pos + 1
+        root_o = roots[1 - (trees & 1)]
+        sigma[trees] = np.minimum(sigma[trees], np.sqrt(((q - root_o) ** 2).sum(axis=1)))
+        return pos
+
+    def reach(planners: np.ndarray, trees: np.ndarray, q: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """Reach test of new nodes q (in ``trees``) against the other tree; records joints."""
+        other = trees ^ 1
+        kb = int(size[other].max())
+        tree_b = nodes[other, :kb]
+        d2 = norms[other, :kb] - 2.0 * np.matmul(tree_b, q[:, :, None])[:, :, 0]
+        jb = d2.argmin(axis=1)  # |q|² is common to a row: irrelevant to the argmin
+        rows = np.arange(len(q))
+        qb = tree_b[rows, jb]
+        db = np.sqrt(((qb - q) ** 2).sum(axis=1))
+        t = trees & 1
+        if extend_from != "sample":
+            better = db < pair_d[planners]
+            pw = planners[better]
+            pair_d[pw] = db[better]
+            pair[pw, t[better]] = pos[better]
+            pair[pw, 1 - t[better]] = jb[better]
+        hit = db <= reach_tol
+        if obstacles and hit.any():
+            r = np.flatnonzero(hit)
+            hit[r] = arena.segments_free(q[r], qb[r], clearance)
+        if hit.any():
+            joint[planners[hit], t[hit]] = pos[hit]
+            joint[planners[hit], 1 - t[hit]] = jb[hit]
+        return hit
+
+    while active.size:
         stats.iterations += 1
         n = active.size
-        ga = grow[active]
-        ta = 2 * active + ga
-        tb = ta ^ 1
-        z = rng.standard_normal((n, m))
-        u = rng.random(n)
-        s = sigma[ta] if sigma_rule == "std" else np.sqrt(sigma[ta])
-        q_rand = roots[1 - ga] + s[:, None] * z
+        g0 = grow[active]
+        trees = 2 * active[:, None] + (g0[:, None] ^ parity[None, :])  # (n, spec)
+        t_side = trees & 1
+        z = rng.standard_normal((n, spec, m))
+        u = rng.random((n, spec))
+        s = sigma[trees] if sigma_rule == "std" else np.sqrt(sigma[trees])
+        q_rand = roots[1 - t_side] + s[..., None] * z
         if use_bias:
-            pick = rng.random(n) < bias
-            k = rng.integers(0, len(bias_points), n)
-            jitter = rng.standard_normal((n, m)) * bias_sigma
-            q_rand = np.where(pick[:, None], bias_points[k] + jitter, q_rand)
-        tree_a = nodes[ta, :kmax]
+            pick = rng.random((n, spec)) < bias
+            k = rng.integers(0, len(bias_points), (n, spec))
+            jitter = rng.standard_normal((n, spec, m)) * bias_sigma
+            q_rand = np.where(pick[..., None], bias_points[k] + jitter, q_rand)
+        # Nearest node of the growing tree of each candidate iteration.
+        q_near = np.empty_like(q_rand)
+        near = np.empty((n, spec), dtype=np.int64)
         rows = np.arange(n)
-        if extend_from == "sample":
-            diff = tree_a - q_rand[:, None, :]
-            near = np.einsum("ijk,ijk->ij", diff, diff).argmin(axis=1)
-        else:
-            near = pair[active, ga]
-        q_near = tree_a[rows, near]
+        for par in (0, 1):
+            cols = np.flatnonzero(parity == par)
+            if cols.size == 0:
+                continue
+            tr = trees[:, cols[0]]
+            kt = int(size[tr].max())
+            tree = nodes[tr, :kt]
+            if extend_from == "sample":
+                q = q_rand[:, cols]
+                score = norms[tr, None, :kt] - 2.0 * np.matmul(q, tree.transpose(0, 2, 1))
+                idx = score.argmin(axis=2)
+            else:
+                idx = np.repeat(pair[active, tr & 1][:, None], cols.size, axis=1)
+            near[:, cols] = idx
+            q_near[:, cols] = tree[rows[:, None], idx]
         v = q_rand - q_near
-        dist = np.sqrt(np.einsum("ij,ij->i", v, v))
+        dist = np.sqrt((v * v).sum(axis=2))
         scale = np.where(dist > step, step / np.where(dist > 0, dist, 1.0), 1.0)
-        q_new = q_near + v * scale[:, None]
-        ok = (dist > 1e-12) & ((q_new >= lo) & (q_new <= hi)).all(axis=1)
+        q_new = q_near + v * scale[..., None]
+        ok = (dist > 1e-12) & ((q_new >= lo) & (q_new <= hi)).all(axis=2)
         if area is not None:
             inside, imp = area.query(q_new)
             mutated = ~inside & mutation_accepts(imp, u, impedance_scale, mutation_probability)
             ok &= inside | mutated
         else:
-            mutated = np.zeros(n, dtype=bool)
-        w = np.flatnonzero(ok)
-        if obstacles and w.size:
-            w = w[arena.segments_free(q_near[w], q_new[w], clearance)]
-        stats.trapped += n - w.size
-        if w.size == 0:
-            grow[active] ^= 1
-            continue
-        stats.extensions += w.size
-        stats.mutations += int(mutated[w].sum())
-        tw = ta[w]
-        pos = size[tw]
-        if int(pos.max()) + 1 > cap:
-            nodes = np.concatenate((nodes, np.full((n_trees, cap, m), _FAR)), axis=1)
-            parent = np.concatenate((parent, np.full((n_trees, cap), -1, dtype=np.int64)), axis=1)
-            cap *= 2
-        qw = q_new[w]
-        nodes[tw, pos] = qw
-        parent[tw, pos] = near[w]
-        size[tw] = pos + 1
-        kmax = max(kmax, int(pos.max()) + 1)
-        root_o = roots[1 - ga[w]]
-        sigma[tw] = np.minimum(sigma[tw], np.sqrt(((qw - root_o) ** 2).sum(axis=1)))
-        # Reach: nearest node of the other tree within one step, joined by a free segment.
-        tree_b = nodes[tb[w], :kmax]
-        diff_b = tree_b - qw[:, None, :]
-        d2b = np.einsum("ijk,ijk->ij", diff_b, diff_b)
-        jb = d2b.argmin(axis=1)
-        db = np.sqrt(d2b[np.arange(w.size), jb])
-        if extend_from != "sample":
-            better = db < pair_d[active[w]]
-            pw = active[w][better]
-            pair_d[pw] = db[better]
-            pair[pw, ga[w][better]] = pos[better]
-            pair[pw, 1 - ga[w][better]] = jb[better]
-        reach = db <= reach_tol
-        if obstacles and reach.any():
-            r = np.flatnonzero(reach)
-            reach[r] = arena.segments_free(qw[r], tree_b[r, jb[r]], clearance)
-        if reach.any():
-            r = np.flatnonzero(reach)
-            planners = active[w[r]]
-            g = ga[w[r]]
-            joint[planners, g] = pos[r]
-            joint[planners, 1 - g] = jb[r]
-        grow[active] ^= 1
-        if reach.any():
-            active = active[joint[active, 0] < 0]
+            mutated = np.zeros((n, spec), dtype=bool)
+        if obstacles:
+            cand = np.flatnonzero(ok)
+            if cand.size:
+                flat_ok = ok.ravel()
+                flat_ok[cand] = arena.segments_free(
+                    q_near.reshape(-1, m)[cand], q_new.reshape(-1, m)[cand], clearance
+                )
+                ok = flat_ok.reshape(n, spec)
+        has = ok.any(axis=1)
+        j1 = ok.argmax(axis=1)
+        consumed = np.where(has, np.minimum(j1 + 2, spec), spec) if keep_second else np.where(
+            has, j1 + 1, spec
+        )
+        stats.extensions += int(has.sum())
+        # First accepted extension.
+        w = np.flatnonzero(has)
+        if w.size:
+            c1 = j1[w]
+            planners = active[w]
+            tr1 = trees[w, c1]
+            q1 = q_new[w, c1]
+            stats.mutations += int(mutated[w, c1].sum())
+            pos1 = add(planners, tr1, q1, near[w, c1])
+            hit1 = reach(planners, tr1, q1, pos1)
+            if keep_second:
+                c2 = c1 + 1
+                second = (c2 < spec) & ~hit1
+                second[second] = ok[w[second], c2[second]]
+                if second.any():
+                    w2 = w[second]
+                    c2 = c2[second]
+                    tr2 = trees[w2, c2]
+                    q2 = q_new[w2, c2]
+                    stats.extensions += int(w2.size)
+                    stats.mutations += int(mutated[w2, c2].sum())
+                    pos2 = add(active[w2], tr2, q2, near[w2, c2])
+                    reach(active[w2], tr2, q2, pos2)
+        stats.trapped += int(consumed.sum()) - int(has.sum())
+        used[active] += consumed
+        grow[active] ^= consumed & 1
+        active = active[(joint[active, 0] < 0) & (used[active] < max_iterations)]
+        if needed is not None and int((joint[:, 0] >= 0).sum()) >= needed:
+            break
     done = joint[:, 0] >= 0
     stats.failed = int((~done).sum())
     if require_all and stats.failed:

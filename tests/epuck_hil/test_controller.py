@@ -23,6 +23,7 @@ from epuck_hil.controller import (
     Odometry,
     PathFollower,
     Pose,
+    WheelSpeeds,
     arc_step,
     distances_to_path,
     floor_frame,
@@ -94,10 +95,10 @@ def test_arc_quarter_circle() -> None:
 
 def test_full_circle_is_closed_and_theta_wrapped() -> None:
     x, y, theta = 0.0, 0.0, 0.0
-    for _ in range(8):
+    for _ in range(40):
         x, y, theta = arc_step(x, y, theta, 0.01, 0.02, AXLE)
-    # Exact arcs: a full turn comes back to the start regardless of the step count.
-    total = 8 * (0.02 - 0.01) / AXLE
+    # Exact arcs: the pose is on the circle whatever the number of steps, past a full turn.
+    total = 40 * (0.02 - 0.01) / AXLE
     turns = total / (2 * math.pi)
     radius = 0.015 / ((0.02 - 0.01) / AXLE)
     expected_x = radius * math.sin(total)
@@ -123,17 +124,15 @@ def test_rebase_keeps_pose_continuous() -> None:
 def test_counter_jump_is_detected_and_absorbed() -> None:
     odo = Odometry(EPUCK2)
     odo.update(0, 0, 0)
-    odo.update(40, 40, NS // 20)
-    before = odo.pose
-    jumped = odo.update(0, 0, NS // 10)  # robot reset: -40 is plausible? no: not a jump yet
-    assert odo.discontinuities == 0
-    odo.reset_to(before)
-    odo.rebase(40, 40)
-    jumped = odo.update(-30000, 12, 2 * NS // 10)  # a P,-30000,12: impossible in 0.1 s
+    before = odo.update(40, 40, NS // 20)
+    # A P,-30000,12 (or a reset) between two readings 50 ms apart: impossible to drive, so the
+    # pose is kept and the counters re-based.
+    jumped = odo.update(-30000, 12, 2 * NS // 20)
     assert odo.discontinuities == 1
-    assert (jumped.x, jumped.y) == pytest.approx((before.x, before.y))
-    later = odo.update(-29950, 62, 3 * NS // 10)
+    assert (jumped.x, jumped.y, jumped.theta) == pytest.approx((before.x, before.y, before.theta))
+    later = odo.update(-29950, 62, 3 * NS // 20)
     assert later.x == pytest.approx(before.x + 50 * EPUCK2.metres_per_step)
+    assert odo.discontinuities == 1
 
 
 # ------------------------------------------------------------------------------------------
@@ -197,6 +196,8 @@ def test_executed_path_helper() -> None:
     assert executed.add(Pose(0.002, 0.0, 0.0, NS // 10))
     executed.finish(Pose(0.0025, 0.0, 0.0, NS // 5))
     assert len(executed) == 3
+    assert executed.points.shape == (3, 2)
+    assert executed.points[-1] == pytest.approx([0.0025, 0.0])
     assert executed.length_m == pytest.approx(0.0025)
     assert executed.duration_s == pytest.approx(0.2)
     frame = floor_frame(np.array([[1.0, 1.0], [2.0, 1.0]]), 0.05)
@@ -291,3 +292,146 @@ def simulate(
         odometry_error_m=math.hypot(odometry_pose.x - x, odometry_pose.y - y),
         done=done_at is not None,
     )
+
+
+def reversals(values: np.ndarray) -> int:
+    """Number of sign reversals (+ to − or − to +), zeros ignored."""
+    signs = np.sign(values[values != 0])
+    return int(np.sum(signs[1:] != signs[:-1]))
+
+
+PATHS = {"sine": sine_units, "inverse-w": zigzag_units, "inverse-l": l_units}
+# Measured with the defaults (max over both dialects, latency 0 and 80 ± 40 ms, seed 1):
+# mean cross-track sine 0.26 mm, inverse-w 1.7 mm, inverse-l 1.2 mm; max 0.5 / 4.5 / 5.0 mm;
+# final error ≤ 0.5 mm; sine 7.7 s to the goal.
+MEAN_CROSS_TRACK_M = {"sine": 0.001, "inverse-w": 0.003, "inverse-l": 0.002}
+MAX_CROSS_TRACK_M = {"sine": 0.002, "inverse-w": 0.007, "inverse-l": 0.007}
+# Sharp corners make the inner wheel turn backwards once per corner (a pivot), never more.
+CORNERS = {"sine": 0, "inverse-w": 3, "inverse-l": 1}
+
+
+@pytest.mark.parametrize("latency", [(0.0, 0.0), (80.0, 40.0)], ids=["no-latency", "bt-80ms"])
+@pytest.mark.parametrize("dialect", DIALECTS, ids=lambda d: d.name)
+@pytest.mark.parametrize("name", list(PATHS))
+def test_closed_loop_reaches_goal_stopped(
+    name: str, dialect: DialectSpec, latency: tuple[float, float]
+) -> None:
+    run = simulate(PATHS[name](), dialect, latency_ms=latency[0], jitter_ms=latency[1])
+    assert run.done
+    assert run.final_error_m < 0.002  # measured ≤ 0.5 mm; the requirement is 1 cm
+    assert run.true_final_speeds == (0.0, 0.0)
+    assert run.commands[-1][1:] == (0, 0)
+    assert run.mean_cross_track_m < MEAN_CROSS_TRACK_M[name]
+    assert run.max_cross_track_m < MAX_CROSS_TRACK_M[name]
+    assert run.odometry_error_m < 5e-4
+    commands = np.array(run.commands, dtype=float)
+    limit = min(600, dialect.speed_limit)
+    assert np.abs(commands[:, 1:]).max() <= limit
+    dt = np.diff(np.concatenate([[commands[0, 0] - 50], commands[:, 0]])) / 1000.0
+    change = np.abs(np.diff(np.vstack([[0, 0], commands[:, 1:]]), axis=0)).max(axis=1)
+    assert np.all(change <= 1200.0 * np.minimum(dt, 0.25) + 1e-9)
+    for wheel in (1, 2):
+        assert reversals(commands[:, wheel]) <= 2 * CORNERS[name]
+    if latency[0]:
+        assert run.latency_estimate_s == pytest.approx(0.08, abs=0.015)
+
+
+def test_sine_figures_no_latency_and_bluetooth_latency() -> None:
+    clean = simulate(sine_units(), EPUCK1)
+    late = simulate(sine_units(), EPUCK1, latency_ms=80.0, jitter_ms=40.0, actuation_ms=30)
+    for run in (clean, late):
+        assert run.done
+        assert run.mean_cross_track_m < 0.001
+        assert 6.0 < run.duration_s < 9.0  # 38 cm of sine at ≤ 7.7 cm/s with slow-downs
+    assert late.latency_estimate_s == pytest.approx(0.11, abs=0.015)
+    assert late.duration_s - clean.duration_s < 0.5
+
+
+def test_latency_compensation_matters() -> None:
+    # 120 ms sensing + 50 ms actuation, no jitter: without compensation the pivot at the corner
+    # oscillates; with the measured delay it is as clean as without latency.
+    plain = simulate(l_units(), EPUCK1, latency_ms=120.0, actuation_ms=50,
+                     adapt_latency=False, latency_s=0.0)
+    compensated = simulate(l_units(), EPUCK1, latency_ms=120.0, actuation_ms=50)
+    assert compensated.latency_estimate_s == pytest.approx(0.17, abs=0.01)
+    assert compensated.mean_cross_track_m < 0.5 * plain.mean_cross_track_m
+    assert reversals(np.array(compensated.commands)[:, 1]) <= 2
+    assert compensated.duration_s < plain.duration_s
+
+
+def test_fixed_latency_without_adaptation() -> None:
+    run = simulate(zigzag_units(), EPUCK2, latency_ms=80.0, jitter_ms=40.0,
+                   adapt_latency=False, latency_s=0.08)
+    assert run.done
+    assert run.final_error_m < 0.002
+    assert run.mean_cross_track_m < 0.003
+
+
+def test_progress_is_monotonic_on_a_hairpin() -> None:
+    # Right 10 cm, up 2.5 cm, back left 10 cm: the return leg passes 2.5 cm from the first one.
+    units = np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 0.5], [0.0, 0.5]])
+    path_m = floor_path(units, 0.05)
+    follower = PathFollower(path_m, EPUCK1)
+    # Poses along the first leg but offset so that they are closer to the return leg (11 mm)
+    # than to the first one (14 mm): a global nearest-point search would jump to the return leg.
+    progress = []
+    for k in range(20):
+        pose = Pose(0.003 * k, 0.014, 0.0, k * 50_000_000)
+        follower.command(pose, pose.t_ns)
+        progress.append(follower.progress_m)
+    assert np.all(np.diff(progress) >= 0)
+    assert progress[-1] < 0.08  # still on the first leg, not on the return leg
+    run = simulate(units, EPUCK1, latency_ms=80.0, jitter_ms=40.0)
+    assert run.done
+    assert run.final_error_m < 0.002
+
+
+def test_tiny_path_and_done_is_sticky() -> None:
+    units = np.array([[0.0, 0.0], [0.1, 0.0]])  # 5 mm on the floor
+    run = simulate(units, EPUCK2)
+    assert run.done
+    assert run.final_error_m < 0.002
+    follower = PathFollower(floor_path(units, 0.05), EPUCK2)
+    follower._phase = "done"  # as after a finished run
+    for k in range(3):
+        assert follower.command(Pose(0.0, 0.0, 0.0, k), k) == WheelSpeeds(0, 0, True)
+
+
+def test_follower_rejects_bad_parameters() -> None:
+    with pytest.raises(ValueError):
+        PathFollower(np.zeros((3, 2)), EPUCK1)
+    with pytest.raises(ValueError):
+        PathFollower(floor_path(sine_units(), 0.05), EPUCK1, max_speed_steps=0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    dialect=st.sampled_from(DIALECTS),
+    max_speed=st.floats(50, 2000),
+    steps=st.lists(
+        st.tuples(
+            st.floats(-0.3, 0.6), st.floats(-0.3, 0.3), st.floats(-10, 10),
+            st.integers(0, 400_000_000),
+        ),
+        min_size=1, max_size=25,
+    ),
+)
+def test_follower_never_exceeds_limits(
+    dialect: DialectSpec, max_speed: float, steps: list[tuple[float, float, float, int]]
+) -> None:
+    follower = PathFollower(floor_path(sine_units(60), 0.05), dialect,
+                            max_speed_steps=max_speed, max_accel_steps=1000.0)
+    limit = min(max_speed, dialect.speed_limit)
+    t_ns = 0
+    last = (0, 0)
+    last_t: int | None = None
+    for x, y, theta, dt_ns in steps:
+        t_ns += dt_ns
+        follower.observe_counters(int(x * 1e4), int(y * 1e4), t_ns)
+        wheels = follower.command(Pose(x, y, theta, t_ns - dt_ns // 2), t_ns)
+        assert isinstance(wheels.left, int) and isinstance(wheels.right, int)
+        assert abs(wheels.left) <= limit and abs(wheels.right) <= limit
+        dt = 0.05 if last_t is None else min((t_ns - last_t) / 1e9, 0.25)
+        assert abs(wheels.left - last[0]) <= 1000.0 * dt + 1e-9
+        assert abs(wheels.right - last[1]) <= 1000.0 * dt + 1e-9
+        last, last_t = (wheels.left, wheels.right), t_ns

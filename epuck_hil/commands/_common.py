@@ -1,0 +1,79 @@
+"""Argument builders and helpers shared by the sub-commands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from typing import Any
+
+
+def add_robot(parser: argparse.ArgumentParser) -> None:
+    """``--robot NAME``: the key prefix ``epuck/<robot>/``."""
+    parser.add_argument("--robot", default="epuck",
+                        help="robot name: bus keys are epuck/<robot>/… (default: epuck)")
+
+
+def add_bus(parser: argparse.ArgumentParser, *, default_connect: str | None = None) -> None:
+    """``--connect LOCATOR`` / ``--zenoh-config FILE``: where a node finds the bus."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--connect", default=default_connect, metavar="LOCATOR",
+                       help="Zenoh endpoint to connect to, loopback only, e.g. tcp/127.0.0.1:7447 "
+                            f"(default: {default_connect})")
+    group.add_argument("--zenoh-config", metavar="FILE",
+                       help="your own Zenoh config (JSON5) for multi-host set-ups; see the README")
+
+
+def add_node_common(parser: argparse.ArgumentParser) -> None:
+    """Flags the supervisor passes to the nodes it starts."""
+    parser.add_argument("--report", action="store_true",
+                        help="print a JSON report of what the node published on exit (stdout)")
+    parser.add_argument("--parent-pid", type=int, default=None,
+                        help="stop (and the robot with it) when this process is gone")
+
+
+def add_link_options(parser: argparse.ArgumentParser) -> None:
+    """Options of the link node (also accepted by ``run``)."""
+    parser.add_argument("--port", default="epucksim://",
+                        help="serial port URL: /dev/rfcomm0, /dev/ttyACM0, /dev/pts/N, socket://…, "
+                             "epucksim://?dialect=epuck2… (default: the simulated e-puck)")
+    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+                        help="step-counter polling rate (default: 20 Hz, what Bluetooth sustains)")
+    parser.add_argument("--command-timeout", type=float, default=0.5, metavar="S",
+                        help="stop the robot when no wheel command came for this long (default 0.5)")
+    parser.add_argument("--max-speed", type=int, default=None, metavar="STEPS",
+                        help="clamp wheel speeds to this many steps/s (below the dialect's limit)")
+    parser.add_argument("--reconnect-budget", type=float, default=20.0, metavar="S",
+                        help="give up (exit 1) after this long without the robot (default 20)")
+
+
+def open_node_bus(args: argparse.Namespace, source: str) -> Any:
+    """The node's bus: a client of the given endpoint, or the user's Zenoh config."""
+    from epuck_hil.bus import Bus, Endpoint, config_from_file
+
+    if args.zenoh_config:
+        return Bus.open(config_from_file(args.zenoh_config), args.robot, source=source,
+                        user_config=True)
+    if not args.connect:
+        raise SystemExit(f"epuck-hil {source}: give --connect LOCATOR or --zenoh-config FILE")
+    return Bus.open(Endpoint(args.connect).client_config(), args.robot, source=source)
+
+
+def stop_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the node then stops the robot and exits)."""
+    event = threading.Event()
+
+    def handler(signum: int, frame: Any) -> None:
+        event.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return event
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """The node's report as one JSON line on stdout (the supervisor reads it)."""
+    print(json.dumps(report, default=str), flush=True)
+    sys.stdout.flush()

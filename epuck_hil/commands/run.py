@@ -1,0 +1,69 @@
+"""``epuck-hil run``: the daemon (job mode with --demo, serve mode without)."""
+
+from __future__ import annotations
+
+import argparse
+
+from epuck_hil.commands import _common
+
+
+def add_learner_options(parser: argparse.ArgumentParser) -> None:
+    """``--demo``, ``--arena``, ``--mode``, ``--seed`` and the EDA sizes."""
+    parser.add_argument("--demo", action="append", default=None, metavar="NAME|FILE",
+                        help="demonstration: sine, inverse-w, inverse-l, or a CSV/JSON file "
+                             "(repeat for several)")
+    parser.add_argument("--arena", metavar="FILE", help="arena TOML (bounds and obstacles)")
+    parser.add_argument("--mode", choices=["paper", "improved"], default="improved",
+                        help="paper: faithful to the paper; improved (default): with elitism, "
+                             "a tightening area and gene-level refinement")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--generations", type=int, default=None, help="EDA generations")
+    parser.add_argument("--population", type=int, default=None, help="paths per generation N")
+    parser.add_argument("--selected", type=int, default=None, help="selected paths M")
+
+
+def learner_parameters(args: argparse.Namespace) -> dict[str, int]:
+    """The EDA size overrides given on the command line."""
+    return {k: v for k, v in (("generations", args.generations),
+                              ("population", args.population),
+                              ("selected", args.selected)) if v is not None}
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Register the ``run`` sub-command."""
+    parser = subparsers.add_parser(
+        "run", help="the daemon: learn a demonstration and drive the robot (default: sine job "
+                    "on the simulated e-puck)",
+        description="Run the daemon. With --demo it runs that job and exits; with --serve it "
+                    "serves jobs (epuck-hil teach) until stopped. With no arguments it runs the "
+                    "sine job on the simulated e-puck.")
+    _common.add_link_options(parser)
+    add_learner_options(parser)
+    _common.add_robot(parser)
+    parser.add_argument("--log-dir", default="logs", help="folder for the MCAP log (default logs/)")
+    parser.add_argument("--scale", type=float, default=None, metavar="M",
+                        help="metres per demonstration unit on the floor (default 0.05)")
+    parser.add_argument("--serve", action="store_true",
+                        help="serve jobs until stopped instead of running the default sine job")
+    parser.add_argument("--listen", metavar="LOCATOR", default=None,
+                        help="hub endpoint (default: a free loopback port in job mode, "
+                             "tcp/127.0.0.1:7447 in serve mode)")
+    parser.add_argument("--zenoh-config", metavar="FILE",
+                        help="your own Zenoh config for the hub (multi-host; see the README)")
+    parser.add_argument("--quiet", action="store_true", help="only the final summary")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the supervisor."""
+    from epuck_hil.supervisor import RunConfig, Supervisor
+
+    demos = args.demo if args.demo else ([] if args.serve else ["sine"])
+    config = RunConfig(
+        port=args.port, demos=demos, arena=args.arena, mode=args.mode, seed=args.seed,
+        robot=args.robot, log_dir=args.log_dir, scale=args.scale,
+        parameters=learner_parameters(args), rate_hz=args.rate,
+        command_timeout_s=args.command_timeout, max_speed=args.max_speed,
+        reconnect_budget_s=args.reconnect_budget, listen=args.listen,
+        zenoh_config=args.zenoh_config, quiet=args.quiet)
+    return Supervisor(config).run()

@@ -1,0 +1,93 @@
+"""Tests of the step-counter unwrapper (§4: 16-bit counters wrap at ±32768 after ~4 m)."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
+
+
+def test_first_reading_is_the_start_value() -> None:
+    unwrapper = CounterUnwrapper(16)
+    assert unwrapper.last_raw is None
+    assert unwrapper.update(1034) == 1034
+    assert unwrapper.update(-5) == -5
+
+
+def test_forward_wrap_keeps_counting() -> None:
+    unwrapper = CounterUnwrapper(16)
+    unwrapper.update(32000)
+    assert unwrapper.update(32767) == 32767
+    assert unwrapper.update(-32768) == 32768  # int16 wrap
+    assert unwrapper.update(-32000) == 33536
+
+
+def test_backward_wrap() -> None:
+    unwrapper = CounterUnwrapper(16)
+    unwrapper.update(-32000)
+    assert unwrapper.update(32000) == -33536
+
+
+def test_unsigned_and_signed_readings_agree() -> None:
+    signed, unsigned = CounterUnwrapper(16), CounterUnwrapper(16)
+    for raw in (100, 30000, -30000, -1, 5):
+        assert signed.update(raw) == unsigned.update(raw & 0xFFFF)
+
+
+def test_jump_of_more_than_half_is_a_wrap() -> None:
+    unwrapper = CounterUnwrapper(16)
+    unwrapper.update(0)
+    assert unwrapper.update(32767) == 32767  # just under half: forward
+    unwrapper = CounterUnwrapper(16)
+    unwrapper.update(0)
+    assert unwrapper.update(-32767) == -32767
+
+
+def test_32_bit_counters_of_epuck2() -> None:
+    unwrapper = CounterUnwrapper(32)
+    unwrapper.update(40000)
+    assert unwrapper.update(70000) == 70000  # no 16-bit wrap
+    unwrapper.update(2**31 - 10)
+    assert unwrapper.update(-(2**31) + 5) == 2**31 + 5
+
+
+def test_reset_after_p_and_after_robot_reset() -> None:
+    unwrapper = CounterUnwrapper(16)
+    unwrapper.update(20000)
+    unwrapper.reset(0)  # P,0,0
+    assert unwrapper.value == 0
+    assert unwrapper.update(10) == 10
+    unwrapper.reset(0, unwrapped=unwrapper.value)  # robot reset: counters back to 0, keep total
+    assert unwrapper.update(7) == 17
+
+
+def test_bad_readings_raise_value_error() -> None:
+    unwrapper = CounterUnwrapper(16)
+    with pytest.raises(ValueError):
+        unwrapper.update(70000)
+    with pytest.raises(ValueError):
+        unwrapper.update(1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        CounterUnwrapper(1)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(-30000, 30000), st.lists(st.integers(-1000, 1000), max_size=200))
+def test_unwrapped_equals_true_position(start: int, moves: list[int]) -> None:
+    """Whatever the path, as long as each step between readings is < half range."""
+    unwrapper = CounterUnwrapper(16)
+    position = start
+    unwrapper.update(start)
+    for move in moves:
+        position += move * 32
+        raw = (position + 32768) % 65536 - 32768  # what an int16 firmware counter shows
+        assert unwrapper.update(raw) == position
+
+
+@given(st.integers(-(2**20), 2**20), st.integers(-(2**20), 2**20))
+def test_wrap_delta_is_the_smallest_difference(a: int, b: int) -> None:
+    delta = wrap_delta(a, b, 16)
+    assert -32768 <= delta < 32768
+    assert (a + delta - b) % 65536 == 0
