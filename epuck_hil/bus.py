@@ -72,12 +72,20 @@ def _check_endpoint(endpoint: str) -> str:
     return TCP
 
 
+MODES = ("peer", "client")
+"""Session modes we build: the hub (supervisor) is a peer; nodes are clients of the hub, since
+peers without gossip do not route between the other peers connected to them."""
+
+
 def loopback_document(
     listen_port: int | None = None,
     connect: Sequence[str | int] = (),
     unix_socket: str | os.PathLike[str] | None = None,
+    mode: str = "peer",
 ) -> dict[str, Any]:
     """The explicit config document of :func:`loopback_config` (a plain dict, for inspection)."""
+    if mode not in MODES:
+        raise BusConfigError(f"zenoh mode {mode!r}: only {', '.join(MODES)} are built here")
     listen: list[str] = []
     if listen_port is not None:
         listen.append(f"tcp/127.0.0.1:{int(listen_port)}")
@@ -88,7 +96,7 @@ def loopback_document(
     if len(protocols) > 1:
         raise BusConfigError("mixing tcp and unix-socket endpoints in one session is not supported")
     return {
-        "mode": "peer",
+        "mode": mode,
         "scouting": {
             "multicast": {"enabled": False, "listen": False},
             "gossip": {"enabled": False},
@@ -104,6 +112,7 @@ def loopback_config(
     listen_port: int | None = None,
     connect: Sequence[str | int] = (),
     unix_socket: str | os.PathLike[str] | None = None,
+    mode: str = "peer",
 ) -> zenoh.Config:
     """Build the loopback-only Zenoh config.
 
@@ -112,7 +121,7 @@ def loopback_config(
     (``"tcp/127.0.0.1:PORT"``, ``"unixsock-stream/PATH"`` or a bare port number). With neither
     listen option the listen list is an explicit ``[]``.
     """
-    doc = loopback_document(listen_port, connect, unix_socket)
+    doc = loopback_document(listen_port, connect, unix_socket, mode)
     config = zenoh.Config.from_json5(json.dumps(doc))
     check_loopback(config)
     return config
@@ -127,8 +136,10 @@ def _read(config: zenoh.Config, path: str) -> Any:
 
 def check_loopback(config: zenoh.Config) -> None:
     """Read the config back and raise :class:`BusConfigError` unless it obeys the loopback rules."""
+    mode = _read(config, "mode")
+    if mode not in MODES:
+        raise BusConfigError(f"zenoh config mode reads {mode!r}, must be one of {MODES}")
     expected: dict[str, Any] = {
-        "mode": "peer",
         "scouting/multicast/enabled": False,
         "scouting/multicast/listen": False,
         "scouting/gossip/enabled": False,
@@ -214,8 +225,12 @@ class Endpoint:
         return loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
 
     def connect_config(self) -> zenoh.Config:
-        """Config for a session that connects to this endpoint (and listens nowhere)."""
+        """Config for a peer session that connects to this endpoint (and listens nowhere)."""
         return loopback_config(connect=[self.locator])
+
+    def client_config(self) -> zenoh.Config:
+        """Config for a node of the daemon: a client of the hub listening on this endpoint."""
+        return loopback_config(connect=[self.locator], mode="client")
 
 
 # ---------------------------------------------------------------------------------------- Bus
@@ -405,6 +420,50 @@ class Bus:
             self._entities.append(sub)
         return sub
 
+    def drain(self, timeout: float = 5.0, name: str = "recorder") -> bool:
+        """Wait until ``name`` (the recorder) has handled everything this bus published so far.
+
+        Closing a session drops whatever is still queued (measured: a session closed right after
+        50 000 puts delivered 17 596 of them to a slow subscriber). The query carries this bus's
+        per-suffix ``published`` counts; the ``epuck/<robot>/sync/<name>`` queryable (see
+        :meth:`serve_drain`) replies once its own counts have caught up. Returns False when
+        nobody confirmed within ``timeout``. Call it before :meth:`close` in every node.
+        """
+        with self._lock:
+            counts = dict(self.published)
+        payload = json.dumps({"source": self.source, "published": counts}).encode()
+        replies = self.session.get(self.key(f"sync/{name}"), payload=payload, timeout=timeout)
+        return any(reply.ok is not None for reply in replies)
+
+    def serve_drain(
+        self,
+        name: str = "recorder",
+        wait_for: Callable[[dict[str, int], float], bool] | None = None,
+        timeout: float = 5.0,
+    ) -> Any:
+        """Declare the ``sync/<name>`` queryable that :meth:`drain` waits for.
+
+        ``wait_for(published_counts, timeout)`` (the recorder's) blocks until those counts have
+        been handled and returns whether they were; without it the reply only proves the puts
+        reached this process.
+        """
+
+        def on_query(query: Any) -> None:
+            try:
+                counts: dict[str, int] = {}
+                if query.payload is not None:
+                    counts = json.loads(query.payload.to_bytes() or b"{}").get("published", {})
+                if wait_for is not None and not wait_for(counts, timeout):
+                    return  # no reply: the caller's drain() reports False
+                query.reply(self.key(f"sync/{name}"), b"{}")
+            except Exception:
+                log.exception("drain query failed")
+
+        queryable = self.session.declare_queryable(self.key(f"sync/{name}"), on_query)
+        with self._lock:
+            self._entities.append(queryable)
+        return queryable
+
     def close(self) -> None:
         """Undeclare everything and close the session (if this bus owns it); idempotent."""
         with self._lock:
@@ -473,8 +532,8 @@ def echo_node(
         bus.subscribe(in_suffix, on_raw)
         bus.declare_liveliness("echo")
         ready.set()
-        while not stop.wait(0.05):
-            pass
+        while not stop.is_set():  # poll: a waiter killed inside Event.wait deadlocks set()
+            time.sleep(0.02)
 
 
 def unix_socket_path(directory: str | os.PathLike[str], name: str = "zenoh.sock") -> str:

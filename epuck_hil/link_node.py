@@ -23,7 +23,7 @@ from epuck_hil import exitcodes
 from epuck_hil.bus import Bus
 from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
 from firmware_protocol.errors import LinkError, PortError
-from firmware_protocol.link import EpuckLink, Transaction
+from firmware_protocol.link import EpuckLink, ResetEvent, Transaction
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +85,7 @@ class LinkNode:
         self._applied: tuple[int, int] = (0, 0)
         self._seq = 0
         self._state = "connecting"
-        self._offset = (0, 0)  # added to the link's counters so a robot reset keeps them continuous
-        self._last_counters: tuple[int, int] | None = None
+        self._reset_seen = False
         self.sim_truth: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------------------ bus side
@@ -184,13 +183,16 @@ class LinkNode:
 
     def _connect(self) -> None:
         self.link = self.link_factory(
-            self.config.port,
+            _stable_sim_url(self.config.port),
             timeout=self.config.link_timeout_s,
             retries=self.config.link_retries,
             on_transaction=self._on_transaction,
+            on_reset=self._on_reset,
+            max_speed=self.config.max_speed,
+            auto_reconnect=False,  # the node reconnects itself, within its budget, and says so
         )
         self.firmware = self.link.open()
-        self.dialect = self.link.dialect
+        self.dialect = self.link.spec
         self._stop_robot("start")
         self.publish_status("connected")
 
@@ -223,7 +225,7 @@ class LinkNode:
                 self.stop_event.wait(min(delay, max(0.0, deadline - time.monotonic())))
                 delay = min(max_delay, delay * 2)
                 continue
-            self.firmware = self.link.firmware
+            self.firmware = self.link.info
             self._stop_robot("reconnect")
             self.stats["reconnects"] += 1
             self.publish_status("connected")
@@ -232,30 +234,26 @@ class LinkNode:
         self.publish_status("lost")
         raise last
 
+    def _on_reset(self, event: ResetEvent) -> None:
+        """The robot reset (banner, counters back to 0): the link keeps counters continuous."""
+        self.stats["resets_seen"] += 1
+        self._reset_seen = True
+        self.bus.publish_fault("robot_reset", f"robot reset detected ({event.reason}): "
+                                              "counters re-based, robot stopped")
+
     def _read_and_publish(self) -> None:
         assert self.link is not None
         reading = self.link.read_steps()
-        left, right = reading.left, reading.right
-        if getattr(self.link.stats, "resets_detected", 0) > self.stats["resets_seen"]:
-            # the robot reset (counters back to ~0): keep published counters continuous
-            self.stats["resets_seen"] = self.link.stats.resets_detected
-            if self._last_counters is not None:
-                self._offset = (
-                    self._last_counters[0] - left,
-                    self._last_counters[1] - right,
-                )
-            self.bus.publish_fault("robot_reset", "robot reset detected: counters re-based")
-            self._stop_robot("reset")
-        left += self._offset[0]
-        right += self._offset[1]
-        self._last_counters = (left, right)
+        if self._reset_seen:
+            self._reset_seen = False
+            self._stop_robot("reset")  # a reset robot is stopped; make our state agree
         self.bus.publish(
             "link/encoders",
             Encoders(
                 t_ns=reading.t_ns,
                 seq=self._seq,
-                left=left,
-                right=right,
+                left=reading.left,
+                right=reading.right,
                 raw_left=reading.raw_left,
                 raw_right=reading.raw_right,
             ),
@@ -341,6 +339,14 @@ class LinkNode:
             "stats": dict(self.stats),
             "sim_truth": self.sim_truth,
         }
+
+
+def _stable_sim_url(url: str) -> str:
+    """Give a nameless ``epucksim://`` a name, so a reconnect finds the same simulated robot."""
+    prefix = "epucksim://"
+    if url.startswith(prefix) and url[len(prefix):].split("?", 1)[0] == "":
+        return f"{prefix}link-{os.getpid()}{url[len(prefix):]}"
+    return url
 
 
 def _escape(data: bytes) -> str:

@@ -7,8 +7,8 @@ has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene`
 (``foxglove.PoseInFrame``) and ``/viz/log`` (``foxglove.Log``: faults, link state changes,
 liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
 
-Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` every 0.2 s, so a
-``kill -9`` loses at most the last ~0.2 s; :func:`epuck_hil.recover.recover` salvages such a file.
+Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` every 0.1 s, so a
+``kill -9`` loses at most the last ~0.1 s; :func:`epuck_hil.recover.recover` salvages such a file.
 A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
 (Zenoh callbacks run on their own threads); nothing is ever dropped.
 """
@@ -46,8 +46,8 @@ METADATA_NAME = "epuck_hil"
 CHUNK_SIZE = 64 * 1024
 """Chunk size: small enough that a chunk is never more than a fraction of a second of traffic."""
 
-FLUSH_INTERVAL_S = 0.2
-"""Period of the flush + fsync thread (the bound on what a ``kill -9`` loses)."""
+FLUSH_INTERVAL_S = 0.1
+"""Period of the flush + fsync thread: what a ``kill -9`` loses, with margin under 0.25 s."""
 
 MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 """Channel metadata flag of a channel holding payloads that failed validation."""
@@ -99,6 +99,7 @@ class Recorder:
         self.robot = robot
         self.counts: Counter[str] = Counter()
         self.malformed = 0
+        self._received: Counter[str] = Counter()  # per key, valid or not
         self.metadata: dict[str, str] = {}
         self._clock_ns = clock_ns
         self._lock = threading.RLock()
@@ -157,12 +158,15 @@ class Recorder:
     def attach(self, bus: Any) -> None:
         """Subscribe to ``epuck/<robot>/**`` and the liveliness tokens on a :class:`Bus`.
 
-        The subscription uses a plain callback (runs on Zenoh's thread, never drops).
+        The subscription uses a plain callback (runs on Zenoh's thread, never drops). Also serves
+        ``sync/recorder`` so that nodes can :meth:`~epuck_hil.bus.Bus.drain` before closing.
         """
         if bus.robot != self.robot:
             raise ValueError(f"bus robot {bus.robot!r} is not the recorder's {self.robot!r}")
         self._subscriptions.append(bus.subscribe("**", self._on_bus_message))
         self._subscriptions.append(bus.watch_liveliness_all(self._on_liveliness))
+        # a node calls bus.drain() before closing its session: the reply proves we have it all
+        self._subscriptions.append(bus.serve_drain("recorder", self.wait_for_counts))
 
     def _on_bus_message(self, key: str, data: bytes) -> None:
         self.record_message(key, data, self._clock_ns())
@@ -175,6 +179,19 @@ class Recorder:
             if not self._closed:
                 self._write_viz(foxglove.LOG_TOPIC, foxglove.log_entry(now, level, text, name),
                                 now, now)
+
+    def wait_for_counts(self, published: Mapping[str, int], timeout: float = 5.0) -> bool:
+        """Block until at least ``published[suffix]`` messages of each key suffix are recorded."""
+        deadline = time.monotonic() + timeout
+        keys = {messages.key(self.robot, suffix): n for suffix, n in published.items()}
+        while True:
+            with self._lock:
+                behind = any(self._received[k] < n for k, n in keys.items())
+            if not behind:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
 
     def flush(self) -> None:
         """Finish the chunk in progress, write it out and ``fsync`` the file."""
@@ -294,6 +311,7 @@ class Recorder:
             except MessageError as err:
                 problem = str(err)
         with self._lock:
+            self._received[key] += 1
             if self._closed:
                 return
             if cls is None:

@@ -63,6 +63,7 @@ def _copy(src: Path, out: Path) -> RecoverReport:
     last: int | None = None
     complete = False
     stopped: str | None = None
+    in_summary = False
     with open(out, "wb") as f:
         writer = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
                         enable_data_crcs=True)
@@ -74,9 +75,13 @@ def _copy(src: Path, out: Path) -> RecoverReport:
                     started = True
                 elif not started:
                     raise LogError(f"{src}: not an MCAP file (no header record)")
-                elif isinstance(record, (DataEnd, Footer)):
-                    complete = True  # the rest is the summary: we write our own
+                elif isinstance(record, Footer):
+                    complete = True
                     break
+                elif isinstance(record, DataEnd):
+                    in_summary = True  # every message is in; the summary we write ourselves
+                elif in_summary:
+                    continue
                 elif isinstance(record, Schema):
                     if record.id not in schema_map:
                         schema_map[record.id] = writer.register_schema(

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import itertools
+import math
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 from types import TracebackType
 from typing import Any, Protocol
@@ -165,12 +167,18 @@ class _Outcome:
 
 @dataclass(frozen=True)
 class _Sample:
-    """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken."""
+    """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken.
+
+    ``t_from`` is the start of the attempt that got the reply. ``t_earliest`` allows for a reply
+    that came late from an earlier attempt of the same request; it is only used to decide whether
+    a jump confirmed by a second reading is real motion.
+    """
 
     left: int
     right: int
     t_from: float
     t_to: float
+    t_earliest: float
 
 
 _REASONS = {
@@ -294,6 +302,11 @@ class EpuckLink:
         self._rebase_pending = False
         self._reset_pending = False
         self._events: list[ResetEvent] = []
+        self._banner_tail = b""
+        # (t_from, t_to, speeds or None = unknown): the robot took these speeds within the window
+        self._speed_timeline: list[tuple[float, float, tuple[int, int] | None]] = [
+            (-math.inf, -math.inf, None)
+        ]
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -514,8 +527,12 @@ class EpuckLink:
         data = port.read(max(waiting, want, 1))
         if data:
             self.stats.bytes_received += len(data)
-            if _WELCOME in data:
+            # look for the banner across chunk boundaries, once per occurrence
+            tail = self._banner_tail + data
+            if _WELCOME in tail:
                 self._note_reset("banner")
+                tail = tail[tail.rindex(_WELCOME) + len(_WELCOME) :]
+            self._banner_tail = tail[-len(_WELCOME) :]
         return bytes(data)
 
     def _drain(self, duration: float) -> bytes:
@@ -565,7 +582,7 @@ class EpuckLink:
         build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
         *,
         timeout: float | None = None,
-        judge: Callable[[_Outcome, float, float], _Outcome] | None = None,
+        judge: Callable[[_Outcome, float, float, float], _Outcome] | None = None,
     ) -> Any:
         """Run one request with deadline, retries, resync and reconnect; return the reply."""
         try:
@@ -579,7 +596,7 @@ class EpuckLink:
         build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
         *,
         timeout: float | None,
-        judge: Callable[[_Outcome, float, float], _Outcome] | None,
+        judge: Callable[[_Outcome, float, float, float], _Outcome] | None,
     ) -> Any:
         with self._lock:
             self._require_port()
@@ -612,7 +629,7 @@ class EpuckLink:
                     problems.append("port lost")
                     continue
                 if outcome.status is _Status.OK and judge is not None:
-                    outcome = judge(outcome, t_first, self._clock())
+                    outcome = judge(outcome, t0, t_first, self._clock())
                 ok = outcome.status is _Status.OK
                 self._emit(label, tx, outcome.rx, t_ns, t0, attempt, ok)
                 if ok:
@@ -719,13 +736,35 @@ class EpuckLink:
             int(max(-limit, min(limit, round(left)))),
             int(max(-limit, min(limit, round(right)))),
         )
-        self.request("D", *clamped)
+        self._commanded("D", clamped)
         self.last_commanded = clamped
 
     def stop(self) -> None:
         """S: both motors to 0 (and the ring LEDs off)."""
-        self.request("S")
+        self._commanded("S", (0, 0))
         self.last_commanded = (0, 0)
+
+    def _commanded(self, command: str, speeds: tuple[int, int]) -> None:
+        """Send D or S and note when the wheels took the new speeds (for reply validation)."""
+        with self._lock:
+            t0 = self._clock()
+            try:
+                if command == "D":
+                    self.request("D", *speeds)
+                else:
+                    self.request("S")
+            except BaseException:
+                self._note_speeds(t0, self._clock(), None)  # may or may not have been executed
+                raise
+            self._note_speeds(t0, self._clock(), speeds)
+
+    def _note_speeds(self, t_from: float, t_to: float, speeds: tuple[int, int] | None) -> None:
+        timeline = self._speed_timeline
+        timeline.append((t_from, t_to, speeds))
+        keep_after = self._last_good.t_from if self._last_good is not None else t_from
+        # keep the last entry settled before keep_after, and everything later
+        while len(timeline) > 2 and timeline[1][1] <= keep_after:
+            timeline.pop(0)
 
     def read_speeds(self) -> Speeds:
         """E: the last commanded speeds as the firmware remembers them."""
@@ -772,7 +811,7 @@ class EpuckLink:
             for unwrapper in self._unwrap:
                 unwrapper.reset(0, unwrapped=0)
             self._fresh = False
-            self._last_good = _Sample(0, 0, t0, t1)
+            self._last_good = _Sample(0, 0, t0, t1, t0)
             self._candidate = None
             self._rebase_pending = False
             self._reset_pending = False
@@ -805,6 +844,8 @@ class EpuckLink:
             return  # a banner before we ever read the counters is just the robot booting
         self._reset_pending = True
         self.stats.resets_detected += 1
+        since = self._last_good.t_from if self._last_good is not None else self._clock()
+        self._speed_timeline.append((since, self._clock(), (0, 0)))  # a reset stops the wheels
         self._events.append(ResetEvent(self._wall_ns(), reason, self._last_reading))
 
     def _max_steps(self, t_from: float, t_to: float) -> float:
@@ -812,20 +853,78 @@ class EpuckLink:
         rate = spec.quantise(spec.speed_limit) * _RATE_TOLERANCE
         return rate * max(0.0, t_to - t_from) + _STEP_SLACK
 
+    def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
+        """True when the robot could have driven half the counter range in between."""
+        half = 1 << (self._unwrap[0].bits - 1)
+        return self._max_steps(since.t_from, sample.t_to) >= half
+
     def _consistent(self, before: _Sample, after: _Sample) -> bool:
         bits = self._unwrap[0].bits
         allowed = self._max_steps(before.t_from, after.t_to)
+        if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
+            allowed = _STEP_SLACK
         return (
             abs(wrap_delta(before.left, after.left, bits)) <= allowed
             and abs(wrap_delta(before.right, after.right, bits)) <= allowed
         )
+
+    def _motion_bounds(
+        self, a0: float, a1: float, b0: float, b1: float, wheel: int
+    ) -> tuple[float, float] | None:
+        """Range of steps a wheel can have made between a sample taken in [a0, a1] and one in
+        [b0, b1], from the acknowledged speed commands; None when the speed was unknown."""
+        spec = self.spec
+        timeline = self._speed_timeline
+        points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
+        low = high = 0.0
+        for x, y in itertools.pairwise(points):
+            if y <= x:
+                continue
+            settled: tuple[int, int] | None = None
+            possible: list[tuple[int, int] | None] = []
+            for t_from, t_to, speeds in timeline:
+                if t_to <= x:
+                    settled = speeds
+                elif t_from < y:
+                    possible.append(speeds)
+            possible.append(settled)
+            if any(p is None for p in possible):
+                return None
+            rates = [spec.quantise(p[wheel]) for p in possible if p is not None]
+            edge = x < a1 or y > b0  # inside a sample window: may or may not count
+            lo, hi = min(rates), max(rates)
+            if edge:
+                lo, hi = min(lo, 0.0), max(hi, 0.0)
+            low += lo * (y - x)
+            high += hi * (y - x)
+        return low, high
+
+    def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
+        """Counters moved as the acknowledged speed commands predict (else: as physics allows)."""
+        if not self._consistent(prev, sample):
+            return False
+        bits = self._unwrap[0].bits
+        for wheel, (before, after) in enumerate(
+            ((prev.left, sample.left), (prev.right, sample.right))
+        ):
+            bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to, wheel)
+            if bounds is None:
+                return True
+            delta = wrap_delta(before, after, bits)
+            low, high = bounds
+            margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
+            if not low - margin <= delta <= high + margin:
+                return False
+        return True
 
     def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
         t_from = since.t_from if since is not None else sample.t_from
         allowed = self._max_steps(t_from, sample.t_to)
         return abs(sample.left) <= allowed and abs(sample.right) <= allowed
 
-    def _judge_steps(self, outcome: _Outcome, t_first: float, t_rx: float) -> _Outcome:
+    def _judge_steps(
+        self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
+    ) -> _Outcome:
         reply = outcome.reply
         if isinstance(reply, bytes):
             try:
@@ -837,7 +936,7 @@ class EpuckLink:
         assert isinstance(counters, StepCounters)
         bits = self._unwrap[0].bits
         left, right = _to_width(counters.left, bits), _to_width(counters.right, bits)
-        sample = _Sample(left, right, t_first, t_rx)
+        sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
         prev = self._last_good
         ul, ur = self._unwrap
         if self._fresh:
@@ -847,21 +946,30 @@ class EpuckLink:
             if prev is not None and self._consistent(prev, sample):
                 ul.update(left)
                 ur.update(right)
-            elif prev is not None and self._near_zero(prev, sample):
-                self._counted_reset(sample, from_banner=self._reset_pending)
+            elif prev is not None and self._reset_pending:
+                self._counted_reset(sample, from_banner=True)
+            elif (
+                prev is not None
+                and not self._ambiguous(prev, sample)
+                and self._near_zero(prev, sample)
+            ):
+                self._counted_reset(sample, from_banner=False)
             else:  # unknown gap (new robot, long outage): keep the totals, lose the gap
                 self.stats.discontinuities += prev is not None
                 ul.reset(left, unwrapped=ul.value)
                 ur.reset(right, unwrapped=ur.value)
         elif self._reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
-        elif self._consistent(prev, sample):
+        elif self._plausible(prev, sample):
             ul.update(left)
             ur.update(right)
         elif self._candidate is not None and self._consistent(self._candidate, sample):
             candidate = self._candidate
             if self._near_zero(prev, candidate):
                 self._counted_reset(candidate, from_banner=self._reset_pending)
+            elif self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
+                ul.update(candidate.left)  # real motion: the earlier sample was a late reply
+                ur.update(candidate.right)
             else:
                 self.stats.discontinuities += 1
                 ul.reset(candidate.left, unwrapped=ul.value)

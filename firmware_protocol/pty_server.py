@@ -77,8 +77,8 @@ def serve(
     finally:
         if writer is not None:
             writer.close()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
+        for number, handler in previous.items():
+            signal.signal(number, handler)
         for fd in (master, slave):
             with contextlib.suppress(OSError):
                 os.close(fd)

@@ -509,6 +509,8 @@ class SimulatedEpuck:
     give the same bytes.
     """
 
+    _ir_last_move: int
+
     def __init__(
         self,
         dialect: str = "epuck1",

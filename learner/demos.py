@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -291,7 +292,9 @@ def _parse_csv(text: str, where: str) -> np.ndarray:
     data_lines = lines[skip:]
     # Fast path: numpy's C parser. On any problem, a line-by-line scan finds the culprit.
     try:
-        arr = np.loadtxt(data_lines, delimiter=",", comments="#", dtype=float, ndmin=2)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data"
+            arr = np.loadtxt(data_lines, delimiter=",", comments="#", dtype=float, ndmin=2)
     except ValueError:
         arr = None
     if arr is not None and arr.size and np.isfinite(arr).all():

@@ -155,12 +155,21 @@ def plan_paths(
         sigma[trees] = np.minimum(sigma[trees], np.sqrt(((q - root_o) ** 2).sum(axis=1)))
         return pos
 
-    def reach(planners: np.ndarray, trees: np.ndarray, q: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """Reach test of new nodes q (in ``trees``) against the other tree; records joints."""
+    def reach(
+        planners: np.ndarray, trees: np.ndarray, q: np.ndarray, pos: np.ndarray, hide: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Reach test of new nodes q (in ``trees``) against the other tree: (hit, nearest index).
+
+        ``hide[r] ≥ 0`` hides that node of the other tree from row r (a node added later in the
+        same step, which the sequential algorithm would not have seen yet).
+        """
         other = trees ^ 1
         kb = int(size[other].max())
         tree_b = nodes[other, :kb]
         d2 = norms[other, :kb] - 2.0 * np.matmul(tree_b, q[:, :, None])[:, :, 0]
+        hidden = np.flatnonzero(hide >= 0)
+        if hidden.size:
+            d2[hidden, hide[hidden]] = np.inf
         jb = d2.argmin(axis=1)  # |q|² is common to a row: irrelevant to the argmin
         rows = np.arange(len(q))
         qb = tree_b[rows, jb]
@@ -176,26 +185,34 @@ def plan_paths(
         if obstacles and hit.any():
             r = np.flatnonzero(hit)
             hit[r] = arena.segments_free(q[r], qb[r], clearance)
-        if hit.any():
-            joint[planners[hit], t[hit]] = pos[hit]
-            joint[planners[hit], 1 - t[hit]] = jb[hit]
-        return hit
+        return hit, jb
 
+    block = 16
+    step_no = 0
+    draws: dict[str, np.ndarray] = {}
     while active.size:
         stats.iterations += 1
         n = active.size
         g0 = grow[active]
         trees = 2 * active[:, None] + (g0[:, None] ^ parity[None, :])  # (n, spec)
         t_side = trees & 1
-        z = rng.standard_normal((n, spec, m))
-        u = rng.random((n, spec))
+        if step_no % block == 0:
+            # Random numbers for the next block of steps in a few calls (all planners, used or not).
+            draws["z"] = rng.standard_normal((block, count, spec, m))
+            draws["u"] = rng.random((block, count, spec))
+            if use_bias:
+                draws["pick"] = rng.random((block, count, spec)) < bias
+                draws["k"] = rng.integers(0, len(bias_points), (block, count, spec))
+        b = step_no % block
+        step_no += 1
+        z = draws["z"][b][active]
+        u = draws["u"][b][active]
         s = sigma[trees] if sigma_rule == "std" else np.sqrt(sigma[trees])
         q_rand = roots[1 - t_side] + s[..., None] * z
         if use_bias:
-            pick = rng.random((n, spec)) < bias
-            k = rng.integers(0, len(bias_points), (n, spec))
-            jitter = rng.standard_normal((n, spec, m)) * bias_sigma
-            q_rand = np.where(pick[..., None], bias_points[k] + jitter, q_rand)
+            pick = draws["pick"][b][active]
+            k = draws["k"][b][active]
+            q_rand = np.where(pick[..., None], bias_points[k] + bias_sigma * z, q_rand)
         # Nearest node of the growing tree of each candidate iteration.
         q_near = np.empty_like(q_rand)
         near = np.empty((n, spec), dtype=np.int64)
@@ -239,31 +256,55 @@ def plan_paths(
         consumed = np.where(has, np.minimum(j1 + 2, spec), spec) if keep_second else np.where(
             has, j1 + 1, spec
         )
-        stats.extensions += int(has.sum())
-        # First accepted extension.
+        # First accepted extension, and the one after it (other tree) when kept.
         w = np.flatnonzero(has)
+        accepted = 0
         if w.size:
             c1 = j1[w]
-            planners = active[w]
-            tr1 = trees[w, c1]
-            q1 = q_new[w, c1]
-            stats.mutations += int(mutated[w, c1].sum())
-            pos1 = add(planners, tr1, q1, near[w, c1])
-            hit1 = reach(planners, tr1, q1, pos1)
             if keep_second:
                 c2 = c1 + 1
-                second = (c2 < spec) & ~hit1
-                second[second] = ok[w[second], c2[second]]
-                if second.any():
-                    w2 = w[second]
-                    c2 = c2[second]
-                    tr2 = trees[w2, c2]
-                    q2 = q_new[w2, c2]
-                    stats.extensions += int(w2.size)
-                    stats.mutations += int(mutated[w2, c2].sum())
-                    pos2 = add(active[w2], tr2, q2, near[w2, c2])
-                    reach(active[w2], tr2, q2, pos2)
-        stats.trapped += int(consumed.sum()) - int(has.sum())
+                sec = c2 < spec
+                sec[sec] = ok[w[sec], np.minimum(c2[sec], spec - 1)]
+            else:
+                sec = np.zeros(w.size, dtype=bool)
+            w2 = w[sec]
+            c2 = c1[sec] + 1
+            rows_w = np.concatenate((w, w2))
+            cols = np.concatenate((c1, c2))
+            tr = trees[rows_w, cols]
+            q = q_new[rows_w, cols]
+            planners = active[rows_w]
+            sigma_before = sigma[tr]
+            pos = add(planners, tr, q, near[rows_w, cols])
+            n1 = w.size
+            hide = np.full(rows_w.size, -1, dtype=np.int64)
+            hide[np.flatnonzero(sec)] = pos[n1:]  # j1 must not see j2's node
+            hit, jb = reach(planners, tr, q, pos, hide)
+            hit1 = hit[:n1]
+            # A j1 that reaches ends its planner: undo its j2 node (never grown sequentially).
+            undo = np.flatnonzero(hit1[sec])
+            if undo.size:
+                r2 = n1 + undo
+                t2, p2 = tr[r2], pos[r2]
+                nodes[t2, p2] = _FAR
+                norms[t2, p2] = m * _FAR * _FAR
+                parent[t2, p2] = -1
+                size[t2] = p2
+                sigma[t2] = sigma_before[r2]
+                hit[r2] = False
+                consumed[w2[undo]] -= 1
+            kept = np.ones(rows_w.size, dtype=bool)
+            if undo.size:
+                kept[n1 + undo] = False
+            accepted = int(kept.sum())
+            stats.extensions += accepted
+            stats.mutations += int((mutated[rows_w, cols] & kept).sum())
+            if hit.any():
+                r = np.flatnonzero(hit)
+                side = tr[r] & 1
+                joint[planners[r], side] = pos[r]
+                joint[planners[r], 1 - side] = jb[r]
+        stats.trapped += int(consumed.sum()) - accepted
         used[active] += consumed
         grow[active] ^= consumed & 1
         active = active[(joint[active, 0] < 0) & (used[active] < max_iterations)]

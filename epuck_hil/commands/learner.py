@@ -34,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         code = node.run()
     finally:
+        bus.drain(timeout=3.0)  # closing drops what is still queued: let the recorder catch up
         if args.report:
             _common.print_report(node.report())
         bus.close()

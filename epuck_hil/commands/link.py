@@ -40,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"epuck-hil link: {err}", file=sys.stderr)
         code = exitcodes.PORT_ERROR
     finally:
+        bus.drain(timeout=3.0)  # closing drops what is still queued: let the recorder catch up
         if args.report:
             _common.print_report(node.report())
         bus.close()

@@ -50,7 +50,7 @@ class Serial(SerialBase):
 
     def open(self) -> None:
         """Create (or attach to) the simulated robot described by the URL."""
-        if self.is_open:
+        if self.is_open:  # type: ignore[has-type]
             raise SerialException("Port is already open.")
         if self._port is None:
             raise SerialException("Port must be configured before it can be used.")

@@ -1,4 +1,4 @@
-"""The bus: loopback-only configs read back, exchange over TCP and unix sockets, faults, liveliness."""
+"""Bus: loopback-only configs read back, TCP and unix-socket exchange, faults, liveliness."""
 
 from __future__ import annotations
 
@@ -209,6 +209,33 @@ def test_close_is_idempotent(endpoint: B.Endpoint) -> None:
     assert bus.closed
 
 
+def test_drain_waits_until_a_slow_subscriber_has_everything(pair: tuple[B.Bus, B.Bus]) -> None:
+    a, b = pair
+    got: list[bytes] = []
+
+    def slow(_key: str, data: bytes) -> None:
+        time.sleep(0.0002)
+        got.append(data)
+
+    b.subscribe("link/encoders", slow)
+
+    def caught_up(published: dict[str, int], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while len(got) < published.get("link/encoders", 0):
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    b.serve_drain("recorder", caught_up)
+    assert B.wait_for_subscriber(a.publisher("link/encoders"))
+    for i in range(2000):
+        a.publish_raw("link/encoders", b'{"i":%d}' % i)
+    assert a.drain(20)
+    assert len(got) == 2000
+    assert not a.drain(0.2, name="nobody")
+
+
 # ------------------------------------------------------------------------ spawned processes
 
 
@@ -234,10 +261,12 @@ def test_spawned_processes_exchange_and_liveliness_loss_on_sigkill(endpoint: B.E
             assert echoed == sent  # nothing dropped, in order, byte for byte
             os.kill(child.pid, signal.SIGKILL)  # type: ignore[arg-type]
             t_kill = time.monotonic()
+            child.join(5)
             assert _wait(lambda: alive == [True, False], 5)
             assert time.monotonic() - t_kill < 2.0
         finally:
-            stop.set()
+            if child.is_alive():
+                stop.set()
             child.join(10)
             if child.is_alive():
                 child.kill()

@@ -1,4 +1,4 @@
-"""Message catalogue: round trips, every rejection, and agreement with the published JSON Schemas."""
+"""Message catalogue: round trips, every rejection, agreement with the published schemas."""
 
 from __future__ import annotations
 
@@ -184,10 +184,12 @@ def test_publish_time() -> None:
     assert m.publish_time_ns(SAMPLES["learner/result"]) is None
 
 
-# ------------------------------------------------------------ agreement with jsonschema (hypothesis)
+# ---------------------------------------------------- agreement with jsonschema (hypothesis)
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-json_scalars = st.none() | st.booleans() | st.integers(-(2**63), 2**63) | finite | st.text(max_size=8)
+json_scalars = (
+    st.none() | st.booleans() | st.integers(-(2**63), 2**63) | finite | st.text(max_size=8)
+)
 json_values = st.recursive(
     json_scalars,
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,

@@ -1,6 +1,8 @@
-"""Golden tests of the codec: every byte string below is written by hand from docs/epuck-protocol.md."""
+"""Golden tests of the codec: byte strings written by hand from docs/epuck-protocol.md."""
 
 from __future__ import annotations
+
+import contextlib
 
 import pytest
 from hypothesis import given, settings
@@ -409,14 +411,10 @@ def test_framer_and_parsers_only_give_replies_or_protocol_error(chunks: list[byt
                     assert isinstance(err.data, bytes)
                 else:
                     assert isinstance(reply, _REPLY_TYPES)
-        try:
+        with contextlib.suppress(ProtocolError):
             codec.parse_reply(command, b"".join(chunks))
-        except ProtocolError:
-            pass
-    try:
+    with contextlib.suppress(ProtocolError):
         codec.detect_dialect(lines[:2])
-    except ProtocolError:
-        pass
 
 
 @settings(max_examples=200, deadline=None)
@@ -429,10 +427,8 @@ def test_valid_replies_with_random_suffix_parse_or_fail_cleanly(
     command: str, values: list[int], suffix: bytes
 ) -> None:
     text = command.lower().encode() + b"".join(b"," + str(v).encode() for v in values)
-    try:
+    with contextlib.suppress(ProtocolError):
         codec.parse_reply(command, text + suffix + b"\r\n", dialect="epuck2")
-    except ProtocolError:
-        pass
 
 
 @settings(max_examples=200, deadline=None)
@@ -452,10 +448,8 @@ def test_binary_decoders_only_give_replies_or_protocol_error(data: bytes) -> Non
         else:
             assert len(data) in (4, 6, 12, 16)
             assert reply is not None
-    try:
+    with contextlib.suppress(ProtocolError):
         codec.decode_binary_block(["Q", "N"], data)
-    except ProtocolError:
-        pass
 
 
 @settings(max_examples=200, deadline=None)

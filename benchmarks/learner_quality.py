@@ -1,0 +1,108 @@
+"""Learner quality: 10-seed medians per pattern and mode at the reference set-up, and time per generation.
+
+Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]``
+
+Reference set-up (docs/paper-notes.md): N 50, M 10, step 0.1, grid 0.025, 36 generations, W = I,
+100 arc-length points. ``sine+disc`` adds a disc of radius 0.3 at (π/2, 0.9) to the sine's arena.
+Targets (issue 3): paper/sine selected-mean ≥ 0.75 and best ≥ 0.85; improved best ≥ 0.97 (sine),
+≥ 0.95 (inverse-w, inverse-l, sine+disc), selected-mean ≥ 0.90 (sine); ≤ 20 ms per generation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import time
+
+import numpy as np
+
+from learner.arena import Arena, Circle
+from learner.demos import builtin_demo
+from learner.eda import learn
+from learner.params import LearnerParameters
+
+CASES = {
+    "paper/sine": ("sine", "paper", False),
+    "paper/inverse-w": ("inverse-w", "paper", False),
+    "paper/inverse-l": ("inverse-l", "paper", False),
+    "paper/sine+disc": ("sine", "paper", True),
+    "improved/sine": ("sine", "improved", False),
+    "improved/inverse-w": ("inverse-w", "improved", False),
+    "improved/inverse-l": ("inverse-l", "improved", False),
+    "improved/sine+disc": ("sine", "improved", True),
+}
+
+TARGETS = {
+    "paper/sine": (0.85, 0.75),
+    "improved/sine": (0.97, 0.90),
+    "improved/inverse-w": (0.95, None),
+    "improved/inverse-l": (0.95, None),
+    "improved/sine+disc": (0.95, None),
+}
+
+
+def run_one(job: tuple[str, int]) -> dict[str, float]:
+    """One learning run; returns its figures."""
+    case, seed = job
+    name, mode, disc = CASES[case]
+    demo = builtin_demo(name)
+    arena = Arena(demo.arena_bounds, [Circle(np.array([np.pi / 2, 0.9]), 0.3)]) if disc else None
+    cpu0 = time.process_time()
+    result = learn(demo, arena, LearnerParameters(mode=mode), seed=seed)
+    cpu = time.process_time() - cpu0
+    gens = len(result.history)
+    return {
+        "best": result.best_fitness,
+        "selected": result.history[-1].mean_selected,
+        "population": result.history[-1].mean_population,
+        "area": result.history[-1].area_fraction,
+        "distance": result.mean_distance,
+        "normalised": result.normalised_distance,
+        "ms_wall": float(np.median([h.elapsed_ms for h in result.history])),
+        "ms_cpu": 1000.0 * cpu / gens,
+        "free": float(result.collision_free),
+        "turn": result.max_turn_deg,
+    }
+
+
+def main() -> None:
+    """Run every case over the seeds and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--only", nargs="*", default=None, help="cases, e.g. improved/sine")
+    args = parser.parse_args()
+    cases = args.only or list(CASES)
+    jobs = [(c, s) for c in cases for s in range(args.seeds)]
+    t0 = time.perf_counter()
+    with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+        results = pool.map(run_one, jobs)
+    by_case: dict[str, list[dict[str, float]]] = {c: [] for c in cases}
+    for (c, _), r in zip(jobs, results, strict=True):
+        by_case[c].append(r)
+    print(f"{args.seeds} seeds per case, medians; {time.perf_counter() - t0:.0f} s total, "
+          f"{args.workers} workers")
+    head = (f"{'case':22s} {'best':>6s} {'sel':>6s} {'pop':>6s} {'dist':>7s} {'norm%':>6s} "
+            f"{'area%':>6s} {'free':>5s} {'turn°':>6s} {'ms/gen':>7s} {'cpu ms':>7s}  target")
+    print(head)
+    for c in cases:
+        rs = by_case[c]
+
+        def med(key: str, rs: list[dict[str, float]] = rs) -> float:
+            return float(np.median([r[key] for r in rs]))
+
+        target = TARGETS.get(c)
+        verdict = ""
+        if target:
+            ok = med("best") >= target[0] and (target[1] is None or med("selected") >= target[1])
+            verdict = ("met" if ok else "MISSED") + f" (best ≥ {target[0]}" + (
+                f", sel ≥ {target[1]})" if target[1] else ")")
+        free = min(r["free"] for r in rs)
+        print(f"{c:22s} {med('best'):6.3f} {med('selected'):6.3f} {med('population'):6.3f} "
+              f"{med('distance'):7.4f} {100 * med('normalised'):6.2f} {100 * med('area'):6.1f} "
+              f"{'all' if free == 1.0 else 'NO':>5s} {max(r['turn'] for r in rs):6.1f} "
+              f"{med('ms_wall'):7.1f} {med('ms_cpu'):7.1f}  {verdict}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,436 @@
+"""The EDA loop of the paper's Fig. 1, in ``paper`` or ``improved`` mode, deterministic per seed.
+
+1. Generate N paths start→goal with PRRT-Connect and no area constraint; smooth them.
+2. Repeat until the termination criterion (``generations``, ``target_fitness``, ``stall``):
+   evaluate (eq. 1–2, mean over the demonstrations); select the best M; estimate the distribution
+   area of the selected; generate N new paths with PRRT-Connect inside/around it (mutation outside).
+3. Return the best path seen.
+
+Improved mode adds, on top of the same loop: elitism (the selected compete with the next
+population), an area whose dilation follows the spread of the selected (so it tightens as they
+converge), Rand_Config biased toward the selected paths, and a gene-level refinement of the selected
+chromosomes: a (1+λ) evolution strategy per path over smooth waypoint perturbations that keeps every
+candidate collision-free and smooth (the gene/chromosome mapping the paper's Section IV asks for).
+
+One ``numpy.random.Generator`` (seeded by ``seed``) drives everything: the same inputs and seed give
+the same result bit for bit.
+
+The start and the goal are the means of the demonstrations' first and last points.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from learner.area import DistributionArea, Grid
+from learner.arena import Arena
+from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
+from learner.errors import ArenaFormatError, DemoFormatError, PlanningError
+from learner.fitness import DemoSet
+from learner.params import LearnerParameters
+from learner.prrt import PlanStats, plan_paths
+from learner.smoothing import max_turn_deg, self_intersects, smooth_batch, smooth_paths
+
+__all__ = ["GenerationStats", "LearnResult", "default_arena", "learn", "generate_population"]
+
+
+@dataclass(frozen=True)
+class GenerationStats:
+    """Figures of one generation (the first population is generation 1)."""
+
+    generation: int
+    best: float
+    mean_selected: float
+    mean_population: float
+    area_fraction: float
+    elapsed_ms: float
+    best_so_far: float
+    population: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """As a plain dict (the ``learner/generation`` payload fields)."""
+        return asdict(self)
+
+
+@dataclass
+class LearnResult:
+    """The outcome of :func:`learn`."""
+
+    best_path: np.ndarray
+    best_fitness: float
+    mean_distance: float
+    normalised_distance: float
+    history: list[GenerationStats]
+    collision_free: bool
+    parameters: LearnerParameters
+    seed: int
+    final_population: np.ndarray
+    final_selected: np.ndarray
+    final_area: DistributionArea | None
+    arena: Arena
+    demos: list[Demonstration] = field(default_factory=list)
+    max_turn_deg: float = 0.0
+    self_intersecting: bool = False
+    elapsed_s: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-serialisable summary (path as a list of points, history as a list of dicts)."""
+        return {
+            "best_fitness": self.best_fitness,
+            "mean_distance": self.mean_distance,
+            "normalised_distance": self.normalised_distance,
+            "generations": [g.to_dict() for g in self.history],
+            "path": self.best_path.tolist(),
+            "collision_free": self.collision_free,
+            "max_turn_deg": self.max_turn_deg,
+            "self_intersecting": self.self_intersecting,
+            "parameters": self.parameters.to_dict(),
+            "seed": self.seed,
+            "elapsed_s": self.elapsed_s,
+            "demos": [d.name for d in self.demos],
+            "arena": self.arena.to_dict(),
+        }
+
+
+def _as_demos(demos: object) -> list[Demonstration]:
+    if isinstance(demos, Demonstration):
+        return [demos]
+    if isinstance(demos, np.ndarray):
+        return [Demonstration(demos)]
+    if isinstance(demos, Sequence) and not isinstance(demos, (str, bytes)):
+        out = [d if isinstance(d, Demonstration) else Demonstration(np.asarray(d)) for d in demos]
+        if not out:
+            raise DemoFormatError("no demonstrations given")
+        return out
+    raise DemoFormatError(f"not a demonstration: {type(demos).__name__}")
+
+
+def default_arena(demos: Sequence[Demonstration]) -> Arena:
+    """The built-in arena if every demo shares the same hint, else the padded bounding box."""
+    hints = [d.arena_bounds for d in demos]
+    if all(h is not None for h in hints) and all(np.array_equal(h, hints[0]) for h in hints):
+        return Arena(hints[0], source=f"{demos[0].name} arena")
+    return Arena.around(demos)
+
+
+@dataclass
+class _Context:
+    arena: Arena
+    start: np.ndarray
+    goal: np.ndarray
+    params: LearnerParameters
+    clearance: float
+    demo_set: DemoSet
+    grid: Grid
+    rng: np.random.Generator
+
+
+def generate_population(
+    ctx: _Context,
+    area: DistributionArea | None,
+    *,
+    impedance_scale: float,
+    bias_points: np.ndarray | None = None,
+    bias_sigma: float = 0.0,
+) -> tuple[np.ndarray, PlanStats]:
+    """N smoothed, collision-free paths (N', path_points, m) from PRRT-Connect (N' ≤ N if some fail)."""
+    p = ctx.params
+    want = p.population
+    planned = want + math.ceil(want * p.oversample)
+    raw, stats = plan_paths(
+        ctx.arena,
+        ctx.start,
+        ctx.goal,
+        planned,
+        ctx.rng,
+        step=p.step,
+        area=area,
+        impedance_scale=impedance_scale,
+        mutation_probability=p.mutation_probability,
+        sigma_rule=p.sigma_rule,
+        extend_from=p.extend_from,
+        max_iterations=p.max_iterations,
+        clearance=ctx.clearance,
+        bias_points=bias_points,
+        bias=p.bias if (p.improved and bias_points is not None) else 0.0,
+        bias_sigma=bias_sigma,
+        speculation=p.speculation,
+        needed=want,
+    )
+    done = [r for r in raw if r is not None][:want]
+    if not done:
+        raise PlanningError(
+            f"PRRT-Connect connected none of {planned} planners within {p.max_iterations} "
+            "iterations (is the goal reachable from the start?)"
+        )
+    paths, valid = smooth_paths(
+        done,
+        ctx.arena,
+        length=p.smoothing,
+        points=p.path_points,
+        step=p.step,
+        rng=ctx.rng,
+        shortcut_rounds=p.shortcut_rounds,
+        shortcut_window=p.shortcut_window,
+        margin=ctx.clearance,
+        area=area,
+    )
+    return paths[valid], stats
+
+
+def _spread(selected: np.ndarray, points: int) -> float:
+    """Mean pointwise distance of the selected paths to the best one (index 0), by arc length."""
+    r = resample_batch(selected, points)
+    return float(np.sqrt(((r - r[:1]) ** 2).sum(axis=2)).mean())
+
+
+def _turns(paths: np.ndarray) -> np.ndarray:
+    """Largest turn (degrees) of each polyline in a batch (B, R, m)."""
+    d = np.diff(paths, axis=1)
+    n = np.sqrt((d * d).sum(axis=2))
+    u = d / np.where(n > 0, n, 1.0)[..., None]
+    cos = np.clip((u[:, :-1] * u[:, 1:]).sum(axis=2), -1.0, 1.0)
+    return np.degrees(np.arccos(cos)).max(axis=1)
+
+
+def _refine(
+    ctx: _Context,
+    selected: np.ndarray,
+    fit: np.ndarray,
+    step_sizes: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gene-level refinement: a (1+λ)-ES per selected path over smooth waypoint perturbations."""
+    p = ctx.params
+    if p.refine_steps == 0 or len(selected) == 0:
+        return selected, fit, step_sizes
+    sel = selected.copy()
+    fit = fit.copy()
+    sizes = step_sizes.copy()
+    count, r, m = sel.shape
+    lam = p.refine_offspring
+    t = np.linspace(0.0, 1.0, r)
+    k = np.arange(1, p.refine_modes + 1)
+    basis = np.sin(np.pi * k[:, None] * t[None, :]) / k[:, None]  # (K, R)
+    basis[:, 0] = basis[:, -1] = 0.0  # endpoints exactly fixed (sin kπ is not exactly 0)
+    taper = np.sin(np.pi * t)
+    taper[0] = taper[-1] = 0.0
+    limit = p.max_turn * 0.9
+    for _ in range(p.refine_steps):
+        coef = ctx.rng.standard_normal((lam, count, len(k), m)) * sizes[None, :, None, None]
+        delta = np.einsum("lckm,kr->lcrm", coef, basis)
+        if p.refine_local > 0:
+            # Local moves: a Gaussian bump of random centre and width (2–15 % of the path).
+            local = ctx.rng.random((lam, count)) < p.refine_local
+            centre = ctx.rng.random((lam, count, 1))
+            width = np.exp(ctx.rng.uniform(np.log(0.02), np.log(0.15), (lam, count, 1)))
+            amp = ctx.rng.standard_normal((lam, count, 1, m)) * sizes[None, :, None, None] * 2.0
+            bump = np.exp(-0.5 * ((t[None, None, :] - centre) / width) ** 2) * taper
+            delta = np.where(local[..., None, None], bump[..., None] * amp, delta)
+        cand = (sel[None] + delta).reshape(lam * count, r, m)
+        ok = ctx.arena.paths_free(cand)
+        parent_turn = np.repeat(_turns(sel)[None], lam, axis=0).ravel()
+        ok &= _turns(cand) <= np.maximum(limit, parent_turn)
+        f_c, _ = ctx.demo_set.evaluate(cand)
+        f_c = np.where(ok, f_c, -np.inf).reshape(lam, count)
+        best = f_c.argmax(axis=0)
+        f_best = f_c[best, np.arange(count)]
+        better = f_best > fit
+        if better.any():
+            idx = np.flatnonzero(better)
+            chosen = cand.reshape(lam, count, r, m)[best[idx], idx]
+            # Keep the waypoints equally spaced; resampling only moves points along the polyline.
+            resampled = resample_batch(chosen, r)
+            keep = ctx.arena.paths_free(resampled)
+            chosen[keep] = resampled[keep]
+            f_new, _ = ctx.demo_set.evaluate(chosen)
+            sel[idx] = chosen
+            fit[idx] = f_new
+        sizes = np.where(better, sizes * 1.4, sizes * 0.8)
+        sizes = np.clip(sizes, 1e-4, 1.0)
+    return sel, fit, sizes
+
+
+def _first_smooth(
+    selected: np.ndarray, fit: np.ndarray, max_turn: float, better_than: float
+) -> int | None:
+    """Index of the fittest selected path (sorted by fitness) fitter than ``better_than`` that
+    meets the smoothness bound on a 200-point resampling and does not cross itself."""
+    fitter = np.flatnonzero(fit > better_than)
+    if fitter.size == 0:
+        return None
+    turns = _turns(resample_batch(selected[fitter], 200))
+    for i, turn in zip(fitter, turns, strict=True):
+        if turn <= max_turn and (selected.shape[2] != 2 or not self_intersects(selected[i])):
+            return int(i)
+    return None
+
+
+def _finalise_path(ctx: _Context, path: np.ndarray) -> np.ndarray:
+    """Make sure the returned path meets the smoothness bound, staying free; else return it as is."""
+    p = ctx.params
+    check = resample_arc_length(path, 200)
+    if max_turn_deg(check) <= p.max_turn:
+        return path
+    length = max(p.smoothing, p.step)
+    for _ in range(6):
+        cand = smooth_batch(resample_batch(path[None], 4 * p.path_points), length)
+        cand = resample_batch(cand, p.path_points)
+        if bool(ctx.arena.paths_free(cand)[0]):
+            if max_turn_deg(resample_arc_length(cand[0], 200)) <= p.max_turn:
+                return cand[0]
+        length *= 1.5
+    return path
+
+
+def learn(
+    demos: Demonstration | Sequence[Demonstration] | np.ndarray,
+    arena: Arena | None = None,
+    params: LearnerParameters | None = None,
+    *,
+    seed: int = 0,
+    on_generation: Callable[[GenerationStats], None] | None = None,
+) -> LearnResult:
+    """Learn a path that imitates the demonstration(s); see the module docstring.
+
+    ``on_generation`` is called after every generation with its :class:`GenerationStats`.
+    Raises :class:`~learner.errors.LearnerInputError` for bad input and
+    :class:`~learner.errors.PlanningError` if PRRT-Connect cannot connect start and goal.
+    """
+    t_start = time.perf_counter()
+    p = params if params is not None else LearnerParameters()
+    demo_list = _as_demos(demos)
+    m = demo_list[0].dim
+    for d in demo_list[1:]:
+        if d.dim != m:
+            raise DemoFormatError(
+                f"{d.name}: {d.dim} dimensions, but {demo_list[0].name} has {m}; all must agree"
+            )
+    if p.weights is not None and len(p.weights) != m:
+        from learner.errors import ParameterError
+
+        raise ParameterError(f"weights: {len(p.weights)} entries, the demonstrations have {m} dims")
+    arena = arena if arena is not None else default_arena(demo_list)
+    if arena.dim != m:
+        raise ArenaFormatError(f"{arena.source}: {arena.dim}-D arena, demonstrations are {m}-D")
+    start = np.mean([d.start for d in demo_list], axis=0)
+    goal = np.mean([d.goal for d in demo_list], axis=0)
+    arena.validate_endpoints(start, goal)
+    if np.array_equal(start, goal):
+        raise DemoFormatError("start and goal are the same point; nothing to learn")
+    ends = np.stack((start, goal))
+    clearance = p.clearance if bool(arena.points_free(ends, p.clearance).all()) else 0.0
+    rng = np.random.default_rng(seed)
+    ctx = _Context(
+        arena=arena,
+        start=start,
+        goal=goal,
+        params=p,
+        clearance=clearance,
+        demo_set=DemoSet(demo_list, p.weights, p.resample_points),
+        grid=Grid(arena, p.grid),
+        rng=rng,
+    )
+    m_sel = p.selected
+    n_elites = m_sel if p.elites is None else p.elites
+    area: DistributionArea | None = None
+    ell = p.impedance_scale
+    dilation = p.dilation
+    elites = np.zeros((0, p.path_points, m))
+    elite_fit = np.zeros(0)
+    elite_sizes = np.zeros(0)
+    bias_points: np.ndarray | None = None
+    best_path: np.ndarray | None = None
+    best_fit = -np.inf
+    history: list[GenerationStats] = []
+    population = elites
+    selected = elites
+    stall = 0
+    free_fraction = float(ctx.grid.free.mean())
+    for gen in range(1, p.generations + 1):
+        t0 = time.perf_counter()
+        population, _stats = generate_population(
+            ctx, area, impedance_scale=ell, bias_points=bias_points, bias_sigma=0.5 * dilation
+        )
+        fit, _dist = ctx.demo_set.evaluate(population)
+        if p.improved and len(elites):
+            pool = np.concatenate((elites, population))
+            pool_fit = np.concatenate((elite_fit, fit))
+            pool_sizes = np.concatenate((elite_sizes, np.full(len(population), p.refine_sigma)))
+        else:
+            pool, pool_fit = population, fit
+            pool_sizes = np.full(len(population), p.refine_sigma)
+        order = np.argsort(-pool_fit, kind="stable")[: min(m_sel, len(pool))]
+        selected, sel_fit, sel_sizes = pool[order], pool_fit[order], pool_sizes[order]
+        if p.improved:
+            selected, sel_fit, sel_sizes = _refine(ctx, selected, sel_fit, sel_sizes)
+            order = np.argsort(-sel_fit, kind="stable")
+            selected, sel_fit, sel_sizes = selected[order], sel_fit[order], sel_sizes[order]
+        gen_best = float(sel_fit[0])
+        # The best path returned must be smooth: the fittest selected path that is.
+        candidate = _first_smooth(selected, sel_fit, p.max_turn, best_fit)
+        if candidate is not None:
+            best_fit = float(sel_fit[candidate])
+            best_path = selected[candidate].copy()
+            stall = 0
+        else:
+            stall += 1
+        area_fraction = area.fraction if area is not None else free_fraction
+        # Estimate the distribution area of the selected for the next generation.
+        if p.improved and p.tighten > 0:
+            spread = _spread(selected, p.resample_points)
+            dilation = float(np.clip(p.tighten * spread, p.min_dilation, max(p.dilation, p.min_dilation)))
+            ell = p.impedance_scale * dilation / max(p.dilation, p.min_dilation)
+        area = DistributionArea.from_paths(selected, ctx.grid, dilation=dilation, envelope=p.envelope)
+        if p.improved:
+            elites = selected[:n_elites]
+            elite_fit = sel_fit[:n_elites]
+            elite_sizes = sel_sizes[:n_elites]
+            bias_points = selected.reshape(-1, m)
+        stats = GenerationStats(
+            generation=gen,
+            best=gen_best,
+            mean_selected=float(sel_fit.mean()),
+            mean_population=float(fit.mean()),
+            area_fraction=area_fraction,
+            elapsed_ms=(time.perf_counter() - t0) * 1000.0,
+            best_so_far=float(best_fit) if best_path is not None else gen_best,
+            population=len(population),
+        )
+        history.append(stats)
+        if on_generation is not None:
+            on_generation(stats)
+        if p.target_fitness is not None and best_fit >= p.target_fitness:
+            break
+        if p.stall is not None and stall >= p.stall:
+            break
+    if best_path is None:  # no selected path ever met the smoothness bound: smooth the best one
+        best_path = selected[0].copy()
+    final = _finalise_path(ctx, best_path)
+    final[0], final[-1] = start, goal
+    final_fit, final_dist = ctx.demo_set.evaluate(final[None])
+    demo_len = float(np.mean([path_length(d.points) for d in demo_list]))
+    check = resample_arc_length(final, 200)
+    return LearnResult(
+        best_path=final,
+        best_fitness=float(final_fit[0]),
+        mean_distance=float(final_dist[0]),
+        normalised_distance=float(final_dist[0]) / demo_len,
+        history=history,
+        collision_free=bool(arena.paths_free(final[None])[0]),
+        parameters=p,
+        seed=seed,
+        final_population=population,
+        final_selected=selected,
+        final_area=area,
+        arena=arena,
+        demos=demo_list,
+        max_turn_deg=max_turn_deg(check),
+        self_intersecting=self_intersects(check) if m == 2 else False,
+        elapsed_s=time.perf_counter() - t_start,
+    )

@@ -1,0 +1,85 @@
+"""``epuck-hil info`` on finished, recovered, truncated and bad logs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from epuck_hil import cli
+from epuck_hil.recover import recover
+from tests.epuck_hil.test_recorder import write_sample_log
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def sample(tmp_path: Path) -> Path:
+    path = tmp_path / "run.mcap"
+    write_sample_log(path, n_wheels=3000)
+    return path
+
+
+def _info_json(path: Path, capsys: pytest.CaptureFixture[str]) -> dict:
+    assert cli.main(["info", str(path), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_info_json_on_a_finished_log(sample: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    info = _info_json(sample, capsys)
+    assert info["complete"] is True and info["needs_recover"] is False
+    assert info["robot"] == "epuck" and info["dialect"] == "epuck1"
+    assert info["job"] == "job-1" and info["seed"] == 7
+    assert info["parameters"] == {"population": 40}
+    assert info["versions"]["mcap"] and info["versions"]["zenoh"]
+    channels = {c["topic"]: c for c in info["channels"] if c["schema"]}
+    wheels = channels["epuck/epuck/cmd/wheels"]
+    assert wheels["count"] == 3001 and wheels["schema"] == "epuck_hil.WheelCommand"
+    assert wheels["rate_hz"] == pytest.approx(20.0, rel=0.01)
+    assert info["learned"]["fitness"] == pytest.approx(0.93)
+    assert info["executed"]["fitness"] == pytest.approx(0.95)
+    assert info["executed"]["outcome"] == "reached"
+    assert info["fault_count"] == 1 and info["faults"][0]["kind"] == "timeout"
+    assert info["duration_s"] == pytest.approx(150.0, rel=0.01)
+
+
+def test_info_text(sample: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["info", str(sample)]) == 0
+    out = capsys.readouterr().out
+    assert "complete" in out and "epuck_hil.WheelCommand" in out
+    assert "fitness 0.9300" in out and "fitness 0.9500" in out
+
+
+def test_info_on_truncated_and_recovered(sample: Path, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(sample.read_bytes()[: sample.stat().st_size * 2 // 3])
+    info = _info_json(cut, capsys)
+    assert info["complete"] is False and info["needs_recover"] is True
+    assert cli.main(["info", str(cut)]) == 0
+    assert "epuck-hil recover" in capsys.readouterr().out
+    out = tmp_path / "out.mcap"
+    report = recover(cut, out)
+    info = _info_json(out, capsys)
+    assert info["complete"] is True
+    assert info["messages"] == report.messages
+    assert info["job"] == "job-1"
+
+
+@pytest.mark.parametrize("content", [b"", b"not an mcap at all", b"\x89MCAP0\r\n"])
+def test_info_on_bad_logs_exits_2_with_one_line(tmp_path: Path, content: bytes,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    assert cli.main(["info", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.count("\n") == 1 and captured.err.startswith("epuck-hil info: ")
+
+
+def test_info_help(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["info", "--help"])
+    assert exit_info.value.code == 0
+    assert "--json" in capsys.readouterr().out

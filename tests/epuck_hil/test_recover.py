@@ -1,0 +1,99 @@
+"""Recover: a cut or killed log becomes a finished one holding every completed chunk."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from epuck_hil import cli
+from epuck_hil.logreader import LogError, open_log
+from epuck_hil.recover import recover
+from tests.epuck_hil.test_recorder import (
+    assert_every_message_validates,
+    read_all,
+    write_sample_log,
+)
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture
+def sample(tmp_path: Path) -> Path:
+    path = tmp_path / "run.mcap"
+    write_sample_log(path, n_wheels=2000)
+    return path
+
+
+def test_recover_a_finished_log_keeps_everything(sample: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out.mcap"
+    report = recover(sample, out)
+    original, recovered = open_log(sample), open_log(out)
+    assert report.source_complete and report.stopped is None
+    assert report.messages == len(original.messages) == len(recovered.messages)
+    assert [(m.topic, m.log_time, m.publish_time, m.data) for m in recovered.messages] == [
+        (m.topic, m.log_time, m.publish_time, m.data) for m in original.messages
+    ]
+    assert recovered.metadata == original.metadata
+    assert recovered.complete
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.5, 0.9, 0.999])
+def test_recover_a_cut_log(sample: Path, tmp_path: Path, fraction: float) -> None:
+    data = sample.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * fraction)])
+    out = tmp_path / "out.mcap"
+    report = recover(cut, out)
+    assert not report.source_complete and report.stopped
+    recovered = open_log(out)  # a finished file: reads with CRC checks, no error
+    assert recovered.complete and len(recovered.messages) == report.messages
+    assert recovered.metadata["job"] == "job-1"
+    original = open_log(sample).messages
+    assert [m.data for m in recovered.messages] == [m.data for m in original[: report.messages]]
+    msgs, *_ = read_all(out)
+    assert assert_every_message_validates(msgs) == len(msgs)
+    if fraction >= 0.5:
+        assert report.messages > 0
+    if fraction > 0.99:  # cut inside the summary: every message is still there
+        assert report.messages == len(original)
+
+
+def test_recover_refuses_bad_input(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(LogError):
+        recover(empty, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
+    text = tmp_path / "text.mcap"
+    text.write_text("hello")
+    with pytest.raises(LogError):
+        recover(text, tmp_path / "out.mcap")
+    assert not (tmp_path / "out.mcap").exists()
+
+
+def test_recover_refuses_to_overwrite_its_input(sample: Path) -> None:
+    with pytest.raises(LogError):
+        recover(sample, sample)
+
+
+def test_cli_recover(sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(sample.read_bytes()[: sample.stat().st_size // 2])
+    out = tmp_path / "out.mcap"
+    assert cli.main(["recover", str(cut), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    n = len(open_log(out).messages)
+    assert f"recovered {n} messages" in printed
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    assert cli.main(["recover", str(empty), "-o", str(tmp_path / "x.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "empty" in err
+
+
+def test_cli_recover_help(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["recover", "--help"])
+    assert exit_info.value.code == 0
+    assert "-o OUT" in capsys.readouterr().out
