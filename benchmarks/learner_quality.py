@@ -1,4 +1,5 @@
-"""Learner quality: 10-seed medians per pattern and mode at the reference set-up, and time per generation.
+"""Learner quality: 10-seed medians per pattern and mode at the reference set-up, and time per
+generation.
 
 Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]``
 
@@ -80,10 +81,14 @@ def main() -> None:
     by_case: dict[str, list[dict[str, float]]] = {c: [] for c in cases}
     for (c, _), r in zip(jobs, results, strict=True):
         by_case[c].append(r)
-    print(f"{args.seeds} seeds per case, medians; {time.perf_counter() - t0:.0f} s total, "
-          f"{args.workers} workers")
-    head = (f"{'case':22s} {'best':>6s} {'sel':>6s} {'pop':>6s} {'dist':>7s} {'norm%':>6s} "
-            f"{'area%':>6s} {'free':>5s} {'turn°':>6s} {'ms/gen':>7s} {'cpu ms':>7s}  target")
+    print(
+        f"{args.seeds} seeds per case, medians; {time.perf_counter() - t0:.0f} s total, "
+        f"{args.workers} workers"
+    )
+    head = (
+        f"{'case':22s} {'best':>6s} {'sel':>6s} {'pop':>6s} {'dist':>7s} {'norm%':>6s} "
+        f"{'area%':>6s} {'free':>5s} {'turn°':>6s} {'ms/gen':>7s} {'cpu ms':>7s}  target"
+    )
     print(head)
     for c in cases:
         rs = by_case[c]
@@ -95,13 +100,18 @@ def main() -> None:
         verdict = ""
         if target:
             ok = med("best") >= target[0] and (target[1] is None or med("selected") >= target[1])
-            verdict = ("met" if ok else "MISSED") + f" (best ≥ {target[0]}" + (
-                f", sel ≥ {target[1]})" if target[1] else ")")
+            verdict = (
+                ("met" if ok else "MISSED")
+                + f" (best ≥ {target[0]}"
+                + (f", sel ≥ {target[1]})" if target[1] else ")")
+            )
         free = min(r["free"] for r in rs)
-        print(f"{c:22s} {med('best'):6.3f} {med('selected'):6.3f} {med('population'):6.3f} "
-              f"{med('distance'):7.4f} {100 * med('normalised'):6.2f} {100 * med('area'):6.1f} "
-              f"{'all' if free == 1.0 else 'NO':>5s} {max(r['turn'] for r in rs):6.1f} "
-              f"{med('ms_wall'):7.1f} {med('ms_cpu'):7.1f}  {verdict}")
+        print(
+            f"{c:22s} {med('best'):6.3f} {med('selected'):6.3f} {med('population'):6.3f} "
+            f"{med('distance'):7.4f} {100 * med('normalised'):6.2f} {100 * med('area'):6.1f} "
+            f"{'all' if free == 1.0 else 'NO':>5s} {max(r['turn'] for r in rs):6.1f} "
+            f"{med('ms_wall'):7.1f} {med('ms_cpu'):7.1f}  {verdict}"
+        )
 
 
 if __name__ == "__main__":

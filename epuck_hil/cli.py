@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"epuck-hil {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, module_name in COMMANDS.items():
+    for module_name in COMMANDS.values():
         try:
             module = importlib.import_module(f"epuck_hil.commands.{module_name}")
         except ModuleNotFoundError as err:
@@ -46,11 +46,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def error_exit_code(err: BaseException) -> int | None:
     """Map a known error class to the design's exit code, or None for an unexpected error."""
+    from epuck_hil.bus import BusConfigError
+    from epuck_hil.logreader import LogError
     from firmware_protocol.errors import LinkError, PortError
-
     from learner.errors import LearnerInputError, PlanningError
 
-    if isinstance(err, LearnerInputError):
+    if isinstance(err, (LearnerInputError, LogError, BusConfigError)):
         return exitcodes.BAD_INPUT
     if isinstance(err, PortError):
         return exitcodes.PORT_ERROR

@@ -58,8 +58,13 @@ def plot_learn_result(result: Any, path: str | Path) -> None:
     for demo in result.demos:
         pts = demo.points
         for ax in (ax_demo, ax_best, ax_area, ax_pop):
-            ax.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=2 if ax is ax_demo else 1,
-                    alpha=1.0 if ax is ax_demo else 0.6)
+            ax.plot(
+                pts[:, 0],
+                pts[:, 1],
+                color="tab:blue",
+                lw=2 if ax is ax_demo else 1,
+                alpha=1.0 if ax is ax_demo else 0.6,
+            )
     ax_demo.set_title("demonstration")
     best = result.best_path
     ax_best.plot(best[:, 0], best[:, 1], color="tab:red", lw=2)
@@ -67,20 +72,35 @@ def plot_learn_result(result: Any, path: str | Path) -> None:
     area = result.final_area
     if area is not None and area.mask.ndim == 2:
         g = area.grid
-        extent = (g.origin[0], g.origin[0] + g.shape[0] * g.cell,
-                  g.origin[1], g.origin[1] + g.shape[1] * g.cell)
-        ax_area.imshow(area.mask.T, origin="lower", extent=extent, cmap="Greens", alpha=0.6,
-                       interpolation="nearest")
+        extent = (
+            g.origin[0],
+            g.origin[0] + g.shape[0] * g.cell,
+            g.origin[1],
+            g.origin[1] + g.shape[1] * g.cell,
+        )
+        ax_area.imshow(
+            area.mask.T,
+            origin="lower",
+            extent=extent,
+            cmap="Greens",
+            alpha=0.6,
+            interpolation="nearest",
+        )
         ax_area.set_title(f"final distribution area ({100 * area.fraction:.1f}% of the arena)")
     for p in result.final_population:
         ax_pop.plot(p[:, 0], p[:, 1], color="0.4", lw=0.6, alpha=0.6)
     ax_pop.set_title(f"last population ({len(result.final_population)} paths)")
     gens = [h.generation for h in result.history]
     ax_curve.plot(gens, [h.best for h in result.history], label="best", color="tab:red")
-    ax_curve.plot(gens, [h.mean_selected for h in result.history], label="mean of selected",
-                  color="tab:green")
-    ax_curve.plot(gens, [h.mean_population for h in result.history], label="mean of population",
-                  color="tab:gray")
+    ax_curve.plot(
+        gens, [h.mean_selected for h in result.history], label="mean of selected", color="tab:green"
+    )
+    ax_curve.plot(
+        gens,
+        [h.mean_population for h in result.history],
+        label="mean of population",
+        color="tab:gray",
+    )
     ax_curve.set_xlabel("generation")
     ax_curve.set_ylabel("fitness")
     ax_curve.set_ylim(0, 1.02)

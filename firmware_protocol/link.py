@@ -965,11 +965,12 @@ class EpuckLink:
             ur.update(right)
         elif self._candidate is not None and self._consistent(self._candidate, sample):
             candidate = self._candidate
-            if self._near_zero(prev, candidate):
-                self._counted_reset(candidate, from_banner=self._reset_pending)
-            elif self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
-                ul.update(candidate.left)  # real motion: the earlier sample was a late reply
+            if self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
+                # real motion: the TV remote drove the wheels, or the last sample was a late reply
+                ul.update(candidate.left)
                 ur.update(candidate.right)
+            elif self._near_zero(prev, candidate):
+                self._counted_reset(candidate, from_banner=self._reset_pending)
             else:
                 self.stats.discontinuities += 1
                 ul.reset(candidate.left, unwrapped=ul.value)

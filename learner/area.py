@@ -1,4 +1,5 @@
-"""The distribution area p(x|D^se): the selected paths rasterised, filled between them, dilated, freed.
+"""The distribution area p(x|D^se): the selected paths rasterised, filled between them, dilated,
+freed.
 
 Construction (paper Section II.C with the paper-notes readings):
 
@@ -9,7 +10,8 @@ Construction (paper Section II.C with the paper-notes readings):
    ``envelope="tube"`` (or m > 2): the rasterised paths alone;
 3. dilate by ``dilation`` units (Euclidean distance transform), intersect with the free cells of the
    arena (cell centres outside every obstacle);
-4. the distance field outside the area (``distance_transform_edt``, in units) is the impedance used by
+4. the distance field outside the area (``distance_transform_edt``, in units) is the impedance used
+by
    the mutation test; it is 0 inside.
 
 A point's cell is the cell that contains it; points outside the grid are outside the area with an
@@ -30,7 +32,8 @@ MAX_CELLS = 4_000_000
 
 
 class Grid:
-    """A regular grid over the arena bounds: ``origin`` (m,), ``cell`` size, ``shape``, free mask."""
+    """A regular grid over the arena bounds: ``origin`` (m,), ``cell`` size, ``shape``, free
+    mask."""
 
     def __init__(self, arena: Arena, cell: float) -> None:
         lo, hi = arena.bounds[:, 0], arena.bounds[:, 1]
@@ -46,7 +49,9 @@ class Grid:
         self.free = arena.points_free(centers.reshape(-1, arena.dim)).reshape(self.shape)
         self._inv = 1.0 / self.cell
         self._shape_arr = np.array(self.shape)
-        self._strides = np.array([int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))])
+        self._strides = np.array(
+            [int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))]
+        )
 
     def flat_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index, inside-grid mask) of points (…, m); outside points get index 0."""
@@ -105,7 +110,8 @@ class DistributionArea:
         dilation: float,
         envelope: str = "filled",
     ) -> DistributionArea:
-        """The area of the selected paths (B, R, m): rasterise, fill (envelope), dilate, intersect free."""
+        """The area of the selected paths (B, R, m): rasterise, fill (envelope), dilate, intersect
+        free."""
         raw = grid.rasterise(paths)
         if envelope == "filled" and raw.ndim == 2:
             raw = ndimage.binary_fill_holes(raw)

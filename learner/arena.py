@@ -1,6 +1,8 @@
-"""The arena: bounds and obstacles (circle/sphere, box, 2-D polygon), TOML loading, exact collision checks.
+"""The arena: bounds and obstacles (circle/sphere, box, 2-D polygon), TOML loading, exact collision
+checks.
 
-Obstacles are closed sets: a point on an obstacle's boundary collides. Every check is vectorised over
+Obstacles are closed sets: a point on an obstacle's boundary collides. Every check is vectorised
+over
 points or segments and exact for the three shapes (no sampling along segments), with an optional
 ``margin`` that inflates each obstacle (circles exactly; boxes by their bounding box, which is
 conservative; polygons exactly, by the distance to their edges). Bounds are never inflated.
@@ -58,7 +60,8 @@ Obstacle = Circle | Box | Polygon
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points p to segments a-b, broadcast over leading axes (last axis = coordinates)."""
+    """Distance from points p to segments a-b, broadcast over leading axes (last axis =
+    coordinates)."""
     d = b - a
     dd = (d * d).sum(-1)
     t = ((p - a) * d).sum(-1) / np.where(dd > 0, dd, 1.0)
@@ -94,7 +97,9 @@ class Arena:
         boxes = [o for o in self.obstacles if isinstance(o, Box)]
         self._polygons = [o for o in self.obstacles if isinstance(o, Polygon)]
         if self._polygons and m != 2:
-            raise ArenaFormatError(f"{source}: polygon obstacles need a 2-D arena, this one is {m}-D")
+            raise ArenaFormatError(
+                f"{source}: polygon obstacles need a 2-D arena, this one is {m}-D"
+            )
         self._centers = np.array([c.center for c in circles], dtype=float).reshape(-1, m)
         self._radii = np.array([c.radius for c in circles], dtype=float)
         self._box_lo = np.array([x.min for x in boxes], dtype=float).reshape(-1, m)
@@ -126,7 +131,8 @@ class Arena:
 
     @classmethod
     def around(cls, demos: Sequence[object], pad: float = 0.1) -> Arena:
-        """The bounding box of the demonstrations' points, padded by ``pad`` of its extent per side."""
+        """The bounding box of the demonstrations' points, padded by ``pad`` of its extent per
+        side."""
         pts = np.vstack([np.asarray(getattr(d, "points", d), dtype=float) for d in demos])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         extent = hi - lo
@@ -192,7 +198,8 @@ class Arena:
         return hit
 
     def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Boolean array: segments a→b (…, m each) inside the bounds and touching no obstacle (exact)."""
+        """Boolean array: segments a→b (…, m each) inside the bounds and touching no obstacle
+        (exact)."""
         pa = self._as_points(a)
         pb = self._as_points(b)
         shape = np.broadcast_shapes(pa.shape, pb.shape)[:-1]
@@ -264,7 +271,8 @@ class Arena:
         return self.segments_free(p[:, :-1], p[:, 1:], margin).all(axis=1)
 
     def validate_endpoints(self, start: np.ndarray, goal: np.ndarray) -> None:
-        """Raise ArenaFormatError if the start or the goal is outside the bounds or inside an obstacle."""
+        """Raise ArenaFormatError if the start or the goal is outside the bounds or inside an
+        obstacle."""
         for label, point in (("start", start), ("goal", goal)):
             p = np.asarray(point, dtype=float)
             if p.shape != (self.dim,):
@@ -298,7 +306,7 @@ def _number_list(value: object, where: str, length: int | None = None) -> np.nda
 def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
     if not isinstance(spec, dict) or len(spec) != 1:
         raise ArenaFormatError(f"{where}: expected exactly one of circle, box, polygon")
-    (kind, value), = spec.items()
+    ((kind, value),) = spec.items()
     if kind == "circle":
         if not isinstance(value, dict) or set(value) != {"center", "radius"}:
             raise ArenaFormatError(f"{where}.circle: expected {{ center = [...], radius = r }}")
@@ -321,7 +329,9 @@ def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
         if not isinstance(value, list) or len(value) < 3:
             raise ArenaFormatError(f"{where}.polygon: expected at least 3 [x, y] vertices")
         verts = np.array([_number_list(v, f"{where}.polygon[{i}]", 2) for i, v in enumerate(value)])
-        area2 = np.sum(verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1])
+        area2 = np.sum(
+            verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1]
+        )
         if abs(area2) == 0:
             raise ArenaFormatError(f"{where}.polygon: the vertices enclose no area")
         return Polygon(verts)
@@ -329,7 +339,8 @@ def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
 
 
 def arena_from_dict(doc: dict[str, object], source: str = "arena") -> Arena:
-    """Build an arena from the parsed TOML layout (``bounds`` and ``obstacles``), with field-named errors."""
+    """Build an arena from the parsed TOML layout (``bounds`` and ``obstacles``), with field-named
+    errors."""
     unknown = set(doc) - {"bounds", "obstacles"}
     if unknown:
         raise ArenaFormatError(f"{source}: unknown field {sorted(unknown)[0]!r}")

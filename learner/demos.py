@@ -1,4 +1,5 @@
-"""Demonstrations: the built-in patterns of the paper's Section III, CSV/JSON loaders, arc-length resampling.
+"""Demonstrations: the built-in patterns of the paper's Section III, CSV/JSON loaders, arc-length
+resampling.
 
 A demonstration is a path ``points`` of shape ``(n, m)`` (n ≥ 2 points, m ≥ 2 dimensions); its first
 and last points are the start and the goal.
@@ -51,7 +52,8 @@ __all__ = [
 
 @dataclass(frozen=True, eq=False)
 class Demonstration:
-    """A demonstrated path: ``points`` (n, m) float array, a name, its units, an optional arena hint."""
+    """A demonstrated path: ``points`` (n, m) float array, a name, its units, an optional arena
+    hint."""
 
     points: np.ndarray
     name: str = "demo"
@@ -86,11 +88,14 @@ class Demonstration:
 
 
 def validate_points(points: object, where: str = "demo") -> np.ndarray:
-    """Return ``points`` as a finite (n, m) float array with at least two distinct points, or raise."""
+    """Return ``points`` as a finite (n, m) float array with at least two distinct points, or
+    raise."""
     try:
         pts = np.array(points, dtype=float)
     except (TypeError, ValueError) as err:
-        raise DemoFormatError(f"{where}: points are not an (n, m) array of numbers ({err})") from err
+        raise DemoFormatError(
+            f"{where}: points are not an (n, m) array of numbers ({err})"
+        ) from err
     if pts.ndim != 2:
         raise DemoFormatError(f"{where}: points must be an (n, m) array, got shape {pts.shape}")
     if pts.shape[0] == 0:
@@ -136,7 +141,8 @@ def resample_arc_length(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def resample_batch(paths: np.ndarray, n: int) -> np.ndarray:
-    """Resample a batch of polylines (B, R, m) to (B, n, m) equally spaced by arc length, vectorised."""
+    """Resample a batch of polylines (B, R, m) to (B, n, m) equally spaced by arc length,
+    vectorised."""
     paths = np.asarray(paths, dtype=float)
     b, r, m = paths.shape
     seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2))  # (B, R-1)
@@ -164,7 +170,7 @@ def resample_batch(paths: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-# --- built-in patterns -----------------------------------------------------------------------------
+# --- built-in patterns ----------------------------------------------------------------------------
 
 
 def _sine() -> np.ndarray:
@@ -196,7 +202,8 @@ BUILTIN_DEMOS: tuple[str, ...] = tuple(_BUILTINS)
 
 
 def builtin_demo(name: str) -> Demonstration:
-    """Return the built-in demonstration ``name`` (one of :data:`BUILTIN_DEMOS`) with its arena hint."""
+    """Return the built-in demonstration ``name`` (one of :data:`BUILTIN_DEMOS`) with its arena
+    hint."""
     try:
         make, bounds = _BUILTINS[name]
     except KeyError:
@@ -212,11 +219,12 @@ def resolve_demonstration(name_or_path: str | Path) -> Demonstration:
     return load_demonstration(name_or_path)
 
 
-# --- loaders ---------------------------------------------------------------------------------------
+# --- loaders --------------------------------------------------------------------------------------
 
 
 def load_demonstration(path: str | Path) -> Demonstration:
-    """Load a demonstration from a CSV or JSON file (by suffix; ``.json`` is JSON, anything else CSV)."""
+    """Load a demonstration from a CSV or JSON file (by suffix; ``.json`` is JSON, anything else
+    CSV)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")

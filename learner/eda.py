@@ -139,7 +139,8 @@ def generate_population(
     bias_points: np.ndarray | None = None,
     bias_sigma: float = 0.0,
 ) -> tuple[np.ndarray, PlanStats]:
-    """N smoothed, collision-free paths (N', path_points, m) from PRRT-Connect (N' ≤ N if some fail)."""
+    """N smoothed, collision-free paths (N', path_points, m) from PRRT-Connect (N' ≤ N if some
+    fail)."""
     p = ctx.params
     want = p.population
     planned = want + math.ceil(want * p.oversample)
@@ -272,7 +273,8 @@ def _first_smooth(
 
 
 def _finalise_path(ctx: _Context, path: np.ndarray) -> np.ndarray:
-    """Make sure the returned path meets the smoothness bound, staying free; else return it as is."""
+    """Make sure the returned path meets the smoothness bound, staying free; else return it as
+    is."""
     p = ctx.params
     check = resample_arc_length(path, 200)
     if max_turn_deg(check) <= p.max_turn:
@@ -384,9 +386,13 @@ def learn(
         # Estimate the distribution area of the selected for the next generation.
         if p.improved and p.tighten > 0:
             spread = _spread(selected, p.resample_points)
-            dilation = float(np.clip(p.tighten * spread, p.min_dilation, max(p.dilation, p.min_dilation)))
+            dilation = float(
+                np.clip(p.tighten * spread, p.min_dilation, max(p.dilation, p.min_dilation))
+            )
             ell = p.impedance_scale * dilation / max(p.dilation, p.min_dilation)
-        area = DistributionArea.from_paths(selected, ctx.grid, dilation=dilation, envelope=p.envelope)
+        area = DistributionArea.from_paths(
+            selected, ctx.grid, dilation=dilation, envelope=p.envelope
+        )
         if p.improved:
             elites = selected[:n_elites]
             elite_fit = sel_fit[:n_elites]

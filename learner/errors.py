@@ -8,7 +8,8 @@ class LearnerError(Exception):
 
 
 class LearnerInputError(LearnerError, ValueError):
-    """A demonstration, arena or parameter that cannot be used; the message names file, line or field."""
+    """A demonstration, arena or parameter that cannot be used; the message names file, line or
+    field."""
 
 
 class DemoFormatError(LearnerInputError):

@@ -1,8 +1,12 @@
-"""Learner parameters: every open point of the paper (docs/paper-notes.md) as a named, validated field.
+"""Learner parameters: every open point of the paper (docs/paper-notes.md) as a named, validated
+field.
 
-``mode="paper"`` runs the paper's loop only (Fig. 1: evaluate, select M, estimate the area, generate N
-with PRRT-Connect; no elitism, fixed area dilation and impedance scale, no sampling bias, no gene-level
-step). ``mode="improved"`` (default) keeps that loop and adds the mechanisms of the paper's Section IV
+``mode="paper"`` runs the paper's loop only (Fig. 1: evaluate, select M, estimate the area,
+generate N
+with PRRT-Connect; no elitism, fixed area dilation and impedance scale, no sampling bias, no
+gene-level
+step). ``mode="improved"`` (default) keeps that loop and adds the mechanisms of the paper's Section
+IV
 ("the next step"): elitism, an area that tightens as the selected paths converge, Rand_Config biased
 toward the selected paths, and a gene-level refinement of the selected chromosomes. The fields under
 "improved mode" are ignored in paper mode.
@@ -34,18 +38,22 @@ class LearnerParameters:
     - ``step`` = 0.1 units: the Extend length of PRRT-Connect.
     - ``resample_points`` = 100: both paths are resampled to this many points by arc length (eq. 1).
     - ``weights`` = None: the diagonal of W in eq. 1 (None = identity).
-    - ``sigma_rule`` = ``"std"``: Σ of Rand_Config is the standard deviation (``"variance"``: Σ is the
+    - ``sigma_rule`` = ``"std"``: Σ of Rand_Config is the standard deviation (``"variance"``: Σ is
+      the
       variance, std = √Σ).
     - ``extend_from`` = ``"sample"``: Extend grows the node of Γa nearest to q_rand (standard RRT);
       ``"other-tree"``: the node of Γa nearest to Γb (the paper's literal reading).
     - ``grid`` = 0.025 units: cell of the distribution-area raster.
     - ``dilation`` = 0.1 units: the envelope of the selected paths is dilated by this radius.
-    - ``envelope`` = ``"filled"``: fill the region between the selected paths; ``"tube"``: paths only.
+    - ``envelope`` = ``"filled"``: fill the region between the selected paths; ``"tube"``: paths
+      only.
     - ``impedance_scale`` ℓ = 1.0 units: Acceptance = exp(−distance to the area / ℓ).
-    - ``mutation_probability`` P_m = 0.5: a node outside the area is accepted iff u > P_m, u ~ U(0, A).
+    - ``mutation_probability`` P_m = 0.5: a node outside the area is accepted iff u > P_m, u ~ U(0,
+      A).
     - ``smoothing`` = 0.25 units: standard deviation (arc length) of the Gaussian smoothing of each
       generated path; 0 disables it.
-    - ``generations`` = 36: the maximum number of generations (populations evaluated, the first included).
+    - ``generations`` = 36: the maximum number of generations (populations evaluated, the first
+      included).
     - ``target_fitness`` = None: stop once the best fitness reaches it.
     - ``stall`` = None: stop after this many generations without a better best fitness.
 
@@ -53,9 +61,11 @@ class LearnerParameters:
 
     - ``max_iterations`` = 4000: PRRT-Connect iteration cap per planner.
     - ``clearance`` = 0.05 units: the planner keeps this distance from obstacles, so that smoothing
-      (which moves the path by less) stays free; set to 0 near a start or goal closer to an obstacle.
+      (which moves the path by less) stays free; set to 0 near a start or goal closer to an
+      obstacle.
     - ``path_points`` = 200: every chromosome is stored as this many points, equally spaced.
-    - ``oversample`` = 0.2: plan N·(1 + oversample) paths in lockstep and keep the first N to finish.
+    - ``oversample`` = 0.2: plan N·(1 + oversample) paths in lockstep and keep the first N to
+      finish.
     - ``speculation`` = 4: iterations evaluated per lockstep step (exact, see learner.prrt).
     - ``max_turn`` = 10 degrees: smoothness bound of the returned path (200-point resampling) and of
       refined paths.
@@ -67,8 +77,10 @@ class LearnerParameters:
       distance to the best one), within [``min_dilation``, ``dilation``]; ℓ shrinks in proportion.
       0 keeps the paper's fixed dilation.
     - ``min_dilation`` = 0.05 units.
-    - ``bias`` = 0.5: probability that q_rand is a point of a selected path (plus N(0, (dilation/2)²)).
-    - ``refine_steps`` = 4, ``refine_offspring`` = 8, ``refine_modes`` = 12, ``refine_sigma`` = 0.05:
+    - ``bias`` = 0.5: probability that q_rand is a point of a selected path (plus N(0,
+      (dilation/2)²)).
+    - ``refine_steps`` = 6, ``refine_offspring`` = 8, ``refine_modes`` = 12, ``refine_sigma`` =
+      0.05:
       gene-level refinement, a (1+λ) evolution strategy per selected path on the waypoints: λ smooth
       perturbations (sine modes 1…K of the arc length, amplitude ∝ 1/k, per-path step size adapted
       by success), accepted only if collision-free, smooth, and fitter. ``refine_local`` = 0.5: the
@@ -105,7 +117,7 @@ class LearnerParameters:
     tighten: float = 1.5
     min_dilation: float = 0.05
     bias: float = 0.5
-    refine_steps: int = 4
+    refine_steps: int = 6
     refine_offspring: int = 8
     refine_modes: int = 12
     refine_sigma: float = 0.05
@@ -128,7 +140,8 @@ class LearnerParameters:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> LearnerParameters:
-        """Build from a mapping; unknown names and bad values raise ParameterError naming the field."""
+        """Build from a mapping; unknown names and bad values raise ParameterError naming the
+        field."""
         names = {f.name for f in dataclasses.fields(cls)}
         for key in data:
             if key not in names:
@@ -192,21 +205,33 @@ def _validate(p: LearnerParameters) -> None:
     for name in non_negative:
         v = getattr(p, name)
         need(_is_num(v) and v >= 0, name, "must be a number ≥ 0")
-    need(_is_num(p.mutation_probability) and 0 <= p.mutation_probability <= 1,
-         "mutation_probability", "must be in [0, 1]")
+    need(
+        _is_num(p.mutation_probability) and 0 <= p.mutation_probability <= 1,
+        "mutation_probability",
+        "must be in [0, 1]",
+    )
     need(_is_num(p.bias) and 0 <= p.bias <= 1, "bias", "must be in [0, 1]")
     need(_is_num(p.refine_local) and 0 <= p.refine_local <= 1, "refine_local", "must be in [0, 1]")
     need(_is_num(p.max_turn) and 0 < p.max_turn <= 180, "max_turn", "must be in (0, 180] degrees")
     if p.target_fitness is not None:
-        need(_is_num(p.target_fitness) and 0 < p.target_fitness <= 1,
-             "target_fitness", "must be in (0, 1] or None")
+        need(
+            _is_num(p.target_fitness) and 0 < p.target_fitness <= 1,
+            "target_fitness",
+            "must be in (0, 1] or None",
+        )
     if p.stall is not None:
         need(_is_int(p.stall) and p.stall >= 1, "stall", "must be an integer ≥ 1 or None")
     if p.elites is not None:
-        need(_is_int(p.elites) and 0 <= p.elites <= p.selected,
-             "elites", f"must be an integer in [0, selected={p.selected}] or None")
+        need(
+            _is_int(p.elites) and 0 <= p.elites <= p.selected,
+            "elites",
+            f"must be an integer in [0, selected={p.selected}] or None",
+        )
     if p.weights is not None:
-        ok = isinstance(p.weights, tuple) and len(p.weights) >= 1 and all(
-            _is_num(w) and w >= 0 for w in p.weights
-        ) and any(w > 0 for w in p.weights)
+        ok = (
+            isinstance(p.weights, tuple)
+            and len(p.weights) >= 1
+            and all(_is_num(w) and w >= 0 for w in p.weights)
+            and any(w > 0 for w in p.weights)
+        )
         need(ok, "weights", "must be a tuple of numbers ≥ 0 (the diagonal of W), not all 0")

@@ -7,14 +7,16 @@ Rand_Config (Fig. 3)
     q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root
     (the smallest distance of any node of Γa to it). ``sigma_rule="std"`` (default) uses Σ as the
     standard deviation, ``"variance"`` as the variance (std √Σ). With ``bias > 0`` (improved mode)
-    q_rand is instead, with probability ``bias``, a point of the selected paths plus N(0, bias_sigma²).
+    q_rand is instead, with probability ``bias``, a point of the selected paths plus N(0,
+    bias_sigma²).
 Extend (Fig. 4)
     q_tentative = q_near + step·(q_rand − q_near)/‖q_rand − q_near‖ (or q_rand itself if closer),
     where q_near is the node of Γa nearest to q_rand (``extend_from="sample"``, standard RRT) or the
     node of Γa nearest to Γb (``extend_from="other-tree"``, the paper's literal reading).
     Inside the distribution area it is accepted; outside, Impedance = distance to the area,
     Acceptance = exp(−Impedance/ℓ), u ~ U(0, Acceptance), accepted iff u > P_m (mutation).
-    Whatever the area says, a node outside the bounds or a segment q_near→q_tentative that touches an
+    Whatever the area says, a node outside the bounds or a segment q_near→q_tentative that touches
+    an
     obstacle (inflated by ``clearance``) is rejected (Trapped): no node or segment ever enters one.
 Connect
     the accepted node joins Γa with parent q_near.
@@ -49,7 +51,8 @@ def mutation_accepts(
     impedance_scale: float = 1.0,
     mutation_probability: float = 0.5,
 ) -> np.ndarray:
-    """Fig. 4's test: Acceptance = exp(−impedance/ℓ); u = uniform·Acceptance ~ U(0, A); accept iff u > P_m."""
+    """Fig. 4's test: Acceptance = exp(−impedance/ℓ); u = uniform·Acceptance ~ U(0, A); accept iff
+    u > P_m."""
     acceptance = np.exp(-np.asarray(impedance, dtype=float) / impedance_scale)
     return np.asarray(uniform) * acceptance > mutation_probability
 
@@ -119,10 +122,15 @@ def plan_paths(
     roots = np.stack((start, goal))
     cap = 256
     nodes = np.full((n_trees, cap, m), _FAR)
-    norms = np.full((n_trees, cap), m * _FAR * _FAR)
     parent = np.full((n_trees, cap), -1, dtype=np.int64)
     nodes[0::2, 0] = start
     nodes[1::2, 0] = goal
+    # Nearest-node searches run in float32 on a transposed copy (half the memory traffic; the
+    # nodes themselves stay float64): score = |x|² − 2 x·q, whose argmin is the nearest node.
+    nodes_t = np.full((n_trees, m, cap), _FAR, dtype=np.float32)
+    norms = np.full((n_trees, cap), m * _FAR * _FAR, dtype=np.float32)
+    nodes_t[0::2, :, 0] = start
+    nodes_t[1::2, :, 0] = goal
     norms[0::2, 0] = start @ start
     norms[1::2, 0] = goal @ goal
     size = np.ones(n_trees, dtype=np.int64)
@@ -140,14 +148,20 @@ def plan_paths(
     reach_tol = step * (1.0 + 1e-9)
 
     def add(planners: np.ndarray, trees: np.ndarray, q: np.ndarray, near: np.ndarray) -> np.ndarray:
-        nonlocal nodes, norms, parent, cap
+        nonlocal nodes, nodes_t, norms, parent, cap
         pos = size[trees]
         if int(pos.max()) + 1 > cap:
             nodes = np.concatenate((nodes, np.full((n_trees, cap, m), _FAR)), axis=1)
-            norms = np.concatenate((norms, np.full((n_trees, cap), m * _FAR * _FAR)), axis=1)
+            nodes_t = np.concatenate(
+                (nodes_t, np.full((n_trees, m, cap), _FAR, dtype=np.float32)), axis=2
+            )
+            norms = np.concatenate(
+                (norms, np.full((n_trees, cap), m * _FAR * _FAR, dtype=np.float32)), axis=1
+            )
             parent = np.concatenate((parent, np.full((n_trees, cap), -1, dtype=np.int64)), axis=1)
             cap *= 2
         nodes[trees, pos] = q
+        nodes_t[trees, :, pos] = q
         norms[trees, pos] = (q * q).sum(axis=1)
         parent[trees, pos] = near
         size[trees] = pos + 1
@@ -165,14 +179,13 @@ def plan_paths(
         """
         other = trees ^ 1
         kb = int(size[other].max())
-        tree_b = nodes[other, :kb]
-        d2 = norms[other, :kb] - 2.0 * np.matmul(tree_b, q[:, :, None])[:, :, 0]
+        q32 = q.astype(np.float32)
+        d2 = norms[other, :kb] - 2.0 * np.matmul(q32[:, None, :], nodes_t[other, :, :kb])[:, 0]
         hidden = np.flatnonzero(hide >= 0)
         if hidden.size:
             d2[hidden, hide[hidden]] = np.inf
         jb = d2.argmin(axis=1)  # |q|² is common to a row: irrelevant to the argmin
-        rows = np.arange(len(q))
-        qb = tree_b[rows, jb]
+        qb = nodes[other, jb]
         db = np.sqrt(((qb - q) ** 2).sum(axis=1))
         t = trees & 1
         if extend_from != "sample":
@@ -222,16 +235,17 @@ def plan_paths(
             if cols.size == 0:
                 continue
             tr = trees[:, cols[0]]
-            kt = int(size[tr].max())
-            tree = nodes[tr, :kt]
             if extend_from == "sample":
-                q = q_rand[:, cols]
-                score = norms[tr, None, :kt] - 2.0 * np.matmul(q, tree.transpose(0, 2, 1))
+                kt = int(size[tr].max())
+                q = q_rand[:, cols].astype(np.float32)
+                score = np.matmul(q, nodes_t[tr, :, :kt])
+                score *= -2.0
+                score += norms[tr, None, :kt]
                 idx = score.argmin(axis=2)
             else:
                 idx = np.repeat(pair[active, tr & 1][:, None], cols.size, axis=1)
             near[:, cols] = idx
-            q_near[:, cols] = tree[rows[:, None], idx]
+            q_near[:, cols] = nodes[tr[:, None], idx]
         v = q_rand - q_near
         dist = np.sqrt((v * v).sum(axis=2))
         scale = np.where(dist > step, step / np.where(dist > 0, dist, 1.0), 1.0)
@@ -253,8 +267,10 @@ def plan_paths(
                 ok = flat_ok.reshape(n, spec)
         has = ok.any(axis=1)
         j1 = ok.argmax(axis=1)
-        consumed = np.where(has, np.minimum(j1 + 2, spec), spec) if keep_second else np.where(
-            has, j1 + 1, spec
+        consumed = (
+            np.where(has, np.minimum(j1 + 2, spec), spec)
+            if keep_second
+            else np.where(has, j1 + 1, spec)
         )
         # First accepted extension, and the one after it (other tree) when kept.
         w = np.flatnonzero(has)
@@ -287,6 +303,7 @@ def plan_paths(
                 r2 = n1 + undo
                 t2, p2 = tr[r2], pos[r2]
                 nodes[t2, p2] = _FAR
+                nodes_t[t2, :, p2] = _FAR
                 norms[t2, p2] = m * _FAR * _FAR
                 parent[t2, p2] = -1
                 size[t2] = p2

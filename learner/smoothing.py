@@ -1,9 +1,11 @@
 """Smoothing of generated paths: endpoints exact, never outside free space; smoothness measures.
 
-A PRRT-Connect path is a jagged chain of ``step``-long segments. :func:`smooth_paths` (vectorised over
+A PRRT-Connect path is a jagged chain of ``step``-long segments. :func:`smooth_paths` (vectorised
+over
 the population):
 
-1. resamples each path densely by arc length (spacing ≤ step/2, so a resampled chord cuts a corner of
+1. resamples each path densely by arc length (spacing ≤ step/2, so a resampled chord cuts a corner
+of
    the planned chain by at most step/4, which the planner's clearance covers);
 2. low-pass filters its deviation from the start→goal chord: a Gaussian of standard deviation
    ``length`` units of arc length, applied as a sine transform (DST-I), i.e. with odd reflection at
@@ -42,7 +44,8 @@ def pad_paths(paths: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def smooth_batch(paths: np.ndarray, length: np.ndarray | float) -> np.ndarray:
-    """Gaussian low-pass (std ``length`` units of arc length, per path) of uniformly resampled paths.
+    """Gaussian low-pass (std ``length`` units of arc length, per path) of uniformly resampled
+    paths.
 
     ``paths`` (B, K, m) must be equally spaced by arc length; endpoints are kept exactly.
     """
@@ -133,7 +136,12 @@ def smooth_paths(
     dense = resample_batch(raw, dense_n)
     if shortcut_rounds and rng is not None:
         dense = shortcut_batch(
-            dense, arena, rng, rounds=shortcut_rounds, window=shortcut_window, margin=margin,
+            dense,
+            arena,
+            rng,
+            rounds=shortcut_rounds,
+            window=shortcut_window,
+            margin=margin,
             area=area,
         )
         dense = resample_batch(dense, dense_n)

@@ -1,1 +1,1 @@
-"""Sub-commands of the ``epuck-hil`` CLI: each module has ``add_parser(subparsers)`` and ``run(args)``."""
+"""Sub-commands of ``epuck-hil``: each module has ``add_parser(subparsers)`` and ``run(args)``."""

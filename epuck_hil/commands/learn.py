@@ -1,4 +1,5 @@
-"""``epuck-hil learn``: learning alone (no robot, no bus): progress on stderr, JSON and a plot on request."""
+"""``epuck-hil learn``: learning alone (no robot, no bus): progress on stderr, JSON and a plot on
+request."""
 
 from __future__ import annotations
 
@@ -15,17 +16,29 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
         "learn",
         help="learn a demonstrated path with the EDA + PRRT-Connect (no robot)",
         description="Learn a path imitating the demonstration(s) with the paper's chromosome-level "
-                    "EDA and PRRT-Connect. One progress line per generation on stderr.",
+        "EDA and PRRT-Connect. One progress line per generation on stderr.",
     )
-    parser.add_argument("--demo", action="append", required=True, metavar="NAME|FILE",
-                        help="demonstration: sine, inverse-w, inverse-l, or a CSV/JSON file "
-                             "(repeat for several; fitness is the mean over them)")
-    parser.add_argument("--arena", metavar="FILE",
-                        help="arena TOML (bounds and obstacles); default: the built-in pattern's "
-                             "arena, or the demonstrations' bounding box padded by 10%% per side")
-    parser.add_argument("--mode", choices=["paper", "improved"], default="improved",
-                        help="paper: faithful to the paper; improved (default): elitism, a "
-                             "tightening area, biased sampling and gene-level refinement")
+    parser.add_argument(
+        "--demo",
+        action="append",
+        required=True,
+        metavar="NAME|FILE",
+        help="demonstration: sine, inverse-w, inverse-l, or a CSV/JSON file "
+        "(repeat for several; fitness is the mean over them)",
+    )
+    parser.add_argument(
+        "--arena",
+        metavar="FILE",
+        help="arena TOML (bounds and obstacles); default: the built-in pattern's "
+        "arena, or the demonstrations' bounding box padded by 10%% per side",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=["paper", "improved"],
+        default="improved",
+        help="paper: faithful to the paper; improved (default): elitism, a "
+        "tightening area, biased sampling and gene-level refinement",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--generations", type=int, default=None, help="generations (default 36)")
     parser.add_argument("--population", type=int, default=None, help="paths per generation N (50)")
@@ -45,17 +58,26 @@ def run(args: argparse.Namespace) -> int:
 
     demos = [resolve_demonstration(d) for d in args.demo]
     arena = load_arena(args.arena) if args.arena else None
-    overrides = {k: v for k, v in (("generations", args.generations),
-                                   ("population", args.population),
-                                   ("selected", args.selected)) if v is not None}
+    overrides = {
+        k: v
+        for k, v in (
+            ("generations", args.generations),
+            ("population", args.population),
+            ("selected", args.selected),
+        )
+        if v is not None
+    }
     params = LearnerParameters.from_dict({"mode": args.mode, **overrides})
 
     def progress(stats: GenerationStats) -> None:
         if not args.quiet:
-            print(f"generation {stats.generation:3d}: best {stats.best:.3f} "
-                  f"selected {stats.mean_selected:.3f} population {stats.mean_population:.3f} "
-                  f"area {100 * stats.area_fraction:.1f}% {stats.elapsed_ms:.0f} ms",
-                  file=sys.stderr, flush=True)
+            print(
+                f"generation {stats.generation:3d}: best {stats.best:.3f} "
+                f"selected {stats.mean_selected:.3f} population {stats.mean_population:.3f} "
+                f"area {100 * stats.area_fraction:.1f}% {stats.elapsed_ms:.0f} ms",
+                file=sys.stderr,
+                flush=True,
+            )
 
     result = learn(demos, arena, params, seed=args.seed, on_generation=progress)
     if args.plot:
@@ -69,8 +91,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.to_json()))
     else:
-        print(f"best fitness {result.best_fitness:.4f}, mean distance {result.mean_distance:.4f} "
-              f"units ({100 * result.normalised_distance:.2f}% of the demo's length), "
-              f"{len(result.history)} generations, collision-free {result.collision_free}, "
-              f"{result.elapsed_s:.2f} s", file=sys.stderr)
+        print(
+            f"best fitness {result.best_fitness:.4f}, mean distance {result.mean_distance:.4f} "
+            f"units ({100 * result.normalised_distance:.2f}% of the demo's length), "
+            f"{len(result.history)} generations, collision-free {result.collision_free}, "
+            f"{result.elapsed_s:.2f} s",
+            file=sys.stderr,
+        )
     return exitcodes.OK

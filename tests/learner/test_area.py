@@ -1,4 +1,5 @@
-"""Distribution area: rasterise, fill between paths, dilate, intersect free space, distance field."""
+"""Distribution area: rasterise, fill between paths, dilate, intersect free space, distance
+field."""
 
 from __future__ import annotations
 
@@ -54,4 +55,5 @@ def test_area_excludes_obstacles():
     assert not area.contains(np.array([[2.0, 0.0], [2.1, 0.05]])).any()
     assert area.contains(np.array([[2.0, 0.25]])).all()
     assert DistributionArea.everywhere(grid).fraction == pytest.approx(
-        1 - np.pi * 0.15**2 / 8, abs=0.002)
+        1 - np.pi * 0.15**2 / 8, abs=0.002
+    )

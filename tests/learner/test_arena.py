@@ -41,16 +41,26 @@ def test_load_design_example(tmp_path):
         ("obstacles = []", "bounds: missing"),
         ("bounds = [[0, 1], [2, 1]]", r"bounds\[1\]: min 2.0 must be < max 1.0"),
         ("bounds = [[0, 1], [0, 'a']]", r"bounds\[1\]: expected a list of numbers"),
-        ("bounds = [[0, 1], [0, 1]]\n[[obstacles]]\ncircle = { center = [0.5], radius = 1 }",
-         r"obstacles\[0\]\.circle\.center: expected 2 numbers"),
-        ("bounds = [[0, 1], [0, 1]]\n[[obstacles]]\ncircle = { center = [0.5, 0.5], radius = -1 }",
-         r"obstacles\[0\]\.circle\.radius: must be a positive number"),
-        ("bounds = [[0, 1], [0, 1]]\n[[obstacles]]\nbox = { min = [0.5, 0.5], max = [0.4, 0.6] }",
-         r"obstacles\[0\]\.box: min must be < max"),
-        ("bounds = [[0, 1], [0, 1]]\n[[obstacles]]\npolygon = [[0, 0], [1, 1]]",
-         r"obstacles\[0\]\.polygon: expected at least 3"),
-        ("bounds = [[0, 1], [0, 1], [0, 1]]\n[[obstacles]]\npolygon = [[0, 0], [1, 1], [1, 0]]",
-         "polygons need a 2-D arena"),
+        (
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\ncircle = { center = [0.5], radius = 1 }",
+            r"obstacles\[0\]\.circle\.center: expected 2 numbers",
+        ),
+        (
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\ncircle = { center = [0.5, 0.5], radius = -1 }",
+            r"obstacles\[0\]\.circle\.radius: must be a positive number",
+        ),
+        (
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\nbox = { min = [0.5, 0.5], max = [0.4, 0.6] }",
+            r"obstacles\[0\]\.box: min must be < max",
+        ),
+        (
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\npolygon = [[0, 0], [1, 1]]",
+            r"obstacles\[0\]\.polygon: expected at least 3",
+        ),
+        (
+            "bounds = [[0, 1], [0, 1], [0, 1]]\n[[obstacles]]\npolygon = [[0, 0], [1, 1], [1, 0]]",
+            "polygons need a 2-D arena",
+        ),
         ("bounds = [[0, 1], [0, 1]]\n[[obstacles]]\nstar = 1", "unknown obstacle kind 'star'"),
         ("bounds = [[0, 1], [0, 1]\n", "not valid TOML"),
     ],
@@ -101,8 +111,10 @@ def test_segment_through_thin_corner_is_caught():
 
 
 def test_spheres_and_boxes_in_three_dimensions():
-    arena = Arena([[-1, 1]] * 3, [Circle(np.zeros(3), 0.3),
-                                  Box(np.array([0.5, 0.5, 0.5]), np.array([0.9, 0.9, 0.9]))])
+    arena = Arena(
+        [[-1, 1]] * 3,
+        [Circle(np.zeros(3), 0.3), Box(np.array([0.5, 0.5, 0.5]), np.array([0.9, 0.9, 0.9]))],
+    )
     a = np.array([[-1, 0, 0], [-1, 0.4, 0], [0.7, 0.7, -1]], dtype=float)
     b = np.array([[1, 0, 0], [1, 0.4, 0], [0.7, 0.7, 1]], dtype=float)
     assert arena.segments_free(a, b).tolist() == [False, True, False]
@@ -116,10 +128,16 @@ def _dense_collides(arena, a, b, n=400):
 
 @settings(max_examples=60, deadline=None)
 @given(
-    st.lists(st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(0.05, 0.6)),
-             min_size=1, max_size=4),
-    st.lists(st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2)),
-             min_size=1, max_size=20),
+    st.lists(
+        st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(0.05, 0.6)),
+        min_size=1,
+        max_size=4,
+    ),
+    st.lists(
+        st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2)),
+        min_size=1,
+        max_size=20,
+    ),
 )
 def test_segment_check_agrees_with_dense_sampling(circles, segments):
     obs = [Circle(np.array([x, y]), r) for x, y, r in circles]
@@ -146,10 +164,15 @@ def _random_arena(data_circles, data_boxes):
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    st.lists(st.tuples(st.floats(0.8, 5.5), st.floats(-1.5, 1.5), st.floats(0.05, 0.5)),
-             max_size=4),
-    st.lists(st.tuples(st.floats(0.8, 5.5), st.floats(-1.5, 1.5), st.floats(0.02, 0.6),
-                       st.floats(0.02, 0.6)), max_size=3),
+    st.lists(
+        st.tuples(st.floats(0.8, 5.5), st.floats(-1.5, 1.5), st.floats(0.05, 0.5)), max_size=4
+    ),
+    st.lists(
+        st.tuples(
+            st.floats(0.8, 5.5), st.floats(-1.5, 1.5), st.floats(0.02, 0.6), st.floats(0.02, 0.6)
+        ),
+        max_size=3,
+    ),
     st.integers(0, 2**31 - 1),
 )
 def test_planned_and_smoothed_paths_never_touch_obstacles(circles, boxes, seed):

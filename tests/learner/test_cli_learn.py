@@ -12,8 +12,22 @@ from epuck_hil.cli import main
 
 
 def test_learn_json_and_progress(capsys):
-    code = main(["learn", "--demo", "sine", "--generations", "3", "--population", "20",
-                 "--selected", "5", "--json", "--seed", "2"])
+    code = main(
+        [
+            "learn",
+            "--demo",
+            "sine",
+            "--generations",
+            "3",
+            "--population",
+            "20",
+            "--selected",
+            "5",
+            "--json",
+            "--seed",
+            "2",
+        ]
+    )
     assert code == 0
     out, err = capsys.readouterr()
     doc = json.loads(out)
@@ -24,8 +38,22 @@ def test_learn_json_and_progress(capsys):
 
 def test_learn_plot(tmp_path, capsys):
     png = tmp_path / "learn.png"
-    code = main(["learn", "--demo", "sine", "--generations", "2", "--population", "12",
-                 "--selected", "4", "--plot", str(png), "--quiet"])
+    code = main(
+        [
+            "learn",
+            "--demo",
+            "sine",
+            "--generations",
+            "2",
+            "--population",
+            "12",
+            "--selected",
+            "4",
+            "--plot",
+            str(png),
+            "--quiet",
+        ]
+    )
     assert code == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -45,7 +73,11 @@ def test_bad_input_exit_code_2(argv, message, capsys):
 
 
 def test_module_entry_point_exit_code():
-    proc = subprocess.run([sys.executable, "-m", "epuck_hil", "learn", "--demo", "/nonexistent.csv"],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [sys.executable, "-m", "epuck_hil", "learn", "--demo", "/nonexistent.csv"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert "no such file" in proc.stderr

@@ -116,8 +116,9 @@ def test_huge_file_loads_fast(tmp_path):
     n = 1_000_000
     x = np.linspace(0, 2 * np.pi, n)
     f = tmp_path / "big.csv"
-    np.savetxt(f, np.column_stack((x, np.sin(x))), delimiter=",", fmt="%.9f", header="x,y",
-               comments="")
+    np.savetxt(
+        f, np.column_stack((x, np.sin(x))), delimiter=",", fmt="%.9f", header="x,y", comments=""
+    )
     demo = load_demonstration(f)
     assert demo.points.shape == (n, 2)
     r = resample_arc_length(demo.points, 100)

@@ -17,9 +17,19 @@ from learner.smoothing import max_turn_deg, self_intersects
 
 def test_parameter_defaults_and_round_trip():
     p = LearnerParameters()
-    assert (p.population, p.selected, p.step, p.resample_points, p.grid) == (50, 10, 0.1, 100, 0.025)
+    assert (p.population, p.selected, p.step, p.resample_points, p.grid) == (
+        50,
+        10,
+        0.1,
+        100,
+        0.025,
+    )
     assert (p.generations, p.mode, p.mutation_probability, p.impedance_scale) == (
-        36, "improved", 0.5, 1.0)
+        36,
+        "improved",
+        0.5,
+        1.0,
+    )
     assert (p.sigma_rule, p.extend_from, p.envelope) == ("std", "sample", "filled")
     assert LearnerParameters.from_dict(p.to_dict()) == p
     assert json.loads(json.dumps(p.to_dict()))["mode"] == "improved"
@@ -68,11 +78,25 @@ def test_result_json_and_callback():
     r = learn(builtin_demo("sine"), params=params, seed=1, on_generation=seen.append)
     assert [g.generation for g in seen] == [1, 2, 3]
     doc = json.loads(json.dumps(r.to_json()))
-    for key in ("best_fitness", "mean_distance", "normalised_distance", "generations", "path",
-                "collision_free", "parameters", "seed"):
+    for key in (
+        "best_fitness",
+        "mean_distance",
+        "normalised_distance",
+        "generations",
+        "path",
+        "collision_free",
+        "parameters",
+        "seed",
+    ):
         assert key in doc
-    assert set(doc["generations"][0]) >= {"generation", "best", "mean_selected",
-                                          "mean_population", "area_fraction", "elapsed_ms"}
+    assert set(doc["generations"][0]) >= {
+        "generation",
+        "best",
+        "mean_selected",
+        "mean_population",
+        "area_fraction",
+        "elapsed_ms",
+    }
     assert doc["best_fitness"] == pytest.approx(np.exp(-doc["mean_distance"]))
     assert doc["normalised_distance"] == pytest.approx(doc["mean_distance"] / 7.6404, rel=1e-3)
     assert doc["path"][0] == [0.0, 0.0]

@@ -44,8 +44,15 @@ def test_area_constrains_nodes_without_mutation():
     band = resample_arc_length(sine.points, 200)[None]
     area = DistributionArea.from_paths(band, grid, dilation=0.3)
     # P_m = 1: nothing outside the area is ever accepted.
-    paths, stats = plan_paths(arena, sine.start, sine.goal, 10, np.random.default_rng(1),
-                              area=area, mutation_probability=1.0)
+    paths, stats = plan_paths(
+        arena,
+        sine.start,
+        sine.goal,
+        10,
+        np.random.default_rng(1),
+        area=area,
+        mutation_probability=1.0,
+    )
     assert stats.mutations == 0
     for p in paths:
         assert area.contains(p[1:-1]).all()
@@ -57,8 +64,7 @@ def test_mutation_lets_nodes_leave_the_area():
     grid = Grid(arena, 0.025)
     band = resample_arc_length(sine.points, 200)[None]
     area = DistributionArea.from_paths(band, grid, dilation=0.1)
-    paths, stats = plan_paths(arena, sine.start, sine.goal, 10, np.random.default_rng(1),
-                              area=area)
+    paths, stats = plan_paths(arena, sine.start, sine.goal, 10, np.random.default_rng(1), area=area)
     assert stats.mutations > 0
     outside = np.concatenate([p[~area.contains(p)] for p in paths])
     # Never beyond the distance where Acceptance = P_m (ℓ ln 2), plus a cell.
@@ -70,8 +76,15 @@ def test_mutation_lets_nodes_leave_the_area():
 def test_options_run(extend_from, sigma_rule):
     sine = builtin_demo("sine")
     arena = Arena(sine.arena_bounds)
-    paths, stats = plan_paths(arena, sine.start, sine.goal, 5, np.random.default_rng(3),
-                              extend_from=extend_from, sigma_rule=sigma_rule)
+    paths, stats = plan_paths(
+        arena,
+        sine.start,
+        sine.goal,
+        5,
+        np.random.default_rng(3),
+        extend_from=extend_from,
+        sigma_rule=sigma_rule,
+    )
     assert stats.failed == 0 and all(p is not None for p in paths)
 
 
@@ -79,8 +92,15 @@ def test_speculation_gives_valid_trees_for_any_setting():
     sine = builtin_demo("sine")
     arena = Arena(sine.arena_bounds, [Box(np.array([2.0, -2.0]), np.array([2.3, 1.0]))])
     for spec in (1, 2, 5):
-        paths, stats = plan_paths(arena, sine.start, sine.goal, 6, np.random.default_rng(4),
-                                  speculation=spec, clearance=0.05)
+        paths, stats = plan_paths(
+            arena,
+            sine.start,
+            sine.goal,
+            6,
+            np.random.default_rng(4),
+            speculation=spec,
+            clearance=0.05,
+        )
         assert stats.failed == 0
         for p in paths:
             assert arena.segments_free(p[:-1], p[1:], 0.05).all()
@@ -88,9 +108,22 @@ def test_speculation_gives_valid_trees_for_any_setting():
 
 def test_unreachable_goal_fails_clearly():
     arena = Arena([[0, 4], [-1, 1]], [Box(np.array([1.9, -1.0]), np.array([2.1, 1.0]))])
-    paths, stats = plan_paths(arena, np.array([0.5, 0.0]), np.array([3.5, 0.0]), 4,
-                              np.random.default_rng(0), max_iterations=200)
+    paths, stats = plan_paths(
+        arena,
+        np.array([0.5, 0.0]),
+        np.array([3.5, 0.0]),
+        4,
+        np.random.default_rng(0),
+        max_iterations=200,
+    )
     assert stats.failed == 4 and all(p is None for p in paths)
     with pytest.raises(PlanningError, match="did not connect start and goal within 200"):
-        plan_paths(arena, np.array([0.5, 0.0]), np.array([3.5, 0.0]), 4,
-                   np.random.default_rng(0), max_iterations=200, require_all=True)
+        plan_paths(
+            arena,
+            np.array([0.5, 0.0]),
+            np.array([3.5, 0.0]),
+            4,
+            np.random.default_rng(0),
+            max_iterations=200,
+            require_all=True,
+        )

@@ -53,8 +53,11 @@ def test_paper_sine_curve_shape():
         assert all(r.collision_free for r in runs)
 
 
-@pytest.mark.xfail(reason="paper mode measured below target: see benchmarks/learner_quality.py "
-                          "(10-seed medians ~0.82 best, ~0.70 selected-mean)", strict=False)
+@pytest.mark.xfail(
+    reason="paper mode measured below target: see benchmarks/learner_quality.py "
+    "(10-seed medians ~0.82 best, ~0.70 selected-mean)",
+    strict=False,
+)
 def test_paper_sine_targets():
     runs = _runs("sine", "paper")
     assert np.median([r.history[-1].mean_selected for r in runs]) >= 0.75
