@@ -2,6 +2,8 @@
 generation.
 
 Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]``
+and ``… --timing`` (one process, nothing else running: time per generation at N = 50, and the time
+of one PRRT-Connect population of 50 smoothed paths, free and in a band around the demonstration).
 
 Reference set-up (docs/paper-notes.md): N 50, M 10, step 0.1, grid 0.025, 36 generations, W = I,
 100 arc-length points. ``sine+disc`` adds a disc of radius 0.3 at (π/2, 0.9) to the sine's arena.
@@ -66,13 +68,54 @@ def run_one(job: tuple[str, int]) -> dict[str, float]:
     }
 
 
+def timing() -> None:
+    """Time per generation (wall and CPU, medians) and population generation alone."""
+    from learner.area import DistributionArea, Grid
+    from learner.demos import resample_arc_length
+    from learner.eda import generate_paths
+
+    sine = builtin_demo("sine")
+    for mode in ("paper", "improved"):
+        wall, cpu = [], []
+        for seed in range(3):
+            c0 = time.process_time()
+            r = learn(sine, params=LearnerParameters(mode=mode, generations=12), seed=seed)
+            cpu.append(1000.0 * (time.process_time() - c0) / len(r.history))
+            wall.extend(h.elapsed_ms for h in r.history)
+        print(
+            f"{mode:9s} sine, N 50: {np.median(wall):6.1f} ms per generation (wall, median), "
+            f"{np.median(cpu):6.1f} ms CPU"
+        )
+    arena = Arena(sine.arena_bounds)
+    params = LearnerParameters()
+    band = DistributionArea.from_paths(
+        resample_arc_length(sine.points, 200)[None], Grid(arena, params.grid), dilation=0.1
+    )
+    for label, area in (("free arena", None), ("band ±0.1 around the demo", band)):
+        times = []
+        for seed in range(5):
+            t0 = time.perf_counter()
+            paths, _ = generate_paths(
+                arena, sine.start, sine.goal, params=params, area=area, seed=seed
+            )
+            times.append(1000.0 * (time.perf_counter() - t0))
+        print(
+            f"population of {len(paths)} smoothed PRRT-Connect paths, {label}: "
+            f"{np.median(times):6.1f} ms (median of 5)"
+        )
+
+
 def main() -> None:
     """Run every case over the seeds and print the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--only", nargs="*", default=None, help="cases, e.g. improved/sine")
+    parser.add_argument("--timing", action="store_true", help="time per generation instead")
     args = parser.parse_args()
+    if args.timing:
+        timing()
+        return
     cases = args.only or list(CASES)
     jobs = [(c, s) for c in cases for s in range(args.seeds)]
     t0 = time.perf_counter()

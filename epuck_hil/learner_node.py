@@ -67,6 +67,10 @@ class JobFailed(Exception):
     """A job could not be executed; the message says why."""
 
 
+class JobAborted(JobFailed):
+    """The node was told to stop (signal) or its supervisor is gone: give up the job now."""
+
+
 def demonstrations_of(job: JobRequest) -> list[Demonstration]:
     """The job's demonstrations as learner objects (built-in names or explicit points)."""
     demos = []
@@ -131,7 +135,7 @@ class LearnerNode:
         self.bus.declare_liveliness("learner")
         code = 0
         while not self.stop_event.is_set():
-            if self.config.parent_pid is not None and _parent_gone(self.config.parent_pid):
+            if self.parent_gone():
                 break
             try:
                 job = self.jobs.get(timeout=0.2)
@@ -143,6 +147,17 @@ class LearnerNode:
             if self.config.once:
                 break
         return code
+
+    def parent_gone(self) -> bool:
+        """True once the supervisor that started this node (``parent_pid``) is gone."""
+        return self.config.parent_pid is not None and _parent_gone(self.config.parent_pid)
+
+    def _check_abort(self) -> None:
+        """Raise :class:`JobAborted` when stopped by a signal or orphaned."""
+        if self.stop_event.is_set():
+            raise JobAborted("stopped")
+        if self.parent_gone():
+            raise JobAborted("supervisor gone")
 
     def run_job(self, job: JobRequest) -> str:
         """Learn and execute one job; return its outcome (``reached``, ``failed``, ``lost``…)."""
@@ -157,6 +172,7 @@ class LearnerNode:
             return "failed"
 
         def on_generation(stats: Any) -> None:
+            self._check_abort()  # an orphaned or stopped node does not finish learning
             self.bus.publish("learner/generation", Generation(
                 job=job.job, generation=int(stats.generation), best=float(stats.best),
                 mean_selected=float(stats.mean_selected),
@@ -165,6 +181,10 @@ class LearnerNode:
 
         try:
             result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
+        except JobAborted as err:
+            self.bus.publish_fault("job_aborted", f"job {job.job}: {err}")
+            self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "aborted")
+            return "aborted"
         except LearnerError as err:
             self.bus.publish_fault("learning_failed", f"job {job.job}: {err}")
             self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "failed")
@@ -177,8 +197,12 @@ class LearnerNode:
         try:
             return self.execute(job, best_path, demos)
         except JobFailed as err:
-            self.bus.publish_fault("execution_failed", f"job {job.job}: {err}")
             self._command(0, 0)
+            if isinstance(err, JobAborted):
+                self.bus.publish_fault("job_aborted", f"job {job.job}: {err}: robot stopped")
+                self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "aborted")
+                return "aborted"
+            self.bus.publish_fault("execution_failed", f"job {job.job}: {err}")
             return "lost" if "lost" in str(err) else "failed"
 
     # ------------------------------------------------------------------------------ driving
@@ -193,8 +217,9 @@ class LearnerNode:
                     if dialect is None:
                         raise JobFailed(f"unknown dialect {status.dialect!r} on link/status")
                     return dialect, reading
+                self._check_abort()
                 remaining = deadline - time.monotonic()
-                if remaining <= 0 or self.stop_event.is_set():
+                if remaining <= 0:
                     raise JobFailed("no connected link with step counters: is the link node up?")
                 self._reading_cv.wait(min(remaining, 0.2))
 
@@ -206,8 +231,7 @@ class LearnerNode:
                 reading = self._reading
                 if reading is not None and (reading.t_ns > after_t_ns):
                     return reading
-                if self.stop_event.is_set():
-                    raise JobFailed("stopped")
+                self._check_abort()
                 status = self._status
                 if status is not None and status.state == "lost":
                     raise JobFailed("robot lost: link gave up reconnecting")
@@ -221,7 +245,7 @@ class LearnerNode:
 
     def execute(self, job: JobRequest, path_units: np.ndarray,
                 demos: Sequence[Demonstration]) -> str:
-        """Drive the robot along ``path_units`` (demo units); publish poses, commands, the result."""
+        """Drive the robot along ``path_units`` (demo units); publish poses, commands, result."""
         dialect, first = self._wait_link()
         # the robot stands at the path's start, facing along it: the odometry frame has the
         # demonstration's axes (metres), origin at the start (the recorder draws the same frame)

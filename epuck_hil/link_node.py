@@ -29,6 +29,10 @@ log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
 
+STATUS_PERIOD_S = 1.0
+"""``link/status`` is repeated this often (and whenever a learner appears): a node that starts
+after the link connected learns the dialect without waiting for the next state change."""
+
 
 @dataclass
 class LinkNodeConfig:
@@ -82,9 +86,12 @@ class LinkNode:
         self._slot = _CommandSlot()
         self._learner_alive = False
         self._learner_seen = False
-        self._applied: tuple[int, int] = (0, 0)
+        self._applied: tuple[int, int] | None = (0, 0)
+        """Speeds last sent to the robot; None when unknown (after a link error)."""
         self._seq = 0
         self._state = "connecting"
+        self._status_due = False
+        self._status_sent = 0.0
         self._reset_seen = False
         self.sim_truth: dict[str, Any] | None = None
 
@@ -106,6 +113,8 @@ class LinkNode:
         self._learner_alive = alive
         if alive:
             self._learner_seen = True
+            # a learner that just came up missed the last link/status: repeat it next cycle
+            self._status_due = True
         else:
             # stop at once from this thread's point of view: the control loop sends S next cycle
             with self._slot.lock:
@@ -132,6 +141,8 @@ class LinkNode:
     def publish_status(self, state: str) -> None:
         """Publish ``link/status`` with the link's counters."""
         self._state = state
+        self._status_due = False
+        self._status_sent = time.monotonic()
         link_stats = self.link.stats if self.link is not None else None
         self.bus.publish(
             "link/status",
@@ -175,7 +186,7 @@ class LinkNode:
         limit = self.dialect.speed_limit if self.dialect is not None else 1000
         if self.config.max_speed is not None:
             limit = min(limit, int(self.config.max_speed))
-        value = int(round(speed))
+        value = round(speed)
         if abs(value) > limit:
             self.stats["clamped_commands"] += 1
             value = max(-limit, min(limit, value))
@@ -260,10 +271,31 @@ class LinkNode:
         )
         self._seq += 1
 
+    def _needs_apply(self, desired: tuple[int, int]) -> bool:
+        """True if ``desired`` would change what the wheels do.
+
+        The firmware turns a commanded speed into a whole number of step-clock ticks per step
+        (``DialectSpec.quantise``): commands with the same actual step rates on both wheels drive
+        the robot identically, so re-sending ``D`` for them only costs a round trip (and the
+        step-counter rate with it). Counted in ``stats["skipped_commands"]``.
+        """
+        applied = self._applied
+        if applied is None:
+            return True
+        if desired == applied:
+            return False
+        if self.dialect is None:
+            return True
+        q = self.dialect.quantise
+        if desired != (0, 0) and all(q(d) == q(a) for d, a in zip(desired, applied, strict=True)):
+            self.stats["skipped_commands"] += 1
+            return False
+        return True
+
     def _cycle(self) -> None:
         assert self.link is not None
         desired = self._desired_speeds(time.monotonic_ns())
-        if desired != self._applied:
+        if self._needs_apply(desired):
             if desired == (0, 0):
                 self.link.stop()
             else:
@@ -271,14 +303,14 @@ class LinkNode:
             self._applied = desired
             self.stats["applied_commands"] += 1
         self._read_and_publish()
+        if self._status_due or time.monotonic() - self._status_sent >= STATUS_PERIOD_S:
+            self.publish_status(self._state)
 
     def _parent_gone(self) -> bool:
         pid = self.config.parent_pid
         if pid is None:
             return False
-        if os.getppid() != pid:
-            return True
-        return False
+        return os.getppid() != pid
 
     def run(self) -> int:
         """Connect, run the control loop until stopped, stop the robot; return an exit code."""
@@ -304,7 +336,7 @@ class LinkNode:
                 try:
                     self._cycle()
                 except LinkError as err:
-                    self._applied = (-1, -1)  # unknown: re-apply after the reconnect
+                    self._applied = None  # unknown: re-apply after the reconnect
                     self._reconnect(err)
                 next_t += period
                 delay = next_t - time.monotonic()
@@ -350,7 +382,7 @@ def _stable_sim_url(url: str) -> str:
 
 
 def _escape(data: bytes) -> str:
-    """Bytes as escaped text: printable ASCII as is, everything else as ``\\xNN``/``\\r``/``\\n``."""
+    """Bytes as escaped text: printable ASCII as is, the rest as ``\\xNN``/``\\r``/``\\n``."""
     return repr(bytes(data))[2:-1]
 
 

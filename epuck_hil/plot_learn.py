@@ -25,6 +25,11 @@ def _pyplot() -> Any:
     return plt
 
 
+def require_matplotlib() -> None:
+    """Raise PlotUnavailableError now if matplotlib cannot be imported."""
+    _pyplot()
+
+
 def _draw_arena(ax: Any, arena: Any) -> None:
     from matplotlib.patches import Circle, Polygon, Rectangle
 

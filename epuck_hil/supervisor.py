@@ -149,8 +149,12 @@ class NodeProcess:
         """The exit code, or None while running."""
         return self.process.poll()
 
-    def stop(self, timeout: float = 8.0) -> int:
-        """SIGTERM, wait, then SIGKILL if needed; return the exit code."""
+    def stop(self, timeout: float = 8.0, grace: float = 0.0) -> int:
+        """Wait ``grace`` s for the node to exit by itself, then SIGTERM, wait, then SIGKILL if
+        needed; return the exit code."""
+        if grace > 0:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.process.wait(grace)
         if self.process.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 self.process.send_signal(signal.SIGTERM)
@@ -168,7 +172,7 @@ class Supervisor:
 
     def __init__(self, config: RunConfig, *, out: Callable[[str], None] | None = None) -> None:
         self.config = config
-        self.out = out or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.out = out or _to_stderr
         self.stop_requested = threading.Event()
         self.signal_received: int | None = None
         self._lock = threading.Lock()
@@ -248,8 +252,12 @@ class Supervisor:
             for name, node in self.nodes.items():
                 code = node.poll()
                 if code is not None:
-                    self.out(f"epuck-hil run: the {name} node exited with code {code} "
-                             "during start-up")
+                    if name == "link" and code == exitcodes.PORT_ERROR:
+                        self.out(f"epuck-hil run: the port {self.config.port} cannot be opened "
+                                 f"or does not answer as an e-puck{self._port_detail()}")
+                    else:
+                        self.out(f"epuck-hil run: the {name} node "
+                                 f"{_describe_exit(code, exited=True)} during start-up")
                     return code if code in (exitcodes.BAD_INPUT, exitcodes.PORT_ERROR) \
                         else exitcodes.JOB_FAILED
             with self._lock:
@@ -258,6 +266,12 @@ class Supervisor:
             time.sleep(0.05)
         self.out(f"epuck-hil run: nodes not up within {timeout:.0f} s")
         return exitcodes.JOB_FAILED
+
+    def _port_detail(self) -> str:
+        """The link node's ``port_error`` fault text, if it reached us (``: …``)."""
+        with self._lock:
+            details = [f.detail for f in self._faults if f.kind == "port_error"]
+        return f": {details[-1]}" if details else ""
 
     def _wait_job(self, job_id: str) -> int:
         """Wait for the job's ``exec/result``, a node's death, or a signal."""
@@ -277,8 +291,10 @@ class Supervisor:
                     if result is not None:
                         return exitcodes.OK if result.outcome == "reached" \
                             else exitcodes.JOB_FAILED
-                    self.out(f"epuck-hil run: the {name} node died (exit code "
-                             f"{_describe_exit(code)}) before the job finished")
+                    self.out(f"epuck-hil run: the {name} node died "
+                             f"({_describe_exit(code)}) before the job finished"
+                             + (" (the link node stops the robot when the learner's "
+                                "liveliness token goes)" if name == "learner" else ""))
                     return exitcodes.JOB_FAILED
             time.sleep(0.05)
 
@@ -357,10 +373,15 @@ class Supervisor:
     def _shutdown(self, bus: Bus, recorder: Recorder, code: int, job: Job | None) -> int:
         # learner first (no more commands), then the link, which stops the robot on its way out
         exit_codes = {}
+        with self._lock:
+            finished = job is not None and job.request.job in self._results
         for name in ("learner", "link"):
             node = self.nodes.get(name)
             if node is not None:
-                exit_codes[name] = node.stop()
+                # a --once learner that published its result is on its way out: let it finish
+                # (a SIGTERM during interpreter shutdown would kill it with the default action)
+                grace = 5.0 if name == "learner" and finished else 0.0
+                exit_codes[name] = node.stop(grace=grace)
         if exit_codes.get("link") == exitcodes.PORT_ERROR and code != exitcodes.INTERRUPTED:
             code = exitcodes.PORT_ERROR
         time.sleep(0.3)  # the last messages of the nodes reach the recorder
@@ -396,8 +417,16 @@ class Supervisor:
         return code
 
 
-def _describe_exit(code: int) -> str:
+def _to_stderr(text: str) -> None:
+    """Progress and outcome lines go to stderr (stdout stays free for machine output)."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()
+
+
+def _describe_exit(code: int, *, exited: bool = False) -> str:
+    """``killed by SIGKILL`` for a signal death, else ``exit code N`` (``exited with code N``)."""
     if code < 0:
         with contextlib.suppress(ValueError):
-            return f"killed by {signal.Signals(-code).name}"
-    return str(code)
+            name = signal.Signals(-code).name
+            return f"was killed by {name}" if exited else f"killed by {name}"
+    return f"exited with code {code}" if exited else f"exit code {code}"

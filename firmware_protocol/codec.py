@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import re
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 from firmware_protocol.constants import DIALECTS, DialectSpec
@@ -634,7 +634,7 @@ def decode_binary_acceleration(data: bytes) -> Acceleration:
     return Acceleration(*values)
 
 
-_BINARY_DECODERS = {
+_BINARY_DECODERS: dict[str, Callable[[bytes], Reply]] = {
     "Q": decode_binary_steps,
     "E": decode_binary_speeds,
     "N": decode_binary_proximity,

@@ -303,6 +303,7 @@ class EpuckLink:
         self._reset_pending = False
         self._events: list[ResetEvent] = []
         self._banner_tail = b""
+        self._rates: dict[int, float] = {}
         # (t_from, t_to, speeds or None = unknown): the robot took these speeds within the window
         self._speed_timeline: list[tuple[float, float, tuple[int, int] | None]] = [
             (-math.inf, -math.inf, None)
@@ -434,6 +435,8 @@ class EpuckLink:
             for unwrapper, value in zip(self._unwrap, carried, strict=True):
                 unwrapper.reset(0, unwrapped=value)
             self._last_good = None
+        if spec is not self._spec:
+            self._rates = {}
         self._spec = spec
         self._candidate = None
         self._binary_safe = True
@@ -441,6 +444,10 @@ class EpuckLink:
             self._in_handshake = True
             try:
                 self.stop()
+            except (serial.SerialException, OSError) as err:
+                raise PortError(
+                    f"{self.url}: port failed during handshake: {_reason(err)}"
+                ) from err
             except LinkError as err:
                 raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
             finally:
@@ -539,10 +546,15 @@ class EpuckLink:
         """Read and keep everything that arrives during ``duration`` seconds."""
         received = bytearray()
         end = self._clock() + duration
+        port = self._require_port()
         while True:
-            received += self._read_chunk(1)
-            if self._clock() >= end:
+            remaining = end - self._clock()
+            if remaining <= 0:
                 return bytes(received)
+            if port.in_waiting:
+                received += self._read_chunk(0)
+            else:  # poll: a blocking read could overshoot a short drain by the port timeout
+                self._sleep(min(remaining, 0.001))
 
     def _resync(self, duration: float, *, count: bool = True, label: str = "resync") -> None:
         """Drain, send a single ``\\r`` (ends any half-received ASCII line), drain again."""
@@ -617,37 +629,35 @@ class EpuckLink:
                     self._discard_stale()
                     self._write(tx)
                     outcome = reader(t0 + per_try)
+                    if outcome.status is _Status.OK and judge is not None:
+                        outcome = judge(outcome, t0, t_first, self._clock())
+                    ok = outcome.status is _Status.OK
+                    self._emit(label, tx, outcome.rx, t_ns, t0, attempt, ok)
+                    if ok:
+                        self.stats.transactions += 1
+                        if label != "-Q":
+                            self._binary_safe = True
+                        return outcome.reply
+                    problems.append(outcome.detail or outcome.status.value)
+                    if outcome.status is _Status.TIMEOUT:
+                        self.stats.timeouts += 1
+                        self._resync(self.resync_drain_s)
+                    elif outcome.status is _Status.GARBAGE:
+                        self.stats.rejected_replies += 1
+                        self._resync(self.resync_drain_s)
+                    elif outcome.status is _Status.REJECTED:
+                        self.stats.rejected_replies += 1
+                    elif outcome.status is _Status.NOT_FOUND:
+                        not_found += 1
                 except (serial.SerialException, OSError) as err:
                     self._emit(label, tx, b"", t_ns, t0, attempt, False)
                     if self._in_handshake:
                         raise
                     if not self.auto_reconnect:
                         raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
+                    problems.append("port lost")
                     self.reconnect()
                     t_first = None
-                    attempt += 1
-                    problems.append("port lost")
-                    continue
-                if outcome.status is _Status.OK and judge is not None:
-                    outcome = judge(outcome, t0, t_first, self._clock())
-                ok = outcome.status is _Status.OK
-                self._emit(label, tx, outcome.rx, t_ns, t0, attempt, ok)
-                if ok:
-                    self.stats.transactions += 1
-                    if label != "-Q":
-                        self._binary_safe = True
-                    return outcome.reply
-                problems.append(outcome.detail or outcome.status.value)
-                if outcome.status is _Status.TIMEOUT:
-                    self.stats.timeouts += 1
-                    self._resync(self.resync_drain_s)
-                elif outcome.status is _Status.GARBAGE:
-                    self.stats.rejected_replies += 1
-                    self._resync(self.resync_drain_s)
-                elif outcome.status is _Status.REJECTED:
-                    self.stats.rejected_replies += 1
-                elif outcome.status is _Status.NOT_FOUND:
-                    not_found += 1
                 attempt += 1
             self.stats.transactions += 1
             if not_found == attempts:
@@ -868,50 +878,69 @@ class EpuckLink:
             and abs(wrap_delta(before.right, after.right, bits)) <= allowed
         )
 
+    def _rate(self, speed: int) -> float:
+        rate = self._rates.get(speed)
+        if rate is None:
+            rate = self._rates[speed] = self.spec.quantise(speed)
+        return rate
+
     def _motion_bounds(
-        self, a0: float, a1: float, b0: float, b1: float, wheel: int
-    ) -> tuple[float, float] | None:
-        """Range of steps a wheel can have made between a sample taken in [a0, a1] and one in
-        [b0, b1], from the acknowledged speed commands; None when the speed was unknown."""
-        spec = self.spec
+        self, a0: float, a1: float, b0: float, b1: float
+    ) -> list[tuple[float, float]] | None:
+        """Per wheel, the range of steps made between a sample taken in [a0, a1] and one in
+        [b0, b1], from the acknowledged speed commands; None when a speed was unknown."""
         timeline = self._speed_timeline
+        if timeline[-1][1] <= a0:  # fast path: one settled speed over the whole span
+            speeds = timeline[-1][2]
+            if speeds is None:
+                return None
+            edges = (a1 - a0) + (b1 - b0)
+            core = b0 - a1
+            bounds = []
+            for speed in speeds:
+                rate = self._rate(speed)
+                bounds.append(
+                    (rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges)
+                )
+            return bounds
         points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
-        low = high = 0.0
+        low = [0.0, 0.0]
+        high = [0.0, 0.0]
         for x, y in itertools.pairwise(points):
             if y <= x:
                 continue
             settled: tuple[int, int] | None = None
             possible: list[tuple[int, int] | None] = []
-            for t_from, t_to, speeds in timeline:
+            for t_from, t_to, entry in timeline:
                 if t_to <= x:
-                    settled = speeds
+                    settled = entry
                 elif t_from < y:
-                    possible.append(speeds)
+                    possible.append(entry)
             possible.append(settled)
-            if any(p is None for p in possible):
+            known = [p for p in possible if p is not None]
+            if len(known) != len(possible):
                 return None
-            rates = [spec.quantise(p[wheel]) for p in possible if p is not None]
             edge = x < a1 or y > b0  # inside a sample window: may or may not count
-            lo, hi = min(rates), max(rates)
-            if edge:
-                lo, hi = min(lo, 0.0), max(hi, 0.0)
-            low += lo * (y - x)
-            high += hi * (y - x)
-        return low, high
+            for wheel in (0, 1):
+                rates = [self._rate(p[wheel]) for p in known]
+                lo, hi = min(rates), max(rates)
+                if edge:
+                    lo, hi = min(lo, 0.0), max(hi, 0.0)
+                low[wheel] += lo * (y - x)
+                high[wheel] += hi * (y - x)
+        return list(zip(low, high, strict=True))
 
     def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
         """Counters moved as the acknowledged speed commands predict (else: as physics allows)."""
         if not self._consistent(prev, sample):
             return False
+        bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
+        if bounds is None:
+            return True
         bits = self._unwrap[0].bits
-        for wheel, (before, after) in enumerate(
-            ((prev.left, sample.left), (prev.right, sample.right))
-        ):
-            bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to, wheel)
-            if bounds is None:
-                return True
+        pairs = ((prev.left, sample.left), (prev.right, sample.right))
+        for (before, after), (low, high) in zip(pairs, bounds, strict=True):
             delta = wrap_delta(before, after, bits)
-            low, high = bounds
             margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
             if not low - margin <= delta <= high + margin:
                 return False

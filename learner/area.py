@@ -49,6 +49,7 @@ class Grid:
         self.free = arena.points_free(centers.reshape(-1, arena.dim)).reshape(self.shape)
         self._inv = 1.0 / self.cell
         self._shape_arr = np.array(self.shape)
+        self._shape_u = self._shape_arr.astype(np.uint64)
         self._strides = np.array(
             [int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))]
         )
@@ -56,9 +57,11 @@ class Grid:
     def flat_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index, inside-grid mask) of points (…, m); outside points get index 0."""
         ij = np.floor((np.asarray(points, dtype=float) - self.origin) * self._inv).astype(np.int64)
-        inside = ((ij >= 0) & (ij < self._shape_arr)).all(axis=-1)
-        flat = (ij * self._strides).sum(axis=-1)
-        return np.where(inside, flat, 0), inside
+        # Negative indices become huge as unsigned: one comparison tests both ends.
+        inside = (ij.view(np.uint64) < self._shape_u).all(axis=-1)
+        flat = ij @ self._strides
+        flat[~inside] = 0
+        return flat, inside
 
     def index(self, points: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         """(cell index tuple, inside-grid mask) of points (…, m); outside points get index 0."""
@@ -86,10 +89,12 @@ class Grid:
 class DistributionArea:
     """A grid mask of the distribution area with the distance field (impedance) outside it."""
 
-    def __init__(self, grid: Grid, mask: np.ndarray) -> None:
+    def __init__(self, grid: Grid, mask: np.ndarray, distance: np.ndarray | None = None) -> None:
         self.grid = grid
         self.mask = mask
-        if mask.any():
+        if distance is not None:
+            self.distance = distance
+        elif mask.any():
             self.distance = ndimage.distance_transform_edt(~mask) * grid.cell
         else:
             self.distance = np.full(mask.shape, np.inf)
@@ -115,11 +120,15 @@ class DistributionArea:
         raw = grid.rasterise(paths)
         if envelope == "filled" and raw.ndim == 2:
             raw = ndimage.binary_fill_holes(raw)
-        if dilation > 0:
-            near = ndimage.distance_transform_edt(~raw) * grid.cell <= dilation
-        else:
-            near = raw
-        return cls(grid, near & grid.free)
+        if dilation <= 0 or not raw.any():
+            return cls(grid, raw & grid.free)
+        to_raw = ndimage.distance_transform_edt(~raw) * grid.cell
+        mask = (to_raw <= dilation) & grid.free
+        if grid.free.all():
+            # No obstacle: the distance to a set dilated by r is the distance to the set minus r,
+            # which saves the second distance transform.
+            return cls(grid, mask, np.maximum(to_raw - dilation, 0.0) * ~mask)
+        return cls(grid, mask)
 
     @property
     def fraction(self) -> float:

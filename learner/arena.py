@@ -281,7 +281,8 @@ class Arena:
                 )
             if not bool(self.in_bounds(p)):
                 raise ArenaFormatError(
-                    f"{self.source}: {label} {p.tolist()} is outside the bounds {self.bounds.tolist()}"
+                    f"{self.source}: {label} {p.tolist()} is outside the bounds "
+                    f"{self.bounds.tolist()}"
                 )
             if not bool(self.points_free(p)):
                 raise ArenaFormatError(f"{self.source}: {label} {p.tolist()} is inside an obstacle")

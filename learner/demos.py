@@ -144,7 +144,7 @@ def resample_batch(paths: np.ndarray, n: int) -> np.ndarray:
     """Resample a batch of polylines (B, R, m) to (B, n, m) equally spaced by arc length,
     vectorised."""
     paths = np.asarray(paths, dtype=float)
-    b, r, m = paths.shape
+    b, r, _ = paths.shape
     seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2))  # (B, R-1)
     cum = np.concatenate((np.zeros((b, 1)), np.cumsum(seg, axis=1)), axis=1)
     total = cum[:, -1:]
@@ -336,5 +336,6 @@ def _scan_csv(data_lines: list[str], offset: int, where: str) -> None:
             dim, first_line = len(tokens), lineno
         elif len(tokens) != dim:
             raise DemoFormatError(
-                f"{where} line {lineno}: {len(tokens)} values, expected {dim} as on line {first_line}"
+                f"{where} line {lineno}: {len(tokens)} values, "
+                f"expected {dim} as on line {first_line}"
             )

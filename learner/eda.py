@@ -31,13 +31,13 @@ import numpy as np
 from learner.area import DistributionArea, Grid
 from learner.arena import Arena
 from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
-from learner.errors import ArenaFormatError, DemoFormatError, PlanningError
+from learner.errors import ArenaFormatError, DemoFormatError, ParameterError, PlanningError
 from learner.fitness import DemoSet
 from learner.params import LearnerParameters
 from learner.prrt import PlanStats, plan_paths
 from learner.smoothing import max_turn_deg, self_intersects, smooth_batch, smooth_paths
 
-__all__ = ["GenerationStats", "LearnResult", "default_arena", "learn", "generate_population"]
+__all__ = ["GenerationStats", "LearnResult", "default_arena", "generate_paths", "learn"]
 
 
 @dataclass(frozen=True)
@@ -131,12 +131,39 @@ class _Context:
     rng: np.random.Generator
 
 
+def generate_paths(
+    arena: Arena,
+    start: np.ndarray,
+    goal: np.ndarray,
+    *,
+    params: LearnerParameters | None = None,
+    area: DistributionArea | None = None,
+    seed: int | np.random.Generator = 0,
+) -> tuple[np.ndarray, PlanStats]:
+    """One population: ``params.population`` PRRT-Connect paths, smoothed, as in a generation.
+
+    ``area=None`` is the unconstrained first generation; otherwise build one, for instance
+    ``DistributionArea.from_paths(band_paths, Grid(arena, params.grid), dilation=…)``.
+    Returns (paths (N', path_points, m), planner counters); every path is collision-free.
+    This is the entry point for comparing population generation with other planners.
+    """
+    p = params if params is not None else LearnerParameters()
+    start = np.asarray(start, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    arena.validate_endpoints(start, goal)
+    ends = np.stack((start, goal))
+    clearance = p.clearance if bool(arena.points_free(ends, p.clearance).all()) else 0.0
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    ctx = _Context(arena, start, goal, p, clearance, None, None, rng)  # type: ignore[arg-type]
+    return generate_population(ctx, area, impedance_scale=p.impedance_scale)
+
+
 def generate_population(
     ctx: _Context,
     area: DistributionArea | None,
     *,
     impedance_scale: float,
-    bias_points: np.ndarray | None = None,
+    bias_paths: np.ndarray | None = None,
     bias_sigma: float = 0.0,
 ) -> tuple[np.ndarray, PlanStats]:
     """N smoothed, collision-free paths (N', path_points, m) from PRRT-Connect (N' ≤ N if some
@@ -158,8 +185,8 @@ def generate_population(
         extend_from=p.extend_from,
         max_iterations=p.max_iterations,
         clearance=ctx.clearance,
-        bias_points=bias_points,
-        bias=p.bias if (p.improved and bias_points is not None) else 0.0,
+        bias_paths=bias_paths,
+        bias=p.bias if (p.improved and bias_paths is not None) else 0.0,
         bias_sigma=bias_sigma,
         speculation=p.speculation,
         needed=want,
@@ -222,6 +249,8 @@ def _refine(
     taper = np.sin(np.pi * t)
     taper[0] = taper[-1] = 0.0
     limit = p.max_turn * 0.9
+    parent_turns = _turns(sel)
+    moved = np.zeros(count, dtype=bool)
     for _ in range(p.refine_steps):
         coef = ctx.rng.standard_normal((lam, count, len(k), m)) * sizes[None, :, None, None]
         delta = np.einsum("lckm,kr->lcrm", coef, basis)
@@ -234,26 +263,38 @@ def _refine(
             bump = np.exp(-0.5 * ((t[None, None, :] - centre) / width) ** 2) * taper
             delta = np.where(local[..., None, None], bump[..., None] * amp, delta)
         cand = (sel[None] + delta).reshape(lam * count, r, m)
-        ok = ctx.arena.paths_free(cand)
-        parent_turn = np.repeat(_turns(sel)[None], lam, axis=0).ravel()
-        ok &= _turns(cand) <= np.maximum(limit, parent_turn)
         f_c, _ = ctx.demo_set.evaluate(cand)
-        f_c = np.where(ok, f_c, -np.inf).reshape(lam, count)
+        # Only candidates fitter than their parent can be kept: check just those (exact, cheaper).
+        f_c = f_c.reshape(lam, count)
+        hopeful = np.flatnonzero((f_c > fit[None, :]).ravel())
+        ok = np.zeros(lam * count, dtype=bool)
+        if hopeful.size:
+            sub = cand[hopeful]
+            parent_turn = parent_turns[hopeful % count]
+            good = _turns(sub) <= np.maximum(limit, parent_turn)
+            good[good] = ctx.arena.paths_free(sub[good])
+            ok[hopeful] = good
+        f_c = np.where(ok.reshape(lam, count), f_c, -np.inf)
         best = f_c.argmax(axis=0)
         f_best = f_c[best, np.arange(count)]
         better = f_best > fit
         if better.any():
             idx = np.flatnonzero(better)
-            chosen = cand.reshape(lam, count, r, m)[best[idx], idx]
-            # Keep the waypoints equally spaced; resampling only moves points along the polyline.
-            resampled = resample_batch(chosen, r)
-            keep = ctx.arena.paths_free(resampled)
-            chosen[keep] = resampled[keep]
-            f_new, _ = ctx.demo_set.evaluate(chosen)
-            sel[idx] = chosen
-            fit[idx] = f_new
+            sel[idx] = cand.reshape(lam, count, r, m)[best[idx], idx]
+            fit[idx] = f_best[idx]
+            parent_turns[idx] = _turns(sel[idx])
+            moved[idx] = True
         sizes = np.where(better, sizes * 1.4, sizes * 0.8)
         sizes = np.clip(sizes, 1e-4, 1.0)
+    if moved.any():
+        # Keep the waypoints equally spaced; resampling only moves points along the polyline.
+        idx = np.flatnonzero(moved)
+        resampled = resample_batch(sel[idx], r)
+        keep = ctx.arena.paths_free(resampled)
+        keep &= _turns(resampled) <= np.maximum(limit, parent_turns[idx])
+        if keep.any():
+            sel[idx[keep]] = resampled[keep]
+            fit[idx[keep]] = ctx.demo_set.evaluate(resampled[keep])[0]
     return sel, fit, sizes
 
 
@@ -283,9 +324,9 @@ def _finalise_path(ctx: _Context, path: np.ndarray) -> np.ndarray:
     for _ in range(6):
         cand = smooth_batch(resample_batch(path[None], 4 * p.path_points), length)
         cand = resample_batch(cand, p.path_points)
-        if bool(ctx.arena.paths_free(cand)[0]):
-            if max_turn_deg(resample_arc_length(cand[0], 200)) <= p.max_turn:
-                return cand[0]
+        free = bool(ctx.arena.paths_free(cand)[0])
+        if free and max_turn_deg(resample_arc_length(cand[0], 200)) <= p.max_turn:
+            return cand[0]
         length *= 1.5
     return path
 
@@ -314,8 +355,6 @@ def learn(
                 f"{d.name}: {d.dim} dimensions, but {demo_list[0].name} has {m}; all must agree"
             )
     if p.weights is not None and len(p.weights) != m:
-        from learner.errors import ParameterError
-
         raise ParameterError(f"weights: {len(p.weights)} entries, the demonstrations have {m} dims")
     arena = arena if arena is not None else default_arena(demo_list)
     if arena.dim != m:
@@ -346,7 +385,7 @@ def learn(
     elites = np.zeros((0, p.path_points, m))
     elite_fit = np.zeros(0)
     elite_sizes = np.zeros(0)
-    bias_points: np.ndarray | None = None
+    bias_paths: np.ndarray | None = None
     best_path: np.ndarray | None = None
     best_fit = -np.inf
     history: list[GenerationStats] = []
@@ -357,7 +396,7 @@ def learn(
     for gen in range(1, p.generations + 1):
         t0 = time.perf_counter()
         population, _stats = generate_population(
-            ctx, area, impedance_scale=ell, bias_points=bias_points, bias_sigma=0.5 * dilation
+            ctx, area, impedance_scale=ell, bias_paths=bias_paths, bias_sigma=0.5 * dilation
         )
         fit, _dist = ctx.demo_set.evaluate(population)
         if p.improved and len(elites):
@@ -397,7 +436,7 @@ def learn(
             elites = selected[:n_elites]
             elite_fit = sel_fit[:n_elites]
             elite_sizes = sel_sizes[:n_elites]
-            bias_points = selected.reshape(-1, m)
+            bias_paths = selected
         stats = GenerationStats(
             generation=gen,
             best=gen_best,

@@ -79,7 +79,7 @@ class LearnerParameters:
     - ``min_dilation`` = 0.05 units.
     - ``bias`` = 0.5: probability that q_rand is a point of a selected path (plus N(0,
       (dilation/2)²)).
-    - ``refine_steps`` = 6, ``refine_offspring`` = 8, ``refine_modes`` = 12, ``refine_sigma`` =
+    - ``refine_steps`` = 4, ``refine_offspring`` = 8, ``refine_modes`` = 12, ``refine_sigma`` =
       0.05:
       gene-level refinement, a (1+λ) evolution strategy per selected path on the waypoints: λ smooth
       perturbations (sine modes 1…K of the arc length, amplitude ∝ 1/k, per-path step size adapted
@@ -117,7 +117,7 @@ class LearnerParameters:
     tighten: float = 1.5
     min_dilation: float = 0.05
     bias: float = 0.5
-    refine_steps: int = 6
+    refine_steps: int = 4
     refine_offspring: int = 8
     refine_modes: int = 12
     refine_sigma: float = 0.05

@@ -7,8 +7,10 @@ Rand_Config (Fig. 3)
     q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root
     (the smallest distance of any node of Γa to it). ``sigma_rule="std"`` (default) uses Σ as the
     standard deviation, ``"variance"`` as the variance (std √Σ). With ``bias > 0`` (improved mode)
-    q_rand is instead, with probability ``bias``, a point of the selected paths plus N(0,
-    bias_sigma²).
+    q_rand is instead, with probability ``bias``, a point of a selected path (``bias_paths``,
+    (M, R, m), equally spaced) plus N(0, bias_sigma²), taken just ahead of the growing tree: each
+    tree tracks how far along the best selected path it has come (the path index nearest to its
+    nodes) and samples within ``bias_window`` points beyond that.
 Extend (Fig. 4)
     q_tentative = q_near + step·(q_rand − q_near)/‖q_rand − q_near‖ (or q_rand itself if closer),
     where q_near is the node of Γa nearest to q_rand (``extend_from="sample"``, standard RRT) or the
@@ -91,9 +93,10 @@ def plan_paths(
     extend_from: str = "sample",
     max_iterations: int = 4000,
     clearance: float = 0.0,
-    bias_points: np.ndarray | None = None,
+    bias_paths: np.ndarray | None = None,
     bias: float = 0.0,
     bias_sigma: float = 0.0,
+    bias_window: int = 10,
     speculation: int = 8,
     needed: int | None = None,
     require_all: bool = False,
@@ -140,7 +143,13 @@ def plan_paths(
     joint = np.full((count, 2), -1, dtype=np.int64)
     pair = np.zeros((count, 2), dtype=np.int64)  # closest pair between the trees (other-tree rule)
     pair_d = np.full(count, float(np.linalg.norm(goal - start)))
-    use_bias = bias > 0 and bias_points is not None and len(bias_points) > 0
+    use_bias = bias > 0 and bias_paths is not None and len(bias_paths) > 0
+    if use_bias:
+        assert bias_paths is not None
+        guide = bias_paths[0]  # progress is measured along the best selected path
+        guide_n = len(guide)
+        guide_norms = (guide * guide).sum(axis=1)
+        progress = np.where(np.arange(n_trees) % 2 == 0, 0, guide_n - 1)
     keep_second = extend_from == "sample" and spec > 1
     parity = np.arange(spec) & 1
     active = np.arange(count)
@@ -167,6 +176,12 @@ def plan_paths(
         size[trees] = pos + 1
         root_o = roots[1 - (trees & 1)]
         sigma[trees] = np.minimum(sigma[trees], np.sqrt(((q - root_o) ** 2).sum(axis=1)))
+        if use_bias:
+            nearest = (guide_norms[None, :] - 2.0 * (q @ guide.T)).argmin(axis=1)
+            forward = (trees & 1) == 0
+            progress[trees] = np.where(
+                forward, np.maximum(progress[trees], nearest), np.minimum(progress[trees], nearest)
+            )
         return pos
 
     def reach(
@@ -215,21 +230,25 @@ def plan_paths(
             draws["u"] = rng.random((block, count, spec))
             if use_bias:
                 draws["pick"] = rng.random((block, count, spec)) < bias
-                draws["k"] = rng.integers(0, len(bias_points), (block, count, spec))
+                draws["k"] = rng.integers(0, len(bias_paths), (block, count, spec))
+                draws["ahead"] = rng.integers(1, bias_window + 1, (block, count, spec))
         b = step_no % block
         step_no += 1
-        z = draws["z"][b][active]
-        u = draws["u"][b][active]
+        every = n == count  # all planners active: views instead of gathers
+        z = draws["z"][b] if every else draws["z"][b][active]
+        u = draws["u"][b] if every else draws["u"][b][active]
         s = sigma[trees] if sigma_rule == "std" else np.sqrt(sigma[trees])
         q_rand = roots[1 - t_side] + s[..., None] * z
         if use_bias:
-            pick = draws["pick"][b][active]
-            k = draws["k"][b][active]
-            q_rand = np.where(pick[..., None], bias_points[k] + bias_sigma * z, q_rand)
+            pick = draws["pick"][b] if every else draws["pick"][b][active]
+            k = draws["k"][b] if every else draws["k"][b][active]
+            ahead = draws["ahead"][b] if every else draws["ahead"][b][active]
+            at = progress[trees] + np.where(t_side == 0, ahead, -ahead)
+            at = np.clip(at, 0, guide_n - 1)
+            q_rand = np.where(pick[..., None], bias_paths[k, at] + bias_sigma * z, q_rand)
         # Nearest node of the growing tree of each candidate iteration.
         q_near = np.empty_like(q_rand)
         near = np.empty((n, spec), dtype=np.int64)
-        rows = np.arange(n)
         for par in (0, 1):
             cols = np.flatnonzero(parity == par)
             if cols.size == 0:

@@ -49,7 +49,7 @@ def smooth_batch(paths: np.ndarray, length: np.ndarray | float) -> np.ndarray:
 
     ``paths`` (B, K, m) must be equally spaced by arc length; endpoints are kept exactly.
     """
-    b, k, m = paths.shape
+    b, k, _ = paths.shape
     if k < 3:
         return paths.copy()
     seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2)).sum(axis=1)  # (B,) total length
@@ -83,7 +83,7 @@ def shortcut_batch(
     the points between them by the straight segment, if that segment is free (exact, with
     ``margin``) and, when an ``area`` is given, stays inside it (checked at half-cell spacing).
     """
-    b, k, m = paths.shape
+    b, k, _ = paths.shape
     if rounds <= 0 or k < 3:
         return paths
     out = paths.copy()

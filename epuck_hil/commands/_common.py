@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -42,7 +44,8 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=20.0, metavar="HZ",
                         help="step-counter polling rate (default: 20 Hz, what Bluetooth sustains)")
     parser.add_argument("--command-timeout", type=float, default=0.5, metavar="S",
-                        help="stop the robot when no wheel command came for this long (default 0.5)")
+                        help="stop the robot when no wheel command came for this long "
+                             "(default 0.5)")
     parser.add_argument("--max-speed", type=int, default=None, metavar="STEPS",
                         help="clamp wheel speeds to this many steps/s (below the dialect's limit)")
     parser.add_argument("--reconnect-budget", type=float, default=20.0, metavar="S",
@@ -75,5 +78,10 @@ def stop_on_signals() -> threading.Event:
 
 def print_report(report: dict[str, Any]) -> None:
     """The node's report as one JSON line on stdout (the supervisor reads it)."""
-    print(json.dumps(report, default=str), flush=True)
-    sys.stdout.flush()
+    try:
+        print(json.dumps(report, default=str), flush=True)
+        sys.stdout.flush()
+    except (BrokenPipeError, ValueError, OSError):
+        # the supervisor is gone (kill -9): nobody reads the report; do not die on the way out
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -56,6 +56,14 @@ def run(args: argparse.Namespace) -> int:
     from learner.eda import GenerationStats, learn
     from learner.params import LearnerParameters
 
+    if args.plot:
+        from epuck_hil.plot_learn import PlotUnavailableError, require_matplotlib
+
+        try:
+            require_matplotlib()  # fail before learning, not after
+        except PlotUnavailableError as err:
+            print(f"epuck-hil learn: {err}", file=sys.stderr)
+            return exitcodes.BAD_INPUT
     demos = [resolve_demonstration(d) for d in args.demo]
     arena = load_arena(args.arena) if args.arena else None
     overrides = {

@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import pytest
 import serial
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_protocol.errors import (
     LinkError,
@@ -753,3 +755,41 @@ def test_transaction_records() -> None:
     assert record.command == "Q" and record.ok and record.retries == 0
     assert record.tx == b"Q\r" and record.rx == b"q,0,0\r\n"
     assert record.rtt_ms >= 0 and record.t_ns > 0
+
+
+def test_reconnect_retries_until_the_port_is_back() -> None:
+    link, rig = make_link(reconnect_attempts=5)
+    unplugged_at = float("inf")
+
+    def sleep_and_replug(seconds: float) -> None:
+        rig.clock.sleep(seconds)
+        if rig.clock.now - unplugged_at >= 0.25:
+            rig.unplugged = False
+
+    link._sleep = sleep_and_replug  # type: ignore[assignment]
+    with link:
+        rig.robot.left_counter = 77.0
+        link.read_steps()
+        rig.port.broken = True
+        rig.unplugged = True
+        unplugged_at = rig.clock.now
+        reading = link.read_steps()
+        assert reading.left == 77
+        assert link.stats.reconnects == 1
+        assert len(rig.ports) == 2  # failed attempts never got a port
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.binary(max_size=24), min_size=4, max_size=4))
+def test_arbitrary_replies_give_a_valid_reading_or_a_link_error(replies: list[bytes]) -> None:
+    link, rig = make_link(retries=3)
+    with link:
+        rig.robot.override("Q", *replies)
+        try:
+            reading = link.read_steps()
+        except (LinkTimeoutError, ProtocolError):
+            pass
+        else:
+            assert (reading.raw_left, reading.raw_right) == (0, 0)  # the robot is at 0
+        # the link is still usable afterwards
+        assert link.read_steps().left == 0

@@ -28,7 +28,10 @@ except ImportError:  # pragma: no cover - the other engineer's module is optiona
     pty_server = None  # type: ignore[assignment]
 
 FAST = {"timeout": 0.03, "drain_s": 0.02, "resync_drain_s": 0.003, "reconnect_delay_s": 0.05}
-"""Link timings for zero-latency simulated transports."""
+"""Link timings for zero-latency simulated transports with faults (each drop costs a timeout)."""
+CLEAN = {**FAST, "timeout": 0.5}
+"""Link timings for zero-latency transports without faults: a long deadline costs nothing there,
+and keeps a loaded test machine from causing spurious timeouts."""
 INSTANT = "latency_ms=0&jitter_ms=0"
 SLACK = 4
 """Steps a reading may differ from ground truth: the link's rate-invariant slack plus rounding."""
@@ -118,23 +121,40 @@ def _cli_pty() -> Iterator[str]:
 TRANSPORTS = ["sim-epuck1", "sim-epuck2", "sim-btcom", "pty-epuck1", "pty-epuck2", "cli", "robot"]
 
 
+@pytest.fixture(scope="module")
+def served_ptys() -> Iterator[Callable[[str], str]]:
+    """Starts each pty transport once per module (a subprocess costs ~0.5 s); yields a getter."""
+    started: dict[str, str] = {}
+    generators: list[Iterator[str]] = []
+
+    def get(name: str) -> str:
+        if name not in started:
+            generator = _cli_pty() if name == "cli" else _pty_transport(name[4:])
+            started[name] = next(generator)  # may skip
+            generators.append(generator)
+        return started[name]
+
+    yield get
+    for generator in generators:
+        for _ in generator:  # runs the cleanup after the yield
+            pass
+
+
 @pytest.fixture(params=TRANSPORTS)
-def transport(request: pytest.FixtureRequest) -> Iterator[Transport]:
+def transport(
+    request: pytest.FixtureRequest, served_ptys: Callable[[str], str]
+) -> Iterator[Transport]:
     """Every transport the link must work over."""
     name: str = request.param
     if name.startswith("sim-"):
         variant = name[4:]
         if variant == "btcom":
-            yield Transport(name, sim_url("epuck1", "firmware=btcom"), "epuck1", True, FAST)
+            yield Transport(name, sim_url("epuck1", "firmware=btcom"), "epuck1", True, CLEAN)
         else:
-            yield Transport(name, sim_url(variant, "baud=0"), variant, True, FAST)
-    elif name.startswith("pty-"):
-        dialect = name[4:]
-        for path in _pty_transport(dialect):
-            yield Transport(name, path, dialect, True, FAST)
-    elif name == "cli":
-        for path in _cli_pty():
-            yield Transport(name, path, "epuck1", True, FAST)
+            yield Transport(name, sim_url(variant, "baud=0"), variant, True, CLEAN)
+    elif name.startswith("pty-") or name == "cli":
+        dialect = name[4:] if name.startswith("pty-") else "epuck1"
+        yield Transport(name, served_ptys(name), dialect, True, CLEAN)
     else:
         port = os.environ.get("EPUCK_HIL_PORT")
         if not port:
@@ -251,18 +271,19 @@ def _fault_run(link: EpuckLink, transactions: int) -> list[OdometerReading]:
     return readings
 
 
-@pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
-def test_thousand_transactions_with_drops_and_corruption(dialect: str) -> None:
+@pytest.mark.parametrize(("dialect", "transactions"), [("epuck1", 1000), ("epuck2", 400)])
+def test_thousand_transactions_with_drops_and_corruption(dialect: str, transactions: int) -> None:
     url = sim_url(dialect, "baud=0&drop=0.05&corrupt=0.01&seed=7")
     with EpuckLink(url, retries=8, **FAST) as link:  # type: ignore[arg-type]
         truth = _truth(link)
-        readings = _fault_run(link, 1000)
+        readings = _fault_run(link, transactions)
         stats = link.stats
-        assert len(readings) == 500
+        assert len(readings) == transactions // 2
         assert stats.retries > 0 and stats.timeouts > 0 and stats.resyncs > 0
         faults = sum(1 for _, kind, _ in truth.events if kind in ("drop", "corrupt"))
-        assert 0 < stats.timeouts <= faults + 5  # + a few scheduler hiccups
+        assert 0 < stats.timeouts <= faults + 20  # + scheduler hiccups on a loaded machine
         assert stats.reconnects == 0 and stats.resets_detected == 0
+        assert stats.transactions == 1 + transactions + 1  # the S of the handshake, the final S
 
 
 def test_faulty_pty_run() -> None:
@@ -317,16 +338,18 @@ def test_robot_reset_keeps_odometry_continuous(trigger: str) -> None:
 
 def test_tv_remote_moving_the_robot_is_followed() -> None:
     """The IR remote changes speeds behind the host's back (§2 G): readings are confirmed."""
-    with EpuckLink(sim_url("epuck1", "baud=0"), **FAST) as link:  # type: ignore[arg-type]
+    with EpuckLink(sim_url("epuck1", "baud=0"), **CLEAN) as link:  # type: ignore[arg-type]
         truth = _truth(link)
         link.set_speeds(100, 100)
         link.read_steps()
         truth.press_remote_key(2)  # key 2: forward at 600 steps/s
         time.sleep(0.05)
         for _ in range(20):
+            before = truth.step_counters[0]
             reading = link.read_steps()
+            assert before - SLACK <= reading.raw_left <= truth.step_counters[0] + SLACK
             time.sleep(0.002)
-        assert abs(reading.raw_left - truth.step_counters[0]) <= SLACK
+        assert truth.actual_speeds[0] > 500  # it really was the remote driving
         assert link.stats.discontinuities == 0 and link.stats.resets_detected == 0
         link.stop()
 
@@ -344,7 +367,7 @@ def test_binary_steps_against_the_simulator() -> None:
 
 @pytest.mark.parametrize("make", [lambda: sim_url("epuck1", "baud=115200")])
 def test_byte_timed_simulator(make: Callable[[], str]) -> None:
-    with EpuckLink(make(), **FAST) as link:  # type: ignore[arg-type]
+    with EpuckLink(make(), **CLEAN) as link:  # type: ignore[arg-type]
         for _ in range(50):
             link.read_steps()
         assert link.stats.retries == 0

@@ -46,11 +46,13 @@ def test_load_design_example(tmp_path):
             r"obstacles\[0\]\.circle\.center: expected 2 numbers",
         ),
         (
-            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\ncircle = { center = [0.5, 0.5], radius = -1 }",
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\n"
+            "circle = { center = [0.5, 0.5], radius = -1 }",
             r"obstacles\[0\]\.circle\.radius: must be a positive number",
         ),
         (
-            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\nbox = { min = [0.5, 0.5], max = [0.4, 0.6] }",
+            "bounds = [[0, 1], [0, 1]]\n[[obstacles]]\n"
+            "box = { min = [0.5, 0.5], max = [0.4, 0.6] }",
             r"obstacles\[0\]\.box: min must be < max",
         ),
         (
@@ -81,9 +83,9 @@ def test_missing_arena_file():
 def test_endpoints_validation():
     arena = Arena([[-1, 1], [-1, 1]], [Circle(np.array([0.5, 0.5]), 0.2)])
     arena.validate_endpoints(np.array([-0.9, 0]), np.array([0.9, 0]))
-    with pytest.raises(ArenaFormatError, match="start .* inside an obstacle"):
+    with pytest.raises(ArenaFormatError, match=r"start .* inside an obstacle"):
         arena.validate_endpoints(np.array([0.5, 0.5]), np.array([0.9, 0]))
-    with pytest.raises(ArenaFormatError, match="goal .* outside the bounds"):
+    with pytest.raises(ArenaFormatError, match=r"goal .* outside the bounds"):
         arena.validate_endpoints(np.array([0, 0]), np.array([2.0, 0]))
 
 

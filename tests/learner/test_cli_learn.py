@@ -81,3 +81,25 @@ def test_module_entry_point_exit_code():
     )
     assert proc.returncode == 2
     assert "no such file" in proc.stderr
+
+
+def test_plot_without_matplotlib_is_a_clear_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now fails
+    code = main(
+        [
+            "learn",
+            "--demo",
+            "sine",
+            "--generations",
+            "1",
+            "--population",
+            "8",
+            "--selected",
+            "2",
+            "--plot",
+            str(tmp_path / "x.png"),
+            "--quiet",
+        ]
+    )
+    assert code == 2
+    assert "pip install 'epuck-hil[plot]'" in capsys.readouterr().err

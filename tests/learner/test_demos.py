@@ -106,7 +106,7 @@ def test_json_errors(tmp_path, doc, pattern):
 
 
 def test_missing_file_names_it():
-    with pytest.raises(DemoFormatError, match="nonexistent.csv: no such file"):
+    with pytest.raises(DemoFormatError, match=r"nonexistent\.csv: no such file"):
         load_demonstration("/nonexistent.csv")
     with pytest.raises(DemoFormatError):
         resolve_demonstration("/nonexistent.csv")

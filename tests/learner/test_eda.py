@@ -113,7 +113,7 @@ def test_termination_target_and_stall():
 
 def test_bad_inputs():
     sine = builtin_demo("sine")
-    with pytest.raises(ArenaFormatError, match="start .* inside an obstacle"):
+    with pytest.raises(ArenaFormatError, match=r"start .* inside an obstacle"):
         learn(sine, Arena(sine.arena_bounds, [Circle(np.array([0.0, 0.0]), 0.2)]))
     with pytest.raises(ArenaFormatError, match="3-D arena"):
         learn(sine, Arena([[-1, 7], [-2, 2], [-1, 1]]))

@@ -5,6 +5,8 @@ Medians over seeds 0, 1, 2 at the reference set-up (N 50, M 10, step 0.1, 36 gen
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import pytest
 
@@ -16,12 +18,13 @@ from learner.params import LearnerParameters
 SEEDS = (0, 1, 2)
 
 
+@cache
 def _runs(name, mode, obstacle=False):
     demo = builtin_demo(name)
     arena = None
     if obstacle:
         arena = Arena(demo.arena_bounds, [Circle(np.array([np.pi / 2, 0.9]), 0.3)])
-    return [learn(demo, arena, LearnerParameters(mode=mode), seed=s) for s in SEEDS]
+    return tuple(learn(demo, arena, LearnerParameters(mode=mode), seed=s) for s in SEEDS)
 
 
 def test_improved_sine():

@@ -1,0 +1,104 @@
+"""Link throughput against the simulated e-puck at 115200 baud and zero latency vs the wire limit.
+
+The wire limit of a transaction is the time its bytes (request + reply) take at 115200 8N1:
+bytes × 10 / 115200 s (target: the link reaches ≥ 90 % of it). For reference the "port floor" is
+a bare write + exact-length read loop on the same ``epucksim://`` port with no link at all: what
+the URL handler itself allows; link/floor is the share the link keeps of that.
+Run: ``.venv/bin/python benchmarks/bench_link.py [--transactions N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable, Sequence
+
+import serial
+
+import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.constants import BAUD
+from firmware_protocol.link import EpuckLink, Transaction
+
+URL = "epucksim://?dialect={dialect}&baud=115200&latency_ms=0&jitter_ms=0&sensor_noise=0"
+
+
+def measure(
+    link: EpuckLink, operation: Callable[[], object], transactions: int
+) -> tuple[float, float]:
+    """Run ``operation`` ``transactions`` times; return (tx/s, wire-limit tx/s)."""
+    sent, received = link.stats.bytes_sent, link.stats.bytes_received
+    start = time.perf_counter()
+    for _ in range(transactions):
+        operation()
+    elapsed = time.perf_counter() - start
+    wire_bytes = link.stats.bytes_sent - sent + link.stats.bytes_received - received
+    wire_s = wire_bytes * 10.0 / BAUD
+    return transactions / elapsed, transactions / wire_s
+
+
+def port_floor(url: str, tx: bytes, reply_len: int, transactions: int) -> float:
+    """Transactions/s of a bare write + read(reply_len) loop on a fresh port (no link)."""
+    port = serial.serial_for_url(url, timeout=0.5)
+    try:
+        port.write(b"V\r")  # an ASCII command, never a bare \r, before binary (§5.1)
+        time.sleep(0.02)
+        port.reset_input_buffer()
+        start = time.perf_counter()
+        for _ in range(transactions):
+            port.write(tx)
+            if len(port.read(reply_len)) != reply_len:
+                raise RuntimeError(f"short reply to {tx!r}")
+        return transactions / (time.perf_counter() - start)
+    finally:
+        port.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Print transactions per second, the wire limit and the ratio for each operation."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--transactions", type=int, default=1000)
+    parser.add_argument("--repeat", type=int, default=3, help="best of N runs (noise from load)")
+    args = parser.parse_args(argv)
+    print(
+        f"EpuckLink vs epucksim:// at {BAUD} baud, zero latency, "
+        f"{args.transactions} transactions, best of {args.repeat}"
+    )
+    header = f"{'dialect':8} {'operation':18} {'tx/s':>7} {'wire tx/s':>9} {'ratio':>6}"
+    print(header + f" {'port floor':>10} {'link/floor':>10}")
+    worst = 1.0
+    for dialect in ("epuck1", "epuck2"):
+        url = URL.format(dialect=dialect)
+        for binary in (False, True):
+            records: list[Transaction] = []
+            with EpuckLink(url, binary_steps=binary, drain_s=0.05) as link:
+                link.on_transaction = records.append
+                cases: list[tuple[str, Callable[[], object]]] = [
+                    ("read_steps -Q" if binary else "read_steps Q", link.read_steps)
+                ]
+                if not binary:
+                    cases += [
+                        ("set_speeds D", lambda link=link: link.set_speeds(0, 0)),
+                        ("read_proximity N", link.read_proximity),
+                    ]
+                for name, operation in cases:
+                    operation()  # warm up, and one exchange to size the floor loop
+                    sample = records[-1]
+                    runs = [measure(link, operation, args.transactions) for _ in range(args.repeat)]
+                    rate, wire_rate = max(runs)
+                    floor = max(
+                        port_floor(url, sample.tx, len(sample.rx), args.transactions)
+                        for _ in range(args.repeat)
+                    )
+                    ratio = rate / wire_rate
+                    worst = min(worst, ratio)
+                    print(
+                        f"{dialect:8} {name:18} {rate:7.0f} {wire_rate:9.0f} {ratio:6.1%}"
+                        f" {floor:10.0f} {rate / floor:10.1%}"
+                    )
+                link.stop()
+    print(f"worst ratio {worst:.1%} (target >= 90%)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

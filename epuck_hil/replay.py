@@ -1,0 +1,814 @@
+"""Replay of a run's log: republish its bus messages with their timing, or re-drive a robot.
+
+Two uses of one recorded run:
+
+* **Bus replay.** :class:`Replayer` is an iterator over the log's bus messages (topics
+  ``epuck/<robot>/…``, file order) that waits until each one is due: the original spacing divided
+  by ``speed`` (``speed=0``: no waiting at all). Clock and sleep are injected, so tests never sleep.
+  :func:`publish_replay` puts what it yields on a :class:`~epuck_hil.bus.Bus` (optionally under
+  another robot name) and, when a subscriber serves ``sync/<name>``, waits until it has everything
+  before the session is closed (closing a session drops whatever is still queued).
+* **Hardware-in-the-loop re-drive.** :func:`redrive_plan` takes the log's ``cmd/wheels`` commands
+  (times relative to the first command) and its recorded step counters (increments from the first
+  ``link/encoders`` reading: the daemon's counters are unwrapped and relative to its start);
+  :func:`redrive` sends the commands to a robot through an open
+  :class:`~firmware_protocol.link.EpuckLink` with the original timing, polls the step counters at
+  the original link rate, records a new log through a :class:`RedriveRecorder`, and always stops the
+  robot at the end. :func:`compare` reports how far the new counters and the odometry computed
+  from them diverge from the recorded ones, per wheel and as the fitness between the two paths.
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import fnmatch
+import itertools
+import math
+import statistics
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from epuck_hil import messages
+from epuck_hil.controller import Odometry, floor_frame
+from epuck_hil.controller import Pose as OdometryPose
+from epuck_hil.logreader import LogMessage, RunLog
+from firmware_protocol.constants import DIALECTS, DialectSpec
+
+__all__ = [
+    "TIMINGS",
+    "CounterSample",
+    "Divergence",
+    "RedrivePlan",
+    "RedriveRecorder",
+    "RedriveRun",
+    "ReplayError",
+    "ReplayItem",
+    "Replayer",
+    "WheelDivergence",
+    "bus_messages",
+    "compare",
+    "executed_fitness",
+    "job_demonstrations",
+    "odometry_path",
+    "publish_replay",
+    "record_job",
+    "record_result",
+    "redrive",
+    "redrive_plan",
+    "renamed_key",
+    "wait_for_liveliness",
+]
+
+NS_PER_S = 1_000_000_000
+DEFAULT_LINK_RATE_HZ = 20.0
+"""Polling rate used when the log has fewer than two step-counter readings."""
+DEFAULT_SETTLE_S = 0.5
+"""Time the re-drive keeps polling after the last command (the robot comes to rest)."""
+
+
+class ReplayError(Exception):
+    """A log that cannot be replayed the way asked (no bus messages, no wheel commands…)."""
+
+
+# ------------------------------------------------------------------------------ bus replay
+
+
+def _matches(msg: LogMessage, globs: Sequence[str] | None) -> bool:
+    if not globs:
+        return True
+    suffix = msg.suffix or ""
+    return any(fnmatch.fnmatchcase(suffix, g) or fnmatch.fnmatchcase(msg.topic, g)
+               for g in globs)
+
+
+def bus_messages(log: RunLog, topics: Sequence[str] | None = None) -> list[LogMessage]:
+    """The log's bus messages (topics ``epuck/<robot>/…``; ``/viz/*`` is left out), file order.
+
+    ``topics`` are shell-style globs matched against the key suffix (``link/*``, ``cmd/wheels``)
+    or the whole topic (``epuck/*/exec/**``); without them every bus message is kept. Payloads that
+    failed validation when recorded are kept too: a replay shows the run as it was.
+    """
+    return [m for m in log.messages if m.suffix is not None and _matches(m, topics)]
+
+
+def renamed_key(topic: str, robot: str | None) -> str:
+    """``epuck/<old>/<suffix>`` → ``epuck/<robot>/<suffix>`` (unchanged when ``robot`` is None)."""
+    parts = messages.split_key(topic)
+    if parts is None:
+        raise ReplayError(f"{topic!r} is not a bus key epuck/<robot>/<suffix>")
+    if robot is None:
+        return topic
+    return messages.key(robot, parts[1])
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayItem:
+    """One message to publish now: the log message, the key to publish it on, when it was."""
+
+    message: LogMessage
+    key: str
+    offset_s: float
+    """Seconds after the first replayed message, in the original run."""
+    loop: int
+    """Pass number (0 for the first)."""
+    late_s: float
+    """How late it is yielded against its (scaled) due time; 0 when on time or ``speed=0``."""
+
+
+class Replayer:
+    """Iterator over a log's bus messages at their original pace scaled by ``speed``.
+
+    The message ``k`` of a pass is due ``(log_time_k − log_time_0) / speed`` seconds after the
+    pass started; the iterator calls ``sleep`` until then (``speed=0``: never sleeps). With
+    ``loop`` the log is replayed again and again (``loops`` passes, None = forever), each pass
+    starting ``loop_gap_s / speed`` after the previous one's last message. ``stop()`` returning
+    True ends the iteration before the next message. ``robot`` renames every key to that robot.
+    """
+
+    def __init__(
+        self,
+        log: RunLog | Sequence[LogMessage],
+        *,
+        speed: float = 1.0,
+        loop: bool = False,
+        loops: int | None = None,
+        loop_gap_s: float = 1.0,
+        topics: Sequence[str] | None = None,
+        robot: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        stop: Callable[[], bool] | None = None,
+    ) -> None:
+        if not (math.isfinite(speed) and speed >= 0):
+            raise ValueError(f"speed must be a finite number ≥ 0, got {speed!r}")
+        if robot is not None:
+            messages.key(robot, "x")  # validates the name
+        source = log.messages if isinstance(log, RunLog) else list(log)
+        self.messages = [m for m in source if m.suffix is not None and _matches(m, topics)]
+        if not self.messages:
+            raise ReplayError("nothing to replay: the log has no bus messages"
+                              + (f" matching {', '.join(topics)}" if topics else ""))
+        self.speed = float(speed)
+        self.passes = None if loop and loops is None else (max(1, loops) if loop and loops else 1)
+        self.loop_gap_s = loop_gap_s
+        self.robot = robot
+        self._clock = clock
+        self._sleep = sleep
+        self._stop = stop or (lambda: False)
+        self._keys = [renamed_key(m.topic, robot) for m in self.messages]
+        self.max_late_s = 0.0
+        """The latest any message was yielded against its due time (a measure of overload)."""
+
+    @property
+    def span_s(self) -> float:
+        """Seconds from the first to the last replayed message in the original run."""
+        times = [m.log_time for m in self.messages]
+        return (max(times) - min(times)) / NS_PER_S
+
+    def expected_counts(self) -> Counter[str]:
+        """Messages per published key in one pass."""
+        return Counter(self._keys)
+
+    def __iter__(self) -> Iterator[ReplayItem]:
+        first = self.messages[0].log_time
+        start = self._clock()
+        n = 0
+        while self.passes is None or n < self.passes:
+            last_due = start
+            for msg, key in zip(self.messages, self._keys, strict=True):
+                if self._stop():
+                    return
+                offset = (msg.log_time - first) / NS_PER_S
+                late = 0.0
+                if self.speed > 0:
+                    due = start + max(0.0, offset) / self.speed
+                    last_due = max(last_due, due)
+                    wait = due - self._clock()
+                    if wait > 0:
+                        self._sleep(wait)
+                    late = max(0.0, self._clock() - due)
+                    self.max_late_s = max(self.max_late_s, late)
+                yield ReplayItem(msg, key, offset, n, late)
+            n += 1
+            if self.speed > 0:
+                start = last_due + self.loop_gap_s / self.speed
+                wait = start - self._clock()
+                if (self.passes is None or n < self.passes) and wait > 0 and not self._stop():
+                    self._sleep(wait)
+            else:
+                start = self._clock()
+
+
+def wait_for_liveliness(bus: Any, name: str, timeout: float) -> bool:
+    """Wait until the token ``epuck/<robot>/alive/<name>`` exists on ``bus``; False on timeout."""
+    seen = threading.Event()
+
+    def on_change(alive: bool) -> None:
+        if alive:
+            seen.set()
+
+    sub = bus.watch_liveliness(name, on_change)
+    try:
+        return seen.wait(timeout)
+    finally:
+        with contextlib.suppress(Exception):
+            sub.undeclare()
+
+
+def publish_replay(
+    replayer: Replayer,
+    bus: Any,
+    *,
+    drain: str | None = None,
+    drain_timeout: float = 10.0,
+    on_item: Callable[[ReplayItem], None] | None = None,
+) -> tuple[Counter[str], bool | None]:
+    """Publish what ``replayer`` yields on ``bus``'s session; return (counts per key, drained).
+
+    Keys of other robots than ``bus.robot`` go out through extra :class:`~epuck_hil.bus.Bus`
+    wrappers on the same session. With ``drain`` set, waits (per robot) until the subscriber that
+    serves ``epuck/<robot>/sync/<drain>`` confirms it has every message: ``drained`` is True when
+    every robot confirmed, False when one did not, None when not asked.
+    """
+    from epuck_hil.bus import Bus
+
+    buses: dict[str, Any] = {bus.robot: bus}
+    counts: Counter[str] = Counter()
+    try:
+        for item in replayer:
+            robot, suffix = messages.split_key(item.key) or (bus.robot, item.key)
+            target = buses.get(robot)
+            if target is None:
+                target = buses[robot] = Bus(bus.session, robot, source="replay",
+                                            owns_session=False)
+            target.publish_raw(suffix, item.message.data)
+            counts[item.key] += 1
+            if on_item is not None:
+                on_item(item)
+        drained: bool | None = None
+        if drain is not None:
+            drained = all(b.drain(drain_timeout, name=drain) for b in buses.values())
+    finally:
+        for robot, extra in buses.items():
+            if robot != bus.robot:
+                extra.close()
+    return counts, drained
+
+
+# --------------------------------------------------------------------------------- re-drive
+
+
+@dataclass(frozen=True, slots=True)
+class CounterSample:
+    """Step counters at ``offset_s`` after the first command: increments from the first reading."""
+
+    offset_s: float
+    left: int
+    right: int
+
+
+@dataclass(frozen=True)
+class RedrivePlan:
+    """What a re-drive needs from a log: the commands, the recorded counters, the link rate."""
+
+    robot: str
+    timing: str
+    """``wire`` or ``commands``: where the command times come from (see :data:`TIMINGS`)."""
+    commands: list[tuple[float, float, float]]
+    """(seconds after the first command, left, right) in steps/s, in the order published."""
+    recorded: list[CounterSample]
+    """Recorded step counters relative to the first reading, times relative to the first command."""
+    poll_period_s: float
+    dialect: str
+    scale: float | None
+    start_pose: tuple[float, float, float]
+    """Odometry start pose of the recorded execution (the learner's frame), else (0, 0, 0)."""
+    job: Any = None
+    learned: Any = None
+    demonstrations: list[Any] = field(default_factory=list)
+    recorded_fitness: float | None = None
+    """The recorded ``exec/result`` fitness (executed path vs the demonstration)."""
+
+    @property
+    def duration_s(self) -> float:
+        """Offset of the last command."""
+        return self.commands[-1][0] if self.commands else 0.0
+
+
+TIMINGS = ("auto", "wire", "commands", "published")
+"""Where a re-drive takes its command times from.
+
+* ``wire``: the ``link/wire`` ``D``/``S`` transactions, i.e. the log's wheel commands as the link
+  sent them to the robot, and when (the faithful one: it keeps the link node's cycle);
+* ``commands``: the ``cmd/wheels`` messages, each applied at the recorded link's next cycle (the
+  first ``link/encoders`` reading at or after it: the link node applies the newest command at the
+  start of a cycle, and a cycle ends with its reading);
+* ``published``: the ``cmd/wheels`` messages at their own ``t_ns`` (no model of the link: the
+  recorded link applied each up to a cycle later, which alone moves the final counters ~1 %);
+* ``auto``: ``wire`` when the log has those transactions, else ``commands``.
+"""
+
+
+def _cycle_commands(
+    commands: list[tuple[int, float, float]], readings_ns: list[int]
+) -> list[tuple[int, float, float]]:
+    """Move each command to the first reading at or after it; the newest per cycle wins."""
+    applied: dict[int, tuple[int, float, float]] = {}
+    for t_ns, left, right in commands:
+        i = bisect.bisect_left(readings_ns, t_ns)
+        t = readings_ns[i] if i < len(readings_ns) else t_ns
+        applied[t] = (t, left, right)
+    return [applied[t] for t in sorted(applied)]
+
+
+def _wire_commands(log: RunLog, after_ns: int) -> list[tuple[int, float, float]]:
+    out = []
+    for wire in log.typed("link/wire"):
+        if not wire.ok or wire.t_ns < after_ns:
+            continue
+        tx = wire.tx.replace("\\r", "").strip()
+        if tx == "S":
+            out.append((wire.t_ns, 0.0, 0.0))
+        elif tx.startswith("D,"):
+            try:
+                left, right = (float(v) for v in tx[2:].split(","))
+            except ValueError:
+                continue
+            out.append((wire.t_ns, left, right))
+    return out
+
+
+def redrive_plan(
+    log: RunLog, *, rate_hz: float | None = None, timing: str = "auto"
+) -> RedrivePlan:
+    """Extract a :class:`RedrivePlan` from a log (raises :class:`ReplayError` if it has no
+    wheel commands or no step counters).
+
+    ``timing`` is one of :data:`TIMINGS`; ``plan.timing`` says which was used (``auto`` resolved).
+    Command offsets and recorded counter times are relative to the first command as applied.
+    """
+    if timing not in TIMINGS:
+        raise ValueError(f"timing must be one of {', '.join(TIMINGS)}, got {timing!r}")
+    wheel_commands = list(log.typed("cmd/wheels"))
+    encoders = list(log.typed("link/encoders"))
+    if not wheel_commands:
+        raise ReplayError(f"{log.path}: no cmd/wheels messages to re-drive")
+    if not encoders:
+        raise ReplayError(f"{log.path}: no link/encoders messages to compare with")
+    commands = [(c.t_ns, float(c.left), float(c.right)) for c in wheel_commands]
+    if timing in ("wire", "auto"):
+        sent = _wire_commands(log, wheel_commands[0].t_ns)
+        if sent:
+            commands, timing = sent, "wire"
+        elif timing == "wire":
+            raise ReplayError(f"{log.path}: no D/S transactions on link/wire to re-drive")
+        else:
+            timing = "commands"
+    if timing == "commands":
+        commands = _cycle_commands(commands, sorted(e.t_ns for e in encoders))
+    t0 = commands[0][0]
+    plan_commands = [((t - t0) / NS_PER_S, left, right) for t, left, right in commands]
+    base = encoders[0]
+    recorded = [CounterSample((e.t_ns - t0) / NS_PER_S, e.left - base.left, e.right - base.right)
+                for e in encoders]
+    if rate_hz is not None:
+        period = 1.0 / rate_hz
+    elif len(encoders) >= 2:
+        period = statistics.median(
+            (b.t_ns - a.t_ns) / NS_PER_S for a, b in itertools.pairwise(encoders))
+    else:
+        period = 1.0 / DEFAULT_LINK_RATE_HZ
+    dialect = log.metadata.get("dialect")
+    status = log.last("link/status")
+    if dialect is None and status is not None:
+        dialect = status.dialect
+    job = log.last("job/request")
+    learned = log.last("learner/result")
+    scale = job.scale if job is not None else _float_or_none(log.metadata.get("scale"))
+    start = (0.0, 0.0, 0.0)
+    if learned is not None and scale is not None and len(learned.path) >= 2:
+        pose = floor_frame(np.asarray(learned.path)[:, :2], scale).start_pose
+        start = (pose.x, pose.y, pose.theta)
+    demos = job_demonstrations(job) if job is not None else []
+    executed = log.last("exec/result")
+    return RedrivePlan(
+        robot=log.robot or "epuck",
+        timing=timing,
+        commands=plan_commands,
+        recorded=recorded,
+        poll_period_s=max(period, 1e-3),
+        dialect=dialect if dialect in DIALECTS else "epuck1",
+        scale=scale,
+        start_pose=start,
+        job=job,
+        learned=learned,
+        demonstrations=demos,
+        recorded_fitness=executed.fitness if executed is not None else None,
+    )
+
+
+def job_demonstrations(job: Any) -> list[Any]:
+    """The demonstrations of a ``job/request`` as learner objects (built-in names or points);
+    empty when one cannot be built (an unknown built-in name in an old log)."""
+    from learner.demos import Demonstration, builtin_demo
+
+    demos = []
+    try:
+        for i, spec in enumerate(job.demonstrations):
+            if spec.points is not None:
+                demos.append(Demonstration(np.asarray(spec.points, dtype=float),
+                                           name=spec.name or f"demo{i}",
+                                           units=spec.units or "unit"))
+            else:
+                demos.append(builtin_demo(str(spec.name)))
+    except Exception:  # the learner's own input errors: nothing to draw or score against
+        return []
+    return demos
+
+
+def _float_or_none(text: str | None) -> float | None:
+    try:
+        return float(text) if text is not None else None
+    except ValueError:
+        return None
+
+
+class RedriveRecorder:
+    """Writes a re-drive into a :class:`~epuck_hil.recorder.Recorder` as bus messages would be.
+
+    The new log reads like a run: ``link/status``, ``link/wire`` (pass :meth:`wire` as the link's
+    ``on_transaction``), ``cmd/wheels``, ``link/encoders``, ``exec/pose`` and ``exec/result``, plus
+    the original ``job/request`` and ``learner/result`` so that ``info`` and ``plot`` show the
+    same job. Every message is built from :mod:`epuck_hil.messages` and validated.
+    """
+
+    def __init__(self, recorder: Any, wall_ns: Callable[[], int] = time.time_ns) -> None:
+        self.recorder = recorder
+        self.wall_ns = wall_ns
+        self._seq: Counter[str] = Counter()
+
+    def record(self, msg: Any, t_ns: int | None = None) -> None:
+        """Record one typed message on its key suffix at ``t_ns`` (default: now)."""
+        suffix = messages.SUFFIX_OF[type(msg)]
+        self.recorder.record_message(suffix, messages.encode(msg),
+                                     self.wall_ns() if t_ns is None else t_ns)
+
+    def next_seq(self, suffix: str) -> int:
+        """A per-key sequence number (0, 1, …)."""
+        value = self._seq[suffix]
+        self._seq[suffix] += 1
+        return value
+
+    def wire(self, tx: Any) -> None:
+        """``on_transaction`` callback of the link: one ``link/wire`` message per transaction."""
+        self.record(messages.Wire(t_ns=int(tx.t_ns), tx=repr(bytes(tx.tx))[2:-1],
+                                  rx=repr(bytes(tx.rx))[2:-1], rtt_ms=float(tx.rtt_ms),
+                                  retries=int(tx.retries), ok=bool(tx.ok)), int(tx.t_ns))
+
+    def status(self, link: Any, state: str) -> None:
+        """A ``link/status`` from the link's firmware info and counters."""
+        info, stats = getattr(link, "info", None), link.stats
+        self.record(messages.LinkStatus(
+            connected=state == "connected", port=str(link.url),
+            dialect=getattr(info, "dialect", None), firmware=getattr(info, "firmware", None),
+            retries=stats.retries, timeouts=stats.timeouts, reconnects=stats.reconnects,
+            resyncs=stats.resyncs, transactions=stats.transactions, state=state,
+            t_ns=self.wall_ns()))
+
+
+@dataclass
+class RedriveRun:
+    """What a re-drive did: the new counters (relative, like :attr:`RedrivePlan.recorded`)."""
+
+    counters: list[CounterSample]
+    commands_sent: int
+    transactions_sent: int
+    started_ns: int
+    duration_s: float
+    interrupted: bool
+    max_command_late_s: float
+    """Worst delay of a command against its original offset."""
+    poses: list[tuple[float, float, float]] = field(default_factory=list)
+
+
+def redrive(
+    plan: RedrivePlan,
+    link: Any,
+    *,
+    recorder: RedriveRecorder | None = None,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+    wall_ns: Callable[[], int] = time.time_ns,
+    settle_s: float = DEFAULT_SETTLE_S,
+    stop: Callable[[], bool] | None = None,
+) -> RedriveRun:
+    """Send ``plan``'s wheel commands through ``link`` (open) with their original timing.
+
+    The first command goes out at once, command ``k`` at its original offset from the first; when
+    several are due only the newest is sent (as the link node does), and an unchanged speed pair is
+    not sent again. Between commands the step counters are polled every ``plan.poll_period_s``, and
+    for ``settle_s`` after the last command. The robot is stopped at the end, also when a link
+    error or KeyboardInterrupt ends the drive early (``stop()`` returning True ends it cleanly,
+    ``interrupted`` then True).
+    """
+    should_stop = stop or (lambda: False)
+    spec = link.spec
+    odometry = Odometry(spec, OdometryPose(*plan.start_pose, 0), detect_jumps=False)
+    if recorder is not None:
+        recorder.status(link, "connected")
+    first = link.read_steps()
+    base = (first.left, first.right)
+    transactions = link.stats.transactions
+    started_ns = wall_ns()
+    t0 = clock()
+    counters: list[CounterSample] = []
+    poses: list[tuple[float, float, float]] = []
+
+    def poll(reading: Any = None) -> None:
+        reading = link.read_steps() if reading is None else reading
+        offset = (reading.t_ns - started_ns) / NS_PER_S
+        counters.append(CounterSample(offset, reading.left - base[0], reading.right - base[1]))
+        pose = odometry.update(reading.left, reading.right, reading.t_ns)
+        poses.append((pose.x, pose.y, pose.theta))
+        if recorder is not None:
+            recorder.record(messages.Encoders(
+                t_ns=reading.t_ns, seq=recorder.next_seq("link/encoders"),
+                left=reading.left, right=reading.right,
+                raw_left=reading.raw_left, raw_right=reading.raw_right), reading.t_ns)
+            recorder.record(messages.Pose(t_ns=reading.t_ns, x=pose.x, y=pose.y,
+                                          theta=pose.theta), reading.t_ns)
+
+    poll(first)
+    applied: tuple[int, int] | None = None
+    index = 0
+    sent = 0
+    worst_late = 0.0
+    next_poll = t0 + plan.poll_period_s
+    end = t0 + plan.duration_s + settle_s
+    interrupted = False
+    poll_cost = 0.0
+    postponed = False
+    try:
+        while True:
+            if should_stop():
+                interrupted = True
+                break
+            now = clock()
+            due = index
+            while due < len(plan.commands) and t0 + plan.commands[due][0] <= now:
+                due += 1
+            if due > index:
+                _offset, left, right = plan.commands[due - 1]
+                worst_late = max(worst_late, now - (t0 + plan.commands[index][0]))
+                index = due
+                wanted = (round(left), round(right))
+                if recorder is not None:
+                    recorder.record(messages.WheelCommand(
+                        t_ns=wall_ns(), seq=recorder.next_seq("cmd/wheels"),
+                        left=left, right=right))
+                if wanted != applied:
+                    if wanted == (0, 0):
+                        link.stop()
+                    else:
+                        link.set_speeds(*wanted)
+                    applied = wanted
+                    sent += 1
+                continue
+            command_due = (t0 + plan.commands[index][0] if index < len(plan.commands)
+                           else math.inf)
+            # a poll takes a round trip: one that would still be in flight when the next command
+            # is due is put off until that command went out (once: polls are never starved)
+            if now >= next_poll and (postponed or command_due - now >= poll_cost):
+                before = clock()
+                poll()
+                poll_cost = clock() - before
+                postponed = False
+                next_poll += plan.poll_period_s
+                if next_poll < clock():  # overrun: poll again at once, but do not catch up
+                    next_poll = clock()
+                continue
+            if index >= len(plan.commands) and now >= end:
+                break
+            if now >= next_poll:
+                postponed = True
+            wake = min(next_poll if now < next_poll else command_due, end, command_due)
+            if wake > now:
+                sleep(wake - now)
+    finally:
+        _stop_robot(link)
+    poll()  # the counters at rest, after S
+    duration = clock() - t0
+    if recorder is not None:
+        recorder.status(link, "closed")
+    return RedriveRun(
+        counters=counters,
+        commands_sent=sent,
+        transactions_sent=link.stats.transactions - transactions,
+        started_ns=started_ns,
+        duration_s=duration,
+        interrupted=interrupted,
+        max_command_late_s=worst_late,
+        poses=poses,
+    )
+
+
+def _stop_robot(link: Any) -> None:
+    """Stop the robot, retrying once; a link that is gone cannot be helped here."""
+    for _ in range(2):
+        try:
+            link.stop()
+            return
+        except Exception:  # the caller reports the error that ended the drive
+            continue
+
+
+# --------------------------------------------------------------------------------- compare
+
+
+@dataclass(frozen=True)
+class WheelDivergence:
+    """One wheel: recorded and re-driven travel (steps) and how far they differ."""
+
+    wheel: str
+    recorded_steps: int
+    redriven_steps: int
+    final_difference: int
+    max_difference: int
+    recorded_travel: int
+    """Total steps the wheel turned in the recorded run (sum of absolute increments)."""
+    final_difference_pct: float
+    max_difference_pct: float
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """How a re-drive compares with the recorded run."""
+
+    wheels: list[WheelDivergence]
+    fitness: float
+    """learner.fitness.fitness of the re-driven odometry path against the recorded one (metres)."""
+    fitness_demo_units: float | None
+    """The same in demonstration units (metres / scale), as ``exec/result`` scores; None without
+    a scale."""
+    mean_distance_m: float
+    max_distance_m: float
+    final_distance_m: float
+    recorded_end: tuple[float, float, float]
+    redriven_end: tuple[float, float, float]
+    recorded_duration_s: float
+    redriven_duration_s: float
+    recorded_executed_fitness: float | None = None
+    redriven_executed_fitness: float | None = None
+
+    @property
+    def max_final_difference_pct(self) -> float:
+        """The worse wheel's final difference in % of its recorded travel."""
+        return max(w.final_difference_pct for w in self.wheels)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        out = asdict(self)
+        out["max_final_difference_pct"] = self.max_final_difference_pct
+        return out
+
+
+def odometry_path(
+    samples: Sequence[CounterSample], dialect: DialectSpec,
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> np.ndarray:
+    """Dead-reckoned positions (n, 2) in metres from relative step counters."""
+    odometry = Odometry(dialect, OdometryPose(*start_pose, 0), detect_jumps=False)
+    points = []
+    for s in samples:
+        pose = odometry.update(s.left, s.right, round(s.offset_s * NS_PER_S))
+        points.append((pose.x, pose.y))
+    return np.asarray(points, dtype=float).reshape(-1, 2)
+
+
+def _travel(values: np.ndarray) -> int:
+    return int(np.abs(np.diff(values)).sum()) if len(values) > 1 else 0
+
+
+def _pct(part: float, whole: float) -> float:
+    return 100.0 * abs(part) / whole if whole > 0 else (0.0 if part == 0 else math.inf)
+
+
+def _moving(points: np.ndarray) -> np.ndarray:
+    """Drop repeated positions (a robot standing still): arc-length resampling needs motion."""
+    if len(points) < 2:
+        return points
+    keep = np.concatenate([[True], np.any(np.abs(np.diff(points, axis=0)) > 0, axis=1)])
+    return points[keep]
+
+
+def compare(plan: RedrivePlan, run: RedriveRun) -> Divergence:
+    """Per-wheel and path divergence of a re-drive from the recorded run."""
+    from learner.fitness import fitness
+
+    spec = DIALECTS[plan.dialect]
+    rec = plan.recorded
+    new = run.counters
+    rec_t = np.array([s.offset_s for s in rec])
+    new_t = np.array([s.offset_s for s in new])
+    wheels = []
+    for name in ("left", "right"):
+        rec_v = np.array([getattr(s, name) for s in rec], dtype=float)
+        new_v = np.array([getattr(s, name) for s in new], dtype=float)
+        # compare at the new readings' times, inside the span both runs cover
+        inside = (new_t >= rec_t[0]) & (new_t <= rec_t[-1])
+        diffs = new_v[inside] - np.interp(new_t[inside], rec_t, rec_v)
+        final = int(new_v[-1] - rec_v[-1])
+        max_diff = max(abs(final), int(np.max(np.abs(diffs))) if diffs.size else 0)
+        travel = _travel(rec_v)
+        wheels.append(WheelDivergence(
+            wheel=name, recorded_steps=int(rec_v[-1]), redriven_steps=int(new_v[-1]),
+            final_difference=final, max_difference=max_diff, recorded_travel=travel,
+            final_difference_pct=_pct(final, travel), max_difference_pct=_pct(max_diff, travel)))
+    rec_path = odometry_path(rec, spec, plan.start_pose)
+    new_path = odometry_path(new, spec, plan.start_pose)
+    rec_moving, new_moving = _moving(rec_path), _moving(new_path)
+    if len(rec_moving) >= 2 and len(new_moving) >= 2:
+        score = fitness(new_moving, rec_moving)
+        score_units = (fitness(new_moving / plan.scale, rec_moving / plan.scale)
+                       if plan.scale else None)
+        from epuck_hil.controller import distances_to_path
+
+        distances = distances_to_path(new_moving, rec_moving)
+        mean_d, max_d = float(distances.mean()), float(distances.max())
+    else:  # one of the two never moved: identical only if neither did
+        same = len(rec_moving) < 2 and len(new_moving) < 2
+        score = 1.0 if same else 0.0
+        score_units = score if plan.scale else None
+        mean_d = max_d = float(np.hypot(*(new_path[-1] - rec_path[-1])))
+    odo_rec = _end_pose(rec, spec, plan.start_pose)
+    odo_new = _end_pose(new, spec, plan.start_pose)
+    return Divergence(
+        wheels=wheels,
+        fitness=float(score),
+        fitness_demo_units=None if score_units is None else float(score_units),
+        mean_distance_m=mean_d,
+        max_distance_m=max_d,
+        final_distance_m=float(math.hypot(odo_new[0] - odo_rec[0], odo_new[1] - odo_rec[1])),
+        recorded_end=odo_rec,
+        redriven_end=odo_new,
+        recorded_duration_s=float(rec_t[-1]),
+        redriven_duration_s=float(new_t[-1]),
+        recorded_executed_fitness=plan.recorded_fitness,
+        redriven_executed_fitness=executed_fitness(plan, new_path),
+    )
+
+
+def _end_pose(
+    samples: Sequence[CounterSample], spec: DialectSpec, start: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    odometry = Odometry(spec, OdometryPose(*start, 0), detect_jumps=False)
+    for s in samples:
+        odometry.update(s.left, s.right, round(s.offset_s * NS_PER_S))
+    pose = odometry.pose
+    return (pose.x, pose.y, pose.theta)
+
+
+def executed_fitness(plan: RedrivePlan, path_m: np.ndarray) -> float | None:
+    """Fitness of an executed path (metres) against the job's demonstrations, scored as the
+    learner node scores ``exec/result``; None when the log lacks the job or the learned path."""
+    if plan.learned is None or plan.scale is None or not plan.demonstrations:
+        return None
+    from learner.fitness import fitness
+
+    moving = _moving(path_m)
+    if len(moving) < 2:
+        return 0.0
+    frame = floor_frame(np.asarray(plan.learned.path)[:, :2], plan.scale)
+    units = frame.to_units(moving)
+    return float(fitness(units, [d.points[:, :2] for d in plan.demonstrations]))
+
+
+def record_result(recorder: RedriveRecorder, plan: RedrivePlan, run: RedriveRun,
+                  divergence: Divergence) -> None:
+    """Write the re-drive's ``exec/result`` (its odometry path scored against the demo)."""
+    path = odometry_path(run.counters, DIALECTS[plan.dialect], plan.start_pose)
+    target = (floor_frame(np.asarray(plan.learned.path)[:, :2], plan.scale)
+              .to_floor(np.asarray(plan.learned.path)[-1:, :2])[0]
+              if plan.learned is not None and plan.scale else path[-1])
+    recorder.record(messages.ExecResult(
+        job=plan.job.job if plan.job is not None else "replay",
+        executed_path=path.tolist(),
+        fitness=divergence.redriven_executed_fitness or 0.0,
+        final_error_m=float(np.hypot(*(path[-1] - target))),
+        duration_s=run.duration_s,
+        outcome="aborted" if run.interrupted else "reached"))
+
+
+def record_job(recorder: RedriveRecorder, plan: RedrivePlan) -> None:
+    """Copy the original ``job/request`` and ``learner/result`` into the new log."""
+    if plan.job is not None:
+        recorder.record(plan.job)
+    if plan.learned is not None:
+        recorder.record(plan.learned)
