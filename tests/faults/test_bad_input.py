@@ -236,11 +236,12 @@ def test_run_cli_refuses_a_bad_arena_before_starting_anything(case: str, tmp_pat
     assert not logs.exists()
 
 
-def test_missing_arena_file(tmp_path: Path) -> None:
+def test_missing_arena_file(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                            monkeypatch: pytest.MonkeyPatch) -> None:
     """A missing ``--arena`` file is bad input (2), named."""
     demo = _write(tmp_path / "line.csv", LINE_DEMO)
-    result = run_cli("run", "--demo", str(demo), "--arena", str(tmp_path / "nope.toml"),
-                     "--log-dir", str(tmp_path / "logs"), *TINY)
+    result = _in_process(["run", "--demo", str(demo), "--arena", str(tmp_path / "nope.toml"),
+                          "--log-dir", str(tmp_path / "logs"), *TINY], capsys, monkeypatch)
     assert_clean_error(result, 2, "nope.toml", "no such file")
     assert not (tmp_path / "logs").exists()
 
@@ -273,16 +274,15 @@ def test_run_unreachable_goal_fails_the_job(tmp_path: Path) -> None:
     assert log.last("exec/result").outcome == "failed"
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "bug: learn --plot into a missing folder: FileNotFoundError from fig.savefig escapes "
+    "(epuck_hil/commands/learn.py:95 -> epuck_hil/plot_learn.py:128): exit 1 with a traceback, "
+    "after learning; the PNG path is not checked up front"))
 def test_learn_plot_into_a_missing_folder_is_refused_cleanly(tmp_path: Path) -> None:
     """``--plot /no/such/dir/x.png`` is a bad argument: exit 2, one line, no traceback."""
     demo = _write(tmp_path / "line.csv", LINE_DEMO)
     result = run_cli("learn", "--demo", str(demo), "--plot", str(tmp_path / "no" / "x.png"),
                      "--quiet", *TINY)
-    if "Traceback" in result.stderr:
-        pytest.xfail(
-            "bug: learn --plot into a missing folder raises FileNotFoundError from savefig "
-            "(epuck_hil/commands/learn.py:95 -> epuck_hil/plot_learn.py:128), exit 1 with a "
-            "traceback; the PNG path is not checked before learning")
     assert_clean_error(result, 2, "x.png")
 
 
@@ -311,6 +311,24 @@ def test_learn_a_million_point_csv_is_resampled_not_rejected(huge_csv: Path) -> 
     print(f"\n[faults huge] learn 10^6 points: {result.elapsed_s:.1f} s, "
           f"peak RSS {result.maxrss_kb / 1024:.0f} MiB")
     assert 0 < result.maxrss_kb < RSS_LIMIT_KB, f"peak RSS {result.maxrss_kb} kB"
+
+
+@pytest.mark.skipif(not os.environ.get("EPUCK_HIL_SLOW_FAULTS"),
+                    reason="takes ~2 min; set EPUCK_HIL_SLOW_FAULTS=1 to run it")
+@pytest.mark.timeout(400)
+@pytest.mark.xfail(strict=True, reason=(
+    "bug: run --demo with 10^6 points sends every point in job/request "
+    "(epuck_hil/learner_node.py:90 demo_spec) - a ~20 MB message on the bus and in the log; "
+    "measured: supervisor peak RSS ~1 GB, the learner loses the step counters ('no step "
+    "counters for 1.5 s: link lost') and the job fails after ~110 s; and no exec/result is "
+    "published on execution_failed (epuck_hil/learner_node.py:203), so run says the learner "
+    "'died'"))
+def test_run_a_million_point_csv(huge_csv: Path, tmp_path: Path) -> None:
+    """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS."""
+    result = run_cli("run", "--demo", str(huge_csv), "--log-dir", str(tmp_path / "logs"),
+                     "--quiet", *TINY, timeout=380)
+    assert result.code == 0, result.stderr
+    assert result.maxrss_kb < RSS_LIMIT_KB
 
 
 # --------------------------------------------------------------------------------- ports

@@ -56,12 +56,16 @@ def test_paper_sine_curve_shape():
         assert all(r.collision_free for r in runs)
 
 
+def test_paper_sine_best():
+    runs = _runs("sine", "paper")
+    assert np.median([r.best_fitness for r in runs]) >= 0.85
+
+
 @pytest.mark.xfail(
-    reason="paper mode measured below target: see benchmarks/learner_quality.py "
-    "(10-seed medians ~0.82 best, ~0.70 selected-mean)",
+    reason="paper mode misses this target: selected-mean 10-seed median 0.685 (3 seeds: 0.683), "
+    "see benchmarks/learner_quality.py; the paper's loop plateaus there (docs/paper-notes.md)",
     strict=False,
 )
-def test_paper_sine_targets():
+def test_paper_sine_selected_mean():
     runs = _runs("sine", "paper")
     assert np.median([r.history[-1].mean_selected for r in runs]) >= 0.75
-    assert np.median([r.best_fitness for r in runs]) >= 0.85
