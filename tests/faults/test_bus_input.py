@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 
 from epuck_hil import messages
-from epuck_hil.bus import Bus, Endpoint, free_tcp_port
+from epuck_hil.bus import Bus, Endpoint, free_tcp_port, wait_for_subscriber
 from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.messages import Fault, JobRequest, WheelCommand
 from firmware_protocol.link import EpuckLink, Transaction
@@ -278,8 +278,12 @@ def test_serving_daemon_survives_bad_job_requests(serving: Serving) -> None:
     with Bus.open(Endpoint(serving.locator).client_config(), "epuck", source="stranger") as bus:
         bus.subscribe_typed("fault", faults.append)
         bus.subscribe_typed("exec/result", results.append)
-        time.sleep(0.3)
+        learner_up = threading.Event()
+        bus.watch_liveliness("learner", lambda alive: alive and learner_up.set())
+        assert learner_up.wait(20.0), "no learner liveliness on the hub"
         pub = bus.publisher("job/request")
+        assert wait_for_subscriber(pub, 10.0)
+        time.sleep(0.5)  # our own subscriptions reach the hub
         for data in BAD_JOB_PAYLOADS.values():
             pub.put(data)
         n = len(BAD_JOB_PAYLOADS)
