@@ -1,14 +1,13 @@
-"""Learner quality: 10-seed medians per pattern and mode at the reference set-up, and time per
-generation.
+"""Learner quality: 10-seed medians per pattern and mode, and the time per generation.
 
 Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]``
 and ``… --timing`` (one process, nothing else running: time per generation at N = 50, and the time
 of one PRRT-Connect population of 50 smoothed paths, free and in a band around the demonstration).
 
-Reference set-up (docs/paper-notes.md): N 50, M 10, step 0.1, grid 0.025, 36 generations, W = I,
-100 arc-length points. ``sine+disc`` adds a disc of radius 0.3 at (π/2, 0.9) to the sine's arena.
-Targets (issue 3): paper/sine selected-mean ≥ 0.75 and best ≥ 0.85; improved best ≥ 0.97 (sine),
-≥ 0.95 (inverse-w, inverse-l, sine+disc), selected-mean ≥ 0.90 (sine); ≤ 20 ms per generation.
+Reference set-up (docs/paper-notes.md): N 50, M 10, step 0.1, grid 0.025, 36 generations, W = I, 100
+arc-length points. ``sine+disc`` adds a disc of radius 0.3 at (π/2, 0.9) to the sine's arena.
+Targets (issue 3): paper/sine selected-mean ≥ 0.75 and best ≥ 0.85; improved best ≥ 0.97 (sine), ≥
+0.95 (inverse-w, inverse-l, sine+disc), selected-mean ≥ 0.90 (sine); ≤ 20 ms per generation.
 """
 
 from __future__ import annotations

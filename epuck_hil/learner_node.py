@@ -17,6 +17,7 @@ import os
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,7 @@ from epuck_hil.messages import (
     DemoSpec,
     Encoders,
     ExecResult,
+    Fault,
     Generation,
     JobRequest,
     LearnerResult,
@@ -61,6 +63,21 @@ class LearnerNodeConfig:
     """A gap without step counters longer than this (and no reconnect under way) fails the job."""
     link_lost_grace_s: float = 30.0
     parent_pid: int | None = None
+    reset_grace_s: float = 4.0
+    """After the link reports a robot reset, wait this long for counters before failing (the
+    robot reboots for about a second, then the link may reconnect)."""
+    keepalive_s: float = 0.25
+    """While no new step counters come (retries on a lossy link), re-run the follower on its
+    latency-compensated prediction this often, so the link's command timeout sees commands and
+    the robot is not stopped and restarted on every lost reply."""
+    nominal_period_s: float = 0.1
+    """Control period (one D and one Q) the follower's default gains are tuned for."""
+    min_speed_fraction: float = 0.35
+    """On a slow link the top speed is scaled by ``nominal_period_s / period``, not below this."""
+
+
+DRIVE_PERIOD_FACTOR = 2.0
+"""While driving each cycle is a D and a Q (two round trips); idle it is a Q alone."""
 
 
 class JobFailed(Exception):
@@ -103,7 +120,12 @@ class LearnerNode:
         self._reading: Encoders | None = None
         self._reading_cv = threading.Condition()
         self._seq = 0
+        self._last_wheels: tuple[int, int] = (0, 0)
+        self._reset_until = 0.0
+        self._intervals: deque[float] = deque(maxlen=30)
         self.outcomes: list[str] = []
+        self.adapted: dict[str, float] = {}
+        """How the follower was adapted to the link for the last job (speed, look-ahead)."""
 
     # ------------------------------------------------------------------------------ bus side
 
@@ -117,10 +139,20 @@ class LearnerNode:
 
     def _on_encoders(self, reading: Encoders) -> None:
         with self._reading_cv:
+            previous = self._reading
+            if previous is not None and reading.t_ns > previous.t_ns:
+                self._intervals.append((reading.t_ns - previous.t_ns) / NS_PER_S)
             self._reading = reading
             self._reading_cv.notify_all()
 
+    def _on_fault(self, fault: Fault) -> None:
+        if fault.kind == "robot_reset":
+            with self._reading_cv:
+                self._reset_until = time.monotonic() + self.config.reset_grace_s
+                self._reading_cv.notify_all()
+
     def _command(self, left: int, right: int) -> None:
+        self._last_wheels = (int(left), int(right))
         self.bus.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=self._seq,
                                                     left=float(left), right=float(right)))
         self._seq += 1
@@ -132,6 +164,7 @@ class LearnerNode:
         self.bus.subscribe_typed("job/request", self._on_job)
         self.bus.subscribe_typed("link/status", self._on_status)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
+        self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.declare_liveliness("learner")
         code = 0
         while not self.stop_event.is_set():
@@ -194,16 +227,22 @@ class LearnerNode:
             job=job.job, path=best_path.tolist(), fitness=float(result.best_fitness),
             generations=len(result.history), parameters=result.parameters.to_dict(),
             seed=int(result.seed), mean_distance=float(result.mean_distance)))
+        executed = ExecutedPath()
         try:
-            return self.execute(job, best_path, demos)
+            return self.execute(job, best_path, demos, executed)
         except JobFailed as err:
             self._command(0, 0)
+            so_far = executed.points.tolist() if len(executed) else []
             if isinstance(err, JobAborted):
                 self.bus.publish_fault("job_aborted", f"job {job.job}: {err}: robot stopped")
-                self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "aborted")
+                self._publish_exec(job, so_far, 0.0, math.inf, time.monotonic() - started,
+                                   "aborted")
                 return "aborted"
+            outcome = "lost" if "lost" in str(err) else "failed"
             self.bus.publish_fault("execution_failed", f"job {job.job}: {err}")
-            return "lost" if "lost" in str(err) else "failed"
+            # the result tells a waiting `teach` (serve mode) and the log that the job is over
+            self._publish_exec(job, so_far, 0.0, math.inf, time.monotonic() - started, outcome)
+            return outcome
 
     # ------------------------------------------------------------------------------ driving
 
@@ -223,9 +262,18 @@ class LearnerNode:
                     raise JobFailed("no connected link with step counters: is the link node up?")
                 self._reading_cv.wait(min(remaining, 0.2))
 
-    def _next_reading(self, after_seq: int, after_t_ns: int) -> Encoders:
-        """The next reading newer than the last; tolerates reconnects within the grace period."""
-        deadline = time.monotonic() + self.config.reading_timeout_s
+    def _next_reading(self, after_seq: int, after_t_ns: int, *, since: float | None = None,
+                      wait_s: float | None = None) -> Encoders | None:
+        """The next reading newer than the last; tolerates reconnects and robot resets.
+
+        ``since`` (monotonic) is when the last reading came (the timeout counts from there);
+        with ``wait_s`` it returns None after that long without a reading (keepalive), else it
+        waits until a reading comes or the job fails.
+        """
+        now = time.monotonic()
+        since = now if since is None else since
+        deadline = since + self.config.reading_timeout_s
+        give_back = None if wait_s is None else now + wait_s
         with self._reading_cv:
             while True:
                 reading = self._reading
@@ -233,31 +281,67 @@ class LearnerNode:
                     return reading
                 self._check_abort()
                 status = self._status
+                now = time.monotonic()
                 if status is not None and status.state == "lost":
                     raise JobFailed("robot lost: link gave up reconnecting")
                 if status is not None and status.state == "reconnecting":
-                    deadline = max(deadline, time.monotonic() + 0.5)
-                remaining = deadline - time.monotonic()
+                    deadline = max(deadline, now + 0.5)
+                deadline = max(deadline, self._reset_until)
+                remaining = deadline - now
                 if remaining <= 0:
                     raise JobFailed(
-                        f"no step counters for {self.config.reading_timeout_s:.1f} s: link lost")
-                self._reading_cv.wait(min(remaining, 0.1))
+                        f"no step counters for {now - since:.1f} s: link lost")
+                if give_back is not None and now >= give_back:
+                    return None
+                limit = remaining if give_back is None else min(remaining, give_back - now)
+                self._reading_cv.wait(min(limit, 0.1))
+
+    def _link_offline(self) -> bool:
+        """True while the link is reconnecting or the robot reboots (no commands reach it)."""
+        status = self._status
+        return (status is not None and status.state != "connected") or \
+            time.monotonic() < self._reset_until
+
+    def _adapt(self, dialect: DialectSpec) -> tuple[float, float]:
+        """Top speed and look-ahead for the link's measured period (the follower adapts).
+
+        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the idle step-counter
+        period measured before the drive. On a slow link (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s
+        per cycle) pure pursuit at full speed over-steers between readings and oscillates: the
+        top speed is scaled by ``nominal_period_s / period`` (not below ``min_speed_fraction``)
+        and the look-ahead grows to the distance covered in 1.5 periods.
+        """
+        with self._reading_cv:
+            intervals = sorted(self._intervals)
+        idle = intervals[len(intervals) // 2] if intervals else self.config.nominal_period_s / 2
+        period = max(DRIVE_PERIOD_FACTOR * idle, self.config.nominal_period_s)
+        fraction = max(self.config.min_speed_fraction, self.config.nominal_period_s / period)
+        speed = self.config.max_speed * fraction
+        lookahead = max(0.03, 1.5 * period * speed * dialect.metres_per_step)
+        self.adapted = {"period_s": period, "max_speed": speed, "lookahead_m": lookahead}
+        return speed, lookahead
 
     def execute(self, job: JobRequest, path_units: np.ndarray,
-                demos: Sequence[Demonstration]) -> str:
-        """Drive the robot along ``path_units`` (demo units); publish poses, commands, result."""
+                demos: Sequence[Demonstration], executed: ExecutedPath | None = None) -> str:
+        """Drive the robot along ``path_units`` (demo units); publish poses, commands, result.
+
+        After an outage (reconnect) or a reset the follower continues from where odometry says
+        the robot is (the link keeps the counters continuous); pure pursuit rejoins the path.
+        """
         dialect, first = self._wait_link()
         # the robot stands at the path's start, facing along it: the odometry frame has the
         # demonstration's axes (metres), origin at the start (the recorder draws the same frame)
         frame = floor_frame(path_units[:, :2], job.scale)
         path_m = frame.to_floor(path_units[:, :2])
         odometry = Odometry(dialect, frame.start_pose)
-        follower = PathFollower(path_m, dialect, max_speed_steps=self.config.max_speed)
-        executed = ExecutedPath()
+        speed, lookahead = self._adapt(dialect)
+        follower = PathFollower(path_m, dialect, max_speed_steps=speed, lookahead_m=lookahead,
+                                max_latency_s=1.0)
+        executed = executed if executed is not None else ExecutedPath()
         started = time.monotonic()
         reading = first
         # a generous budget: the path at a third of the top speed, plus the approach
-        top_speed_m_s = self.config.max_speed * dialect.metres_per_step
+        top_speed_m_s = speed * dialect.metres_per_step
         length_m = float(np.linalg.norm(np.diff(path_m, axis=0), axis=1).sum())
         budget_s = 30.0 + 3.0 * length_m / max(top_speed_m_s, 1e-6)
         pose = odometry.update(reading.left, reading.right, reading.t_ns)
@@ -271,7 +355,17 @@ class LearnerNode:
             if time.monotonic() - started > budget_s:
                 self._command(0, 0)
                 raise JobFailed(f"did not reach the goal within {budget_s:.0f} s")
-            reading = self._next_reading(reading.seq, reading.t_ns)
+            received = time.monotonic()
+            fresh = self._next_reading(reading.seq, reading.t_ns, since=received,
+                                       wait_s=self.config.keepalive_s)
+            while fresh is None:
+                if not self._link_offline():
+                    # no reading yet (a lost reply being retried): command from the prediction
+                    wheels = follower.command(pose, time.time_ns())
+                    self._command(wheels.left, wheels.right)
+                fresh = self._next_reading(reading.seq, reading.t_ns, since=received,
+                                           wait_s=self.config.keepalive_s)
+            reading = fresh
             pose = odometry.update(reading.left, reading.right, reading.t_ns)
             executed.add(pose)
             self.bus.publish("exec/pose", PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y,
@@ -296,7 +390,8 @@ class LearnerNode:
     def report(self) -> dict[str, Any]:
         """What this node did, for the supervisor's comparison with the log."""
         return {"node": "learner", "published": dict(self.bus.published),
-                "malformed": self.bus.malformed, "outcomes": list(self.outcomes)}
+                "malformed": self.bus.malformed, "outcomes": list(self.outcomes),
+                "adapted": dict(self.adapted)}
 
 
 def _parent_gone(pid: int) -> bool:

@@ -14,7 +14,7 @@ import math
 import os
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,12 +22,24 @@ from typing import Any
 from epuck_hil import exitcodes
 from epuck_hil.bus import Bus
 from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
-from firmware_protocol.errors import LinkError, PortError
+from firmware_protocol.errors import LinkError, LinkLostError, PortError
 from firmware_protocol.link import EpuckLink, ResetEvent, Transaction
 
 log = logging.getLogger(__name__)
 
 NS_PER_S = 1_000_000_000
+
+RTT_WINDOW = 40
+"""Round trips (first attempts that succeeded) the adaptive reply timeout looks at."""
+
+RTT_TIMEOUT_FACTOR = 2.5
+"""The adapted per-try timeout is this many times the slowest recent round trip."""
+
+RESYNC_DRAIN_S = 0.1
+"""The link's resync drain (twice per resync) before round trips were measured."""
+
+MIN_RESYNC_DRAIN_S = 0.03
+"""Lower bound of the adapted resync drain (0.6 × the slowest recent round trip)."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts
@@ -50,6 +62,12 @@ class LinkNodeConfig:
     link_retries: int = 3
     parent_pid: int | None = None
     """Exit (stopping the robot) when this process is gone: the supervisor died."""
+    adaptive_timeout: bool = True
+    """Shorten the per-try reply timeout to a few measured round trips (see
+    :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
+    ``RTT_TIMEOUT_FACTOR`` round trips instead of ``link_timeout_s``."""
+    min_link_timeout_s: float = 0.12
+    """Lower bound of the adapted per-try timeout."""
 
 
 @dataclass
@@ -93,6 +111,7 @@ class LinkNode:
         self._status_due = False
         self._status_sent = 0.0
         self._reset_seen = False
+        self._rtts: deque[float] = deque(maxlen=RTT_WINDOW)
         self.sim_truth: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------------------ bus side
@@ -124,6 +143,9 @@ class LinkNode:
             self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
 
     def _on_transaction(self, tx: Transaction) -> None:
+        if tx.ok and tx.retries == 0 and tx.command in ("D", "S", "Q", "-Q"):
+            self._rtts.append(float(tx.rtt_ms) / 1000.0)
+            self.adapt_timeout()
         if not self.config.record_wire:
             return
         self.bus.publish(
@@ -137,6 +159,35 @@ class LinkNode:
                 ok=bool(tx.ok),
             ),
         )
+
+    def adapt_timeout(self) -> float:
+        """Set the link's per-try reply timeout from the recent round trips; return it.
+
+        ``RTT_TIMEOUT_FACTOR`` × the slowest of the last ``RTT_WINDOW`` good round trips, within
+        [``min_link_timeout_s``, ``link_timeout_s``]; the resync drain likewise. With 20 ms Bluetooth latency (RTT ≈ 45 ms)
+        a lost reply costs ≈ 0.12 s + the resync drain instead of 0.5 s, so the learner keeps
+        getting step counters well inside the command timeout; with 80 ± 40 ms (RTT up to
+        ≈ 250 ms) it stays at ``link_timeout_s``.
+        """
+        cfg = self.config
+        timeout, drain = cfg.link_timeout_s, RESYNC_DRAIN_S
+        if cfg.adaptive_timeout and len(self._rtts) >= 5:
+            slowest = max(self._rtts)
+            timeout = min(cfg.link_timeout_s,
+                          max(cfg.min_link_timeout_s, RTT_TIMEOUT_FACTOR * slowest))
+            drain = min(RESYNC_DRAIN_S, max(MIN_RESYNC_DRAIN_S, 0.6 * slowest))
+        if self.link is not None:
+            self.link.timeout = timeout
+            self.link.resync_drain_s = drain
+        return timeout
+
+    def _drop_command(self) -> None:
+        """Forget the newest command: after an outage or a reset it is stale (the robot is
+        stopped, and only a command sent after it may move it again)."""
+        with self._slot.lock:
+            self._slot.left = self._slot.right = 0.0
+            self._slot.fresh = False
+            self._slot.received_ns = 0
 
     def publish_status(self, state: str) -> None:
         """Publish ``link/status`` with the link's counters."""
@@ -223,8 +274,11 @@ class LinkNode:
     def _reconnect(self, err: Exception) -> None:
         """Reconnect with backoff within the budget; raises the last error when it is spent."""
         assert self.link is not None
-        self.bus.publish_fault("link_error", f"{type(err).__name__}: {err}")
+        self.bus.publish_fault("link_error", f"{type(err).__name__}: {err}: reconnecting "
+                                             f"(budget {self.config.reconnect_budget_s:g} s)")
         self.publish_status("reconnecting")
+        self._rtts.clear()
+        self.adapt_timeout()  # back to the full timeout for the handshakes
         deadline = time.monotonic() + self.config.reconnect_budget_s
         delay, max_delay = self.config.reconnect_backoff_s
         last: Exception = err
@@ -237,13 +291,18 @@ class LinkNode:
                 delay = min(max_delay, delay * 2)
                 continue
             self.firmware = self.link.info
+            self._rtts.clear()
+            self.adapt_timeout()
+            self._drop_command()
             self._stop_robot("reconnect")
             self.stats["reconnects"] += 1
             self.publish_status("connected")
             self.bus.publish_fault("reconnected", "link back: robot stopped, commands resume")
             return
         self.publish_status("lost")
-        raise last
+        raise LinkLostError(f"no robot on {self.config.port} for "
+                            f"{self.config.reconnect_budget_s:g} s (reconnect budget spent): "
+                            f"{last}") from last
 
     def _on_reset(self, event: ResetEvent) -> None:
         """The robot reset (banner, counters back to 0): the link keeps counters continuous."""
@@ -257,6 +316,7 @@ class LinkNode:
         reading = self.link.read_steps()
         if self._reset_seen:
             self._reset_seen = False
+            self._drop_command()
             self._stop_robot("reset")  # a reset robot is stopped; make our state agree
         self.bus.publish(
             "link/encoders",

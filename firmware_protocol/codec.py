@@ -328,7 +328,8 @@ def encode_binary(*commands: bytes) -> bytes:
     return b"".join(commands) + BINARY_TERMINATOR
 
 
-def _pair_int16(left: int, right: int) -> bytes:
+def pack_int16_pair(left: int, right: int) -> bytes:
+    """Two signed 16-bit little-endian integers: the payload of binary D and P."""
     return struct.pack(
         "<hh",
         _check_int(left, INT16_MIN, INT16_MAX, "left"),
@@ -338,12 +339,12 @@ def _pair_int16(left: int, right: int) -> bytes:
 
 def encode_binary_set_speed(left: int, right: int) -> bytes:
     """Binary −D with two little-endian int16 speeds, 0x00-terminated."""
-    return encode_binary(binary_command("D", _pair_int16(left, right)))
+    return encode_binary(binary_command("D", pack_int16_pair(left, right)))
 
 
 def encode_binary_set_steps(left: int, right: int) -> bytes:
     """Binary −P with two little-endian int16 counter values, 0x00-terminated."""
-    return encode_binary(binary_command("P", _pair_int16(left, right)))
+    return encode_binary(binary_command("P", pack_int16_pair(left, right)))
 
 
 def encode_binary_query(*letters: str) -> bytes:

@@ -736,18 +736,64 @@ class EpuckLink:
         reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout)
         return reply
 
-    def set_speeds(self, left: float, right: float) -> None:
-        """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
-        spec = self.spec
-        limit = spec.speed_limit
+    def _clamp_speeds(self, left: float, right: float) -> tuple[int, int]:
+        """Wheel speeds as integers within the dialect's limit and ``max_speed``."""
+        limit = self.spec.speed_limit
         if self.max_speed is not None:
             limit = min(limit, abs(int(self.max_speed)))
-        clamped = (
+        return (
             int(max(-limit, min(limit, round(left)))),
             int(max(-limit, min(limit, round(right)))),
         )
+
+    def set_speeds(self, left: float, right: float) -> None:
+        """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
+        clamped = self._clamp_speeds(left, right)
         self._commanded("D", clamped)
         self.last_commanded = clamped
+
+    def drive_and_read(self, left: float, right: float) -> OdometerReading:
+        """Set the wheel speeds and read the step counters in **one** round trip.
+
+        One binary packet ``−D l r −Q 0x00`` (as ROS1 and the Webots plugin do) answered by the
+        4-byte counters: a control cycle costs one link latency instead of two. The counters are
+        validated like :meth:`read_steps`. After a resync (a bare ``\r``, after which binary would
+        be swallowed, §5.1) the retry is an ASCII ``Q`` and the speeds count as unknown until the
+        next cycle sends them again; with binary unsafe from the start it falls back to ASCII
+        ``D`` then ``Q``.
+        """
+        clamped = self._clamp_speeds(left, right)
+        with self._lock:
+            if not self._binary_safe:
+                self._commanded("D", clamped)
+                self.last_commanded = clamped
+                return self.read_steps()
+            binary_tx = codec.encode_binary(
+                codec.binary_command("D", codec.pack_int16_pair(*clamped)), codec.binary_command("Q")
+            )
+            binary_reader = self._binary_reader(4)
+            ascii_tx = codec.encode_get_steps()
+            ascii_reader = self._ascii_reader("Q", 1)
+            labels: list[str] = []
+
+            def build() -> tuple[bytes, str, Callable[[float], _Outcome]]:
+                label = "-D-Q" if self._binary_safe else "Q"
+                labels.append(label)
+                if label == "Q":
+                    return ascii_tx, label, ascii_reader
+                return binary_tx, label, binary_reader
+
+            t0 = self._clock()
+            try:
+                reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
+            except BaseException:
+                self._note_speeds(t0, self._clock(), None)  # may or may not have been executed
+                raise
+            sent = labels[-1] == "-D-Q"
+            self._note_speeds(t0, self._clock(), clamped if sent else None)
+            if sent:
+                self.last_commanded = clamped
+            return reading
 
     def stop(self) -> None:
         """S: both motors to 0 (and the ring LEDs off)."""

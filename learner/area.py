@@ -1,5 +1,4 @@
-"""The distribution area p(x|D^se): the selected paths rasterised, filled between them, dilated,
-freed.
+"""The distribution area p(x|D^se): selected paths rasterised, filled, dilated, freed.
 
 Construction (paper Section II.C with the paper-notes readings):
 
@@ -10,9 +9,8 @@ Construction (paper Section II.C with the paper-notes readings):
    ``envelope="tube"`` (or m > 2): the rasterised paths alone;
 3. dilate by ``dilation`` units (Euclidean distance transform), intersect with the free cells of the
    arena (cell centres outside every obstacle);
-4. the distance field outside the area (``distance_transform_edt``, in units) is the impedance used
-by
-   the mutation test; it is 0 inside.
+4. the distance field outside the area (``distance_transform_edt``, in units) is the impedance
+   used by the mutation test; it is 0 inside.
 
 A point's cell is the cell that contains it; points outside the grid are outside the area with an
 infinite impedance.
@@ -32,8 +30,7 @@ MAX_CELLS = 4_000_000
 
 
 class Grid:
-    """A regular grid over the arena bounds: ``origin`` (m,), ``cell`` size, ``shape``, free
-    mask."""
+    """A regular grid over the arena bounds: ``origin`` (m,), ``cell``, ``shape``, ``free``."""
 
     def __init__(self, arena: Arena, cell: float) -> None:
         lo, hi = arena.bounds[:, 0], arena.bounds[:, 1]
@@ -115,8 +112,7 @@ class DistributionArea:
         dilation: float,
         envelope: str = "filled",
     ) -> DistributionArea:
-        """The area of the selected paths (B, R, m): rasterise, fill (envelope), dilate, intersect
-        free."""
+        """The area of the selected paths (B, R, m): rasterise, fill, dilate, intersect free."""
         raw = grid.rasterise(paths)
         if envelope == "filled" and raw.ndim == 2:
             raw = ndimage.binary_fill_holes(raw)

@@ -1,11 +1,9 @@
-"""The arena: bounds and obstacles (circle/sphere, box, 2-D polygon), TOML loading, exact collision
-checks.
+"""The arena: bounds, obstacles (circle/sphere, box, 2-D polygon), TOML, exact collision checks.
 
 Obstacles are closed sets: a point on an obstacle's boundary collides. Every check is vectorised
-over
-points or segments and exact for the three shapes (no sampling along segments), with an optional
-``margin`` that inflates each obstacle (circles exactly; boxes by their bounding box, which is
-conservative; polygons exactly, by the distance to their edges). Bounds are never inflated.
+over points or segments and exact for the three shapes (no sampling along segments), with an
+optional ``margin`` that inflates each obstacle (circles exactly; boxes by their bounding box, which
+is conservative; polygons exactly, by the distance to their edges). Bounds are never inflated.
 
 TOML format (DESIGN.md)::
 
@@ -131,8 +129,7 @@ class Arena:
 
     @classmethod
     def around(cls, demos: Sequence[object], pad: float = 0.1) -> Arena:
-        """The bounding box of the demonstrations' points, padded by ``pad`` of its extent per
-        side."""
+        """The demonstrations' bounding box, padded by ``pad`` of its extent per side."""
         pts = np.vstack([np.asarray(getattr(d, "points", d), dtype=float) for d in demos])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         extent = hi - lo
@@ -198,8 +195,7 @@ class Arena:
         return hit
 
     def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Boolean array: segments a→b (…, m each) inside the bounds and touching no obstacle
-        (exact)."""
+        """Boolean array: segments a→b (…, m) inside the bounds, touching no obstacle (exact)."""
         pa = self._as_points(a)
         pb = self._as_points(b)
         shape = np.broadcast_shapes(pa.shape, pb.shape)[:-1]
@@ -271,8 +267,7 @@ class Arena:
         return self.segments_free(p[:, :-1], p[:, 1:], margin).all(axis=1)
 
     def validate_endpoints(self, start: np.ndarray, goal: np.ndarray) -> None:
-        """Raise ArenaFormatError if the start or the goal is outside the bounds or inside an
-        obstacle."""
+        """Raise ArenaFormatError if start or goal is outside the bounds or inside an obstacle."""
         for label, point in (("start", start), ("goal", goal)):
             p = np.asarray(point, dtype=float)
             if p.shape != (self.dim,):
@@ -340,8 +335,7 @@ def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
 
 
 def arena_from_dict(doc: dict[str, object], source: str = "arena") -> Arena:
-    """Build an arena from the parsed TOML layout (``bounds`` and ``obstacles``), with field-named
-    errors."""
+    """Build an arena from the parsed TOML layout, with errors that name the field."""
     unknown = set(doc) - {"bounds", "obstacles"}
     if unknown:
         raise ArenaFormatError(f"{source}: unknown field {sorted(unknown)[0]!r}")

@@ -1,5 +1,4 @@
-"""Demonstrations: the built-in patterns of the paper's Section III, CSV/JSON loaders, arc-length
-resampling.
+"""Demonstrations: the paper's three patterns, CSV/JSON loaders, arc-length resampling.
 
 A demonstration is a path ``points`` of shape ``(n, m)`` (n ≥ 2 points, m ≥ 2 dimensions); its first
 and last points are the start and the goal.
@@ -10,15 +9,14 @@ Built-in patterns (units are the demonstration's own; the three share one scale,
     y = sin x for x ∈ [0, 2π], 1000 points; start (0, 0), goal (2π, 0); length 7.640.
     Arena x ∈ [−0.5, 6.8], y ∈ [−2, 2].
 ``inverse-w``
-    The letter W flipped upside down (two peaks, an "M"): y = −0.65·cos(4πx/5) for x ∈ [0, 5],
-    1000 points; start (0, −0.65), goal (5, −0.65), peaks (1.25, 0.65) and (3.75, 0.65), middle
-    valley (2.5, −0.65); length 7.47, smallest radius of curvature 0.24.
+    The letter W flipped upside down (two peaks, an "M"): y = −0.65·cos(4πx/5) for x ∈ [0, 5], 1000
+    points; start (0, −0.65), goal (5, −0.65), peaks (1.25, 0.65) and (3.75, 0.65), middle valley
+    (2.5, −0.65); length 7.47, smallest radius of curvature 0.24.
     Arena x ∈ [−0.5, 5.5], y ∈ [−2, 2].
 ``inverse-l``
     The letter L flipped upside down (a "Γ"): up the stroke from (0, −1.5) to (0, 1.0), a quarter
-    circle of radius 0.5 centred on (0.5, 1.0), then along the bar from (0.5, 1.5) to the goal
-    (4.0, 1.5); length 6.785, extent x ∈ [0, 4], y ∈ [−1.5, 1.5].
-    Arena x ∈ [−0.5, 4.5], y ∈ [−2, 2].
+    circle of radius 0.5 centred on (0.5, 1.0), then along the bar from (0.5, 1.5) to the goal (4.0,
+    1.5); length 6.785, extent x ∈ [0, 4], y ∈ [−1.5, 1.5]. Arena x ∈ [−0.5, 4.5], y ∈ [−2, 2].
 
 File formats (DESIGN.md): CSV with one point per row ``x,y[,z…]``, an optional header row and ``#``
 comments; JSON ``{"points": [[x, y], …], "units": "…"}``. Errors are :class:`DemoFormatError` with a
@@ -52,8 +50,7 @@ __all__ = [
 
 @dataclass(frozen=True, eq=False)
 class Demonstration:
-    """A demonstrated path: ``points`` (n, m) float array, a name, its units, an optional arena
-    hint."""
+    """A demonstrated path: ``points`` (n, m), a name, its units, an optional arena hint."""
 
     points: np.ndarray
     name: str = "demo"
@@ -88,8 +85,7 @@ class Demonstration:
 
 
 def validate_points(points: object, where: str = "demo") -> np.ndarray:
-    """Return ``points`` as a finite (n, m) float array with at least two distinct points, or
-    raise."""
+    """``points`` as a finite (n, m) float array with two distinct points at least, or raise."""
     try:
         pts = np.array(points, dtype=float)
     except (TypeError, ValueError) as err:
@@ -141,8 +137,7 @@ def resample_arc_length(points: np.ndarray, n: int) -> np.ndarray:
 
 
 def resample_batch(paths: np.ndarray, n: int) -> np.ndarray:
-    """Resample a batch of polylines (B, R, m) to (B, n, m) equally spaced by arc length,
-    vectorised."""
+    """Resample polylines (B, R, m) to (B, n, m) equally spaced by arc length, vectorised."""
     paths = np.asarray(paths, dtype=float)
     b, r, _ = paths.shape
     seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2))  # (B, R-1)
@@ -202,8 +197,7 @@ BUILTIN_DEMOS: tuple[str, ...] = tuple(_BUILTINS)
 
 
 def builtin_demo(name: str) -> Demonstration:
-    """Return the built-in demonstration ``name`` (one of :data:`BUILTIN_DEMOS`) with its arena
-    hint."""
+    """The built-in demonstration ``name`` (see :data:`BUILTIN_DEMOS`) with its arena hint."""
     try:
         make, bounds = _BUILTINS[name]
     except KeyError:
@@ -223,8 +217,7 @@ def resolve_demonstration(name_or_path: str | Path) -> Demonstration:
 
 
 def load_demonstration(path: str | Path) -> Demonstration:
-    """Load a demonstration from a CSV or JSON file (by suffix; ``.json`` is JSON, anything else
-    CSV)."""
+    """Load a demonstration file: ``.json`` is JSON, anything else CSV."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")

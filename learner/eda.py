@@ -1,9 +1,9 @@
 """The EDA loop of the paper's Fig. 1, in ``paper`` or ``improved`` mode, deterministic per seed.
 
 1. Generate N paths start→goal with PRRT-Connect and no area constraint; smooth them.
-2. Repeat until the termination criterion (``generations``, ``target_fitness``, ``stall``):
-   evaluate (eq. 1–2, mean over the demonstrations); select the best M; estimate the distribution
-   area of the selected; generate N new paths with PRRT-Connect inside/around it (mutation outside).
+2. Repeat until the termination criterion (``generations``, ``target_fitness``, ``stall``): evaluate
+   (eq. 1–2, mean over the demonstrations); select the best M; estimate the distribution area of the
+   selected; generate N new paths with PRRT-Connect inside/around it (mutation outside).
 3. Return the best path seen.
 
 Improved mode adds, on top of the same loop: elitism (the selected compete with the next
@@ -143,9 +143,9 @@ def generate_paths(
     """One population: ``params.population`` PRRT-Connect paths, smoothed, as in a generation.
 
     ``area=None`` is the unconstrained first generation; otherwise build one, for instance
-    ``DistributionArea.from_paths(band_paths, Grid(arena, params.grid), dilation=…)``.
-    Returns (paths (N', path_points, m), planner counters); every path is collision-free.
-    This is the entry point for comparing population generation with other planners.
+    ``DistributionArea.from_paths(band_paths, Grid(arena, params.grid), dilation=…)``. Returns
+    (paths (N', path_points, m), planner counters); every path is collision-free. This is the entry
+    point for comparing population generation with other planners.
     """
     p = params if params is not None else LearnerParameters()
     start = np.asarray(start, dtype=float)
@@ -166,8 +166,7 @@ def generate_population(
     bias_paths: np.ndarray | None = None,
     bias_sigma: float = 0.0,
 ) -> tuple[np.ndarray, PlanStats]:
-    """N smoothed, collision-free paths (N', path_points, m) from PRRT-Connect (N' ≤ N if some
-    fail)."""
+    """N smoothed, collision-free PRRT-Connect paths (N', path_points, m); N' < N if some fail."""
     p = ctx.params
     want = p.population
     planned = want + math.ceil(want * p.oversample)
@@ -253,7 +252,7 @@ def _refine(
     moved = np.zeros(count, dtype=bool)
     for _ in range(p.refine_steps):
         coef = ctx.rng.standard_normal((lam, count, len(k), m)) * sizes[None, :, None, None]
-        delta = np.einsum("lckm,kr->lcrm", coef, basis)
+        delta = np.matmul(coef.transpose(0, 1, 3, 2), basis).transpose(0, 1, 3, 2)  # (λ, M, R, m)
         if p.refine_local > 0:
             # Local moves: a Gaussian bump of random centre and width (2–15 % of the path).
             local = ctx.rng.random((lam, count)) < p.refine_local
@@ -301,8 +300,8 @@ def _refine(
 def _first_smooth(
     selected: np.ndarray, fit: np.ndarray, max_turn: float, better_than: float
 ) -> int | None:
-    """Index of the fittest selected path (sorted by fitness) fitter than ``better_than`` that
-    meets the smoothness bound on a 200-point resampling and does not cross itself."""
+    """Index of the fittest selected path (sorted by fitness) fitter than ``better_than`` that meets
+    the smoothness bound on a 200-point resampling and does not cross itself."""
     fitter = np.flatnonzero(fit > better_than)
     if fitter.size == 0:
         return None
@@ -314,8 +313,7 @@ def _first_smooth(
 
 
 def _finalise_path(ctx: _Context, path: np.ndarray) -> np.ndarray:
-    """Make sure the returned path meets the smoothness bound, staying free; else return it as
-    is."""
+    """Smooth the returned path further if it breaks the smoothness bound (staying free)."""
     p = ctx.params
     check = resample_arc_length(path, 200)
     if max_turn_deg(check) <= p.max_turn:
@@ -341,8 +339,8 @@ def learn(
 ) -> LearnResult:
     """Learn a path that imitates the demonstration(s); see the module docstring.
 
-    ``on_generation`` is called after every generation with its :class:`GenerationStats`.
-    Raises :class:`~learner.errors.LearnerInputError` for bad input and
+    ``on_generation`` is called after every generation with its :class:`GenerationStats`. Raises
+    :class:`~learner.errors.LearnerInputError` for bad input and
     :class:`~learner.errors.PlanningError` if PRRT-Connect cannot connect start and goal.
     """
     t_start = time.perf_counter()

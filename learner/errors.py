@@ -8,8 +8,7 @@ class LearnerError(Exception):
 
 
 class LearnerInputError(LearnerError, ValueError):
-    """A demonstration, arena or parameter that cannot be used; the message names file, line or
-    field."""
+    """A demonstration, arena or parameter that cannot be used (message names file/line/field)."""
 
 
 class DemoFormatError(LearnerInputError):

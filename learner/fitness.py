@@ -47,8 +47,7 @@ def path_distance(
     weights: Sequence[float] | np.ndarray | None = None,
     points: int = 100,
 ) -> float:
-    """Eq. 1: mean weighted Euclidean distance between path and demo, both resampled by arc
-    length."""
+    """Eq. 1: mean weighted distance of path and demo, both resampled by arc length."""
     g = resample_arc_length(np.asarray(path, dtype=float), points)
     d = resample_arc_length(_points(demo), points)
     w = _weights(weights, d.shape[1])
@@ -79,8 +78,7 @@ def normalised_distance(
 def batch_distance(
     paths: np.ndarray, demo_resampled: np.ndarray, weights: np.ndarray, points: int
 ) -> np.ndarray:
-    """Distances (B, K) of a batch of paths (B, R, m) to K resampled demonstrations (K, points,
-    m)."""
+    """Distances (B, K) of paths (B, R, m) to K resampled demonstrations (K, points, m)."""
     g = resample_batch(paths, points)  # (B, points, m)
     diff = g[:, None, :, :] - demo_resampled[None]  # (B, K, points, m)
     return np.sqrt(((diff * diff) * weights).sum(axis=3)).mean(axis=2)
@@ -106,7 +104,6 @@ class DemoSet:
         return batch_distance(paths, self.resampled, self.weights, self.points)
 
     def evaluate(self, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(fitness (B,), mean distance (B,)) of a batch of paths (B, R, m); fitness is mean over
-        demos."""
+        """(fitness (B,), distance (B,)) of paths (B, R, m), both means over the demos."""
         d = self.distances(paths)
         return np.exp(-d).mean(axis=1), d.mean(axis=1)

@@ -1,15 +1,11 @@
-"""Learner parameters: every open point of the paper (docs/paper-notes.md) as a named, validated
-field.
+"""Learner parameters: every open point of the paper (docs/paper-notes.md) as a named field.
 
-``mode="paper"`` runs the paper's loop only (Fig. 1: evaluate, select M, estimate the area,
-generate N
-with PRRT-Connect; no elitism, fixed area dilation and impedance scale, no sampling bias, no
-gene-level
-step). ``mode="improved"`` (default) keeps that loop and adds the mechanisms of the paper's Section
-IV
-("the next step"): elitism, an area that tightens as the selected paths converge, Rand_Config biased
-toward the selected paths, and a gene-level refinement of the selected chromosomes. The fields under
-"improved mode" are ignored in paper mode.
+``mode="paper"`` runs the paper's loop only (Fig. 1: evaluate, select M, estimate the area, generate
+N with PRRT-Connect; no elitism, fixed area dilation and impedance scale, no sampling bias, no
+gene-level step). ``mode="improved"`` (default) keeps that loop and adds the mechanisms of the
+paper's Section IV ("the next step"): elitism, an area that tightens as the selected paths converge,
+Rand_Config biased toward the selected paths, and a gene-level refinement of the selected
+chromosomes. The fields under "improved mode" are ignored in paper mode.
 """
 
 from __future__ import annotations
@@ -36,56 +32,54 @@ class LearnerParameters:
     - ``mode``: ``"improved"`` (default) or ``"paper"``.
     - ``population`` N = 50 paths per generation; ``selected`` M = 10 (M < N).
     - ``step`` = 0.1 units: the Extend length of PRRT-Connect.
-    - ``resample_points`` = 100: both paths are resampled to this many points by arc length (eq. 1).
+    - ``resample_points`` = 100: both paths are resampled to this many points by arc length.
     - ``weights`` = None: the diagonal of W in eq. 1 (None = identity).
-    - ``sigma_rule`` = ``"std"``: Σ of Rand_Config is the standard deviation (``"variance"``: Σ is
-      the
-      variance, std = √Σ).
+    - ``sigma_rule`` = ``"std"``: Σ of Rand_Config is the standard deviation; ``"variance"``: Σ is
+      the variance (std = √Σ).
     - ``extend_from`` = ``"sample"``: Extend grows the node of Γa nearest to q_rand (standard RRT);
       ``"other-tree"``: the node of Γa nearest to Γb (the paper's literal reading).
     - ``grid`` = 0.025 units: cell of the distribution-area raster.
     - ``dilation`` = 0.1 units: the envelope of the selected paths is dilated by this radius.
-    - ``envelope`` = ``"filled"``: fill the region between the selected paths; ``"tube"``: paths
+    - ``envelope`` = ``"filled"``: fill the region between the selected paths; ``"tube"``: the paths
       only.
     - ``impedance_scale`` ℓ = 1.0 units: Acceptance = exp(−distance to the area / ℓ).
-    - ``mutation_probability`` P_m = 0.5: a node outside the area is accepted iff u > P_m, u ~ U(0,
-      A).
-    - ``smoothing`` = 0.25 units: standard deviation (arc length) of the Gaussian smoothing of each
-      generated path; 0 disables it.
-    - ``generations`` = 36: the maximum number of generations (populations evaluated, the first
-      included).
+    - ``mutation_probability`` P_m = 0.5: a node outside the area is accepted iff u > P_m with u ~
+      U(0, Acceptance).
+    - ``smoothing`` = 0.25 units: standard deviation (in arc length) of the Gaussian smoothing of
+      each generated path; 0 disables it. ``shortcut_rounds`` = 0 and ``shortcut_window`` = 1.0:
+      optional random local shortcuts (inside the area) before it.
+    - ``generations`` = 36: the maximum number of generations (the first population included).
     - ``target_fitness`` = None: stop once the best fitness reaches it.
     - ``stall`` = None: stop after this many generations without a better best fitness.
 
     Implementation choices (not in the paper):
 
     - ``max_iterations`` = 4000: PRRT-Connect iteration cap per planner.
-    - ``clearance`` = 0.05 units: the planner keeps this distance from obstacles, so that smoothing
-      (which moves the path by less) stays free; set to 0 near a start or goal closer to an
-      obstacle.
-    - ``path_points`` = 200: every chromosome is stored as this many points, equally spaced.
-    - ``oversample`` = 0.2: plan N·(1 + oversample) paths in lockstep and keep the first N to
-      finish.
+    - ``clearance`` = 0.05 units: the planner keeps this distance from obstacles, so smoothing
+      (which moves a path by less) stays free; 0 is used when the start or goal is closer.
+    - ``path_points`` = 200: every chromosome is stored as this many equally spaced points.
+    - ``oversample`` = 0.2: plan N·(1 + oversample) paths in lockstep, keep the first N to finish
+      (cuts the straggler tail; 0 uses every planner, as the paper does).
     - ``speculation`` = 4: iterations evaluated per lockstep step (exact, see learner.prrt).
-    - ``max_turn`` = 10 degrees: smoothness bound of the returned path (200-point resampling) and of
-      refined paths.
+    - ``max_turn`` = 10 degrees: smoothness bound of the returned path (on a 200-point resampling)
+      and of refined paths.
 
     Improved mode:
 
-    - ``elites`` = None: how many of the selected carry over to the next generation (None = M).
+    - ``elites`` = None: how many of the selected compete in the next generation (None = M).
     - ``tighten`` = 1.5: the area's dilation is ``tighten`` × the spread of the selected paths (mean
-      distance to the best one), within [``min_dilation``, ``dilation``]; ℓ shrinks in proportion.
-      0 keeps the paper's fixed dilation.
+      distance to the best one), within [``min_dilation``, ``dilation``]; ℓ shrinks in proportion. 0
+      keeps the paper's fixed dilation.
     - ``min_dilation`` = 0.05 units.
-    - ``bias`` = 0.5: probability that q_rand is a point of a selected path (plus N(0,
-      (dilation/2)²)).
-    - ``refine_steps`` = 4, ``refine_offspring`` = 8, ``refine_modes`` = 12, ``refine_sigma`` =
-      0.05:
-      gene-level refinement, a (1+λ) evolution strategy per selected path on the waypoints: λ smooth
-      perturbations (sine modes 1…K of the arc length, amplitude ∝ 1/k, per-path step size adapted
-      by success), accepted only if collision-free, smooth, and fitter. ``refine_local`` = 0.5: the
-      share of offspring that are local moves instead (a Gaussian bump of random centre and width
-      2–15 % of the path, amplitude 2× the step size): coordinate-like steps on a few waypoints.
+    - ``bias`` = 0.5: probability that q_rand is a point of a selected path just ahead of the
+      growing tree, plus N(0, (dilation/2)²) (see learner.prrt).
+    - ``refine_steps`` = 4, ``refine_offspring`` λ = 8, ``refine_modes`` K = 12, ``refine_sigma`` =
+      0.05 units, ``refine_local`` = 0.5: the gene-level refinement, a (1+λ) evolution strategy per
+      selected path on its waypoints. Offspring are smooth perturbations (sine modes 1…K of the arc
+      length, amplitude ∝ 1/k) or, with probability ``refine_local``, local moves (a Gaussian bump
+      of random centre and width 2–15 % of the path); the per-path step size grows on success and
+      shrinks on failure. An offspring replaces its parent only if it is collision-free, smooth and
+      fitter.
     """
 
     mode: str = "improved"
@@ -140,8 +134,7 @@ class LearnerParameters:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> LearnerParameters:
-        """Build from a mapping; unknown names and bad values raise ParameterError naming the
-        field."""
+        """Build from a mapping; unknown names and bad values raise a field-named ParameterError."""
         names = {f.name for f in dataclasses.fields(cls)}
         for key in data:
             if key not in names:

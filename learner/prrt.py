@@ -4,22 +4,21 @@ Each of the ``count`` planners owns two trees, Γ₀ rooted at the start and Γ�
 first. One lockstep iteration advances every unfinished planner by one iteration of Fig. 2:
 
 Rand_Config (Fig. 3)
-    q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root
-    (the smallest distance of any node of Γa to it). ``sigma_rule="std"`` (default) uses Σ as the
+    q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root (the
+    smallest distance of any node of Γa to it). ``sigma_rule="std"`` (default) uses Σ as the
     standard deviation, ``"variance"`` as the variance (std √Σ). With ``bias > 0`` (improved mode)
-    q_rand is instead, with probability ``bias``, a point of a selected path (``bias_paths``,
-    (M, R, m), equally spaced) plus N(0, bias_sigma²), taken just ahead of the growing tree: each
-    tree tracks how far along the best selected path it has come (the path index nearest to its
-    nodes) and samples within ``bias_window`` points beyond that.
+    q_rand is instead, with probability ``bias``, a point of a selected path (``bias_paths``, (M, R,
+    m), equally spaced) plus N(0, bias_sigma²), taken just ahead of the growing tree: each tree
+    tracks how far along the best selected path it has come (the path index nearest to its nodes)
+    and samples within ``bias_window`` points beyond that.
 Extend (Fig. 4)
     q_tentative = q_near + step·(q_rand − q_near)/‖q_rand − q_near‖ (or q_rand itself if closer),
     where q_near is the node of Γa nearest to q_rand (``extend_from="sample"``, standard RRT) or the
-    node of Γa nearest to Γb (``extend_from="other-tree"``, the paper's literal reading).
-    Inside the distribution area it is accepted; outside, Impedance = distance to the area,
-    Acceptance = exp(−Impedance/ℓ), u ~ U(0, Acceptance), accepted iff u > P_m (mutation).
-    Whatever the area says, a node outside the bounds or a segment q_near→q_tentative that touches
-    an
-    obstacle (inflated by ``clearance``) is rejected (Trapped): no node or segment ever enters one.
+    node of Γa nearest to Γb (``extend_from="other-tree"``, the paper's literal reading). Inside the
+    distribution area it is accepted; outside, Impedance = distance to the area, Acceptance =
+    exp(−Impedance/ℓ), u ~ U(0, Acceptance), accepted iff u > P_m (mutation). Whatever the area
+    says, a node outside the bounds or a segment q_near→q_tentative that touches an obstacle
+    (inflated by ``clearance``) is rejected (Trapped): no node or segment ever enters one.
 Connect
     the accepted node joins Γa with parent q_near.
 Reach
@@ -53,8 +52,7 @@ def mutation_accepts(
     impedance_scale: float = 1.0,
     mutation_probability: float = 0.5,
 ) -> np.ndarray:
-    """Fig. 4's test: Acceptance = exp(−impedance/ℓ); u = uniform·Acceptance ~ U(0, A); accept iff
-    u > P_m."""
+    """Fig. 4's test: A = exp(−impedance/ℓ), u = uniform·A ~ U(0, A), accepted iff u > P_m."""
     acceptance = np.exp(-np.asarray(impedance, dtype=float) / impedance_scale)
     return np.asarray(uniform) * acceptance > mutation_probability
 
@@ -112,8 +110,8 @@ def plan_paths(
     planner (alternating trees, as Swap does) against the current trees. Up to the first accepted
     extension they are exactly what the sequential algorithm would do, since a Trapped iteration
     changes nothing; the iteration after it grows the other tree, which that extension did not
-    change, so it is kept too (its Reach test sees the new node); later ones are discarded and
-    their random draws never used. The result is the sequential algorithm's, in far fewer steps.
+    change, so it is kept too (its Reach test sees the new node); later ones are discarded and their
+    random draws never used. The result is the sequential algorithm's, in far fewer steps.
     """
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
@@ -189,8 +187,8 @@ def plan_paths(
     ) -> tuple[np.ndarray, np.ndarray]:
         """Reach test of new nodes q (in ``trees``) against the other tree: (hit, nearest index).
 
-        ``hide[r] ≥ 0`` hides that node of the other tree from row r (a node added later in the
-        same step, which the sequential algorithm would not have seen yet).
+        ``hide[r] ≥ 0`` hides that node of the other tree from row r (a node added later in the same
+        step, which the sequential algorithm would not have seen yet).
         """
         other = trees ^ 1
         kb = int(size[other].max())

@@ -1,18 +1,16 @@
 """Smoothing of generated paths: endpoints exact, never outside free space; smoothness measures.
 
 A PRRT-Connect path is a jagged chain of ``step``-long segments. :func:`smooth_paths` (vectorised
-over
-the population):
+over the population):
 
-1. resamples each path densely by arc length (spacing ≤ step/2, so a resampled chord cuts a corner
-of
-   the planned chain by at most step/4, which the planner's clearance covers);
+1. resamples each path densely by arc length (spacing ≤ step/2, so a resampled chord cuts a
+   corner of the planned chain by at most step/4, which the planner's clearance covers);
 2. low-pass filters its deviation from the start→goal chord: a Gaussian of standard deviation
    ``length`` units of arc length, applied as a sine transform (DST-I), i.e. with odd reflection at
    both ends, so the start and the goal stay exactly where they are;
 3. checks every segment against the arena (exact); a path that now touches an obstacle is smoothed
-   again with half the length (three times at most), then falls back to its dense resampling, and
-   is marked invalid if even that collides;
+   again with half the length (three times at most), then falls back to its dense resampling, and is
+   marked invalid if even that collides;
 4. resamples the result to ``points`` points by arc length and checks it once more.
 
 The output is a fixed-size batch (B, points, m) plus a validity mask: every valid path is free.
@@ -44,8 +42,7 @@ def pad_paths(paths: Sequence[np.ndarray]) -> np.ndarray:
 
 
 def smooth_batch(paths: np.ndarray, length: np.ndarray | float) -> np.ndarray:
-    """Gaussian low-pass (std ``length`` units of arc length, per path) of uniformly resampled
-    paths.
+    """Gaussian low-pass (std ``length`` of arc length, per path) of uniformly resampled paths.
 
     ``paths`` (B, K, m) must be equally spaced by arc length; endpoints are kept exactly.
     """

@@ -1,5 +1,4 @@
-"""``epuck-hil learn``: learning alone (no robot, no bus): progress on stderr, JSON and a plot on
-request."""
+"""``epuck-hil learn``: learning alone (no robot, no bus), progress on stderr, JSON, a plot."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""Distribution area: rasterise, fill between paths, dilate, intersect free space, distance
-field."""
+"""Distribution area: rasterise, fill between paths, dilate, free space, distance field."""
 
 from __future__ import annotations
 

@@ -1,0 +1,435 @@
+"""Security: loopback-only sockets of a serving daemon, the ``--zenoh-config`` examples of
+``docs/zenoh-config/`` (TLS, mutual TLS, user/password) loaded and exercised on loopback, and a
+hub that refuses clients without credentials.
+
+Every session is opened through ``epuck_hil.bus`` (``config_from_file``, ``Bus.open``); nothing
+here builds a Zenoh config or opens a session by itself.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from epuck_hil.bus import Bus, BusConfigError, config_from_file, free_tcp_port
+from epuck_hil.messages import WheelCommand
+from tests.faults.conftest import REPO, run_cli, wait_until
+from tests.helpers.daemon import (
+    ProcessTracker,
+    alive,
+    epuck_hil_argv,
+    multicast_groups,
+    node_pids,
+    socket_kinds,
+    socket_violations,
+)
+
+pytestmark = pytest.mark.timeout(90)
+
+EXAMPLES = REPO / "docs" / "zenoh-config"
+EXAMPLE_FILES = ("multihost-tls-hub.json5", "multihost-tls-link.json5", "userpass-hub.json5",
+                 "userpass-client.json5")
+PLACEHOLDER_ENDPOINT = "192.0.2.10:7447"
+PLACEHOLDER_TLS_DIR = "/etc/epuck-hil/tls/"
+PLACEHOLDER_DICTIONARY = "/etc/epuck-hil/credentials.txt"
+EXAMPLE_PASSWORD = "a-long-random-password"
+
+needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not found")
+
+
+# --------------------------------------------------------------------------------- helpers
+
+
+def _openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
+
+
+def _make_ca(directory: Path, name: str) -> None:
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
+             f"{name}.pem", "-days", "30", "-subj", f"/CN=epuck-hil test {name}", cwd=directory)
+
+
+def _make_cert(directory: Path, name: str, ca: str) -> None:
+    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
+             f"{name}.csr", "-subj", f"/CN={name}", cwd=directory)
+    (directory / f"{name}.ext").write_text(
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n")
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
+             "-CAcreateserial", "-days", "30", "-extfile", f"{name}.ext", "-out", f"{name}.pem",
+             cwd=directory)
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A test CA with hub and link certificates (as in README.md), plus a rogue CA and a cert it
+    signed (``rogue-link``), in one folder named like the examples' placeholders."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl not found")
+    directory = tmp_path_factory.mktemp("tls")
+    _make_ca(directory, "ca")
+    _make_cert(directory, "hub", "ca")
+    _make_cert(directory, "link", "ca")
+    _make_ca(directory, "rogue-ca")
+    _make_cert(directory, "rogue-link", "rogue-ca")
+    return directory
+
+
+def _example(name: str, tmp_path: Path, port: int, certs: Path | None = None,
+             dictionary: Path | None = None, edit: Any = None) -> Path:
+    """A copy of an example with the placeholders replaced (loopback port, generated files)."""
+    text = (EXAMPLES / name).read_text()
+    text = text.replace(PLACEHOLDER_ENDPOINT, f"127.0.0.1:{port}")
+    if certs is not None:
+        text = text.replace(PLACEHOLDER_TLS_DIR, f"{certs}/")
+    if dictionary is not None:
+        text = text.replace(PLACEHOLDER_DICTIONARY, str(dictionary))
+    if edit is not None:
+        text = edit(text)
+    out = tmp_path / name
+    out.write_text(text)
+    return out
+
+
+def _get(config: Any, key: str) -> Any:
+    try:
+        return json.loads(config.get_json(key))
+    except Exception:
+        return None
+
+
+class Sink:
+    """A subscriber of ``epuck/epuck/cmd/wheels`` on a hub bus."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.seqs: list[int] = []
+        self._lock = threading.Lock()
+        bus.subscribe("cmd/wheels", self._on)
+
+    def _on(self, _key: str, data: bytes) -> None:
+        with self._lock:
+            self.seqs.append(json.loads(data)["seq"])
+
+    def got(self, seq: int) -> bool:
+        with self._lock:
+            return seq in self.seqs
+
+
+def _try_to_drive(config_path: Path, sink: Sink, seq: int, wait_s: float = 1.0) -> str:
+    """Open a session from ``config_path`` and publish ``cmd/wheels`` (seq) for ``wait_s``;
+    return ``"delivered"``, ``"refused at open"`` or ``"never arrived"``."""
+    try:
+        bus = Bus.open(config_from_file(config_path), "epuck", source="client", user_config=True)
+    except Exception:  # zenoh refuses the session: it could not connect or authenticate
+        return "refused at open"
+    try:
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            with contextlib.suppress(Exception):
+                bus.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=seq, left=500.0,
+                                                       right=500.0))
+            if sink.got(seq):
+                return "delivered"
+            time.sleep(0.05)
+        return "delivered" if sink.got(seq) else "never arrived"
+    finally:
+        bus.close()
+
+
+@contextlib.contextmanager
+def _hub(config_path: Path) -> Iterator[tuple[Bus, Sink]]:
+    bus = Bus.open(config_from_file(config_path), "epuck", source="hub", user_config=True)
+    try:
+        yield bus, Sink(bus)
+    finally:
+        bus.close()
+
+
+# ------------------------------------------------------------------- the example files
+
+
+def test_examples_exist_and_are_documented() -> None:
+    """The four examples and the README with the openssl recipe."""
+    for name in EXAMPLE_FILES:
+        assert (EXAMPLES / name).is_file(), name
+    readme = (EXAMPLES / "README.md").read_text()
+    assert "openssl req" in readme and "subjectAltName" in readme
+    for name in EXAMPLE_FILES:
+        assert name in readme
+
+
+@pytest.mark.parametrize("name", EXAMPLE_FILES)
+def test_example_loads_as_given(name: str) -> None:
+    """Each example loads through ``config_from_file`` unchanged (paths are only read at open)."""
+    config = config_from_file(EXAMPLES / name)
+    assert _get(config, "scouting/multicast/enabled") is False
+    assert _get(config, "scouting/multicast/listen") is False
+    assert _get(config, "scouting/gossip/enabled") is False
+    assert _get(config, "adminspace/enabled") is False
+    assert _get(config, "transport/link/protocols") == ["tls"]
+    assert _get(config, "transport/link/tx/lease") == 1000
+    listen = _get(config, "listen/endpoints")
+    connect = _get(config, "connect/endpoints")
+    assert all(e.startswith("tls/") for e in listen + connect), (listen, connect)
+    assert not any(h in e for e in listen for h in ("0.0.0.0", "[::]")), listen
+    assert bool(listen) != bool(connect), "a hub listens, a node connects"
+
+
+@needs_openssl
+@pytest.mark.parametrize("name", EXAMPLE_FILES)
+def test_example_with_generated_certificates(name: str, certs: Path, tmp_path: Path) -> None:
+    """With the placeholders replaced by generated files, the TLS and auth settings read back as
+    the README says."""
+    dictionary = tmp_path / "credentials.txt"
+    dictionary.write_text(f"link:{EXAMPLE_PASSWORD}\n")
+    path = _example(name, tmp_path, free_tcp_port(), certs, dictionary)
+    config = config_from_file(path)
+    tls = _get(config, "transport/link/tls")
+    assert Path(tls["root_ca_certificate"]).is_file()
+    if name.endswith("hub.json5"):
+        assert _get(config, "mode") == "peer"
+        assert Path(tls["listen_certificate"]).is_file() and Path(tls["listen_private_key"]).is_file()
+    else:
+        assert _get(config, "mode") == "client"
+        assert tls.get("verify_name_on_connect") is True
+    if name.startswith("multihost"):
+        assert tls["enable_mtls"] is True
+    if name == "multihost-tls-link.json5":
+        assert Path(tls["connect_certificate"]).is_file()
+        assert Path(tls["connect_private_key"]).is_file()
+    if name == "userpass-hub.json5":
+        assert _get(config, "transport/auth/usrpwd/dictionary_file") == str(dictionary)
+    if name == "userpass-client.json5":
+        assert _get(config, "transport/auth/usrpwd/user") == "link"
+
+
+def test_a_broken_config_file_is_bad_input(tmp_path: Path) -> None:
+    """A config file that is not JSON5 is a :class:`BusConfigError` naming the file (exit 2)."""
+    bad = tmp_path / "broken.json5"
+    bad.write_text("{ mode: 'peer', listen: { endpoints: [ }")
+    with pytest.raises(BusConfigError, match="broken.json5"):
+        config_from_file(bad)
+
+
+@needs_openssl
+def test_mutual_tls_examples_admit_the_link_and_refuse_strangers(certs: Path,
+                                                                 tmp_path: Path) -> None:
+    """Hub and link from the examples (on loopback): the link's wheel command arrives; a client
+    with no certificate, or one signed by another CA, cannot open a session or publish."""
+    port = free_tcp_port()
+    hub = _example("multihost-tls-hub.json5", tmp_path, port, certs)
+    good = _example("multihost-tls-link.json5", tmp_path, port, certs)
+    (tmp_path / "nocert").mkdir()
+    no_cert = _example("multihost-tls-link.json5", tmp_path / "nocert", port, certs, edit=lambda t: (
+        "\n".join(line for line in t.splitlines() if "connect_certificate" not in line
+                  and "connect_private_key" not in line)))
+    (tmp_path / "rogue").mkdir()
+    rogue = _example("multihost-tls-link.json5", tmp_path / "rogue", port, certs, edit=lambda t: (
+        t.replace("/link.pem", "/rogue-link.pem").replace("/link.key", "/rogue-link.key")))
+    assert "rogue-link.pem" in rogue.read_text()
+    with _hub(hub) as (_bus, sink):
+        assert _try_to_drive(good, sink, seq=1, wait_s=5.0) == "delivered"
+        for path, seq in ((no_cert, 2), (rogue, 3)):
+            outcome = _try_to_drive(path, sink, seq=seq)
+            assert outcome != "delivered", path
+        time.sleep(0.2)
+        assert sink.seqs and set(sink.seqs) == {1}
+
+
+@needs_openssl
+def test_userpass_examples_over_tls(certs: Path, tmp_path: Path) -> None:
+    """userpass-hub/userpass-client (TLS + user/password): the right password drives; a wrong
+    one does not."""
+    port = free_tcp_port()
+    dictionary = tmp_path / "credentials.txt"
+    dictionary.write_text(f"link:{EXAMPLE_PASSWORD}\nlearner:other-password\n")
+    dictionary.chmod(0o600)
+    hub = _example("userpass-hub.json5", tmp_path, port, certs, dictionary)
+    good = _example("userpass-client.json5", tmp_path, port, certs)
+    (tmp_path / "wrong").mkdir()
+    wrong = _example("userpass-client.json5", tmp_path / "wrong", port, certs,
+                     edit=lambda t: t.replace(EXAMPLE_PASSWORD, "guess"))
+    with _hub(hub) as (_bus, sink):
+        assert _try_to_drive(good, sink, seq=1, wait_s=5.0) == "delivered"
+        assert _try_to_drive(wrong, sink, seq=2) != "delivered"
+        time.sleep(0.2)
+        assert set(sink.seqs) == {1}
+
+
+# ----------------------------------------------------------------- user/password, plain tcp
+
+
+def _doc(mode: str, port: int, *, listen: bool, auth: dict[str, Any] | None) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "mode": mode,
+        "scouting": {"multicast": {"enabled": False, "listen": False},
+                     "gossip": {"enabled": False}},
+        "adminspace": {"enabled": False},
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"] if listen else []},
+        "connect": {"endpoints": [] if listen else [f"tcp/127.0.0.1:{port}"]},
+        "transport": {"link": {"protocols": ["tcp"], "tx": {"lease": 1000}}},
+    }
+    if auth is not None:
+        doc["transport"]["auth"] = {"usrpwd": auth}
+    return doc
+
+
+def test_a_client_without_the_credentials_cannot_publish_wheel_commands(tmp_path: Path) -> None:
+    """A loopback hub with ``transport/auth/usrpwd`` and a dictionary file: a client with the
+    right credentials delivers ``cmd/wheels``; no credentials, a wrong password, an unknown user
+    (client or peer mode) are refused at open or never delivered within a second."""
+    port = free_tcp_port()
+    dictionary = tmp_path / "dictionary.txt"
+    dictionary.write_text("link:correct-horse\nlearner:battery-staple\n")
+    dictionary.chmod(0o600)
+
+    def write(name: str, doc: dict[str, Any]) -> Path:
+        path = tmp_path / f"{name}.json5"
+        path.write_text(json.dumps(doc))
+        return path
+
+    hub = write("hub", _doc("peer", port, listen=True,
+                            auth={"dictionary_file": str(dictionary)}))
+    good = write("good", _doc("client", port, listen=False,
+                              auth={"user": "link", "password": "correct-horse"}))
+    strangers = {
+        "no credentials": write("none", _doc("client", port, listen=False, auth=None)),
+        "wrong password": write("wrong", _doc("client", port, listen=False,
+                                              auth={"user": "link", "password": "guess"})),
+        "unknown user": write("eve", _doc("client", port, listen=False,
+                                          auth={"user": "eve", "password": "correct-horse"})),
+        "peer, no credentials": write("peer", _doc("peer", port, listen=False, auth=None)),
+        "other user's password": write("swap", _doc("client", port, listen=False, auth={
+            "user": "link", "password": "battery-staple"})),
+    }
+    with _hub(hub) as (_bus, sink):
+        assert _try_to_drive(good, sink, seq=0, wait_s=5.0) == "delivered"
+        outcomes = {name: _try_to_drive(path, sink, seq=i + 1)
+                    for i, (name, path) in enumerate(strangers.items())}
+        time.sleep(0.2)
+        assert not [n for n, o in outcomes.items() if o == "delivered"], outcomes
+        assert set(sink.seqs) == {0}
+    print(f"\n[faults auth] {outcomes}")
+
+
+# -------------------------------------------------------------------- serve-mode sockets
+
+
+def _listening(pid: int) -> list[str]:
+    """Local addresses of the TCP sockets of ``pid`` in LISTEN state."""
+    inodes = set()
+    with contextlib.suppress(OSError):
+        for fd in os.listdir(f"/proc/{pid}/fd"):
+            with contextlib.suppress(OSError):
+                target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                if target.startswith("socket:["):
+                    inodes.add(int(target[8:-1]))
+    found = []
+    for table in ("tcp", "tcp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
+                parts = line.split()
+                if len(parts) > 9 and parts[3] == "0A" and int(parts[9]) in inodes:
+                    found.append(parts[1])
+    return found
+
+
+@pytest.mark.timeout(120)
+def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: Path) -> None:
+    """``run --serve --listen tcp/127.0.0.1:P``: over ~3 s of sampling, every socket of the
+    supervisor and both nodes is TCP on loopback (or unix), none is UDP or raw, no multicast group
+    is joined, and the only listener is the hub's on 127.0.0.1:P."""
+    baseline = multicast_groups()
+    port = free_tcp_port()
+    proc = tracker.start(epuck_hil_argv("run", "--serve", "--listen", f"tcp/127.0.0.1:{port}",
+                                        "--log-dir", str(tmp_path / "logs")))
+    proc.start_readers()
+    assert wait_until(lambda: "serving jobs" in proc.stderr or proc.popen.poll() is not None,
+                      40.0), proc.stderr
+    assert wait_until(lambda: len(node_pids(proc.pid)) == 2, 20.0), proc.stderr
+    roles = {"supervisor": proc.pid, **tracker.track_children(proc.pid)}
+    assert wait_until(lambda: "link: connected" in proc.stderr, 20.0), proc.stderr
+    violations: list[str] = []
+    kinds: dict[str, Any] = {}
+    listeners: dict[str, set[str]] = {}
+    groups: set[str] = set()
+    samples = 0
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        for role, pid in roles.items():
+            assert alive(pid), f"{role} died: {proc.stderr}"
+            violations += socket_violations(pid)
+            kinds.setdefault(role, {})
+            for table, n in socket_kinds(pid).items():
+                kinds[role][table] = max(kinds[role].get(table, 0), n)
+            listeners.setdefault(role, set()).update(_listening(pid))
+            groups |= multicast_groups(pid) - baseline
+        samples += 1
+        time.sleep(0.1)
+    proc.popen.send_signal(signal.SIGINT)
+    assert proc.wait(40.0) == 130, proc.stderr
+    assert samples >= 10
+    assert not violations, violations[:5]
+    for role, k in kinds.items():
+        assert k.get("tcp", 0) + k.get("tcp6", 0) > 0, (role, k)
+        for table in ("udp", "udp6", "udplite", "udplite6", "raw", "raw6"):
+            assert k.get(table, 0) == 0, f"{role}: {table} socket(s): {k}"
+    assert not groups, f"multicast memberships appeared: {groups}"
+    assert listeners["supervisor"] == {f"0100007F:{port:04X}"}, listeners
+    assert not listeners["link"] and not listeners["learner"], listeners
+
+
+# ---------------------------------------------------------------------- known problems
+
+
+@pytest.mark.timeout(150)
+@pytest.mark.xfail(strict=True, reason=(
+    "bug: run --zenoh-config FILE hands the hub's own config to both nodes "
+    "(epuck_hil/supervisor.py:232-233), so they try to listen on the hub's endpoint: 'Address "
+    "already in use' traceback in the link node, run exits 1"))
+def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
+    """``run --zenoh-config HUB --demo sine`` with a loopback hub config completes the job."""
+    port = free_tcp_port()
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps(_doc("peer", port, listen=True, auth=None)))
+    result = run_cli("run", "--zenoh-config", str(hub), "--demo", "sine", "--generations", "2",
+                     "--population", "20", "--selected", "5", "--log-dir", str(tmp_path / "logs"),
+                     "--quiet", timeout=140)
+    assert result.code == 0, result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.xfail(strict=True, reason=(
+    "bug: a node whose session is refused (no hub, wrong credentials) dies with a zenoh.ZError "
+    "traceback: epuck_hil/bus.py:191 open_session does not wrap zenoh errors and "
+    "epuck_hil/cli.py:48 error_exit_code has no mapping for them"))
+def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
+    """``link --zenoh-config`` with wrong credentials: one line naming the problem, no traceback,
+    a non-zero exit code."""
+    port = free_tcp_port()
+    dictionary = tmp_path / "dictionary.txt"
+    dictionary.write_text("link:correct-horse\n")
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps(_doc("peer", port, listen=True,
+                                   auth={"dictionary_file": str(dictionary)})))
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text(json.dumps(_doc("client", port, listen=False,
+                                     auth={"user": "link", "password": "guess"})))
+    with _hub(hub):
+        result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://",
+                         timeout=50)
+    assert result.code != 0
+    assert "Traceback" not in result.stderr, result.stderr
+    assert len(result.stderr_lines) == 1, result.stderr

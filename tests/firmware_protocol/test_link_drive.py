@@ -1,0 +1,66 @@
+"""drive_and_read: wheel speeds and step counters in one binary round trip (−D l r −Q 0x00)."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.link import EpuckLink, Transaction
+
+FAST = {"timeout": 0.03, "drain_s": 0.02, "resync_drain_s": 0.003, "reconnect_delay_s": 0.05}
+SLACK = 4
+
+
+def sim_url(dialect: str, query: str = "") -> str:
+    return f"epucksim://?dialect={dialect}&latency_ms=0&jitter_ms=0&baud=0" + (
+        f"&{query}" if query else "")
+
+
+def test_one_packet_per_cycle_with_the_documented_bytes() -> None:
+    sent: list[Transaction] = []
+    with EpuckLink(sim_url("epuck1"), on_transaction=sent.append, timeout=0.5) as link:
+        truth = link.port.simulator  # type: ignore[union-attr]
+        sent.clear()
+        reading = link.drive_and_read(500, -500)
+        # −'D' = 0xBC, 500 = f4 01, −500 = 0c fe, −'Q' = 0xAF, terminator 0x00 (protocol doc §3)
+        assert [t.tx for t in sent] == [b"\xbc\xf4\x01\x0c\xfe\xaf\x00"]
+        assert len(sent[0].rx) == 4
+        assert truth.commanded_speeds == (500, -500)
+        assert link.last_commanded == (500, -500)
+        time.sleep(0.1)
+        later = link.drive_and_read(500, -500)
+        assert later.left > reading.left and later.right < reading.right
+        link.stop()
+
+
+def test_clamped_to_the_dialect_limit() -> None:
+    with EpuckLink(sim_url("epuck2"), timeout=0.5) as link:
+        link.drive_and_read(5000, -5000)
+        assert link.port.simulator.commanded_speeds == (1100, -1100)  # type: ignore[union-attr]
+        link.stop()
+
+
+@pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
+def test_faults_are_retried_and_readings_stay_true(dialect: str) -> None:
+    with EpuckLink(sim_url(dialect, "drop=0.05&corrupt=0.01&seed=11"), retries=8,
+                   **FAST) as link:  # type: ignore[arg-type]
+        truth = link.port.simulator  # type: ignore[union-attr]
+        speeds = [(400, 300), (500, 200), (300, 450), (0, 0)]
+        previous = None
+        t_prev = time.monotonic()
+        for i in range(400):
+            before = truth.step_counters
+            t_call = time.monotonic()
+            reading = link.drive_and_read(*speeds[i % len(speeds)])
+            after = truth.step_counters
+            assert before[0] - SLACK <= reading.left <= after[0] + SLACK
+            assert before[1] - SLACK <= reading.right <= after[1] + SLACK
+            if previous is not None:
+                allowed = 1000 * 1.05 * (time.monotonic() - t_prev) + 2 * SLACK
+                assert 0 <= reading.left - previous.left <= allowed
+            previous, t_prev = reading, t_call
+        assert link.stats.retries > 0 and link.stats.timeouts > 0
+        link.stop()
+        assert tuple(truth.actual_speeds) == (0.0, 0.0)
