@@ -263,16 +263,19 @@ class LearnerNode:
                 self._reading_cv.wait(min(remaining, 0.2))
 
     def _next_reading(self, after_seq: int, after_t_ns: int, *, since: float | None = None,
-                      wait_s: float | None = None) -> Encoders | None:
+                      wait_s: float | None = None,
+                      deadline_box: list[float] | None = None) -> Encoders | None:
         """The next reading newer than the last; tolerates reconnects and robot resets.
 
         ``since`` (monotonic) is when the last reading came (the timeout counts from there);
         with ``wait_s`` it returns None after that long without a reading (keepalive), else it
-        waits until a reading comes or the job fails.
+        waits until a reading comes or the job fails. ``deadline_box`` carries the deadline,
+        extended while the link reconnects, from one keepalive call to the next.
         """
         now = time.monotonic()
         since = now if since is None else since
-        deadline = since + self.config.reading_timeout_s
+        if deadline_box is None:
+            deadline_box = [since + self.config.reading_timeout_s]
         give_back = None if wait_s is None else now + wait_s
         with self._reading_cv:
             while True:
@@ -285,9 +288,10 @@ class LearnerNode:
                 if status is not None and status.state == "lost":
                     raise JobFailed("robot lost: link gave up reconnecting")
                 if status is not None and status.state == "reconnecting":
-                    deadline = max(deadline, now + 0.5)
-                deadline = max(deadline, self._reset_until)
-                remaining = deadline - now
+                    # back from an outage: the first counters come after a handshake
+                    deadline_box[0] = max(deadline_box[0], now + self.config.reading_timeout_s)
+                deadline_box[0] = max(deadline_box[0], self._reset_until)
+                remaining = deadline_box[0] - now
                 if remaining <= 0:
                     raise JobFailed(
                         f"no step counters for {now - since:.1f} s: link lost")
@@ -305,15 +309,16 @@ class LearnerNode:
     def _adapt(self, dialect: DialectSpec) -> tuple[float, float]:
         """Top speed and look-ahead for the link's measured period (the follower adapts).
 
-        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the idle step-counter
-        period measured before the drive. On a slow link (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s
+        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean idle step-counter
+        period measured before the drive (retries of lost replies included). On a slow link (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s
         per cycle) pure pursuit at full speed over-steers between readings and oscillates: the
         top speed is scaled by ``nominal_period_s / period`` (not below ``min_speed_fraction``)
         and the look-ahead grows to the distance covered in 1.5 periods.
         """
         with self._reading_cv:
-            intervals = sorted(self._intervals)
-        idle = intervals[len(intervals) // 2] if intervals else self.config.nominal_period_s / 2
+            intervals = [min(i, 1.0) for i in self._intervals]
+        # the mean, not the median: on a lossy link the retried readings are what slows the loop
+        idle = sum(intervals) / len(intervals) if intervals else self.config.nominal_period_s / 2
         period = max(DRIVE_PERIOD_FACTOR * idle, self.config.nominal_period_s)
         fraction = max(self.config.min_speed_fraction, self.config.nominal_period_s / period)
         speed = self.config.max_speed * fraction
@@ -356,15 +361,16 @@ class LearnerNode:
                 self._command(0, 0)
                 raise JobFailed(f"did not reach the goal within {budget_s:.0f} s")
             received = time.monotonic()
+            box = [received + self.config.reading_timeout_s]
             fresh = self._next_reading(reading.seq, reading.t_ns, since=received,
-                                       wait_s=self.config.keepalive_s)
+                                       wait_s=self.config.keepalive_s, deadline_box=box)
             while fresh is None:
                 if not self._link_offline():
                     # no reading yet (a lost reply being retried): command from the prediction
                     wheels = follower.command(pose, time.time_ns())
                     self._command(wheels.left, wheels.right)
                 fresh = self._next_reading(reading.seq, reading.t_ns, since=received,
-                                           wait_s=self.config.keepalive_s)
+                                           wait_s=self.config.keepalive_s, deadline_box=box)
             reading = fresh
             pose = odometry.update(reading.left, reading.right, reading.t_ns)
             executed.add(pose)

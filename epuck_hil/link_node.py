@@ -66,8 +66,12 @@ class LinkNodeConfig:
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
     ``RTT_TIMEOUT_FACTOR`` round trips instead of ``link_timeout_s``."""
-    min_link_timeout_s: float = 0.12
-    """Lower bound of the adapted per-try timeout."""
+    min_link_timeout_s: float = 0.25
+    """Lower bound of the adapted per-try timeout. Not lower: the tries of one request
+    (``link_retries`` + 1, each with its resync) must outlast a robot's reboot (≈ 1 s), so its
+    banner arrives inside a request and the link counts the reset; with a shorter window the
+    request fails first, the node reconnects, and ``EpuckLink``'s reconnect handshake swallows
+    the banner (reported: the unwrapped counters then restart from 0)."""
 
 
 @dataclass

@@ -184,6 +184,8 @@ class Supervisor:
         self.log_path: Path | None = None
         self.nodes: dict[str, NodeProcess] = {}
         self.summary: dict[str, Any] = {}
+        self._estopped = False
+        self._bus: Bus | None = None
 
     # -------------------------------------------------------------------------- bus handlers
 
@@ -281,30 +283,86 @@ class Supervisor:
             with self._lock:
                 result = self._results.get(job_id)
             if result is not None:
-                return exitcodes.OK if result.outcome == "reached" else exitcodes.JOB_FAILED
+                return self._outcome_code(result)
             for name, node in self.nodes.items():
                 code = node.poll()
                 if code is not None:
+                    if name == "link":
+                        self.emergency_stop(code)
                     time.sleep(0.3)  # a result published just before exiting
                     with self._lock:
                         result = self._results.get(job_id)
                     if result is not None:
-                        return exitcodes.OK if result.outcome == "reached" \
-                            else exitcodes.JOB_FAILED
+                        return self._outcome_code(result)
                     self.out(f"epuck-hil run: the {name} node died "
                              f"({_describe_exit(code)}) before the job finished"
                              + (" (the link node stops the robot when the learner's "
-                                "liveliness token goes)" if name == "learner" else ""))
+                                "liveliness token goes)" if name == "learner" else "")
+                             + self._fault_detail(("link_lost",), prefix="; "))
                     return exitcodes.JOB_FAILED
             time.sleep(0.05)
+
+    def _outcome_code(self, result: ExecResult) -> int:
+        """0 when the robot reached the goal; else 1, with a line saying why."""
+        if result.outcome == "reached":
+            return exitcodes.OK
+        why = self._fault_detail(("link_lost", "execution_failed", "learning_failed", "bad_job"),
+                                 prefix=": ")
+        self.out(f"epuck-hil run: the job failed (outcome {result.outcome}){why}")
+        return exitcodes.JOB_FAILED
+
+    def _fault_detail(self, kinds: Sequence[str], *, prefix: str) -> str:
+        """The detail of the last fault of one of ``kinds`` (``prefix`` + text), or ``""``."""
+        with self._lock:
+            details = [f.detail for f in self._faults if f.kind in kinds]
+        return f"{prefix}{details[-1]}" if details else ""
+
+    def emergency_stop(self, link_code: int) -> bool:
+        """The link node died without stopping the robot: open the port ourselves and send ``S``.
+
+        Only for a real device or a pty (``/dev/…``, ``socket://``…): an in-process
+        ``epucksim://`` robot died with the link node's process. A link node that exited by
+        itself (code ≥ 0) stopped the robot on its way out (or could not reach it). ``\\r``
+        first ends any half-sent ASCII line (the link speaks ASCII only), then ``S\\r``.
+        Returns True if the bytes were written.
+        """
+        port = self.config.port
+        if link_code >= 0 or port.startswith("epucksim://") or self._estopped:
+            return False
+        self._estopped = True
+        from firmware_protocol.link import open_serial_port
+
+        try:
+            serial_port = open_serial_port(port, 0.05)
+        except Exception as err:  # any failure: say so, the robot may still be driving
+            self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
+                     f"emergency stop failed, cannot open {port}: {err}")
+            return False
+        try:
+            serial_port.write(b"\rS\r")
+            time.sleep(0.1)  # let the bytes leave before closing
+        except Exception as err:
+            self.out(f"epuck-hil run: emergency stop on {port} failed: {err}")
+            return False
+        finally:
+            with contextlib.suppress(Exception):
+                serial_port.close()
+        self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
+                 f"emergency stop sent on {port}")
+        if self._bus is not None:
+            self._bus.publish_fault("emergency_stop", f"link node died: S sent on {port}")
+        return True
 
     def _serve(self) -> int:
         while not self.stop_requested.is_set():
             for name, node in self.nodes.items():
                 code = node.poll()
                 if code is not None:
+                    if name == "link":
+                        self.emergency_stop(code)
                     self.out(f"epuck-hil run: the {name} node exited "
-                             f"({_describe_exit(code)}); stopping")
+                             f"({_describe_exit(code)}); stopping"
+                             + self._fault_detail(("link_lost",), prefix=": "))
                     return exitcodes.JOB_FAILED
             time.sleep(0.1)
         return exitcodes.INTERRUPTED
@@ -329,6 +387,7 @@ class Supervisor:
         self.log_path = default_log_path(c.log_dir, c.robot)
         bus = Bus.open(hub_config, c.robot, source="supervisor",
                        user_config=c.zenoh_config is not None)
+        self._bus = bus
         metadata: dict[str, Any] = {"port": c.port, "mode": c.mode, "seed": c.seed,
                                     "command": "run"}
         if job is not None:

@@ -768,9 +768,8 @@ class EpuckLink:
                 self._commanded("D", clamped)
                 self.last_commanded = clamped
                 return self.read_steps()
-            binary_tx = codec.encode_binary(
-                codec.binary_command("D", codec.pack_int16_pair(*clamped)), codec.binary_command("Q")
-            )
+            set_speed = codec.binary_command("D", codec.pack_int16_pair(*clamped))
+            binary_tx = codec.encode_binary(set_speed, codec.binary_command("Q"))
             binary_reader = self._binary_reader(4)
             ascii_tx = codec.encode_get_steps()
             ascii_reader = self._ascii_reader("Q", 1)

@@ -8,6 +8,8 @@ validation, no PNG or JSON for a refused ``learn``).
 
 from __future__ import annotations
 
+import importlib.util
+import json
 import os
 import subprocess
 import threading
@@ -18,9 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from mcap.writer import Writer as McapWriter
 
-from epuck_hil import cli
+from epuck_hil import cli, messages
 from epuck_hil.logreader import open_log
+from epuck_hil.recorder import Recorder
 from firmware_protocol import link as link_module
 from firmware_protocol.errors import NotAnEpuckError, PortError
 from firmware_protocol.link import EpuckLink
@@ -276,7 +280,7 @@ def test_run_unreachable_goal_fails_the_job(tmp_path: Path) -> None:
 
 @pytest.mark.xfail(strict=True, reason=(
     "bug: learn --plot into a missing folder: FileNotFoundError from fig.savefig escapes "
-    "(epuck_hil/commands/learn.py:95 -> epuck_hil/plot_learn.py:128): exit 1 with a traceback, "
+    "(epuck_hil/commands/learn.py:94 run -> epuck_hil/plot_learn.py:128 plot_learn_result): exit 1 with a traceback, "
     "after learning; the PNG path is not checked up front"))
 def test_learn_plot_into_a_missing_folder_is_refused_cleanly(tmp_path: Path) -> None:
     """``--plot /no/such/dir/x.png`` is a bad argument: exit 2, one line, no traceback."""
@@ -316,17 +320,17 @@ def test_learn_a_million_point_csv_is_resampled_not_rejected(huge_csv: Path) -> 
 @pytest.mark.skipif(not os.environ.get("EPUCK_HIL_SLOW_FAULTS"),
                     reason="takes ~2 min; set EPUCK_HIL_SLOW_FAULTS=1 to run it")
 @pytest.mark.timeout(400)
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: run --demo with 10^6 points sends every point in job/request "
-    "(epuck_hil/learner_node.py:90 demo_spec) - a ~20 MB message on the bus and in the log; "
-    "measured: supervisor peak RSS ~1 GB, the learner loses the step counters ('no step "
-    "counters for 1.5 s: link lost') and the job fails after ~110 s; and no exec/result is "
-    "published on execution_failed (epuck_hil/learner_node.py:203), so run says the learner "
-    "'died'"))
 def test_run_a_million_point_csv(huge_csv: Path, tmp_path: Path) -> None:
-    """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS."""
+    """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS.
+
+    Every point travels in ``job/request`` (a ~20 MB JSON message on the bus and in the log);
+    measured here: ~50 s and ~1 GB peak RSS of the supervisor; once, on a machine with a load of
+    8, the learner then missed the step counters for 1.5 s and the job failed ("link lost").
+    """
     result = run_cli("run", "--demo", str(huge_csv), "--log-dir", str(tmp_path / "logs"),
                      "--quiet", *TINY, timeout=380)
+    print(f"\n[faults huge] run 10^6 points: exit {result.code}, {result.elapsed_s:.1f} s, "
+          f"peak RSS {result.maxrss_kb / 1024:.0f} MiB")
     assert result.code == 0, result.stderr
     assert result.maxrss_kb < RSS_LIMIT_KB
 
@@ -371,7 +375,7 @@ def device(make_pty: Callable[[], Pty]) -> Iterator[Callable[[bytes | None], Pty
 PORT_MESSAGE = "cannot be opened or does not answer as an e-puck"
 
 
-def _run_on_port(port: str, logs: Path, timeout: float = 60.0) -> tuple[object, float]:
+def _run_on_port(port: str, logs: Path, timeout: float = 60.0) -> tuple[CliResult, float]:
     started = time.monotonic()
     result = run_cli("run", "--port", port, "--log-dir", str(logs), "--quiet", *TINY,
                      timeout=timeout)
@@ -387,8 +391,8 @@ def test_link_opens_ports_exclusively() -> None:
 
 def test_run_on_a_missing_port_exits_3(tmp_path: Path) -> None:
     """``--port /dev/does-not-exist``: exit 3 naming the port; the log is finished."""
-    result, elapsed = _run_on_port("/dev/does-not-exist", tmp_path / "logs")
-    line = assert_clean_error(result, 3, "/dev/does-not-exist", PORT_MESSAGE,  # type: ignore[arg-type]
+    result, _ = _run_on_port("/dev/does-not-exist", tmp_path / "logs")
+    line = assert_clean_error(result, 3, "/dev/does-not-exist", PORT_MESSAGE,
                               one_line=False)
     assert "no such device" in line
     (path,) = (tmp_path / "logs").glob("*.mcap")
@@ -402,7 +406,7 @@ def test_run_on_a_port_without_permission_exits_3(tmp_path: Path,
     p = make_pty()
     os.chmod(p.path, 0)
     result, _ = _run_on_port(p.path, tmp_path / "logs")
-    assert_clean_error(result, 3, p.path, "permission denied", one_line=False)  # type: ignore[arg-type]
+    assert_clean_error(result, 3, p.path, "permission denied", one_line=False)
 
 
 def test_run_on_a_port_another_process_holds_exits_3(tmp_path: Path,
@@ -414,7 +418,7 @@ def test_run_on_a_port_another_process_holds_exits_3(tmp_path: Path,
         result, _ = _run_on_port(p.path, tmp_path / "logs")
     finally:
         holder.close()
-    assert_clean_error(result, 3, p.path, "busy", one_line=False)  # type: ignore[arg-type]
+    assert_clean_error(result, 3, p.path, "busy", one_line=False)
 
 
 @pytest.mark.parametrize(("kind", "reply"), [
@@ -428,7 +432,7 @@ def test_run_on_a_device_that_is_not_an_epuck_exits_3_in_bounded_time(
     the whole ``run`` (two process start-ups included) within 30 s."""
     p = device(reply)
     result, elapsed = _run_on_port(p.path, tmp_path / "logs")
-    assert_clean_error(result, 3, p.path, PORT_MESSAGE, "e-puck",  # type: ignore[arg-type]
+    assert_clean_error(result, 3, p.path, PORT_MESSAGE, "e-puck",
                        one_line=False)
     print(f"\n[faults port] {kind} device: run exited 3 after {elapsed:.1f} s")
     assert elapsed < 30.0
@@ -446,3 +450,111 @@ def test_handshake_with_the_link_nodes_settings_gives_up_within_10_s(
     assert isinstance(info.value, PortError) and p.path in str(info.value)
     assert "\n" not in str(info.value)
     assert elapsed < 10.0, f"handshake took {elapsed:.1f} s"
+
+
+# ---------------------------------------------------------------------------------- logs
+
+
+def _finished_log(path: Path) -> Path:
+    t0 = 1_800_000_000_000_000_000
+    with Recorder(path, "epuck", {"job": "j"}, clock_ns=lambda: t0, chunk_size=1024) as rec:
+        for i in range(400):
+            t = t0 + i * 50_000_000
+            rec.record_message(messages.key("epuck", "cmd/wheels"), messages.encode(
+                messages.WheelCommand(t_ns=t, seq=i, left=float(i), right=-float(i))), t)
+    return path
+
+
+def _other_profile(path: Path) -> Path:
+    with open(path, "wb") as f:
+        writer = McapWriter(f)
+        writer.start(profile="ros1", library="someone else")
+        schema = writer.register_schema("std_msgs/String", "ros1msg", b"string data")
+        channel = writer.register_channel("/chatter", "ros1", schema)
+        writer.add_message(channel, log_time=1, data=b"\x02\x00\x00\x00hi", publish_time=1)
+        writer.finish()
+    return path
+
+
+def _truncated(path: Path) -> Path:
+    data = _finished_log(path.with_suffix(".full.mcap")).read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    return path
+
+
+LOG_CASES: dict[str, tuple[Callable[[Path], Path], tuple[str, ...]]] = {
+    "zero-bytes": (lambda p: (p.write_bytes(b""), p)[1], ("empty file",)),
+    "not-mcap": (lambda p: (p.write_text("x,y\n0,0\n1,1\n"), p)[1], ("not an MCAP file",)),
+    "magic-only": (lambda p: (p.write_bytes(b"\x89MCAP0\r\n"), p)[1], ("run.mcap",)),
+    "other-profile": (_other_profile, ("profile 'ros1'", "not an epuck-hil log")),
+    "truncated": (_truncated, ("truncated", "epuck-hil recover")),
+    "missing": (lambda p: p, ("no such file",)),
+}
+
+LOG_COMMANDS: dict[str, list[str]] = {
+    "info": ["info", "{log}"],
+    "info-json": ["info", "{log}", "--json"],
+    "recover": ["recover", "{log}", "-o", "{out}"],
+    "replay": ["replay", "{log}", "--speed", "0"],
+    "redrive": ["replay", "{log}", "--port", "epucksim://?baud=0&latency_ms=0&jitter_ms=0",
+                "-o", "{out}"],
+    "plot": ["plot", "{log}", "-o", "{png}"],
+}
+
+
+RECOVER_FOREIGN_BUG = pytest.mark.xfail(strict=True, reason=(
+    "bug: recover accepts an MCAP file of another profile (ros1) and writes a copy, exit 0 "
+    "(epuck_hil/recover.py:74 keeps the foreign profile); info/replay/plot refuse it"))
+LOG_MATRIX = [
+    pytest.param(case, command, marks=RECOVER_FOREIGN_BUG,
+                 id=f"{case}-{command}") if (case, command) == ("other-profile", "recover")
+    else pytest.param(case, command, id=f"{case}-{command}")
+    for case in sorted(LOG_CASES) for command in sorted(LOG_COMMANDS)
+]
+
+
+@pytest.mark.parametrize(("case", "command"), LOG_MATRIX)
+def test_bad_logs_exit_2_with_one_line(case: str, command: str, tmp_path: Path,
+                                       capsys: pytest.CaptureFixture[str],
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """Truncated, zero bytes, not MCAP, another MCAP profile, missing: ``info``, ``recover``,
+    ``replay`` and ``plot`` exit 2 with one line naming the file (pointing to ``recover`` for a
+    truncated log) and write nothing. Two documented exceptions for a truncated log: ``recover``
+    salvages it (exit 0) and ``info`` summarises it as INCOMPLETE with the ``recover`` command
+    line (exit 0)."""
+    module = {"redrive": "replay", "info-json": "info"}.get(command, command)
+    if importlib.util.find_spec(f"epuck_hil.commands.{module}") is None:
+        pytest.skip(f"epuck-hil {module} is not built yet")
+    make, needles = LOG_CASES[case]
+    log = make(tmp_path / "run.mcap")
+    out, png = tmp_path / "out.mcap", tmp_path / "out.png"
+    argv = [a.format(log=log, out=out, png=png) for a in LOG_COMMANDS[command]]
+    result = _in_process(argv, capsys, monkeypatch)
+    if case == "truncated" and command == "recover":
+        assert result.code == 0, result.stderr
+        assert open_log(out).complete
+        return
+    if case == "truncated" and module == "info":
+        assert result.code == 0, result.stderr
+        if command == "info-json":
+            assert json.loads(result.stdout)["needs_recover"] is True
+        else:
+            assert "epuck-hil recover" in result.stdout
+        return
+    line = assert_clean_error(result, 2, "run.mcap", *needles)
+    assert case != "truncated" or "recover" in line
+    assert not out.exists() and not png.exists(), "a half-written output was left behind"
+    assert result.stdout == ""
+
+
+@pytest.mark.parametrize(("command", "case"), [("replay", "truncated"), ("plot", "zero-bytes"),
+                                               ("recover", "not-mcap")])
+def test_bad_logs_through_the_real_cli(command: str, case: str, tmp_path: Path) -> None:
+    """The same through ``python -m epuck_hil`` (exit code and stderr of the real process)."""
+    make, needles = LOG_CASES[case]
+    log = make(tmp_path / "run.mcap")
+    out, png = tmp_path / "out.mcap", tmp_path / "out.png"
+    argv = [a.format(log=log, out=out, png=png) for a in LOG_COMMANDS[command]]
+    result = run_cli(*argv)
+    assert_clean_error(result, 2, "run.mcap", *needles)
+    assert not out.exists() and not png.exists()

@@ -308,3 +308,31 @@ def test_serving_daemon_survives_bad_job_requests(serving: Serving) -> None:
     assert learner["outcomes"] == ["failed"] * len(BAD_JOBS), learner
     # the recorder kept the malformed payloads too (on a schema-less channel), nothing lost
     assert log.count(messages.key("epuck", "job/request")) == len(BAD_JOB_PAYLOADS) + len(BAD_JOBS)
+
+
+def test_without_a_learner_stray_commands_are_not_obeyed(hub: Hub) -> None:
+    """While no learner holds its liveliness token, wheel commands from anyone on the bus are
+    received but not applied: the robot stays stopped."""
+    stranger = hub.client(source="stranger")
+    seen: list[Transaction] = []
+
+    def factory(url: str, **kwargs: Any) -> EpuckLink:
+        forward = kwargs.pop("on_transaction")
+        return EpuckLink(url, on_transaction=lambda tx: (seen.append(tx), forward(tx)), **kwargs)
+
+    node = LinkNode(LinkNodeConfig(port=INSTANT_SIM, rate_hz=50.0, command_timeout_s=30.0),
+                    hub.client(source="link"), link_factory=factory)
+    thread = threading.Thread(target=node.run, daemon=True)
+    thread.start()
+    try:
+        assert wait_until(lambda: any(t.command == "Q" for t in list(seen)), 10.0)
+        for i in range(20):
+            stranger.publish("cmd/wheels", _wheels(600, 600, seq=i))
+            time.sleep(0.02)
+        assert wait_until(lambda: node.stats["received_commands"] >= 20, 5.0)
+        time.sleep(0.2)
+    finally:
+        node.stop_event.set()
+        thread.join(10.0)
+    assert not [t.tx for t in seen if t.command == "D"]
+    assert node.sim_truth is not None and node.sim_truth["actual_speeds"] == [0.0, 0.0]

@@ -21,7 +21,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from epuck_hil import messages
@@ -35,6 +35,9 @@ from learner.demos import load_demonstration
 from learner.errors import ArenaFormatError, DemoFormatError
 
 pytestmark = pytest.mark.timeout(120)
+
+FIXTURE_OK = [HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
+"""Each example overwrites the same file in ``tmp_path``: sharing the fixture is intended."""
 
 BYTE_TIME_S = 10 / 115200
 """Each byte on the fake wire costs this much fake time (a streaming device cannot freeze time)."""
@@ -192,17 +195,21 @@ def test_link_request_path_only_raises_link_errors(dialect: str, binary: bool,
     started = clock.now
     try:
         link.open()
-    except Exception as err:  # noqa: BLE001 - the property is about which errors escape
+    except Exception as err:
         assert _documented(err), f"open(): {type(err).__name__}: {err}"
         assert clock.now - started < 30.0
+        event(f"open: {type(err).__name__}")
         return
+    event("open: ok")
     for name, op in _operations(link, *speeds):
         t0 = clock.now
         try:
             result = op()  # type: ignore[operator]
-        except Exception as err:  # noqa: BLE001
+        except Exception as err:
             assert _documented(err), f"{name}: {type(err).__name__}: {err}"
+            event(f"{name}: {type(err).__name__}")
         else:
+            event(f"{name}: ok")
             if name == "read_steps":
                 assert isinstance(result.left, int) and isinstance(result.right, int)
         assert clock.now - t0 < 30.0, f"{name} took {clock.now - t0:.1f} s of fake time"
@@ -279,7 +286,7 @@ CSV_LIKE = st.lists(
     .map(",".join), max_size=8).map("\n".join)
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=200, deadline=None, suppress_health_check=FIXTURE_OK)
 @given(text=CSV_LIKE | st.text(max_size=60), suffix=st.sampled_from([".csv", ".json", ".txt"]))
 def test_demonstration_files_only_raise_demo_format_error(text: str, suffix: str,
                                                           tmp_path: Path) -> None:
@@ -313,7 +320,7 @@ def test_arena_documents_only_raise_arena_format_error(doc: dict[str, object]) -
         assert "\n" not in str(err) and "fuzz.toml" in str(err)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, suppress_health_check=FIXTURE_OK)
 @given(text=st.text(max_size=80))
 def test_arena_files_only_raise_arena_format_error(text: str, tmp_path: Path) -> None:
     """Random text as an arena file (most of it not TOML)."""
@@ -340,7 +347,7 @@ def sample_log(tmp_path_factory: pytest.TempPathFactory) -> bytes:
     return path.read_bytes()
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, suppress_health_check=FIXTURE_OK)
 @given(data=st.data())
 def test_mangled_logs_only_raise_log_error(sample_log: bytes, tmp_path: Path,
                                            data: st.DataObject) -> None:

@@ -199,7 +199,8 @@ def test_example_with_generated_certificates(name: str, certs: Path, tmp_path: P
     assert Path(tls["root_ca_certificate"]).is_file()
     if name.endswith("hub.json5"):
         assert _get(config, "mode") == "peer"
-        assert Path(tls["listen_certificate"]).is_file() and Path(tls["listen_private_key"]).is_file()
+        assert Path(tls["listen_certificate"]).is_file()
+        assert Path(tls["listen_private_key"]).is_file()
     else:
         assert _get(config, "mode") == "client"
         assert tls.get("verify_name_on_connect") is True
@@ -218,7 +219,7 @@ def test_a_broken_config_file_is_bad_input(tmp_path: Path) -> None:
     """A config file that is not JSON5 is a :class:`BusConfigError` naming the file (exit 2)."""
     bad = tmp_path / "broken.json5"
     bad.write_text("{ mode: 'peer', listen: { endpoints: [ }")
-    with pytest.raises(BusConfigError, match="broken.json5"):
+    with pytest.raises(BusConfigError, match=r"broken\.json5"):
         config_from_file(bad)
 
 
@@ -231,12 +232,15 @@ def test_mutual_tls_examples_admit_the_link_and_refuse_strangers(certs: Path,
     hub = _example("multihost-tls-hub.json5", tmp_path, port, certs)
     good = _example("multihost-tls-link.json5", tmp_path, port, certs)
     (tmp_path / "nocert").mkdir()
-    no_cert = _example("multihost-tls-link.json5", tmp_path / "nocert", port, certs, edit=lambda t: (
-        "\n".join(line for line in t.splitlines() if "connect_certificate" not in line
-                  and "connect_private_key" not in line)))
+    no_cert = _example("multihost-tls-link.json5", tmp_path / "nocert", port, certs,
+                       edit=lambda t: "\n".join(
+                           line for line in t.splitlines()
+                           if "connect_certificate" not in line
+                           and "connect_private_key" not in line))
     (tmp_path / "rogue").mkdir()
-    rogue = _example("multihost-tls-link.json5", tmp_path / "rogue", port, certs, edit=lambda t: (
-        t.replace("/link.pem", "/rogue-link.pem").replace("/link.key", "/rogue-link.key")))
+    rogue = _example("multihost-tls-link.json5", tmp_path / "rogue", port, certs,
+                     edit=lambda t: t.replace("/link.pem", "/rogue-link.pem")
+                     .replace("/link.key", "/rogue-link.key"))
     assert "rogue-link.pem" in rogue.read_text()
     with _hub(hub) as (_bus, sink):
         assert _try_to_drive(good, sink, seq=1, wait_s=5.0) == "delivered"
@@ -396,7 +400,7 @@ def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: P
 @pytest.mark.timeout(150)
 @pytest.mark.xfail(strict=True, reason=(
     "bug: run --zenoh-config FILE hands the hub's own config to both nodes "
-    "(epuck_hil/supervisor.py:232-233), so they try to listen on the hub's endpoint: 'Address "
+    "(epuck_hil/supervisor.py:235 Supervisor._node_argv), so they try to listen on the hub's endpoint: 'Address "
     "already in use' traceback in the link node, run exits 1"))
 def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
     """``run --zenoh-config HUB --demo sine`` with a loopback hub config completes the job."""
@@ -414,7 +418,7 @@ def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
 @pytest.mark.xfail(strict=True, reason=(
     "bug: a node whose session is refused (no hub, wrong credentials) dies with a zenoh.ZError "
     "traceback: epuck_hil/bus.py:191 open_session does not wrap zenoh errors and "
-    "epuck_hil/cli.py:48 error_exit_code has no mapping for them"))
+    "epuck_hil/cli.py:47 error_exit_code has no mapping for them"))
 def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
     """``link --zenoh-config`` with wrong credentials: one line naming the problem, no traceback,
     a non-zero exit code."""

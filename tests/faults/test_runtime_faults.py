@@ -1,0 +1,465 @@
+"""Runtime faults of ``epuck-hil run``: a lossy, slow, dropping or resetting robot link, killed
+and signalled processes, and a flood of wheel commands from a stray publisher (issue 6, Faults).
+
+Every case starts the real daemon (``python -m epuck_hil run``) on loopback against a simulated
+robot (``epucksim://`` with fault options, or ``epuck-hil sim`` on a pty when the test needs the
+robot's ground truth from outside the daemon), tracks every process by pid and kills leftovers in
+teardown. Each case checks what happens to the robot, that the log is a finished MCAP file
+(read with CRC validation) and the exit code with its message. EDA sizes are tiny: learning
+quality is not the point. Figures are printed with ``-s``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from epuck_hil import messages
+from epuck_hil.bus import Bus, Endpoint, free_tcp_port
+from learner.demos import builtin_demo
+from tests.epuck_hil.conftest import PtySim, start_pty_sim
+from tests.helpers.daemon import (
+    LogContents,
+    Proc,
+    ProcessTracker,
+    alive,
+    epuck_hil_argv,
+    floor_error,
+    moving_since,
+    node_pids,
+    only_log,
+    read_events,
+    read_log,
+    speeds_at_end,
+    stopped_at,
+    wait_for,
+)
+
+pytestmark = pytest.mark.timeout(150)
+
+ROBOT = "epuck"
+EDA = ("--generations", "3", "--population", "20")
+"""Small and deterministic (same seed): learning takes well under a second."""
+STOP_LATENCY_S = 0.5
+GOAL_TOLERANCE_M = 0.01
+FITNESS_TOLERANCE = 0.02
+
+
+def topic(suffix: str) -> str:
+    """The full bus key of a suffix for the default robot."""
+    return messages.key(ROBOT, suffix)
+
+
+def report(name: str, **figures: Any) -> None:
+    """Print measured figures (visible with ``pytest -s``)."""
+    text = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in figures.items())
+    print(f"\n[fault {name}] {text}")
+
+
+@pytest.fixture
+def pty_sim(tracker: ProcessTracker, tmp_path: Path) -> Iterator[Any]:
+    """A factory: ``pty_sim(*extra_args)`` starts ``epuck-hil sim`` on a pty for this test."""
+    started: list[PtySim] = []
+
+    def factory(*extra: str) -> PtySim:
+        sim = start_pty_sim(tracker, tmp_path / f"events{len(started)}.jsonl", *extra)
+        started.append(sim)
+        return sim
+
+    yield factory
+    for sim in started:
+        sim.stop()
+
+
+# ---------------------------------------------------------------------------------- running
+
+
+def run_job(tracker: ProcessTracker, log_dir: Path, port: str, *extra: str,
+            timeout: float = 100.0) -> tuple[int, str, LogContents]:
+    """``epuck-hil run --demo sine`` on ``port`` to the end: exit code, stderr, finished log."""
+    proc = tracker.start(epuck_hil_argv("run", "--port", port, "--log-dir", str(log_dir),
+                                        "--demo", "sine", *EDA, *extra))
+    proc.start_readers()
+    deadline = time.monotonic() + timeout
+    while proc.popen.poll() is None and time.monotonic() < deadline:
+        tracker.track_children(proc.pid)  # killed by pid in teardown if still alive
+        time.sleep(0.2)
+    if proc.popen.poll() is None:
+        pytest.fail(f"epuck-hil run did not finish in {timeout:.0f} s; stderr:\n{proc.stderr}")
+    code = proc.wait(5.0)
+    return code, proc.stderr, read_log(only_log(log_dir))  # read_log validates CRCs
+
+
+def result_of(log: LogContents) -> dict[str, Any]:
+    """The job's ``exec/result``."""
+    results = log.values(topic("exec/result"))
+    assert len(results) == 1, results
+    return dict(results[0])
+
+
+def true_error(log: LogContents) -> float:
+    """Distance (m) of the simulated robot's true final position from the goal (epucksim)."""
+    truth = log.summary()["node_reports"]["link"]["sim_truth"]
+    learned = log.values(topic("learner/result"))[-1]
+    job = log.values(topic("job/request"))[-1]
+    return floor_error(truth["pose"], learned["path"], job["scale"],
+                       list(builtin_demo("sine").points[-1]))
+
+
+def robot_stopped_at_end(log: LogContents) -> bool:
+    """The in-process simulated robot's true wheel speeds were 0 when the link closed."""
+    truth = log.summary()["node_reports"]["link"]["sim_truth"]
+    return bool(truth is not None and list(truth["actual_speeds"]) == [0, 0])
+
+
+def sign_changes(log: LogContents) -> int:
+    """Sign changes of (right − left) over the job's ``cmd/wheels`` (steering reversals),
+    ignoring a dead band of 5 steps/s."""
+    signs = []
+    for cmd in log.values(topic("cmd/wheels")):
+        diff = cmd["right"] - cmd["left"]
+        if abs(diff) > 5:
+            signs.append(diff > 0)
+    return sum(1 for a, b in zip(signs, signs[1:], strict=False) if a != b)
+
+
+def states(log: LogContents) -> list[str]:
+    """``link/status`` states in order, consecutive repeats collapsed."""
+    out: list[str] = []
+    for status in log.values(topic("link/status")):
+        if not out or out[-1] != status["state"]:
+            out.append(status["state"])
+    return out
+
+
+def faults(log: LogContents, kind: str) -> list[dict[str, Any]]:
+    """The ``fault`` messages of one kind."""
+    return [f for f in log.values(topic("fault")) if f["kind"] == kind]
+
+
+@pytest.fixture(scope="module")
+def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """One clean job (same seed and EDA sizes as the faulty ones), for comparison."""
+    tracker = ProcessTracker()
+    try:
+        code, stderr, log = run_job(tracker, tmp_path_factory.mktemp("clean"), "epucksim://")
+        assert code == 0, stderr
+        yield {"fitness": result_of(log)["fitness"], "sign_changes": sign_changes(log),
+               "encoders": log.count(topic("link/encoders")), "log": log}
+    finally:
+        tracker.cleanup()
+
+
+# ------------------------------------------------------------------------------ the link
+
+
+def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
+                                       clean_run: dict[str, Any]) -> None:
+    """5 % of replies dropped, 1 % of bytes corrupted for the whole job: it completes and the
+    executed fitness is within 0.02 of a clean run with the same seed."""
+    code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?drop=0.05&corrupt=0.01")
+    assert code == 0, stderr
+    result = result_of(log)
+    assert result["outcome"] == "reached"
+    assert abs(result["fitness"] - clean_run["fitness"]) <= FITNESS_TOLERANCE, (
+        f"executed fitness {result['fitness']:.3f} vs clean {clean_run['fitness']:.3f}")
+    assert robot_stopped_at_end(log)
+    assert true_error(log) <= GOAL_TOLERANCE_M
+    wire = log.values(topic("link/wire"))
+    failed = sum(1 for w in wire if not w["ok"])
+    assert failed > 0, "no failed transaction: the fault injection did not happen"
+    report("drop+corrupt", fitness=result["fitness"], clean=clean_run["fitness"],
+           failed_transactions=failed, transactions=len(wire), true_error_m=true_error(log))
+
+
+def test_bluetooth_latency_and_jitter(tracker: ProcessTracker, tmp_path: Path,
+                                      clean_run: dict[str, Any]) -> None:
+    """80 ms ± 40 ms latency: the job completes, the follower slows down for the long loop and
+    does not oscillate (steering reversals bounded, compared with a clean run)."""
+    code, stderr, log = run_job(tracker, tmp_path / "logs",
+                                "epucksim://?latency_ms=80&jitter_ms=40")
+    assert code == 0, stderr
+    result = result_of(log)
+    assert result["outcome"] == "reached"
+    changes = sign_changes(log)
+    assert changes <= max(6, 2 * clean_run["sign_changes"] + 2), (
+        f"{changes} steering reversals vs {clean_run['sign_changes']} on a clean run")
+    assert result["fitness"] >= clean_run["fitness"] - 0.05, result["fitness"]
+    assert robot_stopped_at_end(log)
+    assert true_error(log) <= GOAL_TOLERANCE_M
+    adapted = log.summary()["node_reports"]["learner"]["adapted"]
+    assert adapted["max_speed"] < 600, adapted
+    report("latency", fitness=result["fitness"], clean=clean_run["fitness"],
+           sign_changes=changes, clean_sign_changes=clean_run["sign_changes"],
+           duration_s=result["duration_s"], true_error_m=true_error(log),
+           **{f"adapted_{k}": v for k, v in adapted.items()})
+
+
+def test_disconnect_and_back_after_2s(tracker: ProcessTracker, pty_sim: Any,
+                                      tmp_path: Path) -> None:
+    """The link drops mid-execution and is back 2 s later (pty simulator, ground truth from its
+    events): the robot keeps driving during the outage (as a real one does), the link stops it
+    on reconnect, the follower continues from the odometry pose and the job completes; the
+    outage shows on ``link/status`` (reconnecting → connected)."""
+    sim = pty_sim("--disconnect-at", "7", "--reconnect-after", "2")
+    code, stderr, log = run_job(tracker, tmp_path / "logs", sim.path)
+    sim.stop()
+    events = read_events(sim.events)
+    kinds = [e["kind"] for e in events]
+    assert "disconnect" in kinds and "reconnect" in kinds, kinds
+    t_disc = next(e["t"] for e in events if e["kind"] == "disconnect")
+    t_back = next(e["t"] for e in events if e["kind"] == "reconnect")
+    driving = moving_since(events)
+    assert driving is not None and driving < t_disc, "the outage was not in the driving phase"
+    moving_at_disc = [e for e in events if e["kind"] == "speeds" and e["t"] <= t_disc][-1]
+    assert any(moving_at_disc["detail"]["actual"]), "robot not driving when the link dropped"
+    assert code == 0, stderr
+    result = result_of(log)
+    assert result["outcome"] == "reached"
+    seen = states(log)
+    i = seen.index("reconnecting")
+    assert "connected" in seen[i:], seen
+    # on reconnect the robot is stopped before it gets any new command
+    after = [e for e in events if e["kind"] == "speeds" and e["t"] >= t_back]
+    assert after and not any(after[0]["detail"]["actual"]), after[:2]
+    # ... within 0.5 s of the link noticing it is back (its S against its connected status)
+    status = log.values(topic("link/status"))
+    back_ns = next(s["t_ns"] for s in status[status.index(next(
+        s for s in status if s["state"] == "reconnecting")):] if s["state"] == "connected")
+    stops = [w for w in log.values(topic("link/wire"))
+             if w["tx"] == "S\\r" and w["ok"] and w["t_ns"] <= back_ns + 0.5e9]
+    assert stops and back_ns - stops[-1]["t_ns"] < 3e9, "no S on reconnect"
+    assert speeds_at_end(events) == [0, 0]
+    final = events[-1]
+    learned = log.values(topic("learner/result"))[-1]
+    error = floor_error(final["pose"], learned["path"], log.values(topic("job/request"))[-1]
+                        ["scale"], list(builtin_demo("sine").points[-1]))
+    assert error <= GOAL_TOLERANCE_M, f"true final error {error * 1000:.1f} mm"
+    assert faults(log, "reconnected")
+    report("disconnect-2s", outage_s=t_back - t_disc, stopped_after_back_s=after[0]["t"] - t_back,
+           fitness=result["fitness"], true_error_m=error, states="→".join(seen))
+
+
+def test_disconnect_for_good_fails_after_the_budget(tracker: ProcessTracker,
+                                                    tmp_path: Path) -> None:
+    """The link drops and never comes back: exit 1 after the reconnect budget (3 s), a message
+    saying the robot is lost, ``link/status`` ends lost, the log finished."""
+    started = time.monotonic()
+    code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?disconnect_at=4",
+                                "--reconnect-budget", "3")
+    elapsed = time.monotonic() - started
+    assert code == 1, stderr
+    assert "reconnect budget spent" in stderr and "robot lost" in stderr, stderr
+    assert "lost" in states(log)
+    lost = faults(log, "link_lost")
+    assert lost and "3 s" in lost[-1]["detail"], lost
+    results = log.values(topic("exec/result"))
+    assert results and results[-1]["outcome"] == "lost", results
+    assert log.summary()["exit_code"] == 1
+    disc = log.values(topic("link/status"))
+    t_rec = next(s["t_ns"] for s in disc if s["state"] == "reconnecting")
+    t_lost = next(s["t_ns"] for s in disc if s["state"] == "lost")
+    budget_used = (t_lost - t_rec) / 1e9
+    assert 3.0 <= budget_used <= 8.0, budget_used
+    report("disconnect-for-good", budget_used_s=budget_used, total_s=elapsed)
+
+
+def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
+    """The robot resets while driving (banner, counters and speeds to 0): the link reports
+    ``robot_reset``, keeps the unwrapped counters continuous, the job completes at the goal."""
+    code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?reset_at=5")
+    assert code == 0, stderr
+    assert faults(log, "robot_reset"), "reset not detected"
+    encoders = log.values(topic("link/encoders"))
+    raw_drop = [i for i in range(1, len(encoders))
+                if encoders[i]["raw_left"] + encoders[i]["raw_right"] + 200
+                < encoders[i - 1]["raw_left"] + encoders[i - 1]["raw_right"]]
+    assert raw_drop, "the raw counters never went back towards 0"
+    i = raw_drop[0]
+    before, after = encoders[i - 1], encoders[i]
+    for side in ("left", "right"):
+        jump = after[side] - before[side]
+        assert abs(jump) <= 100, f"unwrapped {side} jumped by {jump} across the reset"
+    result = result_of(log)
+    assert result["outcome"] == "reached"
+    assert robot_stopped_at_end(log)
+    assert true_error(log) <= GOAL_TOLERANCE_M
+    report("reset", raw_before=(before["raw_left"], before["raw_right"]),
+           raw_after=(after["raw_left"], after["raw_right"]),
+           unwrapped=(before["left"], after["left"]), fitness=result["fitness"],
+           true_error_m=true_error(log))
+
+
+# ------------------------------------------------------------------------- processes
+
+
+def start_driving(tracker: ProcessTracker, sim: PtySim, log_dir: Path) -> tuple[Proc,
+                                                                                dict[str, int]]:
+    """Start a job on the pty simulator and return once the wheels have turned for a while."""
+    proc = tracker.start(epuck_hil_argv("run", "--port", sim.path, "--log-dir", str(log_dir),
+                                        "--demo", "sine", *EDA))
+    proc.start_readers()
+    moving = wait_for(lambda: moving_since(read_events(sim.events)) or proc.popen.poll(), 60.0,
+                      interval=0.05)
+    assert moving and proc.popen.poll() is None, f"never drove; stderr:\n{proc.stderr}"
+    time.sleep(1.0)
+    roles = tracker.track_children(proc.pid)
+    assert set(roles) == {"link", "learner"}, roles
+    return proc, roles
+
+
+def test_sigkill_of_the_link_node_emergency_stop(tracker: ProcessTracker, pty_sim: Any,
+                                                 tmp_path: Path) -> None:
+    """SIGKILL of the link node while driving on a pty: nobody talks to the robot any more, so
+    the supervisor opens the port itself and sends ``S`` (robot stopped within 0.5 s); exit 1
+    with a message; the log is finished."""
+    sim = pty_sim()
+    proc, roles = start_driving(tracker, sim, tmp_path / "logs")
+    kill_t = time.monotonic()
+    os.kill(roles["link"], signal.SIGKILL)
+    code = proc.wait(30.0)
+    assert code == 1, proc.stderr
+    assert "the link node was killed by SIGKILL; emergency stop sent" in proc.stderr, proc.stderr
+    assert "the link node died (killed by SIGKILL)" in proc.stderr
+    assert wait_for(lambda: not alive(roles["learner"]), 5.0)
+    sim.stop()
+    events = read_events(sim.events)
+    stop_t = stopped_at(events, kill_t)
+    assert stop_t is not None, "the robot never stopped"
+    latency = stop_t - kill_t
+    assert latency <= STOP_LATENCY_S, f"stopped {latency:.3f} s after the kill"
+    assert speeds_at_end(events) == [0, 0]
+    log = read_log(only_log(tmp_path / "logs"))
+    assert log.summary()["node_exit_codes"]["link"] == -signal.SIGKILL
+    assert faults(log, "emergency_stop")
+    report("sigkill-link", stop_latency_s=latency)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_signal_to_the_supervisor_stops_robot_and_finishes_log(
+        tracker: ProcessTracker, pty_sim: Any, tmp_path: Path, signum: int) -> None:
+    """SIGTERM / SIGINT of the supervisor while driving: the learner is stopped first (its
+    liveliness goes: the link stops the robot at once), then the link (``S`` on shutdown);
+    exit 130; the log is finished with the summary's exit code 130."""
+    sim = pty_sim()
+    proc, roles = start_driving(tracker, sim, tmp_path / "logs")
+    sent_t = time.monotonic()
+    proc.popen.send_signal(signum)
+    code = proc.wait(30.0)
+    assert code == 130, proc.stderr
+    assert wait_for(lambda: not any(alive(p) for p in roles.values()), 5.0)
+    sim.stop()
+    events = read_events(sim.events)
+    stop_t = stopped_at(events, sent_t)
+    assert stop_t is not None and stop_t - sent_t <= STOP_LATENCY_S, (stop_t, sent_t)
+    assert speeds_at_end(events) == [0, 0]
+    log = read_log(only_log(tmp_path / "logs"))
+    assert log.summary()["exit_code"] == 130
+    assert "closed" in states(log)
+    report(f"{signal.Signals(signum).name}-supervisor", stop_latency_s=stop_t - sent_t)
+
+
+# ----------------------------------------------------------------------------- the flood
+
+
+def vm_rss_kb(pid: int) -> int:
+    """VmRSS of a process in kB (from /proc/<pid>/status)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def encoder_rate(bus: Bus, seconds: float) -> float:
+    """``link/encoders`` messages per second seen on ``bus`` over ``seconds``."""
+    count = [0]
+
+    def on_msg(msg: Any) -> None:
+        count[0] += 1
+
+    sub = bus.subscribe_typed("link/encoders", on_msg)
+    time.sleep(seconds)
+    sub.undeclare()
+    return count[0] / seconds
+
+
+FLOOD_RATE_HZ = 10_000
+FLOOD_S = 5.0
+RSS_BOUND_KB = 30_000
+"""Growth of the link node's RSS allowed by the flood (it keeps only the newest command)."""
+
+
+def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> None:
+    """10 kHz of ``cmd/wheels`` for 5 s from a stray publisher during a serve-mode run: the link
+    keeps ≥ 80 % of its step-counter rate, applies only the newest command (the last D equals
+    the flood's last command), its RSS stays within a bound, and the recorder logs every one of
+    the flood's messages in a finished log after SIGINT."""
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    server = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
+                                          str(tmp_path / "logs")))
+    server.start_readers()
+    assert wait_for(lambda: "serving jobs" in server.stderr or server.popen.poll() is not None,
+                    30.0), server.stderr
+    assert wait_for(lambda: len(node_pids(server.pid)) == 2, 30.0)
+    roles = tracker.track_children(server.pid)
+    bus = Bus.open(Endpoint(locator).client_config(), ROBOT, source="stray")
+    try:
+        time.sleep(1.0)
+        normal = encoder_rate(bus, 3.0)
+        rss_before = vm_rss_kb(roles["link"])
+        sup_before = vm_rss_kb(server.pid)
+        sent = [0]
+        last = [(0, 0)]
+
+        def flood() -> None:
+            t0 = time.monotonic()
+            while (elapsed := time.monotonic() - t0) < FLOOD_S:
+                due = int(elapsed * FLOOD_RATE_HZ)
+                while sent[0] < due:
+                    n = sent[0]
+                    left, right = 100 + n % 300, 100 + (7 * n) % 300
+                    bus.publish("cmd/wheels", messages.WheelCommand(
+                        t_ns=time.time_ns(), seq=n, left=float(left), right=float(right)))
+                    last[0] = (left, right)
+                    sent[0] += 1
+                time.sleep(0.0005)
+
+        flooder = threading.Thread(target=flood)
+        flooder.start()
+        time.sleep(0.5)
+        during = encoder_rate(bus, FLOOD_S - 1.5)
+        flooder.join()
+        rss_after = vm_rss_kb(roles["link"])
+        sup_after = vm_rss_kb(server.pid)
+        time.sleep(1.5)  # the command timeout stops the robot, the recorder catches up
+    finally:
+        bus.close()
+    server.popen.send_signal(signal.SIGINT)
+    assert server.wait(60.0) == 130, server.stderr
+    log = read_log(only_log(tmp_path / "logs"))
+    achieved = sent[0] / FLOOD_S
+    assert achieved >= 0.5 * FLOOD_RATE_HZ, f"the test only published {achieved:.0f} Hz"
+    assert during >= 0.8 * normal, f"encoder rate {during:.1f}/s during the flood vs {normal:.1f}"
+    assert rss_after - rss_before <= RSS_BOUND_KB, (rss_before, rss_after)
+    assert log.count(topic("cmd/wheels")) == sent[0], (log.count(topic("cmd/wheels")), sent[0])
+    link_report = log.summary()["node_reports"]["link"]
+    stats = link_report["stats"]
+    assert stats["received_commands"] == sent[0]
+    assert stats["applied_commands"] < sent[0] / 20, stats
+    drives = [w["tx"] for w in log.values(topic("link/wire")) if w["tx"].startswith("D,")]
+    assert drives[-1] == f"D,{last[0][0]},{last[0][1]}\\r", (drives[-3:], last[0])
+    assert faults(log, "command_timeout"), "the robot was not stopped after the flood"
+    report("flood", published_hz=achieved, encoder_rate_normal=normal,
+           encoder_rate_flood=during, link_rss_kb=(rss_before, rss_after),
+           supervisor_rss_kb=(sup_before, sup_after), applied=stats["applied_commands"],
+           logged=log.count(topic("cmd/wheels")))
+
