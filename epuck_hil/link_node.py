@@ -168,8 +168,9 @@ class LinkNode:
         """Set the link's per-try reply timeout from the recent round trips; return it.
 
         ``RTT_TIMEOUT_FACTOR`` × the slowest of the last ``RTT_WINDOW`` good round trips, within
-        [``min_link_timeout_s``, ``link_timeout_s``]; the resync drain likewise. With 20 ms Bluetooth latency (RTT ≈ 45 ms)
-        a lost reply costs ≈ 0.12 s + the resync drain instead of 0.5 s, so the learner keeps
+        [``min_link_timeout_s``, ``link_timeout_s``]; the resync drain likewise. With 20 ms
+        Bluetooth latency (RTT ≈ 45 ms) a lost reply costs ≈ 0.25 s + 0.06 s of resync drain
+        instead of 0.5 s + 0.2 s, so the learner keeps
         getting step counters well inside the command timeout; with 80 ± 40 ms (RTT up to
         ≈ 250 ms) it stays at ``link_timeout_s``.
         """

@@ -280,8 +280,8 @@ def test_run_unreachable_goal_fails_the_job(tmp_path: Path) -> None:
 
 @pytest.mark.xfail(strict=True, reason=(
     "bug: learn --plot into a missing folder: FileNotFoundError from fig.savefig escapes "
-    "(epuck_hil/commands/learn.py:94 run -> epuck_hil/plot_learn.py:128 plot_learn_result): exit 1 with a traceback, "
-    "after learning; the PNG path is not checked up front"))
+    "(epuck_hil/commands/learn.py:94 run -> epuck_hil/plot_learn.py:128 plot_learn_result): "
+    "exit 1 with a traceback, after learning; the PNG path is not checked up front"))
 def test_learn_plot_into_a_missing_folder_is_refused_cleanly(tmp_path: Path) -> None:
     """``--plot /no/such/dir/x.png`` is a bad argument: exit 2, one line, no traceback."""
     demo = _write(tmp_path / "line.csv", LINE_DEMO)

@@ -11,7 +11,7 @@ quality is not the point. Figures are printed with ``-s``.
 
 from __future__ import annotations
 
-import json
+import itertools
 import os
 import signal
 import threading
@@ -129,7 +129,7 @@ def sign_changes(log: LogContents) -> int:
         diff = cmd["right"] - cmd["left"]
         if abs(diff) > 5:
             signs.append(diff > 0)
-    return sum(1 for a, b in zip(signs, signs[1:], strict=False) if a != b)
+    return sum(1 for a, b in itertools.pairwise(signs) if a != b)
 
 
 def states(log: LogContents) -> list[str]:

@@ -64,7 +64,7 @@ def test_paper_sine_best():
 @pytest.mark.xfail(
     reason="paper mode misses this target: selected-mean 10-seed median 0.685 (3 seeds: 0.683), "
     "see benchmarks/learner_quality.py; the paper's loop plateaus there (docs/paper-notes.md)",
-    strict=False,
+    strict=True,
 )
 def test_paper_sine_selected_mean():
     runs = _runs("sine", "paper")
