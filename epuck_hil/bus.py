@@ -188,7 +188,10 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
     """
     if not user_config:
         check_loopback(config)
-    return zenoh.open(config)
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as err:  # e.g. address in use, hub unreachable, refused credentials
+        raise BusError(f"cannot open the Zenoh session: {err}") from err
 
 
 def free_tcp_port() -> int:

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def error_exit_code(err: BaseException) -> int | None:
     """Map a known error class to the design's exit code, or None for an unexpected error."""
-    from epuck_hil.bus import BusConfigError
+    from epuck_hil.bus import BusConfigError, BusError
     from epuck_hil.logreader import LogError
     from firmware_protocol.errors import LinkError, PortError
     from learner.errors import LearnerInputError, PlanningError
@@ -55,7 +55,7 @@ def error_exit_code(err: BaseException) -> int | None:
         return exitcodes.BAD_INPUT
     if isinstance(err, PortError):
         return exitcodes.PORT_ERROR
-    if isinstance(err, (LinkError, PlanningError)):
+    if isinstance(err, (LinkError, PlanningError, BusError)):
         return exitcodes.JOB_FAILED
     return None
 

@@ -310,10 +310,11 @@ class LearnerNode:
         """Top speed and look-ahead for the link's measured period (the follower adapts).
 
         The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean idle step-counter
-        period measured before the drive (retries of lost replies included). On a slow link (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s
-        per cycle) pure pursuit at full speed over-steers between readings and oscillates: the
-        top speed is scaled by ``nominal_period_s / period`` (not below ``min_speed_fraction``)
-        and the look-ahead grows to the distance covered in 1.5 periods.
+        period measured before the drive (retries of lost replies included). On a slow link
+        (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s per cycle) pure pursuit at full speed
+        over-steers between readings and oscillates: the top speed is scaled by
+        ``nominal_period_s / period`` (not below ``min_speed_fraction``) and the look-ahead
+        grows to the distance covered in 1.5 periods.
         """
         with self._reading_cv:
             intervals = [min(i, 1.0) for i in self._intervals]

@@ -71,7 +71,10 @@ def _copy(src: Path, out: Path) -> RecoverReport:
         try:
             for record in iter_records(src):
                 if isinstance(record, Header):
-                    writer.start(profile=record.profile or PROFILE, library=record.library)
+                    if record.profile != PROFILE:
+                        raise LogError(f"{src}: MCAP profile {record.profile!r} is not an "
+                                       f"epuck-hil log (profile {PROFILE!r})")
+                    writer.start(profile=record.profile, library=record.library)
                     started = True
                 elif not started:
                     raise LogError(f"{src}: not an MCAP file (no header record)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from epuck_hil import exitcodes
 
@@ -62,6 +63,11 @@ def run(args: argparse.Namespace) -> int:
             require_matplotlib()  # fail before learning, not after
         except PlotUnavailableError as err:
             print(f"epuck-hil learn: {err}", file=sys.stderr)
+            return exitcodes.BAD_INPUT
+        folder = Path(args.plot).resolve().parent
+        if not folder.is_dir():
+            print(f"epuck-hil learn: --plot {args.plot}: folder {folder} does not exist",
+                  file=sys.stderr)
             return exitcodes.BAD_INPUT
     demos = [resolve_demonstration(d) for d in args.demo]
     arena = load_arena(args.arena) if args.arena else None

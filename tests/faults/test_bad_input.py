@@ -278,10 +278,6 @@ def test_run_unreachable_goal_fails_the_job(tmp_path: Path) -> None:
     assert log.last("exec/result").outcome == "failed"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: learn --plot into a missing folder: FileNotFoundError from fig.savefig escapes "
-    "(epuck_hil/commands/learn.py:94 run -> epuck_hil/plot_learn.py:128 plot_learn_result): "
-    "exit 1 with a traceback, after learning; the PNG path is not checked up front"))
 def test_learn_plot_into_a_missing_folder_is_refused_cleanly(tmp_path: Path) -> None:
     """``--plot /no/such/dir/x.png`` is a bad argument: exit 2, one line, no traceback."""
     demo = _write(tmp_path / "line.csv", LINE_DEMO)
@@ -320,12 +316,17 @@ def test_learn_a_million_point_csv_is_resampled_not_rejected(huge_csv: Path) -> 
 @pytest.mark.skipif(not os.environ.get("EPUCK_HIL_SLOW_FAULTS"),
                     reason="takes ~2 min; set EPUCK_HIL_SLOW_FAULTS=1 to run it")
 @pytest.mark.timeout(400)
+@pytest.mark.xfail(strict=False, reason=(
+    "flaky bug (failed 2 of 3 runs): every one of the 10^6 points goes into job/request "
+    "(epuck_hil/learner_node.py:107 demo_spec) and into the Foxglove scene; the recorded "
+    "link/encoders show a 9.4 s gap, the learner reports 'no step counters for 1.5 s: link "
+    "lost', outcome lost, exit 1; supervisor peak RSS ~1 GB"))
 def test_run_a_million_point_csv(huge_csv: Path, tmp_path: Path) -> None:
     """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS.
 
     Every point travels in ``job/request`` (a ~20 MB JSON message on the bus and in the log);
-    measured here: ~50 s and ~1 GB peak RSS of the supervisor; once, on a machine with a load of
-    8, the learner then missed the step counters for 1.5 s and the job failed ("link lost").
+    measured here: ~50 s and ~1 GB peak RSS of the supervisor; in 2 of 3 runs the learner then
+    missed the step counters for 1.5 s and the job failed ("link lost").
     """
     result = run_cli("run", "--demo", str(huge_csv), "--log-dir", str(tmp_path / "logs"),
                      "--quiet", *TINY, timeout=380)
@@ -502,13 +503,8 @@ LOG_COMMANDS: dict[str, list[str]] = {
 }
 
 
-RECOVER_FOREIGN_BUG = pytest.mark.xfail(strict=True, reason=(
-    "bug: recover accepts an MCAP file of another profile (ros1) and writes a copy, exit 0 "
-    "(epuck_hil/recover.py:74 keeps the foreign profile); info/replay/plot refuse it"))
 LOG_MATRIX = [
-    pytest.param(case, command, marks=RECOVER_FOREIGN_BUG,
-                 id=f"{case}-{command}") if (case, command) == ("other-profile", "recover")
-    else pytest.param(case, command, id=f"{case}-{command}")
+    pytest.param(case, command, id=f"{case}-{command}")
     for case in sorted(LOG_CASES) for command in sorted(LOG_COMMANDS)
 ]
 

@@ -415,10 +415,6 @@ def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: a node whose session is refused (no hub, wrong credentials) dies with a zenoh.ZError "
-    "traceback: epuck_hil/bus.py:191 open_session does not wrap zenoh errors and "
-    "epuck_hil/cli.py:47 error_exit_code has no mapping for them"))
 def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
     """``link --zenoh-config`` with wrong credentials: one line naming the problem, no traceback,
     a non-zero exit code."""

@@ -1,0 +1,121 @@
+"""Serve-mode soak of ``epuck-hil run --serve`` (not in CI): a job every ``--interval`` seconds
+via ``epuck-hil teach`` for ``--minutes``; samples RSS (``/proc/<pid>/status`` VmRSS) and open
+file descriptors (``/proc/<pid>/fd``) of the supervisor and both nodes after every job, prints
+them, and at the end asserts no growth beyond the stated bounds, stops the daemon with SIGINT and
+checks the one log of the serve session: finished (CRC-validated), every job's ``exec/result``
+in it with outcome ``reached``.
+
+    .venv/bin/python benchmarks/soak.py                      # 30 minutes, a job every 30 s
+    .venv/bin/python benchmarks/soak.py --minutes 2 --interval 20
+
+Loopback only; every process is started and stopped by pid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from epuck_hil.bus import free_tcp_port  # noqa: E402
+from tests.helpers.daemon import node_pids, only_log, read_log  # noqa: E402
+
+RSS_GROWTH_KB = 20_000
+"""Allowed RSS growth per process from the first sample after job 1 to the last (20 MB)."""
+FD_GROWTH = 5
+"""Allowed growth of open file descriptors per process over the same span."""
+EDA = ("--generations", "3", "--population", "20", "--scale", "0.03")
+
+
+def vm_rss_kb(pid: int) -> int:
+    """VmRSS of ``pid`` in kB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return -1
+
+
+def open_fds(pid: int) -> int:
+    """Open file descriptors of ``pid``."""
+    return len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the soak; 0 if every job reached the goal and nothing grew beyond its bound."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=30.0)
+    parser.add_argument("--interval", type=float, default=30.0, help="seconds between job starts")
+    args = parser.parse_args(argv)
+    log_dir = Path(tempfile.mkdtemp(prefix="epuck-soak-"))
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cmd = [sys.executable, "-m", "epuck_hil"]
+    server = subprocess.Popen([*cmd, "run", "--serve", "--quiet", "--listen", locator,
+                               "--log-dir", str(log_dir)], cwd=REPO, stdin=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    samples: list[dict[str, tuple[int, int]]] = []
+    outcomes: list[int] = []
+    try:
+        deadline = time.monotonic() + 30
+        while len(node_pids(server.pid)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        pids = {"supervisor": server.pid, **node_pids(server.pid)}
+        assert len(pids) == 3, f"nodes not up: {pids}"
+        end = time.monotonic() + args.minutes * 60
+        job = 0
+        while time.monotonic() < end:
+            started = time.monotonic()
+            job += 1
+            teach = subprocess.run([*cmd, "teach", "--connect", locator, "--demo", "sine",
+                                    "--seed", str(job), *EDA], cwd=REPO, capture_output=True,
+                                   text=True, timeout=max(120, args.interval * 4))
+            outcomes.append(teach.returncode)
+            sample = {name: (vm_rss_kb(pid), open_fds(pid)) for name, pid in pids.items()}
+            samples.append(sample)
+            took = time.monotonic() - started
+            print(f"job {job:3d}: exit {teach.returncode}  {took:5.1f} s  " + "  ".join(
+                f"{n} {rss / 1024:6.1f} MB {fds:3d} fds" for n, (rss, fds) in sample.items()),
+                flush=True)
+            time.sleep(max(0.0, args.interval - took))
+    finally:
+        if server.poll() is None:
+            server.send_signal(signal.SIGINT)
+        code = server.wait(60)
+    print(f"daemon exit code after SIGINT: {code}")
+    log = read_log(only_log(log_dir))
+    results = log.values("epuck/epuck/exec/result")
+    requests = log.values("epuck/epuck/job/request")
+    first, last = samples[min(1, len(samples) - 1)], samples[-1]
+    problems = []
+    for name in first:
+        rss_growth = last[name][0] - first[name][0]
+        fd_growth = last[name][1] - first[name][1]
+        print(f"{name:10s} RSS {first[name][0] / 1024:6.1f} → {last[name][0] / 1024:6.1f} MB "
+              f"(+{rss_growth / 1024:.1f}, bound {RSS_GROWTH_KB / 1024:.0f})  fds "
+              f"{first[name][1]} → {last[name][1]} (+{fd_growth}, bound {FD_GROWTH})")
+        if rss_growth > RSS_GROWTH_KB:
+            problems.append(f"{name}: RSS grew by {rss_growth} kB")
+        if fd_growth > FD_GROWTH:
+            problems.append(f"{name}: {fd_growth} more open fds")
+    ids = {r["job"] for r in requests}
+    done = {r["job"]: r["outcome"] for r in results}
+    print(f"log {log.path}: {len(log.messages)} messages, {len(requests)} jobs, "
+          f"{len(results)} results, summary exit code {log.summary()['exit_code']}")
+    if ids != set(done) or any(o != "reached" for o in done.values()):
+        problems.append(f"jobs without a reached result: {sorted(ids - set(done))} {done}")
+    if any(outcomes) or code != 130:
+        problems.append(f"teach exit codes {outcomes}, daemon exit {code}")
+    print(json.dumps({"jobs": len(outcomes), "problems": problems}))
+    return 1 if problems else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
