@@ -262,9 +262,12 @@ def _fault_run(link: EpuckLink, transactions: int) -> list[OdometerReading]:
             assert before[0] - SLACK <= reading.raw_left <= after[0] + SLACK
             assert before[1] - SLACK <= reading.raw_right <= after[1] + SLACK
         if readings:
+            # ASCII replies carry no checksum: a corrupted last digit that stays within the
+            # rate invariant's slack is undetectable, so consecutive readings may step back by up
+            # to SLACK (each is within SLACK of the truth, asserted above)
             allowed = 1000 * 1.05 * (t_now - t_prev) + 2 * SLACK
-            assert 0 <= reading.left - readings[-1].left <= allowed
-            assert 0 <= reading.right - readings[-1].right <= allowed
+            assert -SLACK <= reading.left - readings[-1].left <= allowed
+            assert -SLACK <= reading.right - readings[-1].right <= allowed
         t_prev = t_call
         readings.append(reading)
     link.stop()
