@@ -23,7 +23,7 @@ from epuck_hil import exitcodes
 from epuck_hil.bus import Bus
 from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
-from firmware_protocol.link import EpuckLink, ResetEvent, Transaction
+from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 
 log = logging.getLogger(__name__)
 
@@ -316,9 +316,8 @@ class LinkNode:
         self.bus.publish_fault("robot_reset", f"robot reset detected ({event.reason}): "
                                               "counters re-based, robot stopped")
 
-    def _read_and_publish(self) -> None:
-        assert self.link is not None
-        reading = self.link.read_steps()
+    def _publish_reading(self, reading: OdometerReading) -> None:
+        """Publish one step-counter reading on ``link/encoders`` (after a reset: stop first)."""
         if self._reset_seen:
             self._reset_seen = False
             self._drop_command()
@@ -360,14 +359,20 @@ class LinkNode:
     def _cycle(self) -> None:
         assert self.link is not None
         desired = self._desired_speeds(time.monotonic_ns())
-        if self._needs_apply(desired):
-            if desired == (0, 0):
-                self.link.stop()
-            else:
-                self.link.set_speeds(*desired)
-            self._applied = desired
+        apply = self._needs_apply(desired)
+        if apply and desired != (0, 0):
+            # one round trip per cycle: binary −D l r −Q in one packet (ASCII D + Q would be two)
+            reading = self.link.drive_and_read(*desired)
+        else:
+            if apply:
+                self.link.stop()  # stopping is always the explicit S
+            reading = self.link.read_steps()
+        if apply:
+            # after a retry that fell back to ASCII Q the speeds are unknown: send them next cycle
+            confirmed = desired == (0, 0) or self.link.last_commanded == desired
+            self._applied = desired if confirmed else None
             self.stats["applied_commands"] += 1
-        self._read_and_publish()
+        self._publish_reading(reading)
         if self._status_due or time.monotonic() - self._status_sent >= STATUS_PERIOD_S:
             self.publish_status(self._state)
 
