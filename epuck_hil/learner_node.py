@@ -282,11 +282,11 @@ class LearnerNode:
                 reading = self._reading
                 if reading is not None and (reading.t_ns > after_t_ns):
                     return reading
-                self._check_abort()
                 status = self._status
-                now = time.monotonic()
                 if status is not None and status.state == "lost":
                     raise JobFailed("robot lost: link gave up reconnecting")
+                self._check_abort()
+                now = time.monotonic()
                 if status is not None and status.state == "reconnecting":
                     # back from an outage: the first counters come after a handshake
                     deadline_box[0] = max(deadline_box[0], now + self.config.reading_timeout_s)
@@ -294,7 +294,7 @@ class LearnerNode:
                 remaining = deadline_box[0] - now
                 if remaining <= 0:
                     raise JobFailed(
-                        f"no step counters for {now - since:.1f} s: link lost")
+                        f"robot lost: no step counters for {now - since:.1f} s")
                 if give_back is not None and now >= give_back:
                     return None
                 limit = remaining if give_back is None else min(remaining, give_back - now)

@@ -289,11 +289,15 @@ class Supervisor:
                 if code is not None:
                     if name == "link":
                         self.emergency_stop(code)
-                    time.sleep(0.3)  # a result published just before exiting
-                    with self._lock:
-                        result = self._results.get(job_id)
-                    if result is not None:
-                        return self._outcome_code(result)
+                    # the other node may still publish the job's result (the learner says
+                    # "lost" once it sees the link give up): give it a moment
+                    grace = time.monotonic() + (2.0 if name == "link" else 0.3)
+                    while result is None and time.monotonic() < grace:
+                        time.sleep(0.05)
+                        with self._lock:
+                            result = self._results.get(job_id)
+                    if result is not None and result.outcome == "reached":
+                        return exitcodes.OK  # it finished just before the node exited
                     self.out(f"epuck-hil run: the {name} node died "
                              f"({_describe_exit(code)}) before the job finished"
                              + (" (the link node stops the robot when the learner's "

@@ -456,6 +456,9 @@ class EpuckLink:
 
     def _handshake_exchange(self) -> FirmwareInfo:
         port = self._require_port()
+        with contextlib.suppress(serial.SerialException, OSError):
+            if port.in_waiting:
+                self._read_chunk(0)  # notes a banner waiting there (a reset) before we drop it
         with contextlib.suppress(AttributeError, NotImplementedError):
             port.reset_input_buffer()
         self._framer.clear()
@@ -1017,7 +1020,16 @@ class EpuckLink:
             ul.reset(left)
             ur.reset(right)
         elif prev is None or self._rebase_pending:
-            if prev is not None and self._consistent(prev, sample):
+            # after a reconnect: the counters moved as the acknowledged commands allow (not just
+            # by a plausible magnitude: counters back near 0 while driving forward are a reset
+            # whose banner was lost during the outage or the boot)
+            if prev is not None and self._reset_pending and self._near_zero(prev, sample):
+                self._counted_reset(sample, from_banner=True)
+            elif prev is not None and _at_origin(sample) and not _at_origin(prev):
+                # both counters back at 0 after an outage: the robot reset meanwhile (its
+                # banner lost during the outage or the boot); a reset robot stands still
+                self._counted_reset(sample, from_banner=False)
+            elif prev is not None and self._plausible(prev, sample):
                 ul.update(left)
                 ur.update(right)
             elif prev is not None and self._reset_pending:
@@ -1074,6 +1086,11 @@ class EpuckLink:
         ur.reset(0, unwrapped=ur.value)
         ul.update(sample.left)
         ur.update(sample.right)
+
+
+def _at_origin(sample: _Sample) -> bool:
+    """Both counters within the slack of 0 (what a robot that just reset reports)."""
+    return abs(sample.left) <= _STEP_SLACK and abs(sample.right) <= _STEP_SLACK
 
 
 def _to_width(value: int, bits: int) -> int:

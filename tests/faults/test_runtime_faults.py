@@ -163,9 +163,10 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "flaky under CPU load: executed fitness 0.898-0.902 vs clean 0.903 when run alone, but "
-    "0.746-0.841 with other daemons sharing the 2 cores (each lost reply still stalls the loop "
-    "≈ 0.3 s: one D and one Q per cycle, no combined D+Q exchange in EpuckLink)"))
+    "target missed under CPU load: with one binary round trip per cycle the executed fitness is "
+    "within 0.005 of a clean run when run alone (0.9025 vs 0.9075), but with another daemon on "
+    "the 2 cores the gap measured 0.020-0.092 (each dropped reply stalls the loop for the 0.25 s "
+    "reply timeout)"))
 def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
                                        clean_run: dict[str, Any]) -> None:
     """5 % of replies dropped, 1 % of bytes corrupted for the whole job: it completes and the
@@ -277,10 +278,6 @@ def test_disconnect_for_good_fails_after_the_budget(tracker: ProcessTracker,
     report("disconnect-for-good", budget_used_s=budget_used, total_s=elapsed)
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "passes alone; under 2-core load the link's Q retries can end before the robot's 1 s "
-    "boot, the node reconnects, EpuckLink's reconnect handshake swallows the banner and the "
-    "unwrapped counters restart from 0 (measured jump -1501 steps): firmware_protocol/link.py"))
 def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
     """The robot resets while driving (banner, counters and speeds to 0): the link reports
     ``robot_reset``, keeps the unwrapped counters continuous, the job completes at the goal."""

@@ -64,3 +64,30 @@ def test_faults_are_retried_and_readings_stay_true(dialect: str) -> None:
         assert link.stats.retries > 0 and link.stats.timeouts > 0
         link.stop()
         assert tuple(truth.actual_speeds) == (0.0, 0.0)
+
+
+def test_reset_during_an_outage_keeps_counters_continuous() -> None:
+    """The robot resets and boots (1 s of silence) while we retry: the link gives up, reconnects,
+    and finds the counters back at 0 with the banner long gone: still a reset, not a jump."""
+    from firmware_protocol.errors import LinkTimeoutError
+
+    resets = []
+    with EpuckLink("epucksim://drive-reset?latency_ms=0&jitter_ms=0&baud=0&reset_at=0.6",
+                   on_reset=resets.append, auto_reconnect=False, timeout=0.1,
+                   resync_drain_s=0.02, drain_s=0.05) as link:
+        readings = []
+        failed = False
+        start = time.monotonic()
+        while time.monotonic() - start < 2.5:
+            try:
+                readings.append(link.drive_and_read(400, 400))
+            except LinkTimeoutError:
+                failed = True
+                link.reconnect()
+            time.sleep(0.02)
+        assert failed, "the reset did not interrupt the link (test set-up)"
+        assert resets and link.stats.resets_detected == 1
+        lefts = [r.left for r in readings]
+        assert lefts == sorted(lefts), "unwrapped counters went back across the reset"
+        assert min(r.raw_left for r in readings[len(readings) // 2:]) < lefts[-1]
+        link.stop()
