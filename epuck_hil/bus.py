@@ -181,6 +181,26 @@ def config_from_file(path: str | os.PathLike[str]) -> zenoh.Config:
     return config
 
 
+def add_loopback_listener(config: zenoh.Config) -> str:
+    """Add a ``tcp/127.0.0.1:<free port>`` listener to a user's hub config; return its locator.
+
+    ``epuck-hil run --zenoh-config HUB`` uses the user's config for the hub (TLS, credentials,
+    remote peers) and lets its own two nodes join on this loopback endpoint as clients.
+    """
+    protocols = _read(config, "transport/link/protocols")
+    if protocols is not None and TCP not in protocols:
+        raise BusConfigError(
+            f"zenoh config transport/link/protocols is {protocols!r}: add \"tcp\" so the "
+            "daemon's own nodes can join the hub on 127.0.0.1, or start them yourself with "
+            "`epuck-hil link|learner --zenoh-config FILE`")
+    endpoints = _read(config, "listen/endpoints") or []
+    if isinstance(endpoints, dict):  # per-mode form {"router": [...], "peer": [...]}
+        raise BusConfigError("zenoh config listen/endpoints: use a plain list for the hub")
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    config.insert_json5("listen/endpoints", json.dumps([*endpoints, locator]))
+    return locator
+
+
 def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Session:
     """Open a Zenoh session; refuses a config that is not loopback-only unless ``user_config``.
 

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.bus import Bus, Endpoint, config_from_file
+from epuck_hil.bus import Bus, Endpoint, add_loopback_listener, config_from_file
 from epuck_hil.learner_node import demo_spec
 from epuck_hil.messages import ExecResult, Fault, Generation, JobRequest, LearnerResult, LinkStatus
 from epuck_hil.recorder import Recorder, default_log_path
@@ -230,11 +230,10 @@ class Supervisor:
 
     def _node_argv(self, endpoint: str, parent_pid: int) -> tuple[list[str], list[str]]:
         c = self.config
-        common = ["--robot", c.robot, "--report", "--parent-pid", str(parent_pid)]
-        if c.zenoh_config:
-            common += ["--zenoh-config", c.zenoh_config]
-        else:
-            common += ["--connect", endpoint]
+        # the nodes always join the hub as loopback clients (with --zenoh-config the hub adds
+        # a loopback listener for them next to the user's endpoints)
+        common = ["--robot", c.robot, "--report", "--parent-pid", str(parent_pid),
+                  "--connect", endpoint]
         link = ["link", "--port", c.port, "--rate", str(c.rate_hz),
                 "--command-timeout", str(c.command_timeout_s),
                 "--reconnect-budget", str(c.reconnect_budget_s), *common]
@@ -382,7 +381,7 @@ class Supervisor:
                             parameters=c.parameters)
         if c.zenoh_config:
             hub_config = config_from_file(c.zenoh_config)
-            endpoint = ""
+            endpoint = add_loopback_listener(hub_config)
         else:
             locator = c.listen or (Endpoint.tcp().locator if job else DEFAULT_SERVE_ENDPOINT)
             endpoint = locator

@@ -398,10 +398,6 @@ def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: P
 
 
 @pytest.mark.timeout(150)
-@pytest.mark.xfail(strict=True, reason=(
-    "bug: run --zenoh-config FILE hands the hub's own config to both nodes "
-    "(epuck_hil/supervisor.py:235 Supervisor._node_argv), so they try to listen on the hub's "
-    "endpoint: 'Address already in use' traceback in the link node, run exits 1"))
 def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
     """``run --zenoh-config HUB --demo sine`` with a loopback hub config completes the job."""
     port = free_tcp_port()
