@@ -40,7 +40,7 @@ from epuck_hil.messages import (
 from epuck_hil.messages import Pose as PoseMessage
 from firmware_protocol.constants import DIALECTS, DialectSpec
 from learner.arena import arena_from_dict
-from learner.demos import Demonstration, builtin_demo
+from learner.demos import Demonstration, builtin_demo, resample_arc_length
 from learner.eda import learn
 from learner.errors import LearnerError
 from learner.fitness import fitness as path_fitness
@@ -100,11 +100,19 @@ def demonstrations_of(job: JobRequest) -> list[Demonstration]:
     return demos
 
 
+MAX_JOB_POINTS = 2000
+"""A demonstration goes on the bus with at most this many points (arc-length resampled): the
+fitness compares 100 arc-length points, and a 10⁶-point file would make a 20 MB message."""
+
+
 def demo_spec(demo: Demonstration, builtin: bool) -> DemoSpec:
     """A :class:`DemoSpec` for a job request: the name for built-ins, else the points."""
     if builtin:
         return DemoSpec(name=demo.name)
-    return DemoSpec(name=demo.name, points=demo.points.tolist(), units=demo.units)
+    points = demo.points
+    if len(points) > MAX_JOB_POINTS:
+        points = resample_arc_length(points, MAX_JOB_POINTS)
+    return DemoSpec(name=demo.name, points=points.tolist(), units=demo.units)
 
 
 class LearnerNode:

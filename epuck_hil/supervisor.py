@@ -25,11 +25,11 @@ from typing import Any
 
 from epuck_hil import exitcodes
 from epuck_hil.bus import Bus, Endpoint, add_loopback_listener, config_from_file
-from epuck_hil.learner_node import demo_spec
+from epuck_hil.learner_node import MAX_JOB_POINTS, demo_spec
 from epuck_hil.messages import ExecResult, Fault, Generation, JobRequest, LearnerResult, LinkStatus
 from epuck_hil.recorder import Recorder, default_log_path
 from learner.arena import Arena, arena_from_dict
-from learner.demos import BUILTIN_DEMOS, Demonstration, resolve_demonstration
+from learner.demos import BUILTIN_DEMOS, Demonstration, resample_arc_length, resolve_demonstration
 from learner.errors import ArenaFormatError
 from learner.params import LearnerParameters
 
@@ -402,6 +402,8 @@ class Supervisor:
             recorder.attach(bus)
             if job is not None:
                 first = job.demos[0].points[:, :2]
+                if len(first) > MAX_JOB_POINTS:  # the scene needs no more than the bus gets
+                    first = resample_arc_length(first, MAX_JOB_POINTS)
                 recorder.set_demonstration(first.tolist(), scale=job.request.scale)
             bus.subscribe_typed("exec/result", self._on_exec)
             bus.subscribe_typed("learner/result", self._on_learned)

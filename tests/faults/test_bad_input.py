@@ -313,21 +313,10 @@ def test_learn_a_million_point_csv_is_resampled_not_rejected(huge_csv: Path) -> 
     assert 0 < result.maxrss_kb < RSS_LIMIT_KB, f"peak RSS {result.maxrss_kb} kB"
 
 
-@pytest.mark.skipif(not os.environ.get("EPUCK_HIL_SLOW_FAULTS"),
-                    reason="takes ~2 min; set EPUCK_HIL_SLOW_FAULTS=1 to run it")
 @pytest.mark.timeout(400)
-@pytest.mark.xfail(strict=False, reason=(
-    "flaky bug (failed 2 of 3 runs): every one of the 10^6 points goes into job/request "
-    "(epuck_hil/learner_node.py:107 demo_spec) and into the Foxglove scene; the recorded "
-    "link/encoders show a 9.4 s gap, the learner reports 'no step counters for 1.5 s: link "
-    "lost', outcome lost, exit 1; supervisor peak RSS ~1 GB"))
 def test_run_a_million_point_csv(huge_csv: Path, tmp_path: Path) -> None:
-    """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS.
-
-    Every point travels in ``job/request`` (a ~20 MB JSON message on the bus and in the log);
-    measured here: ~50 s and ~1 GB peak RSS of the supervisor; in 2 of 3 runs the learner then
-    missed the step counters for 1.5 s and the job failed ("link lost").
-    """
+    """``run --demo`` with 10⁶ points completes (exit 0) with a sane peak RSS: the job request
+    carries the demonstration resampled to at most 2000 points (learner_node.MAX_JOB_POINTS)."""
     result = run_cli("run", "--demo", str(huge_csv), "--log-dir", str(tmp_path / "logs"),
                      "--quiet", *TINY, timeout=380)
     print(f"\n[faults huge] run 10^6 points: exit {result.code}, {result.elapsed_s:.1f} s, "
