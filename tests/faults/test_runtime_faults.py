@@ -11,9 +11,11 @@ quality is not the point. Figures are printed with ``-s``.
 
 from __future__ import annotations
 
+import codecs
 import itertools
 import os
 import signal
+import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -403,10 +405,18 @@ RSS_BOUND_KB = 30_000
 """Growth of the link node's RSS allowed by the flood (it keeps only the newest command)."""
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "passes alone; with another daemon on the 2 cores the link's encoder rate fell to 10.3/s "
-    "vs 16.7/s idle (62 %, needs 80 %): decoding 10k msg/s in the link process competes with "
-    "its control loop for the GIL"))
+def _drive_command(tx: str) -> tuple[int, int] | None:
+    """The wheel speeds a ``link/wire`` transmission set: ASCII ``D,l,r`` or binary ``−D l r``."""
+    data = codecs.escape_decode(tx.encode("ascii"))[0]
+    if data.startswith(b"D,"):
+        left, right = data[2:].rstrip(b"\r").split(b",")
+        return int(left), int(right)
+    if data[:1] == b"\xbc" and len(data) >= 5:  # −'D' then two little-endian int16
+        left, right = struct.unpack("<hh", data[1:5])
+        return left, right
+    return None
+
+
 def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> None:
     """10 kHz of ``cmd/wheels`` for 5 s from a stray publisher during a serve-mode run: the link
     keeps ≥ 80 % of its step-counter rate, applies only the newest command (the last D equals
@@ -464,8 +474,9 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
     stats = link_report["stats"]
     assert stats["received_commands"] == sent[0]
     assert stats["applied_commands"] < sent[0] / 20, stats
-    drives = [w["tx"] for w in log.values(topic("link/wire")) if w["tx"].startswith("D,")]
-    assert drives[-1] == f"D,{last[0][0]},{last[0][1]}\\r", (drives[-3:], last[0])
+    drives = [d for w in log.values(topic("link/wire"))
+              if (d := _drive_command(w["tx"])) is not None]
+    assert drives[-1] == (last[0][0], last[0][1]), (drives[-3:], last[0])
     assert faults(log, "command_timeout"), "the robot was not stopped after the flood"
     report("flood", published_hz=achieved, encoder_rate_normal=normal,
            encoder_rate_flood=during, link_rss_kb=(rss_before, rss_after),
