@@ -21,6 +21,7 @@ Two uses of one recorded run:
 from __future__ import annotations
 
 import bisect
+import codecs
 import contextlib
 import fnmatch
 import itertools
@@ -39,6 +40,7 @@ from epuck_hil import messages
 from epuck_hil.controller import Odometry, floor_frame
 from epuck_hil.controller import Pose as OdometryPose
 from epuck_hil.logreader import LogMessage, RunLog
+from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import DIALECTS, DialectSpec
 
 __all__ = [
@@ -333,15 +335,11 @@ def _wire_commands(log: RunLog, after_ns: int) -> list[tuple[int, float, float]]
     for wire in log.typed("link/wire"):
         if not wire.ok or wire.t_ns < after_ns:
             continue
-        tx = wire.tx.replace("\\r", "").strip()
-        if tx == "S":
+        tx = codecs.escape_decode(wire.tx.encode("ascii", "backslashreplace"))[0]
+        if tx.rstrip(b"\r") == b"S":
             out.append((wire.t_ns, 0.0, 0.0))
-        elif tx.startswith("D,"):
-            try:
-                left, right = (float(v) for v in tx[2:].split(","))
-            except ValueError:
-                continue
-            out.append((wire.t_ns, left, right))
+        elif (speeds := decode_drive_command(tx)) is not None:  # ASCII D or binary −D −Q
+            out.append((wire.t_ns, float(speeds[0]), float(speeds[1])))
     return out
 
 

@@ -354,6 +354,20 @@ def encode_binary_query(*letters: str) -> bytes:
     return encode_binary(*(binary_command(letter) for letter in letters))
 
 
+def decode_drive_command(tx: bytes) -> tuple[int, int] | None:
+    """The wheel speeds a host transmission sets: ASCII ``D,l,r`` or a binary packet starting
+    with ``−D l r``; None for anything else (used to read commanded speeds off a recorded wire)."""
+    if tx.startswith(b"D,"):
+        fields = tx[2:].rstrip(b"\r\n").split(b",")
+        if len(fields) == 2 and all(re.fullmatch(rb"-?[0-9]{1,6}", f) for f in fields):
+            return int(fields[0]), int(fields[1])
+        return None
+    if len(tx) >= 5 and tx[0] == (-ord("D")) & 0xFF:
+        left, right = struct.unpack("<hh", tx[1:5])
+        return int(left), int(right)
+    return None
+
+
 def binary_reply_size(*letters: str) -> int:
     """Total reply length in bytes of a binary request made of these command letters."""
     try:

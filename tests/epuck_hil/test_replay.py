@@ -3,6 +3,7 @@ against the simulator (virtual time and real time), and ``info`` on real run log
 
 from __future__ import annotations
 
+import codecs
 import json
 import threading
 import time
@@ -30,6 +31,7 @@ from epuck_hil.replay import (
     redrive_plan,
     renamed_key,
 )
+from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.errors import LinkError
 from firmware_protocol.simulator import SimOptions
 from tests.epuck_hil._logs import VirtualClock, real_run_log, run_cli, virtual_link
@@ -267,7 +269,8 @@ def test_redrive_plan_timings(run_log: Path) -> None:
     wire = redrive_plan(log)
     assert wire.timing == "wire"
     sent = [w for w in log.typed("link/wire") if w.ok and w.t_ns >= commands[0].t_ns
-            and (w.tx.startswith("D,") or w.tx.startswith("S\\r"))]
+            and (w.tx.startswith("S\\r") or decode_drive_command(
+                codecs.escape_decode(w.tx.encode("ascii"))[0]) is not None)]
     assert len(wire.commands) == len(sent) > 10
     with pytest.raises(ValueError):
         redrive_plan(log, timing="sometimes")

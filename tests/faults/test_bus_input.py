@@ -24,6 +24,7 @@ from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port, wait_for_subscriber
 from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.messages import Fault, JobRequest, WheelCommand
+from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.link import EpuckLink, Transaction
 from tests.faults.conftest import Hub, wait_until
 from tests.helpers.daemon import ProcessTracker, epuck_hil_argv, node_pids, only_log, read_log
@@ -51,7 +52,7 @@ BAD_WHEEL_PAYLOADS: dict[str, bytes] = {
 }
 """Payloads on ``cmd/wheels`` that must be refused (counted as malformed, a fault each)."""
 
-ALLOWED_COMMANDS = {"handshake", "resync", "V", "S", "D", "Q", "-Q"}
+ALLOWED_COMMANDS = {"handshake", "resync", "V", "S", "D", "Q", "-Q", "-D-Q"}
 """What the link node ever sends to the robot."""
 
 
@@ -66,11 +67,15 @@ class RunningLink:
     result: list[int] = field(default_factory=list)
 
     def sent(self, letter: str) -> list[bytes]:
-        """The bytes of every transaction of ``letter`` sent so far."""
+        """The bytes of every transaction of ``letter`` sent so far (``"D"``: every transaction
+        that set wheel speeds, ASCII ``D`` or the binary ``−D −Q`` packet, as ``D,l,r\\r``)."""
+        if letter == "D":
+            drives = (decode_drive_command(t.tx) for t in list(self.transactions))
+            return [f"D,{d[0]},{d[1]}\r".encode() for d in drives if d is not None]
         return [t.tx for t in list(self.transactions) if t.command == letter]
 
     def wait_for_d(self, tx: bytes, timeout: float = 5.0) -> bool:
-        """Wait until the link sent exactly ``tx`` (a D command)."""
+        """Wait until the link set exactly the speeds of ``tx`` (a ``D,l,r\\r`` command)."""
         return wait_until(lambda: tx in self.sent("D"), timeout)
 
 
@@ -174,8 +179,8 @@ def test_max_speed_clamps_below_the_dialect_limit(hub: Hub) -> None:
     try:
         assert wait_until(lambda: node._learner_alive and any(t.command == "Q" for t in seen), 10)
         client.publish("cmd/wheels", _wheels(900, -900))
-        assert wait_until(lambda: any(t.tx == b"D,300,-300\r" for t in list(seen)), 5.0), \
-            [t.tx for t in seen if t.command == "D"]
+        assert wait_until(lambda: any(decode_drive_command(t.tx) == (300, -300)
+                                      for t in list(seen)), 5.0), [t.tx for t in seen]
     finally:
         node.stop_event.set()
         thread.join(10.0)
@@ -334,5 +339,5 @@ def test_without_a_learner_stray_commands_are_not_obeyed(hub: Hub) -> None:
     finally:
         node.stop_event.set()
         thread.join(10.0)
-    assert not [t.tx for t in seen if t.command == "D"]
+    assert not [t.tx for t in seen if decode_drive_command(t.tx) is not None]
     assert node.sim_truth is not None and node.sim_truth["actual_speeds"] == [0.0, 0.0]

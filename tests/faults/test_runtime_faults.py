@@ -15,7 +15,6 @@ import codecs
 import itertools
 import os
 import signal
-import struct
 import threading
 import time
 from collections.abc import Iterator
@@ -26,6 +25,7 @@ import pytest
 
 from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port
+from firmware_protocol.codec import decode_drive_command
 from learner.demos import builtin_demo
 from tests.epuck_hil.conftest import PtySim, start_pty_sim
 from tests.helpers.daemon import (
@@ -406,15 +406,8 @@ RSS_BOUND_KB = 30_000
 
 
 def _drive_command(tx: str) -> tuple[int, int] | None:
-    """The wheel speeds a ``link/wire`` transmission set: ASCII ``D,l,r`` or binary ``−D l r``."""
-    data = codecs.escape_decode(tx.encode("ascii"))[0]
-    if data.startswith(b"D,"):
-        left, right = data[2:].rstrip(b"\r").split(b",")
-        return int(left), int(right)
-    if data[:1] == b"\xbc" and len(data) >= 5:  # −'D' then two little-endian int16
-        left, right = struct.unpack("<hh", data[1:5])
-        return left, right
-    return None
+    """The wheel speeds a ``link/wire`` transmission (escaped text) set, if any."""
+    return decode_drive_command(codecs.escape_decode(tx.encode("ascii"))[0])
 
 
 def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> None:

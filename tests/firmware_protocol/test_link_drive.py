@@ -91,3 +91,13 @@ def test_reset_during_an_outage_keeps_counters_continuous() -> None:
         assert lefts == sorted(lefts), "unwrapped counters went back across the reset"
         assert min(r.raw_left for r in readings[len(readings) // 2:]) < lefts[-1]
         link.stop()
+
+
+def test_decode_drive_command_reads_both_forms_off_the_wire() -> None:
+    from firmware_protocol.codec import decode_drive_command
+
+    assert decode_drive_command(b"D,500,-500\r") == (500, -500)
+    assert decode_drive_command(b"\xbc\xf4\x01\x0c\xfe\xaf\x00") == (500, -500)
+    assert decode_drive_command(b"Q\r") is None
+    assert decode_drive_command(b"D,1x,2\r") is None
+    assert decode_drive_command(b"\xbc\x01") is None
