@@ -45,7 +45,9 @@ from tests.helpers.daemon import (
     wait_for,
 )
 
-pytestmark = pytest.mark.timeout(150)
+# the timing-sensitive daemon runs (stop latency, rates) share one xdist worker: two of
+# them at once (8 processes on 2 cores) starve the simulator and measure the machine
+pytestmark = [pytest.mark.timeout(150), pytest.mark.xdist_group("daemon")]
 
 ROBOT = "epuck"
 EDA = ("--generations", "3", "--population", "20")
