@@ -18,7 +18,6 @@ from pathlib import Path
 import pytest
 
 from epuck_hil.bus import Bus, Endpoint
-from tests.helpers.daemon import ProcessTracker
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -87,16 +86,6 @@ def assert_clean_error(result: CliResult, code: int | tuple[int, ...], *needles:
     matching = [line for line in lines if all(n in line for n in needles)]
     assert matching, f"no stderr line names {needles}:\n{result.stderr}"
     return matching[-1]
-
-
-@pytest.fixture
-def tracker() -> Iterator[ProcessTracker]:
-    """Starts processes for a test and kills, by pid, every one still alive at teardown."""
-    t = ProcessTracker()
-    try:
-        yield t
-    finally:
-        t.cleanup()
 
 
 @dataclass

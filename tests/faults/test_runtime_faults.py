@@ -27,7 +27,7 @@ from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port
 from firmware_protocol.codec import decode_drive_command
 from learner.demos import builtin_demo
-from tests.epuck_hil.conftest import PtySim, start_pty_sim
+from tests.conftest import PtySim
 from tests.helpers.daemon import (
     LogContents,
     Proc,
@@ -67,21 +67,6 @@ def report(name: str, **figures: Any) -> None:
     text = "  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                      for k, v in figures.items())
     print(f"\n[fault {name}] {text}")
-
-
-@pytest.fixture
-def pty_sim(tracker: ProcessTracker, tmp_path: Path) -> Iterator[Any]:
-    """A factory: ``pty_sim(*extra_args)`` starts ``epuck-hil sim`` on a pty for this test."""
-    started: list[PtySim] = []
-
-    def factory(*extra: str) -> PtySim:
-        sim = start_pty_sim(tracker, tmp_path / f"events{len(started)}.jsonl", *extra)
-        started.append(sim)
-        return sim
-
-    yield factory
-    for sim in started:
-        sim.stop()
 
 
 # ---------------------------------------------------------------------------------- running

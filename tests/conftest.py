@@ -1,4 +1,4 @@
-"""Shared fixtures of the epuck_hil tests: process tracking and the pty simulator."""
+"""Fixtures shared by every test package: process tracking and the pty simulator."""
 
 from __future__ import annotations
 
