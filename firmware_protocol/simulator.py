@@ -629,6 +629,15 @@ class SimulatedEpuck:
         nxt = self._next_internal_time()
         return None if math.isinf(nxt) else nxt
 
+    def delivery_time(self, count: int) -> float | None:
+        """Clock time by which ``count`` more reply bytes (or all queued, if fewer) are readable;
+        like :meth:`next_delivery_time` when nothing is queued. Lets an adapter that waits for a
+        known number of bytes sleep once instead of once per byte."""
+        self._advance()
+        if self._downlink:
+            return self._downlink[min(max(count, 1), len(self._downlink)) - 1][0]
+        return self.next_delivery_time()
+
     def reset_input_buffer(self) -> None:
         """Discard reply bytes already queued for the host (like tcflush of the host's input)."""
         self._advance()

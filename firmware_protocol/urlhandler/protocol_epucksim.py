@@ -131,7 +131,7 @@ class Serial(SerialBase):
                 if not sim.connected:
                     raise self._gone()
                 data += sim.read(size - len(data))
-                wake = sim.next_delivery_time()
+                wake = sim.delivery_time(size - len(data))  # one wake-up for what we wait for
             if len(data) >= size or not self.is_open:
                 break
             now = time.monotonic()
