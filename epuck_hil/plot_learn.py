@@ -7,22 +7,11 @@ from typing import Any
 
 import numpy as np
 
-
-class PlotUnavailableError(RuntimeError):
-    """matplotlib is not installed (``pip install 'epuck-hil[plot]'``)."""
+from epuck_hil.plotting import pyplot
 
 
 def _pyplot() -> Any:
-    try:
-        import matplotlib
-    except ImportError as err:
-        raise PlotUnavailableError(
-            "--plot needs matplotlib: pip install 'epuck-hil[plot]'"
-        ) from err
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot("--plot")
 
 
 def require_matplotlib() -> None:

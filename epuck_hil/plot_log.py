@@ -27,25 +27,13 @@ from typing import Any
 import numpy as np
 
 from epuck_hil.logreader import RunLog
+from epuck_hil.plotting import pyplot
 
 NS_PER_S = 1_000_000_000
 
 
-class PlotUnavailableError(RuntimeError):
-    """matplotlib is not installed (``pip install 'epuck-hil[plot]'``)."""
-
-
 def _pyplot() -> Any:
-    try:
-        import matplotlib
-    except ImportError as err:
-        raise PlotUnavailableError(
-            "plot needs matplotlib: pip install 'epuck-hil[plot]'"
-        ) from err
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return pyplot("plot")
 
 
 @dataclass

@@ -34,7 +34,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Plot ``args.log`` into ``args.output``."""
-    from epuck_hil.plot_log import PlotUnavailableError, plot_log, relearn_area
+    from epuck_hil.plot_log import plot_log, relearn_area
+    from epuck_hil.plotting import PlotUnavailableError
 
     try:
         log = open_log(args.log)

@@ -12,7 +12,8 @@ import pytest
 from epuck_hil import cli
 from epuck_hil import messages as m
 from epuck_hil.logreader import open_log
-from epuck_hil.plot_log import PlotUnavailableError, plot_log, relearn_area
+from epuck_hil.plot_log import plot_log, relearn_area
+from epuck_hil.plotting import PlotUnavailableError
 from epuck_hil.recorder import Recorder
 from tests.epuck_hil._logs import real_run_log
 from tests.epuck_hil.test_recorder import write_sample_log
