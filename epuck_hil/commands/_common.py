@@ -85,3 +85,12 @@ def print_report(report: dict[str, Any]) -> None:
         # the supervisor is gone (kill -9): nobody reads the report; do not die on the way out
         with contextlib.suppress(OSError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def log_error_line(command: str, err: Exception) -> str:
+    """One line for a bad log, always pointing to ``recover``."""
+    text = str(err)
+    if "recover" not in text:
+        text += ("; if it is an epuck-hil log whose writer was killed, try "
+                 "`epuck-hil recover LOG -o OUT`")
+    return f"epuck-hil {command}: {text}"

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.commands.replay import log_error_line
+from epuck_hil.commands._common import log_error_line
 from epuck_hil.logreader import LogError, open_log
 
 

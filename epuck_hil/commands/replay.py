@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil import exitcodes
+from epuck_hil.commands._common import log_error_line
 from epuck_hil.logreader import LogError, RunLog, open_log
 from epuck_hil.replay import TIMINGS, ReplayError
 
@@ -78,15 +79,6 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                      help="path of the new log (default DIR/<utc-time>-<robot>-redrive.mcap)")
     parser.set_defaults(func=run)
     return parser
-
-
-def log_error_line(command: str, err: LogError) -> str:
-    """One line for a bad log, always pointing to ``recover``."""
-    text = str(err)
-    if "recover" not in text:
-        text += ("; if it is an epuck-hil log whose writer was killed, try "
-                 "`epuck-hil recover LOG -o OUT`")
-    return f"epuck-hil {command}: {text}"
 
 
 @contextlib.contextmanager
