@@ -219,6 +219,11 @@ class Supervisor:
     def _on_fault(self, msg: Fault) -> None:
         with self._lock:
             self._faults.append(msg)
+            finished = bool(self._results) and self.config.demos != []
+        # a job-mode learner leaves once its job is done: the link stopping the robot then is
+        # the safety rule doing its job, not news (it is still in the log)
+        if finished and msg.kind == "learner_lost":
+            return
         if not self.config.quiet:
             self.out(f"fault from {msg.source}: {msg.kind}: {msg.detail}")
 
