@@ -20,12 +20,13 @@ def require_matplotlib() -> None:
 
 
 def _draw_arena(ax: Any, arena: Any) -> None:
-    from matplotlib.patches import Circle, Polygon, Rectangle
+    from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 
     from learner.arena import Box
     from learner.arena import Circle as CircleObstacle
 
     for obstacle in arena.obstacles:
+        patch: Patch
         if isinstance(obstacle, CircleObstacle):
             patch = Circle(tuple(obstacle.center[:2]), obstacle.radius)
         elif isinstance(obstacle, Box):

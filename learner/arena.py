@@ -159,7 +159,7 @@ class Arena:
     def in_bounds(self, points: np.ndarray) -> np.ndarray:
         """Boolean array: points (…, m) inside the bounds (closed)."""
         p = self._as_points(points)
-        return ((p >= self.bounds[:, 0]) & (p <= self.bounds[:, 1])).all(axis=-1)
+        return np.asarray(((p >= self.bounds[:, 0]) & (p <= self.bounds[:, 1])).all(axis=-1))
 
     def points_free(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Boolean array: points (…, m) inside the bounds and outside every (inflated) obstacle."""
@@ -174,7 +174,7 @@ class Arena:
             inside = (flat[:, None, :] >= self._box_lo[None] - margin) & (
                 flat[:, None, :] <= self._box_hi[None] + margin
             )
-            free &= ~inside.all(axis=2).any(axis=1)
+            free &= ~np.any(np.all(inside, axis=2), axis=1)
         if self._polygons:
             free &= ~self._points_in_polygons(flat, margin)
         return free.reshape(shape)
@@ -264,7 +264,7 @@ class Arena:
     def paths_free(self, paths: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Boolean (B,): every segment of each polyline in the batch (B, R, m) is free."""
         p = np.asarray(paths, dtype=float)
-        return self.segments_free(p[:, :-1], p[:, 1:], margin).all(axis=1)
+        return np.asarray(self.segments_free(p[:, :-1], p[:, 1:], margin).all(axis=1))
 
     def validate_endpoints(self, start: np.ndarray, goal: np.ndarray) -> None:
         """Raise ArenaFormatError if start or goal is outside the bounds or inside an obstacle."""

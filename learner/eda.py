@@ -113,8 +113,8 @@ def _as_demos(demos: object) -> list[Demonstration]:
 
 def default_arena(demos: Sequence[Demonstration]) -> Arena:
     """The built-in arena if every demo shares the same hint, else the padded bounding box."""
-    hints = [d.arena_bounds for d in demos]
-    if all(h is not None for h in hints) and all(np.array_equal(h, hints[0]) for h in hints):
+    hints = [d.arena_bounds for d in demos if d.arena_bounds is not None]
+    if len(hints) == len(demos) and all(np.array_equal(h, hints[0]) for h in hints):
         return Arena(hints[0], source=f"{demos[0].name} arena")
     return Arena.around(demos)
 

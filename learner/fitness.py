@@ -61,7 +61,7 @@ def fitness(
     points: int = 100,
 ) -> float:
     """Eq. 2: exp(−Distance); with a list of demonstrations, the mean fitness over them."""
-    demos = demo if isinstance(demo, (list, tuple)) else [demo]
+    demos: Sequence[DemoLike] = demo if isinstance(demo, (list, tuple)) else [demo]  # type: ignore[list-item]
     return float(np.mean([np.exp(-path_distance(path, d, weights, points)) for d in demos]))
 
 

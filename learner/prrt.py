@@ -227,6 +227,7 @@ def plan_paths(
             draws["z"] = rng.standard_normal((block, count, spec, m))
             draws["u"] = rng.random((block, count, spec))
             if use_bias:
+                assert bias_paths is not None
                 draws["pick"] = rng.random((block, count, spec)) < bias
                 draws["k"] = rng.integers(0, len(bias_paths), (block, count, spec))
                 draws["ahead"] = rng.integers(1, bias_window + 1, (block, count, spec))
@@ -238,6 +239,7 @@ def plan_paths(
         s = sigma[trees] if sigma_rule == "std" else np.sqrt(sigma[trees])
         q_rand = roots[1 - t_side] + s[..., None] * z
         if use_bias:
+            assert bias_paths is not None
             pick = draws["pick"][b] if every else draws["pick"][b][active]
             k = draws["k"][b] if every else draws["k"][b][active]
             ahead = draws["ahead"][b] if every else draws["ahead"][b][active]

@@ -101,6 +101,7 @@ def shortcut_batch(
         c = out[rows, j]
         ok = arena.segments_free(a, c, margin)
         if samples is not None and ok.any():
+            assert area is not None  # samples exist only with an area
             line = a[:, None, :] + (c - a)[:, None, :] * ts
             ok &= area.contains(line).all(axis=1)
         if not ok.any():
