@@ -1,9 +1,10 @@
 """Serve-mode soak of ``epuck-hil run --serve`` (not in CI): a job every ``--interval`` seconds
 via ``epuck-hil teach`` for ``--minutes``; samples RSS (``/proc/<pid>/status`` VmRSS) and open
 file descriptors (``/proc/<pid>/fd``) of the supervisor and both nodes after every job, prints
-them, and at the end asserts no growth beyond the stated bounds, stops the daemon with SIGINT and
-checks the one log of the serve session: finished (CRC-validated), every job's ``exec/result``
-in it with outcome ``reached``.
+them with the growth rate (least-squares slope, MB per hour), and at the end asserts no growth
+beyond the stated bounds, stops the daemon with SIGINT and checks the logs of the serve session
+(one file per job, chained by ``previous_log``/``next_log``): each finished (CRC-validated), each
+job's file holding its ``job/request`` and its ``exec/result`` with outcome ``reached``.
 
     .venv/bin/python benchmarks/soak.py                      # 30 minutes, a job every 30 s
     .venv/bin/python benchmarks/soak.py --minutes 2 --interval 20
@@ -27,10 +28,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from epuck_hil.bus import free_tcp_port  # noqa: E402
-from tests.helpers.daemon import node_pids, only_log, read_log  # noqa: E402
+from tests.helpers.daemon import node_pids, read_log, read_session  # noqa: E402
 
-RSS_GROWTH_KB = 20_000
-"""Allowed RSS growth per process from the first sample after job 1 to the last (20 MB)."""
+RSS_GROWTH_KB = 10_000
+"""Allowed RSS growth per process from the first sample after job 1 to the last (10 MB)."""
 FD_GROWTH = 5
 """Allowed growth of open file descriptors per process over the same span."""
 EDA = ("--generations", "3", "--population", "20", "--scale", "0.03")
@@ -49,6 +50,17 @@ def open_fds(pid: int) -> int:
     return len(os.listdir(f"/proc/{pid}/fd"))
 
 
+def slope_mb_per_h(times: list[float], rss_kb: list[int]) -> float:
+    """Least-squares slope of RSS over time, MB per hour (0 with fewer than 3 samples)."""
+    if len(times) < 3:
+        return 0.0
+    n = len(times)
+    mt, mr = sum(times) / n, sum(rss_kb) / n
+    var = sum((t - mt) ** 2 for t in times)
+    cov = sum((t - mt) * (r - mr) for t, r in zip(times, rss_kb, strict=True))
+    return cov / var / 1024 * 3600 if var > 0 else 0.0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the soak; 0 if every job reached the goal and nothing grew beyond its bound."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -62,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
                                "--log-dir", str(log_dir)], cwd=REPO, stdin=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     samples: list[dict[str, tuple[int, int]]] = []
+    times: list[float] = []
     outcomes: list[int] = []
     try:
         deadline = time.monotonic() + 30
@@ -80,6 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             outcomes.append(teach.returncode)
             sample = {name: (vm_rss_kb(pid), open_fds(pid)) for name, pid in pids.items()}
             samples.append(sample)
+            times.append(time.monotonic())
             took = time.monotonic() - started
             print(f"job {job:3d}: exit {teach.returncode}  {took:5.1f} s  " + "  ".join(
                 f"{n} {rss / 1024:6.1f} MB {fds:3d} fds" for n, (rss, fds) in sample.items()),
@@ -90,25 +104,36 @@ def main(argv: list[str] | None = None) -> int:
             server.send_signal(signal.SIGINT)
         code = server.wait(60)
     print(f"daemon exit code after SIGINT: {code}")
-    log = read_log(only_log(log_dir))
+    log = read_session(log_dir)  # every file finished, one chain
     results = log.values("epuck/epuck/exec/result")
     requests = log.values("epuck/epuck/job/request")
+    files = sorted(log_dir.glob("*.mcap"))
+    per_job_problems = []
+    for path in files:
+        one = read_log(path)
+        asked = one.values("epuck/epuck/job/request")
+        answered = one.values("epuck/epuck/exec/result")
+        if asked and ([r["job"] for r in answered] != [asked[0]["job"]] or len(asked) != 1):
+            per_job_problems.append(f"{path.name}: requests {len(asked)}, results {answered}")
     first, last = samples[min(1, len(samples) - 1)], samples[-1]
     problems = []
     for name in first:
         rss_growth = last[name][0] - first[name][0]
         fd_growth = last[name][1] - first[name][1]
+        slope = slope_mb_per_h(times[1:], [s[name][0] for s in samples[1:]])
         print(f"{name:10s} RSS {first[name][0] / 1024:6.1f} → {last[name][0] / 1024:6.1f} MB "
-              f"(+{rss_growth / 1024:.1f}, bound {RSS_GROWTH_KB / 1024:.0f})  fds "
-              f"{first[name][1]} → {last[name][1]} (+{fd_growth}, bound {FD_GROWTH})")
+              f"(+{rss_growth / 1024:.1f}, bound {RSS_GROWTH_KB / 1024:.0f}; slope "
+              f"{slope:+.1f} MB/h)  fds {first[name][1]} → {last[name][1]} (+{fd_growth}, "
+              f"bound {FD_GROWTH})")
         if rss_growth > RSS_GROWTH_KB:
             problems.append(f"{name}: RSS grew by {rss_growth} kB")
         if fd_growth > FD_GROWTH:
             problems.append(f"{name}: {fd_growth} more open fds")
     ids = {r["job"] for r in requests}
     done = {r["job"]: r["outcome"] for r in results}
-    print(f"log {log.path}: {len(log.messages)} messages, {len(requests)} jobs, "
-          f"{len(results)} results, summary exit code {log.summary()['exit_code']}")
+    print(f"logs {log_dir}: {len(files)} files, {len(log.messages)} messages, {len(requests)} "
+          f"jobs, {len(results)} results, summary exit code {log.summary()['exit_code']}")
+    problems += per_job_problems
     if ids != set(done) or any(o != "reached" for o in done.values()):
         problems.append(f"jobs without a reached result: {sorted(ids - set(done))} {done}")
     if any(outcomes) or code != 130:

@@ -11,6 +11,13 @@ Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` 
 ``kill -9`` loses at most the last ~0.1 s; :func:`epuck_hil.recover.recover` salvages such a file.
 A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
 (Zenoh callbacks run on their own threads); nothing is ever dropped.
+
+Splitting (serve mode): with ``split_jobs`` every ``job/request`` starts a new file (the request is
+the new file's first bus message), and with ``max_file_s`` a file older than that is closed and a
+new one started while no job is running. Each file is complete on its own: the run's metadata, the
+job's, the last ``link/status`` carried over, and ``previous_log``/``next_log`` names linking the
+files of one session. Besides giving every job its own log, this bounds memory: the MCAP writer
+keeps one chunk index (~0.6 KiB) per 0.1 s flush until the file is finished, ~20 MiB per hour.
 """
 
 from __future__ import annotations
@@ -81,6 +88,8 @@ class Recorder:
     Use :meth:`attach` to subscribe to a :class:`epuck_hil.bus.Bus`, or :meth:`record_message`
     directly (tests, replay). ``counts`` holds messages written per topic (``/viz/*`` included);
     ``malformed`` counts payloads that failed validation (recorded on a schema-less channel).
+    ``counts`` is per file; ``paths`` lists every file written, oldest first (see the module's
+    "Splitting" for ``split_jobs``, ``max_file_s``, ``path_factory`` and ``on_rotate``).
     """
 
     def __init__(
@@ -93,48 +102,44 @@ class Recorder:
         flush_interval: float = FLUSH_INTERVAL_S,
         compression: str = "zstd",
         clock_ns: Callable[[], int] = time.time_ns,
+        split_jobs: bool = False,
+        max_file_s: float | None = None,
+        path_factory: Callable[[], Path] | None = None,
+        on_rotate: Callable[[Path, Path], None] | None = None,
     ) -> None:
         messages.key(robot, "x")  # validates the robot name
+        if max_file_s is not None and max_file_s <= 0:
+            raise ValueError("max_file_s must be positive (or None: never split by age)")
         self.path = Path(path)
+        self.paths: list[Path] = []
         self.robot = robot
         self.counts: Counter[str] = Counter()
         self.malformed = 0
-        self._received: Counter[str] = Counter()  # per key, valid or not
+        self._received: Counter[str] = Counter()  # per key, valid or not, over all files
         self.metadata: dict[str, str] = {}
         self._clock_ns = clock_ns
         self._lock = threading.RLock()
         self._prefix = f"{messages.KEY_ROOT}/{robot}/"
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[tuple[str, str], int] = {}
-        self._sequences: Counter[int] = Counter()
         self._closed = False
         self._subscriptions: list[Any] = []
-        # scene state, in floor coordinates (metres, odometry frame)
-        self._demo_points: list[list[float]] | None = None
-        self._demo_from_supervisor = False
-        self._learned_raw: list[list[float]] | None = None
-        self._executed: list[list[float]] | None = None
-        self._scale: float | None = None
-        self._origin: list[float] | None = None
-        self._link_state: tuple[bool, str] | None = None
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        codec = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
-                 "none": CompressionType.NONE}[compression]
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=codec,
-                              enable_data_crcs=True)
-        self._writer.start(profile=PROFILE, library=f"epuck-hil/{epuck_hil.__version__}")
-        base = {
+        self._chunk_size = chunk_size
+        self._compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                             "none": CompressionType.NONE}[compression]
+        self._split_jobs = split_jobs
+        self._max_file_s = max_file_s
+        self._path_factory = path_factory or (lambda: default_log_path(self.path.parent, robot))
+        self._on_rotate = on_rotate
+        self._job_open: str | None = None  # the job in progress (between request and result)
+        self._latched: dict[str, bytes] = {}  # key -> last payload, repeated in each new file
+        self._base_metadata: dict[str, Any] = {
             "robot": robot,
             "epuck_hil_version": epuck_hil.__version__,
             "zenoh_version": package_version("eclipse-zenoh"),
             "mcap_version": package_version("mcap"),
             "python_version": platform.python_version(),
-            "started_utc": _dt.datetime.now(_dt.UTC).isoformat(),
         }
-        base.update({k: v for k, v in (metadata or {}).items() if v is not None})
-        self.add_metadata(base)
+        self._base_metadata.update({k: v for k, v in (metadata or {}).items() if v is not None})
+        self._open_file(self.path, {})
         self.flush()
         self._stop = threading.Event()
         self._flusher = threading.Thread(
@@ -143,6 +148,76 @@ class Recorder:
         self._flusher.start()
 
     # ------------------------------------------------------------------------------ lifecycle
+
+    def _open_file(self, path: Path, extra: Mapping[str, Any]) -> None:
+        """Start a new MCAP file at ``path`` with fresh per-file state (lock held or init)."""
+        self.path = path
+        self.paths.append(path)
+        self.counts = Counter()
+        self.metadata = {}
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._sequences: Counter[int] = Counter()
+        self._opened_mono = time.monotonic()
+        # scene state, in floor coordinates (metres, odometry frame)
+        self._demo_points: list[list[float]] | None = None
+        self._demo_from_supervisor = False
+        self._learned_raw: list[list[float]] | None = None
+        self._executed: list[list[float]] | None = None
+        self._scale: float | None = None
+        self._origin: list[float] | None = None
+        self._link_state: tuple[bool, str] | None = None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in _finish_file()
+        self._writer = Writer(self._file, chunk_size=self._chunk_size,
+                              compression=self._compression, enable_data_crcs=True)
+        self._writer.start(profile=PROFILE, library=f"epuck-hil/{epuck_hil.__version__}")
+        started = {"started_utc": _dt.datetime.now(_dt.UTC).isoformat()}
+        self.add_metadata({**self._base_metadata, **started, **extra})
+
+    def _finish_file(self) -> None:
+        """Summary, footer, fsync and close of the current file (lock held)."""
+        try:
+            self._writer.finish()
+            self._file.flush()
+            with contextlib.suppress(OSError):
+                os.fsync(self._file.fileno())
+        finally:
+            self._file.close()
+
+    def rotate(self, path: Path | None = None, metadata: Mapping[str, Any] | None = None) -> Path:
+        """Finish the current file and continue in a new one (``path_factory()`` by default).
+
+        The finished file gets ``next_log`` and the new one ``previous_log`` (file names), the
+        run's metadata plus ``metadata``, and the latched messages (the last ``link/status``).
+        Returns the new file's path. Messages arriving meanwhile wait for the lock; none is lost.
+        """
+        with self._lock:
+            if self._closed:
+                raise ValueError("the recorder is closed")
+            old = self.path
+            new = Path(path) if path is not None else self._path_factory()
+            if new in self.paths:
+                raise ValueError(f"{new}: already written by this recorder")
+            self.add_metadata({"next_log": new.name})
+            self._finish_file()
+            self._open_file(new, {"previous_log": old.name, **(metadata or {})})
+            now = self._clock_ns()
+            for key, data in self._latched.items():
+                self._record_locked(key, data, now)
+        if self._on_rotate is not None:
+            self._on_rotate(old, new)
+        return new
+
+    def _maybe_split_by_age(self) -> None:
+        """Start a new file when the current one is older than ``max_file_s`` and no job runs."""
+        if self._max_file_s is None:
+            return
+        with self._lock:
+            due = (not self._closed and self._job_open is None
+                   and time.monotonic() - self._opened_mono >= self._max_file_s)
+        if due:
+            self.rotate()
 
     def __enter__(self) -> Recorder:
         return self
@@ -207,6 +282,7 @@ class Recorder:
         while not self._stop.wait(interval):
             try:
                 self.flush()
+                self._maybe_split_by_age()
             except Exception:  # the file may be gone; keep the daemon alive, say so once
                 log.exception("periodic MCAP flush failed")
                 return
@@ -224,13 +300,7 @@ class Recorder:
             if self._closed:
                 return
             self._closed = True
-            try:
-                self._writer.finish()
-                self._file.flush()
-                with contextlib.suppress(OSError):
-                    os.fsync(self._file.fileno())
-            finally:
-                self._file.close()
+            self._finish_file()
 
     # ------------------------------------------------------------------------------ metadata
 
@@ -301,39 +371,64 @@ class Recorder:
         log_time = self._clock_ns() if log_time_ns is None else int(log_time_ns)
         if not key.startswith(self._prefix):
             key = messages.key(self.robot, key)
-        suffix = key[len(self._prefix):]
-        cls = messages.KEYS.get(suffix)
-        msg: Any = None
-        problem: str | None = None
-        if cls is not None:
-            try:
-                msg = messages.decode(cls, data)
-            except MessageError as err:
-                problem = str(err)
+        rotated: tuple[Path, Path] | None = None
         with self._lock:
             self._received[key] += 1
             if self._closed:
                 return
-            if cls is None:
-                kind = "unknown"
-                try:
-                    messages.parse_json(data)
-                except Exception:
-                    kind = "malformed"
-                self._write(key, kind, data, log_time, log_time)
-                return
-            if msg is None:
-                self.malformed += 1
-                self._write(key, "malformed", data, log_time, log_time)
-                text = f"malformed message on {key}: {problem}"
-                self._write_viz(foxglove.LOG_TOPIC,
-                                foxglove.log_entry(log_time, foxglove.WARNING, text, "recorder"),
-                                log_time, log_time)
-                return
-            t_ns = messages.publish_time_ns(msg)
-            publish_time = t_ns if t_ns is not None and t_ns >= 0 else log_time
-            self._write(key, messages.schema_name(cls), data, log_time, publish_time)
-            self._derive(msg, log_time, publish_time)
+            rotated = self._record_locked(key, data, log_time)
+        if rotated is not None and self._on_rotate is not None:
+            self._on_rotate(*rotated)
+
+    def _record_locked(self, key: str, data: bytes, log_time: int) -> tuple[Path, Path] | None:
+        """Record one payload (lock held); returns (old, new) when a job request began a file."""
+        suffix = key[len(self._prefix):]
+        cls = messages.KEYS.get(suffix)
+        rotated: tuple[Path, Path] | None = None
+        if cls is None:
+            kind = "unknown"
+            try:
+                messages.parse_json(data)
+            except Exception:
+                kind = "malformed"
+            self._write(key, kind, data, log_time, log_time)
+            return None
+        try:
+            msg: Any = messages.decode(cls, data)
+        except MessageError as err:
+            self.malformed += 1
+            self._write(key, "malformed", data, log_time, log_time)
+            text = f"malformed message on {key}: {err}"
+            self._write_viz(foxglove.LOG_TOPIC,
+                            foxglove.log_entry(log_time, foxglove.WARNING, text, "recorder"),
+                            log_time, log_time)
+            return None
+        if isinstance(msg, messages.JobRequest):
+            if self._split_jobs:
+                rotated = self._split_for_job(log_time)
+            self._job_open = msg.job
+        elif isinstance(msg, messages.ExecResult) and msg.job == self._job_open:
+            self._job_open = None
+        elif isinstance(msg, messages.LinkStatus):
+            self._latched[key] = bytes(data)
+        t_ns = messages.publish_time_ns(msg)
+        publish_time = t_ns if t_ns is not None and t_ns >= 0 else log_time
+        self._write(key, messages.schema_name(cls), data, log_time, publish_time)
+        self._derive(msg, log_time, publish_time)
+        return rotated
+
+    def _split_for_job(self, log_time: int) -> tuple[Path, Path]:
+        """Finish the current file and open the next one for a job request (lock held)."""
+        old = self.path
+        new = self._path_factory()
+        if new in self.paths:
+            raise ValueError(f"{new}: already written by this recorder")
+        self.add_metadata({"next_log": new.name})
+        self._finish_file()
+        self._open_file(new, {"previous_log": old.name})
+        for latched_key, latched in self._latched.items():
+            self._record_locked(latched_key, latched, log_time)
+        return old, new
 
     def _derive(self, msg: Any, log_time: int, publish_time: int) -> None:
         """Foxglove messages and metadata derived from one recorded message (lock held)."""
@@ -359,8 +454,9 @@ class Recorder:
                                 foxglove.log_entry(msg.t_ns, level, text, "link"),
                                 log_time, publish_time)
         elif isinstance(msg, messages.JobRequest):
-            self._fill_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed,
-                                 "mode": msg.mode, "scale": msg.scale})
+            # the job's own values win over the daemon's defaults (serve mode: one file per job)
+            self.add_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed,
+                               "mode": msg.mode, "scale": msg.scale})
             if self._scale is None:
                 self._scale = msg.scale
             if not self._demo_from_supervisor:

@@ -18,6 +18,7 @@ import threading
 import time
 import tomllib
 import uuid
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,21 @@ DEFAULT_SERVE_ENDPOINT = "tcp/127.0.0.1:7447"
 BUILTIN_SCALE_M = 0.05
 """Metres per unit for the built-in patterns (the sine is 31 cm long on the floor)."""
 
+LOG_SPLIT_S = 1800.0
+"""A log file older than this is finished and a new one started, as soon as no job is running
+(serve mode also starts a new file for every job)."""
+
+MAX_KEPT = 64
+"""Results and faults the supervisor keeps in memory (serve mode sees any number of jobs)."""
+
+
+def _keep(table: OrderedDict[str, Any], key: str, value: Any) -> None:
+    """Insert ``key`` as the newest entry and drop the oldest beyond :data:`MAX_KEPT`."""
+    table[key] = value
+    table.move_to_end(key)
+    while len(table) > MAX_KEPT:
+        table.popitem(last=False)
+
 
 @dataclass
 class RunConfig:
@@ -62,6 +78,7 @@ class RunConfig:
     listen: str | None = None
     zenoh_config: str | None = None
     startup_timeout_s: float = 30.0
+    log_split_s: float | None = LOG_SPLIT_S
     quiet: bool = False
 
 
@@ -177,11 +194,14 @@ class Supervisor:
         self.signal_received: int | None = None
         self._lock = threading.Lock()
         self._alive: dict[str, bool] = {}
-        self._results: dict[str, ExecResult] = {}
-        self._learned: dict[str, LearnerResult] = {}
+        # bounded: a serve-mode daemon sees any number of jobs and faults
+        self._results: OrderedDict[str, ExecResult] = OrderedDict()
+        self._learned: OrderedDict[str, LearnerResult] = OrderedDict()
         self._status: LinkStatus | None = None
-        self._faults: list[Fault] = []
+        self._faults: deque[Fault] = deque(maxlen=MAX_KEPT)
+        self._fault_count = 0
         self.log_path: Path | None = None
+        self.log_paths: list[Path] = []
         self.nodes: dict[str, NodeProcess] = {}
         self.summary: dict[str, Any] = {}
         self._estopped = False
@@ -195,11 +215,11 @@ class Supervisor:
 
     def _on_exec(self, msg: ExecResult) -> None:
         with self._lock:
-            self._results[msg.job] = msg
+            _keep(self._results, msg.job, msg)
 
     def _on_learned(self, msg: LearnerResult) -> None:
         with self._lock:
-            self._learned[msg.job] = msg
+            _keep(self._learned, msg.job, msg)
         if not self.config.quiet:
             self.out(f"learned: fitness {msg.fitness:.3f} after {msg.generations} generations")
 
@@ -219,6 +239,7 @@ class Supervisor:
     def _on_fault(self, msg: Fault) -> None:
         with self._lock:
             self._faults.append(msg)
+            self._fault_count += 1
             finished = bool(self._results) and self.config.demos != []
         # a job-mode learner leaves once its job is done: the link stopping the robot then is
         # the safety rule doing its job, not news (it is still in the log)
@@ -226,6 +247,13 @@ class Supervisor:
             return
         if not self.config.quiet:
             self.out(f"fault from {msg.source}: {msg.kind}: {msg.detail}")
+
+    def _on_rotate(self, old: Path, new: Path) -> None:
+        with self._lock:
+            self.log_path = new
+            self.log_paths.append(new)
+        if not self.config.quiet:
+            self.out(f"epuck-hil run: log {old} finished; recording to {new}")
 
     def _on_signal(self, signum: int, frame: Any) -> None:
         self.signal_received = signum
@@ -401,7 +429,11 @@ class Supervisor:
         if job is not None:
             metadata.update(job=job.request.job, demonstrations=c.demos,
                             parameters=job.request.parameters, scale=job.request.scale)
-        recorder = Recorder(self.log_path, c.robot, metadata)
+        split = c.log_split_s if c.log_split_s and c.log_split_s > 0 else None
+        recorder = Recorder(self.log_path, c.robot, metadata, split_jobs=job is None,
+                            max_file_s=split, on_rotate=self._on_rotate,
+                            path_factory=lambda: default_log_path(c.log_dir, c.robot))
+        self.log_paths = [self.log_path]
         code = exitcodes.JOB_FAILED
         try:
             recorder.attach(bus)
@@ -458,17 +490,18 @@ class Supervisor:
         with self._lock:
             result = self._results.get(job.request.job) if job else None
             learned = self._learned.get(job.request.job) if job else None
-            faults = list(self._faults)
+            faults = self._fault_count
         self.summary = {
             "exit_code": code,
             "log": str(self.log_path),
+            "logs": [str(p) for p in self.log_paths],
             "learned_fitness": learned.fitness if learned else None,
             "executed_fitness": result.fitness if result else None,
             "final_error_m": result.final_error_m if result else None,
             "outcome": result.outcome if result else None,
             "node_exit_codes": exit_codes,
             "node_reports": reports,
-            "faults": len(faults),
+            "faults": faults,
             "recorded": dict(recorder.counts),
         }
         recorder.add_metadata({"summary": self.summary})

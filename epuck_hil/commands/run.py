@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from epuck_hil.commands import _common
 
@@ -41,6 +42,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     add_learner_options(parser)
     _common.add_robot(parser)
     parser.add_argument("--log-dir", default="logs", help="folder for the MCAP log (default logs/)")
+    parser.add_argument("--log-split-minutes", type=_minutes, default=30.0, metavar="MIN",
+                        help="start a new log file when the current one is older than this and "
+                             "no job is running (default 30; 0 = never); serve mode also starts "
+                             "one per job")
     parser.add_argument("--scale", type=float, default=None, metavar="M",
                         help="metres per demonstration unit on the floor (default 0.05)")
     parser.add_argument("--serve", action="store_true",
@@ -54,6 +59,17 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     parser.set_defaults(func=run)
 
 
+def _minutes(text: str) -> float:
+    """A finite, non-negative number of minutes (argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected minutes >= 0, not {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the supervisor."""
     from epuck_hil.supervisor import RunConfig, Supervisor
@@ -65,5 +81,6 @@ def run(args: argparse.Namespace) -> int:
         parameters=learner_parameters(args), rate_hz=args.rate,
         command_timeout_s=args.command_timeout, max_speed=args.max_speed,
         reconnect_budget_s=args.reconnect_budget, listen=args.listen,
-        zenoh_config=args.zenoh_config, quiet=args.quiet)
+        zenoh_config=args.zenoh_config, quiet=args.quiet,
+        log_split_s=args.log_split_minutes * 60.0 if args.log_split_minutes > 0 else None)
     return Supervisor(config).run()

@@ -408,7 +408,8 @@ def test_missing_port_exits_3(tracker: ProcessTracker, tmp_path: Path) -> None:
 
 
 def test_serve_mode_teach_and_sigint(tracker: ProcessTracker, tmp_path: Path) -> None:
-    """``run --serve`` + ``teach`` completes a job (exit 0); SIGINT then exits 130, log finished."""
+    """``run --serve`` + ``teach`` completes a job (exit 0) in a log of its own; SIGINT then exits
+    130 with every log finished."""
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     server = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
                                           str(tmp_path / "logs")))
@@ -428,11 +429,21 @@ def test_serve_mode_teach_and_sigint(tracker: ProcessTracker, tmp_path: Path) ->
     server.popen.send_signal(signal.SIGINT)
     assert server.wait(30.0) == 130, server.stderr
     assert wait_for(lambda: not any(alive(p) for p in roles.values()), 5.0)
-    log = read_log(only_log(tmp_path / "logs"))
-    result = log.values(topic("exec/result"))
+    # one file for the start-up, one for the job (each finished on its own, linked by name)
+    start, job_log = (read_log(p) for p in sorted((tmp_path / "logs").glob("*.mcap")))
+    assert not start.values(topic("job/request")) and start.values(topic("link/status"))
+    assert start.metadata["next_log"] == job_log.path.name
+    assert job_log.metadata["previous_log"] == start.path.name
+    (request,) = job_log.values(topic("job/request"))
+    assert job_log.metadata["job"] == request["job"]
+    assert job_log.values(topic("link/status")), "the link state is carried into the job's log"
+    result = job_log.values(topic("exec/result"))
     assert len(result) == 1 and result[0]["outcome"] == "reached", result
     assert result[0]["fitness"] >= 0.9
-    assert log.summary()["exit_code"] == 130
+    summary = job_log.summary()
+    assert summary["exit_code"] == 130
+    assert summary["logs"] == [str(start.path), str(job_log.path)]
+    assert f"recording to {job_log.path}" in server.stderr
 
 
 def test_every_command_has_help(capsys: pytest.CaptureFixture[str]) -> None:

@@ -296,3 +296,118 @@ def test_sigkill_loses_at_most_a_quarter_second(tmp_path: Path) -> None:
     print(f"kill -9 lost the last {loss_s:.3f} s ({len(seqs)} messages kept)")
     assert 0 <= loss_s <= 0.25, f"lost the last {loss_s:.3f} s"
     assert len(seqs) >= 1000
+
+
+# ------------------------------------------------------------------------------ splitting
+
+
+def _metadata_of(path: Path) -> dict[str, str]:
+    merged: dict[str, str] = {}
+    for record in read_all(path)[2]:
+        merged.update(record.metadata)
+    return merged
+
+
+def _topics(path: Path) -> list[str]:
+    return [channel.topic for _, channel, _ in sorted(read_all(path)[0],
+                                                      key=lambda r: r[2].log_time)]
+
+
+def test_split_jobs_gives_every_job_its_own_complete_file(tmp_path: Path) -> None:
+    """Serve mode: each job request starts a file holding that job (and the latched link state)."""
+    names = iter(tmp_path / f"{i}.mcap" for i in range(1, 10))
+    rotations: list[tuple[Path, Path]] = []
+    robot = "epuck"
+    clock = iter(range(1_800_000_000_000_000_000, 1_900_000_000_000_000_000, 1_000_000))
+    with Recorder(tmp_path / "0.mcap", robot, {"command": "run", "seed": 0}, split_jobs=True,
+                  path_factory=lambda: next(names),
+                  on_rotate=lambda a, b: rotations.append((a, b)),
+                  clock_ns=lambda: next(clock)) as rec:
+        rec.record_message(m.key(robot, "link/status"), m.encode(SAMPLES["link/status"]))
+        for job in ("job-a", "job-b"):
+            request = dataclasses.replace(SAMPLES["job/request"], job=job, seed=42)
+            rec.record_message(m.key(robot, "job/request"), m.encode(request))
+            for i in range(3):
+                rec.record_message(m.key(robot, "cmd/wheels"),
+                                   m.encode(m.WheelCommand(t_ns=i, seq=i, left=i, right=i)))
+            result = dataclasses.replace(SAMPLES["exec/result"], job=job)
+            rec.record_message(m.key(robot, "exec/result"), m.encode(result))
+        paths = list(rec.paths)
+    assert paths == [tmp_path / "0.mcap", tmp_path / "1.mcap", tmp_path / "2.mcap"]
+    assert rotations == [(paths[0], paths[1]), (paths[1], paths[2])]
+    key = f"epuck/{robot}/"
+    assert _topics(paths[0]) == [key + "link/status", "/viz/log"]
+    for path, job in zip(paths[1:], ("job-a", "job-b"), strict=True):
+        topics = _topics(path)  # every file is finished (summary, CRCs) and stands alone
+        assert topics[0] == key + "link/status", "the link state is carried into each file"
+        assert topics.count(key + "job/request") == 1 and topics.count(key + "exec/result") == 1
+        assert topics.count(key + "cmd/wheels") == 3
+        meta = _metadata_of(path)
+        assert meta["job"] == job and meta["seed"] == "42", "the job's values win"
+        assert meta["previous_log"] == paths[paths.index(path) - 1].name
+        assert meta["command"] == "run" and meta["robot"] == robot
+    assert _metadata_of(paths[0])["next_log"] == "1.mcap"
+    assert "next_log" not in _metadata_of(paths[2])
+
+
+def test_split_by_age_waits_for_the_running_job(tmp_path: Path) -> None:
+    """A file older than max_file_s is split only between jobs, never in the middle of one."""
+    names = iter(tmp_path / f"{i}.mcap" for i in range(1, 10))
+    with Recorder(tmp_path / "0.mcap", "epuck", max_file_s=0.3, flush_interval=0.05,
+                  path_factory=lambda: next(names)) as rec:
+        rec.record_message("job/request", m.encode(SAMPLES["job/request"]))
+        time.sleep(0.8)
+        assert rec.paths == [tmp_path / "0.mcap"], "split while a job was running"
+        rec.record_message("exec/result", m.encode(SAMPLES["exec/result"]))  # same job id
+        deadline = time.monotonic() + 10.0
+        while len(rec.paths) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert len(rec.paths) >= 2, "no split after the job ended"
+        rec.record_message("cmd/wheels", m.encode(m.WheelCommand(t_ns=1, seq=1, left=1, right=1)))
+        paths = list(rec.paths)
+    first = _topics(paths[0])
+    assert "epuck/epuck/job/request" in first and "epuck/epuck/exec/result" in first
+    assert "epuck/epuck/cmd/wheels" in _topics(paths[-1])
+    for path in paths:
+        read_all(path)  # finished and CRC-valid
+
+
+def test_split_under_concurrent_writers_loses_nothing(tmp_path: Path) -> None:
+    """Messages from other threads during a split wait for it: the files together hold all."""
+    names = iter(tmp_path / f"{i}.mcap" for i in range(1, 100))
+    per_thread = 400
+
+    def writer(rec: Recorder, tid: int) -> None:
+        for i in range(per_thread):
+            rec.record_message("cmd/wheels", m.encode(m.WheelCommand(t_ns=i, seq=i, left=tid,
+                                                                     right=i)))
+
+    with Recorder(tmp_path / "0.mcap", "epuck", split_jobs=True,
+                  path_factory=lambda: next(names)) as rec:
+        threads = [threading.Thread(target=writer, args=(rec, t)) for t in range(3)]
+        for t in threads:
+            t.start()
+        for j in range(10):
+            job = dataclasses.replace(SAMPLES["job/request"], job=f"j{j}")
+            rec.record_message("job/request", m.encode(job))
+            time.sleep(0.005)
+        for t in threads:
+            t.join()
+        paths = list(rec.paths)
+    assert len(paths) == 11
+    seen: Counter[tuple[float, float]] = Counter()
+    for path in paths:
+        for _, channel, message in read_all(path)[0]:
+            if channel.topic.endswith("cmd/wheels"):
+                body = json.loads(message.data)
+                seen[(body["left"], body["right"])] += 1
+    assert sum(seen.values()) == 3 * per_thread and max(seen.values()) == 1
+
+
+def test_rotate_refuses_a_path_already_written(tmp_path: Path) -> None:
+    with Recorder(tmp_path / "a.mcap", "epuck") as rec:
+        with pytest.raises(ValueError, match="already written"):
+            rec.rotate(tmp_path / "a.mcap")
+        assert rec.rotate(tmp_path / "b.mcap") == tmp_path / "b.mcap"
+    assert [p.name for p in rec.paths] == ["a.mcap", "b.mcap"]
+    assert _metadata_of(tmp_path / "a.mcap")["next_log"] == "b.mcap"

@@ -27,7 +27,7 @@ from epuck_hil.messages import Fault, JobRequest, WheelCommand
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.link import EpuckLink, Transaction
 from tests.faults.conftest import Hub, wait_until
-from tests.helpers.daemon import ProcessTracker, epuck_hil_argv, node_pids, only_log, read_log
+from tests.helpers.daemon import ProcessTracker, epuck_hil_argv, node_pids, read_session
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -307,7 +307,7 @@ def test_serving_daemon_survives_bad_job_requests(serving: Serving) -> None:
         assert len(node_pids(serving.proc.pid)) == 2
     serving.proc.popen.send_signal(signal.SIGINT)
     assert serving.proc.wait(40.0) == 130, serving.proc.stderr
-    log = read_log(only_log(serving.log_dir))
+    log = read_session(serving.log_dir)  # one file per valid job request, chained
     learner = log.summary()["node_reports"]["learner"]
     assert learner["malformed"] == len(BAD_JOB_PAYLOADS), learner
     assert learner["outcomes"] == ["failed"] * len(BAD_JOBS), learner

@@ -8,6 +8,7 @@ Everything here is for the end-to-end tests of ``epuck-hil run``: processes are 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -319,6 +320,20 @@ def read_log(path: str | os.PathLike[str]) -> LogContents:
         for record in reader.iter_metadata():
             metadata.update(record.metadata)
     return LogContents(Path(path), msgs, metadata, channels)
+
+
+def read_session(directory: str | os.PathLike[str]) -> LogContents:
+    """Every log of one daemon session in ``directory`` (a serve-mode daemon starts a file per
+    job), checked to be one chain (``previous_log``/``next_log``) and merged: messages in order,
+    the last file's metadata (it holds the summary), the union of the channels."""
+    logs = [read_log(p) for p in sorted(Path(directory).glob("*.mcap"))]
+    assert logs, f"no log in {directory}"
+    for before, after in itertools.pairwise(logs):
+        assert before.metadata.get("next_log") == after.path.name, (before.path, after.path)
+        assert after.metadata.get("previous_log") == before.path.name, (before.path, after.path)
+    messages = [m for log in logs for m in log.messages]
+    channels = set().union(*(log.channels for log in logs))
+    return LogContents(logs[-1].path, messages, logs[-1].metadata, channels)
 
 
 def only_log(directory: str | os.PathLike[str]) -> Path:
