@@ -108,11 +108,16 @@ def summarise(log: RunLog) -> dict[str, Any]:
             for f in faults[:MAX_FAULTS_SHOWN]
         ],
         "malformed": sum(ch.count for ch in log.channels if ch.malformed),
+        "previous_log": meta.get("previous_log"),
+        "next_log": meta.get("next_log"),
     }
 
 
 def _text(info: dict[str, Any]) -> str:
     lines = [f"log        {info['path']}"]
+    if info.get("previous_log") or info.get("next_log"):
+        lines.append(f"session    previous {info.get('previous_log') or '-'}   "
+                     f"next {info.get('next_log') or '-'}")
     if info["complete"]:
         lines.append("status     complete (finished summary)")
     else:

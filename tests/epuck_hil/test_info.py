@@ -83,3 +83,17 @@ def test_info_help(capsys: pytest.CaptureFixture[str]) -> None:
         cli.main(["info", "--help"])
     assert exit_info.value.code == 0
     assert "--json" in capsys.readouterr().out
+
+
+def test_info_names_the_neighbouring_files_of_a_split_session(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from epuck_hil.recorder import Recorder
+
+    with Recorder(tmp_path / "a.mcap", "epuck") as rec:
+        rec.rotate(tmp_path / "b.mcap")
+        rec.rotate(tmp_path / "c.mcap")
+    middle = _info_json(tmp_path / "b.mcap", capsys)
+    assert (middle["previous_log"], middle["next_log"]) == ("a.mcap", "c.mcap")
+    assert cli.main(["info", str(tmp_path / "a.mcap")]) == 0
+    assert "session    previous -   next b.mcap" in capsys.readouterr().out
+    assert _info_json(tmp_path / "c.mcap", capsys)["next_log"] is None
