@@ -9,6 +9,7 @@ the robot), finishes the log and returns the job's exit code.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import signal
@@ -214,12 +215,12 @@ class Supervisor:
             self._alive[name] = alive
 
     def _on_exec(self, msg: ExecResult) -> None:
-        with self._lock:
-            _keep(self._results, msg.job, msg)
+        with self._lock:  # the outcome and figures only: a serve-mode daemon sees many jobs
+            _keep(self._results, msg.job, dataclasses.replace(msg, executed_path=[]))
 
     def _on_learned(self, msg: LearnerResult) -> None:
         with self._lock:
-            _keep(self._learned, msg.job, msg)
+            _keep(self._learned, msg.job, dataclasses.replace(msg, path=[]))
         if not self.config.quiet:
             self.out(f"learned: fitness {msg.fitness:.3f} after {msg.generations} generations")
 
