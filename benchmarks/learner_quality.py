@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import time
 
 import numpy as np
@@ -67,12 +68,19 @@ def run_one(job: tuple[str, int]) -> dict[str, float]:
     }
 
 
+def load_average() -> str:
+    """The 1/5/15-minute load averages and the CPU count (the machine is shared)."""
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} CPUs"
+
+
 def timing() -> None:
     """Time per generation (wall and CPU, medians) and population generation alone."""
     from learner.area import DistributionArea, Grid
     from learner.demos import resample_arc_length
     from learner.eda import generate_paths
 
+    print(load_average())
     sine = builtin_demo("sine")
     for mode in ("paper", "improved"):
         wall, cpu = [], []
@@ -102,6 +110,7 @@ def timing() -> None:
             f"population of {len(paths)} smoothed PRRT-Connect paths, {label}: "
             f"{np.median(times):6.1f} ms (median of 5)"
         )
+    print(load_average())
 
 
 def main() -> None:
@@ -125,7 +134,7 @@ def main() -> None:
         by_case[c].append(r)
     print(
         f"{args.seeds} seeds per case, medians; {time.perf_counter() - t0:.0f} s total, "
-        f"{args.workers} workers"
+        f"{args.workers} workers; {load_average()}"
     )
     head = (
         f"{'case':22s} {'best':>6s} {'sel':>6s} {'pop':>6s} {'dist':>7s} {'norm%':>6s} "

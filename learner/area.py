@@ -50,6 +50,13 @@ class Grid:
         self._strides = np.array(
             [int(np.prod(self.shape[k + 1 :])) for k in range(len(self.shape))]
         )
+        # The padded layout has one more cell per axis (a point exactly on the upper bound can
+        # fall just past the grid): the planner's per-cell tables use it.
+        self.padded_shape = tuple(n + 1 for n in self.shape)
+        self.padded_strides = np.array(
+            [int(np.prod(self.padded_shape[k + 1 :])) for k in range(len(self.shape))],
+            dtype=np.int64,
+        )
 
     def flat_index(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flat cell index, inside-grid mask) of points (…, m); outside points get index 0."""
@@ -71,32 +78,95 @@ class Grid:
 
     def rasterise(self, paths: np.ndarray) -> np.ndarray:
         """Boolean grid with every cell touched by the polylines (B, R, m)."""
-        p = np.asarray(paths, dtype=float)
-        seg = np.sqrt((np.diff(p, axis=1) ** 2).sum(axis=2))
-        sub = max(int(np.ceil(seg.max() / (0.5 * self.cell))) if seg.size else 1, 1)
-        t = (np.arange(sub) / sub)[None, None, :, None]
-        dense = (p[:, :-1, None, :] * (1.0 - t) + p[:, 1:, None, :] * t).reshape(-1, p.shape[2])
-        dense = np.concatenate((dense, p[:, -1]))
-        idx, inside = self.index(dense)
-        mask = np.zeros(self.shape, dtype=bool)
-        mask[tuple(i[inside] for i in idx)] = True
-        return mask
+        c = np.ascontiguousarray(np.asarray(paths, dtype=float).transpose(2, 0, 1))  # (m, B, R)
+        m = c.shape[0]
+        d = np.diff(c, axis=2)
+        seg2 = d[0] * d[0]
+        for k in range(1, m):
+            seg2 += d[k] * d[k]
+        longest = float(np.sqrt(seg2.max())) if seg2.size else 0.0
+        sub = max(int(np.ceil(longest / (0.5 * self.cell))) if seg2.size else 1, 1)
+        t = np.arange(sub) / sub
+        mask = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        inside = None
+        flat = None
+        for k in range(m):
+            # Each segment sampled at sub points (its end is the next segment's start), then the
+            # last point of each path.
+            dense = (c[k, :, :-1, None] + d[k, :, :, None] * t).reshape(-1)
+            dense = np.concatenate((dense, c[k, :, -1]))
+            ij = np.floor((dense - self.origin[k]) * self._inv).astype(np.int64)
+            ok = (ij >= 0) & (ij < self.shape[k])
+            inside = ok if inside is None else inside & ok
+            flat = ij * self._strides[k] if flat is None else flat + ij * self._strides[k]
+        assert flat is not None and inside is not None
+        mask[flat[inside]] = True
+        return mask.reshape(self.shape)
+
+    def fill(self, raw: np.ndarray) -> np.ndarray:
+        """``scipy.ndimage.binary_fill_holes`` of a 2-D mask: the background regions that do not
+        touch the grid's border (4-connected) join it. Labelling once, within the mask's bounding
+        box and a cell around it, is cheaper than scipy's iterated dilation; the result is the
+        same."""
+        box = self.window(raw, 0.0)
+        if box is None:
+            return raw.copy()
+        labels, n = ndimage.label(~raw[box])
+        out = raw.copy()
+        if n == 0:
+            return out
+        outer = np.zeros(n + 1, dtype=bool)
+        for edge in (labels[0], labels[-1], labels[:, 0], labels[:, -1]):
+            outer[edge] = True
+        hole = ~outer
+        hole[0] = False  # label 0 is the mask itself
+        out[box] |= hole[labels]
+        return out
+
+    def window(self, mask: np.ndarray, margin: float) -> tuple[slice, ...] | None:
+        """Index window of the cells within ``margin`` units (and a cell more) of the bounding box
+        of ``mask``; None if the mask is empty."""
+        if not mask.any():
+            return None
+        pad = int(np.ceil(margin / self.cell)) + 1 if np.isfinite(margin) else max(self.shape)
+        box = []
+        for k in range(mask.ndim):
+            axes = tuple(j for j in range(mask.ndim) if j != k)
+            hit = np.flatnonzero(mask.any(axis=axes))
+            box.append(slice(max(int(hit[0]) - pad, 0), min(int(hit[-1]) + 1 + pad, mask.shape[k])))
+        return tuple(box)
 
 
 class DistributionArea:
-    """A grid mask of the distribution area with the distance field (impedance) outside it."""
+    """A grid mask of the distribution area with the distance field (impedance) outside it.
+
+    The distance field is computed when first needed; an area built with a ``reach`` (see
+    :meth:`from_paths`) already knows it exactly within a window around the area, which is all
+    the planner's mutation test needs.
+    """
 
     def __init__(self, grid: Grid, mask: np.ndarray, distance: np.ndarray | None = None) -> None:
         self.grid = grid
         self.mask = mask
-        if distance is not None:
-            self.distance = distance
-        elif mask.any():
-            self.distance = ndimage.distance_transform_edt(~mask) * grid.cell
-        else:
-            self.distance = np.full(mask.shape, np.inf)
+        self._distance = distance
+        self._dilated_from: tuple[np.ndarray, float] | None = None  # (raw, dilation), no obstacle
+        self._near: tuple[tuple[slice, ...], np.ndarray, float] | None = None
         self._flat_mask = self.mask.ravel()
-        self._flat_distance = self.distance.ravel()
+        self._thresholds: dict[tuple[float, float], np.ndarray] = {}
+
+    @property
+    def distance(self) -> np.ndarray:
+        """Distance (units) from each cell to the area, 0 inside (the impedance field)."""
+        if self._distance is None:
+            if self._dilated_from is not None:
+                raw, dilation = self._dilated_from
+                to_raw = ndimage.distance_transform_edt(~raw) * self.grid.cell
+                self._distance = np.maximum(to_raw - dilation, 0.0) * ~self.mask
+            elif self.mask.any():
+                self._distance = ndimage.distance_transform_edt(~self.mask) * self.grid.cell
+            else:
+                self._distance = np.full(self.mask.shape, np.inf)
+        return self._distance
 
     @classmethod
     def everywhere(cls, grid: Grid) -> DistributionArea:
@@ -111,20 +181,80 @@ class DistributionArea:
         *,
         dilation: float,
         envelope: str = "filled",
+        reach: float | None = None,
     ) -> DistributionArea:
-        """The area of the selected paths (B, R, m): rasterise, fill, dilate, intersect free."""
+        """The area of the selected paths (B, R, m): rasterise, fill, dilate, intersect free.
+
+        ``reach``: the largest impedance the planner will care about (beyond ℓ·ln(1/P_m) no
+        mutation is ever accepted); the distance transform then runs on a window around the
+        paths only, and the full field is computed if and when :attr:`distance` is read.
+        """
         raw = grid.rasterise(paths)
         if envelope == "filled" and raw.ndim == 2:
-            raw = ndimage.binary_fill_holes(raw)
+            raw = grid.fill(raw)
         if dilation <= 0 or not raw.any():
             return cls(grid, raw & grid.free)
-        to_raw = ndimage.distance_transform_edt(~raw) * grid.cell
-        mask = (to_raw <= dilation) & grid.free
-        if grid.free.all():
-            # No obstacle: the distance to a set dilated by r is the distance to the set minus r,
-            # which saves the second distance transform.
-            return cls(grid, mask, np.maximum(to_raw - dilation, 0.0) * ~mask)
-        return cls(grid, mask)
+        free = grid.free
+        # No obstacle: the distance to a set dilated by r is the distance to the set minus r,
+        # which saves the second distance transform.
+        no_obstacle = bool(free.all())
+        box = grid.window(raw, dilation + reach) if reach is not None else None
+        if box is None or np.prod([b.stop - b.start for b in box]) > 0.8 * raw.size:
+            to_raw = ndimage.distance_transform_edt(~raw) * grid.cell
+            mask = (to_raw <= dilation) & free
+            if no_obstacle:
+                return cls(grid, mask, np.maximum(to_raw - dilation, 0.0) * ~mask)
+            return cls(grid, mask)
+        # Within the window the transform is exact (every cell of the paths is in it); outside it
+        # every cell is farther than the dilation plus the reach (and a cell).
+        to_raw = ndimage.distance_transform_edt(~raw[box]) * grid.cell
+        near_mask = (to_raw <= dilation) & free[box]
+        mask = np.zeros(raw.shape, dtype=bool)
+        mask[box] = near_mask
+        if no_obstacle:
+            near = np.maximum(to_raw - dilation, 0.0) * ~near_mask
+        else:
+            near = ndimage.distance_transform_edt(~near_mask) * grid.cell
+        area = cls(grid, mask)
+        assert reach is not None
+        area._near = (box, near, float(reach))
+        if no_obstacle:
+            area._dilated_from = (raw, dilation)
+        return area
+
+    def acceptance_thresholds(
+        self, impedance_scale: float, mutation_probability: float
+    ) -> np.ndarray:
+        """Per-cell form of Fig. 4's test, flat over ``grid.padded_shape``: accept iff uniform > it.
+
+        A node in the area is always accepted (−1); outside, u = uniform·A > P_m with A =
+        exp(−impedance/ℓ) is uniform > P_m/A, +inf where that can never hold (A ≤ P_m) and in the
+        padding cells, which are outside the grid. Cached per (ℓ, P_m).
+        """
+        key = (float(impedance_scale), float(mutation_probability))
+        table = self._thresholds.get(key)
+        if table is None:
+            # Beyond this impedance Acceptance < P_m: never accepted (+inf).
+            limit = (
+                impedance_scale * np.log(1.0 / mutation_probability)
+                if mutation_probability > 0
+                else np.inf
+            )
+            # (The window reaches a cell beyond its reach: a rounding of the limit is harmless.)
+            if self._near is not None and limit <= self._near[2] * (1.0 + 1e-9):
+                box, distance = self._near[0], self._near[1]
+            else:
+                box, distance = tuple(slice(0, n) for n in self.grid.shape), self.distance
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                a = np.exp(-distance / impedance_scale)
+                thr = np.where(self.mask[box], -1.0, mutation_probability / a)
+            # A threshold ≥ 1 never lets a draw in [0, 1) through: +inf, whatever its value.
+            thr = np.where(thr < 1.0, thr, np.inf)
+            grid_table = np.full(self.grid.padded_shape, np.inf)
+            grid_table[box] = thr
+            table = grid_table.ravel()
+            self._thresholds[key] = table
+        return table
 
     @property
     def fraction(self) -> float:
@@ -142,9 +272,10 @@ class DistributionArea:
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(contains, impedance) of points (…, m) in one grid lookup."""
         flat, inside = self._flat_index(points)
-        return self._flat_mask[flat] & inside, np.where(inside, self._flat_distance[flat], np.inf)
+        distance = self.distance.ravel()
+        return self._flat_mask[flat] & inside, np.where(inside, distance[flat], np.inf)
 
     def impedance(self, points: np.ndarray) -> np.ndarray:
         """Distance (units) from the points' cells to the area: 0 inside, inf outside the grid."""
         flat, inside = self._flat_index(points)
-        return np.where(inside, self._flat_distance[flat], np.inf)
+        return np.where(inside, self.distance.ravel()[flat], np.inf)

@@ -263,8 +263,74 @@ class Arena:
 
     def paths_free(self, paths: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Boolean (B,): every segment of each polyline in the batch (B, R, m) is free."""
-        p = np.asarray(paths, dtype=float)
-        return np.asarray(self.segments_free(p[:, :-1], p[:, 1:], margin).all(axis=1))
+        p = self._as_points(paths)
+        return self.paths_free_coords(np.ascontiguousarray(p.transpose(2, 0, 1)), margin)
+
+    def paths_free_coords(self, c: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """:meth:`paths_free` of polylines given coordinate-first, (m, B, R)."""
+        b, r = c.shape[1], c.shape[2]
+        if r < 2:
+            return np.ones(b, dtype=bool)  # no segment
+        if not self.obstacles:
+            # Bounds are convex: a polyline is inside iff its points are.
+            return np.asarray(self._in_bounds_coords(c).all(axis=-1))
+        a = c[:, :, :-1].reshape(self.dim, -1)
+        e = c[:, :, 1:].reshape(self.dim, -1)
+        return np.asarray(self.segments_free_coords(a, e, margin).reshape(b, r - 1).all(axis=1))
+
+    def _in_bounds_coords(self, c: np.ndarray) -> np.ndarray:
+        inside = (c[0] >= self.bounds[0, 0]) & (c[0] <= self.bounds[0, 1])
+        for k in range(1, self.dim):
+            inside &= c[k] >= self.bounds[k, 0]
+            inside &= c[k] <= self.bounds[k, 1]
+        return inside
+
+    def segments_free_coords(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """:meth:`segments_free` of segments given coordinate-first, a and b (m, N): the same exact
+        tests, computed row by row (no tiny innermost axis)."""
+        m = self.dim
+        free = self._in_bounds_coords(a) & self._in_bounds_coords(b)
+        if not self.obstacles or not free.any():
+            return free
+        d = b - a
+        dd = d[0] * d[0]
+        for k in range(1, m):
+            dd += d[k] * d[k]
+        dd_safe = np.where(dd > 0, dd, 1.0)
+        for center, radius in zip(self._centers, self._radii, strict=True):
+            # Distance from the centre to the closest point of each segment (as in segments_free).
+            pa = center[0] - a[0]
+            t = pa * d[0]
+            for k in range(1, m):
+                t += (center[k] - a[k]) * d[k]
+            t /= dd_safe
+            np.clip(t, 0.0, 1.0, out=t)
+            diff = center[0] - (a[0] + t * d[0])
+            dist = diff * diff
+            for k in range(1, m):
+                diff = center[k] - (a[k] + t * d[k])
+                dist += diff * diff
+            free &= ~(np.sqrt(dist) <= radius + margin)
+        for lo_box, hi_box in zip(self._box_lo, self._box_hi, strict=True):
+            tmin = np.zeros_like(dd)
+            tmax = np.ones_like(dd)
+            outside = np.zeros(dd.shape, dtype=bool)
+            for k in range(m):
+                lo_k = lo_box[k] - margin
+                hi_k = hi_box[k] + margin
+                zero = d[k] == 0
+                safe = np.where(zero, 1.0, d[k])
+                t0 = (lo_k - a[k]) / safe
+                t1 = (hi_k - a[k]) / safe
+                tmin = np.maximum(tmin, np.where(zero, -np.inf, np.minimum(t0, t1)))
+                tmax = np.minimum(tmax, np.where(zero, np.inf, np.maximum(t0, t1)))
+                outside |= zero & ((a[k] < lo_k) | (a[k] > hi_k))
+            free &= ~((tmin <= tmax) & ~outside)
+        if self._polygons:
+            rows = np.flatnonzero(free)
+            if rows.size:
+                free[rows] = ~self._segments_hit_polygons(a[:, rows].T, b[:, rows].T, margin)
+        return free
 
     def validate_endpoints(self, start: np.ndarray, goal: np.ndarray) -> None:
         """Raise ArenaFormatError if start or goal is outside the bounds or inside an obstacle."""

@@ -32,9 +32,9 @@ from learner.area import DistributionArea, Grid
 from learner.arena import Arena
 from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
 from learner.errors import ArenaFormatError, DemoFormatError, ParameterError, PlanningError
-from learner.fitness import DemoSet
+from learner.fitness import DemoSet, coords, resample_coords
 from learner.params import LearnerParameters
-from learner.prrt import PlanStats, plan_paths
+from learner.prrt import PlanStats, plan_batch
 from learner.smoothing import max_turn_deg, self_intersects, smooth_batch, smooth_paths
 
 __all__ = ["GenerationStats", "LearnResult", "default_arena", "generate_paths", "learn"]
@@ -170,7 +170,7 @@ def generate_population(
     p = ctx.params
     want = p.population
     planned = want + math.ceil(want * p.oversample)
-    raw, stats = plan_paths(
+    batch, stats = plan_batch(
         ctx.arena,
         ctx.start,
         ctx.goal,
@@ -190,12 +190,12 @@ def generate_population(
         speculation=p.speculation,
         needed=want,
     )
-    done = [r for r in raw if r is not None][:want]
-    if not done:
+    if not len(batch.paths):
         raise PlanningError(
             f"PRRT-Connect connected none of {planned} planners within {p.max_iterations} "
             "iterations (is the goal reachable from the start?)"
         )
+    done = batch.paths[:want, : int(batch.lengths[:want].max())]
     paths, valid = smooth_paths(
         done,
         ctx.arena,
@@ -213,17 +213,29 @@ def generate_population(
 
 def _spread(selected: np.ndarray, points: int) -> float:
     """Mean pointwise distance of the selected paths to the best one (index 0), by arc length."""
-    r = resample_batch(selected, points)
-    return float(np.sqrt(((r - r[:1]) ** 2).sum(axis=2)).mean())
+    r = resample_coords(coords(selected), points)  # (m, B, points)
+    d = r - r[:, :1]
+    return float(np.sqrt((d * d).sum(axis=0)).mean())
 
 
 def _turns(paths: np.ndarray) -> np.ndarray:
     """Largest turn (degrees) of each polyline in a batch (B, R, m)."""
-    d = np.diff(paths, axis=1)
-    n = np.sqrt((d * d).sum(axis=2))
-    u = d / np.where(n > 0, n, 1.0)[..., None]
-    cos = np.clip((u[:, :-1] * u[:, 1:]).sum(axis=2), -1.0, 1.0)
-    return np.degrees(np.arccos(cos)).max(axis=1)
+    return _turns_coords(coords(paths))
+
+
+def _turns_coords(c: np.ndarray) -> np.ndarray:
+    """:func:`_turns` of polylines given coordinate-first, (m, B, R)."""
+    d = np.diff(c, axis=2)  # (m, B, R−1)
+    n2 = d[0] * d[0]
+    for k in range(1, d.shape[0]):
+        n2 += d[k] * d[k]
+    n = np.sqrt(n2)
+    u = d / np.where(n > 0, n, 1.0)
+    cos = u[0, :, :-1] * u[0, :, 1:]
+    for k in range(1, d.shape[0]):
+        cos += u[k, :, :-1] * u[k, :, 1:]
+    # arccos is decreasing: the largest turn is at the smallest cosine.
+    return np.degrees(np.arccos(np.clip(cos.min(axis=1), -1.0, 1.0)))
 
 
 def _refine(
@@ -236,10 +248,12 @@ def _refine(
     p = ctx.params
     if p.refine_steps == 0 or len(selected) == 0:
         return selected, fit, step_sizes
-    sel = selected.copy()
+    # The paths are kept coordinate-first, (m, M, R), so that every array operation below runs over
+    # whole rows of points instead of looping over (x, y) pairs.
+    sel = np.array(np.asarray(selected, dtype=float).transpose(2, 0, 1), order="C")  # a copy
     fit = fit.copy()
     sizes = step_sizes.copy()
-    count, r, m = sel.shape
+    m, count, r = sel.shape
     lam = p.refine_offspring
     t = np.linspace(0.0, 1.0, r)
     k = np.arange(1, p.refine_modes + 1)
@@ -248,30 +262,31 @@ def _refine(
     taper = np.sin(np.pi * t)
     taper[0] = taper[-1] = 0.0
     limit = p.max_turn * 0.9
-    parent_turns = _turns(sel)
+    parent_turns = _turns_coords(sel)
     moved = np.zeros(count, dtype=bool)
     for _ in range(p.refine_steps):
         coef = ctx.rng.standard_normal((lam, count, len(k), m)) * sizes[None, :, None, None]
-        delta = np.matmul(coef.transpose(0, 1, 3, 2), basis).transpose(0, 1, 3, 2)  # (λ, M, R, m)
+        delta = np.matmul(coef.transpose(3, 0, 1, 2), basis)  # (m, λ, M, R)
         if p.refine_local > 0:
             # Local moves: a Gaussian bump of random centre and width (2–15 % of the path).
             local = ctx.rng.random((lam, count)) < p.refine_local
             centre = ctx.rng.random((lam, count, 1))
             width = np.exp(ctx.rng.uniform(np.log(0.02), np.log(0.15), (lam, count, 1)))
             amp = ctx.rng.standard_normal((lam, count, 1, m)) * sizes[None, :, None, None] * 2.0
-            bump = np.exp(-0.5 * ((t[None, None, :] - centre) / width) ** 2) * taper
-            delta = np.where(local[..., None, None], bump[..., None] * amp, delta)
-        cand = (sel[None] + delta).reshape(lam * count, r, m)
-        f_c, _ = ctx.demo_set.evaluate(cand)
+            bump = np.exp(-0.5 * ((t[None, None, :] - centre) / width) ** 2) * taper  # (λ, M, R)
+            delta = np.where(local[:, :, None], bump * amp.transpose(3, 0, 1, 2), delta)
+        cand = (sel[:, None] + delta).reshape(m, lam * count, r)
+        # (A transposed view: evaluate reads it coordinate-first again without a copy.)
+        f_c, _ = ctx.demo_set.evaluate(cand.transpose(1, 2, 0))
         # Only candidates fitter than their parent can be kept: check just those (exact, cheaper).
         f_c = f_c.reshape(lam, count)
         hopeful = np.flatnonzero((f_c > fit[None, :]).ravel())
         ok = np.zeros(lam * count, dtype=bool)
         if hopeful.size:
-            sub = cand[hopeful]
+            sub = cand[:, hopeful]
             parent_turn = parent_turns[hopeful % count]
-            good = _turns(sub) <= np.maximum(limit, parent_turn)
-            good[good] = ctx.arena.paths_free(sub[good])
+            good = _turns_coords(sub) <= np.maximum(limit, parent_turn)
+            good[good] = ctx.arena.paths_free_coords(sub[:, good])
             ok[hopeful] = good
         f_c = np.where(ok.reshape(lam, count), f_c, -np.inf)
         best = f_c.argmax(axis=0)
@@ -279,22 +294,22 @@ def _refine(
         better = f_best > fit
         if better.any():
             idx = np.flatnonzero(better)
-            sel[idx] = cand.reshape(lam, count, r, m)[best[idx], idx]
+            sel[:, idx] = cand.reshape(m, lam, count, r)[:, best[idx], idx]
             fit[idx] = f_best[idx]
-            parent_turns[idx] = _turns(sel[idx])
+            parent_turns[idx] = _turns_coords(sel[:, idx])
             moved[idx] = True
         sizes = np.where(better, sizes * 1.4, sizes * 0.8)
         sizes = np.clip(sizes, 1e-4, 1.0)
     if moved.any():
         # Keep the waypoints equally spaced; resampling only moves points along the polyline.
         idx = np.flatnonzero(moved)
-        resampled = resample_batch(sel[idx], r)
-        keep = ctx.arena.paths_free(resampled)
-        keep &= _turns(resampled) <= np.maximum(limit, parent_turns[idx])
+        resampled = resample_coords(sel[:, idx], r)
+        keep = ctx.arena.paths_free_coords(resampled)
+        keep &= _turns_coords(resampled) <= np.maximum(limit, parent_turns[idx])
         if keep.any():
-            sel[idx[keep]] = resampled[keep]
-            fit[idx[keep]] = ctx.demo_set.evaluate(resampled[keep])[0]
-    return sel, fit, sizes
+            sel[:, idx[keep]] = resampled[:, keep]
+            fit[idx[keep]] = ctx.demo_set.evaluate(resampled[:, keep].transpose(1, 2, 0))[0]
+    return np.ascontiguousarray(sel.transpose(1, 2, 0)), fit, sizes
 
 
 def _first_smooth(
@@ -305,7 +320,7 @@ def _first_smooth(
     fitter = np.flatnonzero(fit > better_than)
     if fitter.size == 0:
         return None
-    turns = _turns(resample_batch(selected[fitter], 200))
+    turns = _turns_coords(resample_coords(coords(selected[fitter]), 200))
     for i, turn in zip(fitter, turns, strict=True):
         if turn <= max_turn and (selected.shape[2] != 2 or not self_intersects(selected[i])):
             return int(i)
@@ -427,8 +442,10 @@ def learn(
                 np.clip(p.tighten * spread, p.min_dilation, max(p.dilation, p.min_dilation))
             )
             ell = p.impedance_scale * dilation / max(p.dilation, p.min_dilation)
+        # The next generation's mutation test accepts nothing beyond ℓ·ln(1/P_m) from the area.
+        reach = ell * math.log(1.0 / p.mutation_probability) if p.mutation_probability > 0 else None
         area = DistributionArea.from_paths(
-            selected, ctx.grid, dilation=dilation, envelope=p.envelope
+            selected, ctx.grid, dilation=dilation, envelope=p.envelope, reach=reach
         )
         if p.improved:
             elites = selected[:n_elites]

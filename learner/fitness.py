@@ -13,14 +13,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
+from learner.demos import Demonstration, path_length, resample_arc_length
 
 __all__ = [
     "DemoSet",
     "batch_distance",
+    "coords",
     "fitness",
     "normalised_distance",
     "path_distance",
+    "resample_coords",
 ]
 
 DemoLike = Demonstration | np.ndarray
@@ -75,13 +77,73 @@ def normalised_distance(
     return path_distance(path, demo, weights, points) / path_length(_points(demo))
 
 
+def coords(paths: np.ndarray) -> np.ndarray:
+    """A batch of polylines (B, R, m) coordinate-first, (m, B, R), contiguous.
+
+    The batch functions below work on this layout: with m = 2 as the innermost axis every numpy
+    call would loop over pairs; coordinate-first, each call runs over whole rows.
+    """
+    return np.ascontiguousarray(np.asarray(paths, dtype=float).transpose(2, 0, 1))
+
+
+def resample_coords(c: np.ndarray, n: int) -> np.ndarray:
+    """Resample polylines given coordinate-first (m, B, R) to (m, B, n) points equally spaced by arc
+    length (linear interpolation, endpoints kept exactly); the batch twin of
+    :func:`learner.demos.resample_arc_length`."""
+    m, b, r = c.shape
+    d = np.diff(c, axis=2)
+    seg = d[0] * d[0]
+    for k in range(1, m):
+        seg += d[k] * d[k]
+    np.sqrt(seg, out=seg)  # (B, R−1)
+    cum = np.empty((b, r))
+    cum[:, 0] = 0.0
+    np.cumsum(seg, axis=1, out=cum[:, 1:])
+    total = cum[:, -1:]
+    u = cum / np.where(total > 0, total, 1.0)  # (B, R) in [0, 1], non-decreasing, last exactly 1
+    t = np.linspace(0.0, 1.0, n)
+    # Target j lies on the segment after the last vertex with u ≤ t_j = j/(n−1): count, per row,
+    # the vertices up to each target (a histogram of ⌈u·(n−1)⌉ and its running sum).
+    rows = np.arange(b)[:, None]
+    bins = np.ceil(u * (n - 1)).astype(np.int64)
+    bins += n * rows
+    last = np.bincount(bins.ravel(), minlength=b * n).reshape(b, n).cumsum(axis=1)
+    last += r * rows - 1  # flat index of that vertex in the rows of (B·R)
+    np.minimum(last, r * rows + (r - 2), out=last)  # the end lies on the last segment
+    u_flat = u.reshape(-1)
+    u0 = u_flat.take(last)
+    du = u_flat.take(last + 1) - u0
+    w = np.zeros((b, n))
+    np.divide(t - u0, du, out=w, where=du > 0)
+    np.clip(w, 0.0, 1.0, out=w)
+    cf = c.reshape(m, -1)
+    p0 = cf.take(last, axis=1)
+    out = p0 + (cf.take(last + 1, axis=1) - p0) * w
+    out[:, :, 0] = c[:, :, 0]
+    out[:, :, -1] = c[:, :, -1]
+    return out
+
+
+def _distances(g: np.ndarray, demo_c: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Eq. 1 for resampled paths (m, B, N) against resampled demos (m, K, N): (B, K)."""
+    m = g.shape[0]
+    acc = None
+    for k in range(m):
+        diff = g[k][:, None, :] - demo_c[k][None, :, :]  # (B, K, N)
+        term = diff * diff
+        if weights[k] != 1.0:
+            term *= weights[k]
+        acc = term if acc is None else acc + term
+    assert acc is not None
+    return np.sqrt(acc).mean(axis=2)
+
+
 def batch_distance(
     paths: np.ndarray, demo_resampled: np.ndarray, weights: np.ndarray, points: int
 ) -> np.ndarray:
     """Distances (B, K) of paths (B, R, m) to K resampled demonstrations (K, points, m)."""
-    g = resample_batch(paths, points)  # (B, points, m)
-    diff = g[:, None, :, :] - demo_resampled[None]  # (B, K, points, m)
-    return np.sqrt(((diff * diff) * weights).sum(axis=3)).mean(axis=2)
+    g = resample_coords(coords(paths), points)
+    return _distances(g, coords(demo_resampled), np.asarray(weights, dtype=float))
 
 
 class DemoSet:
@@ -98,12 +160,21 @@ class DemoSet:
         self.resampled = np.stack([resample_arc_length(p, points) for p in pts])
         self.weights = _weights(weights, self.resampled.shape[2])
         self.lengths = np.array([path_length(p) for p in pts])
+        self._demo_c = coords(self.resampled)
 
     def distances(self, paths: np.ndarray) -> np.ndarray:
         """Per-demo distances (B, K)."""
-        return batch_distance(paths, self.resampled, self.weights, self.points)
+        return self.distances_coords(coords(paths))
+
+    def distances_coords(self, c: np.ndarray) -> np.ndarray:
+        """Per-demo distances (B, K) of paths given coordinate-first (m, B, R)."""
+        return _distances(resample_coords(c, self.points), self._demo_c, self.weights)
 
     def evaluate(self, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(fitness (B,), distance (B,)) of paths (B, R, m), both means over the demos."""
-        d = self.distances(paths)
+        return self.evaluate_coords(coords(paths))
+
+    def evaluate_coords(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of paths given coordinate-first, (m, B, R)."""
+        d = self.distances_coords(c)
         return np.exp(-d).mean(axis=1), d.mean(axis=1)

@@ -73,13 +73,20 @@ class LearnerParameters:
     - ``min_dilation`` = 0.05 units.
     - ``bias`` = 0.5: probability that q_rand is a point of a selected path just ahead of the
       growing tree, plus N(0, (dilation/2)²) (see learner.prrt).
-    - ``refine_steps`` = 4, ``refine_offspring`` λ = 8, ``refine_modes`` K = 12, ``refine_sigma`` =
-      0.05 units, ``refine_local`` = 0.5: the gene-level refinement, a (1+λ) evolution strategy per
-      selected path on its waypoints. Offspring are smooth perturbations (sine modes 1…K of the arc
-      length, amplitude ∝ 1/k) or, with probability ``refine_local``, local moves (a Gaussian bump
-      of random centre and width 2–15 % of the path); the per-path step size grows on success and
-      shrinks on failure. An offspring replaces its parent only if it is collision-free, smooth and
-      fitter.
+    - ``refine_steps`` = 8, ``refine_offspring`` λ = 4, ``refine_share`` = 0.7, ``refine_modes`` K
+      = 12, ``refine_sigma`` = 0.1 units, ``refine_local`` = 0.5: the gene-level refinement of the
+      selected chromosomes, ``refine_steps`` rounds of a (1+λ) evolution strategy per selected path
+      on its waypoints. Each round draws λ·M offspring: ``refine_share`` of them perturb the fittest
+      selected path, the rest the others in proportion to M − rank. Offspring are smooth
+      perturbations (sine modes 1…K of the arc length, amplitude ∝ 1/k) or, with probability
+      ``refine_local``, local moves (a Gaussian bump of random centre and width 2–15 % of the path).
+      An offspring that turns more than ``max_turn`` × 0.9 (or than its parent) or touches an
+      obstacle is discarded before it is scored (it costs no fitness evaluation); the fittest
+      remaining offspring of a path replaces it if fitter, and the other offspring then replace the
+      least fit selected paths they beat ((M + λ) selection). The per-path step size starts at
+      ``refine_sigma`` and follows a success rule: × e^{(1 − p)/2} after a round in which the path
+      improved, × e^{−p/2} otherwise, with p = 1 − 0.8^√n for its n offspring (the 1/5 rule at n =
+      1), so it settles where the path improves in a fraction p of the rounds.
     """
 
     mode: str = "improved"
@@ -111,10 +118,11 @@ class LearnerParameters:
     tighten: float = 1.5
     min_dilation: float = 0.05
     bias: float = 0.5
-    refine_steps: int = 4
-    refine_offspring: int = 8
+    refine_steps: int = 8
+    refine_offspring: int = 4
+    refine_share: float = 0.7
     refine_modes: int = 12
-    refine_sigma: float = 0.05
+    refine_sigma: float = 0.1
     refine_local: float = 0.5
 
     def __post_init__(self) -> None:
@@ -205,6 +213,7 @@ def _validate(p: LearnerParameters) -> None:
     )
     need(_is_num(p.bias) and 0 <= p.bias <= 1, "bias", "must be in [0, 1]")
     need(_is_num(p.refine_local) and 0 <= p.refine_local <= 1, "refine_local", "must be in [0, 1]")
+    need(_is_num(p.refine_share) and 0 <= p.refine_share <= 1, "refine_share", "must be in [0, 1]")
     need(_is_num(p.max_turn) and 0 < p.max_turn <= 180, "max_turn", "must be in (0, 180] degrees")
     if p.target_fitness is not None:
         need(

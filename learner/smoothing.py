@@ -25,13 +25,25 @@ from scipy import fft
 
 from learner.area import DistributionArea
 from learner.arena import Arena
-from learner.demos import resample_batch
+from learner.fitness import coords, resample_coords
 
-__all__ = ["max_turn_deg", "pad_paths", "self_intersects", "smooth_batch", "smooth_paths"]
+__all__ = [
+    "max_turn_deg",
+    "pad_paths",
+    "self_intersects",
+    "smooth_batch",
+    "smooth_coords",
+    "smooth_paths",
+]
 
 
-def pad_paths(paths: Sequence[np.ndarray]) -> np.ndarray:
-    """Stack variable-length polylines into (B, R, m), repeating each path's last point."""
+def pad_paths(paths: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+    """Stack variable-length polylines into (B, R, m), repeating each path's last point.
+
+    A batch that is already an array (B, R, m) is returned as it is.
+    """
+    if isinstance(paths, np.ndarray):
+        return paths
     r = max(len(p) for p in paths)
     m = paths[0].shape[1]
     out = np.empty((len(paths), r, m))
@@ -46,21 +58,32 @@ def smooth_batch(paths: np.ndarray, length: np.ndarray | float) -> np.ndarray:
 
     ``paths`` (B, K, m) must be equally spaced by arc length; endpoints are kept exactly.
     """
-    b, k, _ = paths.shape
-    if k < 3:
+    if paths.shape[1] < 3:
         return paths.copy()
-    seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2)).sum(axis=1)  # (B,) total length
-    t = np.linspace(0.0, 1.0, k)[None, :, None]
-    chord = paths[:, :1] + (paths[:, -1:] - paths[:, :1]) * t
-    dev = np.ascontiguousarray((paths[:, 1:-1] - chord[:, 1:-1]).transpose(0, 2, 1))  # (B, m, K-2)
-    coef = fft.dst(dev, type=1, axis=2)
-    freq = np.arange(1, k - 1)[None, :]  # DST-I mode j is sin(pi j i / (K-1))
+    return np.ascontiguousarray(smooth_coords(coords(paths), length).transpose(1, 2, 0))
+
+
+def smooth_coords(c: np.ndarray, length: np.ndarray | float) -> np.ndarray:
+    """:func:`smooth_batch` of paths given coordinate-first, (m, B, K) → (m, B, K)."""
+    m, b, k = c.shape
+    if k < 3:
+        return c.copy()
+    d = np.diff(c, axis=2)
+    seg = d[0] * d[0]
+    for j in range(1, m):
+        seg += d[j] * d[j]
+    total = np.sqrt(seg).sum(axis=1)  # (B,)
+    t = np.linspace(0.0, 1.0, k)[1:-1]
+    start, end = c[:, :, :1], c[:, :, -1:]
+    chord = start + (end - start) * t  # (m, B, K−2), the interior of the start→goal chord
+    coef = fft.dst(c[:, :, 1:-1] - chord, type=1, axis=2)
+    freq = np.arange(1, k - 1)  # DST-I mode j is sin(pi j i / (K-1))
     lengths = np.broadcast_to(np.asarray(length, dtype=float), (b,))[:, None]
-    safe = np.where(seg > 0, seg, 1.0)[:, None]
-    gain = np.exp(-0.5 * (lengths * np.pi * freq / safe) ** 2)
-    smooth = fft.idst(coef * gain[:, None, :], type=1, axis=2).transpose(0, 2, 1)
-    out = paths.copy()
-    out[:, 1:-1] = chord[:, 1:-1] + smooth
+    safe = np.where(total > 0, total, 1.0)[:, None]
+    gain = np.exp(-0.5 * (lengths * np.pi * freq / safe) ** 2)  # (B, K−2)
+    coef *= gain
+    out = c.copy()
+    out[:, :, 1:-1] = chord + fft.idst(coef, type=1, axis=2)
     return out
 
 
@@ -113,7 +136,7 @@ def shortcut_batch(
 
 
 def smooth_paths(
-    paths: Sequence[np.ndarray],
+    paths: Sequence[np.ndarray] | np.ndarray,
     arena: Arena,
     *,
     length: float,
@@ -126,15 +149,24 @@ def smooth_paths(
     margin: float = 0.0,
     area: DistributionArea | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Smooth node paths; return (paths (B, points, m), valid (B,)) — every valid path is free."""
+    """Smooth node paths; return (paths (B, points, m), valid (B,)) — every valid path is free.
+
+    ``paths``: a list of node paths, or a padded batch (B, R, m) as :func:`pad_paths` makes.
+    """
     raw = pad_paths(paths)
-    lengths = np.sqrt((np.diff(raw, axis=1) ** 2).sum(axis=2)).sum(axis=1)
+    c = coords(raw)
+    m = c.shape[0]
+    d = np.diff(c, axis=2)
+    seg = d[0] * d[0]
+    for j in range(1, m):
+        seg += d[j] * d[j]
+    lengths = np.sqrt(seg).sum(axis=1)
     dense_n = int(min(max(points, np.ceil(lengths.max() / (0.5 * step)) + 1), 20 * points))
     dense_n = fft.next_fast_len(dense_n - 1, real=True) + 1  # DST-I of K points is an FFT of 2(K-1)
-    dense = resample_batch(raw, dense_n)
+    dense = resample_coords(c, dense_n)
     if shortcut_rounds and rng is not None:
-        dense = shortcut_batch(
-            dense,
+        short = shortcut_batch(
+            np.ascontiguousarray(dense.transpose(1, 2, 0)),
             arena,
             rng,
             rounds=shortcut_rounds,
@@ -142,30 +174,32 @@ def smooth_paths(
             margin=margin,
             area=area,
         )
-        dense = resample_batch(dense, dense_n)
+        dense = resample_coords(coords(short), dense_n)
     result = dense.copy()
-    pending = np.ones(len(paths), dtype=bool)
+    n_paths = c.shape[1]
+    pending = np.ones(n_paths, dtype=bool)
     if length > 0:
-        ell = np.full(len(paths), float(length))
+        ell = np.full(n_paths, float(length))
         for _ in range(retries + 1):
             idx = np.flatnonzero(pending)
             if idx.size == 0:
                 break
-            cand = smooth_batch(dense[idx], ell[idx])
-            free = arena.paths_free(cand) if arena.has_obstacles else arena.in_bounds(cand).all(1)
-            result[idx[free]] = cand[free]
+            sub = dense if idx.size == n_paths else dense[:, idx]
+            cand = smooth_coords(sub, ell[idx])
+            free = arena.paths_free_coords(cand)
+            result[:, idx[free]] = cand[:, free]
             pending[idx[free]] = False
             ell[idx] *= 0.5
     # Paths still pending keep their dense resampling; check it and the final resampling.
-    out = resample_batch(result, points)
-    valid = arena.paths_free(out)
+    out = resample_coords(result, points)
+    valid = arena.paths_free_coords(out)
     bad = np.flatnonzero(~valid)
     if bad.size:
-        fallback = resample_batch(dense[bad], points)
-        ok = arena.paths_free(fallback)
-        out[bad[ok]] = fallback[ok]
+        fallback = resample_coords(dense[:, bad], points)
+        ok = arena.paths_free_coords(fallback)
+        out[:, bad[ok]] = fallback[:, ok]
         valid[bad[ok]] = True
-    return out, valid
+    return np.ascontiguousarray(out.transpose(1, 2, 0)), valid
 
 
 def max_turn_deg(path: np.ndarray) -> float:
@@ -180,17 +214,39 @@ def max_turn_deg(path: np.ndarray) -> float:
 
 
 def self_intersects(path: np.ndarray) -> bool:
-    """True if two non-adjacent segments of a 2-D polyline cross or touch (vectorised, O(n²))."""
+    """True if two non-adjacent segments of a 2-D polyline cross or touch (vectorised).
+
+    Only pairs whose bounding boxes overlap can meet: a sweep over the segments sorted by their
+    smallest x finds those, then the exact crossing test runs on them alone.
+    """
     p = np.asarray(path, dtype=float)[:, :2]
     a, b = p[:-1], p[1:]
     n = len(a)
     if n < 3:
         return False
+    lo = np.minimum(a, b)
+    hi = np.maximum(a, b)
+    order = np.argsort(lo[:, 0], kind="stable")
+    xs = lo[order, 0]
+    ends = np.searchsorted(xs, hi[order, 0], side="right")  # boxes overlapping in x come after
+    pos = np.arange(n)
+    counts = np.maximum(ends - pos - 1, 0)
+    total = int(counts.sum())
+    if total == 0:
+        return False
+    first = np.repeat(pos, counts)
+    offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    i = order[first]
+    j = order[first + 1 + offset]
+    keep = (np.abs(i - j) >= 2) & (lo[i, 1] <= hi[j, 1]) & (lo[j, 1] <= hi[i, 1])
+    i, j = i[keep], j[keep]
+    if i.size == 0:
+        return False
     r = b - a
-    ax, ay = a[:, 0][:, None], a[:, 1][:, None]
-    rx, ry = r[:, 0][:, None], r[:, 1][:, None]
-    cx, cy = a[:, 0][None], a[:, 1][None]
-    sx, sy = r[:, 0][None], r[:, 1][None]
+    ax, ay = a[i, 0], a[i, 1]
+    rx, ry = r[i, 0], r[i, 1]
+    cx, cy = a[j, 0], a[j, 1]
+    sx, sy = r[j, 0], r[j, 1]
     denom = rx * sy - ry * sx
     qx, qy = cx - ax, cy - ay
     par = denom == 0
@@ -198,5 +254,4 @@ def self_intersects(path: np.ndarray) -> bool:
     t = (qx * sy - qy * sx) / sd
     u = (qx * ry - qy * rx) / sd
     cross = ~par & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-    i, j = np.triu_indices(n, k=2)
-    return bool(cross[i, j].any())
+    return bool(cross.any())

@@ -192,3 +192,40 @@ def test_planned_and_smoothed_paths_never_touch_obstacles(circles, boxes, seed):
         smooth, valid = smooth_paths(done, arena, length=0.25, points=200)
         assert arena.paths_free(smooth[valid]).all()
         assert np.allclose(smooth[:, 0], sine.start) and np.allclose(smooth[:, -1], sine.goal)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.05])
+def test_coordinate_first_checks_agree(margin):
+    arenas = [
+        Arena([[-1, 7], [-2, 2]]),
+        Arena(
+            [[-1, 7], [-2, 2]],
+            [
+                Circle(np.array([1.5, 0.9]), 0.3),
+                Box(np.array([2.0, -2.0]), np.array([2.3, 1.0])),
+                Polygon(np.array([[4.0, 1.0], [4.5, 1.6], [4.2, 1.8]])),
+            ],
+        ),
+        Arena(
+            [[-1, 7], [-2, 2], [-1, 1]],
+            [
+                Circle(np.array([1.5, 0.9, 0.0]), 0.3),
+                Box(np.array([2.0, -2.0, -1.0]), np.array([2.3, 1.0, 0.5])),
+            ],
+        ),
+    ]
+    rng = np.random.default_rng(7)
+    for arena in arenas:
+        m = arena.dim
+        a = rng.uniform(-1.5, 7.5, (3000, m))
+        a[:, 1:] = rng.uniform(-2.2, 2.2, (3000, m - 1))
+        b = a + rng.normal(0.0, 0.3, (3000, m))
+        b[:50] = a[:50]  # points
+        b[50:100, 1:] = a[50:100, 1:]  # axis-parallel
+        expected = arena.segments_free(a, b, margin)
+        assert np.array_equal(arena.segments_free_coords(a.T.copy(), b.T.copy(), margin), expected)
+        starts = rng.uniform(0.0, 0.8, (30, 1, m)) + np.eye(m)[0] * rng.uniform(0, 5, (30, 1, 1))
+        paths = np.cumsum(rng.normal(0.0, 0.05, (30, 80, m)), axis=1) + starts
+        per_segment = arena.segments_free(paths[:, :-1], paths[:, 1:], margin).all(axis=1)
+        assert np.array_equal(arena.paths_free(paths, margin), per_segment)
+        assert per_segment.any() and (not per_segment.all() or not arena.obstacles)

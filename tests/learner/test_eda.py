@@ -152,3 +152,36 @@ def test_three_dimensional_demonstration():
     params = LearnerParameters(generations=4, population=20, selected=5, grid=0.1)
     r = learn(demo, params=params, seed=0)
     assert r.best_path.shape[1] == 3 and r.collision_free and r.best_fitness > 0.5
+
+
+def _crosses_brute_force(path):
+    p = np.asarray(path, dtype=float)
+    a, b = p[:-1], p[1:]
+    for i in range(len(a)):
+        for j in range(i + 2, len(a)):
+            r, s = b[i] - a[i], b[j] - a[j]
+            denom = r[0] * s[1] - r[1] * s[0]
+            if denom == 0:
+                continue
+            q = a[j] - a[i]
+            t = (q[0] * s[1] - q[1] * s[0]) / denom
+            u = (q[0] * r[1] - q[1] * r[0]) / denom
+            if 0 <= t <= 1 and 0 <= u <= 1:
+                return True
+    return False
+
+
+def test_self_intersection_check_is_exhaustive():
+    rng = np.random.default_rng(5)
+    found = 0
+    for trial in range(150):
+        k = int(rng.integers(4, 40))
+        path = np.cumsum(rng.normal(0, 1, (k, 2)), axis=0)
+        if trial % 5 == 0:
+            path[:, 0] = 0.0  # vertical: every box overlaps in x
+        if trial % 7 == 0:
+            path[k // 2] = path[k // 2 - 2]  # touching
+        expected = _crosses_brute_force(path)
+        assert self_intersects(path) == expected
+        found += expected
+    assert 20 < found < 140

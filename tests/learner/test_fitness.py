@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from learner.demos import builtin_demo
+from learner.demos import builtin_demo, resample_arc_length
 from learner.fitness import DemoSet, fitness, normalised_distance, path_distance
 
 
@@ -60,3 +60,31 @@ def test_mean_over_demos_and_batch():
     f, d = ds.evaluate(paths)
     assert f[0] == pytest.approx(0.550, abs=1e-3)
     assert d[0] == pytest.approx(-math.log(f[0]), rel=1e-9)
+
+
+def test_batch_resampling_is_the_single_path_resampling():
+    from learner.fitness import coords, resample_coords
+
+    rng = np.random.default_rng(0)
+    paths = np.cumsum(rng.random((12, 40, 2)) - [0.2, 0.5], axis=1)
+    paths[1, 5] = paths[1, 4]  # a zero-length segment
+    paths[2] = paths[2, :1]  # a single point, repeated
+    paths[3, -3:] = paths[3, -4]  # a repeated end
+    for n in (2, 7, 100):
+        batch = resample_coords(coords(paths), n).transpose(1, 2, 0)
+        for p, b in zip(paths, batch, strict=True):
+            assert np.allclose(b, resample_arc_length(p, n), rtol=0, atol=1e-12)
+            assert np.array_equal(b[0], p[0]) and np.array_equal(b[-1], p[-1])
+
+
+def test_evaluate_coordinate_first():
+    from learner.fitness import coords
+
+    ds = DemoSet([builtin_demo("sine")], weights=[1.0, 2.0])
+    rng = np.random.default_rng(1)
+    paths = np.cumsum(rng.normal(0, 0.1, (5, 60, 2)), axis=1)
+    f, d = ds.evaluate(paths)
+    f2, d2 = ds.evaluate_coords(coords(paths))
+    assert np.array_equal(f, f2) and np.array_equal(d, d2)
+    for p, fp in zip(paths, f, strict=True):
+        assert fp == pytest.approx(fitness(p, builtin_demo("sine"), weights=[1.0, 2.0]), rel=1e-12)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from learner.area import DistributionArea, Grid
-from learner.arena import Arena, Box
+from learner.arena import Arena, Box, Circle
 from learner.demos import builtin_demo, resample_arc_length
 from learner.errors import PlanningError
 from learner.prrt import acceptance_probability, mutation_accepts, plan_paths
@@ -127,3 +127,215 @@ def test_unreachable_goal_fails_clearly():
             max_iterations=200,
             require_all=True,
         )
+
+
+# --- the lockstep is the sequential algorithm ---------------------------------------------------
+
+
+def _sequential(
+    arena,
+    start,
+    goal,
+    count,
+    rng,
+    *,
+    step=0.1,
+    area=None,
+    impedance_scale=1.0,
+    mutation_probability=0.5,
+    sigma_rule="std",
+    extend_from="sample",
+    max_iterations=4000,
+    clearance=0.0,
+    bias_paths=None,
+    bias=0.0,
+    bias_sigma=0.0,
+    bias_window=10,
+    speculation=8,
+    needed=None,
+):
+    """PRRT-Connect one planner and one iteration at a time, in plain Python (Figs. 2–4).
+
+    It takes its random numbers from the same blocks as the lockstep (one block of draws per 16
+    steps, per planner and iteration of a step) and runs, per step, the iterations the lockstep
+    keeps: up to the first accepted extension and the one after it. Nearest nodes are found by
+    exact distances; everything else is the module docstring, literally.
+    """
+    block, m = 16, len(start)
+    spec = min(speculation, 12)
+    keep_second = extend_from == "sample" and spec > 1
+    roots = [np.asarray(start, float), np.asarray(goal, float)]
+    nodes = [[roots[t % 2]] for t in range(2 * count)]
+    parent = [[-1] for _ in range(2 * count)]
+    sigma = [float(np.linalg.norm(roots[1] - roots[0]))] * (2 * count)
+    pair = [0] * (2 * count)
+    pair_d = [sigma[0]] * count
+    grow, used, joint = [0] * count, [0] * count, [None] * count
+    guide = None if bias_paths is None or bias <= 0 else bias_paths[0]
+    progress = (
+        [0 if t % 2 == 0 else len(bias_paths[0]) - 1 for t in range(2 * count)]
+        if guide is not None
+        else None
+    )
+    lo, hi = arena.bounds[:, 0], arena.bounds[:, 1]
+    extensions = mutations = 0
+
+    def nearest(t, q):
+        d = ((np.array(nodes[t]) - q) ** 2).sum(axis=1)
+        j = int(np.argmin(d))
+        return j, float(d[j])
+
+    s = 0
+    while True:
+        live = [r for r in range(count) if joint[r] is None and used[r] < max_iterations]
+        if not live:
+            break
+        if s % block == 0:
+            z = rng.standard_normal((block, count, spec, m))
+            u = rng.random((block, count, spec))
+            if guide is not None:
+                pick = rng.random((block, count, spec)) < bias
+                kk = rng.integers(0, len(bias_paths), (block, count, spec))
+                ahead = rng.integers(1, bias_window + 1, (block, count, spec))
+        b = s % block
+        s += 1
+        for r in live:
+            first = None
+            consumed = spec
+            for c in range(spec):
+                if first is not None and c > first + 1:
+                    consumed = first + 2
+                    break
+                side = grow[r] ^ (c & 1)
+                t = 2 * r + side
+                sd = sigma[t] if sigma_rule == "std" else np.sqrt(sigma[t])
+                q_rand = roots[1 - side] + sd * z[b, r, c]
+                if guide is not None and pick[b, r, c]:
+                    at = progress[t] + (ahead[b, r, c] if side == 0 else -ahead[b, r, c])
+                    at = min(max(at, 0), len(guide) - 1)
+                    q_rand = bias_paths[kk[b, r, c], at] + bias_sigma * z[b, r, c]
+                near = nearest(t, q_rand)[0] if extend_from == "sample" else pair[t]
+                q_near = nodes[t][near]
+                v = q_rand - q_near
+                dist = float(np.sqrt((v * v).sum()))
+                q_new = q_near + v * (step / max(dist, step))
+                ok = dist > 1e-12 and bool(((q_new >= lo) & (q_new <= hi)).all())
+                ok = ok and used[r] + c < max_iterations
+                outside = False
+                if ok and area is not None:
+                    inside, impedance = area.query(q_new[None])
+                    outside = not inside[0]
+                    ok = not outside or bool(
+                        mutation_accepts(
+                            impedance, u[b, r, c], impedance_scale, mutation_probability
+                        )[0]
+                    )
+                if ok and arena.has_obstacles:
+                    ok = bool(arena.segments_free(q_near, q_new, clearance))
+                if not ok:
+                    continue
+                first = c if first is None else first
+                nodes[t].append(q_new)  # Connect
+                parent[t].append(near)
+                extensions += 1
+                mutations += outside
+                sigma[t] = min(sigma[t], float(np.linalg.norm(q_new - roots[1 - side])))
+                if guide is not None:
+                    g = int(np.argmin(((guide - q_new) ** 2).sum(axis=1)))
+                    progress[t] = max(progress[t], g) if side == 0 else min(progress[t], g)
+                jb, d2 = nearest(t ^ 1, q_new)  # Reach
+                if extend_from != "sample" and np.sqrt(d2) < pair_d[r]:
+                    pair_d[r] = np.sqrt(d2)
+                    pair[t], pair[t ^ 1] = len(nodes[t]) - 1, jb
+                reached = d2 <= (step * (1 + 1e-9)) ** 2 and (
+                    not arena.has_obstacles
+                    or arena.segments_free(q_new, nodes[t ^ 1][jb], clearance)
+                )
+                if reached:
+                    joint[r] = (len(nodes[t]) - 1, jb) if side == 0 else (jb, len(nodes[t]) - 1)
+                    consumed = c + 1
+                    break
+                if not keep_second:
+                    consumed = c + 1
+                    break
+            used[r] += consumed
+            grow[r] ^= consumed & 1  # Swap after every iteration
+        if needed is not None and sum(j is not None for j in joint) >= needed:
+            break
+    paths = []
+    for r in range(count):
+        if joint[r] is None:
+            paths.append(None)
+            continue
+        chains = []
+        for side in (0, 1):
+            j, chain = joint[r][side], []
+            while j >= 0:
+                chain.append(nodes[2 * r + side][j])
+                j = parent[2 * r + side][j]
+            chains.append(chain)
+        paths.append(np.array(chains[0][::-1] + chains[1]))
+    return paths, extensions, mutations
+
+
+def _band(dilation=0.1):
+    sine = builtin_demo("sine")
+    grid = Grid(Arena(sine.arena_bounds), 0.025)
+    return DistributionArea.from_paths(
+        resample_arc_length(sine.points, 200)[None], grid, dilation=dilation
+    )
+
+
+def _selected():
+    sine = builtin_demo("sine")
+    return np.stack([resample_arc_length(sine.points * [1.0, a], 200) for a in (1.0, 0.9, 1.1)])
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"area": "band"},
+        {"area": "band", "mutation_probability": 0.3, "impedance_scale": 0.5},
+        {"area": "band", "bias": 0.5, "bias_sigma": 0.05},
+        {"sigma_rule": "variance", "speculation": 5},
+        {"extend_from": "other-tree", "area": "band"},
+        {"speculation": 1},
+        {"max_iterations": 60, "speculation": 6},
+        {"needed": 4},
+        {"obstacles": True, "clearance": 0.05},
+        {"obstacles": True, "clearance": 0.05, "area": "wide", "impedance_scale": 0.3},
+    ],
+)
+def test_lockstep_is_the_sequential_algorithm(options):
+    sine = builtin_demo("sine")
+    options = dict(options)
+    arena = Arena(sine.arena_bounds)
+    if options.pop("obstacles", False):
+        arena = Arena(
+            sine.arena_bounds,
+            [
+                Circle(np.array([np.pi / 2, 0.9]), 0.3),
+                Box(np.array([4.0, -2.0]), np.array([4.3, -1.1])),
+            ],
+        )
+    kind = options.pop("area", None)
+    if kind == "band":
+        options["area"] = _band()
+    elif kind == "wide":
+        options["area"] = DistributionArea.from_paths(_selected(), Grid(arena, 0.025), dilation=0.4)
+    if "bias" in options:
+        options["bias_paths"] = _selected()
+    options.setdefault("speculation", 4)
+    for seed in range(2):
+        lock, stats = plan_paths(
+            arena, sine.start, sine.goal, 4, np.random.default_rng(seed), **options
+        )
+        seq, extensions, mutations = _sequential(
+            arena, sine.start, sine.goal, 4, np.random.default_rng(seed), **options
+        )
+        assert (stats.extensions, stats.mutations) == (extensions, mutations)
+        for a, b in zip(lock, seq, strict=True):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert np.array_equal(a, b)
