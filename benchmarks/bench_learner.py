@@ -18,10 +18,12 @@ Run: ``.venv/bin/python benchmarks/bench_learner.py [--quick]`` (quick < 2 min, 
 3. Fitness at equal numbers of fitness evaluations against CMA-ES over 10 interior waypoints (20
    free coordinates, straight-line start, σ0 0.5, default popsize 12, fitness − collision penalty),
    free sine and sine + disc (r 0.3 at (π/2, 0.9)), several seeds, medians. Evaluations of the
-   learner are counted (every path passed to the fitness): paper mode spends N·G, improved mode
-   also spends its gene-level refinement (~320 per generation), so improved is compared with
-   CMA-ES at its counted number, and also run with fewer generations to match N·36 = 1800. Target:
-   on the obstacle case the learner's fitness ≥ CMA-ES's (ratio ≥ 1.0).
+   learner are counted (every path passed to the fitness, by any ``DemoSet`` method): paper mode
+   spends N·G, improved mode also spends its gene-level refinement (~130–230 scored a generation;
+   candidates that collide or break smoothness are dropped before scoring and cost nothing), so
+   improved is compared with CMA-ES at its counted number, and also stopped after fewer
+   generations, at ≤ 1500 and ≤ 4000 counted evaluations. Target: on the obstacle case the
+   learner's fitness ≥ CMA-ES's (ratio ≥ 1.0).
 4. A DMP (one-shot imitation, 50 basis functions): free sine, and with the disc through a steering
    obstacle coupling swept over γ (best collision-free result reported). Information only.
 
@@ -62,6 +64,9 @@ from peers import (
 
 DISC = Circle(np.array([math.pi / 2, 0.9]), 0.3)
 TARGET_MS = 20.0
+# Part 3: the learner is also run stopped early, at the most generations whose counted
+# evaluations fit these budgets.
+BUDGETS = (1500, 4000)
 
 
 @dataclass
@@ -87,21 +92,45 @@ def verdict(ok: bool) -> str:
     return "PASS" if ok else "MISS"
 
 
+# Every way into the learner's fitness: method name → the axis of the batch that counts the paths
+# ((B, R, m) path-first or (m, B, R) coordinate-first).
+_SCORING = {"evaluate": 0, "distances": 0, "evaluate_coords": 1, "distances_coords": 1}
+
+
 @contextlib.contextmanager
 def count_evaluations() -> Iterator[list[int]]:
-    """Count every path passed to ``DemoSet.evaluate`` (the learner's fitness) while active."""
+    """Count every path scored by the learner's fitness (``DemoSet``) while active.
+
+    Every public scoring method of ``DemoSet`` is wrapped (``evaluate``, ``distances`` and their
+    coordinate-first twins); a path is counted once, at the outermost call (``evaluate`` calls the
+    others), however the learner reaches the fitness.
+    """
     counter = [0]
-    original = DemoSet.evaluate
+    depth = [0]
+    saved: dict[str, Callable[..., object]] = {}
 
-    def counting(self: DemoSet, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        counter[0] += len(paths)
-        return original(self, paths)
+    def wrap(original: Callable[..., object], axis: int) -> Callable[..., object]:
+        def counting(self: DemoSet, paths: np.ndarray, *args: object, **kw: object) -> object:
+            if depth[0] == 0:
+                counter[0] += int(np.shape(paths)[axis])
+            depth[0] += 1
+            try:
+                return original(self, paths, *args, **kw)
+            finally:
+                depth[0] -= 1
 
-    DemoSet.evaluate = counting  # type: ignore[method-assign]
+        return counting
+
+    for name, axis in _SCORING.items():
+        original = getattr(DemoSet, name, None)
+        if original is not None:
+            saved[name] = original
+            setattr(DemoSet, name, wrap(original, axis))
     try:
         yield counter
     finally:
-        DemoSet.evaluate = original  # type: ignore[method-assign]
+        for name, original in saved.items():
+            setattr(DemoSet, name, original)
 
 
 def med(values: list[float]) -> float:
@@ -300,20 +329,23 @@ def fitness_vs_cma(
 ) -> tuple[list[Row], list[str]]:
     """Learner (improved, paper) vs CMA-ES at equal counted evaluations, free and with the disc.
 
-    Per seed, in turn: improved (``generations``), paper (``generations``), improved with the
-    generations that match N·``generations`` counted evaluations, then one CMA-ES run whose
-    best-so-far is read at each of those budgets (CMA-ES is anytime: the figure at a smaller budget
-    is that of a run stopped there). With the disc, a second CMA-ES run keeps the learner's
-    clearance (0.05) from the disc, as the learner does.
+    Per seed, in turn: improved (``generations``), paper (``generations``), improved stopped after
+    the most generations whose counted evaluations fit each of ``BUDGETS`` (read off the full run:
+    a run is deterministic, so its first G generations are those of a G-generation run; each is
+    then run on its own and counted again), then one CMA-ES run whose best-so-far is read at every
+    learner run's counted evaluations (CMA-ES is anytime: the figure at a smaller budget is that of
+    a run stopped there). With the disc, a second CMA-ES run keeps the learner's planner
+    clearance (0.05) from the disc.
     """
     notes: list[str] = []
     rows: list[Row] = []
     nominal = LearnerParameters().population * generations
     margin = LearnerParameters().clearance
-    modes = ("paper", "improved-eq", "improved")
+    budgets = {f"improved-{b}": b for b in BUDGETS}
+    modes = ("paper", *budgets, "improved")
     labels = {
         "paper": f"paper, {generations} gen",
-        "improved-eq": f"improved, G to match N·{generations}",
+        **{k: f"improved, stopped at ≤ {b} evals" for k, b in budgets.items()},
         "improved": f"improved, {generations} gen",
     }
     for case, arena in (
@@ -328,23 +360,30 @@ def fitness_vs_cma(
             (k, q): [] for k in modes for q in peers
         }
         runs: dict[str, list[CmaResult]] = {q: [] for q in peers}
+        gens_used: dict[str, list[int]] = {k: [] for k in modes}
         for seed in range(seeds):
-            per_gen = float(nominal)
-            for mode in ("improved", "paper", "improved-eq"):
+            cumulative: list[int] = []  # counted evaluations after each generation of the full run
+            for mode in ("improved", "paper", *budgets):
                 gens = generations
-                if mode == "improved-eq":
-                    gens = max(1, int(nominal // per_gen))
+                if mode in budgets:  # (+ 1: the returned path is scored once more)
+                    gens = max(1, sum(c + 1 <= budgets[mode] for c in cumulative))
+                gens_used[mode].append(gens)
                 params = LearnerParameters(
                     mode="paper" if mode == "paper" else "improved", generations=gens
                 )
                 with count_evaluations() as counter:
+                    log = cumulative if mode == "improved" else []
+
+                    def tally(_: object, log: list[int] = log, n: list[int] = counter) -> None:
+                        log.append(n[0])
+
                     t0 = time.perf_counter()
-                    r = learn(sine, arena, params, seed=seed)
+                    r = learn(sine, arena, params, seed=seed, on_generation=tally)
                     dt = time.perf_counter() - t0
-                if mode == "improved":
-                    per_gen = counter[0] / len(r.history)
                 gap = disc_clearance(arena, r.best_path)
                 res[mode].append((r.best_fitness, r.collision_free, counter[0], dt, gap))
+                if mode in budgets and gens > 1 and counter[0] > budgets[mode]:
+                    notes.append(f"seed {seed}: {mode} counted {counter[0]} evaluations (over)")
             marks = [nominal] + [res[k][-1][2] for k in modes]
             for q in peers:
                 c = cma_waypoints(
@@ -370,9 +409,12 @@ def fitness_vs_cma(
                 peer_free = sum(ok for _, ok in at[(mode, q)])
                 ratio = med(fits) / med(peer)
                 target = obstacle and q == "CMA-ES"
+                g = ""
+                if mode in budgets:
+                    g = f", {med([float(x) for x in gens_used[mode]]):.0f} gen"
                 rows.append(
                     Row(
-                        f"3. {case}: {labels[mode]} ({evals:.0f} evals)"
+                        f"3. {case}: {labels[mode]}{g} ({evals:.0f} evals)"
                         + (" vs CMA-ES keeping 0.05 clearance" if q != "CMA-ES" else ""),
                         f"{med(fits):.4f} free {free}/{len(fits)} ({secs:.1f} s)",
                         f"{q.split()[0]} {med(peer):.4f} free {peer_free}/{len(peer)}",

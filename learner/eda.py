@@ -238,23 +238,109 @@ def _turns_coords(c: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos.min(axis=1), -1.0, 1.0)))
 
 
+# Gene-level refinement (improved mode). The step-size rule: after a round, a path's step size is
+# multiplied by exp(_STEP_GAIN·(1 − p)) if the path improved and by exp(−_STEP_GAIN·p) if not, where
+# p = 1 − (1 − _SUCCESS)^√n for its n offspring; it settles where the path improves in a fraction p
+# of the rounds (the 1/5 rule for n = 1; more offspring per round, a higher target, for the chance
+# that the best of n improves grows with n).
+_STEP_GAIN = 0.5
+_SUCCESS = 0.2
+_STEP_RANGE = (1e-4, 1.0)
+# Moved paths whose longest segment exceeds this multiple of their shortest are resampled to equal
+# spacing (and scored again) at the end of the refinement.
+_RESAMPLE_RATIO = 2.0
+
+
+def _bends(c: np.ndarray) -> np.ndarray:
+    """Largest turn (degrees) of each polyline given coordinate-first (m, B, R), every joint's turn
+    rescaled to the path's mean segment length: the turn it would have on an equally spaced
+    resampling, so that bunched points cannot hide a corner (2(1 − cos θ) = θ² to 0.3 % at 10°)."""
+    d = np.diff(c, axis=2)  # (m, B, R−1)
+    n2 = d[0] * d[0]
+    dot = d[0, :, :-1] * d[0, :, 1:]
+    for k in range(1, d.shape[0]):
+        n2 += d[k] * d[k]
+        dot += d[k, :, :-1] * d[k, :, 1:]
+    n = np.sqrt(n2)
+    prod = n[:, :-1] * n[:, 1:]
+    mid = n[:, :-1] + n[:, 1:]
+    # (θ · 2·mean / (|a| + |b|))² with θ² ≈ 2(1 − cos θ) = 2(|a||b| − a·b)/(|a||b|).
+    q = 2.0 * (prod - dot) / np.where(prod > 0, prod * mid * mid, np.inf)
+    mean = n.mean(axis=1)
+    return np.degrees(2.0 * mean * np.sqrt(np.maximum(q.max(axis=1), 0.0)))
+
+
+def _allocate(fit: np.ndarray, total: int, share: float) -> np.ndarray:
+    """Parent index of each of ``total`` offspring, ascending: ``share`` of them to the fittest
+    path, the others to the rest in proportion to count − rank (rounding leftovers go to the
+    fittest first)."""
+    count = len(fit)
+    if count == 1:
+        return np.zeros(total, dtype=np.intp)
+    order = np.argsort(-fit, kind="stable")
+    rank = np.empty(count, dtype=np.intp)
+    rank[order] = np.arange(count)
+    weight = (count - rank).astype(float)
+    weight[order[0]] = 0.0
+    weight *= (1.0 - share) / weight.sum()
+    weight[order[0]] = share
+    n = np.floor(total * weight + 1e-9).astype(np.intp)  # (+ 1e-9: exact shares stay whole)
+    n[order[: total - int(n.sum())]] += 1
+    return np.repeat(np.arange(count), n)
+
+
+def _perturbations(
+    rng: np.random.Generator,
+    sizes: np.ndarray,
+    basis: np.ndarray,
+    t: np.ndarray,
+    taper: np.ndarray,
+    local: float,
+    m: int,
+) -> np.ndarray:
+    """Waypoint moves (m, n, R), one per step size in ``sizes`` (n,): a sum of the sine modes in
+    ``basis`` (K, R) with N(0, size²) coefficients or, with probability ``local``, a Gaussian bump
+    (random centre, width 2–15 % of the path, amplitude N(0, (2·size)²) per coordinate); both are
+    exactly 0 at the endpoints."""
+    n = len(sizes)
+    coef = rng.standard_normal((m, n, basis.shape[0])) * sizes[None, :, None]
+    delta = coef @ basis
+    if local > 0:
+        is_local = rng.random(n) < local
+        centre = rng.random(n)
+        width = np.exp(rng.uniform(np.log(0.02), np.log(0.15), n))
+        amp = rng.standard_normal((m, n)) * (2.0 * sizes)
+        idx = np.flatnonzero(is_local)
+        if idx.size:
+            z = (t[None, :] - centre[idx, None]) / width[idx, None]
+            bump = np.exp(-0.5 * z * z) * taper  # (L, R)
+            delta[:, idx] = bump[None] * amp[:, idx, None]
+    return delta
+
+
 def _refine(
     ctx: _Context,
     selected: np.ndarray,
     fit: np.ndarray,
     step_sizes: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gene-level refinement: a (1+λ)-ES per selected path over smooth waypoint perturbations."""
+    """Gene-level refinement of the selected paths (M, R, m): ``refine_steps`` rounds of a (1+λ)
+    evolution strategy per path over smooth waypoint perturbations, the offspring shared out by
+    :func:`_allocate`, with (M + λ) replacement of the least fit (see LearnerParameters).
+
+    Offspring that break the smoothness bound or touch an obstacle are dropped before scoring, so
+    every path passed to the fitness is a feasible one; every path it changes is collision-free
+    (``Arena.paths_free``), keeps its endpoints exactly and turns (as :func:`_bends` measures) no
+    more than ``max_turn`` × 0.9 or than the path it replaced. Returns (paths, fitness, step
+    sizes), one per input path, the fitness that of the returned path."""
     p = ctx.params
     if p.refine_steps == 0 or len(selected) == 0:
         return selected, fit, step_sizes
-    # The paths are kept coordinate-first, (m, M, R), so that every array operation below runs over
-    # whole rows of points instead of looping over (x, y) pairs.
-    sel = np.array(np.asarray(selected, dtype=float).transpose(2, 0, 1), order="C")  # a copy
+    # Coordinate-first, (m, M, R): every array operation runs over whole rows of points.
+    sel = coords(selected)
     fit = fit.copy()
     sizes = step_sizes.copy()
     m, count, r = sel.shape
-    lam = p.refine_offspring
     t = np.linspace(0.0, 1.0, r)
     k = np.arange(1, p.refine_modes + 1)
     basis = np.sin(np.pi * k[:, None] * t[None, :]) / k[:, None]  # (K, R)
@@ -262,53 +348,69 @@ def _refine(
     taper = np.sin(np.pi * t)
     taper[0] = taper[-1] = 0.0
     limit = p.max_turn * 0.9
-    parent_turns = _turns_coords(sel)
+    bends = _bends(sel)
     moved = np.zeros(count, dtype=bool)
+    total = p.refine_offspring * count
+    slots = np.arange(count)
     for _ in range(p.refine_steps):
-        coef = ctx.rng.standard_normal((lam, count, len(k), m)) * sizes[None, :, None, None]
-        delta = np.matmul(coef.transpose(3, 0, 1, 2), basis)  # (m, λ, M, R)
-        if p.refine_local > 0:
-            # Local moves: a Gaussian bump of random centre and width (2–15 % of the path).
-            local = ctx.rng.random((lam, count)) < p.refine_local
-            centre = ctx.rng.random((lam, count, 1))
-            width = np.exp(ctx.rng.uniform(np.log(0.02), np.log(0.15), (lam, count, 1)))
-            amp = ctx.rng.standard_normal((lam, count, 1, m)) * sizes[None, :, None, None] * 2.0
-            bump = np.exp(-0.5 * ((t[None, None, :] - centre) / width) ** 2) * taper  # (λ, M, R)
-            delta = np.where(local[:, :, None], bump * amp.transpose(3, 0, 1, 2), delta)
-        cand = (sel[:, None] + delta).reshape(m, lam * count, r)
-        # (A transposed view: evaluate reads it coordinate-first again without a copy.)
-        f_c, _ = ctx.demo_set.evaluate(cand.transpose(1, 2, 0))
-        # Only candidates fitter than their parent can be kept: check just those (exact, cheaper).
-        f_c = f_c.reshape(lam, count)
-        hopeful = np.flatnonzero((f_c > fit[None, :]).ravel())
-        ok = np.zeros(lam * count, dtype=bool)
-        if hopeful.size:
-            sub = cand[:, hopeful]
-            parent_turn = parent_turns[hopeful % count]
-            good = _turns_coords(sub) <= np.maximum(limit, parent_turn)
-            good[good] = ctx.arena.paths_free_coords(sub[:, good])
-            ok[hopeful] = good
-        f_c = np.where(ok.reshape(lam, count), f_c, -np.inf)
-        best = f_c.argmax(axis=0)
-        f_best = f_c[best, np.arange(count)]
-        better = f_best > fit
-        if better.any():
-            idx = np.flatnonzero(better)
-            sel[:, idx] = cand.reshape(m, lam, count, r)[:, best[idx], idx]
-            fit[idx] = f_best[idx]
-            parent_turns[idx] = _turns_coords(sel[:, idx])
-            moved[idx] = True
-        sizes = np.where(better, sizes * 1.4, sizes * 0.8)
-        sizes = np.clip(sizes, 1e-4, 1.0)
+        owner = _allocate(fit, total, p.refine_share)
+        cand = sel[:, owner] + _perturbations(
+            ctx.rng, sizes[owner], basis, t, taper, p.refine_local, m
+        )
+        # Feasible first (cheap, and not a fitness evaluation): smooth, then collision-free.
+        f_c = np.full(len(owner), -np.inf)
+        b_c = _bends(cand)
+        idx = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
+        if idx.size:
+            idx = idx[ctx.arena.paths_free_coords(cand[:, idx])]
+        if idx.size:
+            f_c[idx] = ctx.demo_set.evaluate_coords(cand[:, idx])[0]
+        # (1+λ) per path: its fittest offspring replaces it if fitter.
+        n_off = np.bincount(owner, minlength=count)
+        order = np.lexsort((-f_c, owner))
+        first = order[np.minimum(np.searchsorted(owner, slots), len(owner) - 1)]
+        improved = (n_off > 0) & (f_c[first] > fit)
+        won = np.flatnonzero(improved)
+        if won.size:
+            src = first[won]
+            sel[:, won] = cand[:, src]
+            fit[won] = f_c[src]
+            bends[won] = b_c[src]
+            moved[won] = True
+        target = 1.0 - (1.0 - _SUCCESS) ** np.sqrt(n_off)
+        gain = np.where(improved, _STEP_GAIN * (1.0 - target), -_STEP_GAIN * target)
+        sizes = np.clip(sizes * np.exp(gain), *_STEP_RANGE)
+        # (M + λ): the other feasible offspring replace the least fit paths they beat.
+        rest = np.isfinite(f_c)
+        rest[first[won]] = False
+        ri = np.flatnonzero(rest)
+        if ri.size:
+            ri = ri[np.argsort(-f_c[ri], kind="stable")[:count]]
+            worst = np.argsort(fit, kind="stable")[: ri.size]
+            n_rep = int(np.count_nonzero(f_c[ri] > fit[worst]))  # f_c[ri] falls, fit[worst] rises
+            if n_rep:
+                src, dst = ri[:n_rep], worst[:n_rep]
+                inherited = sizes[owner[src]]
+                sel[:, dst] = cand[:, src]
+                fit[dst] = f_c[src]
+                bends[dst] = b_c[src]
+                sizes[dst] = inherited
+                moved[dst] = True
     if moved.any():
-        # Keep the waypoints equally spaced; resampling only moves points along the polyline.
+        # Keep the waypoints about equally spaced; resampling only moves points along the polyline.
         idx = np.flatnonzero(moved)
-        resampled = resample_coords(sel[:, idx], r)
-        keep = ctx.arena.paths_free_coords(resampled)
-        keep &= _turns_coords(resampled) <= np.maximum(limit, parent_turns[idx])
-        if keep.any():
-            sel[:, idx[keep]] = resampled[:, keep]
-            fit[idx[keep]] = ctx.demo_set.evaluate(resampled[:, keep].transpose(1, 2, 0))[0]
+        d = np.diff(sel[:, idx], axis=2)
+        seg = np.sqrt((d * d).sum(axis=0))
+        idx = idx[seg.max(axis=1) > _RESAMPLE_RATIO * seg.min(axis=1)]
+        if idx.size:
+            resampled = resample_coords(sel[:, idx], r)
+            b_r = _bends(resampled)
+            keep = b_r <= np.maximum(limit, bends[idx])
+            keep[keep] = ctx.arena.paths_free_coords(resampled[:, keep])
+            if keep.any():
+                kept = idx[keep]
+                sel[:, kept] = resampled[:, keep]
+                fit[kept] = ctx.demo_set.evaluate_coords(resampled[:, keep])[0]
     return np.ascontiguousarray(sel.transpose(1, 2, 0)), fit, sizes
 
 
