@@ -10,6 +10,7 @@ Run: ``.venv/bin/python benchmarks/bench_link.py [--transactions N]``.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable, Sequence
 
@@ -53,6 +54,15 @@ def port_floor(url: str, tx: bytes, reply_len: int, transactions: int) -> float:
         port.close()
 
 
+def _load() -> str:
+    """The 1/5/15-minute load averages: timings on a shared machine depend on them."""
+    try:
+        one, five, fifteen = os.getloadavg()
+    except OSError:
+        return "load unknown"
+    return f"load {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} CPUs"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Print transactions per second, the wire limit and the ratio for each operation."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -61,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     print(
         f"EpuckLink vs epucksim:// at {BAUD} baud, zero latency, "
-        f"{args.transactions} transactions, best of {args.repeat}"
+        f"{args.transactions} transactions, best of {args.repeat}; {_load()}"
     )
     header = f"{'dialect':8} {'operation':18} {'tx/s':>7} {'wire tx/s':>9} {'ratio':>6}"
     print(header + f" {'port floor':>10} {'link/floor':>10}")
@@ -96,7 +106,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         f" {floor:10.0f} {rate / floor:10.1%}"
                     )
                 link.stop()
-    print(f"worst ratio {worst:.1%} (target >= 90%)")
+    print(f"worst ratio {worst:.1%} (target >= 90%); {_load()}")
     return 0
 
 

@@ -11,6 +11,8 @@ import contextlib
 import errno
 import itertools
 import math
+import re
+import struct
 import threading
 import time
 from collections import deque
@@ -25,6 +27,7 @@ import serial
 from firmware_protocol import codec
 from firmware_protocol.codec import (
     Accelerometer,
+    Ack,
     Calibration,
     CommandNotFound,
     FirmwareInfo,
@@ -63,8 +66,21 @@ _RATE_TOLERANCE = 1.05
 """Allowed excess over the quantised speed limit (clock differences between host and robot)."""
 _STEP_SLACK = 3
 """Steps of slack in the rate invariant (counter phase, e-puck2 microstep rounding)."""
-_MIN_REPLY_LEN = {"Q": 7, "E": 7, "N": 19, "A": 9, "C": 5, "V": 12, "K": 10}
+_REPLY_FIELDS = {"Q": 2, "E": 2, "N": 8, "A": 3, "C": 1}
+"""Comma-separated values in the one-line reply of these commands (``q,left,right``)."""
+_MIN_REPLY_LEN = {"V": 12, "K": 10, **{c: 1 + 2 * n + 2 for c, n in _REPLY_FIELDS.items()}}
 """Shortest possible reply per command incl. CRLF: lets a read ask for that many bytes at once."""
+_Q_ASCII = codec.encode_get_steps()
+_Q_BINARY = codec.encode_binary_query("Q")
+_Q_LINE = re.compile(rb"q,(-?[0-9]{1,11}),(-?[0-9]{1,11})")
+"""A well-formed ``q,left,right`` line, with the integer syntax of ``codec.parse_reply``."""
+_ACK_LINES = {c: c.lower().encode() for c in "DPSLBFTR"}
+"""Commands acknowledged by their lowercase letter alone (``D,l,r`` → ``d``)."""
+_FAST_PARSE = frozenset(("Q", *_ACK_LINES))
+"""One-line replies :func:`_parse_line` parses without the generic parser when well-formed."""
+_BANNER_MIN_LEN = len(b"the EPFL education robot")
+"""No line shorter than the shortest banner marker of ``codec.is_banner_line`` is a banner."""
+_INT16_PAIR = struct.Struct("<hh")
 
 
 class SerialLike(Protocol):
@@ -157,7 +173,7 @@ class _Status(Enum):
     REJECTED = "rejected"
 
 
-@dataclass
+@dataclass(slots=True)
 class _Outcome:
     status: _Status
     rx: bytes
@@ -165,9 +181,12 @@ class _Outcome:
     detail: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class _Sample:
     """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken.
+
+    Treated as immutable (``dataclasses.replace`` for variants); not frozen only because frozen
+    instances are several times slower to create, and one is made per reading.
 
     ``t_from`` is the start of the attempt that got the reply. ``t_earliest`` allows for a reply
     that came late from an earlier attempt of the same request; it is only used to decide whether
@@ -287,6 +306,8 @@ class EpuckLink:
         self._port: SerialLike | None = None
         self._framer = LineFramer()
         self._lines: deque[bytes] = deque()
+        self._readers: dict[tuple[str, int, str | None], Callable[[float], _Outcome]] = {}
+        self._max_rate: tuple[DialectSpec, float] | None = None
         self._info: FirmwareInfo | None = None
         self._spec: DialectSpec | None = None
         self._in_handshake = False
@@ -503,6 +524,7 @@ class EpuckLink:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
                         first = line
                         if info.reply_lines == 1:
+                            self._finish_line(rx, deadline)
                             return _Outcome(_Status.OK, bytes(rx), info)
                         continue
                     if _looks_like_reply(line):
@@ -512,12 +534,20 @@ class EpuckLink:
                     info = codec.detect_dialect([first, line])
                 except ProtocolError as err:
                     return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                self._finish_line(rx, deadline)
                 return _Outcome(_Status.OK, bytes(rx), info)
             if self._clock() >= deadline:
                 return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no reply")
-            chunk = self._read_chunk(1)
+            want = _bytes_still_due(
+                self._framer.pending,
+                rx[-1:] == b"\r",
+                b"v",
+                0,
+                _MIN_REPLY_LEN["V"] if first is None else 3,
+            )
+            chunk = self._read_chunk(want)
             rx += chunk
-            self._lines.extend(self._framer.feed(chunk))
+            self._lines.extend(_feed_framer(self._framer, chunk))
 
     # ------------------------------------------------------------------ transport helpers
 
@@ -544,6 +574,17 @@ class EpuckLink:
                 tail = tail[tail.rindex(_WELCOME) + len(_WELCOME) :]
             self._banner_tail = tail[-len(_WELCOME) :]
         return bytes(data)
+
+    def _finish_line(self, rx: bytearray, deadline: float) -> None:
+        """The reply's last line ended in ``\r``: read its ``\n`` too (one byte time later).
+
+        Then the reply is whole in ``rx`` and nothing of it is still arriving when the next
+        request goes out. A device that ends lines with a bare ``\r`` costs one port timeout.
+        """
+        if rx[-1:] == b"\r" and self._clock() < deadline:
+            chunk = self._read_chunk(1)
+            rx += chunk
+            self._lines.extend(_feed_framer(self._framer, chunk))
 
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
@@ -673,20 +714,35 @@ class EpuckLink:
             )
 
     def _ascii_reader(self, command: str, n_lines: int) -> Callable[[float], _Outcome]:
+        """The reader of an ASCII reply (one per command, line count and dialect, reused)."""
+        dialect = self._info.dialect if self._info is not None else None
+        key = (command, n_lines, dialect)
+        reader = self._readers.get(key)
+        if reader is None:
+            reader = self._readers[key] = self._make_ascii_reader(command, n_lines, dialect)
+        return reader
+
+    def _make_ascii_reader(
+        self, command: str, n_lines: int, dialect: str | None
+    ) -> Callable[[float], _Outcome]:
         letter = command.lower().encode()
         min_len = _MIN_REPLY_LEN.get(command, 3)
-        dialect = self._info.dialect if self._info is not None else None
+        fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
+        fast = command in _FAST_PARSE and n_lines == 1
+        lines = self._lines
+        framer = self._framer
 
         def read(deadline: float) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
             while True:
-                while self._lines:
-                    line = self._lines.popleft()
-                    if codec.is_banner_line(line):
+                while lines:
+                    line = lines.popleft()
+                    if len(line) >= _BANNER_MIN_LEN and codec.is_banner_line(line):
                         continue
                     if not got:
-                        if codec.is_command_not_found(line):
+                        if line[:1] == b"z" and codec.is_command_not_found(line):
+                            self._finish_line(rx, deadline)
                             return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
                         if line[:1] != letter or line[1:2] not in (b"", b","):
                             if _looks_like_reply(line):
@@ -696,30 +752,50 @@ class EpuckLink:
                     got.append(line)
                     if len(got) == n_lines:
                         try:
-                            reply = codec.parse_reply(command, got, dialect=dialect)
+                            if fast:
+                                reply = _parse_line(command, line, dialect)
+                            else:
+                                reply = codec.parse_reply(command, got, dialect=dialect)
                         except ProtocolError as err:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                        self._finish_line(rx, deadline)
                         if isinstance(reply, CommandNotFound):
                             return _Outcome(_Status.NOT_FOUND, bytes(rx), reply)
                         return _Outcome(_Status.OK, bytes(rx), reply)
                 if self._clock() >= deadline:
                     return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
-                chunk = self._read_chunk(max(1, min_len - len(rx)) if not got else 1)
+                # ask for everything the reply must still contain: one wake-up, not one per byte
+                want = _bytes_still_due(
+                    framer.pending,
+                    rx[-1:] == b"\r",
+                    letter,
+                    fields if not got else 0,
+                    min_len if not got else 3,
+                )
+                chunk = self._read_chunk(want)
                 rx += chunk
-                self._lines.extend(self._framer.feed(chunk))
+                lines.extend(_feed_framer(framer, chunk))
 
         return read
 
     def _binary_reader(self, size: int) -> Callable[[float], _Outcome]:
+        """The reader of a fixed-size binary reply (one per size, reused)."""
+        key = ("", size, None)
+        reader = self._readers.get(key)
+        if reader is None:
+            reader = self._readers[key] = self._make_binary_reader(size)
+        return reader
+
+    def _make_binary_reader(self, size: int) -> Callable[[float], _Outcome]:
         def read(deadline: float) -> _Outcome:
-            rx = bytearray()
+            rx = b""
             while len(rx) < size:
                 if self._clock() >= deadline:
-                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
+                    return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
                 rx += self._read_chunk(size - len(rx))
             if len(rx) > size or _WELCOME in rx:
-                return _Outcome(_Status.GARBAGE, bytes(rx), detail="binary reply too long")
-            return _Outcome(_Status.OK, bytes(rx), bytes(rx))
+                return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
+            return _Outcome(_Status.OK, rx, rx)
 
         return read
 
@@ -877,18 +953,13 @@ class EpuckLink:
 
     def read_steps(self) -> OdometerReading:
         """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
-        ascii_reader = self._ascii_reader("Q", 1)
-        binary_reader = self._binary_reader(4)
-        ascii_tx = codec.encode_get_steps()
-        binary_tx = codec.encode_binary_query("Q")
-
-        def build() -> tuple[bytes, str, Callable[[float], _Outcome]]:
-            if self.binary_steps and self._binary_safe:
-                return binary_tx, "-Q", binary_reader
-            return ascii_tx, "Q", ascii_reader
-
-        reading: OdometerReading = self._exchange("Q", build, judge=self._judge_steps)
+        reading: OdometerReading = self._exchange("Q", self._build_steps, judge=self._judge_steps)
         return reading
+
+    def _build_steps(self) -> tuple[bytes, str, Callable[[float], _Outcome]]:
+        if self.binary_steps and self._binary_safe:
+            return _Q_BINARY, "-Q", self._binary_reader(4)
+        return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
 
     @property
     def last_reading(self) -> OdometerReading | None:
@@ -908,8 +979,10 @@ class EpuckLink:
 
     def _max_steps(self, t_from: float, t_to: float) -> float:
         spec = self.spec
-        rate = spec.quantise(spec.speed_limit) * _RATE_TOLERANCE
-        return rate * max(0.0, t_to - t_from) + _STEP_SLACK
+        cached = self._max_rate
+        if cached is None or cached[0] is not spec:
+            cached = self._max_rate = (spec, spec.quantise(spec.speed_limit) * _RATE_TOLERANCE)
+        return cached[1] * max(0.0, t_to - t_from) + _STEP_SLACK
 
     def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
         """True when the robot could have driven half the counter range in between."""
@@ -944,13 +1017,7 @@ class EpuckLink:
                 return None
             edges = (a1 - a0) + (b1 - b0)
             core = b0 - a1
-            bounds = []
-            for speed in speeds:
-                rate = self._rate(speed)
-                bounds.append(
-                    (rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges)
-                )
-            return bounds
+            return [_settled_bounds(self._rate(speed), core, edges) for speed in speeds]
         points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
         low = [0.0, 0.0]
         high = [0.0, 0.0]
@@ -979,20 +1046,34 @@ class EpuckLink:
         return list(zip(low, high, strict=True))
 
     def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
-        """Counters moved as the acknowledged speed commands predict (else: as physics allows)."""
-        if not self._consistent(prev, sample):
+        """Counters moved as the acknowledged speed commands predict (else: as physics allows).
+
+        Runs on every reading: the common case (one settled speed since the previous sample)
+        is worked out here directly, the rest by :meth:`_motion_bounds`.
+        """
+        bits = self._unwrap[0].bits
+        d_left = wrap_delta(prev.left, sample.left, bits)
+        d_right = wrap_delta(prev.right, sample.right, bits)
+        # as _consistent(prev, sample), on the deltas computed once
+        allowed = self._max_steps(prev.t_from, sample.t_to)
+        if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
+            allowed = _STEP_SLACK
+        if abs(d_left) > allowed or abs(d_right) > allowed:
             return False
+        settled = self._speed_timeline[-1]
+        if settled[1] <= prev.t_from:  # _motion_bounds' fast path, without building lists
+            speeds = settled[2]
+            if speeds is None:
+                return True
+            edges = (prev.t_to - prev.t_from) + (sample.t_to - sample.t_from)
+            core = sample.t_from - prev.t_to
+            return _within(
+                d_left, *_settled_bounds(self._rate(speeds[0]), core, edges)
+            ) and _within(d_right, *_settled_bounds(self._rate(speeds[1]), core, edges))
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
             return True
-        bits = self._unwrap[0].bits
-        pairs = ((prev.left, sample.left), (prev.right, sample.right))
-        for (before, after), (low, high) in zip(pairs, bounds, strict=True):
-            delta = wrap_delta(before, after, bits)
-            margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
-            if not low - margin <= delta <= high + margin:
-                return False
-        return True
+        return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
 
     def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
         t_from = since.t_from if since is not None else sample.t_from
@@ -1003,16 +1084,22 @@ class EpuckLink:
         self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
     ) -> _Outcome:
         reply = outcome.reply
+        raw_left: int
+        raw_right: int
         if isinstance(reply, bytes):
-            try:
-                counters = codec.decode_binary_steps(reply)
-            except ProtocolError as err:
-                return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
+            if len(reply) == _INT16_PAIR.size:  # codec.decode_binary_steps, minus its checks
+                raw_left, raw_right = _INT16_PAIR.unpack(reply)
+            else:
+                try:
+                    counters = codec.decode_binary_steps(reply)
+                except ProtocolError as err:
+                    return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
+                raw_left, raw_right = counters.left, counters.right
         else:
-            counters = reply
-        assert isinstance(counters, StepCounters)
+            assert isinstance(reply, StepCounters)
+            raw_left, raw_right = reply.left, reply.right
         bits = self._unwrap[0].bits
-        left, right = _to_width(counters.left, bits), _to_width(counters.right, bits)
+        left, right = _to_width(raw_left, bits), _to_width(raw_right, bits)
         sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
         prev = self._last_good
         ul, ur = self._unwrap
@@ -1071,9 +1158,7 @@ class EpuckLink:
         self._reset_pending = False
         self._candidate = None
         self._last_good = sample
-        reading = OdometerReading(
-            ul.value, ur.value, counters.left, counters.right, self._wall_ns()
-        )
+        reading = OdometerReading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
         self._last_reading = reading
         return _Outcome(_Status.OK, outcome.rx, reading)
 
@@ -1088,6 +1173,18 @@ class EpuckLink:
         ur.update(sample.right)
 
 
+def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, float]:
+    """Range of steps at a constant ``rate`` between two samples: ``core`` seconds surely in
+    between, ``edges`` seconds inside the two sample windows (may or may not count)."""
+    return rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges
+
+
+def _within(delta: int, low: float, high: float) -> bool:
+    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack."""
+    margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
+    return low - margin <= delta <= high + margin
+
+
 def _at_origin(sample: _Sample) -> bool:
     """Both counters within the slack of 0 (what a robot that just reset reports)."""
     return abs(sample.left) <= _STEP_SLACK and abs(sample.right) <= _STEP_SLACK
@@ -1097,6 +1194,73 @@ def _to_width(value: int, bits: int) -> int:
     """Reduce a counter to a signed ``bits``-wide value (e-puck2 ASCII 32-bit mixed with binary)."""
     full = 1 << bits
     return (value + (full >> 1)) % full - (full >> 1)
+
+
+def _parse_line(command: str, line: bytes, dialect: str | None) -> Reply:
+    """``codec.parse_reply(command, [line], dialect=dialect)``, faster for the hot replies.
+
+    Step counters and acknowledgements come on every control cycle; the generic parser spends
+    most of its time on checks that one comparison or regular expression does at once. A line
+    that is not plainly well-formed goes to the generic parser: same result, same error.
+    """
+    if command == "Q":
+        return _parse_steps_line(line, dialect)
+    if _ACK_LINES.get(command) == line:
+        return Ack(command.lower())
+    return codec.parse_reply(command, [line], dialect=dialect)
+
+
+def _parse_steps_line(line: bytes, dialect: str | None) -> Reply:
+    """``codec.parse_reply("Q", [line], dialect=dialect)`` (see :func:`_parse_line`)."""
+    match = _Q_LINE.fullmatch(line)
+    if match is not None and (dialect is None or dialect in DIALECTS):
+        bits = 32 if dialect is None else DIALECTS[dialect].ascii_counter_bits
+        high = (1 << (bits - 1)) - 1
+        left, right = int(match[1]), int(match[2])
+        if -high - 1 <= left <= high and -high - 1 <= right <= high:
+            return StepCounters(left, right)
+    return codec.parse_reply("Q", [line], dialect=dialect)
+
+
+def _feed_framer(framer: LineFramer, chunk: bytes) -> list[bytes]:
+    """``framer.feed(chunk)``, without the per-byte loop when ``chunk`` is one whole line.
+
+    A chunk ``text\r\n`` with no other terminator, arriving with no partial line buffered,
+    yields exactly ``[text]`` and leaves the framer empty, whatever the framer held before (a
+    pending ``\r`` only swallows a ``\n`` that comes first). Everything else goes to the framer.
+    """
+    end = len(chunk) - 2
+    if (
+        0 < end < codec.MAX_LINE
+        and chunk.find(b"\r") == end
+        and chunk.find(b"\n") == end + 1
+        and not framer.pending
+    ):
+        framer.clear()
+        return [chunk[:end]]
+    return framer.feed(chunk)
+
+
+def _bytes_still_due(
+    pending: bytes, after_cr: bool, letter: bytes, fields: int, next_line_min: int
+) -> int:
+    """A lower bound on the reply bytes still to come, so one read can ask for all of them.
+
+    ``pending`` is the unterminated line received so far, ``after_cr`` whether the last byte was
+    a ``\r`` (its ``\n`` is still due), ``letter`` the expected reply letter, ``fields`` how many
+    comma-separated values its line has (0: unknown), ``next_line_min`` the shortest line that
+    is still expected when nothing of it has arrived. Exact for the shortest well-formed reply
+    and never more than any well-formed reply has; a read asking for more than a malformed
+    reply sends merely waits out the port timeout, and the reply is then rejected as usual.
+    """
+    if not pending:
+        return next_line_min + after_cr
+    need = 2  # the \r\n that ends the line
+    if fields and pending[:1] == letter:
+        need += 2 * max(0, fields - pending.count(b","))  # ",v" per value not yet started
+        if pending[-1:] == b",":
+            need += 1  # the value after that comma has no digit yet
+    return need
 
 
 def _looks_like_reply(line: bytes) -> bool:

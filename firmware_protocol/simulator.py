@@ -10,11 +10,13 @@ e-puck1). The robot keeps driving at its last speed when the host goes silent.
 
 from __future__ import annotations
 
+import itertools
 import math
 import random
 import struct
+from bisect import bisect_right
 from collections import deque
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, fields
 from typing import Any
 from urllib.parse import parse_qsl
@@ -69,6 +71,10 @@ SimEvent = tuple[float, str, dict[str, Any]]
 """One ground-truth event: (clock time, kind, detail)."""
 
 _TERMINATORS = (0x0D, 0x0A)
+_CAN_EMIT = bytes(1 if b in (0x00, 0x0A, 0x0D) or b >= 0x80 else 0 for b in range(256))
+"""Bytes on whose arrival the firmware may write: the ends of ASCII lines and of binary
+requests, and binary command bytes (``−U`` writes at once); any other byte only adds to a line
+or a payload."""
 _WHITESPACE = b" \t\n\v\f\r"
 
 
@@ -417,6 +423,14 @@ class _RxRing:
         # write index caught up with the read index: the ring now looks empty, unread bytes are lost
         return had == self.size - 1
 
+    def pending(self) -> Iterator[tuple[float, int]]:
+        """The unread bytes with their arrival times, oldest first."""
+        if self.size == 0:
+            yield from self._queue
+            return
+        for i in range(len(self)):
+            yield self._slots[(self._read + i) % self.size]
+
     def peek_time(self) -> float:
         """Arrival time of the oldest unread byte."""
         if self.size == 0:
@@ -435,6 +449,63 @@ class _RxRing:
         """Forget everything (MCU reset)."""
         self._queue.clear()
         self._write = self._read = 0
+
+
+class _Downlink:
+    """Reply bytes on their way to the host: the bytes and their (non-decreasing) delivery times.
+
+    Kept as a flat list of times and a bytearray with a read index, so that reading everything
+    that has arrived by now is one binary search and one slice, not a loop over bytes.
+    """
+
+    __slots__ = ("data", "head", "times")
+
+    _COMPACT_AT = 4096
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.data = bytearray()
+        self.head = 0
+
+    def __len__(self) -> int:
+        return len(self.times) - self.head
+
+    def append(self, times: list[float], data: bytes) -> None:
+        """Queue ``data``; ``times[i]`` is when byte i reaches the host."""
+        self.times += times
+        self.data += data
+
+    def ready(self, now: float) -> int:
+        """Number of queued bytes delivered by ``now``."""
+        return bisect_right(self.times, now, self.head) - self.head
+
+    def take(self, now: float, max_bytes: int) -> bytes:
+        """Remove and return the bytes delivered by ``now`` (at most ``max_bytes``)."""
+        head = self.head
+        stop = min(len(self.times), head + max(0, max_bytes))
+        end = bisect_right(self.times, now, head, stop)
+        if end == head:
+            return b""
+        out = bytes(self.data[head:end])
+        if end == len(self.times):
+            self.clear()
+        elif end >= self._COMPACT_AT:
+            del self.times[:end]
+            del self.data[:end]
+            self.head = 0
+        else:
+            self.head = end
+        return out
+
+    def due(self, count: int) -> float:
+        """Delivery time of the ``count``-th queued byte (of the last one, if fewer are queued)."""
+        return self.times[min(self.head + max(count, 1), len(self.times)) - 1]
+
+    def clear(self) -> None:
+        """Drop everything queued."""
+        self.times.clear()
+        self.data.clear()
+        self.head = 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -552,7 +623,7 @@ class SimulatedEpuck:
         # wire
         self._uplink: deque[tuple[float, int]] = deque()
         self._uplink_last = -math.inf
-        self._downlink: deque[tuple[float, int]] = deque()
+        self._downlink = _Downlink()
         self._downlink_last = -math.inf
         self._connected = True
         self._rx = _RxRing(ring)
@@ -598,23 +669,13 @@ class SimulatedEpuck:
     def read(self, max_bytes: int = 1 << 20) -> bytes:
         """Reply bytes whose delivery time is ≤ clock() (at most ``max_bytes``)."""
         self._advance()
-        out = bytearray()
-        now = self._now
-        queue = self._downlink
-        while queue and len(out) < max_bytes and queue[0][0] <= now:
-            out.append(queue.popleft()[1])
-        return bytes(out)
+        return self._downlink.take(self._now, max_bytes)
 
     @property
     def in_waiting(self) -> int:
         """Number of reply bytes readable now."""
         self._advance()
-        count = 0
-        for t, _ in self._downlink:
-            if t > self._now:
-                break
-            count += 1
-        return count
+        return self._downlink.ready(self._now)
 
     def next_delivery_time(self) -> float | None:
         """Clock time at which more bytes may become readable, or None if nothing is pending.
@@ -625,7 +686,7 @@ class SimulatedEpuck:
         """
         self._advance()
         if self._downlink:
-            return self._downlink[0][0]
+            return self._downlink.due(1)
         nxt = self._next_internal_time()
         return None if math.isinf(nxt) else nxt
 
@@ -633,10 +694,31 @@ class SimulatedEpuck:
         """Clock time by which ``count`` more reply bytes (or all queued, if fewer) are readable;
         like :meth:`next_delivery_time` when nothing is queued. Lets an adapter that waits for a
         known number of bytes sleep once instead of once per byte."""
+        return self.wait_target(count)[0]
+
+    def wait_target(self, count: int) -> tuple[float | None, bool]:
+        """When an adapter waiting for ``count`` more reply bytes should look again.
+
+        ``(t, True)``: reply bytes are queued and ``t`` is when the ``count``-th of them (or the
+        last queued one, if fewer are queued) reaches the host; no byte queued later can arrive
+        earlier, so waking exactly at ``t`` loses nothing. ``(t, False)``: nothing is queued and
+        ``t`` is the earliest time the firmware could start writing: a scheduled event, or a
+        pending request byte on which it may write (a line or request end, a binary command)
+        reaching it; the bytes before that one only extend a line or a payload, and are
+        processed with their own arrival times whenever the simulator next advances.
+        ``(None, False)``: nothing is pending at all.
+        """
         self._advance()
         if self._downlink:
-            return self._downlink[min(max(count, 1), len(self._downlink)) - 1][0]
-        return self.next_delivery_time()
+            return self._downlink.due(count), True
+        nxt = self._next_output_time()
+        return (None if math.isinf(nxt) else nxt), False
+
+    @property
+    def bytes_in_flight(self) -> int:
+        """Reply bytes queued for the host, readable now or not yet."""
+        self._advance()
+        return len(self._downlink)
 
     def reset_input_buffer(self) -> None:
         """Discard reply bytes already queued for the host (like tcflush of the host's input)."""
@@ -749,7 +831,8 @@ class SimulatedEpuck:
         now = float(self._clock())
         if now > self._now:
             self._now = now
-        self._run_until(self._now)
+        if self._scheduled or self._uplink or len(self._rx):  # else nothing can happen
+            self._run_until(self._now)
 
     def _next_internal_time(self) -> float:
         t = self._scheduled[0][0] if self._scheduled else math.inf
@@ -757,6 +840,14 @@ class SimulatedEpuck:
             t = min(t, self._uplink[0][0])
         if len(self._rx):
             t = min(t, max(self._fw_time, self._rx.peek_time()))
+        return t
+
+    def _next_output_time(self) -> float:
+        """Earliest time a reply byte may be written (a lower bound; see :meth:`wait_target`)."""
+        t = self._scheduled[0][0] if self._scheduled else math.inf
+        for arrival, byte in itertools.chain(self._rx.pending(), self._uplink):
+            if _CAN_EMIT[byte]:  # the first such byte is consumed before any later one
+                return min(t, max(self._fw_time, arrival))
         return t
 
     def _run_until(self, now: float) -> None:
@@ -826,16 +917,23 @@ class SimulatedEpuck:
             self._log(start, "drop", {"bytes": len(data)})
             return
         jitter = rng.uniform(0.0, self._jitter) if self._jitter else 0.0
-        corrupted = 0
+        byte_time, latency = self._byte_time, self._latency
+        # byte i is on the host's side once its 10 bit times are through, plus the link delay;
+        # bytes never overtake those of an earlier chunk (they bunch up behind them instead)
+        times = [start + (i + 1) * byte_time + latency + jitter for i in range(len(data))]
         last = self._downlink_last
-        for i, byte in enumerate(data):
-            deliver = max(start + (i + 1) * self._byte_time + self._latency + jitter, last)
-            if self.options.corrupt and rng.random() < self.options.corrupt:
-                byte ^= rng.randrange(1, 256)
-                corrupted += 1
-            self._downlink.append((deliver, byte))
-            last = deliver
-        self._downlink_last = last
+        if times[0] < last:
+            times = [max(t, last) for t in times]
+        corrupted = 0
+        if self.options.corrupt:
+            out = bytearray(data)
+            for i in range(len(out)):
+                if rng.random() < self.options.corrupt:
+                    out[i] ^= rng.randrange(1, 256)
+                    corrupted += 1
+            data = bytes(out)
+        self._downlink.append(times, data)
+        self._downlink_last = times[-1]
         if corrupted:
             self._log(start, "corrupt", {"bytes": corrupted})
 

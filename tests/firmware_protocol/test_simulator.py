@@ -386,6 +386,100 @@ def test_latency_and_byte_time() -> None:
     assert sim.next_delivery_time() is None
 
 
+def test_each_reply_byte_is_readable_exactly_at_its_wire_time() -> None:
+    clock = FakeClock(0.0)
+    opts = SimOptions(latency_ms=0.0, jitter_ms=0.0, sensor_noise=0.0)
+    sim = SimulatedEpuck(clock=clock, options=opts)
+    byte = 10 / 115200
+    sim.write(b"V\r")
+    # nothing queued yet: "V" only starts a line; the firmware may write once the \r is in
+    assert sim.wait_target(len(V1)) == (pytest.approx(2 * byte), False)
+    assert sim.bytes_in_flight == 0
+    clock.t = 2 * byte  # the \r is in: the whole reply is queued, byte i due at (3 + i) bytes
+    due = [(3 + i) * byte for i in range(len(V1))]
+    assert sim.bytes_in_flight == len(V1) and sim.in_waiting == 0
+    target, queued = sim.wait_target(len(V1))
+    assert queued and target == pytest.approx(due[-1])
+    assert sim.wait_target(5)[0] == pytest.approx(due[4])
+    assert sim.wait_target(10_000)[0] == pytest.approx(due[-1])  # never past the last queued byte
+    got = b""
+    for i in (0, 1, 7, 20, len(V1) - 1):
+        clock.t = due[i] - 1e-9
+        assert len(got) + sim.in_waiting == i  # byte i not readable before its wire time
+        clock.t = due[i]
+        got += sim.read()  # everything that has arrived by now, in one call
+        assert got == V1[: i + 1]
+    assert sim.read() == b"" and sim.bytes_in_flight == 0
+    assert sim.wait_target(1) == (None, False)
+
+
+_REQUESTS = [b"V\r", b"Q\r", b"D,300,-200\r", b"N\r", b"\xaf\x00", b"\xbc\x10\x00\x0d\x00\xaf\x00",
+             b"\r", b"\n", b"\x00", b"zz\r", b"\xcc\x00", b"E\rQ\r", b"B,1"]
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    writes=st.lists(st.tuples(st.sampled_from(_REQUESTS), st.floats(0.0, 0.002)), min_size=1,
+                    max_size=6),
+    dialect=st.sampled_from(["epuck1", "epuck2"]),
+    latency=st.sampled_from([0.0, 3.0]),
+)
+def test_waking_at_wait_target_is_never_late_and_reads_the_same_stream(
+    writes: list[tuple[bytes, float]], dialect: str, latency: float
+) -> None:
+    """An adapter that sleeps until ``wait_target`` (skipping the simulator's steps between)
+    never wakes after a reply byte was due, and reads the same bytes as one that steps the
+    clock in small increments."""
+    def build() -> tuple[SimulatedEpuck, FakeClock]:
+        clock = FakeClock(0.0)
+        opts = SimOptions(latency_ms=latency, jitter_ms=0.0, sensor_noise=0.0)
+        return SimulatedEpuck(dialect, clock=clock, options=opts), clock
+
+    fine, fine_clock = build()
+    jump, jump_clock = build()
+    end = 0.0
+    for data, gap in writes:
+        end += gap
+        for sim, clock in ((fine, fine_clock), (jump, jump_clock)):
+            clock.t = max(clock.t, end)
+            sim.write(data)
+    horizon = end + 0.03
+    stepped = b""
+    while fine_clock.t < horizon:
+        fine_clock.t += 2e-5
+        stepped += fine.read()
+    woken = b""
+    while True:
+        target, queued = jump.wait_target(1)
+        if target is None or target > horizon:
+            break
+        jump_clock.t = max(jump_clock.t, target)
+        if not queued:
+            due, now_queued = jump.wait_target(1)
+            if now_queued:  # the firmware wrote meanwhile: its first byte is not due yet
+                assert due is not None and due >= jump_clock.t - 1e-12
+        woken += jump.read()
+    assert woken == stepped
+
+
+def test_reading_in_small_pieces_gives_the_same_stream() -> None:
+    # two camera frames (> 4096 bytes in flight) plus a line, read in odd-sized pieces
+    request = b"\xb7\x00\xb7\x00E\r"
+    whole, clock = make()
+    whole.write(request)
+    clock.advance(1.0)  # past both captures
+    expected = whole.read()
+    assert len(expected) > 2 * 3200 and expected.endswith(b"e,0,0\r\n")
+    sim, clock = make()
+    sim.write(request)
+    clock.advance(1.0)
+    pieces = []
+    while chunk := sim.read(333):
+        pieces.append(chunk)
+    assert b"".join(pieces) == expected
+    assert max(len(p) for p in pieces) == 333
+
+
 def test_disconnect_and_reconnect_keep_driving() -> None:
     sim, clock = make(disconnect_at=1.0, reconnect_after=1.0)
     tx(sim, b"D,500,500\r")

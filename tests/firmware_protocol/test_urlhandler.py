@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import time
+from typing import Any
 
 import pytest
 import serial
@@ -114,3 +116,110 @@ def test_closed_port_raises() -> None:
     port.close()  # idempotent
     with pytest.raises(serial.PortNotOpenError):
         port.write(b"V\r")
+
+
+WIRE = "baud=115200&latency_ms=0&jitter_ms=0&sensor_noise=0"
+V1 = b"v,Version 1.2.2 August 2008 GCtronic\r\nHW version: FFF7\r\n"
+
+
+@pytest.mark.parametrize(("dialect", "version"), [("epuck1", V1), ("epuck2", V2)])
+def test_read_returns_no_byte_before_its_wire_time(dialect: str, version: bytes) -> None:
+    byte = 10 / 115200
+    exchanges = [(b"V\r", version), (b"Q\r", b"q,0,0\r\n"), (b"\xaf\x00", bytes(4)),
+                 (b"D,0,0\r", b"d\r\n")]
+    with serial.serial_for_url(f"epucksim://?dialect={dialect}&{WIRE}", timeout=1.0) as port:
+        for request, reply in exchanges:
+            sent = time.monotonic()
+            port.write(request)
+            first = port.read(1)
+            t_first = time.monotonic()
+            rest = port.read(len(reply) - 1)  # the rest in one call
+            t_rest = time.monotonic()
+            assert first + rest == reply and port.in_waiting == 0
+            # causality, not speed: a byte is readable only after it and all before it were sent
+            assert t_first - sent >= (len(request) + 1) * byte - 1e-6
+            assert t_rest - sent >= (len(request) + len(reply)) * byte - 1e-6
+
+
+def test_read_takes_everything_that_has_arrived_in_one_call() -> None:
+    with serial.serial_for_url(f"epucksim://?{WIRE}", timeout=1.0) as port:
+        port.write(b"V\r")
+        time.sleep(0.05)  # far more than the 39 byte times of request and reply
+        assert port.in_waiting == len(V1)
+        port.timeout = 0
+        assert port.read(1000) == V1
+        assert port.read(1000) == b""
+        assert port.read(0) == b""
+
+
+def test_fine_timer_slack_is_restored_after_a_precise_sleep() -> None:
+    from firmware_protocol.urlhandler.protocol_epucksim import (
+        _FINE_SLEEP,
+        _PR_GET_TIMERSLACK,
+    )
+
+    prctl = _FINE_SLEEP._prctl
+    if prctl is None:
+        pytest.skip("no prctl timer slack on this platform")
+    before = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    _FINE_SLEEP.sleep(0.0005)
+    assert prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) == before
+
+
+class _FakeTime:
+    """Stands in for the handler's ``time`` module: a clock that only sleeps move."""
+
+    def __init__(self, oversleep: float = 0.0) -> None:
+        self.now = 1000.0
+        self.oversleep = oversleep
+        self.slept: list[float] = []
+
+    def monotonic(self) -> float:
+        self.now += 1e-7  # every reading takes a little time, so spins end
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.slept.append(seconds)
+        self.now += seconds + self.oversleep
+
+
+def _precise_waits(
+    monkeypatch: pytest.MonkeyPatch, *, contended: bool | None, oversleep: float, waits: int
+) -> tuple[Any, _FakeTime]:
+    from firmware_protocol.urlhandler import protocol_epucksim as handler
+
+    fake = _FakeTime(oversleep)
+    monkeypatch.setattr(handler, "time", fake)
+    monkeypatch.setattr(handler._FINE_SLEEP, "sleep", fake.sleep)
+    monkeypatch.setattr(handler, "_cpu_contended", lambda: contended)
+    port = serial.serial_for_url(f"epucksim://?{INSTANT}")
+    for _ in range(waits):
+        port._wait_until(fake.now + 0.01, precise=True)
+    return port, fake
+
+
+def test_warm_spin_grows_while_the_cpus_are_free(monkeypatch: pytest.MonkeyPatch) -> None:
+    from firmware_protocol.urlhandler import protocol_epucksim as handler
+
+    port, fake = _precise_waits(monkeypatch, contended=False, oversleep=0.0, waits=200)
+    assert port._warm == pytest.approx(handler._WARM_MAX_S)
+    # the last sleep left the overshoot margin plus the warm spin (capped) for spinning
+    margin = min(handler._SPIN_MAX_S, port._overshoot + handler._SPIN_EXTRA_S + port._warm)
+    assert fake.slept[-1] == pytest.approx(0.01 - margin, abs=1e-5)
+
+
+@pytest.mark.parametrize(("contended", "oversleep"), [(True, 0.0), (None, 0.0), (False, 0.002)])
+def test_no_warm_spin_on_a_busy_machine_or_after_late_wake_ups(
+    monkeypatch: pytest.MonkeyPatch, contended: bool | None, oversleep: float
+) -> None:
+    port, fake = _precise_waits(monkeypatch, contended=contended, oversleep=oversleep, waits=50)
+    assert port._warm == 0.0
+    assert all(s > 0.009 for s in fake.slept)  # slept nearly all of each wait
+
+
+def test_cpu_contention_is_read_from_the_run_queue() -> None:
+    from firmware_protocol.urlhandler.protocol_epucksim import _cpu_contended
+
+    if not os.path.exists("/proc/loadavg"):
+        pytest.skip("no /proc/loadavg")
+    assert _cpu_contended() in (True, False)

@@ -1,0 +1,371 @@
+"""The link's read strategy on ports that hand replies over in arbitrary pieces.
+
+The link asks a port for everything a reply must still contain (exact length for binary replies,
+a lower bound for ASCII lines). These tests run it against a scripted port that delivers bytes
+in random chunks or one at a time, with blocking (pyserial-like) or short (socket-like) reads, on
+a fake clock: results, resync and reset detection must not depend on the chunking, and a
+well-formed reply must never make a read wait for the port timeout (asking for more than the
+reply has). They also pin the fast paths of the read loop to the codec they stand in for.
+"""
+
+from __future__ import annotations
+
+import random
+from collections import deque
+from collections.abc import Callable
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_protocol import codec
+from firmware_protocol.codec import LineFramer, StepCounters
+from firmware_protocol.errors import ProtocolError
+from firmware_protocol.link import (
+    _ACK_LINES,
+    _BANNER_MIN_LEN,
+    _INT16_PAIR,
+    _MIN_REPLY_LEN,
+    _REPLY_FIELDS,
+    EpuckLink,
+    _bytes_still_due,
+    _feed_framer,
+    _parse_line,
+)
+from tests.firmware_protocol.test_link import BANNER, FakeClock, FakeEpuck
+
+BYTE_S = 10 / 115200
+
+
+class ChunkPort:
+    """A pyserial-like port whose far end is a :class:`FakeEpuck` and whose bytes arrive in chunks.
+
+    Every reply is cut into ``chunk()``-byte pieces that arrive one after the other at the byte
+    rate of 115200 baud on the fake clock. ``read(size)`` waits (advancing the clock) until
+    ``size`` bytes have arrived (pyserial), or with ``short_reads`` until at least one has (like a
+    socket), at most the port timeout; a read that runs into its timeout is counted in
+    ``over_asks``. Writing while reply bytes are unread or still arriving is a violation.
+    """
+
+    def __init__(
+        self,
+        robot: FakeEpuck,
+        timeout: float,
+        chunk: Callable[[], int],
+        *,
+        short_reads: bool = False,
+    ) -> None:
+        self.robot = robot
+        self.clock = robot.clock
+        self.timeout = timeout
+        self.chunk = chunk
+        self.short_reads = short_reads
+        self.arrived = bytearray()
+        self.in_flight: deque[tuple[float, bytes]] = deque()
+        self._last = 0.0
+        self.over_asks = 0
+        self.read_sizes: list[int] = []
+
+    def _queue(self, data: bytes) -> None:
+        t = max(self.clock.now, self._last)
+        i = 0
+        while i < len(data):
+            piece = data[i : i + max(1, self.chunk())]
+            i += len(piece)
+            t += len(piece) * BYTE_S
+            self.in_flight.append((t, piece))
+        self._last = t
+
+    def _release(self) -> None:
+        while self.in_flight and self.in_flight[0][0] <= self.clock.now:
+            self.arrived += self.in_flight.popleft()[1]
+
+    @property
+    def in_waiting(self) -> int:
+        self._release()
+        return len(self.arrived)
+
+    def write(self, data: bytes) -> int:
+        self._release()
+        if self.arrived or self.in_flight:
+            unread = bytes(self.arrived) + b"".join(piece for _, piece in self.in_flight)
+            self.robot.violations.append(f"write {data!r} while {unread!r} unread")
+        self._queue(self.robot.receive(bytes(data)))
+        return len(data)
+
+    def read(self, size: int = 1) -> bytes:
+        self.read_sizes.append(size)
+        self._release()
+        deadline = self.clock.now + self.timeout
+        wanted = 1 if self.short_reads else size
+        while len(self.arrived) < wanted:
+            if not self.in_flight or self.in_flight[0][0] > deadline:
+                self.over_asks += 1
+                self.clock.now = max(self.clock.now, deadline)
+                break
+            self.clock.now = max(self.clock.now, self.in_flight[0][0])
+            self._release()
+        data = bytes(self.arrived[:size])
+        del self.arrived[:size]
+        return data
+
+    def reset_input_buffer(self) -> None:
+        self._release()
+        self.arrived.clear()
+
+    def close(self) -> None:
+        pass
+
+    def inject(self, data: bytes) -> None:
+        """Unsolicited bytes from the robot (late replies, a banner), arriving from now on."""
+        self._queue(data)
+
+
+CHUNKINGS = ["bytes", "random", "random-short", "bytes-short"]
+
+
+def make_chunk_link(
+    chunking: str, firmware: str = "asercom", *, seed: int = 0, **kwargs: object
+) -> tuple[EpuckLink, FakeEpuck, list[ChunkPort]]:
+    clock = FakeClock()
+    robot = FakeEpuck(clock, firmware=firmware)
+    rng = random.Random(seed)
+    chunk = (lambda: 1) if chunking.startswith("bytes") else (lambda: rng.randint(1, 9))
+    ports: list[ChunkPort] = []
+
+    def factory(url: str, timeout: float) -> ChunkPort:
+        port = ChunkPort(robot, timeout, chunk, short_reads=chunking.endswith("short"))
+        ports.append(port)
+        return port
+
+    options: dict[str, object] = {
+        "timeout": 0.2,
+        "drain_s": 0.05,
+        "resync_drain_s": 0.02,
+        "port_factory": factory,
+        "clock": clock,
+        "sleep": clock.sleep,
+        "wall_clock_ns": clock.ns,
+    }
+    options.update(kwargs)
+    link = EpuckLink("chunks://robot", **options)  # type: ignore[arg-type]
+    return link, robot, ports
+
+
+@pytest.mark.parametrize("chunking", CHUNKINGS)
+@pytest.mark.parametrize("firmware", ["btcom113", "asercom", "webots", "epuck2"])
+def test_every_reply_is_read_whole_without_waiting_for_the_timeout(
+    chunking: str, firmware: str
+) -> None:
+    link, robot, ports = make_chunk_link(chunking, firmware, seed=len(firmware))
+    info = link.open()
+    assert info.dialect == ("epuck2" if firmware == "epuck2" else "epuck1")
+    port = ports[-1]
+    assert port.over_asks == 0 and robot.violations == []  # the handshake too
+    link.set_speeds(700, -350)
+    readings = []
+    for _ in range(25):
+        robot.clock.sleep(0.37)  # counters of varying length and sign
+        readings.append(link.read_steps())
+    assert readings[-1].left == int(robot.left_counter)  # as the robot counted when asked
+    assert link.read_proximity().values == (313, 113, 391, 178, 127, 198, 108, 666)
+    assert link.read_accelerometer().x == 1892
+    assert link.read_selector() == 3
+    assert link.read_speeds().left == 700
+    link.stop()
+    assert robot.violations == []
+    assert port.over_asks == 0  # no read asked for more than a reply held
+    assert link.stats.retries == link.stats.resyncs == link.stats.rejected_replies == 0
+    lefts = [r.left for r in readings]
+    rights = [r.right for r in readings]
+    assert lefts == sorted(lefts) and lefts[-1] > 25 * 0.37 * 700 * 0.95
+    assert rights == sorted(rights, reverse=True) and rights[-1] < -25 * 0.37 * 350 * 0.95
+
+
+@pytest.mark.parametrize("chunking", CHUNKINGS)
+def test_binary_replies_are_read_in_exactly_their_length(chunking: str) -> None:
+    link, robot, ports = make_chunk_link(chunking, binary_steps=True, seed=7)
+    link.open()
+    port = ports[-1]
+    link.set_speeds(400, 400)
+    for _ in range(10):
+        robot.clock.sleep(0.21)
+        reading = link.read_steps()
+    assert reading.left == int(robot.left_counter)
+    assert robot.received.count(b"\xaf") == 10
+    assert port.over_asks == 0 and robot.violations == []
+    if not chunking.endswith("short"):
+        binary_reads = [size for size in port.read_sizes if size == 4]
+        assert len(binary_reads) >= 10  # one read of the whole 4-byte reply per request
+
+
+@pytest.mark.parametrize("chunking", CHUNKINGS)
+def test_late_reply_and_garbage_are_survived_in_any_chunking(chunking: str) -> None:
+    link, robot, ports = make_chunk_link(chunking, seed=3)
+    link.open()
+    ports[-1].inject(b"d\r\n")  # a late acknowledgement ahead of the next reply
+    assert link.read_steps().left == 0
+    robot.override("Q", b"q,12\r\n", b"\xff\xfe\x13garbage\r\n", b"q,1,2,3,4\r\n")
+    reading = link.read_steps()  # three bad replies, then the real one
+    assert (reading.raw_left, reading.raw_right) == (0, 0)
+    assert link.stats.rejected_replies >= 3
+    assert link.stats.resyncs >= 3
+    assert link.read_steps().left == 0
+
+
+@pytest.mark.parametrize("chunking", CHUNKINGS)
+def test_banner_split_across_chunks_is_a_reset(chunking: str) -> None:
+    resets = []
+    link, robot, ports = make_chunk_link(chunking, seed=11, on_reset=resets.append)
+    link.open()
+    link.set_speeds(500, 500)
+    robot.clock.sleep(1.0)
+    before = link.read_steps()
+    robot.reset()
+    ports[-1].inject(BANNER)
+    robot.clock.sleep(0.5)
+    after = link.read_steps()
+    assert link.stats.resets_detected == 1 and len(resets) == 1
+    assert after.left >= before.left  # odometry continues across the reset
+
+
+@pytest.mark.parametrize("chunking", ["bytes", "random"])
+def test_truncated_reply_times_out_then_retries(chunking: str) -> None:
+    link, robot, _ = make_chunk_link(chunking, seed=5)
+    link.open()
+    robot.override("Q", b"q,5")  # never terminated
+    assert link.read_steps().left == 0
+    assert link.stats.timeouts == 1 and link.stats.retries == 1
+
+
+# ---------------------------------------------------------------- the lower bound itself
+
+
+def _reply_lines(command: str, values: list[int]) -> bytes:
+    return (command.lower() + "".join(f",{v}" for v in values) + "\r\n").encode()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    command=st.sampled_from(sorted(_REPLY_FIELDS)),
+    data=st.data(),
+)
+def test_bytes_still_due_never_exceeds_what_a_well_formed_reply_has_left(
+    command: str, data: st.DataObject
+) -> None:
+    fields = _REPLY_FIELDS[command]
+    values = data.draw(st.lists(st.integers(-(1 << 31), (1 << 31) - 1), min_size=fields,
+                                max_size=fields))
+    reply = _reply_lines(command, values)
+    letter = command.lower().encode()
+    for cut in range(len(reply) - 1):  # once the \r is in, the line is complete
+        framer = LineFramer()
+        framer.feed(reply[:cut])
+        due = _bytes_still_due(
+            framer.pending, reply[:cut].endswith(b"\r"), letter, fields, _MIN_REPLY_LEN[command]
+        )
+        assert 1 <= due <= len(reply) - cut, (reply, cut, due)
+
+
+@pytest.mark.parametrize("command", sorted(_REPLY_FIELDS))
+def test_bytes_still_due_is_exact_for_the_shortest_reply(command: str) -> None:
+    fields = _REPLY_FIELDS[command]
+    reply = _reply_lines(command, [0] * fields)
+    assert len(reply) == _MIN_REPLY_LEN[command]
+    letter = command.lower().encode()
+    cut = 0
+    while cut < len(reply):  # each read asks for exactly the rest: one read for the whole reply
+        framer = LineFramer()
+        framer.feed(reply[:cut])
+        due = _bytes_still_due(framer.pending, False, letter, fields, _MIN_REPLY_LEN[command])
+        assert due == len(reply) - cut
+        cut += due
+
+
+def test_bytes_still_due_after_other_lines() -> None:
+    assert _bytes_still_due(b"", True, b"q", 2, 7) == 8  # the \n of a finished line, then q,0,0
+    assert _bytes_still_due(b"z,Command", False, b"q", 2, 7) == 2  # any line ends with \r\n
+    assert _bytes_still_due(b"q,1,2", False, b"q", 2, 7) == 2
+    assert _bytes_still_due(b"v,Version", False, b"v", 0, 12) == 2
+
+
+# ---------------------------------------------------------------- fast paths == codec
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.binary(max_size=20) | st.sampled_from(
+    [b"q,1,2\r\n", b"\r\n", b"\r", b"\n", b"n,1\r\n", b"\x0c\x07W\r\n", b"x" * 600 + b"\r\n"]),
+    max_size=12))
+def test_feed_framer_splits_exactly_like_the_line_framer(chunks: list[bytes]) -> None:
+    reference, fast = LineFramer(), LineFramer()
+    for chunk in chunks:
+        assert _feed_framer(fast, chunk) == reference.feed(chunk)
+        assert fast.pending == reference.pending
+    # the state after the last chunk is the same too (a pending \r swallows a leading \n)
+    assert _feed_framer(fast, b"\nq,1,2\r\n") == reference.feed(b"\nq,1,2\r\n")
+
+
+_Q_LIKE = st.one_of(
+    st.builds(
+        lambda a, b: f"q,{a},{b}".encode(),
+        st.integers(-(1 << 33), 1 << 33),
+        st.integers(-(1 << 33), 1 << 33),
+    ),
+    st.builds(
+        lambda parts: b"q," + b",".join(parts),
+        st.lists(st.sampled_from([b"", b"-", b"12", b"-0", b"007", b"1 ", b"+3", b"99999999999",
+                                  b"123456789012", b"\xff", b"a"]), max_size=4),
+    ),
+    st.binary(max_size=16),
+)
+
+
+@settings(max_examples=500, deadline=None)
+@given(line=_Q_LIKE, dialect=st.sampled_from([None, "epuck1", "epuck2"]))
+def test_steps_fast_parser_agrees_with_the_codec(line: bytes, dialect: str | None) -> None:
+    _assert_parses_like_the_codec("Q", line, dialect)
+    got = _parse_line("Q", line, dialect) if _q_ok(line, dialect) else None
+    if isinstance(got, StepCounters):
+        assert type(got.left) is int and type(got.right) is int
+
+
+def _q_ok(line: bytes, dialect: str | None) -> bool:
+    try:
+        codec.parse_reply("Q", [line], dialect=dialect)
+    except ProtocolError:
+        return False
+    return True
+
+
+def _assert_parses_like_the_codec(command: str, line: bytes, dialect: str | None) -> None:
+    try:
+        expected: object = codec.parse_reply(command, [line], dialect=dialect)
+    except ProtocolError as err:
+        expected = ("error", str(err))
+    try:
+        got: object = _parse_line(command, line, dialect)
+    except ProtocolError as err:
+        got = ("error", str(err))
+    assert got == expected and type(got) is type(expected)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    command=st.sampled_from(sorted(_ACK_LINES) + ["E", "N", "C"]),
+    line=st.sampled_from([b"d", b"s", b"p", b"l", b"b", b"f", b"t", b"r", b"D", b"d,", b"dd",
+                          b"z,Command not found", b"e,1,2", b"c,3", b"n,1,2,3,4,5,6,7,8", b""])
+    | st.binary(max_size=6),
+)
+def test_other_fast_parses_agree_with_the_codec(command: str, line: bytes) -> None:
+    _assert_parses_like_the_codec(command, line, "epuck1")
+
+
+def test_short_lines_are_never_banner_lines() -> None:
+    markers = codec._BANNER_MARKERS  # the fast path skips the check below this length
+    assert min(len(m) for m in markers) == _BANNER_MIN_LEN
+    assert codec.is_banner_line(b"the EPFL education robot")
+
+
+@given(st.binary(min_size=4, max_size=4))
+def test_binary_steps_fast_decode_agrees_with_the_codec(data: bytes) -> None:
+    assert StepCounters(*_INT16_PAIR.unpack(data)) == codec.decode_binary_steps(data)
