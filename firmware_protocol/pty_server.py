@@ -94,12 +94,14 @@ class _EventWriter:
         self.done = 0
 
     def poll(self) -> None:
-        events = self.simulator.events
-        if len(events) == self.done:
+        sim = self.simulator
+        events = sim.events
+        total = sim.events_dropped + len(events)  # events ever logged
+        if total == self.done:
             return
-        for event in events[self.done :]:
-            self.file.write(_event_json(event, self.simulator.start_time) + "\n")
-        self.done = len(events)
+        for event in events[max(self.done - sim.events_dropped, 0):]:
+            self.file.write(_event_json(event, sim.start_time) + "\n")
+        self.done = total
         self.file.flush()
 
     def close(self) -> None:

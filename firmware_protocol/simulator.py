@@ -70,6 +70,10 @@ EPUCK2_ACTUATOR_SLEEP_S = 0.010
 SimEvent = tuple[float, str, dict[str, Any]]
 """One ground-truth event: (clock time, kind, detail)."""
 
+EVENT_LOG_MAX = 20_000
+"""Most ground-truth events kept in memory (~0.6 KiB each); beyond it the oldest half is dropped
+and counted in ``events_dropped`` (the pty server's events file keeps them all)."""
+
 _TERMINATORS = (0x0D, 0x0A)
 _CAN_EMIT = bytes(1 if b in (0x00, 0x0A, 0x0D) or b >= 0x80 else 0 for b in range(256))
 """Bytes on whose arrival the firmware may write: the ends of ASCII lines and of binary
@@ -618,6 +622,8 @@ class SimulatedEpuck:
         self.start_time = float(clock())
         self._now = self.start_time
         self.events: list[SimEvent] = []
+        self.events_dropped = 0
+        """Oldest events discarded to keep ``events`` at most :data:`EVENT_LOG_MAX` long."""
         """Ground-truth events ``(clock time, kind, detail)`` in time order."""
 
         # wire
@@ -901,6 +907,10 @@ class SimulatedEpuck:
 
     def _log(self, t: float, kind: str, detail: dict[str, Any]) -> None:
         self.events.append((t, kind, detail))
+        if len(self.events) > EVENT_LOG_MAX:  # a robot served for days: keep the newest half
+            drop = len(self.events) - EVENT_LOG_MAX // 2
+            del self.events[:drop]
+            self.events_dropped += drop
 
     # ---------------------------------------------------------------- wire out
 

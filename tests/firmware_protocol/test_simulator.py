@@ -645,3 +645,19 @@ def test_random_byte_streams_never_raise(case, chunks, seed) -> None:
             break
     else:  # losing five replies in a row to drop/corrupt is vanishingly rare
         pytest.fail("no V reply after resync")
+
+
+def test_event_log_is_bounded_and_counts_what_it_dropped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulated robot served for days keeps at most EVENT_LOG_MAX events, the newest ones."""
+    import firmware_protocol.simulator as simulator
+
+    monkeypatch.setattr(simulator, "EVENT_LOG_MAX", 50)
+    sim, clock = make()
+    for i in range(200):
+        tx(sim, f"D,{100 + i},0\r".encode())  # one "speeds" event each
+        clock.advance(0.01)
+    assert len(sim.events) <= 50
+    speeds = [e for e in sim.events if e[1] == "speeds"]
+    assert speeds[-1][2]["commanded"] == [299, 0], "the newest event is kept"
+    assert sim.events_dropped + len(sim.events) >= 200
+    assert sim.events_dropped > 0
