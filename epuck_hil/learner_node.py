@@ -76,6 +76,10 @@ class LearnerNodeConfig:
     """On a slow link the top speed is scaled by ``nominal_period_s / period``, not below this."""
 
 
+ADAPT_MIN_INTERVALS = 4
+"""Step-counter intervals the follower waits for before it sizes its speed to the link."""
+ADAPT_WAIT_S = 3.0
+"""Longest wait for them (then it goes with what it has, else the nominal period)."""
 DRIVE_PERIOD_FACTOR = 2.0
 """While driving each cycle is a D and a Q (two round trips); idle it is a Q alone."""
 
@@ -324,7 +328,11 @@ class LearnerNode:
         ``nominal_period_s / period`` (not below ``min_speed_fraction``) and the look-ahead
         grows to the distance covered in 1.5 periods.
         """
+        # a job learned fast may start before the link's period is known: measure it first
+        deadline = time.monotonic() + ADAPT_WAIT_S
         with self._reading_cv:
+            while len(self._intervals) < ADAPT_MIN_INTERVALS and time.monotonic() < deadline:
+                self._reading_cv.wait(0.05)
             intervals = [min(i, 1.0) for i in self._intervals]
         # the mean, not the median: on a lossy link the retried readings are what slows the loop
         idle = sum(intervals) / len(intervals) if intervals else self.config.nominal_period_s / 2
