@@ -195,16 +195,8 @@ class Recorder:
         with self._lock:
             if self._closed:
                 raise ValueError("the recorder is closed")
-            old = self.path
-            new = Path(path) if path is not None else self._path_factory()
-            if new in self.paths:
-                raise ValueError(f"{new}: already written by this recorder")
-            self.add_metadata({"next_log": new.name})
-            self._finish_file()
-            self._open_file(new, {"previous_log": old.name, **(metadata or {})})
-            now = self._clock_ns()
-            for key, data in self._latched.items():
-                self._record_locked(key, data, now)
+            old, new = self._switch_locked(Path(path) if path is not None else None,
+                                           metadata or {}, self._clock_ns())
         if self._on_rotate is not None:
             self._on_rotate(old, new)
         return new
@@ -405,7 +397,7 @@ class Recorder:
             return None
         if isinstance(msg, messages.JobRequest):
             if self._split_jobs:
-                rotated = self._split_for_job(log_time)
+                rotated = self._switch_locked(None, {}, log_time)
             self._job_open = msg.job
         elif isinstance(msg, messages.ExecResult) and msg.job == self._job_open:
             self._job_open = None
@@ -417,15 +409,17 @@ class Recorder:
         self._derive(msg, log_time, publish_time)
         return rotated
 
-    def _split_for_job(self, log_time: int) -> tuple[Path, Path]:
-        """Finish the current file and open the next one for a job request (lock held)."""
+    def _switch_locked(self, new: Path | None, metadata: Mapping[str, Any],
+                       log_time: int) -> tuple[Path, Path]:
+        """Finish the current file, open ``new`` (or the next from ``path_factory``) with the
+        chaining metadata and the latched messages (lock held); returns (old, new)."""
         old = self.path
-        new = self._path_factory()
+        new = new if new is not None else self._path_factory()
         if new in self.paths:
             raise ValueError(f"{new}: already written by this recorder")
         self.add_metadata({"next_log": new.name})
         self._finish_file()
-        self._open_file(new, {"previous_log": old.name})
+        self._open_file(new, {"previous_log": old.name, **metadata})
         for latched_key, latched in self._latched.items():
             self._record_locked(latched_key, latched, log_time)
         return old, new
