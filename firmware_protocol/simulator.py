@@ -622,9 +622,9 @@ class SimulatedEpuck:
         self.start_time = float(clock())
         self._now = self.start_time
         self.events: list[SimEvent] = []
+        """Ground-truth events ``(clock time, kind, detail)`` in time order."""
         self.events_dropped = 0
         """Oldest events discarded to keep ``events`` at most :data:`EVENT_LOG_MAX` long."""
-        """Ground-truth events ``(clock time, kind, detail)`` in time order."""
 
         # wire
         self._uplink: deque[tuple[float, int]] = deque()
