@@ -511,8 +511,11 @@ def redrive(
 
     The first command goes out at once, command ``k`` at its original offset from the first; when
     several are due only the newest is sent (as the link node does), and an unchanged speed pair is
-    not sent again. Between commands the step counters are polled every ``plan.poll_period_s``, and
-    for ``settle_s`` after the last command. The robot is stopped at the end, also when a link
+    not sent again. As in the link node's cycle, a non-zero command and a counter reading share one
+    round trip (``drive_and_read``: binary ``−D −Q`` where the dialect allows; a separate ``D``
+    then ``Q`` would put every command a round trip late on a Bluetooth link). Between commands
+    the step counters are polled every ``plan.poll_period_s``, and for ``settle_s`` after the last
+    command. The robot is stopped at the end, also when a link
     error or KeyboardInterrupt ends the drive early (``stop()`` returning True ends it cleanly,
     ``interrupted`` then True).
     """
@@ -521,7 +524,9 @@ def redrive(
     odometry = Odometry(spec, OdometryPose(*plan.start_pose, 0), detect_jumps=False)
     if recorder is not None:
         recorder.status(link, "connected")
+    before = clock()
     first = link.read_steps()
+    first_cost = clock() - before
     base = (first.left, first.right)
     transactions = link.stats.transactions
     started_ns = wall_ns()
@@ -551,7 +556,7 @@ def redrive(
     next_poll = t0 + plan.poll_period_s
     end = t0 + plan.duration_s + settle_s
     interrupted = False
-    poll_cost = 0.0
+    poll_cost = first_cost  # a poll's round trip, so the first polls do not delay commands either
     postponed = False
     try:
         while True:
@@ -574,8 +579,10 @@ def redrive(
                 if wanted != applied:
                     if wanted == (0, 0):
                         link.stop()
-                    else:
-                        link.set_speeds(*wanted)
+                    else:  # as the link node's cycle: the command and a reading in one trip
+                        poll(link.drive_and_read(*wanted))
+                        next_poll = max(next_poll, clock() + plan.poll_period_s)
+                        postponed = False
                     applied = wanted
                     sent += 1
                 continue
