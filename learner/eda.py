@@ -20,6 +20,7 @@ The start and the goal are the means of the demonstrations' first and last point
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -225,7 +226,7 @@ def _turns(paths: np.ndarray) -> np.ndarray:
 
 def _turns_coords(c: np.ndarray) -> np.ndarray:
     """:func:`_turns` of polylines given coordinate-first, (m, B, R)."""
-    d = np.diff(c, axis=2)  # (m, B, R−1)
+    d = c[:, :, 1:] - c[:, :, :-1]  # (m, B, R−1), np.diff without its wrapper
     n2 = d[0] * d[0]
     for k in range(1, d.shape[0]):
         n2 += d[k] * d[k]
@@ -249,13 +250,21 @@ _STEP_RANGE = (1e-4, 1.0)
 # Moved paths whose longest segment exceeds this multiple of their shortest are resampled to equal
 # spacing (and scored again) at the end of the refinement.
 _RESAMPLE_RATIO = 2.0
+# Log of the smallest and largest width of a local move (fractions of the path).
+_BUMP_LOG_WIDTH = (np.log(0.02), np.log(0.15))
 
 
 def _bends(c: np.ndarray) -> np.ndarray:
     """Largest turn (degrees) of each polyline given coordinate-first (m, B, R), every joint's turn
     rescaled to the path's mean segment length: the turn it would have on an equally spaced
     resampling, so that bunched points cannot hide a corner (2(1 − cos θ) = θ² to 0.3 % at 10°)."""
-    d = np.diff(c, axis=2)  # (m, B, R−1)
+    return _bends_lengths(c)[0]
+
+
+def _bends_lengths(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(:func:`_bends`, segment lengths (B, R − 1)) of polylines given coordinate-first (m, B, R);
+    the lengths are those :func:`learner.fitness.resample_coords` computes."""
+    d = c[:, :, 1:] - c[:, :, :-1]  # (m, B, R−1), np.diff without its wrapper
     n2 = d[0] * d[0]
     dot = d[0, :, :-1] * d[0, :, 1:]
     for k in range(1, d.shape[0]):
@@ -266,27 +275,41 @@ def _bends(c: np.ndarray) -> np.ndarray:
     mid = n[:, :-1] + n[:, 1:]
     # (θ · 2·mean / (|a| + |b|))² with θ² ≈ 2(1 − cos θ) = 2(|a||b| − a·b)/(|a||b|).
     q = 2.0 * (prod - dot) / np.where(prod > 0, prod * mid * mid, np.inf)
-    mean = n.mean(axis=1)
-    return np.degrees(2.0 * mean * np.sqrt(np.maximum(q.max(axis=1), 0.0)))
+    mean = np.add.reduce(n, axis=1) / n.shape[1]  # (n.mean(axis=1))
+    return np.degrees(2.0 * mean * np.sqrt(np.maximum(q.max(axis=1), 0.0))), n
 
 
 def _allocate(fit: np.ndarray, total: int, share: float) -> np.ndarray:
     """Parent index of each of ``total`` offspring, ascending: ``share`` of them to the fittest
     path, the others to the rest in proportion to count − rank (rounding leftovers go to the
     fittest first)."""
+    return _allocate_counts(fit, total, share)[0]
+
+
+def _allocate_counts(
+    fit: np.ndarray, total: int, share: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(:func:`_allocate`, offspring per path, fitness order (stable, fittest first))."""
     count = len(fit)
-    if count == 1:
-        return np.zeros(total, dtype=np.intp)
     order = np.argsort(-fit, kind="stable")
-    rank = np.empty(count, dtype=np.intp)
-    rank[order] = np.arange(count)
-    weight = (count - rank).astype(float)
-    weight[order[0]] = 0.0
-    weight *= (1.0 - share) / weight.sum()
-    weight[order[0]] = share
+    n = np.empty(count, dtype=np.intp)
+    n[order] = _allocation_by_rank(count, total, share)
+    return np.repeat(np.arange(count), n), n, order
+
+
+@functools.lru_cache(maxsize=16)
+def _allocation_by_rank(count: int, total: int, share: float) -> np.ndarray:
+    """Offspring per rank (0 = fittest) for :func:`_allocate`: they depend on the ranks only."""
+    if count == 1:
+        return np.full(1, total, dtype=np.intp)
+    weight = (count - np.arange(count)).astype(float)
+    weight[0] = 0.0
+    weight *= (1.0 - share) / weight.sum()  # (a sum of integers: exact in any order)
+    weight[0] = share
     n = np.floor(total * weight + 1e-9).astype(np.intp)  # (+ 1e-9: exact shares stay whole)
-    n[order[: total - int(n.sum())]] += 1
-    return np.repeat(np.arange(count), n)
+    n[: total - int(n.sum())] += 1
+    n.flags.writeable = False
+    return n
 
 
 def _perturbations(
@@ -308,7 +331,7 @@ def _perturbations(
     if local > 0:
         is_local = rng.random(n) < local
         centre = rng.random(n)
-        width = np.exp(rng.uniform(np.log(0.02), np.log(0.15), n))
+        width = np.exp(rng.uniform(_BUMP_LOG_WIDTH[0], _BUMP_LOG_WIDTH[1], n))
         amp = rng.standard_normal((m, n)) * (2.0 * sizes)
         idx = np.flatnonzero(is_local)
         if idx.size:
@@ -316,6 +339,30 @@ def _perturbations(
             bump = np.exp(-0.5 * z * z) * taper  # (L, R)
             delta[:, idx] = bump[None] * amp[:, idx, None]
     return delta
+
+
+@functools.lru_cache(maxsize=8)
+def _refine_modes(r: int, modes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arc-length parameter t (R,), sine modes 1…K over it with amplitude 1/k (K, R), the taper
+    sin πt (R,)) of the refinement's perturbations, all exactly 0 at both ends; read-only."""
+    t = np.linspace(0.0, 1.0, r)
+    k = np.arange(1, modes + 1)
+    basis = np.sin(np.pi * k[:, None] * t[None, :]) / k[:, None]  # (K, R)
+    basis[:, 0] = basis[:, -1] = 0.0  # endpoints exactly fixed (sin kπ is not exactly 0)
+    taper = np.sin(np.pi * t)
+    taper[0] = taper[-1] = 0.0
+    for a in (t, basis, taper):
+        a.flags.writeable = False
+    return t, basis, taper
+
+
+@functools.lru_cache(maxsize=16)
+def _success_targets(count: int, total: int, share: float) -> np.ndarray:
+    """Target success rate p = 1 − (1 − _SUCCESS)^√n of the step-size rule, per rank (0 =
+    fittest), for the offspring counts of :func:`_allocation_by_rank`."""
+    target = 1.0 - (1.0 - _SUCCESS) ** np.sqrt(_allocation_by_rank(count, total, share))
+    target.flags.writeable = False
+    return target
 
 
 def _refine(
@@ -341,32 +388,30 @@ def _refine(
     fit = fit.copy()
     sizes = step_sizes.copy()
     m, count, r = sel.shape
-    t = np.linspace(0.0, 1.0, r)
-    k = np.arange(1, p.refine_modes + 1)
-    basis = np.sin(np.pi * k[:, None] * t[None, :]) / k[:, None]  # (K, R)
-    basis[:, 0] = basis[:, -1] = 0.0  # endpoints exactly fixed (sin kπ is not exactly 0)
-    taper = np.sin(np.pi * t)
-    taper[0] = taper[-1] = 0.0
+    t, basis, taper = _refine_modes(r, p.refine_modes)
     limit = p.max_turn * 0.9
     bends = _bends(sel)
     moved = np.zeros(count, dtype=bool)
     total = p.refine_offspring * count
     slots = np.arange(count)
     for _ in range(p.refine_steps):
-        owner = _allocate(fit, total, p.refine_share)
+        owner, n_off, rank_order = _allocate_counts(fit, total, p.refine_share)
         cand = sel[:, owner] + _perturbations(
             ctx.rng, sizes[owner], basis, t, taper, p.refine_local, m
         )
         # Feasible first (cheap, and not a fitness evaluation): smooth, then collision-free.
         f_c = np.full(len(owner), -np.inf)
-        b_c = _bends(cand)
+        b_c, seg_c = _bends_lengths(cand)
         idx = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
         if idx.size:
-            idx = idx[ctx.arena.paths_free_coords(cand[:, idx])]
+            sub = cand if idx.size == len(owner) else cand[:, idx]
+            free = ctx.arena.paths_free_coords(sub)
+            if not free.all():
+                idx, sub = idx[free], sub[:, free]
         if idx.size:
-            f_c[idx] = ctx.demo_set.evaluate_coords(cand[:, idx])[0]
+            # (The segment lengths _bends measured are the ones the resampling needs.)
+            f_c[idx] = ctx.demo_set.evaluate_coords(sub, seg_c[idx])[0]
         # (1+λ) per path: its fittest offspring replaces it if fitter.
-        n_off = np.bincount(owner, minlength=count)
         order = np.lexsort((-f_c, owner))
         first = order[np.minimum(np.searchsorted(owner, slots), len(owner) - 1)]
         improved = (n_off > 0) & (f_c[first] > fit)
@@ -377,7 +422,8 @@ def _refine(
             fit[won] = f_c[src]
             bends[won] = b_c[src]
             moved[won] = True
-        target = 1.0 - (1.0 - _SUCCESS) ** np.sqrt(n_off)
+        target = np.empty(count)
+        target[rank_order] = _success_targets(count, total, p.refine_share)
         gain = np.where(improved, _STEP_GAIN * (1.0 - target), -_STEP_GAIN * target)
         sizes = np.clip(sizes * np.exp(gain), *_STEP_RANGE)
         # (M + λ): the other feasible offspring replace the least fit paths they beat.

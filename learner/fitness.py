@@ -9,6 +9,7 @@ scores 0.550, a·sin x scores 0.750 (a = 0.5), 0.868 (0.75), 0.946 (0.9), the de
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -86,22 +87,32 @@ def coords(paths: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.asarray(paths, dtype=float).transpose(2, 0, 1))
 
 
-def resample_coords(c: np.ndarray, n: int) -> np.ndarray:
+@functools.lru_cache(maxsize=16)
+def _unit_grid(n: int) -> np.ndarray:
+    """``linspace(0, 1, n)``, read-only (cached: the same few sizes come back every call)."""
+    t = np.linspace(0.0, 1.0, n)
+    t.flags.writeable = False
+    return t
+
+
+def resample_coords(c: np.ndarray, n: int, seg: np.ndarray | None = None) -> np.ndarray:
     """Resample polylines given coordinate-first (m, B, R) to (m, B, n) points equally spaced by arc
     length (linear interpolation, endpoints kept exactly); the batch twin of
-    :func:`learner.demos.resample_arc_length`."""
+    :func:`learner.demos.resample_arc_length`. ``seg``: their segment lengths (B, R − 1), if the
+    caller has them already (they must be computed as here)."""
     m, b, r = c.shape
-    d = np.diff(c, axis=2)
-    seg = d[0] * d[0]
-    for k in range(1, m):
-        seg += d[k] * d[k]
-    np.sqrt(seg, out=seg)  # (B, R−1)
+    if seg is None:
+        d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
+        seg = d[0] * d[0]
+        for k in range(1, m):
+            seg += d[k] * d[k]
+        np.sqrt(seg, out=seg)  # (B, R−1)
     cum = np.empty((b, r))
     cum[:, 0] = 0.0
     np.cumsum(seg, axis=1, out=cum[:, 1:])
     total = cum[:, -1:]
     u = cum / np.where(total > 0, total, 1.0)  # (B, R) in [0, 1], non-decreasing, last exactly 1
-    t = np.linspace(0.0, 1.0, n)
+    t = _unit_grid(n)
     # Target j lies on the segment after the last vertex with u ≤ t_j = j/(n−1): count, per row,
     # the vertices up to each target (a histogram of ⌈u·(n−1)⌉ and its running sum).
     rows = np.arange(b)[:, None]
@@ -110,15 +121,17 @@ def resample_coords(c: np.ndarray, n: int) -> np.ndarray:
     last = np.bincount(bins.ravel(), minlength=b * n).reshape(b, n).cumsum(axis=1)
     last += r * rows - 1  # flat index of that vertex in the rows of (B·R)
     np.minimum(last, r * rows + (r - 2), out=last)  # the end lies on the last segment
+    nxt = last + 1
     u_flat = u.reshape(-1)
     u0 = u_flat.take(last)
-    du = u_flat.take(last + 1) - u0
+    du = u_flat.take(nxt) - u0
     w = np.zeros((b, n))
     np.divide(t - u0, du, out=w, where=du > 0)
-    np.clip(w, 0.0, 1.0, out=w)
+    np.maximum(w, 0.0, out=w)  # (clip to [0, 1])
+    np.minimum(w, 1.0, out=w)
     cf = c.reshape(m, -1)
     p0 = cf.take(last, axis=1)
-    out = p0 + (cf.take(last + 1, axis=1) - p0) * w
+    out = p0 + (cf.take(nxt, axis=1) - p0) * w
     out[:, :, 0] = c[:, :, 0]
     out[:, :, -1] = c[:, :, -1]
     return out
@@ -166,15 +179,19 @@ class DemoSet:
         """Per-demo distances (B, K)."""
         return self.distances_coords(coords(paths))
 
-    def distances_coords(self, c: np.ndarray) -> np.ndarray:
-        """Per-demo distances (B, K) of paths given coordinate-first (m, B, R)."""
-        return _distances(resample_coords(c, self.points), self._demo_c, self.weights)
+    def distances_coords(self, c: np.ndarray, seg: np.ndarray | None = None) -> np.ndarray:
+        """Per-demo distances (B, K) of paths given coordinate-first (m, B, R); ``seg``: their
+        segment lengths, if known (see :func:`resample_coords`)."""
+        return _distances(resample_coords(c, self.points, seg), self._demo_c, self.weights)
 
     def evaluate(self, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(fitness (B,), distance (B,)) of paths (B, R, m), both means over the demos."""
         return self.evaluate_coords(coords(paths))
 
-    def evaluate_coords(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`evaluate` of paths given coordinate-first, (m, B, R)."""
-        d = self.distances_coords(c)
+    def evaluate_coords(
+        self, c: np.ndarray, seg: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of paths given coordinate-first, (m, B, R) (``seg``: see
+        :meth:`distances_coords`)."""
+        d = self.distances_coords(c, seg)
         return np.exp(-d).mean(axis=1), d.mean(axis=1)

@@ -41,6 +41,9 @@ tests compare it with a plain sequential implementation, path for path):
   kept is read from a precomputed table indexed by the step's accept bits.
 - Random numbers come in blocks of 16 steps, one set per planner and iteration of a step, drawn
   only for steps that grow something; an iteration uses the draws of its planner and position.
+  A step gathers them in two takes (floats: z, u, bias_sigma·z; integers: bias point, pick); the
+  bias paths are stored padded with bias_window copies of their ends and also reversed, so the
+  point "ahead" of a tree is one index (offset of the tree + drawn base), never clipped.
 - One nearest-node search per step: the q_rand of every tree's iterations and the Reach tests of
   the nodes the previous step added go through one batched matmul against the trees, stored as
   rows (x, |x|²), so the score |x|² − 2 x·q (whose argmin is the nearest node) needs no further
@@ -50,14 +53,18 @@ tests compare it with a plain sequential implementation, path for path):
 - Area membership and the mutation test are one table lookup per node: the area stores, per grid
   cell, the threshold the uniform draw must exceed
   (:meth:`learner.area.DistributionArea.acceptance_thresholds`).
-- Per-step arrays are coordinate-first and tree-last ((m, iterations, trees)): every numpy call
-  runs over whole rows instead of looping over (x, y) pairs.
+- The step's accept bits of a planner are packed into a key (``np.packbits``); what the step
+  does for each key (kept iteration, growth, next state) is read from precomputed tables.
+- Per-step arrays are coordinate-first and tree-major ((m, trees, iterations)): every numpy call
+  runs over whole rows instead of looping over (x, y) pairs, and a planner's accept bits are
+  adjacent.
 """
 
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -100,13 +107,24 @@ def acceptance_probability(
 
 @dataclass
 class PlanStats:
-    """Counters of one population generation."""
+    """Counters of one population generation.
+
+    ``mutations`` (grown nodes outside the area) is counted when first read: the EDA loop never
+    reads it, and counting it means a grid lookup of every node of every tree.
+    """
 
     iterations: int = 0
     extensions: int = 0
-    mutations: int = 0
     trapped: int = 0
     failed: int = 0
+    _mutations: int | Callable[[], int] = field(default=0, repr=False, compare=False)
+
+    @property
+    def mutations(self) -> int:
+        """Extensions accepted outside the distribution area (Fig. 4's mutations)."""
+        if callable(self._mutations):
+            self._mutations = self._mutations()
+        return self._mutations
 
 
 @dataclass
@@ -167,6 +185,20 @@ def _tables(spec: int, keep_second: bool) -> tuple[np.ndarray, ...]:
             else:
                 consumed[key] = j1 + 1
     return acc, consumed, later, extra
+
+
+@functools.lru_cache(maxsize=32)
+def _derived_tables(spec: int, keep_second: bool) -> tuple[np.ndarray, ...]:
+    """What a step does with the accept bits, per key of :func:`_tables`: the iteration kept per
+    side (0 if none, (rows, 2)), whether each side grows ((rows, 2) bool), the planner's state
+    after the step ((rows,); 2 stays 2) and its parity per side and iteration ((rows, 2·h) bool,
+    h = ⌈spec/2⌉)."""
+    acc, consumed, _, _ = _tables(spec, keep_second)
+    rows = acc.shape[0]
+    state = np.arange(rows) >> (2 * ((spec + 1) // 2))
+    new_state = np.where(state == 2, 2, state ^ (consumed & 1))
+    parity = np.repeat(((new_state & 1) == 1)[:, None], 2 * ((spec + 1) // 2), axis=1)
+    return np.maximum(acc, 0), acc >= 0, new_state, parity
 
 
 def plan_paths(
@@ -260,8 +292,10 @@ def plan_batch(
     nb = 2 * h
     keep_second = extend_from == "sample" and spec > 1
     pair_mode = extend_from != "sample"
-    tab_acc, tab_consumed, tab_later, tab_extra = _tables(spec, keep_second)
-    # Per-step arrays are coordinate-first, tree-last: (m, h, T) and (h, T).
+    _, tab_consumed, tab_later, tab_extra = _tables(spec, keep_second)
+    tab_k, tab_grow, tab_state, tab_par = _derived_tables(spec, keep_second)
+    # Per-step arrays are coordinate-first, tree-major: (m, T, h) and (T, h), so that the
+    # iterations of one tree (and then of one planner) are adjacent.
     lo = arena.bounds[:, 0][:, None, None]
     hi = arena.bounds[:, 1][:, None, None]
     obstacles = arena.has_obstacles
@@ -269,7 +303,7 @@ def plan_batch(
     trees = np.arange(n_trees)
     side_t = trees & 1
     root_o = roots[1 - side_t].T.copy()  # (m, T): the root of the other tree
-    root_o3 = root_o[:, None, :]
+    root_o3 = root_o[:, :, None]
     std_rule = sigma_rule == "std"
     reach_tol2 = (step * (1.0 + 1e-9)) ** 2
     thresholds = None
@@ -281,14 +315,29 @@ def plan_batch(
     use_bias = bias > 0 and bias_paths is not None and len(bias_paths) > 0
     if use_bias:
         assert bias_paths is not None
-        n_bias, guide_n = bias_paths.shape[0], bias_paths.shape[1]
-        bias_soa = np.ascontiguousarray(np.asarray(bias_paths, dtype=float).reshape(-1, m).T)
-        guide = np.asarray(bias_paths[0], dtype=float)  # progress is measured along the best one
+        bp = np.asarray(bias_paths, dtype=float)
+        n_bias, guide_n = bp.shape[0], bp.shape[1]
+        # Each path padded with bias_window copies of its ends, so that an index progress ± ahead
+        # never leaves its path (no clipping: the clipped index is the same point), then the
+        # padded paths reversed: the goal tree walks them forwards. Tree t reads the point
+        # ahead of its progress at offset[t] + (base + pad + ahead) of its draw, offset[t] =
+        # progress (start tree) or n_bias·padded_n + R − 1 − progress (goal tree).
+        pad = int(bias_window)
+        padded_n = guide_n + 2 * pad
+        padded = np.concatenate(
+            (np.repeat(bp[:, :1], pad, axis=1), bp, np.repeat(bp[:, -1:], pad, axis=1)), axis=1
+        )
+        padded = np.concatenate((padded, padded[:, ::-1]))
+        bias_soa = np.ascontiguousarray(padded.reshape(-1, m).T)
+        guide = bp[0]  # progress is measured along the best one
         guide_aug = np.vstack((-2.0 * guide.T, (guide * guide).sum(axis=1)))  # (m + 1, R)
-        progress = np.where(side_t == 0, 0, guide_n - 1)
-        forward = side_t == 0
-        ones_row = np.ones((1, n_trees))
-        ahead_sign = np.where(side_t == 0, 1, -1)  # the goal tree walks the path backwards
+        # progress p (the guide index nearest to the tree, the most advanced one: max for the
+        # start tree, min for the goal tree) as offset = sign·p + const, which only ever grows.
+        near_sign = np.where(side_t == 0, 1, -1)
+        near_const = np.where(side_t == 0, 0, n_bias * padded_n + guide_n - 1)
+        offset = near_const + near_sign * np.where(side_t == 0, 0, guide_n - 1)
+        offset_col = offset[:, None]
+        node_rows = np.ones((n_trees, m + 1))  # (q, 1) of each tree's new node
 
     # Tree t's slot p: coordinates and |x|² at aug[t, :, p] (the matmul operand, scores
     # |x|² − 2 x·q against query rows (−2q, 1)), its parent slot at parent[t·cap + p]. The slot
@@ -302,6 +351,7 @@ def plan_batch(
     size = np.ones(n_trees, dtype=np.int64)
     sig2 = np.full(n_trees, float(((goal - start) ** 2).sum()))  # Σ², per tree
     state = np.zeros(count, dtype=np.int64)  # side that grows first; 2 = stopped
+    par_t = np.zeros((n_trees, h), dtype=bool)  # per tree (and iteration): its planner's state is 1
     used = np.zeros(count, dtype=np.int64)  # iterations consumed per planner
     joint = np.full((count, 2), -1, dtype=np.int64)
     pair = np.zeros(n_trees, dtype=np.int64)  # per tree: its node of the closest pair (other-tree)
@@ -309,21 +359,22 @@ def plan_batch(
     # Query rows per tree (coordinate-first; the matmul reads them transposed): [:h] the q_rand of
     # this step's iterations growing it, [h] the Reach test of the node its sibling added in the
     # previous step.
-    queries = np.zeros((m + 1, h + 1, n_trees))
+    queries = np.zeros((m + 1, n_trees, h + 1))
     queries[m] = 1.0
-    queries_t = queries.transpose(2, 1, 0)
-    q_rows = queries[:m, :h]
-    reach_rows = queries[:m, h].reshape(m, count, 2)
+    queries_t = queries.transpose(1, 2, 0)  # (T, h + 1, m + 1)
+    q_rows = queries[:m, :, :h]
+    reach_rows = queries[:m, :, h].reshape(m, count, 2)
+    assert np.shares_memory(reach_rows, queries)  # a view: written in place every step
     pend = np.zeros((m, n_trees))  # the node each tree added in the previous step
-    pend_n2 = np.zeros(n_trees)
+    pend_n2 = np.zeros(n_trees)  # its |x|², _BIG if the tree did not grow (never within reach)
     pend_valid = np.zeros(n_trees, dtype=bool)
     pend_later = np.zeros(n_trees, dtype=bool)
     pend_key = np.zeros(count, dtype=np.int64)
     hide = np.full(n_trees, -1, dtype=np.int64)
-    weights = 1 << (side_t[None, :] * h + np.arange(h)[:, None])  # accept bit of (k, tree)
-    cols = 2 * np.arange(h)[:, None]
+    cols = 2 * np.arange(h)[None, :]
+    sel_base = trees * h  # flat (tree, k) index of k = 0 in the (T, h) arrays
     idx_base = trees * (h + 1)
-    col_base = trees
+    reach_base = idx_base + h
     n_pend = 0
     n_live = count
     n_done = 0
@@ -331,9 +382,13 @@ def plan_batch(
     ghost_slots: list[np.ndarray] = []
     stats = PlanStats()
     step_no = 0
-    planner_t = trees >> 1
-    draw_even = np.minimum(cols + side_t, spec - 1) + planner_t * spec  # draw of (k, tree), state 0
-    draw_odd = np.minimum(cols + (side_t ^ 1), spec - 1) + planner_t * spec  # state 1
+    planner_t = (trees >> 1)[:, None]
+    draw_even = np.minimum(cols + side_t[:, None], spec - 1) + planner_t * spec  # (T, h), state 0
+    draw_odd = np.minimum(cols + (side_t[:, None] ^ 1), spec - 1) + planner_t * spec  # state 1
+    packed_keys = nb <= 8
+    if not packed_keys:
+        weights = 1 << (side_t[:, None] * h + np.arange(h)[None, :])  # accept bit of (tree, k)
+    n_float = 2 * m + 1 if use_bias else m + 1  # z, u (and bias_sigma·z) per draw
     layout_cap = 0
 
     def reach(scores: np.ndarray, row: int, j_row: np.ndarray, width: int) -> None:
@@ -341,10 +396,11 @@ def plan_batch(
         the node of its sibling): |p − x|² = score + |p|²."""
         nonlocal n_live, n_done
         rows = scores.shape[1]
-        d2_row = scores.reshape(-1).take((trees * rows + row) * width + j_row).reshape(count, 2)
-        d2_row += pend_n2.reshape(count, 2)[:, ::-1]
-        hit_row = (d2_row <= reach_tol2) & pend_valid.reshape(count, 2)[:, ::-1]
+        base = reach_base if rows == h + 1 else trees
+        d2 = scores.reshape(-1).take(base * width + j_row)
+        d2 += pend_n2.reshape(count, 2)[:, ::-1].reshape(-1)  # the sibling's node
         if pair_mode:
+            d2_row = d2.reshape(count, 2)
             db2 = d2_row[:, ::-1].reshape(-1)
             jb = j_row.reshape(count, 2)[:, ::-1].reshape(-1)
             bt = np.flatnonzero(pend_valid & (db2 < np.repeat(pair_d2, 2)))
@@ -352,27 +408,28 @@ def plan_batch(
                 pair_d2[bt >> 1] = db2[bt]
                 pair[bt] = size[bt] - 1
                 pair[bt ^ 1] = jb[bt]
-        if hit_row.any():
-            n_live, n_done = _reached(
-                hit_row[:, ::-1].reshape(-1),
-                j_row.reshape(count, 2)[:, ::-1].reshape(-1),
-                arena if obstacles else None,
-                clearance,
-                aug,
-                pend,
-                pend_valid,
-                pend_later,
-                pend_key,
-                size,
-                state,
-                used,
-                joint,
-                tab_extra,
-                ghost_trees,
-                ghost_slots,
-                n_live,
-                n_done,
-            )
+        if d2.min() > reach_tol2:
+            return
+        n_live, n_done = _reached(
+            (d2 <= reach_tol2).reshape(count, 2)[:, ::-1].reshape(-1),
+            j_row.reshape(count, 2)[:, ::-1].reshape(-1),
+            arena if obstacles else None,
+            clearance,
+            aug,
+            pend,
+            pend_valid,
+            pend_later,
+            pend_key,
+            size,
+            state,
+            used,
+            joint,
+            tab_extra,
+            ghost_trees,
+            ghost_slots,
+            n_live,
+            n_done,
+        )
 
     while n_live or n_pend:
         width = int(size.max()) + 1  # slot width − 1 is free in every tree
@@ -384,7 +441,7 @@ def plan_batch(
             tbase = trees * ((m + 1) * cap)
             aug_flat = aug.reshape(-1)
             coord_off = (np.arange(m) * cap)[:, None]
-            own_coords3 = (tbase + coord_off)[:, None, :]  # (m, 1, T): slot 0's coordinates
+            own_coords3 = (tbase + coord_off)[:, :, None]  # (m, T, 1): slot 0's coordinates
             own_rows = tbase + (np.arange(m + 1) * cap)[:, None]  # (m + 1, T): slot 0's column
             pbase = trees * cap
         b = step_no % _BLOCK
@@ -402,28 +459,36 @@ def plan_batch(
                 if not n_live:
                     continue
             # Random numbers for the next block of steps in a few calls, per planner and
-            # iteration of a step (all planners, used or not).
+            # iteration of a step (all planners, used or not); the per-draw values of a step
+            # are gathered in one or two takes: floats (z, u, bias_sigma·z), integers (base
+            # index of the bias path, ahead).
             z_block = rng.standard_normal((_BLOCK, count, spec, m))
-            z_block = np.ascontiguousarray(z_block.reshape(_BLOCK, -1, m).transpose(0, 2, 1))
-            u_block = rng.random((_BLOCK, count * spec))
+            f_block = np.empty((_BLOCK, n_float, count * spec))
+            f_block[:, :m] = z_block.reshape(_BLOCK, -1, m).transpose(0, 2, 1)
+            f_block[:, m] = rng.random((_BLOCK, count * spec))
             if use_bias:
-                pick_block = rng.random((_BLOCK, count * spec)) < bias
-                base_block = rng.integers(0, n_bias, (_BLOCK, count * spec)) * guide_n
-                ahead_block = rng.integers(1, bias_window + 1, (_BLOCK, count * spec))
+                np.multiply(f_block[:, :m], bias_sigma, out=f_block[:, m + 1 :])
+                i_block = np.empty((_BLOCK, 1 + m, count * spec), dtype=np.int64)
+                i_block[:, 1] = rng.random((_BLOCK, count * spec)) < bias  # pick, per coordinate
+                i_block[:, 2:] = i_block[:, 1:2]
+                i_block[:, 0] = rng.integers(0, n_bias, (_BLOCK, count * spec))
+                i_block[:, 0] *= padded_n
+                i_block[:, 0] += rng.integers(1, bias_window + 1, (_BLOCK, count * spec))
+                i_block[:, 0] += pad
         step_no += 1
         stats.iterations += 1
         # Iteration c = 2k + (side ^ state) of a planner's step grows tree side with its k-th
         # query: that iteration's draws.
-        draw = np.where(state.take(planner_t) & 1, draw_odd, draw_even)  # (h, T)
-        z = z_block[b].take(draw, axis=1)  # (m, h, T)
+        draw = np.where(par_t, draw_odd, draw_even)  # (T, h)
+        fd = f_block[b].take(draw, axis=1)  # (n_float, T, h)
+        z = fd[:m]
         s_use = np.sqrt(sig2) if std_rule else np.sqrt(np.sqrt(sig2))
-        q_rand = root_o3 + s_use * z
+        q_rand = root_o3 + s_use[:, None] * z
         if use_bias:
-            ahead = ahead_block[b].take(draw) * ahead_sign
-            at = np.minimum(np.maximum(progress + ahead, 0), guide_n - 1)
-            q_bias = bias_soa.take(base_block[b].take(draw) + at, axis=1)
-            q_bias += bias_sigma * z
-            q_rand = np.where(pick_block[b].take(draw), q_bias, q_rand)
+            idd = i_block[b].take(draw, axis=1)  # (1 + m, T, h): base + pad + ahead, pick × m
+            q_bias = bias_soa.take(idd[0] + offset_col, axis=1)
+            q_bias += fd[m + 1 :]
+            q_rand = np.where(idd[1:], q_bias, q_rand)
         np.multiply(q_rand, -2.0, out=q_rows)
         if n_pend:
             np.multiply(pend.reshape(m, count, 2)[:, :, ::-1], -2.0, out=reach_rows)
@@ -440,16 +505,16 @@ def plan_batch(
         if not n_live:
             continue
         # Extend: every planner's iterations of this step, against the current trees.
-        near = np.broadcast_to(pair, (h, n_trees)) if pair_mode else idx[:, :h].T
+        near = np.broadcast_to(pair[:, None], (n_trees, h)) if pair_mode else idx[:, :h]
         q_near = aug_flat.take(own_coords3 + near)
         v = q_rand - q_near
-        dist = np.sqrt((v * v).sum(axis=0))  # (h, T)
+        dist = np.sqrt(np.add.reduce(v * v, axis=0))  # (T, h)
         q_new = q_near + v * (step / np.maximum(dist, step))
         ok = dist > 1e-12
         ok &= np.logical_and.reduce((q_new >= lo) & (q_new <= hi), axis=0)
         if thresholds is not None:
-            cells = (((q_new - origin3) * inv).astype(np.int64) * pstrides3).sum(axis=0)
-            ok &= u_block[b].take(draw) > thresholds.take(cells, mode="clip")
+            cells = np.add.reduce(((q_new - origin3) * inv).astype(np.int64) * pstrides3, axis=0)
+            ok &= fd[m] > thresholds.take(cells, mode="clip")
         if obstacles:
             cand = np.flatnonzero(ok)
             if cand.size:
@@ -458,40 +523,44 @@ def plan_batch(
                 )
         if (step_no + 1) * spec > max_iterations:
             # Near the iteration cap: an iteration past it is never run.
-            col = cols + (side_t ^ (np.repeat(state, 2) & 1))
-            ok &= np.repeat(used, 2) + col < max_iterations
-        codes = (ok * weights).sum(axis=0)
-        key = (state << nb) | codes[0::2] | codes[1::2]
-        acc = tab_acc.take(key, axis=0).reshape(-1)  # per tree: the iteration kept, or −1
+            col = cols + (side_t ^ (np.repeat(state, 2) & 1))[:, None]
+            ok &= np.repeat(used, 2)[:, None] + col < max_iterations
+        if packed_keys:
+            bits = np.packbits(ok.reshape(count, nb), axis=1, bitorder="little")
+            key = (state << nb) | bits.reshape(-1)
+        else:
+            codes = np.add.reduce(ok * weights, axis=1)
+            key = (state << nb) | codes[0::2] | codes[1::2]
+        grows = tab_grow.take(key, axis=0).reshape(-1)  # per tree: does it grow this step
         consumed = tab_consumed.take(key)
-        grows = acc >= 0
         n_pend = int(np.count_nonzero(grows))
         if n_pend:
             # Every tree writes its candidate into its free slot; only the growing ones make it
             # visible (|x|² ≠ _BIG) and count it (size).
-            k = np.maximum(acc, 0)
-            q = q_new.reshape(m, -1).take(k * n_trees + col_base, axis=1)  # (m, T)
+            k = tab_k.take(key, axis=0).reshape(-1)  # the iteration kept (0 if none)
+            q = q_new.reshape(m, -1).take(sel_base + k, axis=1)  # (m, T)
             q_parent = pair if pair_mode else idx.reshape(-1).take(idx_base + k)
-            n2 = (q * q).sum(axis=0)
-            aug_flat[own_rows + size] = np.concatenate((q, np.where(grows, n2, _BIG)[None]))
+            qq = q * q
+            n2 = np.add.reduce(qq, axis=0)
+            pend_n2 = np.where(grows, n2, _BIG)
+            aug_flat[own_rows + size] = np.concatenate((q, pend_n2[None]))
             parent[pbase + size] = q_parent
             size += grows
             dq = q - root_o
-            np.minimum(sig2, (dq * dq).sum(axis=0), out=sig2, where=grows)
+            dq *= dq
+            np.minimum(sig2, np.add.reduce(dq, axis=0), out=sig2, where=grows)
             if use_bias:
-                f = np.flatnonzero(grows)
-                q_f = np.concatenate((q.take(f, axis=1), ones_row[:, : f.size]))
-                nearest = (q_f.T @ guide_aug).argmin(axis=1)
-                cur = progress.take(f)
-                progress[f] = np.where(
-                    forward.take(f), np.maximum(cur, nearest), np.minimum(cur, nearest)
-                )
-            pend, pend_n2, pend_valid = q, n2, grows
+                node_rows[:, :m] = q.T
+                nearest = (node_rows @ guide_aug).argmin(axis=1) * near_sign
+                nearest += near_const
+                np.maximum(offset, nearest, out=offset, where=grows)
+            pend, pend_valid = q, grows
             pend_later = tab_later.take(key, axis=0).reshape(-1)
             pend_key = key
             hide = np.where(pend_later, size - 1, -1)
         used += consumed
-        state ^= consumed & 1
+        par_t = tab_par.take(key, axis=0).reshape(n_trees, h)
+        state = tab_state.take(key)
         if (step_no + 1) * spec > max_iterations:
             capped = (state != 2) & (used >= max_iterations)
             if capped.any():
@@ -504,12 +573,9 @@ def plan_batch(
     stats.trapped = int(np.minimum(used, max_iterations).sum()) - stats.extensions
     if thresholds is not None:
         assert area is not None
-        slots = np.arange(cap)[None, :]
-        grown = (slots >= 1) & (slots < size[:, None])
-        gt, gs = np.nonzero(grown)
-        stats.mutations = int(_outside(aug[gt, :m, gs], area, thresholds).sum())
-        if g_trees.size:
-            stats.mutations -= int(_outside(aug[g_trees, :m, g_slots], area, thresholds).sum())
+        stats._mutations = functools.partial(
+            _count_mutations, aug, size, g_trees, g_slots, area, thresholds
+        )
     stats.failed = int((~done).sum())
     if require_all and stats.failed:
         raise PlanningError(
@@ -581,6 +647,24 @@ def _reached(
     return n_live, n_done
 
 
+def _count_mutations(
+    aug: np.ndarray,
+    size: np.ndarray,
+    g_trees: np.ndarray,
+    g_slots: np.ndarray,
+    area: DistributionArea,
+    thresholds: np.ndarray,
+) -> int:
+    """Grown nodes (slots 1 … size − 1 of each tree, less the ghosts) outside the area."""
+    m = aug.shape[1] - 1
+    slots = np.arange(aug.shape[2])[None, :]
+    gt, gs = np.nonzero((slots >= 1) & (slots < size[:, None]))
+    count = int(_outside(aug[gt, :m, gs], area, thresholds).sum())
+    if g_trees.size:
+        count -= int(_outside(aug[g_trees, :m, g_slots], area, thresholds).sum())
+    return count
+
+
 def _outside(points: np.ndarray, area: DistributionArea, thresholds: np.ndarray) -> np.ndarray:
     """Which grown nodes (n, m) lie outside the area (those accepted as mutations)."""
     grid = area.grid
@@ -609,28 +693,30 @@ def _extract(
     if nd == 0:
         empty = np.zeros(0, dtype=np.int64)
         return PlannedBatch(np.zeros((0, 0, m)), empty, empty, count)
-    up = np.maximum(parent, 0)  # the root (slot 0) is its own parent here
-    chains = []
-    for t in (0, 1):
-        base = (2 * planners + t) * cap
-        idx = joint[planners, t]
-        steps = [idx]
-        while True:
-            for _ in range(8):
-                idx = up.take(base + idx)
-                steps.append(idx)
-            if not idx.any():
-                break
-        chains.append(np.array(steps))  # (L, B): joint … root, then the root repeated
-    len0 = np.count_nonzero(chains[0], axis=0) + 1
-    len1 = np.count_nonzero(chains[1], axis=0) + 1
+    # Parent links as flat indices tree·cap + slot (a root, slot 0, is its own parent here),
+    # followed from both ends of every joint at once: row i of ``chain`` is the i-th ancestor.
+    n_trees = aug.shape[0]
+    up = np.maximum(parent, 0)
+    up += np.repeat(np.arange(n_trees) * cap, cap)
+    roots = np.concatenate((2 * planners, 2 * planners + 1)) * cap
+    idx = roots + np.concatenate((joint[planners, 0], joint[planners, 1]))
+    rows = [idx]
+    while True:
+        for _ in range(8):
+            idx = up.take(idx)
+            rows.append(idx)
+        if (idx == roots).all():
+            break
+    chain = np.array(rows)  # (L, 2B): joint … root, then the root repeated
+    depth = np.count_nonzero(chain != roots, axis=0)
+    len0, len1 = depth[:nd] + 1, depth[nd:] + 1
     lengths = len0 + len1
     j = np.arange(int(lengths.max()))[None, :]
-    first = j < len0[:, None]  # on the start tree, read from its root outwards
-    i0 = np.maximum(len0[:, None] - 1 - j, 0)
-    i1 = np.minimum(np.maximum(j - len0[:, None], 0), len(chains[1]) - 1)  # then the goal
-    cols = np.arange(nd)[None, :]
-    slot = np.where(first, chains[0][i0.T, cols].T, chains[1][i1.T, cols].T)
-    tree = 2 * planners[:, None] + ~first
-    paths = aug[tree, :m, slot]  # (B, R, m)
+    first = j < len0[:, None]  # on the start tree, read from its root outwards, then the goal's
+    row = np.where(first, len0[:, None] - 1 - j, np.minimum(j - len0[:, None], len(rows) - 1))
+    col = np.arange(nd)[:, None] + np.where(first, 0, nd)
+    node = chain.reshape(-1).take(np.maximum(row, 0) * (2 * nd) + col)  # flat tree·cap + slot
+    tree = node // cap
+    offset = node + tree * (m * cap)  # flat index of its first coordinate in aug
+    paths = aug.reshape(-1).take(offset[:, :, None] + np.arange(m) * cap)  # (B, R, m)
     return PlannedBatch(paths, lengths, planners, count)

@@ -68,7 +68,7 @@ def smooth_coords(c: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     m, b, k = c.shape
     if k < 3:
         return c.copy()
-    d = np.diff(c, axis=2)
+    d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
     seg = d[0] * d[0]
     for j in range(1, m):
         seg += d[j] * d[j]
@@ -156,14 +156,15 @@ def smooth_paths(
     raw = pad_paths(paths)
     c = coords(raw)
     m = c.shape[0]
-    d = np.diff(c, axis=2)
+    d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
     seg = d[0] * d[0]
     for j in range(1, m):
         seg += d[j] * d[j]
-    lengths = np.sqrt(seg).sum(axis=1)
+    np.sqrt(seg, out=seg)
+    lengths = seg.sum(axis=1)
     dense_n = int(min(max(points, np.ceil(lengths.max() / (0.5 * step)) + 1), 20 * points))
     dense_n = fft.next_fast_len(dense_n - 1, real=True) + 1  # DST-I of K points is an FFT of 2(K-1)
-    dense = resample_coords(c, dense_n)
+    dense = resample_coords(c, dense_n, seg)
     if shortcut_rounds and rng is not None:
         short = shortcut_batch(
             np.ascontiguousarray(dense.transpose(1, 2, 0)),

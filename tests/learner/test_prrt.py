@@ -301,6 +301,8 @@ def _selected():
         {"sigma_rule": "variance", "speculation": 5},
         {"extend_from": "other-tree", "area": "band"},
         {"speculation": 1},
+        {"speculation": 10},  # more than 8 accept bits per planner (no packed keys)
+        {"area": "band", "bias": 0.5, "bias_sigma": 0.05, "bias_window": 3, "speculation": 3},
         {"max_iterations": 60, "speculation": 6},
         {"needed": 4},
         {"obstacles": True, "clearance": 0.05},
@@ -339,3 +341,21 @@ def test_lockstep_is_the_sequential_algorithm(options):
             assert (a is None) == (b is None)
             if a is not None:
                 assert np.array_equal(a, b)
+
+
+def test_lockstep_is_the_sequential_algorithm_in_3d():
+    """As above in 3-D; the reference's Σ (``np.linalg.norm``) can differ from the lockstep's
+    √(Σ²) in the last bit there, so nodes agree to rounding, not bit for bit."""
+    arena = Arena([[0.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]], [Circle(np.array([1.5, 0.0, 0.0]), 0.4)])
+    start, goal = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.2, -0.1])
+    options = {"clearance": 0.05, "speculation": 4}
+    for seed in range(2):
+        lock, stats = plan_paths(arena, start, goal, 4, np.random.default_rng(seed), **options)
+        seq, extensions, mutations = _sequential(
+            arena, start, goal, 4, np.random.default_rng(seed), **options
+        )
+        assert (stats.extensions, stats.mutations) == (extensions, mutations)
+        for a, b in zip(lock, seq, strict=True):
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert a.shape == b.shape and np.allclose(a, b, rtol=0.0, atol=1e-12)

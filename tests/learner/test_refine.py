@@ -110,9 +110,11 @@ def test_only_feasible_candidates_are_scored():
     scored: list[np.ndarray] = []
     original = DemoSet.evaluate_coords
 
-    def spy(self: DemoSet, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def spy(
+        self: DemoSet, c: np.ndarray, seg: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         scored.append(np.array(c))
-        return original(self, c)
+        return original(self, c, seg)
 
     sel = START_PATHS.copy()
     fit = ctx.demo_set.evaluate(sel)[0]
