@@ -570,12 +570,13 @@ def redrive(
             if due > index:
                 _offset, left, right = plan.commands[due - 1]
                 worst_late = max(worst_late, now - (t0 + plan.commands[index][0]))
+                if recorder is not None:  # every command, as a run logs them; the newest is sent
+                    for _offset, c_left, c_right in plan.commands[index:due]:
+                        recorder.record(messages.WheelCommand(
+                            t_ns=wall_ns(), seq=recorder.next_seq("cmd/wheels"),
+                            left=c_left, right=c_right))
                 index = due
                 wanted = (round(left), round(right))
-                if recorder is not None:
-                    recorder.record(messages.WheelCommand(
-                        t_ns=wall_ns(), seq=recorder.next_seq("cmd/wheels"),
-                        left=left, right=right))
                 if wanted != applied:
                     if wanted == (0, 0):
                         link.stop()
