@@ -65,6 +65,7 @@ __all__ = [
     "expected_reply_lines",
     "is_banner_line",
     "is_command_not_found",
+    "parse_line",
     "parse_reply",
 ]
 
@@ -233,6 +234,8 @@ def encode_ascii(letter: str, *args: int) -> bytes:
     """
     if letter not in ASCII_COMMANDS:
         raise ValueError(f"unsupported ASCII command {letter!r}")
+    if all(type(arg) is int and INT32_MIN <= arg <= INT32_MAX for arg in args):  # the usual case
+        return (",".join((letter, *map(str, args)))).encode("ascii") + ASCII_TERMINATOR
     parts = [letter]
     for arg in args:
         parts.append(str(_check_int(arg, INT32_MIN, INT32_MAX, f"{letter} argument")))
@@ -405,22 +408,47 @@ class LineFramer:
         self._max_line = max_line
 
     def feed(self, data: bytes) -> list[bytes]:
-        """Add received bytes; return the lines they completed (possibly none)."""
+        """Add received bytes; return the lines they completed (possibly none).
+
+        Works a run of line bytes at a time (``find`` for the next terminator), with the result
+        of a byte-by-byte reading: a terminator ends the line if one is buffered, a ``\n`` right
+        after a ``\r`` is swallowed, a line reaching ``max_line`` bytes is handed over.
+        """
+        if not isinstance(data, bytes | bytearray):
+            data = bytes(data)
         lines: list[bytes] = []
-        for byte in data:
-            if byte == 0x0A and self._after_cr:
-                self._after_cr = False
-                continue
-            self._after_cr = byte == 0x0D
-            if byte in (0x0A, 0x0D):
-                if self._buffer:
-                    lines.append(bytes(self._buffer))
-                    self._buffer.clear()
-                continue
-            self._buffer.append(byte)
-            if len(self._buffer) >= self._max_line:
-                lines.append(bytes(self._buffer))
-                self._buffer.clear()
+        end = len(data)
+        if not end:
+            return lines
+        start = 0
+        if self._after_cr:
+            self._after_cr = False
+            if data[0] == 0x0A:
+                start = 1
+        buffer = self._buffer
+        max_line = self._max_line
+        while start < end:
+            cr = data.find(b"\r", start)
+            lf = data.find(b"\n", start)
+            stop = end if cr < 0 and lf < 0 else (lf if cr < 0 else cr if lf < 0 else min(cr, lf))
+            while start < stop:  # the line bytes up to the terminator, max_line at a time
+                take = min(stop - start, max_line - len(buffer))
+                buffer += data[start : start + take]
+                start += take
+                if len(buffer) >= max_line:
+                    lines.append(bytes(buffer))
+                    buffer.clear()
+            if stop == end:
+                break
+            if buffer:
+                lines.append(bytes(buffer))
+                buffer.clear()
+            start = stop + 1
+            if data[stop] == 0x0D:
+                if start == end:
+                    self._after_cr = True
+                elif data[start] == 0x0A:
+                    start += 1
         return lines
 
     @property
@@ -430,9 +458,11 @@ class LineFramer:
 
     def clear(self) -> bytes:
         """Forget the partial line (returned) and the pending ``\\r``."""
+        self._after_cr = False
+        if not self._buffer:
+            return b""
         pending = bytes(self._buffer)
         self._buffer.clear()
-        self._after_cr = False
         return pending
 
 
@@ -494,6 +524,59 @@ def expected_reply_lines(command: str, info: FirmwareInfo | None = None) -> int:
 
 
 _ACKS = frozenset("DPSLBFTR")
+_ACK_REPLIES = {c: (c.lower().encode(), Ack(c.lower())) for c in _ACKS}
+_NUM = rb"(-?[0-9]{1,11})"
+_LINE_PATTERNS = {
+    c: re.compile(c.lower().encode() + b"," + b",".join([_NUM] * n))
+    for c, n in (("Q", 2), ("E", 2), ("N", 8), ("A", 3), ("C", 1))
+}
+"""Well-formed one-line replies with ``n`` integers (the syntax :func:`_ints` accepts)."""
+
+
+def parse_line(command: str, line: bytes, *, dialect: str | None = None) -> Reply:
+    """``parse_reply(command, [line], dialect=dialect)`` for a one-line reply, faster.
+
+    The replies of every control cycle (``q,l,r``, ``e,l,r``, ``n,…``, acknowledgements) are
+    recognised by one comparison or one precompiled pattern; a line that is not plainly
+    well-formed and in range goes to the generic parser: same result, same ProtocolError.
+    """
+    ack = _ACK_REPLIES.get(command)
+    if ack is not None:
+        if line == ack[0]:
+            return ack[1]
+    else:
+        pattern = _LINE_PATTERNS.get(command)
+        if pattern is not None and type(line) is bytes:
+            match = pattern.fullmatch(line)
+            if match is not None:
+                reply = _fast_values(command, [int(v) for v in match.groups()], dialect)
+                if reply is not None:
+                    return reply
+    return _parse_reply_generic(command, [line], dialect=dialect)
+
+
+def _fast_values(command: str, values: list[int], dialect: str | None) -> Reply | None:
+    """The reply for in-range ``values`` of a well-formed line; None to leave it to the
+    generic parser (out of range, unknown dialect)."""
+    if command == "N":
+        return Proximity(tuple(values)) if all(0 <= v <= 0xFFFF for v in values) else None
+    if command == "A":
+        if all(INT16_MIN <= v <= INT16_MAX for v in values):
+            return Accelerometer(*values)
+        return None
+    if command == "C":
+        return Selector(values[0]) if 0 <= values[0] <= 15 else None
+    if dialect is None:
+        low, high = INT32_MIN, INT32_MAX
+    elif dialect in DIALECTS:
+        high = (1 << (DIALECTS[dialect].ascii_counter_bits - 1)) - 1
+        low = -high - 1
+    else:
+        return None
+    left, right = values
+    if not (low <= left <= high and low <= right <= high):
+        return None
+    return StepCounters(left, right) if command == "Q" else Speeds(left, right)
 
 
 def parse_reply(
@@ -506,6 +589,15 @@ def parse_reply(
     (int16 / int32); None accepts int32. ``z,Command not found`` gives :class:`CommandNotFound`.
     Anything else that is not the expected reply raises :class:`ProtocolError`.
     """
+    if type(lines) is list and len(lines) == 1 and type(lines[0]) is bytes:
+        return parse_line(command, lines[0], dialect=dialect)  # same result, faster
+    return _parse_reply_generic(command, lines, dialect=dialect)
+
+
+def _parse_reply_generic(
+    command: str, lines: Sequence[bytes] | bytes, *, dialect: str | None = None
+) -> Reply:
+    """:func:`parse_reply` without the fast path (the reference it must agree with)."""
     if isinstance(lines, bytes | bytearray):
         lines = _split_lines(bytes(lines))
     lines = list(lines)
@@ -618,8 +710,13 @@ def _unpack(fmt: str, data: bytes, what: str) -> tuple[int | float, ...]:
     return struct.unpack(fmt, data)
 
 
+_INT16_PAIR = struct.Struct("<hh")
+
+
 def decode_binary_steps(data: bytes) -> StepCounters:
     """Binary −Q reply: 4 bytes, two little-endian int16 step counters."""
+    if type(data) is bytes and len(data) == 4:  # the usual case, without the generic checks
+        return StepCounters(*_INT16_PAIR.unpack(data))
     left, right = _unpack("<hh", data, "-Q")
     return StepCounters(int(left), int(right))
 

@@ -11,13 +11,12 @@ import contextlib
 import errno
 import itertools
 import math
-import re
 import struct
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import TracebackType
 from typing import Any, Protocol
@@ -27,7 +26,6 @@ import serial
 from firmware_protocol import codec
 from firmware_protocol.codec import (
     Accelerometer,
-    Ack,
     Calibration,
     CommandNotFound,
     FirmwareInfo,
@@ -56,6 +54,7 @@ __all__ = [
     "OdometerReading",
     "PortFactory",
     "ResetEvent",
+    "RttEstimator",
     "SerialLike",
     "Transaction",
     "open_serial_port",
@@ -72,15 +71,20 @@ _MIN_REPLY_LEN = {"V": 12, "K": 10, **{c: 1 + 2 * n + 2 for c, n in _REPLY_FIELD
 """Shortest possible reply per command incl. CRLF: lets a read ask for that many bytes at once."""
 _Q_ASCII = codec.encode_get_steps()
 _Q_BINARY = codec.encode_binary_query("Q")
-_Q_LINE = re.compile(rb"q,(-?[0-9]{1,11}),(-?[0-9]{1,11})")
-"""A well-formed ``q,left,right`` line, with the integer syntax of ``codec.parse_reply``."""
 _ACK_LINES = {c: c.lower().encode() for c in "DPSLBFTR"}
 """Commands acknowledged by their lowercase letter alone (``D,l,r`` → ``d``)."""
-_FAST_PARSE = frozenset(("Q", *_ACK_LINES))
-"""One-line replies :func:`_parse_line` parses without the generic parser when well-formed."""
 _BANNER_MIN_LEN = len(b"the EPFL education robot")
 """No line shorter than the shortest banner marker of ``codec.is_banner_line`` is a banner."""
 _INT16_PAIR = struct.Struct("<hh")
+_BYTE_S = 10.0 / BAUD
+"""Wire time of one byte at 115200 8N1 (the e-puck's UART; the floor of every exchange)."""
+_SYNC_MARKERS = ("C", "E", "A", "N")
+"""Commands of the marker exchange (:meth:`EpuckLink._sync`): harmless queries, tried in order,
+skipping any whose reply letter an unaccounted try may still produce."""
+_RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0
+"""Gains of the smoothed RTT and of its mean deviation (RFC 6298)."""
+_BINARY_KIND = "binary"
+"""The unaccounted-try kind of every binary request (its reply has no letter)."""
 
 
 class SerialLike(Protocol):
@@ -112,9 +116,51 @@ PortFactory = Callable[[str, float], SerialLike]
 """Opens ``url`` with a read timeout (seconds) and returns the port; raises PortError."""
 
 
+@dataclass(slots=True)
+class RttEstimator:
+    """Round-trip time of one kind of exchange, estimated as TCP does (RFC 6298).
+
+    Samples are the time a first try took beyond the wire time of its bytes at 115200 baud (so
+    one estimator serves a command whatever the length of its arguments and reply); retried
+    requests are never sampled (Karn's rule: their reply may belong to an earlier try).
+    ``srtt_s`` is the smoothed excess, ``rttvar_s`` its mean deviation; ``bound_s`` =
+    ``srtt_s + 4 * rttvar_s`` is the excess a reply may take before it counts as lost.
+    ``rx_bytes`` is the length of the last reply (for the wire time of the next one) and
+    ``deadline_s`` the per-try deadline last derived from this estimate.
+    """
+
+    srtt_s: float = 0.0
+    rttvar_s: float = 0.0
+    samples: int = 0
+    rx_bytes: int = 0
+    deadline_s: float = 0.0
+
+    def add(self, excess_s: float, rx_bytes: int) -> None:
+        """Add one sample: a first try took ``excess_s`` beyond its wire time."""
+        if self.samples == 0:
+            self.srtt_s = excess_s
+            self.rttvar_s = abs(excess_s) / 2.0
+        else:
+            self.rttvar_s += _RTT_BETA * (abs(self.srtt_s - excess_s) - self.rttvar_s)
+            self.srtt_s += _RTT_ALPHA * (excess_s - self.srtt_s)
+        self.samples += 1
+        self.rx_bytes = rx_bytes
+
+    @property
+    def bound_s(self) -> float:
+        """``srtt_s + 4 * rttvar_s``: the excess beyond which a reply is presumed lost."""
+        return self.srtt_s + 4.0 * self.rttvar_s
+
+
 @dataclass
 class LinkStats:
-    """Counters of what the link had to do to keep the conversation going."""
+    """Counters of what the link had to do to keep the conversation going.
+
+    ``early_timeouts`` counts first tries that ended at the adaptive reply deadline (shorter than
+    ``timeout``); ``syncs`` the marker exchanges that proved no late reply was still on its way
+    (:meth:`EpuckLink._sync`). ``reply_deadline_s`` is the per-try deadline of the last request's
+    first try and ``rtt`` the round-trip estimator per kind of exchange (transaction label).
+    """
 
     transactions: int = 0
     retries: int = 0
@@ -126,6 +172,10 @@ class LinkStats:
     discontinuities: int = 0
     bytes_sent: int = 0
     bytes_received: int = 0
+    early_timeouts: int = 0
+    syncs: int = 0
+    reply_deadline_s: float = 0.0
+    rtt: dict[str, RttEstimator] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -252,6 +302,17 @@ class EpuckLink:
     allows). I/O failure triggers a reconnect (``auto_reconnect``) with ``reconnect_attempts``
     attempts, then :class:`LinkLostError`. Clocks, sleep and the port factory are injectable so
     tests run on a scripted fake without sleeping.
+
+    With ``adaptive_deadline`` (default) the first try of a request waits for its reply only as
+    long as the round trips of that kind of exchange suggest (TCP's SRTT + 4·RTTVAR, sampled
+    from first tries only), at least the wire time of its bytes plus ``deadline_floor_s`` and
+    at most ``timeout``; until ``deadline_samples`` samples exist it waits ``timeout``. A first
+    try that ends at such a shorter deadline is retried with the full ``timeout`` and does not
+    count against ``retries``, so a request still lasts as long as before when the robot is
+    really silent (a reboot). A reply that was only late, not lost, may then arrive during a
+    later try: the link tracks which kinds of reply may still be on their way, never reads a
+    binary reply (which has no letter) while any may, and before a request whose reply letter
+    could be confused with a late one it makes a marker exchange (:meth:`_sync`).
     """
 
     def __init__(
@@ -273,6 +334,9 @@ class EpuckLink:
         reconnect_attempts: int = 3,
         reconnect_delay_s: float = 0.5,
         poll_s: float = 0.01,
+        adaptive_deadline: bool = True,
+        deadline_floor_s: float = 0.02,
+        deadline_samples: int = 8,
         port_factory: PortFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock_ns: Callable[[], int] = time.time_ns,
@@ -282,6 +346,8 @@ class EpuckLink:
             raise ValueError(f"unknown dialect {expected_dialect!r}")
         if retries < 0 or timeout <= 0:
             raise ValueError("retries must be >= 0 and timeout > 0")
+        if deadline_floor_s < 0 or deadline_samples < 1:
+            raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
         self.url = url
         self.timeout = timeout
         self.retries = retries
@@ -298,6 +364,9 @@ class EpuckLink:
         self.reconnect_attempts = reconnect_attempts
         self.reconnect_delay_s = reconnect_delay_s
         self.poll_s = min(poll_s, timeout)
+        self.adaptive_deadline = adaptive_deadline
+        self.deadline_floor_s = deadline_floor_s
+        self.deadline_samples = deadline_samples
         self._port_factory: PortFactory = port_factory or open_serial_port
         self._clock = clock
         self._wall_ns = wall_clock_ns
@@ -312,6 +381,9 @@ class EpuckLink:
         self._spec: DialectSpec | None = None
         self._in_handshake = False
         self._binary_safe = False
+        # kinds (ASCII letter, or _BINARY_KIND) of tries whose reply never came or came garbled
+        # and may still be on its way; empty once a reply no such try can send has arrived
+        self._suspect: set[str] = set()
         self.stats = LinkStats()
         self.last_commanded: tuple[int, int] = (0, 0)
         # odometry state
@@ -427,6 +499,7 @@ class EpuckLink:
         self._framer.clear()
         self._lines.clear()
         self._binary_safe = False
+        self._suspect.clear()
         if port is not None:
             with contextlib.suppress(Exception):  # closing a dead port must not raise
                 port.close()
@@ -460,7 +533,7 @@ class EpuckLink:
             self._rates = {}
         self._spec = spec
         self._candidate = None
-        self._binary_safe = True
+        self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
         if self.stop_on_connect:
             self._in_handshake = True
             try:
@@ -485,6 +558,7 @@ class EpuckLink:
         self._framer.clear()
         self._lines.clear()
         self._resync(self.drain_s, count=False, label="handshake")
+        self._suspect.clear()
         received = bytearray()
         problem = "no reply"
         tx = codec.encode_version()
@@ -499,6 +573,7 @@ class EpuckLink:
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempt, outcome.status is _Status.OK)
             if outcome.status is _Status.OK:
                 return outcome.reply  # type: ignore[no-any-return]
+            self._suspect.add("V")  # its reply may still come, during a later try
             problem = outcome.detail or outcome.status.value
         shown = bytes(received[:48])
         got = f"; got {shown!r}" + ("…" if len(received) > 48 else "") if received else ""
@@ -567,12 +642,18 @@ class EpuckLink:
         data = port.read(max(waiting, want, 1))
         if data:
             self.stats.bytes_received += len(data)
-            # look for the banner across chunk boundaries, once per occurrence
-            tail = self._banner_tail + data
-            if _WELCOME in tail:
-                self._note_reset("banner")
-                tail = tail[tail.rindex(_WELCOME) + len(_WELCOME) :]
-            self._banner_tail = tail[-len(_WELCOME) :]
+            # look for the banner across chunk boundaries, once per occurrence; the marker has
+            # one "W", its first byte: a marker split by a chunk boundary starts at the last W
+            # of the kept tail, and a chunk without a W can only continue one
+            tail = self._banner_tail
+            if tail or b"W" in data:
+                tail += data
+                if _WELCOME in tail:
+                    self._note_reset("banner")
+                    tail = tail[tail.rindex(_WELCOME) + len(_WELCOME) :]
+                tail = tail[-len(_WELCOME) :]
+                start = tail.rfind(b"W")
+                self._banner_tail = tail[start:] if start >= 0 else b""
         return bytes(data)
 
     def _finish_line(self, rx: bytearray, deadline: float) -> None:
@@ -620,7 +701,8 @@ class EpuckLink:
         port = self._require_port()
         if port.in_waiting:
             self._read_chunk(0)
-        self._lines.clear()
+        if self._lines:
+            self._lines.clear()
         self._framer.clear()
 
     def _emit(
@@ -644,7 +726,8 @@ class EpuckLink:
         try:
             return self._exchange_locked(command, build, timeout=timeout, judge=judge)
         finally:
-            self._flush_events()
+            if self._events:
+                self._flush_events()
 
     def _exchange_locked(
         self,
@@ -657,44 +740,82 @@ class EpuckLink:
         with self._lock:
             self._require_port()
             per_try = self.timeout if timeout is None else timeout
+            adaptive = self.adaptive_deadline and timeout is None
             problems: list[str] = []
             not_found = 0
             t_first: float | None = None
             attempts = self.retries + 1
-            attempt = 0
+            attempt = 0  # tries that count against the retries
+            number = 0  # every try, for the transaction records
+            estimator: RttEstimator | None = None
+            unsynced = False
             while attempt < attempts:
-                if attempt:
+                if number:
                     self.stats.retries += 1
                 tx, label, reader = build()
+                kind = _BINARY_KIND if label[0] == "-" else label
+                if number == 0:  # a late reply to an earlier request could pass for this one's
+                    unsynced = bool(self._suspect) and kind in self._suspect
+                early = False
                 t0 = self._clock()
                 t_first = t0 if t_first is None else t_first
                 t_ns = self._wall_ns()
                 try:
+                    if self._suspect and (unsynced or kind == _BINARY_KIND):
+                        if not self._sync():
+                            problems.append("no marker reply")
+                            attempt += 1
+                            number += 1
+                            continue
+                        unsynced = False
                     self._discard_stale()
                     self._write(tx)
-                    outcome = reader(t0 + per_try)
-                    if outcome.status is _Status.OK and judge is not None:
+                    # bookkeeping while the request is on the wire
+                    deadline_s = per_try
+                    if number == 0:
+                        estimator = self.stats.rtt.get(label)
+                        if adaptive and estimator is not None:
+                            deadline_s = self._reply_deadline(estimator, len(tx), per_try)
+                            early = deadline_s < per_try
+                        self.stats.reply_deadline_s = deadline_s
+                    outcome = reader(t0 + deadline_s)
+                    status = outcome.status
+                    if status is _Status.OK and number == 0 and timeout is None:
+                        if estimator is None:
+                            estimator = self.stats.rtt[label] = RttEstimator()
+                        rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
+                        estimator.add(
+                            self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes
+                        )
+                    if status is _Status.OK and judge is not None:
                         outcome = judge(outcome, t0, t_first, self._clock())
                     ok = outcome.status is _Status.OK
-                    self._emit(label, tx, outcome.rx, t_ns, t0, attempt, ok)
+                    self._emit(label, tx, outcome.rx, t_ns, t0, number, ok)
+                    if status is _Status.OK:  # a reply of this kind came (judged or not)
+                        self._account(kind)
                     if ok:
                         self.stats.transactions += 1
-                        if label != "-Q":
+                        if label != "-Q" and not self._suspect:
                             self._binary_safe = True
                         return outcome.reply
                     problems.append(outcome.detail or outcome.status.value)
                     if outcome.status is _Status.TIMEOUT:
                         self.stats.timeouts += 1
+                        self._suspect.add(kind)
+                        if early:  # retried with the full timeout, not counted as a retry
+                            self.stats.early_timeouts += 1
+                            attempt -= 1
                         self._resync(self.resync_drain_s)
                     elif outcome.status is _Status.GARBAGE:
                         self.stats.rejected_replies += 1
+                        self._suspect.add(kind)
                         self._resync(self.resync_drain_s)
                     elif outcome.status is _Status.REJECTED:
                         self.stats.rejected_replies += 1
                     elif outcome.status is _Status.NOT_FOUND:
                         not_found += 1
                 except (serial.SerialException, OSError) as err:
-                    self._emit(label, tx, b"", t_ns, t0, attempt, False)
+                    self._emit(label, tx, b"", t_ns, t0, number, False)
                     if self._in_handshake:
                         raise
                     if not self.auto_reconnect:
@@ -703,15 +824,91 @@ class EpuckLink:
                     self.reconnect()
                     t_first = None
                 attempt += 1
+                number += 1
             self.stats.transactions += 1
             if not_found == attempts:
                 raise ProtocolError(
                     f"{self.url}: firmware does not know {command}", b"z,Command not found"
                 )
             raise LinkTimeoutError(
-                f"{self.url}: no valid reply to {command} after {attempts} attempts "
+                f"{self.url}: no valid reply to {command} after {number} attempts "
                 f"({', '.join(problems)})"
             )
+
+    # ------------------------------------------------------------------ deadlines and sync
+
+    def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
+        """Per-try reply deadline (seconds after the write) of a first try of the estimator's
+        kind of exchange, sending ``tx_bytes``.
+
+        SRTT + 4·RTTVAR of this kind of exchange beyond its wire time, within [wire time +
+        ``deadline_floor_s``, ``timeout``]; ``timeout`` until ``deadline_samples`` samples.
+        """
+        if estimator.samples < self.deadline_samples:
+            return timeout
+        wire = (tx_bytes + estimator.rx_bytes) * _BYTE_S
+        deadline = min(timeout, wire + max(self.deadline_floor_s, estimator.bound_s))
+        estimator.deadline_s = deadline
+        return deadline
+
+    def _account(self, kind: str) -> None:
+        """A reply of ``kind`` came: replies to earlier tries have come or are lost (the firmware
+        answers in order), unless an earlier try of the same kind is unaccounted (it may be its
+        reply, and then this try's is still on its way)."""
+        if self._suspect and kind not in self._suspect:
+            self._suspect.clear()
+
+    def _sync(self) -> bool:
+        """Marker exchange: a query whose reply letter no unaccounted try can produce.
+
+        Everything before its reply is stale and skipped; once it came, every earlier reply has
+        come or is lost (the firmware answers in order). Runs before a request whose reply a
+        late one could pass for (a binary request, or an ASCII one of a kind still unaccounted),
+        as one of its tries. True when synchronised; False after a lost marker (resynced).
+        """
+        letter = next((c for c in _SYNC_MARKERS if c not in self._suspect), None)
+        if letter is None:  # every marker may have a late reply on its way: start over
+            self._resync(self.drain_s)
+            self._suspect.clear()
+            return True
+        tx = codec.encode_ascii(letter)
+        t0 = self._clock()
+        t_ns = self._wall_ns()
+        self._discard_stale()
+        self._write(tx)
+        outcome = self._read_marker(letter.lower().encode() + b",", t0 + self.timeout)
+        ok = outcome.status is _Status.OK
+        self._emit("sync", tx, outcome.rx, t_ns, t0, 0, ok)
+        if ok:
+            self.stats.syncs += 1
+            self._suspect.clear()
+            return True
+        self.stats.timeouts += 1
+        self._suspect.add(letter)
+        self._resync(self.resync_drain_s)
+        return False
+
+    def _read_marker(self, prefix: bytes, deadline: float) -> _Outcome:
+        """Read lines until one starts with ``prefix`` (every other line is stale: skipped)."""
+        rx = bytearray()
+        lines = self._lines
+        framer = self._framer
+        last_look = False
+        while True:
+            while lines:
+                line = lines.popleft()
+                if line.startswith(prefix):
+                    self._finish_line(rx, deadline)
+                    return _Outcome(_Status.OK, bytes(rx))
+                self.stats.rejected_replies += 1
+            want = len(prefix) + 3
+            if self._clock() >= deadline:
+                if last_look or not self._require_port().in_waiting:
+                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no marker reply")
+                last_look, want = True, 0  # what came by the deadline still counts
+            chunk = self._read_chunk(want)
+            rx += chunk
+            lines.extend(_feed_framer(framer, chunk))
 
     def _ascii_reader(self, command: str, n_lines: int) -> Callable[[float], _Outcome]:
         """The reader of an ASCII reply (one per command, line count and dialect, reused)."""
@@ -728,13 +925,14 @@ class EpuckLink:
         letter = command.lower().encode()
         min_len = _MIN_REPLY_LEN.get(command, 3)
         fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
-        fast = command in _FAST_PARSE and n_lines == 1
+        fast = n_lines == 1
         lines = self._lines
         framer = self._framer
 
         def read(deadline: float) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
+            last_look = False
             while True:
                 while lines:
                     line = lines.popleft()
@@ -762,16 +960,19 @@ class EpuckLink:
                         if isinstance(reply, CommandNotFound):
                             return _Outcome(_Status.NOT_FOUND, bytes(rx), reply)
                         return _Outcome(_Status.OK, bytes(rx), reply)
-                if self._clock() >= deadline:
+                if self._clock() < deadline:
+                    # ask for all the reply must still contain: one wake-up, not one per byte
+                    want = _bytes_still_due(
+                        framer.pending,
+                        rx[-1:] == b"\r",
+                        letter,
+                        fields if not got else 0,
+                        min_len if not got else 3,
+                    )
+                elif last_look or not self._require_port().in_waiting:
                     return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
-                # ask for everything the reply must still contain: one wake-up, not one per byte
-                want = _bytes_still_due(
-                    framer.pending,
-                    rx[-1:] == b"\r",
-                    letter,
-                    fields if not got else 0,
-                    min_len if not got else 3,
-                )
+                else:  # bytes that came by the deadline count (the caller may have been late)
+                    last_look, want = True, 0
                 chunk = self._read_chunk(want)
                 rx += chunk
                 lines.extend(_feed_framer(framer, chunk))
@@ -789,10 +990,14 @@ class EpuckLink:
     def _make_binary_reader(self, size: int) -> Callable[[float], _Outcome]:
         def read(deadline: float) -> _Outcome:
             rx = b""
+            last_look = False
             while len(rx) < size:
+                want = size - len(rx)
                 if self._clock() >= deadline:
-                    return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
-                rx += self._read_chunk(size - len(rx))
+                    if last_look or not self._require_port().in_waiting:
+                        return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
+                    last_look, want = True, 0  # bytes that came by the deadline count
+                rx += self._read_chunk(want)
             if len(rx) > size or _WELCOME in rx:
                 return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
             return _Outcome(_Status.OK, rx, rx)
@@ -855,6 +1060,11 @@ class EpuckLink:
             labels: list[str] = []
 
             def build() -> tuple[bytes, str, Callable[[float], _Outcome]]:
+                if labels:
+                    # a retry: an earlier try's D may have been executed (its reply lost or
+                    # rejected), so since t0 the wheels turn at the old or at the new speeds;
+                    # judging the retry's counters by the old ones alone rejects true readings
+                    self._note_speeds(t0, self._clock(), None)
                 label = "-D-Q" if self._binary_safe else "Q"
                 labels.append(label)
                 if label == "Q":
@@ -1051,12 +1261,13 @@ class EpuckLink:
         Runs on every reading: the common case (one settled speed since the previous sample)
         is worked out here directly, the rest by :meth:`_motion_bounds`.
         """
-        bits = self._unwrap[0].bits
-        d_left = wrap_delta(prev.left, sample.left, bits)
-        d_right = wrap_delta(prev.right, sample.right, bits)
+        full = 1 << self._unwrap[0].bits
+        half = full >> 1
+        d_left = (sample.left - prev.left + half) % full - half  # wrap_delta, inlined
+        d_right = (sample.right - prev.right + half) % full - half
         # as _consistent(prev, sample), on the deltas computed once
         allowed = self._max_steps(prev.t_from, sample.t_to)
-        if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
+        if allowed >= half:  # a wrap cannot be told apart: only "did not move"
             allowed = _STEP_SLACK
         if abs(d_left) > allowed or abs(d_right) > allowed:
             return False
@@ -1067,9 +1278,18 @@ class EpuckLink:
                 return True
             edges = (prev.t_to - prev.t_from) + (sample.t_to - sample.t_from)
             core = sample.t_from - prev.t_to
-            return _within(
-                d_left, *_settled_bounds(self._rate(speeds[0]), core, edges)
-            ) and _within(d_right, *_settled_bounds(self._rate(speeds[1]), core, edges))
+            rates = self._rates
+            for delta, speed in ((d_left, speeds[0]), (d_right, speeds[1])):
+                rate = rates.get(speed)
+                if rate is None:
+                    rate = self._rate(speed)
+                # _within(delta, *_settled_bounds(rate, core, edges)), inlined
+                low = rate * core + min(rate, 0.0) * edges
+                high = rate * core + max(rate, 0.0) * edges
+                margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
+                if not low - margin <= delta <= high + margin:
+                    return False
+            return True
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
             return True
@@ -1098,11 +1318,23 @@ class EpuckLink:
         else:
             assert isinstance(reply, StepCounters)
             raw_left, raw_right = reply.left, reply.right
-        bits = self._unwrap[0].bits
+        ul, ur = self._unwrap
+        bits = ul.bits
         left, right = _to_width(raw_left, bits), _to_width(raw_right, bits)
         sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
         prev = self._last_good
-        ul, ur = self._unwrap
+        if (
+            prev is not None
+            and not (self._fresh or self._rebase_pending or self._reset_pending)
+            and self._plausible(prev, sample)
+        ):  # the common case: the counters moved as commanded
+            ul.update(left)
+            ur.update(right)
+            self._candidate = None
+            self._last_good = sample
+            reading = OdometerReading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
+            self._last_reading = reading
+            return _Outcome(_Status.OK, outcome.rx, reading)
         if self._fresh:
             ul.reset(left)
             ur.reset(right)
@@ -1197,29 +1429,9 @@ def _to_width(value: int, bits: int) -> int:
 
 
 def _parse_line(command: str, line: bytes, dialect: str | None) -> Reply:
-    """``codec.parse_reply(command, [line], dialect=dialect)``, faster for the hot replies.
-
-    Step counters and acknowledgements come on every control cycle; the generic parser spends
-    most of its time on checks that one comparison or regular expression does at once. A line
-    that is not plainly well-formed goes to the generic parser: same result, same error.
-    """
-    if command == "Q":
-        return _parse_steps_line(line, dialect)
-    if _ACK_LINES.get(command) == line:
-        return Ack(command.lower())
-    return codec.parse_reply(command, [line], dialect=dialect)
-
-
-def _parse_steps_line(line: bytes, dialect: str | None) -> Reply:
-    """``codec.parse_reply("Q", [line], dialect=dialect)`` (see :func:`_parse_line`)."""
-    match = _Q_LINE.fullmatch(line)
-    if match is not None and (dialect is None or dialect in DIALECTS):
-        bits = 32 if dialect is None else DIALECTS[dialect].ascii_counter_bits
-        high = (1 << (bits - 1)) - 1
-        left, right = int(match[1]), int(match[2])
-        if -high - 1 <= left <= high and -high - 1 <= right <= high:
-            return StepCounters(left, right)
-    return codec.parse_reply("Q", [line], dialect=dialect)
+    """``codec.parse_reply(command, [line], dialect=dialect)``, fast for well-formed lines
+    (:func:`codec.parse_line`): replies come on every control cycle."""
+    return codec.parse_line(command, line, dialect=dialect)
 
 
 def _feed_framer(framer: LineFramer, chunk: bytes) -> list[bytes]:

@@ -119,7 +119,9 @@ def _loop(
     pending = bytearray()
     while not stop.is_set():
         now = time.monotonic()
-        wake = simulator.next_delivery_time()
+        # when the whole queued reply is due (one write per reply, not one wake-up per byte), or
+        # when the firmware may start writing (not at every request byte's arrival)
+        wake, _ = simulator.wait_target(max(1, simulator.bytes_in_flight))
         timeout = _MAX_WAIT_S if wake is None else min(_MAX_WAIT_S, max(0.0, wake - now))
         if pending:
             timeout = min(timeout, 0.005)

@@ -218,6 +218,11 @@ class SimOptions:
     """One-way Bluetooth latency added to every chunk in both directions."""
     jitter_ms: float = 5.0
     """Extra one-way delay, uniform in [0, jitter_ms], drawn per chunk (order is kept)."""
+    spike: float = 0.0
+    """Probability that a reply (one firmware write) is delayed by ``spike_ms`` more (a Bluetooth
+    retransmission burst); later replies queue behind it."""
+    spike_ms: float = 0.0
+    """Extra one-way delay of a spiked reply."""
     drop: float = 0.0
     """Probability that a whole reply (one firmware write) is lost."""
     corrupt: float = 0.0
@@ -247,10 +252,13 @@ class SimOptions:
                 f"simulator option 'firmware': {self.firmware!r} is not one of "
                 f"{', '.join(FIRMWARES)}"
             )
-        for name in ("baud", "latency_ms", "jitter_ms", "boot_s", "calibration_s", "sensor_noise"):
+        for name in (
+            "baud", "latency_ms", "jitter_ms", "spike_ms", "boot_s", "calibration_s",
+            "sensor_noise",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"simulator option {name!r}: {getattr(self, name)!r} is negative")
-        for name in ("drop", "corrupt"):
+        for name in ("spike", "drop", "corrupt"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(
                     f"simulator option {name!r}: {getattr(self, name)!r} "
@@ -302,6 +310,8 @@ _OPTION_PARSERS: dict[str, Callable[[str, str], Any]] = {
     "baud": _opt_int,
     "latency_ms": _opt_float,
     "jitter_ms": _opt_float,
+    "spike": _opt_float,
+    "spike_ms": _opt_float,
     "drop": _opt_float,
     "corrupt": _opt_float,
     "disconnect_at": _opt_optional_float,
@@ -683,6 +693,11 @@ class SimulatedEpuck:
         self._advance()
         return self._downlink.ready(self._now)
 
+    def poll(self) -> tuple[int, bool]:
+        """``(in_waiting, connected)`` at one clock reading (what a port's ``in_waiting`` needs)."""
+        self._advance()
+        return self._downlink.ready(self._now), self._connected
+
     def next_delivery_time(self) -> float | None:
         """Clock time at which more bytes may become readable, or None if nothing is pending.
 
@@ -927,6 +942,9 @@ class SimulatedEpuck:
             self._log(start, "drop", {"bytes": len(data)})
             return
         jitter = rng.uniform(0.0, self._jitter) if self._jitter else 0.0
+        if self.options.spike and rng.random() < self.options.spike:
+            jitter += self.options.spike_ms / 1000.0
+            self._log(start, "spike", {"ms": self.options.spike_ms})
         byte_time, latency = self._byte_time, self._latency
         # byte i is on the host's side once its 10 bit times are through, plus the link delay;
         # bytes never overtake those of an earlier chunk (they bunch up behind them instead)

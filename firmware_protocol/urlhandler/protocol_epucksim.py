@@ -204,8 +204,8 @@ class Serial(SerialBase):
         """Reply bytes readable now."""
         sim = self._sim()
         with self._lock:
-            waiting = sim.in_waiting
-            if not waiting and not sim.connected:  # (bytes waiting imply a link that is up)
+            waiting, connected = sim.poll()
+            if not waiting and not connected:  # (bytes waiting imply a link that is up)
                 raise self._gone()
             return waiting
 
@@ -242,7 +242,10 @@ class Serial(SerialBase):
             if deadline is not None and until > deadline:
                 until, due = deadline, False
             if until > now:
-                self._wait_until(until, precise=due)
+                if due or wake is None or until < wake:
+                    self._wait_until(until, precise=due)
+                else:  # the firmware may write then: a fine-slack sleep, no spin
+                    _FINE_SLEEP.sleep(until - now)
             with lock:
                 data = sim.read(size - len(buffer))
                 if not data and not sim.connected:

@@ -1,0 +1,356 @@
+"""The adaptive per-try reply deadline of EpuckLink and what keeps late replies from being
+mistaken for the reply to a later try (issue 6).
+
+Scripted cases run on the fake port and clock of ``test_link`` (no real time); the simulator
+cases use ``epucksim://`` with latency spikes longer than the adaptive deadline, and check every
+reading against the simulator's ground truth. Nothing here measures speed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import pytest
+
+import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.errors import LinkTimeoutError
+from firmware_protocol.link import EpuckLink, RttEstimator
+from firmware_protocol.simulator import SimOptions, SimulatedEpuck
+from tests.firmware_protocol.test_link import FakeClock, FakeEpuck, FakePort
+
+SLACK = 4
+"""Steps a reading may differ from ground truth: the link's rate-invariant slack plus rounding."""
+WIRE_BYTE_S = 10.0 / 115200
+FLOOR_S = 0.02
+
+
+class LatePort(FakePort):
+    """A fake port whose robot can hold a reply back and deliver it ahead of the next one."""
+
+    def __init__(self, robot: FakeEpuck, timeout: float) -> None:
+        super().__init__(robot, timeout)
+        self.late = b""
+
+    def write(self, data: bytes) -> int:
+        before, late = len(self.rx), self.late
+        self.late = b""
+        written = super().write(data)  # may hold back this write's reply (sets self.late)
+        self.rx[before:before] = late  # on the wire before the reply to this write
+        return written
+
+
+def fake_link(**kwargs: object) -> tuple[EpuckLink, FakeEpuck, FakeClock, list[LatePort]]:
+    clock = FakeClock()
+    robot = FakeEpuck(clock)
+    ports: list[LatePort] = []
+
+    def factory(url: str, timeout: float) -> LatePort:
+        port = LatePort(robot, timeout)
+        ports.append(port)
+        return port
+
+    options: dict[str, object] = {
+        "timeout": 0.2,
+        "retries": 3,
+        "drain_s": 0.05,
+        "resync_drain_s": 0.02,
+        "port_factory": factory,
+        "clock": clock,
+        "sleep": clock.sleep,
+        "wall_clock_ns": clock.ns,
+    }
+    options.update(kwargs)
+    return EpuckLink("fake://robot", **options), robot, clock, ports  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- the estimator
+
+
+def test_estimator_follows_rfc_6298() -> None:
+    est = RttEstimator()
+    est.add(0.010, 7)
+    assert est.srtt_s == pytest.approx(0.010) and est.rttvar_s == pytest.approx(0.005)
+    est.add(0.018, 9)
+    assert est.rttvar_s == pytest.approx(0.75 * 0.005 + 0.25 * 0.008)
+    assert est.srtt_s == pytest.approx(0.875 * 0.010 + 0.125 * 0.018)
+    assert est.bound_s == pytest.approx(est.srtt_s + 4 * est.rttvar_s)
+    assert est.samples == 2 and est.rx_bytes == 9
+
+
+def test_configured_timeout_until_enough_samples_then_clamped() -> None:
+    link, _robot, _clock, _ = fake_link(deadline_samples=8)
+    with link:
+        for _ in range(7):
+            link.read_steps()
+        assert link.stats.reply_deadline_s == 0.2  # 7 samples so far: not enough yet
+        link.read_steps()
+        link.read_steps()
+        est = link.stats.rtt["Q"]
+        assert est.samples == 9
+        # the fake answers at once: the deadline is the floor above the wire time of "Q\r" + reply
+        wire = (2 + est.rx_bytes) * WIRE_BYTE_S
+        assert link.stats.reply_deadline_s == pytest.approx(wire + FLOOR_S)
+        assert est.deadline_s == link.stats.reply_deadline_s
+
+
+def test_deadline_never_exceeds_the_configured_timeout() -> None:
+    link, _robot, _clock, _ports = fake_link()
+    with link:
+        for _ in range(10):
+            link.read_steps()
+        link.timeout = 0.01  # shorter than the floor: the configured timeout wins
+        link.read_steps()
+        assert link.stats.reply_deadline_s == 0.01
+
+
+def test_retried_transactions_are_not_sampled() -> None:
+    """Karn's rule: a reply after a retry may belong to an earlier try."""
+    link, robot, _clock, _ = fake_link()
+    with link:
+        link.read_steps()
+        samples = link.stats.rtt["Q"].samples
+        robot.override("Q", None)  # first try lost, second answered
+        link.read_steps()
+        assert link.stats.retries == 1
+        assert link.stats.rtt["Q"].samples == samples
+
+
+def test_switched_off_the_deadline_is_the_configured_timeout() -> None:
+    link, robot, clock, _ = fake_link(adaptive_deadline=False)
+    with link:
+        for _ in range(12):
+            link.read_steps()
+        assert link.stats.reply_deadline_s == 0.2
+        robot.override("Q", None)
+        t0 = clock.now
+        link.read_steps()
+        assert clock.now - t0 >= 0.2  # the lost reply cost the whole timeout
+        assert link.stats.early_timeouts == 0
+
+
+def test_lost_reply_costs_the_adaptive_deadline_and_no_retry_budget() -> None:
+    link, robot, clock, _ = fake_link(retries=0)
+    with link:
+        for _ in range(10):
+            link.read_steps()
+        robot.override("Q", None)  # lost: with retries=0 the early try is still retried
+        t0 = clock.now
+        link.read_steps()
+        assert clock.now - t0 < 0.2  # not the configured timeout (fake clock: no real time)
+        assert link.stats.early_timeouts == 1 and link.stats.timeouts == 1
+        assert link.stats.retries == 1
+
+
+def test_a_silent_robot_is_waited_for_as_long_as_without_adaptation() -> None:
+    """A reboot (≈1 s of silence) must fall inside one request's tries, adaptive or not."""
+    for adaptive in (False, True):
+        link, robot, clock, _ = fake_link(adaptive_deadline=adaptive)
+        with link:
+            for _ in range(10):
+                link.read_steps()
+            robot.silent = True
+            t0 = clock.now
+            with pytest.raises(LinkTimeoutError):
+                link.read_steps()
+            assert clock.now - t0 >= (link.retries + 1) * link.timeout
+
+
+# ---------------------------------------------------------------- late replies
+
+
+def _hold_back(port_of: Callable[[], LatePort], robot: FakeEpuck) -> None:
+    """Script the Q replies: try 1's comes late (during try 2, taken as its reply), and try 2's
+    comes later still, ahead of the reply to the next request."""
+    held: list[bytes] = []
+
+    def first(normal: bytes) -> bytes:
+        held.append(normal)
+        return b""
+
+    def second(normal: bytes) -> bytes:
+        port_of().late = normal  # arrives after this request is over
+        return held.pop()
+
+    robot.override("Q", first, second)
+
+
+def test_late_ascii_reply_is_never_read_as_the_next_binary_reply() -> None:
+    """-Q lost, then ASCII Q late twice: the next request must not read a stale q line as its
+    4 binary bytes (nor as its own reply): a marker exchange proves the line is stale."""
+    link, robot, _clock, ports = fake_link(binary_steps=True)
+    with link:
+        link.set_speeds(300, 300)
+        for _ in range(10):
+            link.read_steps()
+        robot.drop_binary = 1  # try 0 (-Q): no reply; tries 1 and 2 are ASCII after the resync
+        _hold_back(lambda: ports[-1], robot)
+        link.read_steps()
+        assert link.stats.early_timeouts == 1
+        for _ in range(5):
+            reading = link.read_steps()
+            truth = robot.counters()
+            assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+            assert truth[1] - SLACK <= reading.raw_right <= truth[1]
+        assert link.stats.syncs == 1
+        assert link.stats.rejected_replies >= 1  # the stale q line, skipped by the marker read
+        assert not robot.violations
+
+
+def test_late_ascii_reply_is_never_taken_for_the_next_ascii_reply() -> None:
+    link, robot, clock, ports = fake_link()
+    with link:
+        link.set_speeds(300, 300)
+        for _ in range(10):
+            link.read_steps()
+        _hold_back(lambda: ports[-1], robot)
+        link.read_steps()
+        clock.sleep(1.0)  # the robot drives on: a stale reading would be 300 steps behind
+        reading = link.read_steps()
+        truth = robot.counters()
+        assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+        assert link.stats.syncs == 1
+
+
+def test_a_different_request_needs_no_marker() -> None:
+    """A reply of another letter proves the late one has come (the firmware answers in order)."""
+    link, robot, _clock, ports = fake_link()
+    with link:
+        for _ in range(10):
+            link.read_steps()
+        _hold_back(lambda: ports[-1], robot)
+        link.read_steps()
+        link.set_speeds(100, 100)  # the late q line arrives first and is skipped
+        link.read_steps()
+        assert link.stats.syncs == 0
+
+
+# ---------------------------------------------------------------- simulator with latency spikes
+
+
+def _spiky_url(dialect: str, seed: int, spike: float, extra: str = "") -> str:
+    return (
+        f"epucksim://?dialect={dialect}&baud=0&latency_ms=0&jitter_ms=0&spike={spike}"
+        f"&spike_ms=60&seed={seed}{extra}"
+    )
+
+
+SPIKY = {"timeout": 0.25, "drain_s": 0.02, "resync_drain_s": 0.003, "retries": 4}
+"""Spikes of 60 ms: past the adaptive deadline (~20 ms here) and the resync drains."""
+
+
+@pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
+def test_spiky_latency_drive_and_read_readings_stay_true(dialect: str) -> None:
+    with EpuckLink(_spiky_url(dialect, 3, 0.06), **SPIKY) as link:  # type: ignore[arg-type]
+        truth = link.port.simulator  # type: ignore[union-attr]
+        speeds = [(400, 300), (500, 200), (300, 450)]
+        previous = None
+        for i in range(300):
+            before = truth.step_counters
+            reading = link.drive_and_read(*speeds[i % len(speeds)])
+            after = truth.step_counters
+            assert before[0] - SLACK <= reading.raw_left <= after[0] + SLACK
+            assert before[1] - SLACK <= reading.raw_right <= after[1] + SLACK
+            if previous is not None:
+                assert reading.left >= previous.left - SLACK
+            previous = reading
+        spikes = sum(1 for _, kind, _ in truth.events if kind == "spike")
+        assert spikes > 0 and link.stats.early_timeouts > 0
+        assert link.stats.reconnects == 0
+        link.stop()
+        assert tuple(truth.actual_speeds) == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("binary_steps", [False, True])
+def test_spiky_latency_read_steps_readings_stay_true(binary_steps: bool) -> None:
+    """Q after Q: a spike on a retry too leaves a q line on its way after the request; without
+    the marker exchange the next request takes it (this case fails within ~40 requests)."""
+    url = _spiky_url("epuck1", 5, 0.2, "&drop=0.02&corrupt=0.005")
+    with EpuckLink(url, binary_steps=binary_steps, **SPIKY) as link:  # type: ignore[arg-type]
+        truth = link.port.simulator  # type: ignore[union-attr]
+        link.set_speeds(400, 250)
+        for i in range(200):
+            if i % 50 == 49:
+                link.set_speeds(400 - i, 250 + i)
+            before = truth.step_counters
+            reading = link.read_steps()
+            after = truth.step_counters
+            assert before[0] - SLACK <= reading.raw_left <= after[0] + SLACK
+            assert before[1] - SLACK <= reading.raw_right <= after[1] + SLACK
+        assert link.stats.early_timeouts > 0 and link.stats.syncs > 0
+        est = link.stats.rtt["-Q" if binary_steps else "Q"]
+        assert est.samples > 0 and math.isfinite(est.bound_s)
+        assert 0 < link.stats.reply_deadline_s <= link.timeout
+        link.stop()
+
+
+# ---------------------------------------------------------------- a retried drive_and_read
+
+
+class _DroppingSim(SimulatedEpuck):
+    """The simulator, dropping the next ``drop_next`` replies on request."""
+
+    drop_next = 0
+
+    def _emit(self, data: bytes) -> None:
+        if self.drop_next and data:
+            self.drop_next -= 1
+            self._fw_time += len(data) * self._byte_time  # written, lost on the way
+            return
+        super()._emit(data)
+
+
+class _SimPort:
+    """A port onto a simulator on the fake clock: a read waits (advances the clock) until the
+    bytes are due, at most the port timeout."""
+
+    def __init__(self, sim: SimulatedEpuck, clock: FakeClock, timeout: float) -> None:
+        self.sim, self.clock, self.timeout = sim, clock, timeout
+
+    @property
+    def in_waiting(self) -> int:
+        return self.sim.in_waiting
+
+    def read(self, size: int = 1) -> bytes:
+        data = self.sim.read(size)
+        if len(data) < size:
+            due = self.sim.delivery_time(size - len(data))
+            limit = self.clock.now + self.timeout
+            self.clock.now = limit if due is None or due > limit else max(due, self.clock.now)
+            data += self.sim.read(size - len(data))
+        return data
+
+    def write(self, data: bytes) -> int:
+        return self.sim.write(data)
+
+    def reset_input_buffer(self) -> None:
+        self.sim.reset_input_buffer()
+
+    def close(self) -> None:
+        pass
+
+
+def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
+    """The first try's D was executed but its reply lost: the retry's counters follow the new
+    speeds, and must not be judged by the old ones (that rejected true readings until the
+    request failed, and the daemon reconnected)."""
+    clock = FakeClock()
+    sim = _DroppingSim(
+        "epuck1", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
+    )
+    link = EpuckLink(
+        "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
+        sleep=clock.sleep, wall_clock_ns=clock.ns,
+        port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
+    )
+    with link:
+        for _ in range(20):
+            link.drive_and_read(800, 800)
+            clock.sleep(0.01)
+        sim.drop_next = 1
+        reading = link.drive_and_read(100, 100)
+        assert link.stats.early_timeouts == 1 and link.stats.retries == 1
+        assert link.stats.rejected_replies == 0
+        truth = sim.step_counters
+        assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+        link.stop()
