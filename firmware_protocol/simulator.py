@@ -70,9 +70,11 @@ EPUCK2_ACTUATOR_SLEEP_S = 0.010
 SimEvent = tuple[float, str, dict[str, Any]]
 """One ground-truth event: (clock time, kind, detail)."""
 
-EVENT_LOG_MAX = 20_000
-"""Most ground-truth events kept in memory (~0.6 KiB each); beyond it the oldest half is dropped
-and counted in ``events_dropped`` (the pty server's events file keeps them all)."""
+EVENT_LOG_MAX = 4096
+"""Most ground-truth events kept in memory (~0.6 KiB each, so at most ~2.5 MiB: a test run or a
+job needs a few hundred); beyond it the oldest half is dropped and counted in
+``events_dropped`` (the pty server's events file keeps them all). At 20 000 the link node of a
+serve-mode daemon grew 12 MB over 180 jobs before the cap was reached."""
 
 _TERMINATORS = (0x0D, 0x0A)
 _CAN_EMIT = bytes(1 if b in (0x00, 0x0A, 0x0D) or b >= 0x80 else 0 for b in range(256))
