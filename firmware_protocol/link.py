@@ -1289,6 +1289,8 @@ class EpuckLink:
                 margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
                 if not low - margin <= delta <= high + margin:
                     return False
+                if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):  # see _within
+                    return False
             return True
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
@@ -1412,8 +1414,13 @@ def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, floa
 
 
 def _within(delta: int, low: float, high: float) -> bool:
-    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack."""
+    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack, and never
+    against the direction of every possible speed: a wheel that can only have turned forward (or
+    stood still) has not gone back a single step (the slack is for the magnitude; a corrupted
+    reply a step or two below the last one used to pass it)."""
     margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
+    if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):
+        return False
     return low - margin <= delta <= high + margin
 
 

@@ -610,6 +610,26 @@ def test_counters_faster_than_speed_limit_are_rejected() -> None:
         assert link.stats.resets_detected == 0
 
 
+@pytest.mark.parametrize("speeds", [(500, 300), (0, 0)])
+def test_counters_going_against_every_possible_speed_are_rejected(
+    speeds: tuple[int, int],
+) -> None:
+    """A well-formed reply one step behind the last reading while the wheels can only have
+    turned forward (or stood still): within the step slack, but impossible (a CI run once got
+    96 then 95 from a corrupted reply)."""
+    link, rig = make_link()
+    with link:
+        link.set_speeds(*speeds)
+        rig.clock.sleep(0.1)
+        good = link.read_steps()
+        rig.robot.override(
+            "Q", lambda normal: f"q,{good.raw_left - 1},{good.raw_right}\r\n".encode()
+        )
+        reading = link.read_steps()
+        assert reading.left >= good.left and reading.right >= good.right
+        assert link.stats.rejected_replies == 1 and link.stats.retries == 1
+
+
 def test_persistent_garbage_gives_link_timeout() -> None:
     link, rig = make_link(retries=2)
     with link:
