@@ -19,7 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import serial
 
@@ -76,6 +76,8 @@ _ACK_LINES = {c: c.lower().encode() for c in "DPSLBFTR"}
 _BANNER_MIN_LEN = len(b"the EPFL education robot")
 """No line shorter than the shortest banner marker of ``codec.is_banner_line`` is a banner."""
 _INT16_PAIR = struct.Struct("<hh")
+_TimelineSpeeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
+"""Speeds of a speed-timeline entry: one pair, a choice of pairs, or None (unknown)."""
 _BYTE_S = 10.0 / BAUD
 """Wire time of one byte at 115200 8N1 (the e-puck's UART; the floor of every exchange)."""
 _SYNC_MARKERS = ("C", "E", "A", "N")
@@ -335,7 +337,7 @@ class EpuckLink:
         reconnect_delay_s: float = 0.5,
         poll_s: float = 0.01,
         adaptive_deadline: bool = True,
-        deadline_floor_s: float = 0.02,
+        deadline_floor_s: float = 0.05,
         deadline_samples: int = 8,
         port_factory: PortFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -397,8 +399,10 @@ class EpuckLink:
         self._events: list[ResetEvent] = []
         self._banner_tail = b""
         self._rates: dict[int, float] = {}
-        # (t_from, t_to, speeds or None = unknown): the robot took these speeds within the window
-        self._speed_timeline: list[tuple[float, float, tuple[int, int] | None]] = [
+        # (t_from, t_to, speeds): the robot took these speeds within the window; speeds are a
+        # pair, a tuple of candidate pairs (one of them: a command that may or may not have run),
+        # or None (unknown)
+        self._speed_timeline: list[tuple[float, float, _TimelineSpeeds]] = [
             (-math.inf, -math.inf, None)
         ]
 
@@ -1064,21 +1068,22 @@ class EpuckLink:
                     # a retry: an earlier try's D may have been executed (its reply lost or
                     # rejected), so since t0 the wheels turn at the old or at the new speeds;
                     # judging the retry's counters by the old ones alone rejects true readings
-                    self._note_speeds(t0, self._clock(), None)
+                    self._note_speeds(t0, self._clock(), either)
                 label = "-D-Q" if self._binary_safe else "Q"
                 labels.append(label)
                 if label == "Q":
                     return ascii_tx, label, ascii_reader
                 return binary_tx, label, binary_reader
 
+            either = _either(self._speed_timeline[-1][2], clamped)
             t0 = self._clock()
             try:
                 reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
             except BaseException:
-                self._note_speeds(t0, self._clock(), None)  # may or may not have been executed
+                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
                 raise
             sent = labels[-1] == "-D-Q"
-            self._note_speeds(t0, self._clock(), clamped if sent else None)
+            self._note_speeds(t0, self._clock(), clamped if sent else either)
             if sent:
                 self.last_commanded = clamped
             return reading
@@ -1091,6 +1096,7 @@ class EpuckLink:
     def _commanded(self, command: str, speeds: tuple[int, int]) -> None:
         """Send D or S and note when the wheels took the new speeds (for reply validation)."""
         with self._lock:
+            either = _either(self._speed_timeline[-1][2], speeds)
             t0 = self._clock()
             try:
                 if command == "D":
@@ -1098,11 +1104,11 @@ class EpuckLink:
                 else:
                     self.request("S")
             except BaseException:
-                self._note_speeds(t0, self._clock(), None)  # may or may not have been executed
+                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
                 raise
             self._note_speeds(t0, self._clock(), speeds)
 
-    def _note_speeds(self, t_from: float, t_to: float, speeds: tuple[int, int] | None) -> None:
+    def _note_speeds(self, t_from: float, t_to: float, speeds: _TimelineSpeeds) -> None:
         timeline = self._speed_timeline
         timeline.append((t_from, t_to, speeds))
         keep_after = self._last_good.t_from if self._last_good is not None else t_from
@@ -1221,30 +1227,31 @@ class EpuckLink:
         """Per wheel, the range of steps made between a sample taken in [a0, a1] and one in
         [b0, b1], from the acknowledged speed commands; None when a speed was unknown."""
         timeline = self._speed_timeline
-        if timeline[-1][1] <= a0:  # fast path: one settled speed over the whole span
-            speeds = timeline[-1][2]
-            if speeds is None:
+        last = timeline[-1][2]
+        if timeline[-1][1] <= a0 and not _is_choice(last):  # one settled speed all along
+            if last is None:
                 return None
             edges = (a1 - a0) + (b1 - b0)
             core = b0 - a1
-            return [_settled_bounds(self._rate(speed), core, edges) for speed in speeds]
+            pair = cast("tuple[int, int]", last)
+            return [_settled_bounds(self._rate(speed), core, edges) for speed in pair]
         points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
         low = [0.0, 0.0]
         high = [0.0, 0.0]
         for x, y in itertools.pairwise(points):
             if y <= x:
                 continue
-            settled: tuple[int, int] | None = None
-            possible: list[tuple[int, int] | None] = []
+            settled: _TimelineSpeeds = None
+            possible: list[_TimelineSpeeds] = []
             for t_from, t_to, entry in timeline:
                 if t_to <= x:
                     settled = entry
                 elif t_from < y:
                     possible.append(entry)
             possible.append(settled)
-            known = [p for p in possible if p is not None]
-            if len(known) != len(possible):
+            if any(p is None for p in possible):
                 return None
+            known = [q for p in possible for q in _candidates(p)]
             edge = x < a1 or y > b0  # inside a sample window: may or may not count
             for wheel in (0, 1):
                 rates = [self._rate(p[wheel]) for p in known]
@@ -1272,10 +1279,11 @@ class EpuckLink:
         if abs(d_left) > allowed or abs(d_right) > allowed:
             return False
         settled = self._speed_timeline[-1]
-        if settled[1] <= prev.t_from:  # _motion_bounds' fast path, without building lists
-            speeds = settled[2]
-            if speeds is None:
+        if settled[1] <= prev.t_from and not _is_choice(settled[2]):  # as _motion_bounds' fast
+            # path, without building lists
+            if settled[2] is None:
                 return True
+            speeds = cast("tuple[int, int]", settled[2])
             edges = (prev.t_to - prev.t_from) + (sample.t_to - sample.t_from)
             core = sample.t_from - prev.t_to
             rates = self._rates
@@ -1411,6 +1419,28 @@ def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, floa
     """Range of steps at a constant ``rate`` between two samples: ``core`` seconds surely in
     between, ``edges`` seconds inside the two sample windows (may or may not count)."""
     return rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges
+
+
+def _is_choice(speeds: _TimelineSpeeds) -> bool:
+    """True for a timeline entry that is a choice of speed pairs (not one pair, not None)."""
+    return speeds is not None and isinstance(speeds[0], tuple)
+
+
+def _candidates(speeds: _TimelineSpeeds) -> tuple[tuple[int, int], ...]:
+    """The speed pairs a known timeline entry allows (one, or the choice)."""
+    assert speeds is not None
+    if _is_choice(speeds):
+        return speeds  # type: ignore[return-value]
+    return (speeds,)  # type: ignore[return-value]
+
+
+def _either(old: _TimelineSpeeds, new: tuple[int, int]) -> _TimelineSpeeds:
+    """Timeline entry of a command that may or may not have run: ``old`` or ``new`` (unknown if
+    ``old`` is)."""
+    if old is None:
+        return None
+    pairs = tuple(dict.fromkeys((*_candidates(old), new)))
+    return pairs[0] if len(pairs) == 1 else pairs
 
 
 def _within(delta: int, low: float, high: float) -> bool:

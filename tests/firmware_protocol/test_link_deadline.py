@@ -9,6 +9,7 @@ reading against the simulator's ground truth. Nothing here measures speed.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable
 
 import pytest
@@ -22,7 +23,7 @@ from tests.firmware_protocol.test_link import FakeClock, FakeEpuck, FakePort
 SLACK = 4
 """Steps a reading may differ from ground truth: the link's rate-invariant slack plus rounding."""
 WIRE_BYTE_S = 10.0 / 115200
-FLOOR_S = 0.02
+FLOOR_S = 0.05
 
 
 class LatePort(FakePort):
@@ -353,4 +354,49 @@ def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
         assert link.stats.rejected_replies == 0
         truth = sim.step_counters
         assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+        link.stop()
+
+
+class _TamperingSim(_DroppingSim):
+    """The simulator, reporting ``report_left`` as the left counter in its next counter reply."""
+
+    report_left: int | None = None
+
+    def _emit(self, data: bytes) -> None:
+        if self.report_left is not None and data.startswith(b"q,"):
+            right = int(data[2:].strip().split(b",")[1])
+            data = f"q,{self.report_left},{right}\r\n".encode()
+            self.report_left = None
+        elif self.report_left is not None and len(data) == 4:  # binary −Q
+            right = struct.unpack("<hh", data)[1]
+            data = struct.pack("<hh", self.report_left, right)
+            self.report_left = None
+        super()._emit(data)
+
+
+def test_after_a_retried_drive_and_read_the_speeds_are_old_or_new_not_unknown() -> None:
+    """The retry fell back to ASCII Q, so the first try's D may or may not have run: the wheels
+    turn at the old or the new speeds (both forward here), not at unknown ones. A reply one
+    step behind the last reading is then impossible and rejected (judged by the physical limit
+    alone, as "unknown", it passed)."""
+    clock = FakeClock()
+    sim = _TamperingSim(
+        "epuck1", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
+    )
+    link = EpuckLink(
+        "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
+        sleep=clock.sleep, wall_clock_ns=clock.ns,
+        port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
+    )
+    with link:
+        for _ in range(20):
+            link.drive_and_read(800, 800)
+            clock.sleep(0.01)
+        sim.drop_next = 1
+        before = link.drive_and_read(100, 100)
+        assert link.stats.retries == 1 and link.stats.rejected_replies == 0
+        sim.report_left = before.raw_left - 1  # well-formed, one step back
+        after = link.read_steps()
+        assert link.stats.rejected_replies == 1
+        assert after.left >= before.left and after.right >= before.right
         link.stop()
