@@ -331,12 +331,13 @@ class _SimPort:
         pass
 
 
-def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
-    """The first try's D was executed but its reply lost: the retry's counters follow the new
-    speeds, and must not be judged by the old ones (that rejected true readings until the
-    request failed, and the daemon reconnected)."""
+def _driving_link(
+    sim_class: type[_DroppingSim],
+) -> tuple[_DroppingSim, EpuckLink, FakeClock]:
+    """A simulator of ``sim_class`` (20 ms latency, no jitter) on a fake clock, a link to it,
+    and the clock."""
     clock = FakeClock()
-    sim = _DroppingSim(
+    sim = sim_class(
         "epuck1", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
     )
     link = EpuckLink(
@@ -344,10 +345,23 @@ def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
         sleep=clock.sleep, wall_clock_ns=clock.ns,
         port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
     )
+    return sim, link, clock
+
+
+def _drive_at_800(link: EpuckLink, clock: FakeClock) -> None:
+    """20 cycles at 800 steps/s: enough samples for the adaptive deadline."""
+    for _ in range(20):
+        link.drive_and_read(800, 800)
+        clock.sleep(0.01)
+
+
+def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
+    """The first try's D was executed but its reply lost: the retry's counters follow the new
+    speeds, and must not be judged by the old ones (that rejected true readings until the
+    request failed, and the daemon reconnected)."""
+    sim, link, clock = _driving_link(_DroppingSim)
     with link:
-        for _ in range(20):
-            link.drive_and_read(800, 800)
-            clock.sleep(0.01)
+        _drive_at_800(link, clock)
         sim.drop_next = 1
         reading = link.drive_and_read(100, 100)
         assert link.stats.early_timeouts == 1 and link.stats.retries == 1
@@ -379,19 +393,9 @@ def test_after_a_retried_drive_and_read_the_speeds_are_old_or_new_not_unknown() 
     turn at the old or the new speeds (both forward here), not at unknown ones. A reply one
     step behind the last reading is then impossible and rejected (judged by the physical limit
     alone, as "unknown", it passed)."""
-    clock = FakeClock()
-    sim = _TamperingSim(
-        "epuck1", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
-    )
-    link = EpuckLink(
-        "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
-        sleep=clock.sleep, wall_clock_ns=clock.ns,
-        port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
-    )
+    sim, link, clock = _driving_link(_TamperingSim)
     with link:
-        for _ in range(20):
-            link.drive_and_read(800, 800)
-            clock.sleep(0.01)
+        _drive_at_800(link, clock)
         sim.drop_next = 1
         before = link.drive_and_read(100, 100)
         assert link.stats.retries == 1 and link.stats.rejected_replies == 0
