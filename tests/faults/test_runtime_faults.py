@@ -152,7 +152,7 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 
 
 @pytest.mark.xfail(
-    reason="target missed under CI load: beyond 0.02 in both clean-clone .ci/run runs of session "
+    reason="target missed under CI load: beyond 0.02 in 2 of 3 clean-clone .ci/run runs of session "
     "3 (0.021 the first: 0.951 vs 0.972); 10 of 10 within 0.02 run alone or with a CPU burner "
     "(0.0001-0.011)",
     strict=False,
@@ -166,7 +166,7 @@ def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
     trips, not the 0.25 s timeout) and since a retried drive-and-read no longer judges its
     counters by the previous speeds (true readings were rejected until the request failed and
     the daemon reconnected: the 0.02-0.09 gaps). Measured gaps: 0.0001-0.011 alone, 0.0009-0.0075
-    with a CPU burner on the 2 cores, but beyond 0.02 in both clean-clone CI runs of session 3
+    with a CPU burner on the 2 cores, but beyond 0.02 in 2 of 3 clean-clone CI runs of session 3
     (0.021 the first; two test workers and their daemons on the 2 cores): not met under load."""
     code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?drop=0.05&corrupt=0.01")
     assert code == 0, stderr
