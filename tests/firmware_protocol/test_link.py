@@ -12,6 +12,7 @@ import pty
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import pytest
 import serial
@@ -296,22 +297,31 @@ def make_link(
         rig.ports.append(port)
         return port
 
+    options = fake_clock_options(
+        clock, factory, reconnect_delay_s=0.1, on_transaction=rig.transactions.append,
+        on_reset=rig.resets.append, **kwargs,
+    )
+    link = EpuckLink("fake://robot", **options)  # type: ignore[arg-type]
+    return link, rig
+
+
+def fake_clock_options(
+    clock: FakeClock, factory: Callable[[str, float], Any], **kwargs: object
+) -> dict[str, object]:
+    """EpuckLink keyword arguments for a port on the fake clock (short drains, 0.2 s timeout,
+    3 retries), updated with ``kwargs``."""
     options: dict[str, object] = {
         "timeout": 0.2,
         "retries": 3,
         "drain_s": 0.05,
         "resync_drain_s": 0.02,
-        "reconnect_delay_s": 0.1,
         "port_factory": factory,
         "clock": clock,
         "sleep": clock.sleep,
         "wall_clock_ns": clock.ns,
-        "on_transaction": rig.transactions.append,
-        "on_reset": rig.resets.append,
     }
     options.update(kwargs)
-    link = EpuckLink("fake://robot", **options)  # type: ignore[arg-type]
-    return link, rig
+    return options
 
 
 # ---------------------------------------------------------------- handshake

@@ -32,7 +32,7 @@ from firmware_protocol.link import (
     _feed_framer,
     _parse_line,
 )
-from tests.firmware_protocol.test_link import BANNER, FakeClock, FakeEpuck
+from tests.firmware_protocol.test_link import BANNER, FakeClock, FakeEpuck, fake_clock_options
 
 BYTE_S = 10 / 115200
 
@@ -138,16 +138,7 @@ def make_chunk_link(
         ports.append(port)
         return port
 
-    options: dict[str, object] = {
-        "timeout": 0.2,
-        "drain_s": 0.05,
-        "resync_drain_s": 0.02,
-        "port_factory": factory,
-        "clock": clock,
-        "sleep": clock.sleep,
-        "wall_clock_ns": clock.ns,
-    }
-    options.update(kwargs)
+    options = fake_clock_options(clock, factory, **kwargs)
     link = EpuckLink("chunks://robot", **options)  # type: ignore[arg-type]
     return link, robot, ports
 

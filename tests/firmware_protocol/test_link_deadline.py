@@ -18,7 +18,12 @@ import firmware_protocol  # noqa: F401  (registers epucksim://)
 from firmware_protocol.errors import LinkTimeoutError
 from firmware_protocol.link import EpuckLink, RttEstimator
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
-from tests.firmware_protocol.test_link import FakeClock, FakeEpuck, FakePort
+from tests.firmware_protocol.test_link import (
+    FakeClock,
+    FakeEpuck,
+    FakePort,
+    fake_clock_options,
+)
 
 SLACK = 4
 """Steps a reading may differ from ground truth: the link's rate-invariant slack plus rounding."""
@@ -51,17 +56,7 @@ def fake_link(**kwargs: object) -> tuple[EpuckLink, FakeEpuck, FakeClock, list[L
         ports.append(port)
         return port
 
-    options: dict[str, object] = {
-        "timeout": 0.2,
-        "retries": 3,
-        "drain_s": 0.05,
-        "resync_drain_s": 0.02,
-        "port_factory": factory,
-        "clock": clock,
-        "sleep": clock.sleep,
-        "wall_clock_ns": clock.ns,
-    }
-    options.update(kwargs)
+    options = fake_clock_options(clock, factory, **kwargs)
     return EpuckLink("fake://robot", **options), robot, clock, ports  # type: ignore[arg-type]
 
 
