@@ -39,6 +39,7 @@ from epuck_hil.messages import (
 )
 from epuck_hil.messages import Pose as PoseMessage
 from firmware_protocol.constants import DIALECTS, DialectSpec
+from learner import accel
 from learner.arena import arena_from_dict
 from learner.demos import Demonstration, builtin_demo, resample_arc_length
 from learner.eda import learn
@@ -178,6 +179,9 @@ class LearnerNode:
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
         self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.declare_liveliness("learner")
+        # Compile (first run after an install, ~15 s) or load the learner's kernels while no
+        # job is running; a job that comes first waits for it inside numba.
+        threading.Thread(target=_warm_kernels, name="warm-kernels", daemon=True).start()
         code = 0
         while not self.stop_event.is_set():
             if self.parent_gone():
@@ -415,6 +419,15 @@ class LearnerNode:
         return {"node": "learner", "published": dict(self.bus.published),
                 "malformed": self.bus.malformed, "outcomes": list(self.outcomes),
                 "adapted": dict(self.adapted)}
+
+
+def _warm_kernels() -> None:
+    """Compile or load the learner's numba kernels (:mod:`learner.compiled`), logging the time."""
+    jit = accel.kernels()
+    if jit is None:
+        log.info("learner kernels: numba not available, the numpy code runs")
+        return
+    log.info("learner kernels ready in %.1f s", jit.warm())
 
 
 def _parent_gone(pid: int) -> bool:

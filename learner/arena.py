@@ -110,6 +110,20 @@ class Arena:
             owners.append(np.full(len(v), k))
         self._edges = np.concatenate(edges) if edges else np.zeros((0, 4))
         self._edge_owner = np.concatenate(owners) if owners else np.zeros(0, dtype=int)
+        self._compiled: (
+            tuple[
+                bool,
+                np.ndarray,
+                np.ndarray,
+                np.ndarray,
+                np.ndarray,
+                np.ndarray,
+                np.ndarray,
+                np.ndarray,
+                int,
+            ]
+            | None
+        ) = None
 
     # ------------------------------------------------------------------ construction
     @property
@@ -126,6 +140,39 @@ class Arena:
     def volume(self) -> float:
         """Area (volume in m dimensions) of the bounding box."""
         return float(np.prod(self.bounds[:, 1] - self.bounds[:, 0]))
+
+    def compiled_geometry(
+        self,
+    ) -> tuple[
+        bool,
+        np.ndarray,
+        np.ndarray,
+        np.ndarray,
+        np.ndarray,
+        np.ndarray,
+        np.ndarray,
+        np.ndarray,
+        int,
+    ]:
+        """The arena as flat arrays for the compiled planner (:mod:`learner.compiled`):
+        (has_obstacles, bounds (m, 2), centres (C, m), radii (C,), box corners (B, m) twice,
+        polygon edges (E, 4), their owners (E,), number of polygons)."""
+        cached = self._compiled
+        if cached is None:
+            f64 = np.ascontiguousarray
+            cached = (
+                self.has_obstacles,
+                f64(self.bounds, dtype=float),
+                f64(self._centers, dtype=float),
+                f64(self._radii, dtype=float),
+                f64(self._box_lo, dtype=float),
+                f64(self._box_hi, dtype=float),
+                f64(self._edges, dtype=float),
+                f64(self._edge_owner, dtype=np.int64),
+                len(self._polygons),
+            )
+            self._compiled = cached
+        return cached
 
     @classmethod
     def around(cls, demos: Sequence[object], pad: float = 0.1) -> Arena:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from learner import accel
 from learner.demos import Demonstration, path_length, resample_arc_length
 
 __all__ = [
@@ -27,6 +28,7 @@ __all__ = [
 ]
 
 DemoLike = Demonstration | np.ndarray
+_NO_SEG = np.zeros((0, 0))  # "no segment lengths given" for the compiled kernel
 
 
 def _points(demo: DemoLike) -> np.ndarray:
@@ -182,6 +184,19 @@ class DemoSet:
     def distances_coords(self, c: np.ndarray, seg: np.ndarray | None = None) -> np.ndarray:
         """Per-demo distances (B, K) of paths given coordinate-first (m, B, R); ``seg``: their
         segment lengths, if known (see :func:`resample_coords`)."""
+        jit = accel.kernels()
+        if jit is not None:
+            # The same arithmetic compiled: one pass per path, no (B, N) temporaries.
+            return np.asarray(
+                jit.distances(
+                    np.ascontiguousarray(c, dtype=float),
+                    _NO_SEG if seg is None else np.ascontiguousarray(seg, dtype=float),
+                    seg is not None,
+                    _unit_grid(self.points),
+                    self._demo_c,
+                    self.weights,
+                )
+            )
         return _distances(resample_coords(c, self.points, seg), self._demo_c, self.weights)
 
     def evaluate(self, paths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

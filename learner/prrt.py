@@ -65,9 +65,11 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from types import ModuleType
 
 import numpy as np
 
+from learner import accel
 from learner.area import DistributionArea
 from learner.arena import Arena
 from learner.errors import PlanningError
@@ -223,6 +225,7 @@ def plan_paths(
     speculation: int = 8,
     needed: int | None = None,
     require_all: bool = False,
+    backend: str = "auto",
 ) -> tuple[list[np.ndarray | None], PlanStats]:
     """Run ``count`` PRRT-Connect planners in lockstep; return their node paths (k, m) and counters.
 
@@ -254,6 +257,7 @@ def plan_paths(
         speculation=speculation,
         needed=needed,
         require_all=require_all,
+        backend=backend,
     )
     return batch.as_list(), stats
 
@@ -280,8 +284,42 @@ def plan_batch(
     speculation: int = 8,
     needed: int | None = None,
     require_all: bool = False,
+    backend: str = "auto",
 ) -> tuple[PlannedBatch, PlanStats]:
-    """:func:`plan_paths`, returning the connected paths as one padded :class:`PlannedBatch`."""
+    """:func:`plan_paths`, returning the connected paths as one padded :class:`PlannedBatch`.
+
+    ``backend``: "auto" (the compiled planner of :mod:`learner.compiled` when numba is there,
+    else the numpy lockstep), "jit" or "numpy"; both give the same paths for the same draws.
+    """
+    if backend not in ("auto", "jit", "numpy"):
+        raise ValueError(f"backend: expected auto, jit or numpy, got {backend!r}")
+    jit = accel.kernels() if backend != "numpy" else None
+    if backend == "jit" and jit is None:
+        raise RuntimeError("backend 'jit' needs numba (not importable, or EPUCK_HIL_NO_JIT is set)")
+    if jit is not None:
+        return _plan_batch_jit(
+            jit,
+            arena,
+            start,
+            goal,
+            count,
+            rng,
+            step=step,
+            area=area,
+            impedance_scale=impedance_scale,
+            mutation_probability=mutation_probability,
+            sigma_rule=sigma_rule,
+            extend_from=extend_from,
+            max_iterations=max_iterations,
+            clearance=clearance,
+            bias_paths=bias_paths,
+            bias=bias,
+            bias_sigma=bias_sigma,
+            bias_window=bias_window,
+            speculation=speculation,
+            needed=needed,
+            require_all=require_all,
+        )
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
     m = start.shape[0]
@@ -583,6 +621,154 @@ def plan_batch(
             f"within {max_iterations} iterations"
         )
     return _extract(aug, parent, joint, done, cap, m), stats
+
+
+def _plan_batch_jit(
+    jit: ModuleType,
+    arena: Arena,
+    start: np.ndarray,
+    goal: np.ndarray,
+    count: int,
+    rng: np.random.Generator,
+    *,
+    step: float,
+    area: DistributionArea | None,
+    impedance_scale: float,
+    mutation_probability: float,
+    sigma_rule: str,
+    extend_from: str,
+    max_iterations: int,
+    clearance: float,
+    bias_paths: np.ndarray | None,
+    bias: float,
+    bias_sigma: float,
+    bias_window: int,
+    speculation: int,
+    needed: int | None,
+    require_all: bool,
+) -> tuple[PlannedBatch, PlanStats]:
+    """:func:`plan_batch` on the compiled planner (:mod:`learner.compiled`): the same draws, in
+    blocks of 16 steps drawn here, and the same iterations, run by compiled code."""
+    start = np.asarray(start, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    m = start.shape[0]
+    count = int(count)
+    n_trees = 2 * count
+    spec = min(max(1, int(speculation)), _MAX_SPECULATION)
+    keep_second = extend_from == "sample" and spec > 1
+    roots = np.ascontiguousarray(np.stack((start, goal)))
+    use_bias = bias > 0 and bias_paths is not None and len(bias_paths) > 0
+    if use_bias:
+        assert bias_paths is not None
+        bp = np.ascontiguousarray(bias_paths, dtype=float)
+        n_bias = bp.shape[0]
+        # The largest gap between consecutive points of the guide, a little inflated: the
+        # compiled search for the guide point nearest to a node skips what it rules out.
+        gaps = np.sqrt((np.diff(bp[0], axis=0) ** 2).sum(axis=1))
+        spacing = float(gaps.max()) * (1.0 + 1e-9) + 1e-300 if gaps.size else 1.0
+    else:
+        spacing = 1.0
+        bp = np.zeros((1, 1, m))
+        n_bias = 1
+    if area is not None:
+        thresholds = np.ascontiguousarray(
+            area.acceptance_thresholds(impedance_scale, mutation_probability), dtype=float
+        )
+        origin = np.ascontiguousarray(area.grid.origin, dtype=float)
+        inv_cell = 1.0 / area.grid.cell
+        pstrides = np.ascontiguousarray(area.grid.padded_strides, dtype=np.int64)
+    else:
+        thresholds, origin, inv_cell = np.zeros(1), np.zeros(m), 1.0
+        pstrides = np.zeros(m, dtype=np.int64)
+    geometry = arena.compiled_geometry()
+    cap = 128
+    nodes = np.zeros((n_trees, cap, m))
+    nodes[:, 0] = roots[np.arange(n_trees) & 1]
+    parent = np.full((n_trees, cap), -1, dtype=np.int64)
+    size = np.ones(n_trees, dtype=np.int64)
+    sig2 = np.full(n_trees, float(((goal - start) ** 2).sum()))
+    grow = np.zeros(count, dtype=np.int64)
+    used = np.zeros(count, dtype=np.int64)
+    joint = np.full((count, 2), -1, dtype=np.int64)
+    pair = np.zeros(n_trees, dtype=np.int64)
+    pair_d2 = np.full(count, float(((goal - start) ** 2).sum()))
+    guide_n = bp.shape[1]
+    progress = np.where(np.arange(n_trees) & 1, guide_n - 1, 0).astype(np.int64)
+    counters = np.zeros(4, dtype=np.int64)  # steps, extensions, mutations, done
+    no_bool = np.zeros((1, 1, 1), dtype=bool)
+    no_int = np.zeros((1, 1, 1), dtype=np.int64)
+    while True:
+        if int(size.max()) + _BLOCK > cap:
+            grown = np.zeros((n_trees, 2 * cap, m))
+            grown[:, :cap] = nodes
+            nodes = grown
+            grown_p = np.full((n_trees, 2 * cap), -1, dtype=np.int64)
+            grown_p[:, :cap] = parent
+            parent = grown_p
+            cap *= 2
+        if not ((joint[:, 0] < 0) & (used < max_iterations)).any():
+            break
+        z = rng.standard_normal((_BLOCK, count, spec, m))
+        u = rng.random((_BLOCK, count, spec))
+        if use_bias:
+            pick = rng.random((_BLOCK, count, spec)) < bias
+            kk = rng.integers(0, n_bias, (_BLOCK, count, spec))
+            ahead = rng.integers(1, bias_window + 1, (_BLOCK, count, spec))
+        else:
+            pick, kk, ahead = no_bool, no_int, no_int
+        status = jit.run_block(
+            z,
+            u,
+            pick,
+            kk,
+            ahead,
+            nodes,
+            parent,
+            size,
+            sig2,
+            grow,
+            used,
+            joint,
+            pair,
+            pair_d2,
+            progress,
+            counters,
+            roots,
+            float(step),
+            int(max_iterations),
+            spec,
+            keep_second,
+            extend_from != "sample",
+            sigma_rule == "std",
+            use_bias,
+            bp,
+            float(bias_sigma),
+            spacing,
+            thresholds,
+            origin,
+            inv_cell,
+            pstrides,
+            area is not None,
+            *geometry,
+            float(clearance),
+            -1 if needed is None else int(needed),
+        )
+        if status:
+            break
+    stats = PlanStats()
+    stats.iterations = int(counters[0])
+    stats.extensions = int(counters[1])
+    stats._mutations = int(counters[2])
+    stats.trapped = int(np.minimum(used, max_iterations).sum()) - stats.extensions
+    done = joint[:, 0] >= 0
+    stats.failed = int((~done).sum())
+    if require_all and stats.failed:
+        raise PlanningError(
+            f"PRRT-Connect: {stats.failed} of {count} planners did not connect start and goal "
+            f"within {max_iterations} iterations"
+        )
+    paths, lengths, planners = jit.extract(nodes, parent, joint)
+    return PlannedBatch(paths, lengths, planners, count), stats
 
 
 def _reached(

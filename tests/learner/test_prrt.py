@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from learner import accel
 from learner.area import DistributionArea, Grid
-from learner.arena import Arena, Box, Circle
+from learner.arena import Arena, Box, Circle, Polygon
 from learner.demos import builtin_demo, resample_arc_length
 from learner.errors import PlanningError
 from learner.prrt import acceptance_probability, mutation_accepts, plan_paths
@@ -291,6 +292,15 @@ def _selected():
     return np.stack([resample_arc_length(sine.points * [1.0, a], 200) for a in (1.0, 0.9, 1.1)])
 
 
+_BACKENDS = [
+    "numpy",
+    pytest.param(
+        "jit", marks=pytest.mark.skipif(accel.kernels() is None, reason="numba not available")
+    ),
+]
+
+
+@pytest.mark.parametrize("backend", _BACKENDS)
 @pytest.mark.parametrize(
     "options",
     [
@@ -307,13 +317,26 @@ def _selected():
         {"needed": 4},
         {"obstacles": True, "clearance": 0.05},
         {"obstacles": True, "clearance": 0.05, "area": "wide", "impedance_scale": 0.3},
+        {"obstacles": "polygon"},
+        {"obstacles": "polygon", "clearance": 0.05, "area": "wide"},
     ],
 )
-def test_lockstep_is_the_sequential_algorithm(options):
+def test_lockstep_is_the_sequential_algorithm(options, backend):
+    """Both planners (the numpy lockstep and the compiled one) are the sequential algorithm."""
     sine = builtin_demo("sine")
     options = dict(options)
     arena = Arena(sine.arena_bounds)
-    if options.pop("obstacles", False):
+    obstacles = options.pop("obstacles", False)
+    if obstacles == "polygon":
+        # A non-convex polygon across the sine's crest and a triangle under its trough.
+        arena = Arena(
+            sine.arena_bounds,
+            [
+                Polygon(np.array([[1.2, 0.6], [2.0, 0.6], [2.0, 1.4], [1.6, 0.9], [1.2, 1.4]])),
+                Polygon(np.array([[4.4, -1.6], [5.0, -1.6], [4.7, -0.7]])),
+            ],
+        )
+    elif obstacles:
         arena = Arena(
             sine.arena_bounds,
             [
@@ -331,7 +354,7 @@ def test_lockstep_is_the_sequential_algorithm(options):
     options.setdefault("speculation", 4)
     for seed in range(2):
         lock, stats = plan_paths(
-            arena, sine.start, sine.goal, 4, np.random.default_rng(seed), **options
+            arena, sine.start, sine.goal, 4, np.random.default_rng(seed), backend=backend, **options
         )
         seq, extensions, mutations = _sequential(
             arena, sine.start, sine.goal, 4, np.random.default_rng(seed), **options
@@ -343,14 +366,17 @@ def test_lockstep_is_the_sequential_algorithm(options):
                 assert np.array_equal(a, b)
 
 
-def test_lockstep_is_the_sequential_algorithm_in_3d():
+@pytest.mark.parametrize("backend", _BACKENDS)
+def test_lockstep_is_the_sequential_algorithm_in_3d(backend):
     """As above in 3-D; the reference's Σ (``np.linalg.norm``) can differ from the lockstep's
     √(Σ²) in the last bit there, so nodes agree to rounding, not bit for bit."""
     arena = Arena([[0.0, 3.0], [-1.0, 1.0], [-1.0, 1.0]], [Circle(np.array([1.5, 0.0, 0.0]), 0.4)])
     start, goal = np.array([0.0, 0.0, 0.0]), np.array([3.0, 0.2, -0.1])
     options = {"clearance": 0.05, "speculation": 4}
     for seed in range(2):
-        lock, stats = plan_paths(arena, start, goal, 4, np.random.default_rng(seed), **options)
+        lock, stats = plan_paths(
+            arena, start, goal, 4, np.random.default_rng(seed), backend=backend, **options
+        )
         seq, extensions, mutations = _sequential(
             arena, start, goal, 4, np.random.default_rng(seed), **options
         )
