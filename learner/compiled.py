@@ -594,6 +594,61 @@ def _pairwise_sum(a, lo, n):  # type: ignore[no-untyped-def]
 
 
 @_njit
+def _resample_row(c, b, seg, has_seg, t, cum, out, ob):  # type: ignore[no-untyped-def]
+    """:func:`learner.fitness.resample_coords` of polyline b of c (m, B, R) into ``out[:, ob]``
+    (m, ·, n), operation for operation (``cum``: scratch of R floats)."""
+    m = c.shape[0]
+    r = c.shape[2]
+    n = t.shape[0]
+    cum[0] = 0.0
+    acc = 0.0
+    for i in range(r - 1):
+        if has_seg:
+            s_i = seg[b, i]
+        else:
+            d = c[0, b, i + 1] - c[0, b, i]
+            s2 = d * d
+            for k in range(1, m):
+                d = c[k, b, i + 1] - c[k, b, i]
+                s2 += d * d
+            s_i = math.sqrt(s2)
+        acc += s_i
+        cum[i + 1] = acc
+    total = cum[r - 1]
+    scale = total if total > 0 else 1.0
+    for i in range(r):
+        cum[i] = cum[i] / scale  # u, in [0, 1]
+    # Target j lies on the segment after the last vertex i with ⌈u_i·(n − 1)⌉ ≤ j.
+    v = 0
+    for j in range(n):
+        while v + 1 < r and math.ceil(cum[v + 1] * (n - 1)) <= j:
+            v += 1
+        last = min(v, r - 2)
+        u0 = cum[last]
+        du = cum[last + 1] - u0
+        w = (t[j] - u0) / du if du > 0 else 0.0
+        w = max(w, 0.0)
+        w = min(w, 1.0)
+        for k in range(m):
+            p0 = c[k, b, last]
+            out[k, ob, j] = p0 + (c[k, b, last + 1] - p0) * w
+    for k in range(m):
+        out[k, ob, 0] = c[k, b, 0]
+        out[k, ob, n - 1] = c[k, b, r - 1]
+
+
+@_njit
+def resample(c, seg, has_seg, t):  # type: ignore[no-untyped-def]
+    """:func:`learner.fitness.resample_coords`: polylines (m, B, R) → (m, B, n) equally spaced
+    by arc length at ``t`` = linspace(0, 1, n), bit-identical (``seg``: as for :func:`distances`)."""
+    out = np.empty((c.shape[0], c.shape[1], t.shape[0]))
+    cum = np.empty(c.shape[2])
+    for b in range(c.shape[1]):
+        _resample_row(c, b, seg, has_seg, t, cum, out, b)
+    return out
+
+
+@_njit
 def distances(c, seg, has_seg, t, demo_c, weights):  # type: ignore[no-untyped-def]
     """``DemoSet.distances_coords``: per-demo distances (B, K) of polylines (m, B, R) resampled
     to the points of ``t`` (n,) = linspace(0, 1, n) against demos (m, K, n), with the arithmetic
@@ -601,57 +656,22 @@ def distances(c, seg, has_seg, t, demo_c, weights):  # type: ignore[no-untyped-d
     segment lengths if ``has_seg``)."""
     m = c.shape[0]
     b_n = c.shape[1]
-    r = c.shape[2]
     n = t.shape[0]
     k_n = demo_c.shape[1]
     out = np.empty((b_n, k_n))
-    cum = np.empty(r)
-    g = np.empty((m, n))
+    cum = np.empty(c.shape[2])
+    g = np.empty((m, 1, n))
     row = np.empty(n)
     for b in range(b_n):
-        cum[0] = 0.0
-        acc = 0.0
-        for i in range(r - 1):
-            if has_seg:
-                s_i = seg[b, i]
-            else:
-                d = c[0, b, i + 1] - c[0, b, i]
-                s2 = d * d
-                for k in range(1, m):
-                    d = c[k, b, i + 1] - c[k, b, i]
-                    s2 += d * d
-                s_i = math.sqrt(s2)
-            acc += s_i
-            cum[i + 1] = acc
-        total = cum[r - 1]
-        scale = total if total > 0 else 1.0
-        for i in range(r):
-            cum[i] = cum[i] / scale  # u, in [0, 1]
-        # Target j lies on the segment after the last vertex i with ⌈u_i·(n − 1)⌉ ≤ j.
-        v = 0
-        for j in range(n):
-            while v + 1 < r and math.ceil(cum[v + 1] * (n - 1)) <= j:
-                v += 1
-            last = min(v, r - 2)
-            u0 = cum[last]
-            du = cum[last + 1] - u0
-            w = (t[j] - u0) / du if du > 0 else 0.0
-            w = max(w, 0.0)
-            w = min(w, 1.0)
-            for k in range(m):
-                p0 = c[k, b, last]
-                g[k, j] = p0 + (c[k, b, last + 1] - p0) * w
-        for k in range(m):
-            g[k, 0] = c[k, b, 0]
-            g[k, n - 1] = c[k, b, r - 1]
+        _resample_row(c, b, seg, has_seg, t, cum, g, 0)
         for q in range(k_n):
             for j in range(n):
-                diff = g[0, j] - demo_c[0, q, j]
+                diff = g[0, 0, j] - demo_c[0, q, j]
                 term = diff * diff
                 if weights[0] != 1.0:
                     term *= weights[0]
                 for k in range(1, m):
-                    diff = g[k, j] - demo_c[k, q, j]
+                    diff = g[k, 0, j] - demo_c[k, q, j]
                     tk = diff * diff
                     if weights[k] != 1.0:
                         tk *= weights[k]

@@ -103,6 +103,16 @@ def resample_coords(c: np.ndarray, n: int, seg: np.ndarray | None = None) -> np.
     :func:`learner.demos.resample_arc_length`. ``seg``: their segment lengths (B, R − 1), if the
     caller has them already (they must be computed as here)."""
     m, b, r = c.shape
+    jit = accel.kernels() if r >= 2 else None
+    if jit is not None:
+        return np.asarray(
+            jit.resample(
+                np.ascontiguousarray(c, dtype=float),
+                _NO_SEG if seg is None else np.ascontiguousarray(seg, dtype=float),
+                seg is not None,
+                _unit_grid(n),
+            )
+        )
     if seg is None:
         d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
         seg = d[0] * d[0]

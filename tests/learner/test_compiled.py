@@ -31,15 +31,20 @@ def _polylines(rng: np.random.Generator, m: int, b: int, r: int) -> np.ndarray:
     ("m", "points", "weights"),
     [(2, 100, None), (2, 37, [1.0, 2.5]), (2, 300, None), (3, 100, [0.5, 1.0, 2.0]), (2, 5, None)],
 )
-def test_fitness_kernel_is_the_numpy_code_bit_for_bit(m, points, weights):
+def test_fitness_kernels_are_the_numpy_code_bit_for_bit(m, points, weights, monkeypatch):
     rng = np.random.default_rng(points + m)
     demos = [rng.normal(size=(40, m)).cumsum(axis=0) for _ in range(2)]
     ds = DemoSet(demos, weights, points)
     for r in (2, 3, 9, 200, 333):
         c = _polylines(rng, m, 17, r)
-        numpy_d = _distances(resample_coords(c, points), ds._demo_c, ds.weights)
         d = c[:, :, 1:] - c[:, :, :-1]
         seg = np.sqrt((d * d).sum(axis=0))
+        with monkeypatch.context() as numpy_only:
+            numpy_only.setattr(accel, "kernels", lambda: None)
+            numpy_g = resample_coords(c, points)
+            numpy_d = _distances(numpy_g, ds._demo_c, ds.weights)
+        assert np.array_equal(resample_coords(c, points), numpy_g)
+        assert np.array_equal(resample_coords(c, points, seg), numpy_g)
         assert np.array_equal(ds.distances_coords(c), numpy_d)
         assert np.array_equal(ds.distances_coords(c, seg), numpy_d)
 
