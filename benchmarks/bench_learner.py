@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from learner import accel
 from learner.area import DistributionArea, Grid
 from learner.arena import Arena, Circle
 from learner.demos import Demonstration, builtin_demo, resample_arc_length
@@ -142,32 +143,45 @@ def med(values: list[float]) -> float:
 
 
 def time_per_generation(sine: Demonstration, repeats: int, generations: int) -> list[Row]:
-    """Interleaved learn() runs per mode; medians of history elapsed_ms, wall and CPU per gen."""
-    hist: dict[str, list[float]] = {"improved": [], "paper": []}
-    wall: dict[str, list[float]] = {"improved": [], "paper": []}
-    cpu: dict[str, list[float]] = {"improved": [], "paper": []}
+    """Interleaved learn() runs per mode, on the compiled kernels and on the numpy code (the
+    same results, bit for bit); medians of history elapsed_ms, wall and CPU per generation."""
+    jit = accel.kernels()
+    kinds = [("improved", True), ("paper", True)] if jit is not None else []
+    kinds += [("improved", False), ("paper", False)]
+    hist: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
+    wall: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
+    cpu: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
     for rep in range(repeats):
-        modes = ("improved", "paper") if rep % 2 == 0 else ("paper", "improved")
-        for mode in modes:
+        for mode, compiled in kinds if rep % 2 == 0 else kinds[::-1]:
             params = LearnerParameters(mode=mode, generations=generations)
-            c0, t0 = time.process_time(), time.perf_counter()
-            result = learn(sine, params=params, seed=rep)
-            w, c = time.perf_counter() - t0, time.process_time() - c0
+            with contextlib.ExitStack() as stack:
+                if not compiled:
+                    stack.callback(setattr, accel, "kernels", accel.kernels)
+                    accel.kernels = lambda: None  # type: ignore[method-assign]
+                c0, t0 = time.process_time(), time.perf_counter()
+                result = learn(sine, params=params, seed=rep)
+                w, c = time.perf_counter() - t0, time.process_time() - c0
             gens = len(result.history)
-            hist[mode].extend(h.elapsed_ms for h in result.history)
-            wall[mode].append(1000.0 * w / gens)
-            cpu[mode].append(1000.0 * c / gens)
+            hist[mode, compiled].extend(h.elapsed_ms for h in result.history)
+            wall[mode, compiled].append(1000.0 * w / gens)
+            cpu[mode, compiled].append(1000.0 * c / gens)
     rows = []
-    for mode in ("improved", "paper"):
-        ms = med(hist[mode])
+    for mode, compiled in kinds:
+        ms = med(hist[mode, compiled])
+        code = "compiled kernels" if compiled else "numpy code"
+        peer, ratio = "—", "—"
+        if compiled:
+            ref = med(hist[mode, False])
+            peer, ratio = f"numpy code {ref:.1f} ms", f"{ms / ref:.2f}"
         rows.append(
             Row(
-                f"1. ms/generation, N 50, sine, {mode}",
-                f"{ms:.1f} ms (wall/gen {med(wall[mode]):.1f}, CPU/gen {med(cpu[mode]):.1f})",
-                "—",
-                "—",
-                f"≤ {TARGET_MS:.0f} ms",
-                verdict(ms <= TARGET_MS),
+                f"1. ms/generation, N 50, sine, {mode}, {code}",
+                f"{ms:.1f} ms (wall/gen {med(wall[mode, compiled]):.1f}, "
+                f"CPU/gen {med(cpu[mode, compiled]):.1f})",
+                peer,
+                ratio,
+                f"≤ {TARGET_MS:.0f} ms" if compiled or jit is None else "info",
+                verdict(ms <= TARGET_MS) if compiled or jit is None else "—",
             )
         )
     return rows
@@ -513,7 +527,12 @@ def main() -> None:
     rows: list[Row] = []
     notes: list[str] = []
 
-    rows += time_per_generation(sine, repeats=1 if quick else 4, generations=12)
+    jit = accel.kernels()
+    if jit is not None:  # compile or load the kernels before anything is timed
+        print(f"  learner kernels (numba) ready in {jit.warm():.1f} s", flush=True)
+    else:
+        print("  learner kernels: numba not available, timing the numpy code", flush=True)
+    rows += time_per_generation(sine, repeats=3 if quick else 6, generations=12)
     print(f"  part 1 done ({time.perf_counter() - t_start:.0f} s)", flush=True)
     r2, n2 = population_vs_ompl(sine, repeats=3 if quick else 11)
     rows += r2

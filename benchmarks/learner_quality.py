@@ -76,11 +76,14 @@ def load_average() -> str:
 
 def timing() -> None:
     """Time per generation (wall and CPU, medians) and population generation alone."""
+    from learner import accel
     from learner.area import DistributionArea, Grid
     from learner.demos import resample_arc_length
     from learner.eda import generate_paths
 
     print(load_average())
+    jit = accel.kernels()
+    print(f"kernels: numba, ready in {jit.warm():.1f} s" if jit else "kernels: numpy code")
     sine = builtin_demo("sine")
     for mode in ("paper", "improved"):
         wall, cpu = [], []

@@ -640,7 +640,7 @@ def _resample_row(c, b, seg, has_seg, t, cum, out, ob):  # type: ignore[no-untyp
 @_njit
 def resample(c, seg, has_seg, t):  # type: ignore[no-untyped-def]
     """:func:`learner.fitness.resample_coords`: polylines (m, B, R) → (m, B, n) equally spaced
-    by arc length at ``t`` = linspace(0, 1, n), bit-identical (``seg``: as for :func:`distances`)."""
+    by arc length at ``t`` = linspace(0, 1, n), bit-identical (``seg``: see :func:`distances`)."""
     out = np.empty((c.shape[0], c.shape[1], t.shape[0]))
     cum = np.empty(c.shape[2])
     for b in range(c.shape[1]):
@@ -679,6 +679,45 @@ def distances(c, seg, has_seg, t, demo_c, weights):  # type: ignore[no-untyped-d
                 row[j] = math.sqrt(term)
             out[b, q] = _pairwise_sum(row, 0, n) / n
     return out
+
+
+@_njit
+def turn_lengths(c):  # type: ignore[no-untyped-def]
+    """The numpy part of ``learner.eda._bends_lengths`` for polylines (m, B, R), R ≥ 3:
+    (2·mean segment length·√max(q, 0) per path (B,), before ``np.degrees``; segment lengths
+    (B, R − 1)), operation for operation."""
+    m = c.shape[0]
+    b_n = c.shape[1]
+    r = c.shape[2]
+    lengths = np.empty((b_n, r - 1))
+    value = np.empty(b_n)
+    for b in range(b_n):
+        for i in range(r - 1):
+            d = c[0, b, i + 1] - c[0, b, i]
+            n2 = d * d
+            for k in range(1, m):
+                d = c[k, b, i + 1] - c[k, b, i]
+                n2 += d * d
+            lengths[b, i] = math.sqrt(n2)
+        q_max = -np.inf
+        for i in range(r - 2):
+            dot = (c[0, b, i + 1] - c[0, b, i]) * (c[0, b, i + 2] - c[0, b, i + 1])
+            for k in range(1, m):
+                dot += (c[k, b, i + 1] - c[k, b, i]) * (c[k, b, i + 2] - c[k, b, i + 1])
+            prod = lengths[b, i] * lengths[b, i + 1]
+            mid = lengths[b, i] + lengths[b, i + 1]
+            den = prod * mid * mid if prod > 0 else np.inf
+            q = 2.0 * (prod - dot) / den
+            if q > q_max or math.isnan(q):
+                q_max = q
+                if math.isnan(q):
+                    break
+        mean = _pairwise_sum(lengths[b], 0, r - 1) / (r - 1)
+        if math.isnan(q_max):  # (np.max propagates NaN, and so does np.maximum)
+            value[b] = np.nan
+        else:
+            value[b] = 2.0 * mean * math.sqrt(q_max if q_max > 0.0 else 0.0)
+    return value, lengths
 
 
 if __name__ == "__main__":  # pragma: no cover - ``python -m learner.compiled``: fill the cache

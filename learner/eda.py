@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from learner import accel
 from learner.area import DistributionArea, Grid
 from learner.arena import Arena
 from learner.demos import Demonstration, path_length, resample_arc_length, resample_batch
@@ -264,6 +265,10 @@ def _bends(c: np.ndarray) -> np.ndarray:
 def _bends_lengths(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(:func:`_bends`, segment lengths (B, R − 1)) of polylines given coordinate-first (m, B, R);
     the lengths are those :func:`learner.fitness.resample_coords` computes."""
+    jit = accel.kernels() if c.shape[2] >= 3 else None
+    if jit is not None:
+        value, lengths = jit.turn_lengths(np.ascontiguousarray(c, dtype=float))
+        return np.degrees(value), lengths
     d = c[:, :, 1:] - c[:, :, :-1]  # (m, B, R−1), np.diff without its wrapper
     n2 = d[0] * d[0]
     dot = d[0, :, :-1] * d[0, :, 1:]

@@ -9,7 +9,7 @@ from learner import accel
 from learner.area import DistributionArea, Grid
 from learner.arena import Arena, Box, Circle
 from learner.demos import builtin_demo, resample_arc_length
-from learner.eda import learn
+from learner.eda import _bends_lengths, learn
 from learner.fitness import DemoSet, _distances, resample_coords
 from learner.params import LearnerParameters
 from learner.prrt import plan_paths
@@ -47,6 +47,20 @@ def test_fitness_kernels_are_the_numpy_code_bit_for_bit(m, points, weights, monk
         assert np.array_equal(resample_coords(c, points, seg), numpy_g)
         assert np.array_equal(ds.distances_coords(c), numpy_d)
         assert np.array_equal(ds.distances_coords(c, seg), numpy_d)
+
+
+@pytest.mark.parametrize("m", [2, 3])
+def test_turn_kernel_is_the_numpy_code_bit_for_bit(m, monkeypatch):
+    rng = np.random.default_rng(m)
+    for r in (3, 4, 50, 200):
+        c = _polylines(rng, m, 23, r)
+        c[:, 1, 5:] = c[:, 1, 4:5]  # a path that stops part way (zero-length segments)
+        with monkeypatch.context() as numpy_only:
+            numpy_only.setattr(accel, "kernels", lambda: None)
+            want_turn, want_len = _bends_lengths(c)
+        turn, lengths = _bends_lengths(c)
+        assert np.array_equal(turn, want_turn, equal_nan=True)
+        assert np.array_equal(lengths, want_len)
 
 
 def test_pairwise_sum_is_numpys():
