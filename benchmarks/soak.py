@@ -8,6 +8,17 @@ job's file holding its ``job/request`` and its ``exec/result`` with outcome ``re
 
     .venv/bin/python benchmarks/soak.py                      # 30 minutes, a job every 30 s
     .venv/bin/python benchmarks/soak.py --minutes 2 --interval 20
+    .venv/bin/python benchmarks/soak.py --jobs 200 --interval 0   # 200 jobs back to back
+
+Per job it prints VmRSS and its parts (``RssAnon``: heap, the only part a leak grows;
+``RssFile``: mapped libraries, paged in as code paths are first used; ``RssShmem``: Zenoh's
+shared-memory segments, paged in over the first jobs), and at the end, per process, the
+least-squares growth of VmRSS and of RssAnon in kB per job over the jobs after ``--warmup``
+(default 64: the supervisor's per-job caches, :data:`epuck_hil.supervisor.MAX_KEPT` entries, are
+full by then). Measured (session 4, 181 short jobs back to back, loaded machine): after job 64
+the supervisor still gained ~8 kB of RSS per job, mostly free heap glibc keeps (malloc_trim gave
+back 0.2 MB) plus ~1 kB of live native memory whose source was not found; the Python objects
+stay flat once the per-job file-name lists were bounded. Not shown to level off yet.
 
 Loopback only; every process is started and stopped by pid.
 """
@@ -37,12 +48,23 @@ FD_GROWTH = 5
 EDA = ("--generations", "3", "--population", "20", "--scale", "0.03")
 
 
+RSS_FIELDS = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
+"""The ``/proc/<pid>/status`` memory fields sampled after every job (kB)."""
+
+
+def rss_parts_kb(pid: int) -> dict[str, int]:
+    """:data:`RSS_FIELDS` of ``pid`` in kB (-1 for a field the kernel does not report)."""
+    found = dict.fromkeys(RSS_FIELDS, -1)
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        name, _, value = line.partition(":")
+        if name in found:
+            found[name] = int(value.split()[0])
+    return found
+
+
 def vm_rss_kb(pid: int) -> int:
     """VmRSS of ``pid`` in kB."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1])
-    return -1
+    return rss_parts_kb(pid)["VmRSS"]
 
 
 def open_fds(pid: int) -> int:
@@ -61,11 +83,25 @@ def slope_mb_per_h(times: list[float], rss_kb: list[int]) -> float:
     return cov / var / 1024 * 3600 if var > 0 else 0.0
 
 
+def slope_per_job(values: list[int]) -> float:
+    """Least-squares slope of ``values`` against their index (units per job; 0 below 3)."""
+    n = len(values)
+    if n < 3:
+        return 0.0
+    mx, my = (n - 1) / 2, sum(values) / n
+    var = sum((i - mx) ** 2 for i in range(n))
+    return sum((i - mx) * (v - my) for i, v in enumerate(values)) / var
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the soak; 0 if every job reached the goal and nothing grew beyond its bound."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=30.0)
     parser.add_argument("--interval", type=float, default=30.0, help="seconds between job starts")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="stop after this many jobs (also bounded by --minutes)")
+    parser.add_argument("--warmup", type=int, default=64,
+                        help="jobs left out of the kB-per-job slopes (default 64)")
     args = parser.parse_args(argv)
     log_dir = Path(tempfile.mkdtemp(prefix="epuck-soak-"))
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -74,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                                "--log-dir", str(log_dir)], cwd=REPO, stdin=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     samples: list[dict[str, tuple[int, int]]] = []
+    parts: list[dict[str, dict[str, int]]] = []
     times: list[float] = []
     outcomes: list[int] = []
     try:
@@ -84,20 +121,23 @@ def main(argv: list[str] | None = None) -> int:
         assert len(pids) == 3, f"nodes not up: {pids}"
         end = time.monotonic() + args.minutes * 60
         job = 0
-        while time.monotonic() < end:
+        while time.monotonic() < end and (args.jobs is None or job < args.jobs):
             started = time.monotonic()
             job += 1
             teach = subprocess.run([*cmd, "teach", "--connect", locator, "--demo", "sine",
                                     "--seed", str(job), *EDA], cwd=REPO, capture_output=True,
                                    text=True, timeout=max(120, args.interval * 4))
             outcomes.append(teach.returncode)
-            sample = {name: (vm_rss_kb(pid), open_fds(pid)) for name, pid in pids.items()}
+            part = {name: rss_parts_kb(pid) for name, pid in pids.items()}
+            sample = {name: (part[name]["VmRSS"], open_fds(pid)) for name, pid in pids.items()}
             samples.append(sample)
+            parts.append(part)
             times.append(time.monotonic())
             took = time.monotonic() - started
             print(f"job {job:3d}: exit {teach.returncode}  {took:5.1f} s  " + "  ".join(
-                f"{n} {rss / 1024:6.1f} MB {fds:3d} fds" for n, (rss, fds) in sample.items()),
-                flush=True)
+                f"{n} {rss / 1024:6.1f} MB (anon {part[n]['RssAnon'] / 1024:6.1f} file "
+                f"{part[n]['RssFile'] / 1024:5.1f} shm {part[n]['RssShmem'] / 1024:4.1f}) "
+                f"{fds:3d} fds" for n, (rss, fds) in sample.items()), flush=True)
             time.sleep(max(0.0, args.interval - took))
     finally:
         if server.poll() is None:
@@ -125,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
               f"(+{rss_growth / 1024:.1f}, bound {RSS_GROWTH_KB / 1024:.0f}; slope "
               f"{slope:+.1f} MB/h)  fds {first[name][1]} → {last[name][1]} (+{fd_growth}, "
               f"bound {FD_GROWTH})")
+        steady = [p[name] for p in parts[args.warmup:]]
+        if len(steady) >= 3:
+            print(f"{'':10s} after job {args.warmup}: VmRSS "
+                  f"{slope_per_job([p['VmRSS'] for p in steady]):+.1f} kB/job, RssAnon "
+                  f"{slope_per_job([p['RssAnon'] for p in steady]):+.1f} kB/job over "
+                  f"{len(steady)} jobs")
         if rss_growth > RSS_GROWTH_KB:
             problems.append(f"{name}: RSS grew by {rss_growth} kB")
         if fd_growth > FD_GROWTH:

@@ -18,6 +18,8 @@ new one started while no job is running. Each file is complete on its own: the r
 job's, the last ``link/status`` carried over, and ``previous_log``/``next_log`` names linking the
 files of one session. Besides giving every job its own log, this bounds memory: the MCAP writer
 keeps one chunk index (~0.6 KiB) per 0.1 s flush until the file is finished, ~20 MiB per hour.
+What the recorder keeps across files is bounded too: the newest :data:`PATHS_KEPT` file names
+(``paths``; ``files_written`` counts them all), the latched messages and per-key counters.
 """
 
 from __future__ import annotations
@@ -59,6 +61,9 @@ FLUSH_INTERVAL_S = 0.1
 MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 """Channel metadata flag of a channel holding payloads that failed validation."""
 
+PATHS_KEPT = 64
+"""Files a recorder remembers in ``paths`` (the newest; a serve-mode daemon writes one per job)."""
+
 _OCTET_STREAM = "application/octet-stream"
 
 
@@ -88,8 +93,10 @@ class Recorder:
     Use :meth:`attach` to subscribe to a :class:`epuck_hil.bus.Bus`, or :meth:`record_message`
     directly (tests, replay). ``counts`` holds messages written per topic (``/viz/*`` included);
     ``malformed`` counts payloads that failed validation (recorded on a schema-less channel).
-    ``counts`` is per file; ``paths`` lists every file written, oldest first (see the module's
-    "Splitting" for ``split_jobs``, ``max_file_s``, ``path_factory`` and ``on_rotate``).
+    ``counts`` is per file; ``paths`` lists the files written, oldest first: every one up to
+    :data:`PATHS_KEPT`, then the newest :data:`PATHS_KEPT` (``files_written`` counts them all; see
+    the module's "Splitting" for ``split_jobs``, ``max_file_s``, ``path_factory`` and
+    ``on_rotate``).
     """
 
     def __init__(
@@ -112,6 +119,7 @@ class Recorder:
             raise ValueError("max_file_s must be positive (or None: never split by age)")
         self.path = Path(path)
         self.paths: list[Path] = []
+        self.files_written = 0
         self.robot = robot
         self.counts: Counter[str] = Counter()
         self.malformed = 0
@@ -153,6 +161,8 @@ class Recorder:
         """Start a new MCAP file at ``path`` with fresh per-file state (lock held or init)."""
         self.path = path
         self.paths.append(path)
+        self.files_written += 1
+        del self.paths[:-PATHS_KEPT]  # a serve-mode daemon writes one file per job
         self.counts = Counter()
         self.metadata = {}
         self._schemas: dict[str, int] = {}
@@ -191,6 +201,7 @@ class Recorder:
         The finished file gets ``next_log`` and the new one ``previous_log`` (file names), the
         run's metadata plus ``metadata``, and the latched messages (the last ``link/status``).
         Returns the new file's path. Messages arriving meanwhile wait for the lock; none is lost.
+        A path among ``paths`` (the newest :data:`PATHS_KEPT` files) raises :class:`ValueError`.
         """
         with self._lock:
             if self._closed:
@@ -415,7 +426,7 @@ class Recorder:
         chaining metadata and the latched messages (lock held); returns (old, new)."""
         old = self.path
         new = new if new is not None else self._path_factory()
-        if new in self.paths:
+        if new in self.paths:  # the newest PATHS_KEPT (path_factory() names are time stamps)
             raise ValueError(f"{new}: already written by this recorder")
         self.add_metadata({"next_log": new.name})
         self._finish_file()

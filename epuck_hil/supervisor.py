@@ -48,7 +48,8 @@ LOG_SPLIT_S = 1800.0
 (serve mode also starts a new file for every job)."""
 
 MAX_KEPT = 64
-"""Results and faults the supervisor keeps in memory (serve mode sees any number of jobs)."""
+"""Results, faults and log file names the supervisor keeps in memory (serve mode sees any number
+of jobs: everything it holds per job is bounded by this)."""
 
 
 def _keep(table: OrderedDict[str, Any], key: str, value: Any) -> None:
@@ -202,7 +203,9 @@ class Supervisor:
         self._faults: deque[Fault] = deque(maxlen=MAX_KEPT)
         self._fault_count = 0
         self.log_path: Path | None = None
+        # the newest MAX_KEPT files only (serve mode writes one per job); log_count counts all
         self.log_paths: list[Path] = []
+        self.log_count = 0
         self.nodes: dict[str, NodeProcess] = {}
         self.summary: dict[str, Any] = {}
         self._estopped = False
@@ -219,8 +222,8 @@ class Supervisor:
             _keep(self._results, msg.job, dataclasses.replace(msg, executed_path=[]))
 
     def _on_learned(self, msg: LearnerResult) -> None:
-        with self._lock:
-            _keep(self._learned, msg.job, dataclasses.replace(msg, path=[]))
+        with self._lock:  # the fitness is all we use: neither the path nor the parameters
+            _keep(self._learned, msg.job, dataclasses.replace(msg, path=[], parameters={}))
         if not self.config.quiet:
             self.out(f"learned: fitness {msg.fitness:.3f} after {msg.generations} generations")
 
@@ -253,6 +256,8 @@ class Supervisor:
         with self._lock:
             self.log_path = new
             self.log_paths.append(new)
+            self.log_count += 1
+            del self.log_paths[:-MAX_KEPT]
         if not self.config.quiet:
             self.out(f"epuck-hil run: log {old} finished; recording to {new}")
 
@@ -435,6 +440,7 @@ class Supervisor:
                             max_file_s=split, on_rotate=self._on_rotate,
                             path_factory=lambda: default_log_path(c.log_dir, c.robot))
         self.log_paths = [self.log_path]
+        self.log_count = 1
         code = exitcodes.JOB_FAILED
         try:
             recorder.attach(bus)
@@ -495,7 +501,8 @@ class Supervisor:
         self.summary = {
             "exit_code": code,
             "log": str(self.log_path),
-            "logs": [str(p) for p in self.log_paths],
+            "logs": [str(p) for p in self.log_paths],  # the newest MAX_KEPT of log_count
+            "log_count": self.log_count,
             "learned_fitness": learned.fitness if learned else None,
             "executed_fitness": result.fitness if result else None,
             "final_error_m": result.final_error_m if result else None,
