@@ -226,6 +226,17 @@ def _nearest(nodes, t, n, q):  # type: ignore[no-untyped-def]
     m = q.shape[0]
     best = 0
     best_d2 = np.inf
+    if m == 2:  # the common case, unrolled (the same sums: 0 + a is a)
+        qx = q[0]
+        qy = q[1]
+        for j in range(n):
+            dx = nodes[t, j, 0] - qx
+            dy = nodes[t, j, 1] - qy
+            d2 = dx * dx + dy * dy
+            if d2 < best_d2:
+                best_d2 = d2
+                best = j
+        return best, best_d2
     for j in range(n):
         d2 = 0.0
         for k in range(m):
