@@ -11,6 +11,7 @@ import contextlib
 import errno
 import itertools
 import math
+import re
 import struct
 import threading
 import time
@@ -83,6 +84,22 @@ _BYTE_S = 10.0 / BAUD
 _SYNC_MARKERS = ("C", "E", "A", "N")
 """Commands of the marker exchange (:meth:`EpuckLink._sync`): harmless queries, tried in order,
 skipping any whose reply letter an unaccounted try may still produce."""
+_MARKER_VALUE = {"C": rb"[0-9]{1,2}"}
+"""Digits of one value of a marker reply (default: a signed integer of up to 10 digits)."""
+_MARKER_REPLY = {
+    letter: re.compile(
+        # not preceded by a value byte: a corrupted stale reply ("q,123c,4") is no marker; any
+        # other byte may precede it (a late binary reply has no line end of its own)
+        rb"(?<![0-9,\-])"
+        + letter.lower().encode()
+        + (rb"," + _MARKER_VALUE.get(letter, rb"-?[0-9]{1,10}")) * _REPLY_FIELDS[letter]
+        + rb"\r\n"
+    )
+    for letter in _SYNC_MARKERS
+}
+"""The whole reply line of each marker command, as it is found in the raw bytes."""
+_MARKER_WIRE_BYTES = 2 + 6
+"""Wire bytes a marker adds to an exchange (``C\r``, ``c,NN\r\n``): its share of a deadline."""
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0
 """Gains of the smoothed RTT and of its mean deviation (RFC 6298)."""
 _BINARY_KIND = "binary"
@@ -225,6 +242,12 @@ class _Status(Enum):
     REJECTED = "rejected"
 
 
+class _Synced(Enum):
+    OK = "ok"
+    LOST = "lost"
+    RESYNCED = "resynced"
+
+
 @dataclass(slots=True)
 class _Outcome:
     status: _Status
@@ -299,8 +322,10 @@ class EpuckLink:
     """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
 
     ``open()`` does the §5.2 handshake and detects the dialect. Every operation is a transaction
-    with a deadline (``timeout``), up to ``retries`` retries, resync after garbage, and
-    validation (right reply letter; step counters may not move faster than the speed limit
+    with a deadline (``timeout``), up to ``retries`` retries after lost replies (and as many
+    again after garbled or rejected ones: the robot is answering), resync after garbage (a bare
+    CR ahead of an ASCII retry, a marker ahead of a binary one, drains every third failure in a
+    row), and validation (right reply letter; step counters may not move faster than the speed limit
     allows). I/O failure triggers a reconnect (``auto_reconnect``) with ``reconnect_attempts``
     attempts, then :class:`LinkLostError`. Clocks, sleep and the port factory are injectable so
     tests run on a scripted fake without sleeping.
@@ -377,6 +402,7 @@ class EpuckLink:
         self._port: SerialLike | None = None
         self._framer = LineFramer()
         self._lines: deque[bytes] = deque()
+        self._pushback = b""  # read after a marker reply: the start of the next reply
         self._readers: dict[tuple[str, int, str | None], Callable[[float], _Outcome]] = {}
         self._max_rate: tuple[DialectSpec, float] | None = None
         self._info: FirmwareInfo | None = None
@@ -504,6 +530,7 @@ class EpuckLink:
         self._lines.clear()
         self._binary_safe = False
         self._suspect.clear()
+        self._pushback = b""
         if port is not None:
             with contextlib.suppress(Exception):  # closing a dead port must not raise
                 port.close()
@@ -639,11 +666,17 @@ class EpuckLink:
         self._require_port().write(data)
         self.stats.bytes_sent += len(data)
 
-    def _read_chunk(self, want: int) -> bytes:
-        """Read what is waiting, or block (≤ poll_s) for at least ``want`` bytes."""
+    def _read_chunk(self, want: int, *, exact: bool = False) -> bytes:
+        """Read what is waiting, or block (≤ poll_s) for at least ``want`` bytes; with
+        ``exact`` (and ``want`` > 0) just block for ``want`` bytes, without asking the port what
+        is waiting (a system call on a real port): for a reply of a known length, whatever
+        follows it is left for the discard before the next request."""
+        if self._pushback:  # already read (and looked at for the banner) with a marker reply
+            data, self._pushback = self._pushback, b""
+            return data
         port = self._require_port()
-        waiting = port.in_waiting
-        data = port.read(max(waiting, want, 1))
+        size = want if exact and want > 0 else max(port.in_waiting, want, 1)
+        data = port.read(size)
         if data:
             self.stats.bytes_received += len(data)
             # look for the banner across chunk boundaries, once per occurrence; the marker has
@@ -694,6 +727,7 @@ class EpuckLink:
         rx += self._drain(duration)
         self._framer.clear()
         self._lines.clear()
+        self._pushback = b""
         # after a bare \r the firmware takes the next byte as the start of an ASCII line (§5.1)
         self._binary_safe = False
         if count:
@@ -703,6 +737,7 @@ class EpuckLink:
     def _discard_stale(self) -> None:
         """Before a request: drop leftover lines and bytes (late replies); note banners."""
         port = self._require_port()
+        self._pushback = b""
         if port.in_waiting:
             self._read_chunk(0)
         if self._lines:
@@ -752,39 +787,67 @@ class EpuckLink:
             attempt = 0  # tries that count against the retries
             number = 0  # every try, for the transaction records
             estimator: RttEstimator | None = None
-            unsynced = False
-            while attempt < attempts:
+            unsynced = needs_marker = False  # (needs: this request's own, from earlier ones)
+            failures = 0  # tries in a row whose reply was lost or garbled
+            answered = 0  # tries whose reply came but was garbled or rejected: their own budget
+            quick = True  # this try waits as long as round trips suggest (adaptive deadline)
+            free = True  # ... and ending at that deadline does not count against the retries
+            while attempt < attempts and answered < attempts:
                 if number:
                     self.stats.retries += 1
                 tx, label, reader = build()
                 kind = _BINARY_KIND if label[0] == "-" else label
                 if number == 0:  # a late reply to an earlier request could pass for this one's
-                    unsynced = bool(self._suspect) and kind in self._suspect
+                    unsynced = needs_marker = bool(self._suspect) and kind in self._suspect
                 early = False
                 t0 = self._clock()
                 t_first = t0 if t_first is None else t_first
                 t_ns = self._wall_ns()
+                heard = False  # bytes came during this try: the robot is talking
+                free_try = free
                 try:
-                    if self._suspect and (unsynced or kind == _BINARY_KIND):
-                        if not self._sync():
-                            problems.append("no marker reply")
-                            attempt += 1
-                            number += 1
-                            continue
-                        unsynced = False
-                    self._discard_stale()
-                    self._write(tx)
-                    # bookkeeping while the request is on the wire
+                    marked = bool(self._suspect) and (unsynced or kind == _BINARY_KIND)
                     deadline_s = per_try
-                    if number == 0:
+                    if quick:
                         estimator = self.stats.rtt.get(label)
                         if adaptive and estimator is not None:
-                            deadline_s = self._reply_deadline(estimator, len(tx), per_try)
+                            wire = len(tx) + (_MARKER_WIRE_BYTES if marked else 0)
+                            deadline_s = self._reply_deadline(estimator, wire, per_try)
                             early = deadline_s < per_try
-                        self.stats.reply_deadline_s = deadline_s
+                        if number == 0:
+                            self.stats.reply_deadline_s = deadline_s
+                    if marked:
+                        synced, heard = self._sync(t0 + deadline_s, tx)
+                        if synced is not _Synced.OK:
+                            problems.append("no marker reply")
+                            if synced is _Synced.LOST:
+                                self._suspect.add(kind)  # it went out behind the marker
+                                if early:
+                                    self.stats.early_timeouts += 1
+                                    attempt -= free_try
+                                failures += 1
+                                quick, free, mark = self._after_failure(failures, heard, kind)
+                                # cleared by a marker only
+                                unsynced = needs_marker if mark is None else unsynced or mark
+                                attempt += 1
+                            else:  # resynced instead, nothing sent: not a try of the retries
+                                quick = free = False
+                            number += 1
+                            continue
+                        unsynced = needs_marker = False
+                    elif failures % 3 and kind != _BINARY_KIND:  # (every third: resynced)
+                        # an ASCII retry: a bare CR ends any half-received line first (§5.2),
+                        # in the same write (no drains)
+                        self._discard_stale()
+                        self._write(b"\r" + tx)
+                        self.stats.resyncs += 1
+                        self._emit("resync", b"\r", b"", t_ns, t0, 0, True)
+                    else:
+                        self._discard_stale()
+                        self._write(tx)
                     outcome = reader(t0 + deadline_s)
                     status = outcome.status
-                    if status is _Status.OK and number == 0 and timeout is None:
+                    if status is _Status.OK and number == 0 and timeout is None and not marked:
                         if estimator is None:
                             estimator = self.stats.rtt[label] = RttEstimator()
                         rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
@@ -799,23 +862,30 @@ class EpuckLink:
                         self._account(kind)
                     if ok:
                         self.stats.transactions += 1
-                        if label != "-Q" and not self._suspect:
+                        if kind != _BINARY_KIND:  # the firmware's parser is idle again
                             self._binary_safe = True
                         return outcome.reply
                     problems.append(outcome.detail or outcome.status.value)
-                    if outcome.status is _Status.TIMEOUT:
-                        self.stats.timeouts += 1
-                        self._suspect.add(kind)
-                        if early:  # retried with the full timeout, not counted as a retry
-                            self.stats.early_timeouts += 1
+                    quick = free = False
+                    if status is _Status.TIMEOUT or status is _Status.GARBAGE:
+                        if status is _Status.TIMEOUT:
+                            self.stats.timeouts += 1
+                            if early:  # retried with the full timeout, not counted as a retry
+                                self.stats.early_timeouts += 1
+                                attempt -= free_try
+                        else:
+                            self.stats.rejected_replies += 1
+                            answered += 1
                             attempt -= 1
-                        self._resync(self.resync_drain_s)
-                    elif outcome.status is _Status.GARBAGE:
-                        self.stats.rejected_replies += 1
                         self._suspect.add(kind)
-                        self._resync(self.resync_drain_s)
+                        failures += 1
+                        heard = heard or bool(outcome.rx)
+                        quick, free, mark = self._after_failure(failures, heard, kind)
+                        unsynced = needs_marker if mark is None else unsynced or mark
                     elif outcome.status is _Status.REJECTED:
                         self.stats.rejected_replies += 1
+                        answered += 1
+                        attempt -= 1
                     elif outcome.status is _Status.NOT_FOUND:
                         not_found += 1
                 except (serial.SerialException, OSError) as err:
@@ -827,6 +897,7 @@ class EpuckLink:
                     problems.append("port lost")
                     self.reconnect()
                     t_first = None
+                    quick = free = False
                 attempt += 1
                 number += 1
             self.stats.transactions += 1
@@ -840,6 +911,30 @@ class EpuckLink:
             )
 
     # ------------------------------------------------------------------ deadlines and sync
+
+    def _after_failure(
+        self, failures: int, heard: bool, kind: str
+    ) -> tuple[bool, bool, bool | None]:
+        """What the next try of a request does after ``failures`` tries in a row lost or
+        garbled their reply (of ``kind``); returns (adaptive deadline, an early end not counted
+        against the retries, a marker ahead of it: None after a resync, as the request needs).
+
+        The retry goes at once, without the resync's drains: a binary one right behind a marker
+        (one write, one round trip; a binary reply has no letter to tell a late one by), an ASCII
+        one right behind a bare CR (ends a half-received line; a late reply to an earlier try
+        of the same request may serve it, as after a resync's drains; the next request of that
+        kind is preceded by a marker). The first retry waits as
+        long as round trips suggest and ending early does not count (like the first try: a
+        silent robot is still waited for as long as before); later ones have the adaptive
+        deadline only while the robot is talking (bytes came). Every third failure in a row,
+        and any later one while the robot is silent (a reboot, an outage: as before the
+        markers), resyncs (§5.2: drains and a bare CR, which ends a half-received ASCII line;
+        binary is unsafe after it, so the tries after it are ASCII).
+        """
+        if failures % 3 == 0 or (failures > 1 and not heard):
+            self._resync(self.resync_drain_s)
+            return heard, False, None
+        return failures == 1 or heard, failures == 1, kind == _BINARY_KIND
 
     def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
         """Per-try reply deadline (seconds after the write) of a first try of the estimator's
@@ -862,57 +957,67 @@ class EpuckLink:
         if self._suspect and kind not in self._suspect:
             self._suspect.clear()
 
-    def _sync(self) -> bool:
+    def _sync(self, deadline: float, request: bytes = b"") -> tuple[_Synced, bool]:
         """Marker exchange: a query whose reply letter no unaccounted try can produce.
 
         Everything before its reply is stale and skipped; once it came, every earlier reply has
         come or is lost (the firmware answers in order). Runs before a request whose reply a
         late one could pass for (a binary request, or an ASCII one of a kind still unaccounted),
-        as one of its tries. True when synchronised; False after a lost marker (resynced).
+        as one of its tries. ``request`` goes out in the same write, right behind the marker:
+        the bytes after the marker's reply are the start of its reply (left for its reader),
+        and the pair costs one round trip. Returns ``OK`` when synchronised, ``LOST`` when the
+        marker's reply did not come by ``deadline`` (``request`` was sent), ``RESYNCED`` when
+        every marker letter was suspect (resynced instead, ``request`` not sent); and whether any
+        bytes came.
         """
         letter = next((c for c in _SYNC_MARKERS if c not in self._suspect), None)
-        if letter is None:  # every marker may have a late reply on its way: start over
-            self._resync(self.drain_s)
+        if letter is None:  # every marker may have a late reply on its way: start over,
+            # draining for as long as a reply may be late (the full per-try timeout)
+            self._resync(max(self.drain_s, self.timeout))
             self._suspect.clear()
-            return True
+            return _Synced.RESYNCED, False
         tx = codec.encode_ascii(letter)
         t0 = self._clock()
         t_ns = self._wall_ns()
         self._discard_stale()
-        self._write(tx)
-        outcome = self._read_marker(letter.lower().encode() + b",", t0 + self.timeout)
+        self._write(tx + request)
+        outcome = self._read_marker(letter, deadline)
         ok = outcome.status is _Status.OK
         self._emit("sync", tx, outcome.rx, t_ns, t0, 0, ok)
         if ok:
             self.stats.syncs += 1
             self._suspect.clear()
-            return True
+            return _Synced.OK, True
         self.stats.timeouts += 1
         self._suspect.add(letter)
-        self._resync(self.resync_drain_s)
-        return False
+        return _Synced.LOST, bool(outcome.rx)
 
-    def _read_marker(self, prefix: bytes, deadline: float) -> _Outcome:
-        """Read lines until one starts with ``prefix`` (every other line is stale: skipped)."""
+    def _read_marker(self, letter: str, deadline: float) -> _Outcome:
+        """Read raw bytes until the reply line of the marker ``letter``; everything before it is
+        stale (skipped, one rejected reply per line), everything after it is left in
+        ``_pushback`` for the reader of the request that followed the marker."""
+        pattern = _MARKER_REPLY[letter]
         rx = bytearray()
-        lines = self._lines
-        framer = self._framer
         last_look = False
+        want = 5  # the shortest marker reply, c,N\r\n
         while True:
-            while lines:
-                line = lines.popleft()
-                if line.startswith(prefix):
-                    self._finish_line(rx, deadline)
-                    return _Outcome(_Status.OK, bytes(rx))
-                self.stats.rejected_replies += 1
-            want = len(prefix) + 3
             if self._clock() >= deadline:
                 if last_look or not self._require_port().in_waiting:
-                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no marker reply")
+                    stale = bytes(rx)
+                    self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
+                    return _Outcome(_Status.TIMEOUT, stale, detail="no marker reply")
                 last_look, want = True, 0  # what came by the deadline still counts
-            chunk = self._read_chunk(want)
-            rx += chunk
-            lines.extend(_feed_framer(framer, chunk))
+            seen = len(rx)
+            rx += self._read_chunk(want)
+            # a marker reply is at most 2 + 11 * fields + 2 bytes: look where a new one can be
+            match = pattern.search(rx, max(0, seen - 96))
+            if match is not None:
+                stale = bytes(rx[: match.start()])
+                self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
+                self._pushback = bytes(rx[match.end() :])
+                self._lines.clear()
+                self._framer.clear()
+                return _Outcome(_Status.OK, bytes(rx[: match.end()]))
 
     def _ascii_reader(self, command: str, n_lines: int) -> Callable[[float], _Outcome]:
         """The reader of an ASCII reply (one per command, line count and dialect, reused)."""
@@ -973,7 +1078,7 @@ class EpuckLink:
                         fields if not got else 0,
                         min_len if not got else 3,
                     )
-                elif last_look or not self._require_port().in_waiting:
+                elif last_look or not (self._pushback or self._require_port().in_waiting):
                     return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
                 else:  # bytes that came by the deadline count (the caller may have been late)
                     last_look, want = True, 0
@@ -998,10 +1103,10 @@ class EpuckLink:
             while len(rx) < size:
                 want = size - len(rx)
                 if self._clock() >= deadline:
-                    if last_look or not self._require_port().in_waiting:
+                    if last_look or not (self._pushback or self._require_port().in_waiting):
                         return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
                     last_look, want = True, 0  # bytes that came by the deadline count
-                rx += self._read_chunk(want)
+                rx += self._read_chunk(want, exact=True)
             if len(rx) > size or _WELCOME in rx:
                 return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
             return _Outcome(_Status.OK, rx, rx)
@@ -1045,10 +1150,11 @@ class EpuckLink:
 
         One binary packet ``−D l r −Q 0x00`` (as ROS1 and the Webots plugin do) answered by the
         4-byte counters: a control cycle costs one link latency instead of two. The counters are
-        validated like :meth:`read_steps`. After a resync (a bare ``\r``, after which binary would
-        be swallowed, §5.1) the retry is an ASCII ``Q`` and the speeds count as unknown until the
-        next cycle sends them again; with binary unsafe from the start it falls back to ASCII
-        ``D`` then ``Q``.
+        validated like :meth:`read_steps`. A lost or garbled reply is retried with the same
+        packet right behind a marker (:meth:`_sync`, one write); only after a full resync (a bare
+        CR, after which binary would be swallowed, §5.1: every third failure in a row) is the
+        retry an ASCII ``Q``, and the speeds then count as old or new until the next cycle sends
+        them again; with binary unsafe from the start it falls back to ASCII ``D`` then ``Q``.
         """
         clamped = self._clamp_speeds(left, right)
         with self._lock:
@@ -1330,9 +1436,19 @@ class EpuckLink:
             raw_left, raw_right = reply.left, reply.right
         ul, ur = self._unwrap
         bits = ul.bits
+        prev = self._last_good
+        if bits > 16 and isinstance(reply, bytes):
+            # e-puck2's binary counters are the low 16 bits of its 32-bit ones (§2 Q): extend
+            # them from the last counters known in full (one cycle moves < 100 steps), unless
+            # a reset is pending and they read near 0 (as they do after one)
+            as_read = _Sample(raw_left, raw_right, t_attempt, t_rx, t_first - self.timeout)
+            if not (self._reset_pending and self._near_zero(prev, as_read)):
+                ref_l = prev.left if prev is not None else (ul.last_raw or 0)
+                ref_r = prev.right if prev is not None else (ur.last_raw or 0)
+                raw_left = ref_l + wrap_delta(ref_l, raw_left, 16)
+                raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
         left, right = _to_width(raw_left, bits), _to_width(raw_right, bits)
         sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
-        prev = self._last_good
         if (
             prev is not None
             and not (self._fresh or self._rebase_pending or self._reset_pending)

@@ -151,12 +151,6 @@ def clean_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
 # ------------------------------------------------------------------------------ the link
 
 
-@pytest.mark.xfail(
-    reason="target missed under CI load: beyond 0.02 in 2 of 3 clean-clone .ci/run runs of session "
-    "3 (0.021 the first: 0.951 vs 0.972); 10 of 10 within 0.02 run alone or with a CPU burner "
-    "(0.0001-0.011)",
-    strict=False,
-)
 def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
                                        clean_run: dict[str, Any]) -> None:
     """5 % of replies dropped, 1 % of bytes corrupted for the whole job: it completes and the
@@ -165,9 +159,14 @@ def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
     Much closer since the link's adaptive reply deadline (a lost reply costs about two round
     trips, not the 0.25 s timeout) and since a retried drive-and-read no longer judges its
     counters by the previous speeds (true readings were rejected until the request failed and
-    the daemon reconnected: the 0.02-0.09 gaps). Measured gaps: 0.0001-0.011 alone, 0.0009-0.0075
-    with a CPU burner on the 2 cores, but beyond 0.02 in 2 of 3 clean-clone CI runs of session 3
-    (0.021 the first; two test workers and their daemons on the 2 cores): not met under load."""
+    the daemon reconnected: the 0.02-0.09 gaps). Under load it still missed (0.021 and more in
+    CI; 3 of 8 runs beyond 0.02 with a CPU burner): each fault stalled the readings ~0.2 s (a
+    resync's two drains, an ASCII retry, ASCII D then Q on the next cycle), the follower adapts
+    its speed to the idle reading period those stalls inflate, and a run of 4 bad ASCII Q
+    replies failed the request (a 2.7 s reconnect). Since the link retries at once (binary
+    behind a marker, ASCII behind a bare CR) with a budget for garbled replies of its own:
+    ~0.1 s per fault; gaps 0.0006-0.0074 in 8 of 8 runs with a CPU burner, the first six
+    while the whole firmware_protocol + faults suite ran at -n 2 (load up to 3.9, 2 cores)."""
     code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?drop=0.05&corrupt=0.01")
     assert code == 0, stderr
     result = result_of(log)

@@ -545,7 +545,9 @@ def test_calibrate_reads_two_lines() -> None:
 
 
 def test_binary_q_is_used_when_safe_and_ascii_after_resync() -> None:
-    """§5.1: after the resync's bare \r the next byte starts an ASCII line, so retry in ASCII."""
+    """A lost binary reply is retried in binary right behind a marker (no bare \r was sent);
+    the third loss in a row resyncs, and after the resync's bare \r the next byte starts an
+    ASCII line (§5.1), so the retry after it is ASCII."""
     link, rig = make_link("epuck2", binary_steps=True)
     with link:
         rig.robot.left_counter = 70000.0  # e-puck2 binary Q: low 16 bits only
@@ -553,26 +555,56 @@ def test_binary_q_is_used_when_safe_and_ascii_after_resync() -> None:
         assert rig.port.written[-1] == b"\xaf\x00"
         assert reading.raw_left == 70000 - 65536
         rig.robot.drop_binary = 1
+        once = link.read_steps()
+        assert rig.port.written[-2:] == [b"\xaf\x00", b"C\r\xaf\x00"]
+        assert once.left == reading.left and link.stats.resyncs == 0
+        rig.robot.drop_binary = 3
         again = link.read_steps()
-        assert rig.port.written[-3:] == [b"\xaf\x00", b"\r", b"Q\r"]
+        marked = b"C\r\xaf\x00"
+        assert rig.port.written[-5:] == [b"\xaf\x00", marked, marked, b"\r", b"Q\r"]
         assert again.left == reading.left  # ASCII 32-bit value reduced to the same 16-bit base
         link.read_steps()
         assert rig.port.written[-1] == b"\xaf\x00"
-        assert link.stats.timeouts == 1
+        assert link.stats.timeouts == 4 and link.stats.resyncs == 1
 
 
 # ---------------------------------------------------------------- faults
 
 
-def test_garbage_reply_is_resynced_and_retried() -> None:
+def test_garbage_reply_is_retried_at_once_then_resynced() -> None:
+    """A garbled ASCII reply is retried at once behind a bare CR in the same write (no drains);
+    the third in a row resyncs with drains. The next request of that kind goes out behind a
+    marker (a late reply of it may still come)."""
     link, rig = make_link()
     with link:
         rig.robot.override("Q", b"q,1\xff34,1029\r\n")
         reading = link.read_steps()
         assert (reading.left, reading.right) == (0, 0)
         assert link.stats.retries == 1 and link.stats.resyncs == 1
+        assert rig.port.written[-2:] == [b"Q\r", b"\rQ\r"]
         assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, True]
         assert any(t.command == "resync" and t.tx == b"\r" for t in rig.transactions)
+        link.read_steps()
+        assert rig.port.written[-1] == b"C\rQ\r" and link.stats.syncs == 1
+        rig.robot.override("Q", *[b"q,1\xff34,1029\r\n"] * 3)
+        reading = link.read_steps()
+        assert (reading.left, reading.right) == (0, 0)
+        assert rig.port.written[-5:] == [b"Q\r", b"\rQ\r", b"\rQ\r", b"\r", b"Q\r"]
+        assert link.stats.retries == 4 and link.stats.resyncs == 4
+
+
+def test_garbled_and_lost_replies_have_a_budget_each() -> None:
+    """``retries`` bounds the tries after lost replies; garbled ones (the robot is answering)
+    have a budget of the same size: a garbled then a lost reply with retries=1 still succeed,
+    two garbled ones do not."""
+    link, rig = make_link(retries=1)
+    with link:
+        rig.robot.override("Q", b"q,1\xff34,1029\r\n", None)
+        assert link.read_steps().left == 0
+        assert link.stats.retries == 2 and link.stats.timeouts == 1
+        rig.robot.override("Q", b"q,1\xff34,1029\r\n", b"q,1\xff34,1029\r\n")
+        with pytest.raises(LinkTimeoutError):
+            link.read_steps()
 
 
 def test_dropped_reply_times_out_then_retries() -> None:

@@ -200,7 +200,7 @@ def test_late_reply_and_garbage_are_survived_in_any_chunking(chunking: str) -> N
     reading = link.read_steps()  # three bad replies, then the real one
     assert (reading.raw_left, reading.raw_right) == (0, 0)
     assert link.stats.rejected_replies >= 3
-    assert link.stats.resyncs >= 3
+    assert link.stats.resyncs >= 1  # retried at once twice, then a resync
     assert link.read_steps().left == 0
 
 

@@ -16,7 +16,7 @@ import pytest
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
 from firmware_protocol.errors import LinkTimeoutError
-from firmware_protocol.link import EpuckLink, RttEstimator
+from firmware_protocol.link import EpuckLink, RttEstimator, Transaction
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
 from tests.firmware_protocol.test_link import (
     FakeClock,
@@ -172,24 +172,27 @@ def _hold_back(port_of: Callable[[], LatePort], robot: FakeEpuck) -> None:
 
 
 def test_late_ascii_reply_is_never_read_as_the_next_binary_reply() -> None:
-    """-Q lost, then ASCII Q late twice: the next request must not read a stale q line as its
-    4 binary bytes (nor as its own reply): a marker exchange proves the line is stale."""
+    """-Q lost three times (the first try and its retries behind markers: then a resync), then
+    ASCII Q (after the resync's bare \r) late twice: the next request must not read a stale q
+    line as its 4 binary bytes (nor as its own reply): a marker exchange proves it is stale."""
     link, robot, _clock, ports = fake_link(binary_steps=True)
     with link:
         link.set_speeds(300, 300)
         for _ in range(10):
             link.read_steps()
-        robot.drop_binary = 1  # try 0 (-Q): no reply; tries 1 and 2 are ASCII after the resync
+        robot.drop_binary = 3  # tries 0-2 (-Q): no reply; then ASCII
         _hold_back(lambda: ports[-1], robot)
         link.read_steps()
-        assert link.stats.early_timeouts == 1
+        assert link.stats.early_timeouts >= 2 and link.stats.resyncs >= 1
+        assert robot.received.count(b"Q") >= 2  # both held-back ASCII tries happened
+        syncs = link.stats.syncs
         for _ in range(5):
             reading = link.read_steps()
             truth = robot.counters()
             assert truth[0] - SLACK <= reading.raw_left <= truth[0]
             assert truth[1] - SLACK <= reading.raw_right <= truth[1]
-        assert link.stats.syncs == 1
-        assert link.stats.rejected_replies >= 1  # the stale q line, skipped by the marker read
+        assert link.stats.syncs == syncs + 1  # a q line may still come: a marker first
+        assert link.stats.rejected_replies >= 1  # a stale q line was seen and not used
         assert not robot.violations
 
 
@@ -216,9 +219,10 @@ def test_a_different_request_needs_no_marker() -> None:
             link.read_steps()
         _hold_back(lambda: ports[-1], robot)
         link.read_steps()
+        syncs = link.stats.syncs  # the retry went out behind a marker
         link.set_speeds(100, 100)  # the late q line arrives first and is skipped
         link.read_steps()
-        assert link.stats.syncs == 0
+        assert link.stats.syncs == syncs
 
 
 # ---------------------------------------------------------------- simulator with latency spikes
@@ -227,12 +231,13 @@ def test_a_different_request_needs_no_marker() -> None:
 def _spiky_url(dialect: str, seed: int, spike: float, extra: str = "") -> str:
     return (
         f"epucksim://?dialect={dialect}&baud=0&latency_ms=0&jitter_ms=0&spike={spike}"
-        f"&spike_ms=60&seed={seed}{extra}"
+        f"&spike_ms=120&seed={seed}{extra}"
     )
 
 
 SPIKY = {"timeout": 0.25, "drain_s": 0.02, "resync_drain_s": 0.003, "retries": 4}
-"""Spikes of 60 ms: past the adaptive deadline (~20 ms here) and the resync drains."""
+"""Spikes of 120 ms: well past the adaptive deadline (wire time + the 50 ms floor here) and the
+resync drains, well short of the timeout."""
 
 
 @pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
@@ -399,3 +404,100 @@ def test_after_a_retried_drive_and_read_the_speeds_are_old_or_new_not_unknown() 
         assert link.stats.rejected_replies == 1
         assert after.left >= before.left and after.right >= before.right
         link.stop()
+
+
+class _DelayingSim(_DroppingSim):
+    """The simulator, delaying its next reply by ``delay_next`` seconds (later replies queue
+    behind it), and keeping every 4-byte binary reply it sends in ``binary_replies``."""
+
+    delay_next = 0.0
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self.binary_replies: list[bytes] = []
+
+    def _emit(self, data: bytes) -> None:
+        if len(data) == 4 and not data.endswith(b"\r\n"):
+            self.binary_replies.append(data)
+        extra, self.delay_next = (self.delay_next, 0.0) if data else (0.0, self.delay_next)
+        self._latency += extra
+        try:
+            super()._emit(data)
+        finally:
+            self._latency -= extra
+
+
+def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> None:
+    """No bare \r after a lost −D −Q reply: the retry is the marker and the same binary packet
+    in one write (one round trip), the speeds count as sent, and the next cycle is binary
+    again (before: a resync, an ASCII Q retry, and ASCII D then Q on the next cycle)."""
+    sim, link, clock = _driving_link(_DroppingSim)
+    records: list[Transaction] = []
+    with link:
+        _drive_at_800(link, clock)
+        link.on_transaction = records.append
+        sim.drop_next = 1
+        reading = link.drive_and_read(100, 100)
+        assert [(t.command, t.ok) for t in records] == [
+            ("-D-Q", False), ("sync", True), ("-D-Q", True)
+        ]
+        assert records[1].tx + records[2].tx == b"C\r" + records[0].tx
+        assert link.stats.resyncs == 0 and link.last_commanded == (100, 100)
+        truth = sim.step_counters
+        assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+        records.clear()
+        link.drive_and_read(200, 200)
+        assert [t.command for t in records] == ["-D-Q"]
+        link.stop()
+
+
+def test_late_binary_reply_ahead_of_the_marker_is_never_taken_for_the_retry() -> None:
+    """The first try's reply is late, not lost: it arrives during the retry, ahead of the
+    marker's reply. The retry's counters are the 4 bytes after the marker reply (its own
+    reply), not the late ones (41 steps older at 800 steps/s)."""
+    sim, link, clock = _driving_link(_DelayingSim)
+    with link:
+        _drive_at_800(link, clock)
+        sim.delay_next = 0.03  # past the adaptive deadline, within the retry's
+        sent = len(sim.binary_replies)
+        reading = link.drive_and_read(800, 800)
+        late, fresh = sim.binary_replies[sent:]
+        assert link.stats.early_timeouts == 1 and link.stats.syncs == 1
+        assert link.stats.rejected_replies == 1  # the late reply, skipped by the marker read
+        assert struct.pack("<hh", reading.raw_left, reading.raw_right) == fresh != late
+        link.stop()
+
+
+def test_epuck2_binary_counters_past_16_bits_are_extended_not_wrapped() -> None:
+    """e-puck2 answers −Q with the low 16 bits of its 32-bit counters (§2 Q): driving across
+    ±32768 with binary drive_and_read, every reading follows the true counters, and an ASCII
+    read after it agrees (before the fix: rejections and a 65 536-step discontinuity)."""
+    clock = FakeClock()
+    sim = SimulatedEpuck(
+        "epuck2", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
+    )
+    sim.write(b"P,32000,-32000\r")  # counters just inside 16 bits, ahead of the link
+    clock.sleep(0.1)
+    sim.read(64)
+    link = EpuckLink(
+        "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
+        sleep=clock.sleep, wall_clock_ns=clock.ns,
+        port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
+    )
+    with link:
+        first = link.read_steps()  # ASCII: the full 32-bit counters
+        assert (first.raw_left, first.raw_right) == (32000, -32000)
+        lag = 1100 * 0.05  # the reply's 20 ms on the way back, and then some
+        for _ in range(40):  # 1100 steps/s for > 1 s: across +32768 and −32768
+            reading = link.drive_and_read(1100, -1100)
+            truth = sim.step_counters
+            assert truth[0] - lag <= reading.raw_left <= truth[0]
+            assert truth[1] <= reading.raw_right <= truth[1] + lag
+            assert reading.left - first.left == reading.raw_left - 32000
+            clock.sleep(0.03)
+        assert reading.raw_left > 32768 and reading.raw_right < -32768
+        assert link.stats.rejected_replies == 0
+        link.stop()
+        last = link.read_steps()
+        assert (last.raw_left, last.raw_right) == tuple(sim.step_counters)
+        assert last.left - first.left == last.raw_left - 32000  # odometry continuous
