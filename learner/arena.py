@@ -55,6 +55,10 @@ class Polygon:
 
 
 Obstacle = Circle | Box | Polygon
+CompiledGeometry = tuple[
+    bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int
+]
+"""An arena as flat arrays for the compiled planner (see :meth:`Arena.compiled_geometry`)."""
 
 
 def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -110,20 +114,7 @@ class Arena:
             owners.append(np.full(len(v), k))
         self._edges = np.concatenate(edges) if edges else np.zeros((0, 4))
         self._edge_owner = np.concatenate(owners) if owners else np.zeros(0, dtype=int)
-        self._compiled: (
-            tuple[
-                bool,
-                np.ndarray,
-                np.ndarray,
-                np.ndarray,
-                np.ndarray,
-                np.ndarray,
-                np.ndarray,
-                np.ndarray,
-                int,
-            ]
-            | None
-        ) = None
+        self._compiled: CompiledGeometry | None = None
 
     # ------------------------------------------------------------------ construction
     @property
@@ -141,19 +132,7 @@ class Arena:
         """Area (volume in m dimensions) of the bounding box."""
         return float(np.prod(self.bounds[:, 1] - self.bounds[:, 0]))
 
-    def compiled_geometry(
-        self,
-    ) -> tuple[
-        bool,
-        np.ndarray,
-        np.ndarray,
-        np.ndarray,
-        np.ndarray,
-        np.ndarray,
-        np.ndarray,
-        np.ndarray,
-        int,
-    ]:
+    def compiled_geometry(self) -> CompiledGeometry:
         """The arena as flat arrays for the compiled planner (:mod:`learner.compiled`):
         (has_obstacles, bounds (m, 2), centres (C, m), radii (C,), box corners (B, m) twice,
         polygon edges (E, 4), their owners (E,), number of polygons)."""

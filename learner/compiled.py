@@ -168,8 +168,10 @@ def _segment_hits_polygons(ax, ay, bx, by, edges, owner, n_poly, margin):  # typ
 
 
 @_njit
-def _segment_free(a, b, bounds, centers, radii, box_lo, box_hi, edges, owner, n_poly, margin):  # type: ignore[no-untyped-def]
-    """``Arena.segments_free_coords`` for one segment a→b (m,): the same exact tests."""
+def _segment_free(a, b, geometry, margin):  # type: ignore[no-untyped-def]
+    """``Arena.segments_free_coords`` for one segment a→b (m,): the same exact tests
+    (``geometry``: ``Arena.compiled_geometry()``)."""
+    _, bounds, centers, radii, box_lo, box_hi, edges, owner, n_poly = geometry
     m = a.shape[0]
     for k in range(m):
         if not (a[k] >= bounds[k, 0] and a[k] <= bounds[k, 1]):
@@ -312,15 +314,7 @@ def run_block(  # type: ignore[no-untyped-def]
     inv_cell,
     pstrides,
     use_area,
-    has_obstacles,
-    bounds,
-    centers,
-    radii,
-    box_lo,
-    box_hi,
-    edges,
-    owner,
-    n_poly,
+    geometry,
     clearance,
     needed,
 ):
@@ -333,6 +327,8 @@ def run_block(  # type: ignore[no-untyped-def]
     count = grow.shape[0]
     m = roots.shape[1]
     block = z.shape[0]
+    has_obstacles = geometry[0]
+    bounds = geometry[1]
     reach_tol2 = (step * (1.0 + 1e-9)) ** 2
     q_rand = np.empty(m)
     q_new = np.empty(m)
@@ -395,19 +391,7 @@ def run_block(  # type: ignore[no-untyped-def]
                     outside = thr >= 0.0
                     ok = u[b, r, c] > thr
                 if ok and has_obstacles:
-                    ok = _segment_free(
-                        nodes[t, near],
-                        q_new,
-                        bounds,
-                        centers,
-                        radii,
-                        box_lo,
-                        box_hi,
-                        edges,
-                        owner,
-                        n_poly,
-                        clearance,
-                    )
+                    ok = _segment_free(nodes[t, near], q_new, geometry, clearance)
                 if not ok:
                     continue
                 if first < 0:
@@ -439,19 +423,7 @@ def run_block(  # type: ignore[no-untyped-def]
                     pair[t ^ 1] = jb
                 reached = d2 <= reach_tol2
                 if reached and has_obstacles:
-                    reached = _segment_free(
-                        q_new,
-                        nodes[t ^ 1, jb],
-                        bounds,
-                        centers,
-                        radii,
-                        box_lo,
-                        box_hi,
-                        edges,
-                        owner,
-                        n_poly,
-                        clearance,
-                    )
+                    reached = _segment_free(q_new, nodes[t ^ 1, jb], geometry, clearance)
                 if reached:
                     joint[r, side] = j
                     joint[r, o] = jb

@@ -97,6 +97,16 @@ def _unit_grid(n: int) -> np.ndarray:
     return t
 
 
+def _kernel_paths(c: np.ndarray, seg: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(paths, segment lengths, whether they are given) as the compiled kernels take them."""
+    given = seg is not None
+    return (
+        np.ascontiguousarray(c, dtype=float),
+        np.ascontiguousarray(seg, dtype=float) if given else _NO_SEG,
+        given,
+    )
+
+
 def resample_coords(c: np.ndarray, n: int, seg: np.ndarray | None = None) -> np.ndarray:
     """Resample polylines given coordinate-first (m, B, R) to (m, B, n) points equally spaced by arc
     length (linear interpolation, endpoints kept exactly); the batch twin of
@@ -105,14 +115,7 @@ def resample_coords(c: np.ndarray, n: int, seg: np.ndarray | None = None) -> np.
     m, b, r = c.shape
     jit = accel.kernels() if r >= 2 else None
     if jit is not None:
-        return np.asarray(
-            jit.resample(
-                np.ascontiguousarray(c, dtype=float),
-                _NO_SEG if seg is None else np.ascontiguousarray(seg, dtype=float),
-                seg is not None,
-                _unit_grid(n),
-            )
-        )
+        return np.asarray(jit.resample(*_kernel_paths(c, seg), _unit_grid(n)))
     if seg is None:
         d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
         seg = d[0] * d[0]
@@ -199,12 +202,7 @@ class DemoSet:
             # The same arithmetic compiled: one pass per path, no (B, N) temporaries.
             return np.asarray(
                 jit.distances(
-                    np.ascontiguousarray(c, dtype=float),
-                    _NO_SEG if seg is None else np.ascontiguousarray(seg, dtype=float),
-                    seg is not None,
-                    _unit_grid(self.points),
-                    self._demo_c,
-                    self.weights,
+                    *_kernel_paths(c, seg), _unit_grid(self.points), self._demo_c, self.weights
                 )
             )
         return _distances(resample_coords(c, self.points, seg), self._demo_c, self.weights)

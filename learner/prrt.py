@@ -749,7 +749,7 @@ def _plan_batch_jit(
             inv_cell,
             pstrides,
             area is not None,
-            *geometry,
+            geometry,
             float(clearance),
             -1 if needed is None else int(needed),
         )
