@@ -15,6 +15,7 @@ import logging
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -427,7 +428,21 @@ def _warm_kernels() -> None:
     if jit is None:
         log.info("learner kernels: numba not available, the numpy code runs")
         return
-    log.info("learner kernels ready in %.1f s", jit.warm())
+    # Loading them from numba's cache takes well under a second; compiling them (the first run
+    # after an install, or with an unwritable cache) ~15 s, which deserves a word on the terminal.
+    notice = threading.Timer(
+        1.5,
+        lambda: sys.stderr.write(
+            "learner: compiling the planner's kernels (first run after an install, ~15 s; "
+            "cached afterwards)\n"
+        ),
+    )
+    notice.daemon = True
+    notice.start()
+    try:
+        log.info("learner kernels ready in %.1f s", jit.warm())
+    finally:
+        notice.cancel()
 
 
 def _parent_gone(pid: int) -> bool:
