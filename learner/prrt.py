@@ -1,4 +1,9 @@
-"""PRRT-Connect (paper Figs. 2–4), vectorised: the trees of a whole population grow in lockstep.
+"""PRRT-Connect (paper Figs. 2–4) for a whole population: compiled, or numpy in lockstep.
+
+:func:`plan_batch` runs the compiled planner of :mod:`learner.compiled` when numba is there (the
+planners one after another, one iteration at a time, on the random draws made here) and the
+numpy lockstep below otherwise (``backend="numpy"`` forces it); both give the same paths for the
+same draws. What follows describes the algorithm and the lockstep.
 
 Each of the ``count`` planners owns two trees, Γ₀ rooted at the start and Γ₁ at the goal; Γ₀ grows
 first. One lockstep iteration advances every unfinished planner by one iteration of Fig. 2:

@@ -332,14 +332,18 @@ class _SimPort:
 
 
 def _driving_link(
-    sim_class: type[_DroppingSim],
+    sim_class: type[_DroppingSim], dialect: str = "epuck1", before: bytes = b""
 ) -> tuple[_DroppingSim, EpuckLink, FakeClock]:
     """A simulator of ``sim_class`` (20 ms latency, no jitter) on a fake clock, a link to it,
-    and the clock."""
+    and the clock; ``before``: a command the simulator gets (and answers) before the link opens."""
     clock = FakeClock()
     sim = sim_class(
-        "epuck1", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
+        dialect, clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
     )
+    if before:
+        sim.write(before)
+        clock.sleep(0.1)
+        sim.read(64)
     link = EpuckLink(
         "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
         sleep=clock.sleep, wall_clock_ns=clock.ns,
@@ -472,18 +476,8 @@ def test_epuck2_binary_counters_past_16_bits_are_extended_not_wrapped() -> None:
     """e-puck2 answers −Q with the low 16 bits of its 32-bit counters (§2 Q): driving across
     ±32768 with binary drive_and_read, every reading follows the true counters, and an ASCII
     read after it agrees (before the fix: rejections and a 65 536-step discontinuity)."""
-    clock = FakeClock()
-    sim = SimulatedEpuck(
-        "epuck2", clock=clock, options=SimOptions(latency_ms=20, jitter_ms=0, sensor_noise=0)
-    )
-    sim.write(b"P,32000,-32000\r")  # counters just inside 16 bits, ahead of the link
-    clock.sleep(0.1)
-    sim.read(64)
-    link = EpuckLink(
-        "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
-        sleep=clock.sleep, wall_clock_ns=clock.ns,
-        port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
-    )
+    # counters just inside 16 bits before the link opens
+    sim, link, clock = _driving_link(_DroppingSim, "epuck2", b"P,32000,-32000\r")
     with link:
         first = link.read_steps()  # ASCII: the full 32-bit counters
         assert (first.raw_left, first.raw_right) == (32000, -32000)
