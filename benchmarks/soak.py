@@ -121,24 +121,27 @@ def main(argv: list[str] | None = None) -> int:
         assert len(pids) == 3, f"nodes not up: {pids}"
         end = time.monotonic() + args.minutes * 60
         job = 0
-        while time.monotonic() < end and (args.jobs is None or job < args.jobs):
-            started = time.monotonic()
-            job += 1
-            teach = subprocess.run([*cmd, "teach", "--connect", locator, "--demo", "sine",
-                                    "--seed", str(job), *EDA], cwd=REPO, capture_output=True,
-                                   text=True, timeout=max(120, args.interval * 4))
-            outcomes.append(teach.returncode)
-            part = {name: rss_parts_kb(pid) for name, pid in pids.items()}
-            sample = {name: (part[name]["VmRSS"], open_fds(pid)) for name, pid in pids.items()}
-            samples.append(sample)
-            parts.append(part)
-            times.append(time.monotonic())
-            took = time.monotonic() - started
-            print(f"job {job:3d}: exit {teach.returncode}  {took:5.1f} s  " + "  ".join(
-                f"{n} {rss / 1024:6.1f} MB (anon {part[n]['RssAnon'] / 1024:6.1f} file "
-                f"{part[n]['RssFile'] / 1024:5.1f} shm {part[n]['RssShmem'] / 1024:4.1f}) "
-                f"{fds:3d} fds" for n, (rss, fds) in sample.items()), flush=True)
-            time.sleep(max(0.0, args.interval - took))
+        try:
+            while time.monotonic() < end and (args.jobs is None or job < args.jobs):
+                started = time.monotonic()
+                job += 1
+                teach = subprocess.run([*cmd, "teach", "--connect", locator, "--demo", "sine",
+                                        "--seed", str(job), *EDA], cwd=REPO, capture_output=True,
+                                       text=True, timeout=max(120, args.interval * 4))
+                outcomes.append(teach.returncode)
+                part = {name: rss_parts_kb(pid) for name, pid in pids.items()}
+                sample = {name: (part[name]["VmRSS"], open_fds(pid)) for name, pid in pids.items()}
+                samples.append(sample)
+                parts.append(part)
+                times.append(time.monotonic())
+                took = time.monotonic() - started
+                print(f"job {job:3d}: exit {teach.returncode}  {took:5.1f} s  " + "  ".join(
+                    f"{n} {rss / 1024:6.1f} MB (anon {part[n]['RssAnon'] / 1024:6.1f} file "
+                    f"{part[n]['RssFile'] / 1024:5.1f} shm {part[n]['RssShmem'] / 1024:4.1f}) "
+                    f"{fds:3d} fds" for n, (rss, fds) in sample.items()), flush=True)
+                time.sleep(max(0.0, args.interval - took))
+        except KeyboardInterrupt:  # Ctrl-C: stop the daemon and report on the jobs so far
+            print(f"interrupted during job {job}: reporting on the {len(samples)} finished")
     finally:
         if server.poll() is None:
             server.send_signal(signal.SIGINT)
