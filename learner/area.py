@@ -14,9 +14,17 @@ Construction (paper Section II.C with the paper-notes readings):
 
 A point's cell is the cell that contains it; points outside the grid are outside the area with an
 infinite impedance.
+
+In 2-D the distance transforms and the hole filling run compiled (:mod:`learner.area_kernels`,
+numba) when it is there: the same values as the scipy calls, bit for bit (tested), in a fraction
+of their time. The planner's per-cell thresholds take an exponential only for the ring of cells
+near enough to the area for a mutation to be possible.
 """
 
 from __future__ import annotations
+
+import functools
+from types import ModuleType
 
 import numpy as np
 from scipy import ndimage
@@ -27,6 +35,27 @@ __all__ = ["DistributionArea", "Grid"]
 
 MAX_CELLS = 4_000_000
 """Grids with more cells are coarsened (the cell grows) to keep memory and time bounded."""
+
+
+@functools.cache
+def _kernels() -> ModuleType | None:
+    """:mod:`learner.area_kernels` if numba is usable (imported on first use), else None."""
+    try:
+        from learner import area_kernels
+    except ImportError:  # pragma: no cover - numba missing or broken on this interpreter
+        return None
+    return area_kernels.kernels()
+
+
+def _distance_to(features: np.ndarray, cell: float) -> np.ndarray:
+    """Distance (units) from every cell to the nearest True cell of ``features`` (not empty):
+    ``distance_transform_edt(~features) * cell``, compiled in 2-D (the same values, bit for bit)."""
+    kernels = _kernels() if features.ndim == 2 else None
+    if kernels is not None:
+        out = kernels.distance_to(features, cell)
+        if out is not None:
+            return out
+    return ndimage.distance_transform_edt(~features) * cell
 
 
 class Grid:
@@ -111,6 +140,11 @@ class Grid:
         box = self.window(raw, 0.0)
         if box is None:
             return raw.copy()
+        kernels = _kernels()
+        if kernels is not None:
+            filled = raw.copy()
+            filled[box] = kernels.fill_holes(raw[box])
+            return filled
         labels, n = ndimage.label(~raw[box])
         out = raw.copy()
         if n == 0:
@@ -160,10 +194,10 @@ class DistributionArea:
         if self._distance is None:
             if self._dilated_from is not None:
                 raw, dilation = self._dilated_from
-                to_raw = ndimage.distance_transform_edt(~raw) * self.grid.cell
+                to_raw = _distance_to(raw, self.grid.cell)
                 self._distance = np.maximum(to_raw - dilation, 0.0) * ~self.mask
             elif self.mask.any():
-                self._distance = ndimage.distance_transform_edt(~self.mask) * self.grid.cell
+                self._distance = _distance_to(self.mask, self.grid.cell)
             else:
                 self._distance = np.full(self.mask.shape, np.inf)
         return self._distance
@@ -200,21 +234,21 @@ class DistributionArea:
         no_obstacle = bool(free.all())
         box = grid.window(raw, dilation + reach) if reach is not None else None
         if box is None or np.prod([b.stop - b.start for b in box]) > 0.8 * raw.size:
-            to_raw = ndimage.distance_transform_edt(~raw) * grid.cell
+            to_raw = _distance_to(raw, grid.cell)
             mask = (to_raw <= dilation) & free
             if no_obstacle:
                 return cls(grid, mask, np.maximum(to_raw - dilation, 0.0) * ~mask)
             return cls(grid, mask)
         # Within the window the transform is exact (every cell of the paths is in it); outside it
         # every cell is farther than the dilation plus the reach (and a cell).
-        to_raw = ndimage.distance_transform_edt(~raw[box]) * grid.cell
+        to_raw = _distance_to(raw[box], grid.cell)
         near_mask = (to_raw <= dilation) & free[box]
         mask = np.zeros(raw.shape, dtype=bool)
         mask[box] = near_mask
         if no_obstacle:
             near = np.maximum(to_raw - dilation, 0.0) * ~near_mask
         else:
-            near = ndimage.distance_transform_edt(~near_mask) * grid.cell
+            near = _distance_to(near_mask, grid.cell)
         area = cls(grid, mask)
         assert reach is not None
         area._near = (box, near, float(reach))
@@ -245,11 +279,17 @@ class DistributionArea:
                 box, distance = self._near[0], self._near[1]
             else:
                 box, distance = tuple(slice(0, n) for n in self.grid.shape), self.distance
+            inside = self.mask[box]
+            # Only cells a little nearer than the limit can get a threshold below 1 (exp is
+            # monotone; the 1e-6 dwarfs any rounding): the rest stay +inf without an exp.
+            ring = ~inside & (distance <= limit * (1.0 + 1e-6))
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                a = np.exp(-distance / impedance_scale)
-                thr = np.where(self.mask[box], -1.0, mutation_probability / a)
+                a = np.exp(-distance[ring] / impedance_scale)
+                ring_thr = mutation_probability / a
             # A threshold ≥ 1 never lets a draw in [0, 1) through: +inf, whatever its value.
-            thr = np.where(thr < 1.0, thr, np.inf)
+            thr = np.full(inside.shape, np.inf)
+            thr[inside] = -1.0
+            thr[ring] = np.where(ring_thr < 1.0, ring_thr, np.inf)
             grid_table = np.full(self.grid.padded_shape, np.inf)
             grid_table[box] = thr
             table = grid_table.ravel()

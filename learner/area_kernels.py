@@ -1,0 +1,168 @@
+"""Compiled (numba) pieces of the distribution area: the 2-D distance transform and hole filling.
+
+:func:`distance_to` is the exact Euclidean distance transform (Felzenszwalb & Huttenlocher's
+two passes of lower envelopes of parabolas, in integer cell units): for every cell, the distance
+to the nearest cell of a set. Exact means the squared distance is the true minimum over the set's
+cells, an integer, and the distance its square root, so it equals
+``scipy.ndimage.distance_transform_edt(~features)`` bit for bit (scipy's is exact too, and takes
+the root of the same integer; the tests compare both). :func:`fill_holes` is
+``scipy.ndimage.binary_fill_holes`` with its default (4-connected) structure: a flood fill of the
+background from the border. Both run in a fraction of the scipy calls' time on the learner's
+grids (no index arrays, no labelling), which is a good part of a generation.
+
+:func:`kernels` gives this module when numba is usable (and ``EPUCK_HIL_NO_JIT`` unset), else
+None, and :mod:`learner.area` then calls scipy; ``python -m learner.compiled`` compiles these
+too (``cache=True``, like :mod:`learner.compiled`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import time
+from types import ModuleType
+
+import numpy as np
+
+from learner.compiled import _njit, available
+
+__all__ = ["distance_to", "fill_holes", "kernels", "warm"]
+
+
+@_njit
+def _distance_to(features, cell):  # type: ignore[no-untyped-def]
+    """Distance (× ``cell``) from each cell of a 2-D grid to the nearest True cell of ``features``:
+    the root of the exact squared distance in cells; ``-1`` everywhere if there is none. Both
+    passes run along rows (memory order): the first finds each cell's nearest feature in its
+    column, the second the lower envelope of the parabolas (j − q)² + g[i, q]² along each row."""
+    n0, n1 = features.shape
+    big = np.int64(1) << np.int64(40)
+    # Pass 1, along axis 0: distance to the nearest feature of the same column (big if none).
+    g = np.empty((n0, n1), dtype=np.int64)
+    last = np.full(n1, -1, dtype=np.int64)
+    for i in range(n0):
+        for j in range(n1):
+            if features[i, j]:
+                last[j] = i
+            g[i, j] = i - last[j] if last[j] >= 0 else big
+    last[:] = -1
+    for i in range(n0 - 1, -1, -1):
+        for j in range(n1):
+            if features[i, j]:
+                last[j] = i
+            if last[j] >= 0 and last[j] - i < g[i, j]:
+                g[i, j] = last[j] - i
+    out = np.empty((n0, n1), dtype=np.float64)
+    v = np.empty(n1, dtype=np.int64)
+    z = np.empty(n1 + 1, dtype=np.float64)
+    f = np.empty(n1, dtype=np.int64)
+    for i in range(n0):
+        # Pass 2, along axis 1: the lower envelope of the parabolas (j − q)² + g[i, q]².
+        k = -1
+        for q in range(n1):
+            gq = g[i, q]
+            if gq >= big:
+                f[q] = big
+                continue
+            fq = gq * gq
+            f[q] = fq
+            s = 0.0
+            while k >= 0:
+                p = v[k]
+                s = ((fq + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
+                if s <= z[k]:
+                    k -= 1
+                else:
+                    break
+            if k < 0:
+                k = 0
+                v[0] = q
+                z[0] = -np.inf
+            else:
+                k += 1
+                v[k] = q
+                z[k] = s
+            z[k + 1] = np.inf
+        if k < 0:  # no feature in the whole grid
+            out[:, :] = -1.0
+            return out
+        k = 0
+        for q in range(n1):
+            while z[k + 1] < q:
+                k += 1
+            d = q - v[k]
+            out[i, q] = math.sqrt(np.float64(d * d + f[v[k]])) * cell
+    return out
+
+
+@_njit
+def _fill_holes(raw):  # type: ignore[no-untyped-def]
+    """``raw`` with every background region that does not touch the border (4-connected) set."""
+    n0, n1 = raw.shape
+    reached = np.zeros((n0, n1), dtype=np.bool_)
+    stack = np.empty(n0 * n1, dtype=np.int64)
+    top = 0
+    for i in range(n0):
+        for j in range(n1):
+            if (i == 0 or j == 0 or i == n0 - 1 or j == n1 - 1) and not raw[i, j]:
+                reached[i, j] = True
+                stack[top] = i * n1 + j
+                top += 1
+    while top > 0:
+        top -= 1
+        i = stack[top] // n1
+        j = stack[top] - i * n1
+        if i > 0 and not raw[i - 1, j] and not reached[i - 1, j]:
+            reached[i - 1, j] = True
+            stack[top] = (i - 1) * n1 + j
+            top += 1
+        if i < n0 - 1 and not raw[i + 1, j] and not reached[i + 1, j]:
+            reached[i + 1, j] = True
+            stack[top] = (i + 1) * n1 + j
+            top += 1
+        if j > 0 and not raw[i, j - 1] and not reached[i, j - 1]:
+            reached[i, j - 1] = True
+            stack[top] = i * n1 + j - 1
+            top += 1
+        if j < n1 - 1 and not raw[i, j + 1] and not reached[i, j + 1]:
+            reached[i, j + 1] = True
+            stack[top] = i * n1 + j + 1
+            top += 1
+    out = np.empty((n0, n1), dtype=np.bool_)
+    for i in range(n0):
+        for j in range(n1):
+            out[i, j] = raw[i, j] or not reached[i, j]
+    return out
+
+
+def distance_to(features: np.ndarray, cell: float = 1.0) -> np.ndarray | None:
+    """Euclidean distance (× ``cell``) from every cell of the 2-D boolean grid ``features`` to its
+    nearest True cell, as ``distance_transform_edt(~features) * cell``; None if ``features`` has
+    no True cell (scipy's result is not a distance then)."""
+    out = _distance_to(np.ascontiguousarray(features, dtype=np.bool_), float(cell))
+    if out.size and out[0, 0] < 0:
+        return None
+    return out
+
+
+def fill_holes(raw: np.ndarray) -> np.ndarray:
+    """``scipy.ndimage.binary_fill_holes(raw)`` of a 2-D boolean grid (4-connected background)."""
+    return _fill_holes(np.ascontiguousarray(raw, dtype=np.bool_))
+
+
+def warm() -> float:
+    """Compile (or load from the cache) both kernels on a small grid; returns the seconds."""
+    started = time.perf_counter()
+    grid = np.zeros((5, 4), dtype=np.bool_)
+    grid[2, 1] = grid[1, 2] = grid[3, 2] = grid[2, 3] = True
+    distance_to(grid, 0.5)
+    fill_holes(grid)
+    return time.perf_counter() - started
+
+
+@functools.cache
+def kernels() -> ModuleType | None:
+    """This module if numba is usable and not disabled (``EPUCK_HIL_NO_JIT``), else None."""
+    import sys
+
+    return sys.modules[__name__] if available() else None
