@@ -97,41 +97,43 @@ def _distance_to(features, cell):  # type: ignore[no-untyped-def]
 
 @_njit
 def _fill_holes(raw):  # type: ignore[no-untyped-def]
-    """``raw`` with every background region that does not touch the border (4-connected) set."""
+    """``raw`` with every background region that does not touch the border (4-connected) set.
+
+    The grid is framed twice: an inner ring of background, which joins every background cell on
+    the border, and an outer ring of wall, so the flood fill from one cell of the inner ring
+    needs no bounds checks."""
     n0, n1 = raw.shape
-    reached = np.zeros((n0, n1), dtype=np.bool_)
-    stack = np.empty(n0 * n1, dtype=np.int64)
-    top = 0
+    w = n1 + 4
+    state = np.zeros((n0 + 4) * w, dtype=np.uint8)  # 0: background not reached yet
+    for j in range(w):
+        state[j] = 1
+        state[(n0 + 3) * w + j] = 1
+    for i in range(n0 + 4):
+        state[i * w] = 1
+        state[i * w + w - 1] = 1
     for i in range(n0):
+        row = (i + 2) * w + 2
         for j in range(n1):
-            if (i == 0 or j == 0 or i == n0 - 1 or j == n1 - 1) and not raw[i, j]:
-                reached[i, j] = True
-                stack[top] = i * n1 + j
-                top += 1
+            if raw[i, j]:
+                state[row + j] = 1
+    stack = np.empty((n0 + 4) * w, dtype=np.int64)
+    stack[0] = w + 1
+    state[w + 1] = 1
+    top = 1
     while top > 0:
         top -= 1
-        i = stack[top] // n1
-        j = stack[top] - i * n1
-        if i > 0 and not raw[i - 1, j] and not reached[i - 1, j]:
-            reached[i - 1, j] = True
-            stack[top] = (i - 1) * n1 + j
-            top += 1
-        if i < n0 - 1 and not raw[i + 1, j] and not reached[i + 1, j]:
-            reached[i + 1, j] = True
-            stack[top] = (i + 1) * n1 + j
-            top += 1
-        if j > 0 and not raw[i, j - 1] and not reached[i, j - 1]:
-            reached[i, j - 1] = True
-            stack[top] = i * n1 + j - 1
-            top += 1
-        if j < n1 - 1 and not raw[i, j + 1] and not reached[i, j + 1]:
-            reached[i, j + 1] = True
-            stack[top] = i * n1 + j + 1
-            top += 1
+        at = stack[top]
+        for nb in (at - 1, at + 1, at - w, at + w):
+            if state[nb] == 0:
+                state[nb] = 1
+                stack[top] = nb
+                top += 1
     out = np.empty((n0, n1), dtype=np.bool_)
     for i in range(n0):
+        row = (i + 2) * w + 2
         for j in range(n1):
-            out[i, j] = raw[i, j] or not reached[i, j]
+            # Reached background stays background; raw cells and unreached holes are set.
+            out[i, j] = raw[i, j] or state[row + j] == 0
     return out
 
 
