@@ -117,6 +117,10 @@ class Grid:
         sub = max(int(np.ceil(longest / (0.5 * self.cell))) if seg2.size else 1, 1)
         t = np.arange(sub) / sub
         mask = np.zeros(int(np.prod(self.shape)), dtype=bool)
+        kernels = _kernels()
+        if kernels is not None and seg2.size:
+            kernels.rasterise(c, d, t, self.origin, self._inv, self._shape_arr, self._strides, mask)
+            return mask.reshape(self.shape)
         inside = None
         flat = None
         for k in range(m):

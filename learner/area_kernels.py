@@ -26,7 +26,7 @@ import numpy as np
 
 from learner.compiled import _njit, available
 
-__all__ = ["distance_to", "fill_holes", "kernels", "warm"]
+__all__ = ["distance_to", "fill_holes", "kernels", "rasterise", "warm"]
 
 
 @_njit
@@ -135,6 +135,43 @@ def _fill_holes(raw):  # type: ignore[no-untyped-def]
             # Reached background stays background; raw cells and unreached holes are set.
             out[i, j] = raw[i, j] or state[row + j] == 0
     return out
+
+
+@_njit
+def _rasterise(c, d, t, origin, inv, shape, strides, mask):  # type: ignore[no-untyped-def]
+    """Set in the flat ``mask`` every cell that a point of the polylines ``c`` (m, B, R) sampled
+    at fractions ``t`` of each segment ``d`` (m, B, R − 1), or a path's last point, falls in."""
+    m, b, r = c.shape
+    ns = t.shape[0]
+    for p in range(b):
+        for i in range(r):
+            for s in range(ns if i < r - 1 else 1):
+                flat = 0
+                inside = True
+                for k in range(m):
+                    x = c[k, p, i] + d[k, p, i] * t[s] if i < r - 1 else c[k, p, i]
+                    f = np.floor((x - origin[k]) * inv)
+                    if not (f >= 0.0 and f < shape[k]):  # (NaN too)
+                        inside = False
+                        break
+                    flat += np.int64(f) * strides[k]
+                if inside:
+                    mask[flat] = True
+
+
+def rasterise(
+    c: np.ndarray,
+    d: np.ndarray,
+    t: np.ndarray,
+    origin: np.ndarray,
+    inv: float,
+    shape: np.ndarray,
+    strides: np.ndarray,
+    mask: np.ndarray,
+) -> None:
+    """:meth:`learner.area.Grid.rasterise`'s sampling of the segments, cell by cell into ``mask``
+    (flat, boolean): c (m, B, R) points, d their segments, t the fractions sampled per segment."""
+    _rasterise(c, d, t, origin, float(inv), shape, strides, mask)
 
 
 def distance_to(features: np.ndarray, cell: float = 1.0) -> np.ndarray | None:

@@ -69,6 +69,23 @@ def test_fill_holes_is_scipys():
     assert filled[2:7, 2:7].all() and filled.sum() == 25
 
 
+@pytest.mark.parametrize("m", [2, 3])
+def test_rasterise_is_the_numpy_code(m, monkeypatch):
+    rng = np.random.default_rng(m)
+    bounds = [[-1.0, 4.0], [-2.0, 2.0], [0.0, 1.0]][:m]
+    grid = Grid(Arena(bounds, []), 0.05)
+    paths = [
+        rng.normal(scale=0.3, size=(b, r, m)).cumsum(axis=1) for b, r in ((1, 2), (6, 50), (3, 200))
+    ]
+    paths.append(np.full((2, 5, m), 0.5))  # zero-length segments
+    paths.append(np.full((1, 4, m), 9.0))  # wholly outside the grid
+    compiled = [grid.rasterise(p) for p in paths]
+    monkeypatch.setattr(area_module, "_kernels", lambda: None)
+    for p, got in zip(paths, compiled, strict=True):
+        assert np.array_equal(got, grid.rasterise(p))
+    assert compiled[1].sum() > 50 and not compiled[-1].any()
+
+
 def _reference_thresholds(area: DistributionArea, ell: float, pm: float) -> np.ndarray:
     """The threshold table computed the plain way: every cell, on the full distance field."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
