@@ -270,34 +270,43 @@ class DistributionArea:
         padding cells, which are outside the grid. Cached per (ℓ, P_m).
         """
         key = (float(impedance_scale), float(mutation_probability))
-        table = self._thresholds.get(key)
-        if table is None:
-            # Beyond this impedance Acceptance < P_m: never accepted (+inf).
-            limit = (
-                impedance_scale * np.log(1.0 / mutation_probability)
-                if mutation_probability > 0
-                else np.inf
+        cached = self._thresholds.get(key)
+        if cached is not None:
+            return cached
+        # Beyond this impedance Acceptance < P_m: never accepted (+inf).
+        limit = (
+            impedance_scale * np.log(1.0 / mutation_probability)
+            if mutation_probability > 0
+            else np.inf
+        )
+        # (The window reaches a cell beyond its reach: a rounding of the limit is harmless.)
+        if self._near is not None and limit <= self._near[2] * (1.0 + 1e-9):
+            box, distance = self._near[0], self._near[1]
+        else:
+            box, distance = tuple(slice(0, n) for n in self.grid.shape), self.distance
+        # Only cells a little nearer than the limit can get a threshold below 1 (exp is
+        # monotone; the 1e-6 dwarfs any rounding): the rest stay +inf without an exp.
+        cut = limit * (1.0 + 1e-6)
+        table = np.full(int(np.prod(self.grid.padded_shape)), np.inf)
+        kernels = _kernels() if self.mask.ndim == 2 else None
+        if kernels is not None:  # marks the area's cells in the table, lists the ring's
+            corner = (box[0].start, box[1].start)
+            ring, near = kernels.ring(
+                self.mask[box], distance, corner, self.grid.padded_shape[1], cut, table
             )
-            # (The window reaches a cell beyond its reach: a rounding of the limit is harmless.)
-            if self._near is not None and limit <= self._near[2] * (1.0 + 1e-9):
-                box, distance = self._near[0], self._near[1]
-            else:
-                box, distance = tuple(slice(0, n) for n in self.grid.shape), self.distance
+        else:
             inside = self.mask[box]
-            # Only cells a little nearer than the limit can get a threshold below 1 (exp is
-            # monotone; the 1e-6 dwarfs any rounding): the rest stay +inf without an exp.
-            ring = ~inside & (distance <= limit * (1.0 + 1e-6))
-            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                a = np.exp(-distance[ring] / impedance_scale)
-                ring_thr = mutation_probability / a
-            # A threshold ≥ 1 never lets a draw in [0, 1) through: +inf, whatever its value.
-            thr = np.full(inside.shape, np.inf)
-            thr[inside] = -1.0
-            thr[ring] = np.where(ring_thr < 1.0, ring_thr, np.inf)
-            grid_table = np.full(self.grid.padded_shape, np.inf)
-            grid_table[box] = thr
-            table = grid_table.ravel()
-            self._thresholds[key] = table
+            ring_mask = ~inside & (distance <= cut)
+            near = distance[ring_mask]
+            flat = np.arange(table.size).reshape(self.grid.padded_shape)[box]
+            table[flat[inside]] = -1.0
+            ring = flat[ring_mask]
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            a = np.exp(-near / impedance_scale)
+            ring_thr = mutation_probability / a
+        # A threshold ≥ 1 never lets a draw in [0, 1) through: +inf, whatever its value.
+        table[ring] = np.where(ring_thr < 1.0, ring_thr, np.inf)
+        self._thresholds[key] = table
         return table
 
     @property

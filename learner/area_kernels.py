@@ -26,7 +26,7 @@ import numpy as np
 
 from learner.compiled import _njit, available
 
-__all__ = ["distance_to", "fill_holes", "kernels", "rasterise", "warm"]
+__all__ = ["distance_to", "fill_holes", "kernels", "rasterise", "ring", "warm"]
 
 
 @_njit
@@ -172,6 +172,54 @@ def rasterise(
     """:meth:`learner.area.Grid.rasterise`'s sampling of the segments, cell by cell into ``mask``
     (flat, boolean): c (m, B, R) points, d their segments, t the fractions sampled per segment."""
     _rasterise(c, d, t, origin, float(inv), shape, strides, mask)
+
+
+@_njit
+def _ring(mask, distance, r0, c0, cut, width, table, index, near):  # type: ignore[no-untyped-def]
+    """Over a window (``mask`` and ``distance`` of its cells, its corner ``r0, c0`` on the grid):
+    set −1 in the flat ``table`` (rows of ``width``) for the area's cells; list the flat index and
+    the distance of every other cell with distance ≤ ``cut``; return how many."""
+    n0, n1 = mask.shape
+    count = 0
+    for i in range(n0):
+        row = (r0 + i) * width + c0
+        for j in range(n1):
+            if mask[i, j]:
+                table[row + j] = -1.0
+            elif distance[i, j] <= cut:
+                index[count] = row + j
+                near[count] = distance[i, j]
+                count += 1
+    return count
+
+
+def ring(
+    mask: np.ndarray,
+    distance: np.ndarray,
+    corner: tuple[int, int],
+    width: int,
+    cut: float,
+    table: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """For :meth:`learner.area.DistributionArea.acceptance_thresholds` in 2-D: mark the area's
+    cells of a window whose first cell is ``corner`` (−1 in ``table``, flat over a grid with rows
+    of ``width`` cells) and return (flat indices, distances) of the window's other cells no
+    farther than ``cut``, in row-major order."""
+    n = mask.size
+    index = np.empty(n, dtype=np.int64)
+    near = np.empty(n, dtype=np.float64)
+    count = _ring(
+        np.ascontiguousarray(mask),
+        np.ascontiguousarray(distance, dtype=np.float64),
+        int(corner[0]),
+        int(corner[1]),
+        float(cut),
+        int(width),
+        table,
+        index,
+        near,
+    )
+    return index[:count], near[:count]
 
 
 def distance_to(features: np.ndarray, cell: float = 1.0) -> np.ndarray | None:
