@@ -227,6 +227,10 @@ def _turns(paths: np.ndarray) -> np.ndarray:
 
 def _turns_coords(c: np.ndarray) -> np.ndarray:
     """:func:`_turns` of polylines given coordinate-first, (m, B, R)."""
+    jit = accel.kernels() if c.shape[2] >= 3 else None
+    if jit is not None:
+        low = jit.turn_cosines(np.ascontiguousarray(c, dtype=float))
+        return np.degrees(np.arccos(np.clip(low, -1.0, 1.0)))
     d = c[:, :, 1:] - c[:, :, :-1]  # (m, B, R−1), np.diff without its wrapper
     n2 = d[0] * d[0]
     for k in range(1, d.shape[0]):
@@ -306,7 +310,9 @@ def _allocate_counts(
 def _allocation_by_rank(count: int, total: int, share: float) -> np.ndarray:
     """Offspring per rank (0 = fittest) for :func:`_allocate`: they depend on the ranks only."""
     if count == 1:
-        return np.full(1, total, dtype=np.intp)
+        n = np.full(1, total, dtype=np.intp)
+        n.flags.writeable = False
+        return n
     weight = (count - np.arange(count)).astype(float)
     weight[0] = 0.0
     weight *= (1.0 - share) / weight.sum()  # (a sum of integers: exact in any order)
@@ -330,6 +336,24 @@ def _perturbations(
     ``basis`` (K, R) with N(0, size²) coefficients or, with probability ``local``, a Gaussian bump
     (random centre, width 2–15 % of the path, amplitude N(0, (2·size)²) per coordinate); both are
     exactly 0 at the endpoints."""
+    delta, idx, bump, amp = _perturbation_parts(rng, sizes, basis, t, taper, local, m)
+    if idx.size:
+        delta[:, idx] = bump[None] * amp[:, idx, None]
+    return delta
+
+
+def _perturbation_parts(
+    rng: np.random.Generator,
+    sizes: np.ndarray,
+    basis: np.ndarray,
+    t: np.ndarray,
+    taper: np.ndarray,
+    local: float,
+    m: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The draws of :func:`_perturbations`: (sine-mode moves (m, n, R), indices of the local
+    moves (L,), their bumps (L, R), amplitudes (m, n)); move ``idx[l]`` is ``bump[l] · amp[:,
+    idx[l]]`` instead of its sine-mode move."""
     n = len(sizes)
     coef = rng.standard_normal((m, n, basis.shape[0])) * sizes[None, :, None]
     delta = coef @ basis
@@ -340,10 +364,17 @@ def _perturbations(
         amp = rng.standard_normal((m, n)) * (2.0 * sizes)
         idx = np.flatnonzero(is_local)
         if idx.size:
-            z = (t[None, :] - centre[idx, None]) / width[idx, None]
-            bump = np.exp(-0.5 * z * z) * taper  # (L, R)
-            delta[:, idx] = bump[None] * amp[:, idx, None]
-    return delta
+            jit = accel.kernels()
+            if jit is not None:
+                bump = jit.bump_exponents(t, centre, width, idx)
+                np.exp(bump, out=bump)
+                bump *= taper
+            else:
+                z = (t[None, :] - centre[idx, None]) / width[idx, None]
+                bump = np.exp(-0.5 * z * z) * taper  # (L, R)
+            return delta, idx, bump, amp
+        return delta, idx, np.zeros((0, len(t))), amp
+    return delta, np.zeros(0, dtype=np.intp), np.zeros((0, len(t))), np.zeros((m, n))
 
 
 @functools.lru_cache(maxsize=8)
@@ -399,7 +430,11 @@ def _refine(
     moved = np.zeros(count, dtype=bool)
     total = p.refine_offspring * count
     slots = np.arange(count)
+    jit = accel.kernels()
     for _ in range(p.refine_steps):
+        if jit is not None:
+            _refine_round_compiled(jit, ctx, sel, fit, bends, sizes, moved, basis, t, taper)
+            continue
         owner, n_off, rank_order = _allocate_counts(fit, total, p.refine_share)
         cand = sel[:, owner] + _perturbations(
             ctx.rng, sizes[owner], basis, t, taper, p.refine_local, m
@@ -457,12 +492,82 @@ def _refine(
             resampled = resample_coords(sel[:, idx], r)
             b_r = _bends(resampled)
             keep = b_r <= np.maximum(limit, bends[idx])
-            keep[keep] = ctx.arena.paths_free_coords(resampled[:, keep])
+            keep[keep] = accel.paths_free_coords(ctx.arena, resampled[:, keep])
             if keep.any():
                 kept = idx[keep]
                 sel[:, kept] = resampled[:, keep]
                 fit[kept] = ctx.demo_set.evaluate_coords(resampled[:, keep])[0]
-    return np.ascontiguousarray(sel.transpose(1, 2, 0)), fit, sizes
+    out = jit.points_first(sel) if jit is not None else np.ascontiguousarray(sel.transpose(1, 2, 0))
+    return out, fit, sizes
+
+
+@functools.lru_cache(maxsize=16)
+def _step_factors(count: int, total: int, share: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step-size factors of the success rule per rank (0 = fittest), (after a success, after a
+    failure): exp(_STEP_GAIN·(1 − p)) and exp(−_STEP_GAIN·p); read-only."""
+    target = _success_targets(count, total, share)
+    up = np.exp(_STEP_GAIN * (1.0 - target))
+    down = np.exp(-_STEP_GAIN * target)
+    for a in (up, down):
+        a.flags.writeable = False
+    return up, down
+
+
+def _refine_round_compiled(
+    jit: Any,
+    ctx: _Context,
+    sel: np.ndarray,
+    fit: np.ndarray,
+    bends: np.ndarray,
+    sizes: np.ndarray,
+    moved: np.ndarray,
+    basis: np.ndarray,
+    t: np.ndarray,
+    taper: np.ndarray,
+) -> None:
+    """One round of :func:`_refine`'s loop on the compiled kernels, in place on ``sel`` (m, M, R),
+    ``fit``, ``bends``, ``sizes`` and ``moved``: the same draws and arithmetic as the numpy round
+    (offspring built, checked and selected by ``learner.compiled.refine_*``)."""
+    p = ctx.params
+    m, count, _ = sel.shape
+    total = p.refine_offspring * count
+    by_rank = _allocation_by_rank(count, total, p.refine_share)
+    owner, n_off, rank_order = jit.refine_allocate(fit, by_rank)
+    delta, idx, bump, amp = _perturbation_parts(
+        ctx.rng, sizes[owner], basis, t, taper, p.refine_local, m
+    )
+    local_of = np.full(total, -1, dtype=np.int64)
+    local_of[idx] = np.arange(idx.size)
+    cand, seg, turn, rows = jit.refine_offspring(
+        sel, owner, delta, local_of, bump, amp, bends, p.max_turn * 0.9
+    )
+    if rows.size:
+        free = accel.paths_free_coords(ctx.arena, cand)
+        if not free.all():
+            cand = np.ascontiguousarray(cand[:, free])
+            seg, turn, rows = seg[free], turn[free], rows[free]
+    f_c = np.full(total, -np.inf)
+    if rows.size:
+        # (The segment lengths the turn test measured are the ones the resampling needs.)
+        f_c[rows] = ctx.demo_set.evaluate_coords(cand, seg)[0]
+    up, down = _step_factors(count, total, p.refine_share)
+    jit.refine_select(
+        sel,
+        fit,
+        bends,
+        sizes,
+        moved,
+        owner,
+        n_off,
+        rank_order,
+        f_c,
+        rows,
+        cand,
+        turn,
+        up,
+        down,
+        *_STEP_RANGE,
+    )
 
 
 def _first_smooth(

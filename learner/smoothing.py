@@ -14,15 +14,19 @@ over the population):
 4. resamples the result to ``points`` points by arc length and checks it once more.
 
 The output is a fixed-size batch (B, points, m) plus a validity mask: every valid path is free.
+With the compiled kernels (:mod:`learner.accel`) the arithmetic around the transforms, the
+collision checks of arenas without polygons and the transposes run compiled, bit for bit the same.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
 from scipy import fft
 
+from learner import accel
 from learner.area import DistributionArea
 from learner.arena import Arena
 from learner.fitness import coords, resample_coords
@@ -60,7 +64,7 @@ def smooth_batch(paths: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     """
     if paths.shape[1] < 3:
         return paths.copy()
-    return np.ascontiguousarray(smooth_coords(coords(paths), length).transpose(1, 2, 0))
+    return _points_first(smooth_coords(coords(paths), length))
 
 
 def smooth_coords(c: np.ndarray, length: np.ndarray | float) -> np.ndarray:
@@ -68,6 +72,16 @@ def smooth_coords(c: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     m, b, k = c.shape
     if k < 3:
         return c.copy()
+    jit = accel.kernels()
+    if jit is not None:
+        # The same arithmetic compiled around the same transforms and np.exp.
+        c = np.ascontiguousarray(c, dtype=float)
+        lengths = np.array(np.broadcast_to(np.asarray(length, dtype=float), (b,)))  # (writable)
+        t_in = _interior_grid(k)
+        dev, exponent = jit.smooth_prepare(c, t_in, lengths)
+        coef = fft.dst(dev, type=1, axis=2)
+        coef *= np.exp(exponent, out=exponent)
+        return jit.smooth_finish(c, t_in, np.ascontiguousarray(fft.idst(coef, type=1, axis=2)))
     d = c[:, :, 1:] - c[:, :, :-1]  # (np.diff)
     seg = d[0] * d[0]
     for j in range(1, m):
@@ -85,6 +99,22 @@ def smooth_coords(c: np.ndarray, length: np.ndarray | float) -> np.ndarray:
     out = c.copy()
     out[:, :, 1:-1] = chord + fft.idst(coef, type=1, axis=2)
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _interior_grid(k: int) -> np.ndarray:
+    """``linspace(0, 1, k)[1:-1]``, contiguous and read-only (the chord's parameter)."""
+    t = np.ascontiguousarray(np.linspace(0.0, 1.0, k)[1:-1])
+    t.flags.writeable = False
+    return t
+
+
+def _points_first(c: np.ndarray) -> np.ndarray:
+    """Polylines (m, B, R) as a contiguous batch (B, R, m)."""
+    jit = accel.kernels()
+    if jit is not None:
+        return np.asarray(jit.points_first(np.ascontiguousarray(c, dtype=float)))
+    return np.ascontiguousarray(c.transpose(1, 2, 0))
 
 
 def shortcut_batch(
@@ -167,7 +197,7 @@ def smooth_paths(
     dense = resample_coords(c, dense_n, seg)
     if shortcut_rounds and rng is not None:
         short = shortcut_batch(
-            np.ascontiguousarray(dense.transpose(1, 2, 0)),
+            _points_first(dense),
             arena,
             rng,
             rounds=shortcut_rounds,
@@ -176,7 +206,7 @@ def smooth_paths(
             area=area,
         )
         dense = resample_coords(coords(short), dense_n)
-    result = dense.copy()
+    result = dense  # (copied before it is written to)
     n_paths = c.shape[1]
     pending = np.ones(n_paths, dtype=bool)
     if length > 0:
@@ -187,20 +217,25 @@ def smooth_paths(
                 break
             sub = dense if idx.size == n_paths else dense[:, idx]
             cand = smooth_coords(sub, ell[idx])
-            free = arena.paths_free_coords(cand)
-            result[:, idx[free]] = cand[:, free]
+            free = accel.paths_free_coords(arena, cand)
+            if idx.size == n_paths and free.all():
+                result = cand
+            else:
+                if result is dense:
+                    result = dense.copy()
+                result[:, idx[free]] = cand[:, free]
             pending[idx[free]] = False
             ell[idx] *= 0.5
     # Paths still pending keep their dense resampling; check it and the final resampling.
     out = resample_coords(result, points)
-    valid = arena.paths_free_coords(out)
+    valid = accel.paths_free_coords(arena, out)
     bad = np.flatnonzero(~valid)
     if bad.size:
         fallback = resample_coords(dense[:, bad], points)
-        ok = arena.paths_free_coords(fallback)
+        ok = accel.paths_free_coords(arena, fallback)
         out[:, bad[ok]] = fallback[:, ok]
         valid[bad[ok]] = True
-    return np.ascontiguousarray(out.transpose(1, 2, 0)), valid
+    return _points_first(out), valid
 
 
 def max_turn_deg(path: np.ndarray) -> float:
