@@ -242,8 +242,15 @@ def warm() -> float:
     started = time.perf_counter()
     grid = np.zeros((5, 4), dtype=np.bool_)
     grid[2, 1] = grid[1, 2] = grid[3, 2] = grid[2, 3] = True
-    distance_to(grid, 0.5)
+    distance = distance_to(grid, 0.5)
     fill_holes(grid)
+    c = np.zeros((2, 1, 3))
+    flat = np.zeros(grid.size, dtype=np.bool_)
+    shape = np.array(grid.shape)
+    strides = np.array([grid.shape[1], 1])
+    rasterise(c, np.diff(c, axis=2), np.zeros(1), np.zeros(2), 1.0, shape, strides, flat)
+    assert distance is not None
+    ring(grid, distance, (0, 0), grid.shape[1] + 1, 1.0, np.zeros(grid.size + 10))
     return time.perf_counter() - started
 
 

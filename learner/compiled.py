@@ -98,6 +98,10 @@ def warm() -> float:
     fit = ctx.demo_set.evaluate(paths)[0]
     sel, fit, _ = _refine(ctx, paths, fit, np.full(len(paths), params.refine_sigma))
     _turns_coords(coords(sel))
+    if _AVAILABLE:  # the distribution area's kernels (a separate module: area.py imports it)
+        from learner import area_kernels
+
+        area_kernels.warm()
     return time.perf_counter() - started
 
 

@@ -138,3 +138,14 @@ def test_learn_gives_the_same_result_with_and_without_the_area_kernels(mode, mon
     assert np.array_equal(compiled.final_population, plain.final_population)
     assert [h.mean_selected for h in compiled.history] == [h.mean_selected for h in plain.history]
     assert np.array_equal(compiled.final_area.mask, plain.final_area.mask)
+
+
+def test_each_area_kernel_compiles_once_for_warm_and_for_learning():
+    kernels.warm()
+    sine = builtin_demo("sine")
+    arena = Arena(sine.arena_bounds, [Circle(np.array([math.pi / 2, 0.9]), 0.3)])
+    for mode in ("improved", "paper"):
+        params = LearnerParameters(mode=mode, generations=3, population=12, selected=4)
+        learn(sine, arena=arena, params=params, seed=1)
+    for kernel in (kernels._distance_to, kernels._fill_holes, kernels._rasterise, kernels._ring):
+        assert len(kernel.signatures) == 1, kernel
