@@ -3,14 +3,18 @@
 The wire limit of a transaction is the time its bytes (request + reply) take at 115200 8N1:
 bytes × 10 / 115200 s (target: the link reaches ≥ 90 % of it). For reference the "port floor" is
 a bare write + exact-length read loop on the same ``epucksim://`` port with no link at all: what
-the URL handler itself allows; link/floor is the share the link keeps of that.
+the URL handler itself allows; link/floor is the share the link keeps of that. Each figure is the
+best of ``--repeat`` runs; the ratio's median over those runs is printed too (a shared machine's
+load mostly makes runs slower, so best-of is the closer estimate, the median the steadier one).
 Run: ``.venv/bin/python benchmarks/bench_link.py [--transactions N]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
+import statistics
 import time
 from collections.abc import Callable, Sequence
 
@@ -74,8 +78,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.transactions} transactions, best of {args.repeat}; {_load()}"
     )
     header = f"{'dialect':8} {'operation':18} {'tx/s':>7} {'wire tx/s':>9} {'ratio':>6}"
-    print(header + f" {'port floor':>10} {'link/floor':>10}")
-    worst = 1.0
+    print(header + f" {'median':>6} {'port floor':>10} {'link/floor':>10}")
+    worst = worst_median = 1.0
     for dialect in ("epuck1", "epuck2"):
         url = URL.format(dialect=dialect)
         for binary in (False, True):
@@ -87,7 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ]
                 if not binary:
                     cases += [
-                        ("set_speeds D", lambda link=link: link.set_speeds(0, 0)),
+                        ("set_speeds D", functools.partial(link.set_speeds, 0, 0)),
                         ("read_proximity N", link.read_proximity),
                     ]
                 for name, operation in cases:
@@ -95,18 +99,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     sample = records[-1]
                     runs = [measure(link, operation, args.transactions) for _ in range(args.repeat)]
                     rate, wire_rate = max(runs)
+                    median = statistics.median(r / w for r, w in runs)
                     floor = max(
                         port_floor(url, sample.tx, len(sample.rx), args.transactions)
                         for _ in range(args.repeat)
                     )
                     ratio = rate / wire_rate
                     worst = min(worst, ratio)
+                    worst_median = min(worst_median, median)
                     print(
                         f"{dialect:8} {name:18} {rate:7.0f} {wire_rate:9.0f} {ratio:6.1%}"
-                        f" {floor:10.0f} {rate / floor:10.1%}"
+                        f" {median:6.1%} {floor:10.0f} {rate / floor:10.1%}"
                     )
                 link.stop()
-    print(f"worst ratio {worst:.1%} (target >= 90%); {_load()}")
+    print(f"worst ratio {worst:.1%} (target >= 90%), of the medians {worst_median:.1%}; {_load()}")
     return 0
 
 

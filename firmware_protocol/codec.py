@@ -227,6 +227,10 @@ def _check_int(value: object, low: int, high: int, what: str) -> int:
     return value
 
 
+_BARE_COMMANDS = {letter: letter.encode("ascii") + ASCII_TERMINATOR for letter in ASCII_COMMANDS}
+"""Each ASCII command without arguments, encoded."""
+
+
 def encode_ascii(letter: str, *args: int) -> bytes:
     """Encode one ASCII command: ``letter[,arg…]`` and exactly one ``\\r`` terminator.
 
@@ -234,7 +238,21 @@ def encode_ascii(letter: str, *args: int) -> bytes:
     """
     if letter not in ASCII_COMMANDS:
         raise ValueError(f"unsupported ASCII command {letter!r}")
-    if all(type(arg) is int and INT32_MIN <= arg <= INT32_MAX for arg in args):  # the usual case
+    if not args:
+        return _BARE_COMMANDS[letter]
+    if len(args) == 2:  # D, P, L: the usual case, plain ints in range (one per control cycle)
+        left, right = args
+        if (
+            type(left) is int
+            and type(right) is int
+            and INT32_MIN <= left <= INT32_MAX
+            and INT32_MIN <= right <= INT32_MAX
+        ):
+            return f"{letter},{left},{right}\r".encode("ascii")
+    for arg in args:  # plain ints in range (a loop: cheaper than all())
+        if type(arg) is not int or not INT32_MIN <= arg <= INT32_MAX:
+            break
+    else:
         return (",".join((letter, *map(str, args)))).encode("ascii") + ASCII_TERMINATOR
     parts = [letter]
     for arg in args:
@@ -456,6 +474,11 @@ class LineFramer:
         """Bytes of the line not yet terminated."""
         return bytes(self._buffer)
 
+    @property
+    def has_partial(self) -> bool:
+        """True while a line is partly received (``pending`` is not empty), without a copy."""
+        return bool(self._buffer)
+
     def clear(self) -> bytes:
         """Forget the partial line (returned) and the pending ``\\r``."""
         self._after_cr = False
@@ -533,6 +556,19 @@ _LINE_PATTERNS = {
 """Well-formed one-line replies with ``n`` integers (the syntax :func:`_ints` accepts)."""
 
 
+_new_object = object.__new__
+_PAIR_REPLIES: dict[str, type[StepCounters] | type[Speeds]] = {"Q": StepCounters, "E": Speeds}
+_PAIR_LIMITS: dict[str | None, tuple[int, int]] = {
+    None: (INT32_MIN, INT32_MAX),
+    **{
+        name: (-(1 << (spec.ascii_counter_bits - 1)), (1 << (spec.ascii_counter_bits - 1)) - 1)
+        for name, spec in DIALECTS.items()
+    },
+}
+"""The range of the values of ``q,l,r`` and ``e,l,r`` per dialect (None: int32), as
+:func:`_fast_values` derives it; a dialect not listed goes to the generic parser."""
+
+
 def parse_line(command: str, line: bytes, *, dialect: str | None = None) -> Reply:
     """``parse_reply(command, [line], dialect=dialect)`` for a one-line reply, faster.
 
@@ -549,10 +585,30 @@ def parse_line(command: str, line: bytes, *, dialect: str | None = None) -> Repl
         if pattern is not None and type(line) is bytes:
             match = pattern.fullmatch(line)
             if match is not None:
+                pair = _PAIR_REPLIES.get(command)
+                limits = _PAIR_LIMITS.get(dialect) if pair is not None else None
+                if pair is not None and limits is not None:  # _fast_values, for q,l,r / e,l,r
+                    left, right = match.groups()
+                    low, high = limits
+                    left_value, right_value = int(left), int(right)
+                    if low <= left_value <= high and low <= right_value <= high:
+                        return _pair_reply(pair, left_value, right_value)
+                    return _parse_reply_generic(command, [line], dialect=dialect)
                 reply = _fast_values(command, [int(v) for v in match.groups()], dialect)
                 if reply is not None:
                     return reply
     return _parse_reply_generic(command, [line], dialect=dialect)
+
+
+def _pair_reply(cls: type[StepCounters] | type[Speeds], left: int, right: int) -> Reply:
+    """``cls(left, right)`` for StepCounters or Speeds, built as their frozen dataclass
+    ``__init__`` does (the fields stored past the frozen ``__setattr__``) but in one step: one
+    is made per control cycle."""
+    reply = _new_object(cls)
+    fields = reply.__dict__
+    fields["left"] = left
+    fields["right"] = right
+    return reply
 
 
 def _fast_values(command: str, values: list[int], dialect: str | None) -> Reply | None:

@@ -749,7 +749,7 @@ class EpuckLink:
     ) -> None:
         if self.on_transaction is not None:
             rtt_ms = (self._clock() - t0) * 1000.0
-            self.on_transaction(Transaction(t_ns, tx, rx, rtt_ms, attempt, ok, command))
+            self.on_transaction(_transaction(t_ns, tx, rx, rtt_ms, attempt, ok, command))
 
     # ------------------------------------------------------------------ the transaction loop
 
@@ -780,91 +780,143 @@ class EpuckLink:
             self._require_port()
             per_try = self.timeout if timeout is None else timeout
             adaptive = self.adaptive_deadline and timeout is None
+            t_first: float | None = None
+            estimator: RttEstimator | None = None
+            resumed = False  # the loop takes over a first try made by the shortcut below
+            failed: BaseException | None = None  # ... that ended with this port error
+            if timeout is None and not self._suspect:
+                # the loop's first try in the usual case, nothing suspect (so no marker, no
+                # CR, no "unsynced"): the same steps without the branches that cannot apply;
+                # any other outcome than a valid reply is handed over to the loop below
+                tx, label, reader = build()
+                kind = _BINARY_KIND if label[0] == "-" else label
+                early = heard = marked = False
+                t0 = t_first = self._clock()
+                t_ns = self._wall_ns()
+                free_try = True
+                deadline_s = per_try
+                estimator = self.stats.rtt.get(label)
+                if adaptive and estimator is not None:
+                    deadline_s = self._reply_deadline(estimator, len(tx), per_try)
+                    early = deadline_s < per_try
+                self.stats.reply_deadline_s = deadline_s
+                try:
+                    self._discard_stale()
+                    self._write(tx)
+                    outcome = reader(t0 + deadline_s)
+                    status = outcome.status
+                    if status is _Status.OK:
+                        if estimator is None:
+                            estimator = self.stats.rtt[label] = RttEstimator()
+                        rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
+                        estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
+                        if judge is not None:
+                            outcome = judge(outcome, t0, t_first, self._clock())
+                        ok = outcome.status is _Status.OK
+                        self._emit(label, tx, outcome.rx, t_ns, t0, 0, ok)
+                        if self._suspect:  # (else _account has nothing to clear)
+                            self._account(kind)
+                        if ok:
+                            self.stats.transactions += 1
+                            if kind != _BINARY_KIND:  # the firmware's parser is idle again
+                                self._binary_safe = True
+                            return outcome.reply
+                    else:
+                        self._emit(label, tx, outcome.rx, t_ns, t0, 0, False)
+                except (serial.SerialException, OSError) as err:
+                    failed = err
+                resumed = True
             problems: list[str] = []
             not_found = 0
-            t_first: float | None = None
             attempts = self.retries + 1
             attempt = 0  # tries that count against the retries
             number = 0  # every try, for the transaction records
-            estimator: RttEstimator | None = None
             unsynced = needs_marker = False  # (needs: this request's own, from earlier ones)
             failures = 0  # tries in a row whose reply was lost or garbled
             answered = 0  # tries whose reply came but was garbled or rejected: their own budget
             quick = True  # this try waits as long as round trips suggest (adaptive deadline)
             free = True  # ... and ending at that deadline does not count against the retries
             while attempt < attempts and answered < attempts:
-                if number:
-                    self.stats.retries += 1
-                tx, label, reader = build()
-                kind = _BINARY_KIND if label[0] == "-" else label
-                if number == 0:  # a late reply to an earlier request could pass for this one's
-                    unsynced = needs_marker = bool(self._suspect) and kind in self._suspect
-                early = False
-                t0 = self._clock()
-                t_first = t0 if t_first is None else t_first
-                t_ns = self._wall_ns()
-                heard = False  # bytes came during this try: the robot is talking
-                free_try = free
+                if not resumed:  # (else the shortcut's try: its outcome or port error is handled)
+                    if number:
+                        self.stats.retries += 1
+                    tx, label, reader = build()
+                    kind = _BINARY_KIND if label[0] == "-" else label
+                    if number == 0:  # a late reply to an earlier request could pass for its
+                        unsynced = needs_marker = bool(self._suspect) and kind in self._suspect
+                    early = False
+                    t0 = self._clock()
+                    t_first = t0 if t_first is None else t_first
+                    t_ns = self._wall_ns()
+                    heard = False  # bytes came during this try: the robot is talking
+                    free_try = free
                 try:
-                    marked = bool(self._suspect) and (unsynced or kind == _BINARY_KIND)
-                    deadline_s = per_try
-                    if quick:
-                        estimator = self.stats.rtt.get(label)
-                        if adaptive and estimator is not None:
-                            wire = len(tx) + (_MARKER_WIRE_BYTES if marked else 0)
-                            deadline_s = self._reply_deadline(estimator, wire, per_try)
-                            early = deadline_s < per_try
-                        if number == 0:
-                            self.stats.reply_deadline_s = deadline_s
-                    if marked:
-                        synced, heard = self._sync(t0 + deadline_s, tx)
-                        if synced is not _Synced.OK:
-                            problems.append("no marker reply")
-                            if synced is _Synced.LOST:
-                                self._suspect.add(kind)  # it went out behind the marker
-                                if early:
-                                    self.stats.early_timeouts += 1
-                                    attempt -= free_try
-                                failures += 1
-                                quick, free, mark = self._after_failure(failures, heard, kind)
-                                # cleared by a marker only
-                                unsynced = needs_marker if mark is None else unsynced or mark
-                                attempt += 1
-                            else:  # resynced instead, nothing sent: not a try of the retries
-                                quick = free = False
-                            number += 1
-                            continue
-                        unsynced = needs_marker = False
-                    elif failures % 3 and kind != _BINARY_KIND:  # (every third: resynced)
-                        # an ASCII retry: a bare CR ends any half-received line first (§5.2),
-                        # in the same write (no drains)
-                        self._discard_stale()
-                        self._write(b"\r" + tx)
-                        self.stats.resyncs += 1
-                        self._emit("resync", b"\r", b"", t_ns, t0, 0, True)
+                    if resumed:
+                        resumed = False
+                        if failed is not None:
+                            error, failed = failed, None
+                            raise error
                     else:
-                        self._discard_stale()
-                        self._write(tx)
-                    outcome = reader(t0 + deadline_s)
-                    status = outcome.status
-                    if status is _Status.OK and number == 0 and timeout is None and not marked:
-                        if estimator is None:
-                            estimator = self.stats.rtt[label] = RttEstimator()
-                        rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
-                        estimator.add(
-                            self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes
-                        )
-                    if status is _Status.OK and judge is not None:
-                        outcome = judge(outcome, t0, t_first, self._clock())
-                    ok = outcome.status is _Status.OK
-                    self._emit(label, tx, outcome.rx, t_ns, t0, number, ok)
-                    if status is _Status.OK:  # a reply of this kind came (judged or not)
-                        self._account(kind)
-                    if ok:
-                        self.stats.transactions += 1
-                        if kind != _BINARY_KIND:  # the firmware's parser is idle again
-                            self._binary_safe = True
-                        return outcome.reply
+                        marked = bool(self._suspect) and (unsynced or kind == _BINARY_KIND)
+                        deadline_s = per_try
+                        if quick:
+                            estimator = self.stats.rtt.get(label)
+                            if adaptive and estimator is not None:
+                                wire = len(tx) + (_MARKER_WIRE_BYTES if marked else 0)
+                                deadline_s = self._reply_deadline(estimator, wire, per_try)
+                                early = deadline_s < per_try
+                            if number == 0:
+                                self.stats.reply_deadline_s = deadline_s
+                        if marked:
+                            synced, heard = self._sync(t0 + deadline_s, tx)
+                            if synced is not _Synced.OK:
+                                problems.append("no marker reply")
+                                if synced is _Synced.LOST:
+                                    self._suspect.add(kind)  # it went out behind the marker
+                                    if early:
+                                        self.stats.early_timeouts += 1
+                                        attempt -= free_try
+                                    failures += 1
+                                    quick, free, mark = self._after_failure(failures, heard, kind)
+                                    # cleared by a marker only
+                                    unsynced = needs_marker if mark is None else unsynced or mark
+                                    attempt += 1
+                                else:  # resynced instead, nothing sent: not a try of the retries
+                                    quick = free = False
+                                number += 1
+                                continue
+                            unsynced = needs_marker = False
+                        elif failures % 3 and kind != _BINARY_KIND:  # (every third: resynced)
+                            # an ASCII retry: a bare CR ends any half-received line first (§5.2),
+                            # in the same write (no drains)
+                            self._discard_stale()
+                            self._write(b"\r" + tx)
+                            self.stats.resyncs += 1
+                            self._emit("resync", b"\r", b"", t_ns, t0, 0, True)
+                        else:
+                            self._discard_stale()
+                            self._write(tx)
+                        outcome = reader(t0 + deadline_s)
+                        status = outcome.status
+                        if status is _Status.OK and number == 0 and timeout is None and not marked:
+                            if estimator is None:
+                                estimator = self.stats.rtt[label] = RttEstimator()
+                            rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
+                            estimator.add(
+                                self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes
+                            )
+                        if status is _Status.OK and judge is not None:
+                            assert t_first is not None  # (set by this try at the latest)
+                            outcome = judge(outcome, t0, t_first, self._clock())
+                        ok = outcome.status is _Status.OK
+                        self._emit(label, tx, outcome.rx, t_ns, t0, number, ok)
+                        if status is _Status.OK:  # a reply of this kind came (judged or not)
+                            self._account(kind)
+                        if ok:
+                            self.stats.transactions += 1
+                            if kind != _BINARY_KIND:  # the firmware's parser is idle again
+                                self._binary_safe = True
+                            return outcome.reply
                     problems.append(outcome.detail or outcome.status.value)
                     quick = free = False
                     if status is _Status.TIMEOUT or status is _Status.GARBAGE:
@@ -1035,6 +1087,7 @@ class EpuckLink:
         min_len = _MIN_REPLY_LEN.get(command, 3)
         fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
         fast = n_lines == 1
+        whole = fast and letter != b"z"  # (a z line may be "Command not found": the loop's)
         lines = self._lines
         framer = self._framer
 
@@ -1042,6 +1095,38 @@ class EpuckLink:
             rx = bytearray()
             got: list[bytes] = []
             last_look = False
+            if whole and not lines and self._clock() < deadline:
+                # the loop's first read, for the usual case taken apart here: the reply comes
+                # whole in one chunk, the line of the expected letter and nothing else
+                chunk = self._read_chunk(
+                    _bytes_still_due(framer.pending, False, letter, fields, min_len)
+                    if framer.has_partial
+                    else min_len
+                )
+                end = len(chunk) - 2
+                if (
+                    0 < end < codec.MAX_LINE
+                    and chunk[:1] == letter
+                    and chunk.find(b"\r") == end
+                    and chunk.find(b"\n") == end + 1
+                    and not framer.has_partial
+                ):  # one whole line (as _feed_framer's shortcut)
+                    framer.clear()
+                    line = chunk[:end]
+                    if line[1:2] in (b"", b",") and not (
+                        len(line) >= _BANNER_MIN_LEN and codec.is_banner_line(line)
+                    ):
+                        try:
+                            reply = _parse_line(command, line, dialect)
+                        except ProtocolError as err:
+                            return _Outcome(_Status.GARBAGE, chunk, detail=_short(err))
+                        if isinstance(reply, CommandNotFound):
+                            return _Outcome(_Status.NOT_FOUND, chunk, reply)
+                        return _Outcome(_Status.OK, chunk, reply)
+                    lines.append(line)  # the loop below takes it from here
+                else:
+                    lines.extend(_feed_framer(framer, chunk))
+                rx += chunk
             while True:
                 while lines:
                     line = lines.popleft()
@@ -1134,6 +1219,8 @@ class EpuckLink:
         limit = self.spec.speed_limit
         if self.max_speed is not None:
             limit = min(limit, abs(int(self.max_speed)))
+        if type(left) is int and type(right) is int and -limit <= left <= limit >= right >= -limit:
+            return (left, right)  # what the rounding and clamping below give for these
         return (
             int(max(-limit, min(limit, round(left)))),
             int(max(-limit, min(limit, round(right)))),
@@ -1379,33 +1466,33 @@ class EpuckLink:
         d_left = (sample.left - prev.left + half) % full - half  # wrap_delta, inlined
         d_right = (sample.right - prev.right + half) % full - half
         # as _consistent(prev, sample), on the deltas computed once
-        allowed = self._max_steps(prev.t_from, sample.t_to)
+        cached = self._max_rate
+        if cached is not None and cached[0] is self._spec:  # _max_steps, inlined
+            allowed = cached[1] * max(0.0, sample.t_to - prev.t_from) + _STEP_SLACK
+        else:
+            allowed = self._max_steps(prev.t_from, sample.t_to)
         if allowed >= half:  # a wrap cannot be told apart: only "did not move"
             allowed = _STEP_SLACK
         if abs(d_left) > allowed or abs(d_right) > allowed:
             return False
         settled = self._speed_timeline[-1]
-        if settled[1] <= prev.t_from and not _is_choice(settled[2]):  # as _motion_bounds' fast
-            # path, without building lists
-            if settled[2] is None:
+        speeds = settled[2]
+        if settled[1] <= prev.t_from and (speeds is None or not isinstance(speeds[0], tuple)):
+            # as _motion_bounds' fast path (one settled pair, not a choice), without lists
+            if speeds is None:
                 return True
-            speeds = cast("tuple[int, int]", settled[2])
             edges = (prev.t_to - prev.t_from) + (sample.t_to - sample.t_from)
             core = sample.t_from - prev.t_to
             rates = self._rates
-            for delta, speed in ((d_left, speeds[0]), (d_right, speeds[1])):
-                rate = rates.get(speed)
-                if rate is None:
-                    rate = self._rate(speed)
-                # _within(delta, *_settled_bounds(rate, core, edges)), inlined
-                low = rate * core + min(rate, 0.0) * edges
-                high = rate * core + max(rate, 0.0) * edges
-                margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
-                if not low - margin <= delta <= high + margin:
-                    return False
-                if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):  # see _within
-                    return False
-            return True
+            left_rate = rates.get(speeds[0])
+            if left_rate is None:
+                left_rate = self._rate(speeds[0])
+            right_rate = rates.get(speeds[1])
+            if right_rate is None:
+                right_rate = self._rate(speeds[1])
+            return _fits_settled(d_left, left_rate, core, edges) and _fits_settled(
+                d_right, right_rate, core, edges
+            )
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
             return True
@@ -1447,20 +1534,23 @@ class EpuckLink:
                 ref_r = prev.right if prev is not None else (ur.last_raw or 0)
                 raw_left = ref_l + wrap_delta(ref_l, raw_left, 16)
                 raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
-        left, right = _to_width(raw_left, bits), _to_width(raw_right, bits)
+        half = 1 << (bits - 1)  # _to_width, for counters not already in range
+        left = raw_left if -half <= raw_left < half else _to_width(raw_left, bits)
+        right = raw_right if -half <= raw_right < half else _to_width(raw_right, bits)
         sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
         if (
             prev is not None
             and not (self._fresh or self._rebase_pending or self._reset_pending)
             and self._plausible(prev, sample)
         ):  # the common case: the counters moved as commanded
-            ul.update(left)
-            ur.update(right)
+            reading = _reading(
+                ul.update(left), ur.update(right), raw_left, raw_right, self._wall_ns()
+            )
             self._candidate = None
             self._last_good = sample
-            reading = OdometerReading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
             self._last_reading = reading
-            return _Outcome(_Status.OK, outcome.rx, reading)
+            outcome.reply = reading  # (an outcome of this try's reader: ours to reuse)
+            return outcome
         if self._fresh:
             ul.reset(left)
             ur.reset(right)
@@ -1516,7 +1606,7 @@ class EpuckLink:
         self._reset_pending = False
         self._candidate = None
         self._last_good = sample
-        reading = OdometerReading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
+        reading = _reading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
         self._last_reading = reading
         return _Outcome(_Status.OK, outcome.rx, reading)
 
@@ -1531,10 +1621,58 @@ class EpuckLink:
         ur.update(sample.right)
 
 
+_new_object = object.__new__
+
+
+def _reading(left: int, right: int, raw_left: int, raw_right: int, t_ns: int) -> OdometerReading:
+    """``OdometerReading(left, right, raw_left, raw_right, t_ns)``, built as its frozen
+    dataclass ``__init__`` does (the fields stored past the frozen ``__setattr__``), without a
+    call of ``object.__setattr__`` per field: one is made per reading."""
+    reading = _new_object(OdometerReading)
+    fields = reading.__dict__
+    fields["left"] = left
+    fields["right"] = right
+    fields["raw_left"] = raw_left
+    fields["raw_right"] = raw_right
+    fields["t_ns"] = t_ns
+    return reading
+
+
+def _transaction(
+    t_ns: int, tx: bytes, rx: bytes, rtt_ms: float, retries: int, ok: bool, command: str
+) -> Transaction:
+    """``Transaction(t_ns, tx, rx, rtt_ms, retries, ok, command)``, built as :func:`_reading`
+    builds a reading: one is made per try while ``on_transaction`` is set."""
+    record = _new_object(Transaction)
+    fields = record.__dict__
+    fields["t_ns"] = t_ns
+    fields["tx"] = tx
+    fields["rx"] = rx
+    fields["rtt_ms"] = rtt_ms
+    fields["retries"] = retries
+    fields["ok"] = ok
+    fields["command"] = command
+    return record
+
+
 def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, float]:
     """Range of steps at a constant ``rate`` between two samples: ``core`` seconds surely in
     between, ``edges`` seconds inside the two sample windows (may or may not count)."""
     return rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges
+
+
+def _fits_settled(delta: int, rate: float, core: float, edges: float) -> bool:
+    """``_within(delta, *_settled_bounds(rate, core, edges))``, inlined (runs on every reading)."""
+    if rate >= 0.0:
+        low = rate * core
+        high = low + rate * edges
+    else:
+        high = rate * core
+        low = high + rate * edges
+    margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
+    if not low - margin <= delta <= high + margin:
+        return False
+    return not ((delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0))
 
 
 def _is_choice(speeds: _TimelineSpeeds) -> bool:
@@ -1555,6 +1693,8 @@ def _either(old: _TimelineSpeeds, new: tuple[int, int]) -> _TimelineSpeeds:
     ``old`` is)."""
     if old is None:
         return None
+    if not isinstance(old[0], tuple):  # one pair (what the dict below gives, more cheaply)
+        return old if old == new else (old, new)
     pairs = tuple(dict.fromkeys((*_candidates(old), new)))
     return pairs[0] if len(pairs) == 1 else pairs
 

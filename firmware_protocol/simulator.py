@@ -737,6 +737,30 @@ class SimulatedEpuck:
         nxt = self._next_output_time()
         return (None if math.isinf(nxt) else nxt), False
 
+    def wake_time(self, count: int, lead: float = 0.0) -> tuple[float | None, bool]:
+        """When an adapter blocked on a read of ``count`` more reply bytes should look again.
+
+        ``(t, True)``: reply bytes are queued; ``t`` is when the ``count``-th of them (or the
+        last one, if fewer are queued) reaches the host, as :meth:`wait_target`. ``(t, False)``:
+        nothing is queued; ``t`` is ``lead`` seconds before the earliest time ``count`` bytes can
+        be readable, i.e. the earliest time the firmware could start writing (see
+        :meth:`wait_target`) plus the wire time of ``count`` bytes and the link latency (its
+        output goes out one byte time after another, never faster), but not before the firmware
+        could start writing, and not after a scheduled event (a link loss, a reset). The
+        firmware's steps up to then are run with their own times on waking, so nothing is lost;
+        ``lead`` leaves time to run them before the awaited bytes are due. ``(None, False)``:
+        nothing is pending at all.
+        """
+        self._advance()
+        if self._downlink:
+            return self._downlink.due(count), True
+        t = self._scheduled[0][0] if self._scheduled else math.inf
+        t_write = self._next_write_time()
+        if not math.isinf(t_write):
+            ready = t_write + max(count, 1) * self._byte_time + self._latency
+            t = min(t, max(t_write, ready - lead))
+        return (None if math.isinf(t) else t), False
+
     @property
     def bytes_in_flight(self) -> int:
         """Reply bytes queued for the host, readable now or not yet."""
@@ -868,10 +892,15 @@ class SimulatedEpuck:
     def _next_output_time(self) -> float:
         """Earliest time a reply byte may be written (a lower bound; see :meth:`wait_target`)."""
         t = self._scheduled[0][0] if self._scheduled else math.inf
+        return min(t, self._next_write_time())
+
+    def _next_write_time(self) -> float:
+        """Earliest time the firmware may write because of a received byte (scheduled events
+        aside): when the first pending byte on which it may write is consumed; inf if none."""
         for arrival, byte in itertools.chain(self._rx.pending(), self._uplink):
             if _CAN_EMIT[byte]:  # the first such byte is consumed before any later one
-                return min(t, max(self._fw_time, arrival))
-        return t
+                return max(self._fw_time, arrival)
+        return math.inf
 
     def _run_until(self, now: float) -> None:
         while True:

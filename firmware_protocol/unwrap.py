@@ -23,9 +23,17 @@ class CounterUnwrapper:
     def __init__(self, bits: int = 16) -> None:
         if bits < 2:
             raise ValueError(f"counter width must be at least 2 bits, got {bits}")
-        self.bits = bits
+        self._bits = bits
+        self._full = 1 << bits
+        self._half = self._full >> 1
+        self._low = -self._half
         self._last_raw: int | None = None
         self._value = 0
+
+    @property
+    def bits(self) -> int:
+        """Width of the wrapping counter in bits (fixed at construction)."""
+        return self._bits
 
     @property
     def value(self) -> int:
@@ -40,9 +48,8 @@ class CounterUnwrapper:
     def _check(self, raw: int) -> int:
         if isinstance(raw, bool) or not isinstance(raw, int):
             raise ValueError(f"counter reading must be an int, got {raw!r}")
-        low, high = -(1 << (self.bits - 1)), (1 << self.bits) - 1
-        if not low <= raw <= high:
-            raise ValueError(f"counter reading {raw} outside a {self.bits}-bit range")
+        if not self._low <= raw < self._full:
+            raise ValueError(f"counter reading {raw} outside a {self._bits}-bit range")
         return raw
 
     def delta(self, raw: int) -> int:
@@ -50,15 +57,22 @@ class CounterUnwrapper:
         raw = self._check(raw)
         if self._last_raw is None:
             return 0
-        return wrap_delta(self._last_raw, raw, self.bits)
+        return wrap_delta(self._last_raw, raw, self._bits)
 
     def update(self, raw: int) -> int:
         """Feed one raw reading; return the unwrapped value."""
+        last = self._last_raw
+        if type(raw) is int and last is not None and self._low <= raw < self._full:
+            # the common case, checked and computed inline (a reading per control cycle)
+            half = self._half
+            self._value += (raw - last + half) % self._full - half
+            self._last_raw = raw
+            return self._value
         raw = self._check(raw)
-        if self._last_raw is None:
+        if last is None:
             self._value = self._signed(raw)
         else:
-            self._value += wrap_delta(self._last_raw, raw, self.bits)
+            self._value += wrap_delta(last, raw, self._bits)
         self._last_raw = raw
         return self._value
 
@@ -73,5 +87,4 @@ class CounterUnwrapper:
         self._value = self._signed(value) if unwrapped is None else unwrapped
 
     def _signed(self, raw: int) -> int:
-        full = 1 << self.bits
-        return raw - full if raw >= full >> 1 else raw
+        return raw - self._full if raw >= self._half else raw

@@ -43,6 +43,12 @@ _CONTENTION_EVERY = 16
 """Look at the machine's run queue (``/proc/loadavg``) every this many precise waits."""
 _SPIN_MAX_S = 1.3e-3
 """Never spin longer than this per wait (bounds CPU and GIL use)."""
+_PROCESS_LEAD_S = 150e-6
+"""While no reply byte is queued, wake (precisely) this long before the awaited bytes can be due
+at the earliest (:meth:`SimulatedEpuck.wake_time`), not when the firmware may start writing:
+the reply is then queued (the firmware's steps run with their true times, which takes some
+Python) and a short spin for its bytes follows. A sleep until the firmware may write, as before,
+often woke after the whole of a short reply was due (a late wake-up on a VM)."""
 _FINE_SLACK_NS = 1000
 """Linux timer slack (ns) of the calling thread during a precise wait's sleep (default 50 µs)."""
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
@@ -214,7 +220,9 @@ class Serial(SerialBase):
 
         Like an OS serial buffer: returns as soon as ``size`` bytes have arrived, with everything
         that has arrived by then in one call. The wait for queued reply bytes ends when the awaited
-        byte is due (sleep to just before, then spin), not a scheduler tick later. Raises
+        byte is due (sleep to just before, then spin), not a scheduler tick later; while none is
+        queued, the wait ends a little before the awaited bytes can be due at the earliest (the
+        firmware's reply is then queued, with the times it has on the wire). Raises
         SerialException while the simulated link is down (nothing is readable then: a link loss
         drops the bytes in flight).
         """
@@ -229,7 +237,7 @@ class Serial(SerialBase):
                 raise self._gone()
             if len(data) >= size or timeout == 0:
                 return data
-            wake, due = sim.wait_target(size - len(data))
+            wake, _ = sim.wake_time(size - len(data), _PROCESS_LEAD_S)
         deadline = None if timeout is None else time.monotonic() + timeout
         buffer = bytearray(data)
         while True:
@@ -239,13 +247,14 @@ class Serial(SerialBase):
             if deadline is not None and now >= deadline:
                 break
             until = now + _IDLE_POLL_S if wake is None else wake
+            # a precise wait for a due byte, and also, a lead before the awaited bytes can be
+            # due, for the firmware's reply (the firmware writes by then, or it is not for this
+            # read): a sleep that wakes late there would make the reply late too
+            precise = wake is not None
             if deadline is not None and until > deadline:
-                until, due = deadline, False
+                until, precise = deadline, False
             if until > now:
-                if due or wake is None or until < wake:
-                    self._wait_until(until, precise=due)
-                else:  # the firmware may write then: a fine-slack sleep, no spin
-                    _FINE_SLEEP.sleep(until - now)
+                self._wait_until(until, precise=precise)
             with lock:
                 data = sim.read(size - len(buffer))
                 if not data and not sim.connected:
@@ -255,7 +264,7 @@ class Serial(SerialBase):
                 buffer += data
                 if len(buffer) >= size:
                     break
-                wake, due = sim.wait_target(size - len(buffer))
+                wake, _ = sim.wake_time(size - len(buffer), _PROCESS_LEAD_S)
         return bytes(buffer)
 
     def _wait_until(self, until: float, *, precise: bool) -> None:
