@@ -1,4 +1,5 @@
-"""Whether the learner's compiled kernels (:mod:`learner.compiled`, numba) are used.
+"""Whether the learner's compiled kernels (:mod:`learner.compiled` and
+:mod:`learner.area_kernels`, numba) are used: :func:`kernels` is the one switch for both.
 
 They are imported on first use, not with the learner (numba takes ~0.5 s to import), and
 ``EPUCK_HIL_NO_JIT=1`` turns them off: the learner then runs its numpy code, which computes the

@@ -29,6 +29,7 @@ from types import ModuleType
 import numpy as np
 from scipy import ndimage
 
+from learner import accel
 from learner.arena import Arena
 
 __all__ = ["DistributionArea", "Grid"]
@@ -37,9 +38,14 @@ MAX_CELLS = 4_000_000
 """Grids with more cells are coarsened (the cell grows) to keep memory and time bounded."""
 
 
-@functools.cache
 def _kernels() -> ModuleType | None:
-    """:mod:`learner.area_kernels` if numba is usable (imported on first use), else None."""
+    """:mod:`learner.area_kernels` (imported on first use) when the learner's compiled kernels
+    are used at all (:func:`learner.accel.kernels`, the one switch), else None."""
+    return _area_kernels() if accel.kernels() is not None else None
+
+
+@functools.cache
+def _area_kernels() -> ModuleType | None:
     try:
         from learner import area_kernels
     except ImportError:  # pragma: no cover - numba missing or broken on this interpreter
