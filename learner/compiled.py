@@ -614,6 +614,25 @@ def _pairwise_sum_deep(a, lo, n):  # type: ignore[no-untyped-def]
 
 
 @_njit
+def _segment_lengths(c, b, out):  # type: ignore[no-untyped-def]
+    """The segment lengths of polyline b of c (m, B, R) into ``out[: R − 1]``: the squares summed
+    coordinate by coordinate, then the root (numpy's order for these few terms)."""
+    m = c.shape[0]
+    r = c.shape[2]
+    src = c[0, b]
+    for i in range(r - 1):
+        d = src[i + 1] - src[i]
+        out[i] = d * d
+    for k in range(1, m):
+        src = c[k, b]
+        for i in range(r - 1):
+            d = src[i + 1] - src[i]
+            out[i] += d * d
+    for i in range(r - 1):
+        out[i] = math.sqrt(out[i])
+
+
+@_njit
 def _resample_row(c, b, seg, has_seg, t, scratch, out, ob):  # type: ignore[no-untyped-def]
     """:func:`learner.fitness.resample_coords` of polyline b of c (m, B, R) into ``out[:, ob]``
     (m, ·, n), operation for operation (``scratch``: :func:`_resample_scratch`). Loop by loop
@@ -623,17 +642,7 @@ def _resample_row(c, b, seg, has_seg, t, scratch, out, ob):  # type: ignore[no-u
     n = t.shape[0]
     cum, last_v, w_v = scratch
     if not has_seg:  # the segment lengths, into w_v for now
-        src = c[0, b]
-        for i in range(r - 1):
-            d = src[i + 1] - src[i]
-            w_v[i] = d * d
-        for k in range(1, m):
-            src = c[k, b]
-            for i in range(r - 1):
-                d = src[i + 1] - src[i]
-                w_v[i] += d * d
-        for i in range(r - 1):
-            w_v[i] = math.sqrt(w_v[i])
+        _segment_lengths(c, b, w_v)
     cum[0] = 0.0
     acc = 0.0
     if has_seg:
@@ -748,17 +757,7 @@ def _turn_row(c, b, lengths, lb, q):  # type: ignore[no-untyped-def]
     m = c.shape[0]
     r = c.shape[2]
     ln = lengths[lb]
-    src = c[0, b]
-    for i in range(r - 1):
-        d = src[i + 1] - src[i]
-        ln[i] = d * d
-    for k in range(1, m):
-        src = c[k, b]
-        for i in range(r - 1):
-            d = src[i + 1] - src[i]
-            ln[i] += d * d
-    for i in range(r - 1):
-        ln[i] = math.sqrt(ln[i])
+    _segment_lengths(c, b, ln)
     src = c[0, b]
     for i in range(r - 2):  # the dot products of consecutive segments
         q[i] = (src[i + 1] - src[i]) * (src[i + 2] - src[i + 1])
@@ -810,18 +809,10 @@ def turn_cosines(c):  # type: ignore[no-untyped-def]
     n = np.empty(r - 1)
     cos = np.empty(r - 2)
     for b in range(b_n):
-        src = c[0, b]
+        _segment_lengths(c, b, n)
         for i in range(r - 1):
-            d = src[i + 1] - src[i]
-            n[i] = d * d
-        for k in range(1, m):
-            src = c[k, b]
-            for i in range(r - 1):
-                d = src[i + 1] - src[i]
-                n[i] += d * d
-        for i in range(r - 1):
-            v = math.sqrt(n[i])
-            n[i] = v if v > 0 else 1.0  # (the divisor of the unit vectors)
+            if not n[i] > 0:  # (the divisor of the unit vectors; NaN too, as before)
+                n[i] = 1.0
         for k in range(m):
             src = c[k, b]
             for i in range(r - 2):
@@ -1131,17 +1122,7 @@ def smooth_prepare(c, t, lengths):  # type: ignore[no-untyped-def]
     expo = np.empty((b_n, n))
     scratch = np.empty(k_n - 1)
     for b in range(b_n):
-        src = c[0, b]
-        for i in range(k_n - 1):
-            d = src[i + 1] - src[i]
-            scratch[i] = d * d
-        for k in range(1, m):
-            src = c[k, b]
-            for i in range(k_n - 1):
-                d = src[i + 1] - src[i]
-                scratch[i] += d * d
-        for i in range(k_n - 1):
-            scratch[i] = math.sqrt(scratch[i])
+        _segment_lengths(c, b, scratch)
         total = _pairwise_sum(scratch, 0, k_n - 1)
         safe = total if total > 0 else 1.0
         lp = lengths[b] * np.pi
