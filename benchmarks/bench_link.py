@@ -3,9 +3,11 @@
 The wire limit of a transaction is the time its bytes (request + reply) take at 115200 8N1:
 bytes × 10 / 115200 s (target: the link reaches ≥ 90 % of it). For reference the "port floor" is
 a bare write + exact-length read loop on the same ``epucksim://`` port with no link at all: what
-the URL handler itself allows; link/floor is the share the link keeps of that. Each figure is the
-best of ``--repeat`` runs; the ratio's median over those runs is printed too (a shared machine's
-load mostly makes runs slower, so best-of is the closer estimate, the median the steadier one).
+the URL handler itself allows (floor/wire: where the machine's load holds that below 90 %, no
+link can meet the target); link/floor is the share the link keeps of it, the two measured
+alternately so that both see the same load. Each figure is the best of ``--repeat`` runs; the
+ratio's median over those runs is printed too (a shared machine's load mostly makes runs slower,
+so best-of is the closer estimate, the median the steadier one).
 Run: ``.venv/bin/python benchmarks/bench_link.py [--transactions N]``.
 """
 
@@ -78,8 +80,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.transactions} transactions, best of {args.repeat}; {_load()}"
     )
     header = f"{'dialect':8} {'operation':18} {'tx/s':>7} {'wire tx/s':>9} {'ratio':>6}"
-    print(header + f" {'median':>6} {'port floor':>10} {'link/floor':>10}")
-    worst = worst_median = 1.0
+    print(header + f" {'median':>6} {'port floor':>10} {'floor/wire':>10} {'link/floor':>10}")
+    worst = worst_median = worst_floor = 1.0
     for dialect in ("epuck1", "epuck2"):
         url = URL.format(dialect=dialect)
         for binary in (False, True):
@@ -97,22 +99,28 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for name, operation in cases:
                     operation()  # warm up, and one exchange to size the floor loop
                     sample = records[-1]
-                    runs = [measure(link, operation, args.transactions) for _ in range(args.repeat)]
+                    runs, floors = [], []
+                    for _ in range(args.repeat):  # alternated: both see the same load
+                        runs.append(measure(link, operation, args.transactions))
+                        floors.append(port_floor(url, sample.tx, len(sample.rx), args.transactions))
                     rate, wire_rate = max(runs)
                     median = statistics.median(r / w for r, w in runs)
-                    floor = max(
-                        port_floor(url, sample.tx, len(sample.rx), args.transactions)
-                        for _ in range(args.repeat)
-                    )
+                    floor = max(floors)
                     ratio = rate / wire_rate
                     worst = min(worst, ratio)
                     worst_median = min(worst_median, median)
+                    worst_floor = min(worst_floor, floor / wire_rate)
                     print(
                         f"{dialect:8} {name:18} {rate:7.0f} {wire_rate:9.0f} {ratio:6.1%}"
-                        f" {median:6.1%} {floor:10.0f} {rate / floor:10.1%}"
+                        f" {median:6.1%} {floor:10.0f} {floor / wire_rate:10.1%}"
+                        f" {rate / floor:10.1%}"
                     )
                 link.stop()
     print(f"worst ratio {worst:.1%} (target >= 90%), of the medians {worst_median:.1%}; {_load()}")
+    print(
+        f"the bare port loop alone reached {worst_floor:.1%} of the wire limit at worst: below 90 %"
+        " no link can meet the target on this machine at this load"
+    )
     return 0
 
 

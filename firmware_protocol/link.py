@@ -794,15 +794,17 @@ class EpuckLink:
                 t0 = t_first = self._clock()
                 t_ns = self._wall_ns()
                 free_try = True
-                deadline_s = per_try
-                estimator = self.stats.rtt.get(label)
-                if adaptive and estimator is not None:
-                    deadline_s = self._reply_deadline(estimator, len(tx), per_try)
-                    early = deadline_s < per_try
-                self.stats.reply_deadline_s = deadline_s
                 try:
                     self._discard_stale()
                     self._write(tx)
+                    # the deadline (relative to t0) is worked out while the bytes are on the
+                    # wire, not before they go out
+                    deadline_s = per_try
+                    estimator = self.stats.rtt.get(label)
+                    if adaptive and estimator is not None:
+                        deadline_s = self._reply_deadline(estimator, len(tx), per_try)
+                        early = deadline_s < per_try
+                    self.stats.reply_deadline_s = deadline_s
                     outcome = reader(t0 + deadline_s)
                     status = outcome.status
                     if status is _Status.OK:

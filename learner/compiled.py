@@ -329,6 +329,7 @@ def run_block(  # type: ignore[no-untyped-def]
     keep_second,
     pair_mode,
     std_rule,
+    sigma_nearest,
     use_bias,
     bias_paths,
     bias_sigma,
@@ -343,6 +344,10 @@ def run_block(  # type: ignore[no-untyped-def]
     needed,
 ):
     """Run up to ``z.shape[0]`` steps of every live planner on one block of draws, in place.
+
+    ``sig2`` holds Σ² per tree (initially the squared root–root distance); ``sigma_nearest``
+    lowers it to each new node's squared distance to the other root when smaller
+    (``sigma_distance="nearest"``), else it is never updated (``"root"``).
 
     ``counters`` (int64, 4): steps, extensions, mutations, planners done. Returns 0 if a step
     remains to be run on a new block, 1 if no planner is live, 2 if ``needed`` planners are done.
@@ -428,12 +433,13 @@ def run_block(  # type: ignore[no-untyped-def]
                 counters[1] += 1
                 if outside:
                     counters[2] += 1
-                d2o = 0.0
-                for k in range(m):
-                    dq = q_new[k] - roots[o, k]
-                    d2o += dq * dq
-                if d2o < sig2[t]:
-                    sig2[t] = d2o
+                if sigma_nearest:  # else Σ stays the root–root distance ("root")
+                    d2o = 0.0
+                    for k in range(m):
+                        dq = q_new[k] - roots[o, k]
+                        d2o += dq * dq
+                    if d2o < sig2[t]:
+                        sig2[t] = d2o
                 if use_bias:
                     g = _nearest_on_polyline(bias_paths, guide_n, spacing, q_new, progress[t])
                     if side == 0:

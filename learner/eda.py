@@ -183,6 +183,7 @@ def generate_population(
         impedance_scale=impedance_scale,
         mutation_probability=p.mutation_probability,
         sigma_rule=p.sigma_rule,
+        sigma_distance=p.sigma_distance,
         extend_from=p.extend_from,
         max_iterations=p.max_iterations,
         clearance=ctx.clearance,

@@ -36,6 +36,10 @@ class LearnerParameters:
     - ``weights`` = None: the diagonal of W in eq. 1 (None = identity).
     - ``sigma_rule`` = ``"std"``: Σ of Rand_Config is the standard deviation; ``"variance"``: Σ is
       the variance (std = √Σ).
+    - ``sigma_distance`` = ``"nearest"``: which distance "distance(Γa, root(Γb))" of Rand_Config
+      is: ``"nearest"`` (default), the smallest distance of any node of Γa to root(Γb), so Σ
+      shrinks as the tree approaches it; ``"root"``, the distance from root(Γa) to root(Γb), the
+      start–goal distance, constant per planner. ``sigma_rule`` applies to either.
     - ``extend_from`` = ``"sample"``: Extend grows the node of Γa nearest to q_rand (standard RRT);
       ``"other-tree"``: the node of Γa nearest to Γb (the paper's literal reading).
     - ``grid`` = 0.025 units: cell of the distribution-area raster.
@@ -97,6 +101,7 @@ class LearnerParameters:
     resample_points: int = 100
     weights: tuple[float, ...] | None = None
     sigma_rule: str = "std"
+    sigma_distance: str = "nearest"
     extend_from: str = "sample"
     grid: float = 0.025
     dilation: float = 0.1
@@ -177,6 +182,7 @@ def _validate(p: LearnerParameters) -> None:
     choices = {
         "mode": MODES,
         "sigma_rule": ("std", "variance"),
+        "sigma_distance": ("nearest", "root"),
         "extend_from": ("sample", "other-tree"),
         "envelope": ("filled", "tube"),
     }

@@ -9,13 +9,15 @@ Each of the ``count`` planners owns two trees, Γ₀ rooted at the start and Γ�
 first. One lockstep iteration advances every unfinished planner by one iteration of Fig. 2:
 
 Rand_Config (Fig. 3)
-    q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root (the
-    smallest distance of any node of Γa to it). ``sigma_rule="std"`` (default) uses Σ as the
-    standard deviation, ``"variance"`` as the variance (std √Σ). With ``bias > 0`` (improved mode)
-    q_rand is instead, with probability ``bias``, a point of a selected path (``bias_paths``, (M, R,
-    m), equally spaced) plus N(0, bias_sigma²), taken just ahead of the growing tree: each tree
-    tracks how far along the best selected path it has come (the path index nearest to its nodes)
-    and samples within ``bias_window`` points beyond that.
+    q_rand ~ N(root(Γb), Σ²I) with Σ the distance from the growing tree Γa to the other root:
+    with ``sigma_distance="nearest"`` (default) the smallest distance of any node of Γa to it (Σ
+    shrinks as Γa approaches root(Γb)), with ``"root"`` the distance from root(Γa) to root(Γb)
+    (the start–goal distance, constant per planner). ``sigma_rule="std"`` (default) uses Σ as the
+    standard deviation, ``"variance"`` as the variance (std √Σ), whichever the distance. With
+    ``bias > 0`` (improved mode) q_rand is instead, with probability ``bias``, a point of a
+    selected path (``bias_paths``, (M, R, m), equally spaced) plus N(0, bias_sigma²), taken just
+    ahead of the growing tree: each tree tracks how far along the best selected path it has come
+    (the path index nearest to its nodes) and samples within ``bias_window`` points beyond that.
 Extend (Fig. 4)
     q_tentative = q_near + step·(q_rand − q_near)/‖q_rand − q_near‖ (or q_rand itself if closer),
     where q_near is the node of Γa nearest to q_rand (``extend_from="sample"``, standard RRT) or the
@@ -220,6 +222,7 @@ def plan_paths(
     impedance_scale: float = 1.0,
     mutation_probability: float = 0.5,
     sigma_rule: str = "std",
+    sigma_distance: str = "nearest",
     extend_from: str = "sample",
     max_iterations: int = 4000,
     clearance: float = 0.0,
@@ -252,6 +255,7 @@ def plan_paths(
         impedance_scale=impedance_scale,
         mutation_probability=mutation_probability,
         sigma_rule=sigma_rule,
+        sigma_distance=sigma_distance,
         extend_from=extend_from,
         max_iterations=max_iterations,
         clearance=clearance,
@@ -279,6 +283,7 @@ def plan_batch(
     impedance_scale: float = 1.0,
     mutation_probability: float = 0.5,
     sigma_rule: str = "std",
+    sigma_distance: str = "nearest",
     extend_from: str = "sample",
     max_iterations: int = 4000,
     clearance: float = 0.0,
@@ -298,6 +303,8 @@ def plan_batch(
     """
     if backend not in ("auto", "jit", "numpy"):
         raise ValueError(f"backend: expected auto, jit or numpy, got {backend!r}")
+    if sigma_distance not in ("nearest", "root"):
+        raise ValueError(f"sigma_distance: expected nearest or root, got {sigma_distance!r}")
     jit = accel.kernels() if backend != "numpy" else None
     if backend == "jit" and jit is None:
         raise RuntimeError("backend 'jit' needs numba (not importable, or EPUCK_HIL_NO_JIT is set)")
@@ -314,6 +321,7 @@ def plan_batch(
             impedance_scale=impedance_scale,
             mutation_probability=mutation_probability,
             sigma_rule=sigma_rule,
+            sigma_distance=sigma_distance,
             extend_from=extend_from,
             max_iterations=max_iterations,
             clearance=clearance,
@@ -348,6 +356,7 @@ def plan_batch(
     root_o = roots[1 - side_t].T.copy()  # (m, T): the root of the other tree
     root_o3 = root_o[:, :, None]
     std_rule = sigma_rule == "std"
+    sigma_nearest = sigma_distance == "nearest"
     reach_tol2 = (step * (1.0 + 1e-9)) ** 2
     thresholds = None
     if area is not None:
@@ -589,9 +598,10 @@ def plan_batch(
             aug_flat[own_rows + size] = np.concatenate((q, pend_n2[None]))
             parent[pbase + size] = q_parent
             size += grows
-            dq = q - root_o
-            dq *= dq
-            np.minimum(sig2, np.add.reduce(dq, axis=0), out=sig2, where=grows)
+            if sigma_nearest:  # "root": Σ stays the root–root distance
+                dq = q - root_o
+                dq *= dq
+                np.minimum(sig2, np.add.reduce(dq, axis=0), out=sig2, where=grows)
             if use_bias:
                 node_rows[:, :m] = q.T
                 nearest = (node_rows @ guide_aug).argmin(axis=1) * near_sign
@@ -641,6 +651,7 @@ def _plan_batch_jit(
     impedance_scale: float,
     mutation_probability: float,
     sigma_rule: str,
+    sigma_distance: str,
     extend_from: str,
     max_iterations: int,
     clearance: float,
@@ -745,6 +756,7 @@ def _plan_batch_jit(
             keep_second,
             extend_from != "sample",
             sigma_rule == "std",
+            sigma_distance == "nearest",
             use_bias,
             bp,
             float(bias_sigma),

@@ -30,7 +30,12 @@ def test_parameter_defaults_and_round_trip():
         0.5,
         1.0,
     )
-    assert (p.sigma_rule, p.extend_from, p.envelope) == ("std", "sample", "filled")
+    assert (p.sigma_rule, p.sigma_distance, p.extend_from, p.envelope) == (
+        "std",
+        "nearest",
+        "sample",
+        "filled",
+    )
     assert LearnerParameters.from_dict(p.to_dict()) == p
     assert json.loads(json.dumps(p.to_dict()))["mode"] == "improved"
 
@@ -46,6 +51,8 @@ def test_parameter_defaults_and_round_trip():
         ({"weights": "abc"}, "weights: expected a list"),
         ({"weights": [1, -1]}, "weights: must be a tuple of numbers ≥ 0"),
         ({"extend_from": "root"}, "extend_from: must be one of sample, other-tree"),
+        ({"sigma_distance": "tree"}, "sigma_distance: must be one of nearest, root"),
+        ({"sigma_distance": None}, "sigma_distance: must be one of nearest, root"),
         ({"generations": 2.5}, "generations: must be an integer"),
         ({"colour": 1}, "unknown learner parameter 'colour'"),
         ({"target_fitness": 1.5}, r"target_fitness: must be in \(0, 1\]"),

@@ -74,7 +74,8 @@ def test_mutation_lets_nodes_leave_the_area():
 
 @pytest.mark.parametrize("extend_from", ["sample", "other-tree"])
 @pytest.mark.parametrize("sigma_rule", ["std", "variance"])
-def test_options_run(extend_from, sigma_rule):
+@pytest.mark.parametrize("sigma_distance", ["nearest", "root"])
+def test_options_run(extend_from, sigma_rule, sigma_distance):
     sine = builtin_demo("sine")
     arena = Arena(sine.arena_bounds)
     paths, stats = plan_paths(
@@ -85,8 +86,22 @@ def test_options_run(extend_from, sigma_rule):
         np.random.default_rng(3),
         extend_from=extend_from,
         sigma_rule=sigma_rule,
+        sigma_distance=sigma_distance,
     )
     assert stats.failed == 0 and all(p is not None for p in paths)
+
+
+def test_unknown_sigma_distance_is_refused():
+    sine = builtin_demo("sine")
+    with pytest.raises(ValueError, match="sigma_distance: expected nearest or root"):
+        plan_paths(
+            Arena(sine.arena_bounds),
+            sine.start,
+            sine.goal,
+            2,
+            np.random.default_rng(0),
+            sigma_distance="tree",
+        )
 
 
 def test_speculation_gives_valid_trees_for_any_setting():
@@ -145,6 +160,7 @@ def _sequential(
     impedance_scale=1.0,
     mutation_probability=0.5,
     sigma_rule="std",
+    sigma_distance="nearest",
     extend_from="sample",
     max_iterations=4000,
     clearance=0.0,
@@ -154,13 +170,15 @@ def _sequential(
     bias_window=10,
     speculation=8,
     needed=None,
+    sds=None,
 ):
     """PRRT-Connect one planner and one iteration at a time, in plain Python (Figs. 2–4).
 
     It takes its random numbers from the same blocks as the lockstep (one block of draws per 16
     steps, per planner and iteration of a step) and runs, per step, the iterations the lockstep
     keeps: up to the first accepted extension and the one after it. Nearest nodes are found by
-    exact distances; everything else is the module docstring, literally.
+    exact distances; everything else is the module docstring, literally. ``sds``: a list that
+    collects (tree, standard deviation) of every Rand_Config draw.
     """
     block, m = 16, len(start)
     spec = min(speculation, 12)
@@ -210,6 +228,8 @@ def _sequential(
                 side = grow[r] ^ (c & 1)
                 t = 2 * r + side
                 sd = sigma[t] if sigma_rule == "std" else np.sqrt(sigma[t])
+                if sds is not None:
+                    sds.append((t, sd))
                 q_rand = roots[1 - side] + sd * z[b, r, c]
                 if guide is not None and pick[b, r, c]:
                     at = progress[t] + (ahead[b, r, c] if side == 0 else -ahead[b, r, c])
@@ -240,7 +260,8 @@ def _sequential(
                 parent[t].append(near)
                 extensions += 1
                 mutations += outside
-                sigma[t] = min(sigma[t], float(np.linalg.norm(q_new - roots[1 - side])))
+                if sigma_distance == "nearest":  # "root": the root–root distance throughout
+                    sigma[t] = min(sigma[t], float(np.linalg.norm(q_new - roots[1 - side])))
                 if guide is not None:
                     g = int(np.argmin(((guide - q_new) ** 2).sum(axis=1)))
                     progress[t] = max(progress[t], g) if side == 0 else min(progress[t], g)
@@ -309,6 +330,10 @@ _BACKENDS = [
         {"area": "band", "mutation_probability": 0.3, "impedance_scale": 0.5},
         {"area": "band", "bias": 0.5, "bias_sigma": 0.05},
         {"sigma_rule": "variance", "speculation": 5},
+        {"sigma_distance": "root"},
+        {"sigma_distance": "root", "sigma_rule": "variance", "area": "band", "speculation": 5},
+        {"sigma_distance": "root", "area": "band", "bias": 0.5, "bias_sigma": 0.05},
+        {"sigma_distance": "root", "extend_from": "other-tree", "obstacles": True},
         {"extend_from": "other-tree", "area": "band"},
         {"speculation": 1},
         {"speculation": 10},  # more than 8 accept bits per planner (no packed keys)
@@ -385,3 +410,54 @@ def test_lockstep_is_the_sequential_algorithm_in_3d(backend):
             assert (a is None) == (b is None)
             if a is not None:
                 assert a.shape == b.shape and np.allclose(a, b, rtol=0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", _BACKENDS)
+@pytest.mark.parametrize("sigma_rule", ["std", "variance"])
+def test_sigma_distance_root_draws_with_one_sigma(sigma_rule, backend):
+    """``sigma_distance="root"``: every q_rand is drawn with the start–goal distance as Σ (the
+    reference records it), unlike "nearest"; both backends give the reference's paths and differ
+    from "nearest" for the same draws. (Under "nearest" the reference's Σ, ``np.linalg.norm``, can
+    differ from the backends' √(Σ²) in the last bit, as in 3-D: not compared here.)"""
+    sine = builtin_demo("sine")
+    arena = Arena(sine.arena_bounds)
+    d = float(np.linalg.norm(sine.goal - sine.start))
+    sd_root = d if sigma_rule == "std" else np.sqrt(d)
+    runs = {}
+    for distance in ("nearest", "root"):
+        sds = []
+        seq, _, _ = _sequential(
+            arena,
+            sine.start,
+            sine.goal,
+            3,
+            np.random.default_rng(5),
+            sigma_rule=sigma_rule,
+            sigma_distance=distance,
+            speculation=4,
+            sds=sds,
+        )
+        used = np.array([sd for _, sd in sds])
+        if distance == "root":
+            assert np.array_equal(used, np.full(len(used), sd_root))
+        else:
+            assert used.min() < 0.8 * sd_root  # Σ shrinks as the trees approach
+        lock, _ = plan_paths(
+            arena,
+            sine.start,
+            sine.goal,
+            3,
+            np.random.default_rng(5),
+            sigma_rule=sigma_rule,
+            sigma_distance=distance,
+            speculation=4,
+            backend=backend,
+        )
+        if distance == "root":
+            for a, b in zip(lock, seq, strict=True):
+                assert a is not None and np.array_equal(a, b)
+        runs[distance] = lock
+    assert any(
+        a.shape != b.shape or not np.array_equal(a, b)
+        for a, b in zip(runs["nearest"], runs["root"], strict=True)
+    )
