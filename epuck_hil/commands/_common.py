@@ -36,6 +36,42 @@ def add_node_common(parser: argparse.ArgumentParser) -> None:
                         help="stop (and the robot with it) when this process is gone")
 
 
+def add_set_option(parser: argparse.ArgumentParser) -> None:
+    """``--set NAME=VALUE`` (repeatable): any field of ``learner.params.LearnerParameters``."""
+    parser.add_argument(
+        "--set", dest="set_parameters", action="append", type=_parameter_setting, default=[],
+        metavar="NAME=VALUE",
+        help="any learner parameter of learner/params.py, e.g. --set sigma_distance=root "
+             "--set impedance_scale=0.5 (VALUE is read as JSON: numbers, null, [lists], "
+             "else a string); repeat for several. --generations, --population and --selected "
+             "win over --set")
+
+
+def _parameter_setting(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` → (name, value); argparse type of ``--set``."""
+    name, sep, raw = text.partition("=")
+    name = name.strip()
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, not {text!r}")
+    if name == "mode":
+        raise argparse.ArgumentTypeError("the mode is set with --mode, not --set")
+    try:
+        value: Any = json.loads(raw)
+    except ValueError:
+        value = raw  # a bare word: a string
+    return name, value
+
+
+def parameter_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``--set`` values (the last of a name given twice), then the EDA size options."""
+    settings: dict[str, Any] = dict(getattr(args, "set_parameters", None) or [])
+    for name in ("generations", "population", "selected"):
+        value = getattr(args, name, None)
+        if value is not None:
+            settings[name] = value
+    return settings
+
+
 def add_link_options(parser: argparse.ArgumentParser) -> None:
     """Options of the link node (also accepted by ``run``)."""
     parser.add_argument("--port", default="epucksim://",

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from epuck_hil import exitcodes
+from epuck_hil.commands import _common
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -43,6 +44,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     parser.add_argument("--generations", type=int, default=None, help="generations (default 36)")
     parser.add_argument("--population", type=int, default=None, help="paths per generation N (50)")
     parser.add_argument("--selected", type=int, default=None, help="selected paths M (10)")
+    _common.add_set_option(parser)
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument("--plot", metavar="PNG", help="write a picture like the paper's Figs. 6-7")
     parser.add_argument("--quiet", action="store_true", help="no per-generation progress lines")
@@ -72,16 +74,7 @@ def run(args: argparse.Namespace) -> int:
             return exitcodes.BAD_INPUT
     demos = [resolve_demonstration(d) for d in args.demo]
     arena = load_arena(args.arena) if args.arena else None
-    overrides = {
-        k: v
-        for k, v in (
-            ("generations", args.generations),
-            ("population", args.population),
-            ("selected", args.selected),
-        )
-        if v is not None
-    }
-    params = LearnerParameters.from_dict({"mode": args.mode, **overrides})
+    params = LearnerParameters.from_dict({**_common.parameter_settings(args), "mode": args.mode})
 
     def progress(stats: GenerationStats) -> None:
         if not args.quiet:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import Any
 
 from epuck_hil.commands import _common
 
@@ -21,13 +22,12 @@ def add_learner_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--generations", type=int, default=None, help="EDA generations")
     parser.add_argument("--population", type=int, default=None, help="paths per generation N")
     parser.add_argument("--selected", type=int, default=None, help="selected paths M")
+    _common.add_set_option(parser)
 
 
-def learner_parameters(args: argparse.Namespace) -> dict[str, int]:
-    """The EDA size overrides given on the command line."""
-    return {k: v for k, v in (("generations", args.generations),
-                              ("population", args.population),
-                              ("selected", args.selected)) if v is not None}
+def learner_parameters(args: argparse.Namespace) -> dict[str, Any]:
+    """The learner parameters given on the command line (``--set`` and the EDA sizes)."""
+    return _common.parameter_settings(args)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -64,12 +64,59 @@ def test_learn_plot(tmp_path, capsys):
         (["learn", "--demo", "/nonexistent.csv"], "/nonexistent.csv: no such file"),
         (["learn", "--demo", "sine", "--arena", "/nonexistent.toml"], "no such file"),
         (["learn", "--demo", "sine", "--population", "1"], "population: must be"),
+        (["learn", "--demo", "sine", "--set", "sigma_distance=rot"], "sigma_distance: must be"),
+        (["learn", "--demo", "sine", "--set", "no_such=1"], "unknown learner parameter 'no_such'"),
+        (["learn", "--demo", "sine", "--set", "step=-1"], "step: must be a positive number"),
     ],
 )
 def test_bad_input_exit_code_2(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+def test_set_reaches_every_learner_parameter(capsys):
+    """--set NAME=VALUE: JSON values (numbers, lists, null) or bare strings; sizes win."""
+    code = main(
+        [
+            "learn", "--demo", "sine", "--mode", "paper", "--json", "--quiet",
+            "--set", "sigma_distance=root", "--set", "impedance_scale=0.5",
+            "--set", "weights=[1, 2]", "--set", "target_fitness=null",
+            "--set", "generations=9", "--generations", "2",
+            "--set", "population=12", "--set", "selected=3",
+        ]
+    )  # fmt: skip
+    assert code == 0
+    doc = json.loads(capsys.readouterr().out)
+    p = doc["parameters"]
+    assert (p["sigma_distance"], p["impedance_scale"], p["weights"]) == ("root", 0.5, [1, 2])
+    assert p["target_fitness"] is None and p["mode"] == "paper"
+    assert (p["generations"], p["population"], p["selected"]) == (2, 12, 3)
+    assert len(doc["generations"]) == 2
+
+
+@pytest.mark.parametrize("bad", ["step", "=1", "mode=paper"])
+def test_set_needs_name_and_value_and_not_the_mode(bad, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["learn", "--demo", "sine", "--set", bad])
+    assert exc.value.code == 2
+    assert "--set" in capsys.readouterr().err
+
+
+def test_run_and_teach_pass_set_into_the_job():
+    from epuck_hil.cli import build_parser
+    from epuck_hil.commands.run import learner_parameters
+    from epuck_hil.supervisor import build_job
+
+    for command in ("run", "teach"):
+        args = build_parser().parse_args(
+            [command, "--set", "sigma_distance=root", "--set", "dilation=0.05", "--selected", "4"]
+        )
+        settings = learner_parameters(args)
+        assert settings == {"sigma_distance": "root", "dilation": 0.05, "selected": 4}
+        job = build_job(["sine"], None, mode="paper", seed=0, scale=None, parameters=settings)
+        assert job.request.parameters["sigma_distance"] == "root"
+        assert job.request.parameters["dilation"] == 0.05 and job.request.mode == "paper"
 
 
 def test_module_entry_point_exit_code():
