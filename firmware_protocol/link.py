@@ -256,6 +256,18 @@ class _Outcome:
     detail: str = ""
 
 
+class _Reader(Protocol):
+    """A reply reader: reads and parses one reply by ``deadline`` (link clock).
+
+    With ``split`` (ASCII readers) it may return as soon as the reply's last line has ended in
+    ``\r``, before its ``\n`` arrives one byte time later: ``rx`` then ends in ``\r`` and the
+    caller reads the ``\n`` (:meth:`EpuckLink._finish_reply`) after it has judged the reply, so
+    that work overlaps the last byte's time on the wire. Binary readers ignore it.
+    """
+
+    def __call__(self, deadline: float, split: bool = False) -> _Outcome: ...
+
+
 @dataclass(slots=True)
 class _Sample:
     """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken.
@@ -403,7 +415,7 @@ class EpuckLink:
         self._framer = LineFramer()
         self._lines: deque[bytes] = deque()
         self._pushback = b""  # read after a marker reply: the start of the next reply
-        self._readers: dict[tuple[str, int, str | None], Callable[[float], _Outcome]] = {}
+        self._readers: dict[tuple[str, int, str | None], _Reader] = {}
         self._max_rate: tuple[DialectSpec, float] | None = None
         self._info: FirmwareInfo | None = None
         self._spec: DialectSpec | None = None
@@ -704,6 +716,17 @@ class EpuckLink:
             rx += chunk
             self._lines.extend(_feed_framer(self._framer, chunk))
 
+    def _finish_reply(self, outcome: _Outcome, deadline: float) -> None:
+        """:meth:`_finish_line` for a reply a reader returned with ``split`` (``rx`` ends in
+        ``\r``): read its ``\n`` into ``outcome.rx``; anything else that came is framed (and
+        dropped before the next request)."""
+        if self._clock() < deadline:
+            chunk = self._read_chunk(1)
+            if chunk:
+                outcome.rx += chunk
+                if chunk != b"\n":
+                    self._lines.extend(_feed_framer(self._framer, chunk))
+
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
         received = bytearray()
@@ -756,7 +779,7 @@ class EpuckLink:
     def _exchange(
         self,
         command: str,
-        build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
+        build: Callable[[], tuple[bytes, str, _Reader]],
         *,
         timeout: float | None = None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None = None,
@@ -771,7 +794,7 @@ class EpuckLink:
     def _exchange_locked(
         self,
         command: str,
-        build: Callable[[], tuple[bytes, str, Callable[[float], _Outcome]]],
+        build: Callable[[], tuple[bytes, str, _Reader]],
         *,
         timeout: float | None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None,
@@ -805,15 +828,17 @@ class EpuckLink:
                         deadline_s = self._reply_deadline(estimator, len(tx), per_try)
                         early = deadline_s < per_try
                     self.stats.reply_deadline_s = deadline_s
-                    outcome = reader(t0 + deadline_s)
+                    outcome = reader(t0 + deadline_s, True)
                     status = outcome.status
                     if status is _Status.OK:
+                        if judge is not None:  # (while the reply's \n may still be on its way)
+                            outcome = judge(outcome, t0, t_first, self._clock())
+                        if outcome.rx[-1:] == b"\r":
+                            self._finish_reply(outcome, t0 + deadline_s)
                         if estimator is None:
                             estimator = self.stats.rtt[label] = RttEstimator()
                         rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
                         estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
-                        if judge is not None:
-                            outcome = judge(outcome, t0, t_first, self._clock())
                         ok = outcome.status is _Status.OK
                         self._emit(label, tx, outcome.rx, t_ns, t0, 0, ok)
                         if self._suspect:  # (else _account has nothing to clear)
@@ -824,6 +849,8 @@ class EpuckLink:
                                 self._binary_safe = True
                             return outcome.reply
                     else:
+                        if outcome.rx[-1:] == b"\r":
+                            self._finish_reply(outcome, t0 + deadline_s)
                         self._emit(label, tx, outcome.rx, t_ns, t0, 0, False)
                 except (serial.SerialException, OSError) as err:
                     failed = err
@@ -1073,7 +1100,7 @@ class EpuckLink:
                 self._framer.clear()
                 return _Outcome(_Status.OK, bytes(rx[: match.end()]))
 
-    def _ascii_reader(self, command: str, n_lines: int) -> Callable[[float], _Outcome]:
+    def _ascii_reader(self, command: str, n_lines: int) -> _Reader:
         """The reader of an ASCII reply (one per command, line count and dialect, reused)."""
         dialect = self._info.dialect if self._info is not None else None
         key = (command, n_lines, dialect)
@@ -1082,9 +1109,7 @@ class EpuckLink:
             reader = self._readers[key] = self._make_ascii_reader(command, n_lines, dialect)
         return reader
 
-    def _make_ascii_reader(
-        self, command: str, n_lines: int, dialect: str | None
-    ) -> Callable[[float], _Outcome]:
+    def _make_ascii_reader(self, command: str, n_lines: int, dialect: str | None) -> _Reader:
         letter = command.lower().encode()
         min_len = _MIN_REPLY_LEN.get(command, 3)
         fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
@@ -1093,24 +1118,32 @@ class EpuckLink:
         lines = self._lines
         framer = self._framer
 
-        def read(deadline: float) -> _Outcome:
+        def read(deadline: float, split: bool = False) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
             last_look = False
+            early = split and fast  # ask for the line up to its \r; the caller reads the \n
             if whole and not lines and self._clock() < deadline:
                 # the loop's first read, for the usual case taken apart here: the reply comes
                 # whole in one chunk, the line of the expected letter and nothing else
                 chunk = self._read_chunk(
-                    _bytes_still_due(framer.pending, False, letter, fields, min_len)
-                    if framer.has_partial
-                    else min_len
+                    (
+                        _bytes_still_due(framer.pending, False, letter, fields, min_len)
+                        if framer.has_partial
+                        else min_len
+                    )
+                    - early
                 )
-                end = len(chunk) - 2
+                if chunk[-1:] == b"\n":
+                    end = len(chunk) - 2
+                    one_line = chunk.find(b"\r") == end and chunk.find(b"\n") == end + 1
+                else:  # (with early: the line so far, and it may have ended in its \r)
+                    end = len(chunk) - 1
+                    one_line = early and chunk.find(b"\r") == end and b"\n" not in chunk
                 if (
-                    0 < end < codec.MAX_LINE
+                    one_line
+                    and 0 < end < codec.MAX_LINE
                     and chunk[:1] == letter
-                    and chunk.find(b"\r") == end
-                    and chunk.find(b"\n") == end + 1
                     and not framer.has_partial
                 ):  # one whole line (as _feed_framer's shortcut)
                     framer.clear()
@@ -1152,18 +1185,23 @@ class EpuckLink:
                                 reply = codec.parse_reply(command, got, dialect=dialect)
                         except ProtocolError as err:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        self._finish_line(rx, deadline)
+                        if not early:
+                            self._finish_line(rx, deadline)
                         if isinstance(reply, CommandNotFound):
                             return _Outcome(_Status.NOT_FOUND, bytes(rx), reply)
                         return _Outcome(_Status.OK, bytes(rx), reply)
                 if self._clock() < deadline:
                     # ask for all the reply must still contain: one wake-up, not one per byte
-                    want = _bytes_still_due(
-                        framer.pending,
-                        rx[-1:] == b"\r",
-                        letter,
-                        fields if not got else 0,
-                        min_len if not got else 3,
+                    # (with early, but its last \n: the caller reads that after judging)
+                    want = (
+                        _bytes_still_due(
+                            framer.pending,
+                            rx[-1:] == b"\r",
+                            letter,
+                            fields if not got else 0,
+                            min_len if not got else 3,
+                        )
+                        - early
                     )
                 elif last_look or not (self._pushback or self._require_port().in_waiting):
                     return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
@@ -1175,7 +1213,7 @@ class EpuckLink:
 
         return read
 
-    def _binary_reader(self, size: int) -> Callable[[float], _Outcome]:
+    def _binary_reader(self, size: int) -> _Reader:
         """The reader of a fixed-size binary reply (one per size, reused)."""
         key = ("", size, None)
         reader = self._readers.get(key)
@@ -1183,8 +1221,8 @@ class EpuckLink:
             reader = self._readers[key] = self._make_binary_reader(size)
         return reader
 
-    def _make_binary_reader(self, size: int) -> Callable[[float], _Outcome]:
-        def read(deadline: float) -> _Outcome:
+    def _make_binary_reader(self, size: int) -> _Reader:
+        def read(deadline: float, split: bool = False) -> _Outcome:
             rx = b""
             last_look = False
             while len(rx) < size:
@@ -1258,7 +1296,7 @@ class EpuckLink:
             ascii_reader = self._ascii_reader("Q", 1)
             labels: list[str] = []
 
-            def build() -> tuple[bytes, str, Callable[[float], _Outcome]]:
+            def build() -> tuple[bytes, str, _Reader]:
                 if labels:
                     # a retry: an earlier try's D may have been executed (its reply lost or
                     # rejected), so since t0 the wheels turn at the old or at the new speeds;
@@ -1367,7 +1405,7 @@ class EpuckLink:
         reading: OdometerReading = self._exchange("Q", self._build_steps, judge=self._judge_steps)
         return reading
 
-    def _build_steps(self) -> tuple[bytes, str, Callable[[float], _Outcome]]:
+    def _build_steps(self) -> tuple[bytes, str, _Reader]:
         if self.binary_steps and self._binary_safe:
             return _Q_BINARY, "-Q", self._binary_reader(4)
         return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
@@ -1545,8 +1583,8 @@ class EpuckLink:
             and not (self._fresh or self._rebase_pending or self._reset_pending)
             and self._plausible(prev, sample)
         ):  # the common case: the counters moved as commanded
-            reading = _reading(
-                ul.update(left), ur.update(right), raw_left, raw_right, self._wall_ns()
+            reading = _reading(  # (left, right: ints in the counters' range)
+                ul.advance(left), ur.advance(right), raw_left, raw_right, self._wall_ns()
             )
             self._candidate = None
             self._last_good = sample

@@ -76,6 +76,17 @@ class CounterUnwrapper:
         self._last_raw = raw
         return self._value
 
+    def advance(self, raw: int) -> int:
+        """:meth:`update` for a reading the caller knows to be an ``int`` in the counter's
+        signed range (−2**(bits−1) … 2**(bits−1) − 1): the same result without the checks."""
+        last = self._last_raw
+        if last is None:
+            return self.update(raw)
+        half = self._half
+        self._value += (raw - last + half) % self._full - half
+        self._last_raw = raw
+        return self._value
+
     def reset(self, value: int = 0, *, unwrapped: int | None = None) -> None:
         """Re-base after P (counters set to ``value``) or a robot reset (counters back at 0).
 

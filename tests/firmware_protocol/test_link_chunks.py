@@ -229,6 +229,63 @@ def test_truncated_reply_times_out_then_retries(chunking: str) -> None:
     assert link.stats.timeouts == 1 and link.stats.retries == 1
 
 
+@pytest.mark.parametrize("firmware", ["asercom", "epuck2"])
+def test_first_try_judges_an_ascii_reply_while_its_newline_is_on_the_wire(firmware: str) -> None:
+    """The first try reads an ASCII reply up to its \r, judges it while the \n is still on the
+    wire (bytes arriving one at a time at 115200 baud), then reads the \n: the record holds the
+    whole reply and nothing is left unread when the next request goes out, whatever the
+    counters' length."""
+    link, robot, ports = make_chunk_link("bytes", firmware, seed=13)
+    link.open()
+    port = ports[-1]
+    seen: list[tuple[bytes, bytes]] = []
+    judge = link._judge_steps
+
+    def spy(outcome, t_attempt, t_first, t_rx):  # type: ignore[no-untyped-def]
+        port._release()
+        seen.append((outcome.rx, bytes(port.arrived)))  # read, and come but unread, by then
+        return judge(outcome, t_attempt, t_first, t_rx)
+
+    link._judge_steps = spy  # type: ignore[method-assign]
+    records = []
+    link.on_transaction = records.append
+    link.set_speeds(650, -420)
+    for _ in range(12):
+        robot.clock.sleep(0.29)
+        reading = link.read_steps()
+    assert reading.left == int(robot.left_counter) and reading.right == int(robot.right_counter)
+    assert len(seen) == 12
+    assert all(rx.endswith(b"\r") and unread == b"" for rx, unread in seen), seen
+    steps = [r for r in records if r.command == "Q"]
+    assert [r.rx for r in steps] == [rx + b"\n" for rx, _ in seen]
+    assert all(r.ok for r in steps)
+    assert robot.violations == [] and port.over_asks == 0
+    assert link.stats.retries == link.stats.rejected_replies == 0
+
+
+@pytest.mark.parametrize("chunking", ["bytes", "random"])
+def test_rejected_first_reply_reads_its_newline_before_the_retry(chunking: str) -> None:
+    link, robot, ports = make_chunk_link(chunking, seed=17)
+    link.open()
+    link.read_steps()
+    robot.override("Q", b"q,9000,9000\r\n")  # moved faster than any speed allows
+    assert link.read_steps().left == 0
+    assert link.stats.rejected_replies == 1
+    assert robot.violations == [] and ports[-1].over_asks == 0
+
+
+def test_reply_lines_ending_in_a_bare_cr_still_read() -> None:
+    """A device that ends its lines with \r alone: the first try waits one port timeout for
+    the \n that does not come (as before the reply was split), and the reading is taken."""
+    link, robot, ports = make_chunk_link("random", seed=19)
+    link.open()
+    robot.override("Q", b"q,0,0\r", b"q,0,0\r")
+    assert link.read_steps().left == 0
+    assert link.read_steps().left == 0
+    assert link.stats.retries == link.stats.rejected_replies == 0
+    assert robot.violations == [] and ports[-1].over_asks == 2  # one wait for each \n
+
+
 # ---------------------------------------------------------------- the lower bound itself
 
 
