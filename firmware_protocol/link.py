@@ -254,6 +254,7 @@ class _Outcome:
     rx: bytes
     reply: Any = None
     detail: str = ""
+    t_rx: float | None = None  # when a reader that prepared the judge took the reply's time
 
 
 class _Reader(Protocol):
@@ -262,10 +263,17 @@ class _Reader(Protocol):
     With ``split`` (ASCII readers) it may return as soon as the reply's last line has ended in
     ``\r``, before its ``\n`` arrives one byte time later: ``rx`` then ends in ``\r`` and the
     caller reads the ``\n`` (:meth:`EpuckLink._finish_reply`) after it has judged the reply, so
-    that work overlaps the last byte's time on the wire. Binary readers ignore it.
+    that work overlaps the last byte's time on the wire. Binary readers ignore it; given
+    ``prepare``, they call it with the link clock once all but the reply's last byte are in
+    (while that byte is on the wire) and return that time as the outcome's ``t_rx``.
     """
 
-    def __call__(self, deadline: float, split: bool = False) -> _Outcome: ...
+    def __call__(
+        self,
+        deadline: float,
+        split: bool = False,
+        prepare: Callable[[float], None] | None = None,
+    ) -> _Outcome: ...
 
 
 @dataclass(slots=True)
@@ -437,6 +445,9 @@ class EpuckLink:
         self._events: list[ResetEvent] = []
         self._banner_tail = b""
         self._rates: dict[int, float] = {}
+        # the last settled window (:meth:`_settled_window`): (prev, timeline entry, t_from,
+        # t_to, spec, ranges)
+        self._window: tuple[Any, ...] | None = None
         # (t_from, t_to, speeds): the robot took these speeds within the window; speeds are a
         # pair, a tuple of candidate pairs (one of them: a command that may or may not have run),
         # or None (unknown)
@@ -783,10 +794,18 @@ class EpuckLink:
         *,
         timeout: float | None = None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None = None,
+        prepare: Callable[[float, float], None] | None = None,
     ) -> Any:
-        """Run one request with deadline, retries, resync and reconnect; return the reply."""
+        """Run one request with deadline, retries, resync and reconnect; return the reply.
+
+        ``judge(outcome, t_attempt, t_first, t_rx)`` validates a reply; ``prepare(t_attempt,
+        t_rx)``, if given, is what of that can be worked out before the reply's last byte is in
+        (binary readers call it then, on the first try).
+        """
         try:
-            return self._exchange_locked(command, build, timeout=timeout, judge=judge)
+            return self._exchange_locked(
+                command, build, timeout=timeout, judge=judge, prepare=prepare
+            )
         finally:
             if self._events:
                 self._flush_events()
@@ -798,6 +817,7 @@ class EpuckLink:
         *,
         timeout: float | None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None,
+        prepare: Callable[[float, float], None] | None = None,
     ) -> Any:
         with self._lock:
             self._require_port()
@@ -828,11 +848,16 @@ class EpuckLink:
                         deadline_s = self._reply_deadline(estimator, len(tx), per_try)
                         early = deadline_s < per_try
                     self.stats.reply_deadline_s = deadline_s
-                    outcome = reader(t0 + deadline_s, True)
+                    outcome = reader(
+                        t0 + deadline_s,
+                        True,
+                        None if prepare is None else (lambda t_rx: prepare(t0, t_rx)),
+                    )
                     status = outcome.status
                     if status is _Status.OK:
                         if judge is not None:  # (while the reply's \n may still be on its way)
-                            outcome = judge(outcome, t0, t_first, self._clock())
+                            t_rx = self._clock() if outcome.t_rx is None else outcome.t_rx
+                            outcome = judge(outcome, t0, t_first, t_rx)
                         if outcome.rx[-1:] == b"\r":
                             self._finish_reply(outcome, t0 + deadline_s)
                         if estimator is None:
@@ -1118,7 +1143,11 @@ class EpuckLink:
         lines = self._lines
         framer = self._framer
 
-        def read(deadline: float, split: bool = False) -> _Outcome:
+        def read(
+            deadline: float,
+            split: bool = False,
+            prepare: Callable[[float], None] | None = None,  # (the judge runs during the \n)
+        ) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
             last_look = False
@@ -1222,19 +1251,30 @@ class EpuckLink:
         return reader
 
     def _make_binary_reader(self, size: int) -> _Reader:
-        def read(deadline: float, split: bool = False) -> _Outcome:
+        def read(
+            deadline: float,
+            split: bool = False,
+            prepare: Callable[[float], None] | None = None,
+        ) -> _Outcome:
             rx = b""
             last_look = False
+            t_rx: float | None = None
             while len(rx) < size:
                 want = size - len(rx)
+                if prepare is not None and want > 1:
+                    want -= 1  # all but the last byte first: prepare while it is on the wire
                 if self._clock() >= deadline:
                     if last_look or not (self._pushback or self._require_port().in_waiting):
                         return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
                     last_look, want = True, 0  # bytes that came by the deadline count
                 rx += self._read_chunk(want, exact=True)
+                if prepare is not None and len(rx) >= size - 1:
+                    t_rx = self._clock()
+                    prepare(t_rx)
+                    prepare = None
             if len(rx) > size or _WELCOME in rx:
                 return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
-            return _Outcome(_Status.OK, rx, rx)
+            return _Outcome(_Status.OK, rx, rx, t_rx=t_rx)
 
         return read
 
@@ -1311,7 +1351,9 @@ class EpuckLink:
             either = _either(self._speed_timeline[-1][2], clamped)
             t0 = self._clock()
             try:
-                reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
+                reading: OdometerReading = self._exchange(
+                    "-D-Q", build, judge=self._judge_steps, prepare=self._prepare_steps
+                )
             except BaseException:
                 self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
                 raise
@@ -1402,7 +1444,9 @@ class EpuckLink:
 
     def read_steps(self) -> OdometerReading:
         """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
-        reading: OdometerReading = self._exchange("Q", self._build_steps, judge=self._judge_steps)
+        reading: OdometerReading = self._exchange(
+            "Q", self._build_steps, judge=self._judge_steps, prepare=self._prepare_steps
+        )
         return reading
 
     def _build_steps(self) -> tuple[bytes, str, _Reader]:
@@ -1499,44 +1543,74 @@ class EpuckLink:
         """Counters moved as the acknowledged speed commands predict (else: as physics allows).
 
         Runs on every reading: the common case (one settled speed since the previous sample)
-        is worked out here directly, the rest by :meth:`_motion_bounds`.
+        is a range per wheel from :meth:`_settled_window` (worked out once per window, possibly
+        before the counters came), the rest by :meth:`_motion_bounds`.
         """
         full = 1 << self._unwrap[0].bits
         half = full >> 1
         d_left = (sample.left - prev.left + half) % full - half  # wrap_delta, inlined
         d_right = (sample.right - prev.right + half) % full - half
-        # as _consistent(prev, sample), on the deltas computed once
-        cached = self._max_rate
-        if cached is not None and cached[0] is self._spec:  # _max_steps, inlined
-            allowed = cached[1] * max(0.0, sample.t_to - prev.t_from) + _STEP_SLACK
-        else:
-            allowed = self._max_steps(prev.t_from, sample.t_to)
+        window = self._settled_window(prev, sample.t_from, sample.t_to)
+        if window is not None:
+            return window[0] <= d_left <= window[1] and window[2] <= d_right <= window[3]
+        allowed = self._max_steps(prev.t_from, sample.t_to)  # as _consistent(prev, sample)
         if allowed >= half:  # a wrap cannot be told apart: only "did not move"
             allowed = _STEP_SLACK
         if abs(d_left) > allowed or abs(d_right) > allowed:
             return False
-        settled = self._speed_timeline[-1]
-        speeds = settled[2]
-        if settled[1] <= prev.t_from and (speeds is None or not isinstance(speeds[0], tuple)):
-            # as _motion_bounds' fast path (one settled pair, not a choice), without lists
-            if speeds is None:
-                return True
-            edges = (prev.t_to - prev.t_from) + (sample.t_to - sample.t_from)
-            core = sample.t_from - prev.t_to
-            rates = self._rates
-            left_rate = rates.get(speeds[0])
-            if left_rate is None:
-                left_rate = self._rate(speeds[0])
-            right_rate = rates.get(speeds[1])
-            if right_rate is None:
-                right_rate = self._rate(speeds[1])
-            return _fits_settled(d_left, left_rate, core, edges) and _fits_settled(
-                d_right, right_rate, core, edges
-            )
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
             return True
         return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
+
+    def _settled_window(
+        self, prev: _Sample, t_from: float, t_to: float
+    ) -> tuple[float, float, float, float] | None:
+        """The counter deltas per wheel (left low, high, right low, high) that :meth:`_plausible`
+        accepts between ``prev`` and a sample taken in [``t_from``, ``t_to``] when one settled
+        speed pair (or an unknown one) held since ``prev``; None otherwise.
+
+        The same tests as :func:`_within` on :func:`_settled_bounds` and the bound of
+        :meth:`_consistent`, folded into one range per wheel (the deltas are integers). It does
+        not depend on the counters, so the first try of a binary reading works it out while the
+        reply's last byte is on the wire (:meth:`_prepare_steps`); it is kept for one window.
+        """
+        entry = self._speed_timeline[-1]
+        spec = self._spec
+        kept = self._window
+        if (
+            kept is not None
+            and kept[0] is prev
+            and kept[1] is entry
+            and kept[2] == t_from
+            and kept[3] == t_to
+            and kept[4] is spec
+        ):
+            return kept[5]
+        speeds = entry[2]
+        if entry[1] > prev.t_from or (speeds is not None and isinstance(speeds[0], tuple)):
+            return None  # the speeds changed since prev, or may have: _motion_bounds
+        allowed = self._max_steps(prev.t_from, t_to)
+        if allowed >= 1 << (self._unwrap[0].bits - 1):  # a wrap cannot be told apart
+            allowed = _STEP_SLACK
+        if speeds is None:  # unknown speeds: as fast as physics allows
+            window = (-allowed, allowed, -allowed, allowed)
+        else:
+            edges = (prev.t_to - prev.t_from) + (t_to - t_from)
+            core = t_from - prev.t_to
+            window = (
+                *_settled_range(self._rate(speeds[0]), core, edges, allowed),
+                *_settled_range(self._rate(speeds[1]), core, edges, allowed),
+            )
+        self._window = (prev, entry, t_from, t_to, spec, window)
+        return window
+
+    def _prepare_steps(self, t_attempt: float, t_rx: float) -> None:
+        """Before a reading's counters are in (its last byte still due): work out the judge's
+        common-case window for a sample taken in [``t_attempt``, ``t_rx``]."""
+        prev = self._last_good
+        if prev is not None and not (self._fresh or self._rebase_pending or self._reset_pending):
+            self._settled_window(prev, t_attempt, t_rx)
 
     def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
         t_from = since.t_from if since is not None else sample.t_from
@@ -1701,8 +1775,9 @@ def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, floa
     return rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges
 
 
-def _fits_settled(delta: int, rate: float, core: float, edges: float) -> bool:
-    """``_within(delta, *_settled_bounds(rate, core, edges))``, inlined (runs on every reading)."""
+def _settled_range(rate: float, core: float, edges: float, allowed: float) -> tuple[float, float]:
+    """The integer deltas ``d`` with ``_within(d, *_settled_bounds(rate, core, edges))`` and
+    ``abs(d) <= allowed``, as one range [low, high] (empty if low > high)."""
     if rate >= 0.0:
         low = rate * core
         high = low + rate * edges
@@ -1710,9 +1785,13 @@ def _fits_settled(delta: int, rate: float, core: float, edges: float) -> bool:
         high = rate * core
         low = high + rate * edges
     margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
-    if not low - margin <= delta <= high + margin:
-        return False
-    return not ((delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0))
+    lowest = max(low - margin, -allowed)
+    highest = min(high + margin, allowed)
+    if low >= 0.0:  # only forward (or standing) possible: not a single step back
+        lowest = max(lowest, 0.0)
+    if high <= 0.0:
+        highest = min(highest, 0.0)
+    return lowest, highest
 
 
 def _is_choice(speeds: _TimelineSpeeds) -> bool:

@@ -18,7 +18,18 @@ from hypothesis import strategies as st
 from firmware_protocol import codec
 from firmware_protocol.codec import LineFramer, Speeds, StepCounters
 from firmware_protocol.errors import LinkTimeoutError, ProtocolError
-from firmware_protocol.link import OdometerReading, Transaction, _either, _reading, _transaction
+from firmware_protocol.link import (
+    _STEP_SLACK,
+    OdometerReading,
+    Transaction,
+    _either,
+    _reading,
+    _Sample,
+    _settled_bounds,
+    _settled_range,
+    _transaction,
+    _within,
+)
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
 from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
 from tests.firmware_protocol.test_link import BANNER, make_link
@@ -113,6 +124,100 @@ def test_lost_binary_first_reply_is_retried_behind_a_marker() -> None:
         assert link.read_steps().left == 0
         assert rig.port.written[-2:] == [b"\xaf\x00", b"C\r\xaf\x00"]
         assert link.stats.timeouts == 1 and link.stats.syncs == 1
+
+
+# ---------------------------------------------------------------- the judge's settled window
+
+
+@settings(max_examples=400)
+@given(
+    rate=st.sampled_from([0.0, 1.0, -1.0, 12.5, -12.5, 650.0, -1000.0, 1100.0])
+    | st.floats(-1200, 1200),
+    core=st.floats(-0.01, 2.0),
+    edges=st.floats(0.0, 0.2),
+    allowed=st.sampled_from([float(_STEP_SLACK), 17.25, 600.0, 1e5]),
+    delta=st.integers(-3000, 3000),
+)
+def test_settled_range_is_the_within_test_and_the_speed_bound(
+    rate: float, core: float, edges: float, allowed: float, delta: int
+) -> None:
+    """One range per wheel accepts exactly the deltas that the bound of _consistent and
+    _within(_settled_bounds(…)) accept (what the judge tested before, per reading)."""
+    low, high = _settled_range(rate, core, edges, allowed)
+    expected = abs(delta) <= allowed and _within(delta, *_settled_bounds(rate, core, edges))
+    assert (low <= delta <= high) == expected
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    speeds=st.tuples(st.integers(-1000, 1000), st.integers(-1000, 1000)) | st.none(),
+    since=st.floats(0.0, 0.5),
+    gap=st.floats(0.0, 40.0),
+    windows=st.tuples(st.floats(0.0, 0.05), st.floats(0.0, 0.05)),
+    start=st.tuples(st.integers(-32768, 32767), st.integers(-32768, 32767)),
+    delta=st.tuples(st.integers(-40000, 40000), st.integers(-40000, 40000)),
+    near=st.tuples(st.integers(-12, 12), st.integers(-12, 12)) | st.none(),
+)
+def test_plausible_with_a_settled_window_is_the_motion_bounds_test(
+    speeds: tuple[int, int] | None,
+    since: float,
+    gap: float,
+    windows: tuple[float, float],
+    start: tuple[int, int],
+    delta: tuple[int, int],
+    near: tuple[int, int] | None,
+) -> None:
+    """With one settled speed pair (or unknown speeds) since the previous sample, _plausible's
+    window gives what the speed bound and _motion_bounds give, wraps and long gaps included."""
+    link, _ = make_link()
+    with link:
+        prev_from = 10.0
+        prev = _Sample(start[0], start[1], prev_from, prev_from + windows[0], prev_from)
+        t_from = prev.t_to + gap
+        if near is not None and speeds is not None:  # about what the speeds drive (both sides
+            span = gap + (windows[0] + windows[1]) / 2  # of the bounds, not only far off them)
+            delta = tuple(  # type: ignore[assignment]
+                round(link._rate(v) * span) + n for v, n in zip(speeds, near, strict=True)
+            )
+        wrap = lambda v: (v + 32768) % 65536 - 32768  # noqa: E731
+        sample = _Sample(
+            wrap(start[0] + delta[0]), wrap(start[1] + delta[1]), t_from, t_from + windows[1], 0.0
+        )
+        link._speed_timeline[:] = [(-1e9, -1e9, None), (prev_from - since - 1, prev_from - since,
+                                                         speeds)]  # fmt: skip
+        link._window = None
+        got = link._plausible(prev, sample)
+        d_left = wrap(sample.left - prev.left)
+        d_right = wrap(sample.right - prev.right)
+        allowed = link._max_steps(prev.t_from, sample.t_to)
+        if allowed >= 32768:
+            allowed = _STEP_SLACK
+        bounds = link._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
+        expected = abs(d_left) <= allowed and abs(d_right) <= allowed
+        if expected and bounds is not None:
+            expected = _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
+        assert got == expected
+        assert link._plausible(prev, sample) == got  # (again, from the kept window)
+
+
+def test_settled_window_accepts_what_the_speeds_drive_and_nothing_far_off() -> None:
+    link, _ = make_link()
+    with link:
+        prev = _Sample(100, -200, 10.0, 10.01, 10.0)
+        link._speed_timeline[:] = [(-1e9, -1e9, None), (9.0, 9.5, (500, -300))]
+        rate_l, rate_r = link._rate(500), link._rate(-300)
+        sample = _Sample(100 + round(rate_l * 0.2), -200 + round(rate_r * 0.2), 10.2, 10.22, 0.0)
+        assert link._plausible(prev, sample)
+        window = link._window
+        assert window is not None and window[5][0] > 0 > window[5][3]
+        for left, right in (
+            (sample.left + 40, sample.right),
+            (sample.left, sample.right - 40),
+            (prev.left - 3, sample.right),
+        ):  # too far; too far; backwards
+            odd = _Sample(left, right, 10.2, 10.22, 0.0)
+            assert not link._plausible(prev, odd)
+            assert link._window is window  # same prev, entry and times: the window is kept
 
 
 # ---------------------------------------------------------------- records built in one step

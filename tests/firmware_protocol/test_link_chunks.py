@@ -10,6 +10,7 @@ reply has). They also pin the fast paths of the read loop to the codec they stan
 
 from __future__ import annotations
 
+import itertools
 import random
 from collections import deque
 from collections.abc import Callable
@@ -186,8 +187,42 @@ def test_binary_replies_are_read_in_exactly_their_length(chunking: str) -> None:
     assert robot.received.count(b"\xaf") == 10
     assert port.over_asks == 0 and robot.violations == []
     if not chunking.endswith("short"):
-        binary_reads = [size for size in port.read_sizes if size == 4]
-        assert len(binary_reads) >= 10  # one read of the whole 4-byte reply per request
+        # per request one read of all but the last byte (the judge is prepared while that one
+        # is on the wire), then one of the last: never more than the reply has
+        sizes = port.read_sizes
+        pairs = sum(1 for pair in itertools.pairwise(sizes) if pair == (3, 1))
+        assert pairs >= 10
+
+
+def test_binary_first_try_prepares_the_judge_while_the_last_byte_is_on_the_wire() -> None:
+    """The judge's window is worked out with three of the four counter bytes in and the last
+    still in flight; the judge then takes that window (same reply time) and the reading is
+    the one the general code gives."""
+    link, robot, ports = make_chunk_link("bytes", binary_steps=True, seed=23)
+    link.open()
+    port = ports[-1]
+    prepared: list[tuple[int, int]] = []
+    prepare = link._prepare_steps
+
+    def spy(t_attempt: float, t_rx: float) -> None:
+        port._release()
+        prepared.append((len(port.in_flight), len(port.arrived)))
+        prepare(t_attempt, t_rx)
+
+    link._prepare_steps = spy  # type: ignore[method-assign]
+    link.set_speeds(300, -600)
+    windows = []
+    for _ in range(8):
+        robot.clock.sleep(0.23)
+        reading = link.read_steps()
+        windows.append(link._window)
+    assert (reading.left, reading.right) == (int(robot.left_counter), int(robot.right_counter))
+    assert len(prepared) == 8 and all(p == (1, 0) for p in prepared), prepared
+    # (the first reading after the D is judged by _motion_bounds: the speeds changed since prev)
+    assert all(w is not None and w[5][0] > 0 and w[5][3] < 0 for w in windows[1:]), windows
+    assert len({id(w) for w in windows[1:]}) == 7  # one window per reading
+    assert robot.violations == [] and port.over_asks == 0
+    assert link.stats.retries == link.stats.rejected_replies == 0
 
 
 @pytest.mark.parametrize("chunking", CHUNKINGS)
