@@ -426,16 +426,9 @@ def test_sigma_distance_root_draws_with_one_sigma(sigma_rule, backend):
     runs = {}
     for distance in ("nearest", "root"):
         sds = []
+        options = {"sigma_rule": sigma_rule, "sigma_distance": distance, "speculation": 4}
         seq, _, _ = _sequential(
-            arena,
-            sine.start,
-            sine.goal,
-            3,
-            np.random.default_rng(5),
-            sigma_rule=sigma_rule,
-            sigma_distance=distance,
-            speculation=4,
-            sds=sds,
+            arena, sine.start, sine.goal, 3, np.random.default_rng(5), sds=sds, **options
         )
         used = np.array([sd for _, sd in sds])
         if distance == "root":
@@ -443,15 +436,7 @@ def test_sigma_distance_root_draws_with_one_sigma(sigma_rule, backend):
         else:
             assert used.min() < 0.8 * sd_root  # Σ shrinks as the trees approach
         lock, _ = plan_paths(
-            arena,
-            sine.start,
-            sine.goal,
-            3,
-            np.random.default_rng(5),
-            sigma_rule=sigma_rule,
-            sigma_distance=distance,
-            speculation=4,
-            backend=backend,
+            arena, sine.start, sine.goal, 3, np.random.default_rng(5), backend=backend, **options
         )
         if distance == "root":
             for a, b in zip(lock, seq, strict=True):
