@@ -1,8 +1,10 @@
 """Learner quality: 10-seed medians per pattern and mode, and the time per generation.
 
-Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]``
-and ``… --timing`` (one process, nothing else running: time per generation at N = 50, and the time
-of one PRRT-Connect population of 50 smoothed paths, free and in a band around the demonstration).
+Usage: ``.venv/bin/python benchmarks/learner_quality.py [--seeds 10] [--workers 2] [--only NAME…]
+[--set NAME=VALUE…]`` (``--set``: any learner parameter, as on the command line, e.g. ``--set
+sigma_distance=root``, the other readings of the paper notes' open points) and ``… --timing`` (one
+process, nothing else running: time per generation at N = 50, and the time of one PRRT-Connect
+population of 50 smoothed paths, free and in a band around the demonstration).
 
 Reference set-up (docs/paper-notes.md): N 50, M 10, step 0.1, grid 0.025, 36 generations, W = I, 100
 arc-length points. ``sine+disc`` adds a disc of radius 0.3 at (π/2, 0.9) to the sine's arena.
@@ -19,6 +21,7 @@ import time
 
 import numpy as np
 
+from epuck_hil.commands._common import parameter_setting
 from learner.arena import Arena, Circle
 from learner.demos import builtin_demo
 from learner.eda import learn
@@ -44,14 +47,15 @@ TARGETS = {
 }
 
 
-def run_one(job: tuple[str, int]) -> dict[str, float]:
-    """One learning run; returns its figures."""
-    case, seed = job
+def run_one(job: tuple[str, int, dict[str, object]]) -> dict[str, float]:
+    """One learning run (case, seed, parameter overrides); returns its figures."""
+    case, seed, overrides = job
     name, mode, disc = CASES[case]
     demo = builtin_demo(name)
     arena = Arena(demo.arena_bounds, [Circle(np.array([np.pi / 2, 0.9]), 0.3)]) if disc else None
+    params = LearnerParameters.from_dict({**overrides, "mode": mode})
     cpu0 = time.process_time()
-    result = learn(demo, arena, LearnerParameters(mode=mode), seed=seed)
+    result = learn(demo, arena, params, seed=seed)
     cpu = time.process_time() - cpu0
     gens = len(result.history)
     return {
@@ -123,21 +127,28 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--only", nargs="*", default=None, help="cases, e.g. improved/sine")
     parser.add_argument("--timing", action="store_true", help="time per generation instead")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", type=parameter_setting, default=[],
+        metavar="NAME=VALUE", help="a learner parameter for every case (repeatable)",
+    )  # fmt: skip
     args = parser.parse_args()
+    overrides = dict(args.overrides)
+    LearnerParameters.from_dict(overrides)  # a bad name or value fails here, not in a worker
     if args.timing:
         timing()
         return
     cases = args.only or list(CASES)
-    jobs = [(c, s) for c in cases for s in range(args.seeds)]
+    jobs = [(c, s, overrides) for c in cases for s in range(args.seeds)]
     t0 = time.perf_counter()
     with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
         results = pool.map(run_one, jobs)
     by_case: dict[str, list[dict[str, float]]] = {c: [] for c in cases}
-    for (c, _), r in zip(jobs, results, strict=True):
+    for (c, _, _), r in zip(jobs, results, strict=True):
         by_case[c].append(r)
     print(
         f"{args.seeds} seeds per case, medians; {time.perf_counter() - t0:.0f} s total, "
         f"{args.workers} workers; {load_average()}"
+        + (f"; parameters {overrides}" if overrides else "")
     )
     head = (
         f"{'case':22s} {'best':>6s} {'sel':>6s} {'pop':>6s} {'dist':>7s} {'norm%':>6s} "

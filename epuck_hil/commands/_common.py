@@ -39,7 +39,7 @@ def add_node_common(parser: argparse.ArgumentParser) -> None:
 def add_set_option(parser: argparse.ArgumentParser) -> None:
     """``--set NAME=VALUE`` (repeatable): any field of ``learner.params.LearnerParameters``."""
     parser.add_argument(
-        "--set", dest="set_parameters", action="append", type=_parameter_setting, default=[],
+        "--set", dest="set_parameters", action="append", type=parameter_setting, default=[],
         metavar="NAME=VALUE",
         help="any learner parameter of learner/params.py, e.g. --set sigma_distance=root "
              "--set impedance_scale=0.5 (VALUE is read as JSON: numbers, null, [lists], "
@@ -47,8 +47,9 @@ def add_set_option(parser: argparse.ArgumentParser) -> None:
              "win over --set")
 
 
-def _parameter_setting(text: str) -> tuple[str, Any]:
-    """``NAME=VALUE`` → (name, value); argparse type of ``--set``."""
+def parameter_setting(text: str) -> tuple[str, Any]:
+    """``NAME=VALUE`` → (name, value): the argparse type of ``--set`` (VALUE read as JSON, else
+    taken as a string; the mode is refused: it has ``--mode``)."""
     name, sep, raw = text.partition("=")
     name = name.strip()
     if not sep or not name:
