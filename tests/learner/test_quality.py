@@ -62,8 +62,9 @@ def test_paper_sine_best():
 
 
 @pytest.mark.xfail(
-    reason="paper mode misses this target: selected-mean 10-seed median 0.685 (3 seeds: 0.683), "
-    "see benchmarks/learner_quality.py; the paper's loop plateaus there (docs/paper-notes.md)",
+    reason="paper mode misses this target: selected-mean 10-seed median 0.685 (3 seeds: 0.683; "
+    "the other Σ reading, sigma_distance=root, 0.739), see benchmarks/README.md; the paper's loop "
+    "plateaus there (docs/paper-notes.md)",
     strict=True,
 )
 def test_paper_sine_selected_mean():
