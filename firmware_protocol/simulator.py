@@ -33,6 +33,7 @@ from firmware_protocol.constants import (
     VERSION_WEBOTS_153,
     DialectSpec,
 )
+from firmware_protocol.sim_motors import TICK_HZ, AgendaMotor
 
 __all__ = [
     "FIRMWARES",
@@ -190,6 +191,15 @@ def _opt_str(name: str, text: str) -> str:
     return text
 
 
+def _opt_bool(name: str, text: str) -> bool:
+    value = text.strip().lower()
+    if value in ("1", "true", "on", "yes"):
+        return True
+    if value in ("0", "false", "off", "no"):
+        return False
+    raise ValueError(f"simulator option {name!r}: {text!r} is not on/off (1/0, true/false)")
+
+
 def _opt_arena(name: str, text: str) -> SimArena | None:
     if text.strip().lower() in ("", "none"):
         return None
@@ -247,6 +257,11 @@ class SimOptions:
     """Walls and obstacles for the proximity sensors; None = open floor."""
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Initial (x, y, theta) of the robot in metres and radians."""
+    power_save: bool = True
+    """e-puck1: model the motors' power-save cycle (``e_motors.c`` ``POWERSAVE``), which makes
+    every D/−D below 601 steps/s delay the wheel's next step (see
+    :mod:`firmware_protocol.sim_motors`); off = the firmware built without it. No effect on
+    the e-puck2."""
 
     def __post_init__(self) -> None:
         if self.firmware not in FIRMWARES:
@@ -325,6 +340,7 @@ _OPTION_PARSERS: dict[str, Callable[[str, str], Any]] = {
     "sensor_noise": _opt_float,
     "arena": _opt_arena,
     "start_pose": _opt_pose,
+    "power_save": _opt_bool,
 }
 
 
@@ -654,7 +670,10 @@ class SimulatedEpuck:
         self._seg_t0 = self.start_time
         self._seg_pose = (float(x), float(y), float(theta))
         self._seg_count = [0, 0]  # integer step counters at the segment start
-        self._seg_phase = [0.0, 0.0]  # progress towards the next step, in [0, 1)
+        self._seg_phase = [0.0, 0.0]  # e-puck2: progress towards the next step, in [0, 1)
+        self._seg_hold = [0.0, 0.0]  # e-puck1: time each wheel stands before moving on
+        self._motors: list[AgendaMotor] | None = None  # e-puck1: the wheels' agenda state
+        self._tick_origin = self.start_time  # e-puck1: time of agenda tick 0
         self._rates = [0.0, 0.0]
         self._clamped = [0, 0]
         self._fw_time = self.start_time
@@ -1002,6 +1021,9 @@ class SimulatedEpuck:
     # ---------------------------------------------------------------- robot state
 
     def _power_on(self, t: float) -> None:
+        if not self._epuck2:  # RESET: agendas restart with cycle 0, phase_on cleared
+            self._tick_origin = t
+            self._motors = [AgendaMotor(power_save=self.options.power_save)] * 2
         if self.firmware == "btcom":
             # uninitialised locals until the first D (§2 E)
             self._speedl = _wrap(self._rng_memory.randrange(1 << 16), 16)
@@ -1019,7 +1041,15 @@ class SimulatedEpuck:
         self._ir_last_move = 0
         self._remote = (0, 0, 0)
 
+    def _tick(self, t: float) -> int:
+        """The last e-puck1 agenda tick at or before ``t`` (ticks count from power-on)."""
+        return math.floor((t - self._tick_origin) * TICK_HZ + 1e-6)
+
     def _counters_at(self, t: float) -> tuple[int, int]:
+        if self._motors is not None:
+            tick = self._tick(t)
+            left, right = (motor.advanced(tick).steps for motor in self._motors)
+            return (left, right)
         dt = t - self._seg_t0
         return (
             self._seg_count[0] + self._steps_since(0, dt)[0],
@@ -1027,7 +1057,7 @@ class SimulatedEpuck:
         )
 
     def _steps_since(self, wheel: int, dt: float) -> tuple[int, float]:
-        """Signed whole steps a wheel made ``dt`` after the segment start, and its new phase."""
+        """e-puck2: signed whole steps a wheel made ``dt`` after the segment start, new phase."""
         rate = self._rates[wheel]
         if rate == 0 or dt <= 0:
             return (0, self._seg_phase[wheel])
@@ -1035,16 +1065,13 @@ class SimulatedEpuck:
         steps = math.floor(total + 1e-9)
         return (steps if rate > 0 else -steps, max(0.0, total - steps))
 
-    def _pose_at(self, t: float) -> tuple[float, float, float]:
-        x, y, theta = self._seg_pose
-        dt = t - self._seg_t0
-        if dt <= 0 or (self._rates[0] == 0 and self._rates[1] == 0):
-            return (x, y, theta)
-        mps = self.spec.metres_per_step
-        dl = self._rates[0] * dt * mps
-        dr = self._rates[1] * dt * mps
-        ds = (dl + dr) / 2.0
-        dth = (dr - dl) / self.spec.axle_m
+    def _arc(
+        self, pose: tuple[float, float, float], left_m: float, right_m: float
+    ) -> tuple[float, float, float]:
+        """The pose after the wheels roll ``left_m`` and ``right_m`` at a constant ratio."""
+        x, y, theta = pose
+        ds = (left_m + right_m) / 2.0
+        dth = (right_m - left_m) / self.spec.axle_m
         if abs(dth) < 1e-12:
             return (x + ds * math.cos(theta), y + ds * math.sin(theta), theta)
         radius = ds / dth
@@ -1054,6 +1081,25 @@ class SimulatedEpuck:
             theta + dth,
         )
 
+    def _pose_at(self, t: float) -> tuple[float, float, float]:
+        """Pose at ``t``: each wheel stands for its hold, then rolls at its rate."""
+        pose = self._seg_pose
+        dt = t - self._seg_t0
+        if dt <= 0 or (self._rates[0] == 0 and self._rates[1] == 0):
+            return pose
+        mps = self.spec.metres_per_step
+        hold_l, hold_r = self._seg_hold
+        previous = 0.0
+        for until in sorted((min(hold_l, dt), min(hold_r, dt), dt)):
+            span = until - previous
+            if span > 0:
+                left = self._rates[0] * mps * span if previous >= hold_l else 0.0
+                right = self._rates[1] * mps * span if previous >= hold_r else 0.0
+                if left or right:
+                    pose = self._arc(pose, left, right)
+            previous = until
+        return pose
+
     def _checkpoint(self, t: float) -> None:
         dt = t - self._seg_t0
         self._seg_pose = self._pose_at(t)
@@ -1061,18 +1107,27 @@ class SimulatedEpuck:
             steps, phase = self._steps_since(i, dt)
             self._seg_count[i] += steps
             self._seg_phase[i] = phase
+            self._seg_hold[i] = max(0.0, self._seg_hold[i] - max(dt, 0.0))
         self._seg_t0 = t
 
     def _set_motor_speeds(
         self, t: float, left: int, right: int, source: str, *, log: bool = True
     ) -> None:
         spec = self.spec
+        if self._epuck2:  # e_set_speed_left casts to int16_t before motors.c clamps
+            left, right = _wrap(left, 16), _wrap(right, 16)
         clamped = [spec.clamp(left), spec.clamp(right)]
         rates = [spec.quantise(clamped[0]), spec.quantise(clamped[1])]
         changed = clamped != self._clamped or rates != self._rates
         self._checkpoint(t)
         self._clamped = clamped
         self._rates = rates
+        if self._motors is not None:
+            tick = self._tick(t)
+            self._motors = [
+                motor.with_speed(v, tick) for motor, v in zip(self._motors, clamped, strict=True)
+            ]
+            self._seg_hold = [self._hold(motor, t) for motor in self._motors]
         if log and changed:
             self._log(
                 t,
@@ -1086,12 +1141,27 @@ class SimulatedEpuck:
                 },
             )
 
+    def _hold(self, motor: AgendaMotor, t: float) -> float:
+        """How long a wheel stands after ``t`` before rolling on (its next step comes one step
+        period after that): what a power-save re-arm delays it by."""
+        tick = motor.next_step_tick()
+        if tick is None:
+            return 0.0
+        step_at = self._tick_origin + tick / TICK_HZ
+        return max(0.0, step_at - motor.period_ticks / TICK_HZ - t)
+
     def _set_counters(
         self, t: float, left: int, right: int, source: str, *, log: bool = True
     ) -> None:
         self._checkpoint(t)
         before = self._counters_at(t)
         self._seg_count = [left, right]  # the step phase (agenda timing) carries on
+        if self._motors is not None:
+            tick = self._tick(t)
+            self._motors = [
+                motor.with_steps(v, tick)
+                for motor, v in zip(self._motors, (left, right), strict=True)
+            ]
         if log:
             self._log(
                 t,

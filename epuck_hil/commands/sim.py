@@ -38,6 +38,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument(
         "--arena", default=None, metavar="XMIN,XMAX,YMIN,YMAX[;CX,CY,R]...", help="walls, obstacles"
     )
+    parser.add_argument(
+        "--power-save",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="e-puck1: model the motors' power-save cycle (every D below 601 steps/s delays "
+        "the next step); --no-power-save: the firmware built without it",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--events", default=None, metavar="FILE", help="write events as JSON lines")
     parser.set_defaults(func=run)
@@ -65,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
                     "reset_at": args.reset_at,
                     "rx_buffer": args.rx_buffer,
                     "arena": args.arena,
+                    "power_save": "on" if args.power_save else "off",
                 }.items()
                 if value is not None
             }

@@ -308,7 +308,7 @@ def test_p_sets_counters_without_moving() -> None:
 
 
 def test_pose_straight_and_spin() -> None:
-    sim, clock = make()
+    sim, clock = make(power_save=False)  # the power-save delays: test_sim_motors.py
     tx(sim, b"D,500,500\r")
     clock.advance(2.0)
     x, y, theta = sim.pose
