@@ -756,30 +756,6 @@ class SimulatedEpuck:
         nxt = self._next_output_time()
         return (None if math.isinf(nxt) else nxt), False
 
-    def wake_time(self, count: int, lead: float = 0.0) -> tuple[float | None, bool]:
-        """When an adapter blocked on a read of ``count`` more reply bytes should look again.
-
-        ``(t, True)``: reply bytes are queued; ``t`` is when the ``count``-th of them (or the
-        last one, if fewer are queued) reaches the host, as :meth:`wait_target`. ``(t, False)``:
-        nothing is queued; ``t`` is ``lead`` seconds before the earliest time ``count`` bytes can
-        be readable, i.e. the earliest time the firmware could start writing (see
-        :meth:`wait_target`) plus the wire time of ``count`` bytes and the link latency (its
-        output goes out one byte time after another, never faster), but not before the firmware
-        could start writing, and not after a scheduled event (a link loss, a reset). The
-        firmware's steps up to then are run with their own times on waking, so nothing is lost;
-        ``lead`` leaves time to run them before the awaited bytes are due. ``(None, False)``:
-        nothing is pending at all.
-        """
-        self._advance()
-        if self._downlink:
-            return self._downlink.due(count), True
-        t = self._scheduled[0][0] if self._scheduled else math.inf
-        t_write = self._next_write_time()
-        if not math.isinf(t_write):
-            ready = t_write + max(count, 1) * self._byte_time + self._latency
-            t = min(t, max(t_write, ready - lead))
-        return (None if math.isinf(t) else t), False
-
     @property
     def bytes_in_flight(self) -> int:
         """Reply bytes queued for the host, readable now or not yet."""

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import os
 import time
-from typing import Any
 
 import pytest
 import serial
@@ -152,74 +150,25 @@ def test_read_takes_everything_that_has_arrived_in_one_call() -> None:
         assert port.read(0) == b""
 
 
-def test_fine_timer_slack_is_restored_after_a_precise_sleep() -> None:
-    from firmware_protocol.urlhandler.protocol_epucksim import (
-        _FINE_SLEEP,
-        _PR_GET_TIMERSLACK,
-    )
+def test_a_read_waiting_in_another_thread_gets_the_reply_to_a_later_write() -> None:
+    import threading
 
-    prctl = _FINE_SLEEP._prctl
-    if prctl is None:
-        pytest.skip("no prctl timer slack on this platform")
-    before = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
-    _FINE_SLEEP.sleep(0.0005)
-    assert prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0) == before
+    with serial.serial_for_url(f"epucksim://?{WIRE}", timeout=5.0) as port:
+        got: list[bytes] = []
+        reader = threading.Thread(target=lambda: got.append(port.read(7)))
+        reader.start()
+        port.write(b"E\r")
+        reader.join(10.0)
+        assert got == [b"e,0,0\r\n"]
 
 
-class _FakeTime:
-    """Stands in for the handler's ``time`` module: a clock that only sleeps move."""
+def test_close_ends_a_read_waiting_in_another_thread() -> None:
+    import threading
 
-    def __init__(self, oversleep: float = 0.0) -> None:
-        self.now = 1000.0
-        self.oversleep = oversleep
-        self.slept: list[float] = []
-
-    def monotonic(self) -> float:
-        self.now += 1e-7  # every reading takes a little time, so spins end
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        self.slept.append(seconds)
-        self.now += seconds + self.oversleep
-
-
-def _precise_waits(
-    monkeypatch: pytest.MonkeyPatch, *, contended: bool | None, oversleep: float, waits: int
-) -> tuple[Any, _FakeTime]:
-    from firmware_protocol.urlhandler import protocol_epucksim as handler
-
-    fake = _FakeTime(oversleep)
-    monkeypatch.setattr(handler, "time", fake)
-    monkeypatch.setattr(handler._FINE_SLEEP, "sleep", fake.sleep)
-    monkeypatch.setattr(handler, "_cpu_contended", lambda: contended)
-    port = serial.serial_for_url(f"epucksim://?{INSTANT}")
-    for _ in range(waits):
-        port._wait_until(fake.now + 0.01, precise=True)
-    return port, fake
-
-
-def test_warm_spin_grows_while_the_cpus_are_free(monkeypatch: pytest.MonkeyPatch) -> None:
-    from firmware_protocol.urlhandler import protocol_epucksim as handler
-
-    port, fake = _precise_waits(monkeypatch, contended=False, oversleep=0.0, waits=200)
-    assert port._warm == pytest.approx(handler._WARM_MAX_S)
-    # the last sleep left the overshoot margin plus the warm spin (capped) for spinning
-    margin = min(handler._SPIN_MAX_S, port._overshoot + handler._SPIN_EXTRA_S + port._warm)
-    assert fake.slept[-1] == pytest.approx(0.01 - margin, abs=1e-5)
-
-
-@pytest.mark.parametrize(("contended", "oversleep"), [(True, 0.0), (None, 0.0), (False, 0.002)])
-def test_no_warm_spin_on_a_busy_machine_or_after_late_wake_ups(
-    monkeypatch: pytest.MonkeyPatch, contended: bool | None, oversleep: float
-) -> None:
-    port, fake = _precise_waits(monkeypatch, contended=contended, oversleep=oversleep, waits=50)
-    assert port._warm == 0.0
-    assert all(s > 0.009 for s in fake.slept)  # slept nearly all of each wait
-
-
-def test_cpu_contention_is_read_from_the_run_queue() -> None:
-    from firmware_protocol.urlhandler.protocol_epucksim import _cpu_contended
-
-    if not os.path.exists("/proc/loadavg"):
-        pytest.skip("no /proc/loadavg")
-    assert _cpu_contended() in (True, False)
+    port = serial.serial_for_url(f"epucksim://?{INSTANT}", timeout=None)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(port.read(1)))
+    reader.start()
+    port.close()
+    reader.join(10.0)
+    assert got == [b""]
