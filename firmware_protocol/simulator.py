@@ -66,7 +66,26 @@ I2C_SCAN_S = 0.05
 """Time of the ASCII Z I2C scan."""
 
 EPUCK2_ACTUATOR_SLEEP_S = 0.010
-"""Fixed sleep of AS2 after −0x09, −0x0F, −0x10, −0x11 (§5.3)."""
+"""``Asercom2.c``: ``chThdSleepMilliseconds(10)`` after −0x09, −0x0F, −0x10, −0x11 over USB."""
+
+TRANSPORTS = ("bluetooth", "usb")
+"""How the host reaches the e-puck2's asercom (the e-puck1 always talks over Bluetooth)."""
+
+WEBOTS_CAMERA_WIDTH, WEBOTS_CAMERA_HEIGHT = 52, 39
+"""The Webots firmware's ``DEFAULT_WIDTH`` × ``DEFAULT_HEIGHT`` (its J limit and fallback)."""
+
+EPUCK2_ONE_G = 768
+"""``e_acc.c`` (e-puck2): 1 g of the IMU's 16-bit ±2 g reading, ``(v >> 4) - (v >> 6)``."""
+
+APP_START_S = 0.05
+"""e-puck1: time from the bootloader's exit to the banner (port, camera and accelerometer set-up
+before ``run_asercom`` prints it); an estimate, not a measurement."""
+
+EPUCK1_RX_RING = 64
+"""``e_uart1_rx_char.s``: ``_U1RXBuf`` is 64 bytes, indexed by a received-byte count & 0x3f."""
+
+EPUCK2_BT_QUEUE = 128
+"""``halconf.h`` ``SERIAL_BUFFERS_SIZE``: the input queue of the UART to the ESP32."""
 
 SimEvent = tuple[float, str, dict[str, Any]]
 """One ground-truth event: (clock time, kind, detail)."""
@@ -246,9 +265,16 @@ class SimOptions:
     reset_at: float | None = None
     """Seconds after start at which the robot resets (counters and speeds to 0, banner)."""
     rx_buffer: int | None = None
-    """Firmware receive ring size; None = dialect default (64 e-puck1, 0 e-puck2); 0 = unlimited."""
+    """Firmware receive buffer size; None = the firmware's: the e-puck1's 64-byte ring, which
+    overwrites unread bytes when it overflows, the e-puck2's 128-byte Bluetooth queue, which
+    drops new bytes when full (unlimited over USB); 0 = unlimited."""
     boot_s: float = 1.0
-    """Time from a reset to the banner; bytes arriving meanwhile are lost."""
+    """e-puck1: how long the bootloader listens after a reset before it starts the firmware (a
+    byte arriving meanwhile is eaten and starts it at once); e-puck2: the boot time, during
+    which bytes are lost."""
+    transport: str = "bluetooth"
+    """e-puck2: ``bluetooth`` (selector 3, asercom over the ESP32's UART) or ``usb`` (selector
+    8, asercom over USB CDC: the 10 ms sleeps after −0x09 and −0x0F…−0x11 apply)."""
     calibration_s: float = 1.0
     """Time the firmware is busy between the two lines of K."""
     sensor_noise: float = 1.0
@@ -285,6 +311,11 @@ class SimOptions:
             value = getattr(self, name)
             if value is not None and value < 0:
                 raise ValueError(f"simulator option {name!r}: {value!r} is negative")
+        if self.transport not in TRANSPORTS:
+            raise ValueError(
+                f"simulator option 'transport': {self.transport!r} is not one of "
+                f"{', '.join(TRANSPORTS)}"
+            )
         if self.rx_buffer is not None and self.rx_buffer < 0:
             raise ValueError(f"simulator option 'rx_buffer': {self.rx_buffer!r} is negative")
 
@@ -336,6 +367,7 @@ _OPTION_PARSERS: dict[str, Callable[[str, str], Any]] = {
     "reset_at": _opt_optional_float,
     "rx_buffer": _opt_optional_int,
     "boot_s": _opt_float,
+    "transport": _opt_str,
     "calibration_s": _opt_float,
     "sensor_noise": _opt_float,
     "arena": _opt_arena,
@@ -429,58 +461,68 @@ def c_sscanf_ints(data: bytes, pattern: str) -> list[int]:
     return out
 
 
-class _RxRing:
-    """The firmware's UART receive buffer: a ring with no overflow protection (0 = unlimited)."""
+class _RxBuffer:
+    """The firmware's receive buffer, each byte with its arrival time (size 0 = unlimited).
 
-    def __init__(self, size: int) -> None:
+    ``overwrite``: the e-puck1's ring (``e_uart1_rx_char.s``): the interrupt stores byte n in
+    slot ``n % size`` and the reader takes slot ``read % size`` while its count is behind, so
+    past ``size`` unread bytes the newest overwrite the oldest and the reader gets those slots'
+    current contents. Otherwise a queue that drops a byte arriving while it is full (ChibiOS).
+    """
+
+    def __init__(self, size: int, *, overwrite: bool) -> None:
         self.size = size
-        self._queue: deque[tuple[float, int]] = deque()
-        self._slots: list[tuple[float, int]] = [(0.0, 0)] * size
-        self._write = 0
+        self.overwrite = overwrite and size > 0
+        self._times: deque[float] = deque()
+        self._queue: deque[int] = deque()
+        self._slots = bytearray(max(size, 1))
+        self._received = 0
         self._read = 0
 
     def __len__(self) -> int:
-        if self.size == 0:
-            return len(self._queue)
-        return (self._write - self._read) % self.size
+        return len(self._times)
 
     def push(self, t: float, byte: int) -> bool:
-        """Store one received byte; True if this made unread data vanish (overflow)."""
-        if self.size == 0:
-            self._queue.append((t, byte))
-            return False
-        had = len(self)
-        self._slots[self._write] = (t, byte)
-        self._write = (self._write + 1) % self.size
-        # write index caught up with the read index: the ring now looks empty, unread bytes are lost
-        return had == self.size - 1
+        """Store one received byte; True if the buffer overflowed (a byte lost or overwritten)."""
+        if self.overwrite:
+            self._slots[self._received % self.size] = byte
+            self._received += 1
+            self._times.append(t)
+            return len(self._times) > self.size
+        if self.size and len(self._queue) >= self.size:
+            return True
+        self._queue.append(byte)
+        self._times.append(t)
+        return False
 
     def pending(self) -> Iterator[tuple[float, int]]:
-        """The unread bytes with their arrival times, oldest first."""
-        if self.size == 0:
-            yield from self._queue
-            return
-        for i in range(len(self)):
-            yield self._slots[(self._read + i) % self.size]
+        """The unread bytes with their arrival times, oldest first (as the reader will get them)."""
+        for i, t in enumerate(self._times):
+            yield t, self._byte(i)
+
+    def _byte(self, i: int) -> int:
+        if self.overwrite:
+            return self._slots[(self._read + i) % self.size]
+        return self._queue[i]
 
     def peek_time(self) -> float:
         """Arrival time of the oldest unread byte."""
-        if self.size == 0:
-            return self._queue[0][0]
-        return self._slots[self._read][0]
+        return self._times[0]
 
     def pop(self) -> tuple[float, int]:
         """Take the oldest unread byte."""
-        if self.size == 0:
-            return self._queue.popleft()
-        item = self._slots[self._read]
-        self._read = (self._read + 1) % self.size
-        return item
+        t = self._times.popleft()
+        if self.overwrite:
+            byte = self._slots[self._read % self.size]
+            self._read += 1
+            return t, byte
+        return t, self._queue.popleft()
 
     def clear(self) -> None:
-        """Forget everything (MCU reset)."""
+        """Forget everything (MCU reset, ``e_init_uart1`` clearing both counts)."""
+        self._times.clear()
         self._queue.clear()
-        self._write = self._read = 0
+        self._received = self._read = 0
 
 
 class _Downlink:
@@ -599,6 +641,32 @@ _HELP_BTCOM = (
     '"V"         Version of SerCom\r\n',
 )
 
+_HELP_WEBOTS = (
+    "\n",
+    '"A"         Accelerometer\r\n',
+    '"B,#"       Body led 0=off 1=on 2=inverse\r\n',
+    '"C"         Selector position\r\n',
+    '"D,#,#"     Set motor speed left,right\r\n',
+    '"E"         Get motor speed left,right\r\n',
+    '"F,#"       Front led 0=off 1=on 2=inverse\r\n',
+    '"G"         IR receiver\r\n',
+    '"H"\t     Help\r\n',
+    '"I"         Get camera parameter\r\n',
+    '"J,#,#,#,#" Set camera parameter mode,width,heigth,zoom(1,4 or 8)\r\n',
+    '"K"         Calibrate proximity sensors\r\n',
+    '"L,#,#"     Led number,0=off 1=on 2=inverse\r\n',
+    '"M"         Floor sensors\r\n',
+    '"N"         Proximity\r\n',
+    '"O"         Light sensors\r\n',
+    '"P,#,#"     Set motor position left,right\r\n',
+    '"Q"         Get motor position left,right\r\n',
+    '"R"         Reset e-puck\r\n',
+    '"S"         Stop e-puck and turn off leds\r\n',
+    '"U"         Get microphone amplitude\r\n',
+    '"V"         Version of SerCom\r\n',
+)
+_HELP = {"asercom": _HELP_ASERCOM, "btcom": _HELP_BTCOM, "webots": _HELP_WEBOTS}
+
 _AMBIENT_BASE = (3520, 3568, 3772, 3749, 3862, 3784, 3766, 3451)  # ELIB sample "o,…"
 _IR_BASELINE = 40.0  # reflected IR with nothing in range (raw − ambient)
 _FLOOR_BASE = (740, 760, 750, 620, 630)
@@ -645,7 +713,14 @@ class SimulatedEpuck:
         self._byte_time = 10.0 / opts.baud if opts.baud else 0.0
         self._latency = opts.latency_ms / 1000.0
         self._jitter = opts.jitter_ms / 1000.0
-        ring = opts.rx_buffer if opts.rx_buffer is not None else (0 if self._epuck2 else 64)
+        if dialect != "epuck2" and opts.transport != "bluetooth":
+            raise ValueError("simulator option 'transport': the e-puck1 talks over Bluetooth only")
+        self._usb = self._epuck2 and opts.transport == "usb"
+        self._selector = 8 if self._usb else 3
+        if opts.rx_buffer is not None:
+            ring = opts.rx_buffer
+        else:
+            ring = EPUCK1_RX_RING if not self._epuck2 else 0 if self._usb else EPUCK2_BT_QUEUE
 
         self.start_time = float(clock())
         self._now = self.start_time
@@ -660,8 +735,8 @@ class SimulatedEpuck:
         self._downlink = _Downlink()
         self._downlink_last = -math.inf
         self._connected = True
-        self._rx = _RxRing(ring)
-        self._boot_until = -math.inf
+        self._rx = _RxBuffer(ring, overwrite=not self._epuck2)
+        self._boot_until = -math.inf  # e-puck1: bootloader listening; e-puck2: booting
         self._scheduled: list[tuple[float, int, str]] = []
         self._sched_seq = 0
 
@@ -869,6 +944,10 @@ class SimulatedEpuck:
         self._scheduled.append((t, self._sched_seq, kind))
         self._scheduled.sort()
 
+    def _reschedule(self, kind: str, t: float) -> None:
+        self._scheduled = [event for event in self._scheduled if event[2] != kind]
+        self._schedule(t, kind)
+
     def _advance(self) -> None:
         now = float(self._clock())
         if now > self._now:
@@ -915,7 +994,10 @@ class SimulatedEpuck:
             else:
                 arrival, byte = self._uplink.popleft()
                 if arrival < self._boot_until:
-                    continue  # MCU resetting: the UART is not listening
+                    if not self._epuck2:  # the bootloader takes it (not 0xC1: no upload)
+                        self._boot_until = arrival
+                        self._reschedule("boot", arrival)
+                    continue  # e-puck2 booting: the UART is not listening yet
                 if self._rx.push(arrival, byte):
                     self._log(arrival, "rx_overflow", {"size": self._rx.size})
 
@@ -933,8 +1015,17 @@ class SimulatedEpuck:
             self._log(t, "reconnect", {})
         elif kind in ("reset", "hardware_reset"):
             self._reset(t, kind)
+        elif kind == "boot":
+            self._boot(t)
 
     def _reset(self, t: float, kind: str) -> None:
+        """MCU reset: motors and counters to 0, receive buffer cleared, then the boot.
+
+        e-puck1: the tiny bootloader (``tinybld_ds6014A…uart1….s``) listens up to ~1 s; a byte
+        other than its 0xC1 ends that at once, consumed. Bytes after it are buffered by the
+        firmware and executed once it has printed the banner. e-puck2: bytes are lost until
+        the banner.
+        """
         self._log(t, "reset", {"cause": "R" if kind == "reset" else "hardware"})
         self._rx.clear()
         self._power_on(t)
@@ -943,7 +1034,19 @@ class SimulatedEpuck:
         self._firmware = self._firmware_loop()
         next(self._firmware)
         self._boot_until = t + self.options.boot_s
-        self._fw_time = max(self._fw_time, self._boot_until)
+        self._fw_time = math.inf  # nothing runs until the boot
+        self._reschedule("boot", self._boot_until)
+
+    def _boot(self, t: float) -> None:
+        """The firmware starts: DemoGCtronic's ``main`` prints ``Selector pos 3`` before
+        ``run_asercom`` (AS1 only), the banner follows."""
+        self._rx.clear()  # e_init_uart1 clears its counts
+        self._fw_time = t
+        if not self._epuck2:
+            self._boot_until = t
+            if self._asercom:
+                self._emit(b"Selector pos 3\r\n")
+            self._busy(APP_START_S)
         self._emit(BANNER)
 
     def _log(self, t: float, kind: str, detail: dict[str, Any]) -> None:
@@ -1192,13 +1295,20 @@ class SimulatedEpuck:
         return [int(min(4095, max(0, round(b + self._noise(8.0))))) for b in _AMBIENT_BASE]
 
     def _accelerometer(self) -> list[int]:
-        base = (2048, 2048, 2848) if self._epuck2 else (2000, 2000, 2800)
+        """A and −a: e-puck1 raw 12-bit ADC; e-puck2 ``e_get_acc_filtered``, +2048 offset."""
+        base = (2048, 2048, 2048 + EPUCK2_ONE_G) if self._epuck2 else (2000, 2000, 2800)
         return [round(b + self._noise(4.0)) for b in base]
 
+    def _acc_centred(self) -> list[int]:
+        """e-puck2 ``e_get_acc`` (the 0x08 packet): the same scale, centred on zero."""
+        return [round(b + self._noise(4.0)) for b in (0, 0, EPUCK2_ONE_G)]
+
     def _acc_spheric(self) -> tuple[float, float, float]:
-        ax, ay, az = self._accelerometer()
-        zero = 2048 if self._epuck2 else 2000
-        x, y, z = ax - zero, ay - zero, az - zero
+        if self._epuck2:
+            x, y, z = self._acc_centred()
+        else:
+            ax, ay, az = self._accelerometer()
+            x, y, z = ax - 2000, ay - 2000, az - 2000
         magnitude = math.sqrt(x * x + y * y + z * z)
         cos_incl = max(-1.0, min(1.0, z / magnitude)) if magnitude else 1.0
         inclination = math.degrees(math.acos(cos_incl))
@@ -1310,7 +1420,7 @@ class SimulatedEpuck:
         return True
 
     def _ascii_C(self, line: bytes, t: float) -> bool:
-        self._emit(b"c,3\r\n")
+        self._emit(f"c,{self._selector}\r\n".encode())
         return True
 
     def _ascii_D(self, line: bytes, t: float) -> bool:
@@ -1348,8 +1458,7 @@ class SimulatedEpuck:
         return True
 
     def _ascii_H(self, line: bytes, t: float) -> bool:
-        text = _HELP_BTCOM if self.firmware == "btcom" else _HELP_ASERCOM
-        for help_line in text:
+        for help_line in _HELP[self.firmware]:
             self._emit(help_line.encode())
         return True
 
@@ -1370,10 +1479,19 @@ class SimulatedEpuck:
             setattr(self, name, value)
         pixels = self._cam_width * self._cam_height
         size = _wrap(pixels if self._cam_mode == 0 else pixels * 2, self._int_bits)
-        limit = {"btcom": None, "webots": 2028}.get(self.firmware, 4136 if self._epuck2 else 3456)
+        if self.firmware == "webots":  # compares bytes with 52 × 39, falls back to 52 × 39 RGB
+            limit, fallback = WEBOTS_CAMERA_WIDTH * WEBOTS_CAMERA_HEIGHT, (
+                WEBOTS_CAMERA_WIDTH,
+                WEBOTS_CAMERA_HEIGHT,
+            )
+        elif self.firmware == "asercom":
+            limit, fallback = (4136 if self._epuck2 else 3456), (40, 40)
+        else:
+            limit, fallback = None, (40, 40)
         if limit is not None and size > limit:
-            self._cam_mode, self._cam_width, self._cam_height = 1, 40, 40
-            size = 3200
+            self._cam_mode = 1
+            self._cam_width, self._cam_height = fallback
+            size = fallback[0] * fallback[1] * 2
         self._cam_size = size
         self._emit(b"j\r\n")
         return True
@@ -1432,17 +1550,21 @@ class SimulatedEpuck:
         if not self.spec.reset_replies:
             return True  # AS2: reply and reset are commented out
         self._emit(b"r\r\n")
-        self._schedule(self._fw_time, "reset")
-        self._fw_time += self.options.boot_s  # nothing is processed until the reset happens
+        self._schedule(self._fw_time, "reset")  # RESET() once the reply is out
         return True
 
     def _ascii_S(self, line: bytes, t: float) -> bool:
+        if self.firmware == "webots":  # speedr = speedl = 0; body and front LEDs off too
+            self._speedl = self._speedr = 0
+            self._body_led = self._front_led = False
         self._set_motor_speeds(t, 0, 0, "S")
         self._ring_leds = [False] * 8
         self._emit(b"s\r\n")
         return True
 
     def _ascii_T(self, line: bytes, t: float) -> bool:
+        if self.firmware == "webots":
+            return False  # "play sound: Not implemented to save memory"
         values = self._scan(line, "T,%d")
         if values:
             self._sound = values[0]
@@ -1526,7 +1648,7 @@ class SimulatedEpuck:
             block += struct.pack("<H", self._battery_raw())
         elif letter == "D":
             payload = yield from self._payload(4)
-            left, right = struct.unpack("<hh", payload)
+            left, right = self._binary_pair(payload)
             self._speedl, self._speedr = left, right
             self._set_motor_speeds(self._fw_time, left, right, "binary D")
         elif letter == "E":
@@ -1558,7 +1680,7 @@ class SimulatedEpuck:
             block += struct.pack("<8H", *self._ambient())
         elif letter == "P" and fw != "btcom":
             payload = yield from self._payload(4)
-            left, right = struct.unpack("<hh", payload)
+            left, right = self._binary_pair(payload)
             self._positionl, self._positionr = left, right
             self._set_counters(self._fw_time, left, right, "binary P")
         elif letter == "Q":
@@ -1584,7 +1706,8 @@ class SimulatedEpuck:
         elif e2 and cmd == 0x09:
             payload = yield from self._payload(19)
             self._set_all_actuators(payload)
-            self._busy(EPUCK2_ACTUATOR_SLEEP_S)
+            if self._usb:
+                self._busy(EPUCK2_ACTUATOR_SLEEP_S)
         elif e2 and cmd == 0x0A:
             yield from self._payload(12)
         elif e2 and cmd == 0x0B:
@@ -1597,13 +1720,14 @@ class SimulatedEpuck:
             block.append(1)
         elif e2 and cmd in (0x0F, 0x10, 0x11):
             yield from self._payload(1)
-            self._busy(EPUCK2_ACTUATOR_SLEEP_S)
+            if self._usb:
+                self._busy(EPUCK2_ACTUATOR_SLEEP_S)
             block.append(0)
         # anything else: silently ignored (no bytes)
 
     def _all_sensors(self, t: float) -> bytes:
         out = bytearray()
-        out += struct.pack("<3h", *self._accelerometer())
+        out += struct.pack("<3h", *self._acc_centred())
         out += struct.pack("<3f", *self._acc_spheric())
         out += struct.pack("<3h", *self._gyro())
         out += struct.pack("<3f", 0.0, 0.0, 0.0)
@@ -1616,15 +1740,23 @@ class SimulatedEpuck:
         out += struct.pack("<H", self._battery_raw())
         out.append(1)
         out += bytes(self._remote)
-        out.append(3)
+        out.append(self._selector)
         out += struct.pack("<3H", *self._floor(3))
         out += struct.pack("<3H", 900, 900, 900)
         out.append(0)
         return bytes(out)
 
+    def _binary_pair(self, payload: bytes) -> tuple[int, int]:
+        """Two values built as ``(unsigned char) c1 + ((unsigned int) c2 << 8)``: into a 16-bit
+        ``int`` on the e-puck1 (signed again), a 32-bit one on the e-puck2 (0…65535)."""
+        left, right = struct.unpack("<HH", payload[:4])
+        if self._epuck2:
+            return left, right
+        return _wrap(left, 16), _wrap(right, 16)
+
     def _set_all_actuators(self, payload: bytes) -> None:
         flags = payload[0]
-        left, right = struct.unpack("<hh", payload[1:5])
+        left, right = self._binary_pair(payload[1:5])
         t = self._fw_time
         if flags & 0x04:
             self._positionl, self._positionr = left, right

@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from firmware_protocol.constants import BANNER, EPUCK1, EPUCK2
 from firmware_protocol.simulator import (
+    APP_START_S,
+    CAPTURE_S,
     SimArena,
     SimOptions,
     SimulatedEpuck,
@@ -231,14 +233,14 @@ def test_binary_set_payload_may_contain_nul() -> None:
 
 
 def test_binary_epuck2_sizes_and_counters() -> None:
-    sim, clock = make("epuck2")
+    sim, clock = make("epuck2", transport="usb")
     sizes = {b"\xf8": 103, b"\xb3": 8, b"\xb2": 16, b"\xaf": 4, b"\x9f": 6, b"\xbf": 12}
     for command, size in sizes.items():
         assert len(tx(sim, command + b"\x00")) == size
     # −0x09 set all actuators + −0x08 get all sensors: the canonical 22-byte packet
     packet = b"\xf7" + bytes([0]) + struct.pack("<hh", 300, 300) + bytes(14) + b"\xf8\x00"
     assert len(packet) == 22
-    assert tx(sim, packet) == b""  # AS2 sleeps 10 ms after −0x09
+    assert tx(sim, packet) == b""  # AS2 sleeps 10 ms after −0x09 on USB
     clock.advance(0.011)
     assert len(sim.read()) == 103
     assert sim.commanded_speeds == (300, 300)
@@ -331,20 +333,51 @@ def test_remote_key_drives_and_shows_in_e() -> None:
 # ------------------------------------------------------------------ R and resets
 
 
-def test_reset_epuck1_replies_r_then_banner() -> None:
+SELECTOR = b"Selector pos 3\r\n"
+
+
+def test_reset_epuck1_replies_r_then_boots_through_the_bootloader() -> None:
+    """Asercom.c case 'R': "r\r\n" then RESET(); the tiny bootloader (tinybld_ds6014A_…
+    uart1_….s, Receive) listens ~1 s for its 0xC1 and, hearing nothing, starts the firmware;
+    DemoGCtronic-complete main_c.c prints "Selector pos %d\r\n" before run_asercom's banner."""
     sim, clock = make(boot_s=1.0)
     tx(sim, b"D,500,500\r")
     clock.advance(1.0)
     assert tx(sim, b"R\r") == b"r\r\n"
-    assert tx(sim, b"V\r") == b""  # lost while the MCU boots
-    clock.advance(0.5)
-    assert sim.read() == b""
-    clock.advance(0.6)
-    assert sim.read() == BANNER
     assert sim.step_counters == (0, 0) and sim.actual_speeds == (0.0, 0.0)
+    clock.advance(0.99)
+    assert sim.read() == b""
+    clock.advance(0.02)
+    assert sim.read() == SELECTOR
+    clock.advance(APP_START_S)
+    assert sim.read() == BANNER
     assert tx(sim, b"E\r") == b"e,0,0\r\n"
     assert tx(sim, b"Q\r") == b"q,0,0\r\n"
     assert any(kind == "reset" for _, kind, _ in sim.events)
+
+
+def test_bootloader_eats_the_first_byte_and_the_rest_is_executed_after_the_banner() -> None:
+    """tinybld Receive: the first byte (not 0xC1) is taken and the bootloader exits at once;
+    the firmware's e_init_uart1 then buffers what follows (e_uart1_rx_char.s), and the main
+    loop runs it after the banner."""
+    sim, clock = make(boot_s=1.0)
+    assert tx(sim, b"R\r") == b"r\r\n"
+    clock.advance(0.3)
+    assert tx(sim, b"V\rD,100,100\r") == SELECTOR  # "V" eaten: the bootloader exits
+    clock.advance(APP_START_S)
+    assert sim.read() == BANNER + b"d\r\n"  # the lone "\r" is a leading terminator
+    assert sim.commanded_speeds == (100, 100)
+    clock.advance(0.2)
+    assert sim.read() == b""  # V was never executed
+
+
+@pytest.mark.parametrize("firmware", ["btcom", "webots"])
+def test_reset_without_the_selector_line_on_btcom_and_webots(firmware: str) -> None:
+    """BTcom.c and the Webots firmware.c are their own main(): no "Selector pos" line."""
+    sim, clock = make(boot_s=0.5, firmware=firmware)
+    assert tx(sim, b"R\r") == b"r\r\n"
+    clock.advance(0.5 + APP_START_S + 0.01)
+    assert sim.read() == BANNER
 
 
 def test_reset_epuck2_is_silent_noop() -> None:
@@ -361,7 +394,7 @@ def test_reset_at_hardware_reset() -> None:
     sim, clock = make(reset_at=2.0, boot_s=0.5)
     tx(sim, b"D,500,500\r")
     clock.advance(2.6)
-    assert sim.read() == BANNER
+    assert sim.read() == SELECTOR + BANNER
     assert sim.step_counters == (0, 0)
 
 
@@ -529,22 +562,37 @@ def test_jitter_deterministic_and_ordered() -> None:
     assert times == run(1) and times == sorted(times) and len(times) == 10 * len(b"e,0,0\r\n")
 
 
-def test_rx_ring_overflows_while_busy_on_epuck1() -> None:
-    flood = b"K\r" + b"V\r" * 35
+def test_epuck1_rx_ring_overwrites_the_oldest_unread_bytes() -> None:
+    """e_uart1_rx_char.s: __U1RXInterrupt stores byte n in _U1RXBuf[n & 0x3f]; e_getchar_uart1
+    reads slot _U1RXReadCnt & 0x3f while the counts differ. 70 bytes arriving during K: the last
+    8 overwrite slots 0–7, so the reader gets 3 V lines where E lines were, then 28 E, 4 V."""
+    flood = b"K\r" + b"E\r" * 31 + b"V\r" * 4
     sim, clock = make(calibration_s=1.0)
     sim.write(flood)
     clock.advance(2.0)
-    replies = sim.read().count(b"v,Version")
-    assert replies < 35
+    replies = sim.read()
+    assert replies.count(b"v,Version") == 7 and replies.count(b"e,0,0") == 28
     assert any(kind == "rx_overflow" for _, kind, _ in sim.events)
     sim, clock = make(calibration_s=1.0, rx_buffer=0)
     sim.write(flood)
     clock.advance(2.0)
-    assert sim.read().count(b"v,Version") == 35
-    sim, clock = make("epuck2", calibration_s=1.0)  # e-puck2 default: unlimited
+    replies = sim.read()
+    assert replies.count(b"v,Version") == 4 and replies.count(b"e,0,0") == 31
+
+
+def test_epuck2_bluetooth_queue_drops_new_bytes_usb_loses_none() -> None:
+    """halconf.h SERIAL_BUFFERS_SIZE 128: the ChibiOS input queue of UART3 (the ESP32) keeps
+    the first 128 bytes and drops what arrives while it is full; the USB CDC has flow control."""
+    flood = b"K\r" + b"E\r" * 80
+    sim, clock = make("epuck2", calibration_s=1.0)
     sim.write(flood)
     clock.advance(2.0)
-    assert sim.read().count(b"v,Version") == 35
+    assert sim.read().count(b"e,0,0") == 64
+    assert any(kind == "rx_overflow" for _, kind, _ in sim.events)
+    sim, clock = make("epuck2", calibration_s=1.0, transport="usb")
+    sim.write(flood)
+    clock.advance(2.0)
+    assert sim.read().count(b"e,0,0") == 80
 
 
 def test_proximity_rises_near_walls() -> None:
@@ -661,3 +709,125 @@ def test_event_log_is_bounded_and_counts_what_it_dropped(monkeypatch: pytest.Mon
     assert speeds[-1][2]["commanded"] == [299, 0], "the newest event is kept"
     assert sim.events_dropped + len(sim.events) >= 200
     assert sim.events_dropped > 0
+
+
+# ------------------------------------------------------------------ firmware differences
+
+
+def test_webots_j_too_large_falls_back_to_52_by_39_rgb() -> None:
+    """Webots firmware.c case 'J': if cam_size > DEFAULT_WIDTH * DEFAULT_HEIGHT (52 × 39, in
+    bytes) it sets RGB_565_MODE, 52 × 39 and cam_size = 4056; 'I' prints cam_size."""
+    sim, clock = make(firmware="webots")
+    assert tx(sim, b"J,1,52,39,8,-1,-1\r") == b"j\r\n"
+    assert tx(sim, b"I\r") == b"i,1,52,39,8,4056\r\n"
+    sim.write(b"\xb7\x00")
+    clock.advance(CAPTURE_S)
+    image = sim.read()
+    assert len(image) == 3 + 4056 and image[:3] == bytes([1, 52, 39])
+    assert tx(sim, b"J,0,40,40,4\r") == b"j\r\n"  # grey 1600 bytes fits
+    assert tx(sim, b"I\r") == b"i,0,40,40,4,1600\r\n"
+    asercom, _ = make()  # Asercom.c: BUFFER_SIZE 48 × 36 × 2, falls back to 40 × 40
+    tx(asercom, b"J,1,52,39,8\r")
+    assert tx(asercom, b"I\r") == b"i,1,40,40,8,3200\r\n"
+
+
+def test_webots_s_zeroes_e_and_turns_body_and_front_off() -> None:
+    """Webots firmware.c case 'S': speedr = speedl = 0, e_set_led(8, 0), e_set_body_led(0),
+    e_set_front_led(0). Asercom.c case 'S' leaves speedl/speedr and the body/front LEDs."""
+    sim, _ = make(firmware="webots")
+    tx(sim, b"D,300,-300\r")
+    tx(sim, b"B,1\r")
+    tx(sim, b"F,1\r")
+    tx(sim, b"L,9,1\r")
+    assert tx(sim, b"S\r") == b"s\r\n"
+    assert tx(sim, b"E\r") == b"e,0,0\r\n"
+    assert sim.leds == {"ring": [False] * 8, "body": False, "front": False}
+    asercom, _ = make()
+    tx(asercom, b"D,300,-300\r")
+    tx(asercom, b"B,1\r")
+    assert tx(asercom, b"S\r") == b"s\r\n"
+    assert tx(asercom, b"E\r") == b"e,300,-300\r\n"
+    assert asercom.leds["body"] is True and asercom.actual_speeds == (0.0, 0.0)
+
+
+def test_webots_t_is_command_not_found() -> None:
+    """Webots firmware.c: "case 'T': play sound : Not implemented to save memory" is commented
+    out, so T reaches the default: z,Command not found."""
+    sim, _ = make(firmware="webots")
+    assert tx(sim, b"T,1\r") == b"z,Command not found\r\n"
+    assert tx(make()[0], b"T,1\r") == b"t\r\n"
+
+
+def test_webots_h_has_its_own_text() -> None:
+    """Webots firmware.c case 'H': a bare "\\n", then its 21 lines (no "T", "M" listed)."""
+    sim, _ = make(firmware="webots")
+    text = tx(sim, b"H\r")
+    lines = text.split(b"\r\n")
+    assert text.startswith(b'\n"A"         Accelerometer\r\n')
+    assert b'"T' not in text and b'"M"         Floor sensors\r\n' in text
+    assert lines[-2] == b'"V"         Version of SerCom' and len(lines) == 22
+    assert text != tx(make(firmware="btcom")[0], b"H\r")
+
+
+def test_epuck2_all_sensors_accelerometer_is_centred_on_zero() -> None:
+    """Asercom2.c case 0x8 reads e_get_acc(), e_acc.c (e-puck2): (v >> 4) - (v >> 6), no
+    offset (z ≈ +768 at 1 g); ASCII A and binary −a use e_get_acc_filtered, +2048."""
+    sim, _ = make("epuck2")
+    assert struct.unpack_from("<3h", tx(sim, b"\xf8\x00"), 0) == (0, 0, 768)
+    assert struct.unpack("<3h", tx(sim, b"\x9f\x00")) == (2048, 2048, 2816)
+    assert tx(sim, b"A\r") == b"a,2048,2048,2816\r\n"
+
+
+@pytest.mark.parametrize("command", [b"\xf7" + bytes(19), b"\xf1\x01", b"\xf0\x01", b"\xef\x01"])
+def test_epuck2_10_ms_sleep_only_on_usb(command: bytes) -> None:
+    """Asercom2.c cases 0x9, 0xF, 0x10, 0x11: chThdSleepMilliseconds(10) is in the USB branch;
+    over Bluetooth (use_bt) the payload is read from SD3 with no sleep."""
+    bluetooth, _ = make("epuck2")
+    usb, clock = make("epuck2", transport="usb")
+    request = command + b"\xf8\x00"
+    assert len(tx(bluetooth, request)) in (103, 104)
+    assert tx(usb, request) == b""
+    clock.advance(0.0101)
+    assert len(usb.read()) in (103, 104)
+
+
+def test_epuck2_usb_reports_selector_8() -> None:
+    """main.c: asercom v2 runs on selector 3 (Bluetooth) or 8 (USB); C and byte 89 of the 0x08
+    packet read the selector pins."""
+    usb, _ = make("epuck2", transport="usb")
+    assert tx(usb, b"C\r") == b"c,8\r\n"
+    assert tx(usb, b"\xf8\x00")[89] == 8
+    bluetooth, _ = make("epuck2")
+    assert tx(bluetooth, b"C\r") == b"c,3\r\n"
+    assert tx(bluetooth, b"\xf8\x00")[89] == 3
+    with pytest.raises(ValueError, match="transport"):
+        make(transport="usb")
+
+
+def test_epuck2_d_wraps_to_16_bits_before_the_clamp() -> None:
+    """Asercom2.c case 'D': sscanf into 32-bit ints, e_motors.c (e-puck2) e_set_speed_left
+    passes (int16_t)motor_speed to motors.c, which clamps to ±1100: 40000 → −25536 → −1100."""
+    sim, _ = make("epuck2")
+    assert tx(sim, b"D,40000,1200\r") == b"d\r\n"
+    assert sim.clamped_speeds == (-1100, 1100)
+    assert tx(sim, b"E\r") == b"e,40000,1200\r\n"
+
+
+def test_epuck2_binary_values_are_built_unsigned() -> None:
+    """Asercom2.c cases 'D', 'P' and 0x9: (unsigned char) c1 + ((unsigned int) c2 << 8) into a
+    32-bit int: −500 becomes 65036 (E reports it, P sets the 32-bit counters to it, the
+    motors get it back as (int16_t) −500). On the e-puck1 int is 16 bits: −500 stays −500."""
+    sim, _ = make("epuck2")
+    tx(sim, b"\xbc" + struct.pack("<hh", -500, 300) + b"\x00")
+    assert tx(sim, b"E\r") == b"e,65036,300\r\n"
+    assert sim.clamped_speeds == (-500, 300)
+    tx(sim, b"D,0,0\r")
+    tx(sim, b"\xb0" + struct.pack("<hh", -500, 7) + b"\x00")
+    assert tx(sim, b"Q\r") == b"q,65036,7\r\n"
+    assert tx(sim, b"\xaf\x00") == struct.pack("<hh", -500, 7)
+    packet = b"\xf7" + bytes([0x04]) + struct.pack("<hh", -2, -3) + bytes(14) + b"\x00"
+    tx(sim, packet)
+    assert tx(sim, b"Q\r") == b"q,65534,65533\r\n"
+    epuck1, _ = make()
+    tx(epuck1, b"\xbc" + struct.pack("<hh", -500, 300) + b"\x00")
+    assert tx(epuck1, b"E\r") == b"e,-500,300\r\n"
