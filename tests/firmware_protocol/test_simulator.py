@@ -831,3 +831,20 @@ def test_epuck2_binary_values_are_built_unsigned() -> None:
     epuck1, _ = make()
     tx(epuck1, b"\xbc" + struct.pack("<hh", -500, 300) + b"\x00")
     assert tx(epuck1, b"E\r") == b"e,-500,300\r\n"
+
+
+@pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
+def test_binary_command_cut_short_takes_the_next_bytes_until_a_nul(dialect: str) -> None:
+    """Asercom.c / Asercom2.c case 'D': while (e_getchar_uart1(&c1) == 0); for each payload
+    byte, then while (e_getchar_uart1(&c) == 0) until c == 0. A −D cut after 2 payload bytes
+    takes a handshake's "\\r" and "V" as the right speed (0x560D = 22029 → full speed), reads
+    "\\r", "S", "\\r" as (ignored) binary commands, and stops only after a 0x00 and "\\rS\\r"."""
+    sim, _ = make(dialect)
+    limit = 1000 if dialect == "epuck1" else 1100
+    assert tx(sim, b"\xbc\x2c\x01") == b""
+    assert tx(sim, b"\rV\r") == b""
+    assert sim.clamped_speeds == (300, limit)
+    assert tx(sim, b"S\r") == b""  # still inside the binary sequence
+    assert sim.clamped_speeds == (300, limit)
+    assert tx(sim, bytes(8) + b"\rS\r") == b"s\r\n"
+    assert sim.clamped_speeds == (0, 0)
