@@ -3,9 +3,12 @@
 Nothing here sleeps, spawns threads or reads the real time: every call first advances the
 simulation to ``clock()`` (the injected clock), processing in time order the host bytes that have
 reached the robot, the firmware's busy periods and the scheduled faults. The parser follows the
-protocol document (§2.2, §3) byte for byte, including its traps (the CRLF-then-binary swallow, the
-``sscanf`` that leaves values unchanged, binary replies only after 0x00, the 64-byte RX ring of the
-e-puck1). The robot keeps driving at its last speed when the host goes silent.
+firmware's loop (``docs/protocol.md`` §2.2, §3) byte for byte, including its traps (the
+CRLF-then-binary swallow, the ``sscanf`` that leaves values unchanged, binary replies only after
+0x00, a binary payload cut short taking the next bytes, the e-puck1's 64-byte receive ring).
+The e-puck1's wheels step on the firmware's agenda with its power-save cycle
+(:mod:`firmware_protocol.sim_motors`). The robot keeps driving at its last speed when the host
+goes silent.
 """
 
 from __future__ import annotations
@@ -1059,7 +1062,8 @@ class SimulatedEpuck:
     # ---------------------------------------------------------------- wire out
 
     def _emit(self, data: bytes) -> None:
-        """The firmware writes ``data`` and busy-waits until it is sent (§2.2 step 5)."""
+        """The firmware writes ``data`` and busy-waits until it is sent (``docs/protocol.md``
+        §2.2 step 5)."""
         if not data:
             return
         start = self._fw_time
@@ -1104,7 +1108,7 @@ class SimulatedEpuck:
             self._tick_origin = t
             self._motors = [AgendaMotor(power_save=self.options.power_save)] * 2
         if self.firmware == "btcom":
-            # uninitialised locals until the first D (§2 E)
+            # uninitialised locals until the first D (docs/protocol.md §2, E)
             self._speedl = _wrap(self._rng_memory.randrange(1 << 16), 16)
             self._speedr = _wrap(self._rng_memory.randrange(1 << 16), 16)
         else:

@@ -12,7 +12,7 @@ from epuck_hil import exitcodes
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the ``sim`` sub-command."""
-    from firmware_protocol.simulator import FIRMWARES
+    from firmware_protocol.simulator import FIRMWARES, TRANSPORTS
 
     parser = subparsers.add_parser(
         "sim",
@@ -24,6 +24,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("--dialect", choices=("epuck1", "epuck2"), default="epuck1")
     parser.add_argument("--firmware", choices=FIRMWARES, default="asercom")
+    parser.add_argument(
+        "--transport",
+        choices=TRANSPORTS,
+        default="bluetooth",
+        help="e-puck2: asercom over Bluetooth (selector 3) or USB (selector 8)",
+    )
     parser.add_argument("--baud", type=int, default=115200, help="wire speed; 0 = no byte time")
     parser.add_argument("--latency-ms", type=float, default=20.0, help="one-way latency")
     parser.add_argument("--jitter-ms", type=float, default=5.0, help="extra one-way delay, uniform")
@@ -62,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
                 name: str(value)
                 for name, value in {
                     "firmware": args.firmware,
+                    "transport": args.transport,
                     "baud": args.baud,
                     "latency_ms": args.latency_ms,
                     "jitter_ms": args.jitter_ms,
@@ -79,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         )
         if args.dialect == "epuck2" and args.firmware != "asercom":
             raise ValueError(f"--firmware {args.firmware} exists only on the e-puck1")
+        if args.dialect == "epuck1" and args.transport != "bluetooth":
+            raise ValueError("--transport usb exists only on the e-puck2")
     except ValueError as err:
         print(f"epuck-hil sim: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT

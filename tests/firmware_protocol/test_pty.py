@@ -175,8 +175,37 @@ def test_sim_help() -> None:
         timeout=30,
     )
     assert proc.returncode == 0
-    for flag in ("--dialect", "--latency-ms", "--drop", "--disconnect-at", "--events", "--baud"):
+    for flag in (
+        "--dialect", "--latency-ms", "--drop", "--disconnect-at", "--events", "--baud",
+        "--power-save", "--no-power-save", "--transport",
+    ):
         assert flag in proc.stdout
+
+
+def test_transport_usb_only_on_the_epuck2() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "epuck_hil", "sim", "--transport", "usb"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert proc.returncode == 2
+    assert "--transport usb" in proc.stderr
+
+
+def test_transport_and_power_save_options_reach_the_simulator(tmp_path: Path) -> None:
+    sim = SimProcess(
+        "--dialect", "epuck2", "--transport", "usb", "--no-power-save", "--latency-ms", "0",
+        "--jitter-ms", "0", events=tmp_path / "events.jsonl",
+    )
+    try:
+        fd = open_raw(sim.path)
+        try:
+            assert transact(fd, b"C\r") == b"c,8\r\n"  # the e-puck2's selector over USB
+        finally:
+            os.close(fd)
+    finally:
+        assert sim.stop() == 130
 
 
 def test_serve_in_process_with_stop_event(tmp_path: Path) -> None:

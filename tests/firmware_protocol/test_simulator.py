@@ -1,5 +1,6 @@
-"""Simulated e-puck: golden replies written by hand from docs/epuck-protocol.md, parser corners,
-kinematics, faults. Every test runs on an injected clock; nothing sleeps."""
+"""Simulated e-puck: golden replies written by hand from docs/protocol.md and the firmware
+sources, parser corners, kinematics, faults. Every test runs on an injected clock; nothing
+sleeps."""
 
 from __future__ import annotations
 
@@ -681,7 +682,7 @@ def test_random_byte_streams_never_raise(case, chunks, seed) -> None:
         clock.advance(dt)
         sim.read()
         _ = sim.in_waiting, sim.next_delivery_time(), sim.step_counters, sim.pose
-    # resync (protocol doc §5.2): zeros end any binary payload, \r ends any ASCII line
+    # resync (docs/protocol.md §5.2): zeros end any binary payload, \r ends any ASCII line
     clock.advance(5.0)
     sim.write(bytes(64) + b"\r")
     clock.advance(5.0)
