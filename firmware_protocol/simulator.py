@@ -739,6 +739,7 @@ class SimulatedEpuck:
         self._downlink_last = -math.inf
         self._connected = True
         self._rx = _RxBuffer(ring, overwrite=not self._epuck2)
+        self._uart_overrun = False  # e-puck2: serial_get_last_errors() != 0
         self._boot_until = -math.inf  # e-puck1: bootloader listening; e-puck2: booting
         self._scheduled: list[tuple[float, int, str]] = []
         self._sched_seq = 0
@@ -1003,6 +1004,7 @@ class SimulatedEpuck:
                     continue  # e-puck2 booting: the UART is not listening yet
                 if self._rx.push(arrival, byte):
                     self._log(arrival, "rx_overflow", {"size": self._rx.size})
+                    self._uart_overrun = self._epuck2  # ChibiOS flags SD_OVERRUN_ERROR
 
     def _handle_scheduled(self, t: float, kind: str) -> None:
         if kind == "disconnect":
@@ -1709,9 +1711,10 @@ class SimulatedEpuck:
             block += self._all_sensors(t)
         elif e2 and cmd == 0x09:
             payload = yield from self._payload(19)
-            self._set_all_actuators(payload)
             if self._usb:
                 self._busy(EPUCK2_ACTUATOR_SLEEP_S)
+            if not self._skip_after_overrun():
+                self._set_all_actuators(payload)
         elif e2 and cmd == 0x0A:
             yield from self._payload(12)
         elif e2 and cmd == 0x0B:
@@ -1726,7 +1729,8 @@ class SimulatedEpuck:
             yield from self._payload(1)
             if self._usb:
                 self._busy(EPUCK2_ACTUATOR_SLEEP_S)
-            block.append(0)
+            if not self._skip_after_overrun():
+                block.append(0)
         # anything else: silently ignored (no bytes)
 
     def _all_sensors(self, t: float) -> bytes:
@@ -1749,6 +1753,15 @@ class SimulatedEpuck:
         out += struct.pack("<3H", 900, 900, 900)
         out.append(0)
         return bytes(out)
+
+    def _skip_after_overrun(self) -> bool:
+        """Asercom2.c 0x9, 0xF–0x11: "In case of errors, skip the packet" (and clear them): a
+        Bluetooth queue overflow raised SD_OVERRUN_ERROR, which serial_comm.c listens for."""
+        if not self._uart_overrun:
+            return False
+        self._uart_overrun = False
+        self._log(self._fw_time, "packet_skipped", {"reason": "uart overrun"})
+        return True
 
     def _binary_pair(self, payload: bytes) -> tuple[int, int]:
         """Two values built as ``(unsigned char) c1 + ((unsigned int) c2 << 8)``: into a 16-bit

@@ -248,7 +248,8 @@ def test_binary_epuck2_sizes_and_counters() -> None:
     clock.advance(1.0)
     reply = tx(sim, b"\xf8\x00")
     assert struct.unpack_from("<hh", reply, 79) == sim.step_counters
-    assert sim.step_counters[0] == math.floor(1.011 * EPUCK2.quantise(300))
+    # Asercom2.c case 0x9: the USB read, the 10 ms sleep, then e_set_speed_left
+    assert sim.step_counters[0] == math.floor(1.001 * EPUCK2.quantise(300))
 
 
 def test_epuck1_binary_u_sends_mic_buffer_ahead() -> None:
@@ -590,6 +591,12 @@ def test_epuck2_bluetooth_queue_drops_new_bytes_usb_loses_none() -> None:
     clock.advance(2.0)
     assert sim.read().count(b"e,0,0") == 64
     assert any(kind == "rx_overflow" for _, kind, _ in sim.events)
+    # iqPutI's Q_FULL made sdIncomingDataI flag SD_OVERRUN_ERROR: the next 0x09 is skipped
+    actuators = b"\xf7" + bytes([0]) + struct.pack("<hh", 200, 200) + bytes(14) + b"\x00"
+    tx(sim, actuators)
+    assert sim.clamped_speeds == (0, 0)
+    tx(sim, actuators)
+    assert sim.clamped_speeds == (200, 200)
     sim, clock = make("epuck2", calibration_s=1.0, transport="usb")
     sim.write(flood)
     clock.advance(2.0)
