@@ -500,13 +500,11 @@ class _RxBuffer:
 
     def pending(self) -> Iterator[tuple[float, int]]:
         """The unread bytes with their arrival times, oldest first (as the reader will get them)."""
+        if not self.overwrite:
+            yield from zip(self._times, self._queue, strict=True)
+            return
         for i, t in enumerate(self._times):
-            yield t, self._byte(i)
-
-    def _byte(self, i: int) -> int:
-        if self.overwrite:
-            return self._slots[(self._read + i) % self.size]
-        return self._queue[i]
+            yield t, self._slots[(self._read + i) % self.size]
 
     def peek_time(self) -> float:
         """Arrival time of the oldest unread byte."""
