@@ -1,4 +1,8 @@
-"""The ``epuck-hil`` command line: one parser, one sub-command module per command."""
+"""The ``epuck-hil`` command line: one parser, one sub-command module per command.
+
+Errors become messages and exit codes here and nowhere else: :func:`error_exit_code` is the table
+of error classes to the design's exit codes, :func:`describe_error` the one line each prints.
+"""
 
 from __future__ import annotations
 
@@ -26,7 +30,7 @@ COMMANDS: dict[str, str] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Build the full argument parser with every available sub-command."""
+    """Build the full argument parser with every sub-command."""
     parser = argparse.ArgumentParser(
         prog="epuck-hil",
         description="Hardware-in-the-loop controller daemon for the e-puck robot.",
@@ -34,12 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"epuck-hil {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module_name in COMMANDS.values():
-        try:
-            module = importlib.import_module(f"epuck_hil.commands.{module_name}")
-        except ModuleNotFoundError as err:
-            if err.name == f"epuck_hil.commands.{module_name}":
-                continue  # command not built yet
-            raise
+        module = importlib.import_module(f"epuck_hil.commands.{module_name}")
         module.add_parser(subparsers)
     return parser
 
@@ -47,34 +46,68 @@ def build_parser() -> argparse.ArgumentParser:
 def error_exit_code(err: BaseException) -> int | None:
     """Map a known error class to the design's exit code, or None for an unexpected error."""
     from epuck_hil.bus import BusConfigError, BusError
+    from epuck_hil.commands._common import DaemonUnreachableError, is_unreachable
     from epuck_hil.logreader import LogError
     from firmware_protocol.errors import LinkError, PortError
     from learner.errors import LearnerInputError, PlanningError
 
     if isinstance(err, (LearnerInputError, LogError, BusConfigError)):
         return exitcodes.BAD_INPUT
-    if isinstance(err, PortError):
+    if isinstance(err, (PortError, DaemonUnreachableError)) or is_unreachable(err):
         return exitcodes.PORT_ERROR
     if isinstance(err, (LinkError, PlanningError, BusError)):
         return exitcodes.JOB_FAILED
     return None
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI and return the process exit code."""
+def describe_error(err: BaseException) -> str:
+    """The one line that says what went wrong, each reason said once.
+
+    A port error carries the operating system's reason twice (its short name, then pyserial's
+    text, which repeats ``[Errno N]`` and the path): the short name alone is kept.
+    """
+    from firmware_protocol.errors import PortError
+
+    text = str(err).splitlines()[0] if str(err) else type(err).__name__
+    cause = err.__cause__
+    if isinstance(err, PortError) and cause is not None and getattr(cause, "errno", None):
+        inner = str(cause).splitlines()[0] if str(cause) else ""
+        if inner:
+            text = text.replace(f" ({inner})", "")
+    return text
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv)  # a bad argument: argparse's one line and SystemExit(2)
     if args.command is None:
         parser.print_help(sys.stderr)
         return exitcodes.BAD_INPUT
     try:
         return int(args.func(args))
-    except KeyboardInterrupt:
-        print("epuck-hil: interrupted", file=sys.stderr)
-        return exitcodes.INTERRUPTED
     except Exception as err:  # the one place errors become messages and exit codes
         code = error_exit_code(err)
         if code is None:
             raise
-        print(f"epuck-hil {args.command}: {err}", file=sys.stderr)
+        print(f"epuck-hil {args.command}: {describe_error(err)}", file=sys.stderr)
         return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI and return the process exit code (130 for SIGINT at any moment)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        ignore_further_interrupts()
+        print("epuck-hil: interrupted", file=sys.stderr)
+        return exitcodes.INTERRUPTED
+
+
+def ignore_further_interrupts() -> None:
+    """After the first SIGINT the process is on its way out: a second one must not turn the
+    orderly exit into a traceback."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -7,6 +7,7 @@ JOB_FAILED = 1
 BAD_INPUT = 2
 """Bad arguments or input files."""
 PORT_ERROR = 3
-"""The port cannot be opened or does not answer as an e-puck."""
+"""The port cannot be opened or does not answer as an e-puck, or the daemon's bus endpoint
+cannot be reached."""
 INTERRUPTED = 130
 """Interrupted by SIGINT or SIGTERM."""

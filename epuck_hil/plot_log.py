@@ -44,7 +44,7 @@ class PlotSummary:
     drawn: dict[str, int] = field(default_factory=dict)
     """Series drawn → number of points (``demonstration``, ``learned``, ``executed``, …)."""
     missing: list[str] = field(default_factory=list)
-    """What the log does not have (so the panel says so instead of showing it)."""
+    """What is not drawn, because the log does not have it (the panel says so instead)."""
     area_fraction: float | None = None
 
 
@@ -196,7 +196,8 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
             summary.drawn["distribution_area"] = int(area.mask.sum())
             summary.area_fraction = float(area.fraction)
         else:
-            summary.missing.append("distribution area (not in the log)")
+            summary.missing.append("distribution area" if area is not None
+                                   else "distribution area (--area recomputes it)")
         for i, demo in enumerate(demos):
             pts = floor.points(demo.points)
             ax_floor.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=2.5, alpha=0.8,

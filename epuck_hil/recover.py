@@ -3,11 +3,15 @@
 Python's ``mcap`` has no recover. A file whose writer was killed has no summary and no footer, so
 its readers return nothing; but its records up to the last completed chunk are intact. We read it
 record by record (``StreamReader.records``, CRC-checked) until the first exception and write
-schemas, channels, messages and metadata into a new ``Writer`` that we finish properly.
+schemas, channels, messages and metadata into a new ``Writer`` that we finish properly. A message
+that is not the JSON its channel says goes, byte for byte, to a schema-less channel of the same
+topic flagged ``epuck_hil.malformed`` (as the recorder files a payload that failed validation), so
+the recovered file reads cleanly and nothing is lost.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,8 +19,8 @@ from pathlib import Path
 from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from epuck_hil.logformat import CHUNK_SIZE, MALFORMED_METADATA_KEY, PROFILE
 from epuck_hil.logreader import LogError, check_log_file, describe_stop, iter_records
-from epuck_hil.recorder import CHUNK_SIZE, PROFILE
 
 
 @dataclass(frozen=True)
@@ -31,25 +35,43 @@ class RecoverReport:
     stopped: str | None
     first_log_time: int | None
     last_log_time: int | None
+    not_json: int = 0
+    """Messages that were not the JSON their channel says (kept on a malformed channel)."""
+
+    @property
+    def clean(self) -> bool:
+        """The source was complete and every message readable: the copy changed nothing."""
+        return self.source_complete and self.not_json == 0
+
+
+class OutputExistsError(LogError):
+    """The output file exists and overwriting it was not asked for."""
 
 
 def recover(
-    source: str | os.PathLike[str], output: str | os.PathLike[str]
+    source: str | os.PathLike[str], output: str | os.PathLike[str], *, force: bool = False
 ) -> RecoverReport:
     """Copy every completed record of ``source`` into a finished MCAP file at ``output``.
 
     Raises :class:`~epuck_hil.logreader.LogError` if ``source`` is not an MCAP file at all, or if
-    ``output`` is the same file.
+    ``output`` is the same file; :class:`OutputExistsError` if ``output`` exists and ``force`` is
+    not set.
     """
     src, out = Path(source), Path(output)
     check_log_file(src)
     if out.exists() and out.resolve() == src.resolve():
         raise LogError(f"{out}: the output must not be the log being recovered")
+    if out.is_dir():
+        raise LogError(f"{out}: is a directory; give the path of the file to write")
+    if out.exists() and not force:
+        raise OutputExistsError(f"{out}: exists; give another -o, or --force to overwrite it")
     out.parent.mkdir(parents=True, exist_ok=True)
+    partial = out.with_name(f".{out.name}.partial")
     try:
-        report = _copy(src, out)
+        report = _copy(src, partial)
+        partial.replace(out)
     except BaseException:
-        out.unlink(missing_ok=True)
+        partial.unlink(missing_ok=True)
         raise
     return report
 
@@ -58,7 +80,8 @@ def _copy(src: Path, out: Path) -> RecoverReport:
     schema_map: dict[int, int] = {}
     channel_map: dict[int, int] = {}
     pending_channels: dict[int, Channel] = {}
-    n_messages = n_metadata = 0
+    malformed_map: dict[int, int] = {}
+    n_messages = n_metadata = n_not_json = 0
     first: int | None = None
     last: int | None = None
     complete = False
@@ -99,12 +122,20 @@ def _copy(src: Path, out: Path) -> RecoverReport:
                         channel = pending_channels.get(record.channel_id)
                         if channel is None:
                             continue  # a message whose channel never made it to disk
-                        cid = channel_map[record.channel_id] = writer.register_channel(
+                        channel_map[record.channel_id] = cid = writer.register_channel(
                             channel.topic,
                             channel.message_encoding,
                             schema_map.get(channel.schema_id, 0),
                             dict(channel.metadata),
                         )
+                    channel = pending_channels[record.channel_id]
+                    if channel.message_encoding == "json" and not _is_json(record.data):
+                        n_not_json += 1
+                        if record.channel_id not in malformed_map:
+                            malformed_map[record.channel_id] = writer.register_channel(
+                                channel.topic, "application/octet-stream", 0,
+                                {MALFORMED_METADATA_KEY: "true"})
+                        cid = malformed_map[record.channel_id]
                     writer.add_message(cid, record.log_time, record.data, record.publish_time,
                                        record.sequence)
                     n_messages += 1
@@ -134,4 +165,13 @@ def _copy(src: Path, out: Path) -> RecoverReport:
         stopped=stopped,
         first_log_time=first,
         last_log_time=last,
+        not_json=n_not_json,
     )
+
+
+def _is_json(data: bytes) -> bool:
+    try:
+        json.loads(data)
+    except (ValueError, UnicodeDecodeError):
+        return False
+    return True

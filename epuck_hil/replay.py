@@ -6,8 +6,11 @@ Two uses of one recorded run:
   ``epuck/<robot>/…``, file order) that waits until each one is due: the original spacing divided
   by ``speed`` (``speed=0``: no waiting at all). Clock and sleep are injected, so tests never sleep.
   :func:`publish_replay` puts what it yields on a :class:`~epuck_hil.bus.Bus` (optionally under
-  another robot name) and, when a subscriber serves ``sync/<name>``, waits until it has everything
+  another robot name), every message with the Zenoh attachment ``b"replayed"`` (nodes never act
+  on such a message), and, when a subscriber serves ``sync/<name>``, waits until it has everything
   before the session is closed (closing a session drops whatever is still queued).
+  :func:`live_links` tells which robots have a live link, so that the CLI leaves their
+  :data:`ACTUATING` keys out unless asked.
 * **Hardware-in-the-loop re-drive.** :func:`redrive_plan` takes the log's ``cmd/wheels`` commands
   (times relative to the first command) and its recorded step counters (increments from the first
   ``link/encoders`` reading: the daemon's counters are unwrapped and relative to its start);
@@ -30,7 +33,7 @@ import statistics
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -39,11 +42,13 @@ import numpy as np
 from epuck_hil import messages
 from epuck_hil.controller import Odometry, floor_frame
 from epuck_hil.controller import Pose as OdometryPose
+from epuck_hil.logformat import REPLAYED
 from epuck_hil.logreader import LogMessage, RunLog
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import DIALECTS, DialectSpec
 
 __all__ = [
+    "ACTUATING",
     "TIMINGS",
     "CounterSample",
     "Divergence",
@@ -54,11 +59,14 @@ __all__ = [
     "ReplayItem",
     "Replayer",
     "WheelDivergence",
+    "actuating_keys",
     "bus_messages",
     "compare",
     "executed_fitness",
     "job_demonstrations",
+    "live_links",
     "odometry_path",
+    "publish_marked",
     "publish_replay",
     "record_job",
     "record_result",
@@ -82,12 +90,21 @@ class ReplayError(Exception):
 # ------------------------------------------------------------------------------ bus replay
 
 
-def _matches(msg: LogMessage, globs: Sequence[str] | None) -> bool:
+ACTUATING = ("cmd/wheels", "job/request")
+"""Key suffixes that move a robot or start a job: left out of a replay onto a robot whose link is
+alive unless asked for (``--actuate``)."""
+
+
+def _topic_matches(topic: str, suffix: str | None, globs: Sequence[str] | None) -> bool:
+    if suffix is None:
+        return False
     if not globs:
         return True
-    suffix = msg.suffix or ""
-    return any(fnmatch.fnmatchcase(suffix, g) or fnmatch.fnmatchcase(msg.topic, g)
-               for g in globs)
+    return any(fnmatch.fnmatchcase(suffix, g) or fnmatch.fnmatchcase(topic, g) for g in globs)
+
+
+def _matches(msg: LogMessage, globs: Sequence[str] | None) -> bool:
+    return _topic_matches(msg.topic, msg.suffix, globs)
 
 
 def bus_messages(log: RunLog, topics: Sequence[str] | None = None) -> list[LogMessage]:
@@ -97,7 +114,8 @@ def bus_messages(log: RunLog, topics: Sequence[str] | None = None) -> list[LogMe
     or the whole topic (``epuck/*/exec/**``); without them every bus message is kept. Payloads that
     failed validation when recorded are kept too: a replay shows the run as it was.
     """
-    return [m for m in log.messages if m.suffix is not None and _matches(m, topics)]
+    ids = log.channel_ids(lambda c: _topic_matches(c.topic, c.suffix, topics))
+    return list(log.iter_messages(ids))
 
 
 def renamed_key(topic: str, robot: str | None) -> str:
@@ -131,7 +149,9 @@ class Replayer:
     pass started; the iterator calls ``sleep`` until then (``speed=0``: never sleeps). With
     ``loop`` the log is replayed again and again (``loops`` passes, None = forever), each pass
     starting ``loop_gap_s / speed`` after the previous one's last message. ``stop()`` returning
-    True ends the iteration before the next message. ``robot`` renames every key to that robot.
+    True ends the iteration before the next message. ``robot`` renames every key to that robot;
+    messages whose (renamed) key is in ``exclude`` are left out. A :class:`RunLog` is streamed
+    from its file on every pass (memory does not grow with the log).
     """
 
     def __init__(
@@ -144,6 +164,7 @@ class Replayer:
         loop_gap_s: float = 1.0,
         topics: Sequence[str] | None = None,
         robot: str | None = None,
+        exclude: Collection[str] = (),
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         stop: Callable[[], bool] | None = None,
@@ -152,41 +173,67 @@ class Replayer:
             raise ValueError(f"speed must be a finite number ≥ 0, got {speed!r}")
         if robot is not None:
             messages.key(robot, "x")  # validates the name
-        source = log.messages if isinstance(log, RunLog) else list(log)
-        self.messages = [m for m in source if m.suffix is not None and _matches(m, topics)]
-        if not self.messages:
+        self.robot = robot
+        excluded = frozenset(exclude)
+        self._log: RunLog | None = None
+        self._list: list[LogMessage] = []
+        counts: Counter[str] = Counter()
+        times: list[int] = []
+        if isinstance(log, RunLog):
+            self._log = log
+            chosen = [c for c in log.channels if c.count
+                      and _topic_matches(c.topic, c.suffix, topics)
+                      and renamed_key(c.topic, robot) not in excluded]
+            self._ids = frozenset(c.id for c in chosen)
+            for c in chosen:
+                counts[renamed_key(c.topic, robot)] += c.count
+                times += [t for t in (c.first_log_time, c.last_log_time) if t is not None]
+        else:
+            self._list = [m for m in log if _matches(m, topics)
+                          and renamed_key(m.topic, robot) not in excluded]
+            self._ids = frozenset()
+            counts.update(renamed_key(m.topic, robot) for m in self._list)
+            times = [m.log_time for m in self._list]
+        if not counts:
             raise ReplayError("nothing to replay: the log has no bus messages"
                               + (f" matching {', '.join(topics)}" if topics else ""))
+        self._counts = counts
+        self._span_ns = max(times) - min(times) if times else 0
         self.speed = float(speed)
         self.passes = None if loop and loops is None else (max(1, loops) if loop and loops else 1)
         self.loop_gap_s = loop_gap_s
-        self.robot = robot
         self._clock = clock
         self._sleep = sleep
         self._stop = stop or (lambda: False)
-        self._keys = [renamed_key(m.topic, robot) for m in self.messages]
         self.max_late_s = 0.0
         """The latest any message was yielded against its due time (a measure of overload)."""
 
     @property
     def span_s(self) -> float:
         """Seconds from the first to the last replayed message in the original run."""
-        times = [m.log_time for m in self.messages]
-        return (max(times) - min(times)) / NS_PER_S
+        return self._span_ns / NS_PER_S
 
     def expected_counts(self) -> Counter[str]:
         """Messages per published key in one pass."""
-        return Counter(self._keys)
+        return Counter(self._counts)
+
+    def _one_pass(self) -> Iterator[tuple[LogMessage, str]]:
+        source: Iterable[LogMessage] = (self._log.iter_messages(self._ids)
+                                        if self._log is not None else self._list)
+        for msg in source:
+            yield msg, renamed_key(msg.topic, self.robot)
 
     def __iter__(self) -> Iterator[ReplayItem]:
-        first = self.messages[0].log_time
         start = self._clock()
+        first: int | None = None
         n = 0
         while self.passes is None or n < self.passes:
             last_due = start
-            for msg, key in zip(self.messages, self._keys, strict=True):
+            for msg, key in self._one_pass():
                 if self._stop():
                     return
+                if first is None:
+                    first = msg.log_time
                 offset = (msg.log_time - first) / NS_PER_S
                 late = 0.0
                 if self.speed > 0:
@@ -224,6 +271,35 @@ def wait_for_liveliness(bus: Any, name: str, timeout: float) -> bool:
             sub.undeclare()
 
 
+def live_links(bus: Any, robots: Iterable[str], timeout: float = 2.0) -> list[str]:
+    """The robots among ``robots`` whose link is alive on ``bus``'s network (their
+    ``epuck/<robot>/alive/link`` liveliness token exists), asked with one liveliness query each."""
+    alive = []
+    for robot in sorted(set(robots)):
+        replies = bus.session.liveliness().get(messages.key(robot, "alive/link"),
+                                               timeout=timeout)
+        if any(getattr(reply, "ok", None) is not None for reply in replies):
+            alive.append(robot)
+    return alive
+
+
+def actuating_keys(replayer_keys: Iterable[str], robots: Collection[str]) -> list[str]:
+    """The keys among ``replayer_keys`` that would move one of ``robots`` or start a job on it."""
+    out = []
+    for key in replayer_keys:
+        parts = messages.split_key(key)
+        if parts is not None and parts[0] in robots and parts[1] in ACTUATING:
+            out.append(key)
+    return out
+
+
+def publish_marked(bus: Any, suffix: str, data: bytes) -> None:
+    """Publish ``data`` on ``suffix`` with the replay mark (:data:`~epuck_hil.logformat.REPLAYED`
+    as the Zenoh attachment), counted in ``bus.published`` like any publication."""
+    bus.publisher(suffix).put(data, attachment=REPLAYED)
+    bus.published[suffix] += 1
+
+
 def publish_replay(
     replayer: Replayer,
     bus: Any,
@@ -232,7 +308,8 @@ def publish_replay(
     drain_timeout: float = 10.0,
     on_item: Callable[[ReplayItem], None] | None = None,
 ) -> tuple[Counter[str], bool | None]:
-    """Publish what ``replayer`` yields on ``bus``'s session; return (counts per key, drained).
+    """Publish what ``replayer`` yields on ``bus``'s session, every message marked as replayed;
+    return (counts per key, drained).
 
     Keys of other robots than ``bus.robot`` go out through extra :class:`~epuck_hil.bus.Bus`
     wrappers on the same session. With ``drain`` set, waits (per robot) until the subscriber that
@@ -250,7 +327,7 @@ def publish_replay(
             if target is None:
                 target = buses[robot] = Bus(bus.session, robot, source="replay",
                                             owns_session=False)
-            target.publish_raw(suffix, item.message.data)
+            publish_marked(target, suffix, item.message.data)
             counts[item.key] += 1
             if on_item is not None:
                 on_item(item)

@@ -5,17 +5,132 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
+import re
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+# ------------------------------------------------------------------------- argument types
+#
+# Every number, name and folder a command takes goes through one of these: a bad one is one line
+# from argparse ("argument --rate: ...") and exit 2, before anything starts.
+
+ROBOT_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+"""A robot name: one Zenoh key chunk that is also safe in a file name (it is in the log's)."""
+
+MAX_SEED = 2**63 - 1
+"""Largest seed (a JSON integer every consumer reads exactly)."""
+
+MAX_SCALE_M = 1000.0
+"""Largest ``--scale`` (metres per demonstration unit)."""
+
+
+def _number(text: str, kind: Callable[[str], float]) -> float:
+    try:
+        return kind(text)
+    except (ValueError, OverflowError):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def finite_float(text: str) -> float:
+    """A finite number."""
+    value = _number(text, float)
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite number > 0."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a number > 0")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite number ≥ 0."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a number >= 0")
+    return value
+
+
+def scale_m(text: str) -> float:
+    """Metres per demonstration unit: finite, > 0 and at most :data:`MAX_SCALE_M`."""
+    value = positive_float(text)
+    if value > MAX_SCALE_M:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most {MAX_SCALE_M:g} m per unit")
+    return value
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+
+
+def positive_int(text: str) -> int:
+    """A whole number > 0."""
+    value = _integer(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a whole number > 0")
+    return value
+
+
+def seed(text: str) -> int:
+    """A random seed: a whole number from 0 to :data:`MAX_SEED`."""
+    value = _integer(text)
+    if not 0 <= value <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"{text!r}: a seed is a whole number from 0 to 2**63-1")
+    return value
+
+
+def robot_name(text: str) -> str:
+    """A robot name that makes valid bus keys and file names (letters, digits, ``_.-``, ≤ 64)."""
+    if not ROBOT_NAME_RE.match(text):
+        raise argparse.ArgumentTypeError(
+            f"{text[:80]!r}: a robot name is 1-64 letters, digits, '_', '.' or '-' "
+            "(it is a bus key chunk and part of the log's file name)")
+    return text
+
+
+def log_dir(text: str) -> str:
+    """A folder for logs: an existing writable folder, or one that can be made (every existing
+    parent a writable folder); not under ``/proc``, ``/sys`` or ``/dev``."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("empty folder name")
+    path = Path(text).expanduser()
+    resolved = path.resolve()
+    if any(resolved == Path(p) or Path(p) in resolved.parents for p in ("/proc", "/sys", "/dev")):
+        raise argparse.ArgumentTypeError(f"{text}: not a place for logs ({resolved})")
+    probe = resolved
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        what = "is a file" if probe == resolved else f"is under a file ({probe})"
+        raise argparse.ArgumentTypeError(f"{text}: {what}, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text}: {probe} is not writable")
+    return text
 
 
 def add_robot(parser: argparse.ArgumentParser) -> None:
     """``--robot NAME``: the key prefix ``epuck/<robot>/``."""
-    parser.add_argument("--robot", default="epuck",
+    parser.add_argument("--robot", default="epuck", type=robot_name,
                         help="robot name: bus keys are epuck/<robot>/… (default: epuck)")
+
+
+def add_scale(parser: argparse.ArgumentParser) -> None:
+    """``--scale M``: metres per demonstration unit on the floor."""
+    parser.add_argument("--scale", type=scale_m, default=None, metavar="M",
+                        help="metres per demonstration unit on the floor (default 0.05)")
 
 
 def add_bus(parser: argparse.ArgumentParser, *, default_connect: str | None = None) -> None:
@@ -32,7 +147,7 @@ def add_node_common(parser: argparse.ArgumentParser) -> None:
     """Flags the supervisor passes to the nodes it starts."""
     parser.add_argument("--report", action="store_true",
                         help="print a JSON report of what the node published on exit (stdout)")
-    parser.add_argument("--parent-pid", type=int, default=None,
+    parser.add_argument("--parent-pid", type=positive_int, default=None,
                         help="stop (and the robot with it) when this process is gone")
 
 
@@ -78,27 +193,64 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", default="epucksim://",
                         help="serial port URL: /dev/rfcomm0, /dev/ttyACM0, /dev/pts/N, socket://…, "
                              "epucksim://?dialect=epuck2… (default: the simulated e-puck)")
-    parser.add_argument("--rate", type=float, default=20.0, metavar="HZ",
+    parser.add_argument("--rate", type=positive_float, default=20.0, metavar="HZ",
                         help="step-counter polling rate (default: 20 Hz, what Bluetooth sustains)")
-    parser.add_argument("--command-timeout", type=float, default=0.5, metavar="S",
+    parser.add_argument("--command-timeout", type=positive_float, default=0.5, metavar="S",
                         help="stop the robot when no wheel command came for this long "
                              "(default 0.5)")
-    parser.add_argument("--max-speed", type=int, default=None, metavar="STEPS",
+    parser.add_argument("--max-speed", type=positive_int, default=None, metavar="STEPS",
                         help="clamp wheel speeds to this many steps/s (below the dialect's limit)")
-    parser.add_argument("--reconnect-budget", type=float, default=20.0, metavar="S",
+    parser.add_argument("--reconnect-budget", type=non_negative_float, default=20.0, metavar="S",
                         help="give up (exit 1) after this long without the robot (default 20)")
+
+
+class DaemonUnreachableError(Exception):
+    """Nothing answers at the bus endpoint a command connects to (exit 3, like a dead port)."""
+
+
+def unreachable_message(command: str, where: str) -> str:
+    """The one line for a bus endpoint where nothing listens: what was tried and what to do."""
+    hint = "start `epuck-hil run --serve` (or pass --connect LOCATOR of a running daemon)"
+    if command == "replay":
+        hint += ", or replay with --listen LOCATOR for viewers that connect to you"
+    return f"no daemon reachable at {where}: {hint}"
+
+
+def is_unreachable(err: BaseException) -> bool:
+    """True when opening a client session failed because nothing listens at the endpoint."""
+    from epuck_hil import bus
+
+    unreachable = getattr(bus, "BusUnreachableError", None)
+    if unreachable is not None and isinstance(err, unreachable):
+        return True
+    return isinstance(err, bus.BusError) and "Unable to connect" in str(err)
+
+
+def open_client_bus(config: Any, robot: str, *, command: str, where: str,
+                    user_config: bool = False) -> Any:
+    """Open a :class:`~epuck_hil.bus.Bus` from ``config``; nothing listening at ``where`` raises
+    :class:`DaemonUnreachableError` with :func:`unreachable_message`."""
+    from epuck_hil.bus import Bus
+
+    try:
+        return Bus.open(config, robot, source=command, user_config=user_config)
+    except Exception as err:
+        if is_unreachable(err):
+            raise DaemonUnreachableError(unreachable_message(command, where)) from err
+        raise
 
 
 def open_node_bus(args: argparse.Namespace, source: str) -> Any:
     """The node's bus: a client of the given endpoint, or the user's Zenoh config."""
-    from epuck_hil.bus import Bus, Endpoint, config_from_file
+    from epuck_hil.bus import Endpoint, config_from_file
 
     if args.zenoh_config:
-        return Bus.open(config_from_file(args.zenoh_config), args.robot, source=source,
-                        user_config=True)
+        return open_client_bus(config_from_file(args.zenoh_config), args.robot, command=source,
+                               where=args.zenoh_config, user_config=True)
     if not args.connect:
         raise SystemExit(f"epuck-hil {source}: give --connect LOCATOR or --zenoh-config FILE")
-    return Bus.open(Endpoint(args.connect).client_config(), args.robot, source=source)
+    return open_client_bus(Endpoint(args.connect).client_config(), args.robot, command=source,
+                           where=args.connect)
 
 
 def stop_on_signals() -> threading.Event:
@@ -125,9 +277,5 @@ def print_report(report: dict[str, Any]) -> None:
 
 
 def log_error_line(command: str, err: Exception) -> str:
-    """One line for a bad log, always pointing to ``recover``."""
-    text = str(err)
-    if "recover" not in text:
-        text += ("; if it is an epuck-hil log whose writer was killed, try "
-                 "`epuck-hil recover LOG -o OUT`")
-    return f"epuck-hil {command}: {text}"
+    """One line for a log that cannot be read (the error says whether ``recover`` can help)."""
+    return f"epuck-hil {command}: {err}"

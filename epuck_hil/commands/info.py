@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import itertools
 import json
 import sys
 from typing import Any
@@ -47,14 +48,9 @@ def _utc(t_ns: int | None) -> str | None:
 def summarise(log: RunLog) -> dict[str, Any]:
     """The ``info`` summary of a log as a JSON-ready dict."""
     meta = log.metadata
-    first: dict[int, int] = {}
-    last: dict[int, int] = {}
-    for msg in log.messages:
-        first.setdefault(msg.channel_id, msg.log_time)
-        last[msg.channel_id] = msg.log_time
     channels = []
     for ch in log.channels:
-        span = (last.get(ch.id, 0) - first.get(ch.id, 0)) / 1e9
+        span = ((ch.last_log_time or 0) - (ch.first_log_time or 0)) / 1e9
         channels.append({
             "topic": ch.topic,
             "schema": ch.schema_name,
@@ -65,16 +61,19 @@ def summarise(log: RunLog) -> dict[str, Any]:
     request = log.last("job/request")
     learned = log.last("learner/result")
     executed = log.last("exec/result")
-    faults = list(log.typed("fault"))
+    faults = list(itertools.islice(log.typed("fault"), MAX_FAULTS_SHOWN))
+    fault_count = sum(ch.count for ch in log.channels
+                      if ch.suffix == "fault" and ch.schema_name is not None)
     seed = _maybe_json(meta.get("seed"))
     return {
         "path": str(log.path),
         "complete": log.complete,
-        "needs_recover": not log.complete,
+        "needs_recover": not log.complete and not log.being_written,
+        "being_written": log.being_written,
         "problem": log.problem,
         "start_utc": _utc(log.start_ns),
         "duration_s": round(log.duration_s, 6),
-        "messages": len(log.messages),
+        "messages": log.message_count,
         "robot": log.robot,
         "dialect": meta.get("dialect"),
         "port": meta.get("port"),
@@ -102,15 +101,21 @@ def summarise(log: RunLog) -> dict[str, Any]:
             "duration_s": executed.duration_s,
             "outcome": executed.outcome,
         },
-        "fault_count": len(faults),
+        "fault_count": fault_count,
         "faults": [
             {"source": f.source, "kind": f.kind, "detail": f.detail, "utc": _utc(f.t_ns)}
-            for f in faults[:MAX_FAULTS_SHOWN]
+            for f in faults
         ],
-        "malformed": sum(ch.count for ch in log.channels if ch.malformed),
+        "malformed": sum(ch.not_json if ch.not_json else ch.count
+                         for ch in log.channels if ch.malformed),
         "previous_log": meta.get("previous_log"),
         "next_log": meta.get("next_log"),
     }
+
+
+def _num(value: float | None, spec: str) -> str:
+    """A number in ``spec`` format, or ``-`` for a value the log does not have."""
+    return "-" if value is None else format(value, spec)
 
 
 def _text(info: dict[str, Any]) -> str:
@@ -120,6 +125,8 @@ def _text(info: dict[str, Any]) -> str:
                      f"next {info.get('next_log') or '-'}")
     if info["complete"]:
         lines.append("status     complete (finished summary)")
+    elif info["being_written"]:
+        lines.append("status     being written by a running daemon (read as far as it goes)")
     else:
         lines.append(f"status     INCOMPLETE ({info['problem']}): "
                      f"run `epuck-hil recover {info['path']} -o OUT`")
@@ -142,12 +149,14 @@ def _text(info: dict[str, Any]) -> str:
     lines.append("learned    " + ("-" if learned is None else
                  f"fitness {learned['fitness']:.4f} after {learned['generations']} generations"))
     lines.append("executed   " + ("-" if executed is None else
-                 f"fitness {executed['fitness']:.4f}, "
-                 f"final error {executed['final_error_m']:.4f} m, "
-                 f"{executed['duration_s']:.2f} s, {executed['outcome']}"))
+                 f"fitness {_num(executed['fitness'], '.4f')}, "
+                 f"final error {_num(executed['final_error_m'], '.4f')} m, "
+                 f"{_num(executed['duration_s'], '.2f')} s, {executed['outcome']}"))
     lines.append(f"faults     {info['fault_count']}")
     for f in info["faults"]:
         lines.append(f"  {f['utc']}  {f['source']}: {f['kind']}: {f['detail']}")
+    if info["fault_count"] > len(info["faults"]):
+        lines.append(f"  (the first {len(info['faults'])} shown)")
     if info["malformed"]:
         lines.append(f"malformed  {info['malformed']} message(s) failed validation")
     return "\n".join(lines)

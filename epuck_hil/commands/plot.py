@@ -60,5 +60,5 @@ def run(args: argparse.Namespace) -> int:
     drawn = ", ".join(f"{k} {v}" for k, v in summary.drawn.items())
     print(f"wrote {summary.path} ({drawn})")
     if summary.missing:
-        print(f"not in the log: {', '.join(summary.missing)}")
+        print(f"epuck-hil plot: not drawn: {', '.join(summary.missing)}", file=sys.stderr)
     return exitcodes.OK

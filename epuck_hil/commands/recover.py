@@ -21,7 +21,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     parser.add_argument("log", metavar="LOG", help="the MCAP log to salvage")
     parser.add_argument("-o", "--output", metavar="OUT", required=True,
-                        help="where to write the recovered log")
+                        help="where to write the recovered log (must not exist, unless --force)")
+    parser.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     parser.set_defaults(func=run)
     return parser
 
@@ -29,7 +30,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Recover ``args.log`` into ``args.output``; print how many messages were saved."""
     try:
-        report = recover(args.log, args.output)
+        report = recover(args.log, args.output, force=args.force)
     except LogError as err:
         print(f"epuck-hil recover: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
@@ -39,8 +40,13 @@ def run(args: argparse.Namespace) -> int:
     span = ""
     if report.first_log_time is not None and report.last_log_time is not None:
         span = f" spanning {(report.last_log_time - report.first_log_time) / 1e9:.3f} s"
-    state = ("the log was already complete" if report.source_complete
-             else f"stopped at the first incomplete record ({report.stopped})")
+    if not report.source_complete:
+        state = f"stopped at the first incomplete record ({report.stopped})"
+    elif report.not_json:
+        state = (f"the log was complete, but {report.not_json} message(s) were not JSON: "
+                 "kept on a malformed channel")
+    else:
+        state = "the log was already complete"
     print(f"recovered {report.messages} messages on {report.channels} channels{span} "
           f"into {args.output}; {state}")
     return exitcodes.OK

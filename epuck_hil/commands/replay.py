@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil import exitcodes
+from epuck_hil.commands import _common
 from epuck_hil.commands._common import log_error_line
 from epuck_hil.logreader import LogError, RunLog, open_log
 from epuck_hil.replay import TIMINGS, ReplayError
@@ -29,21 +30,26 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "replay",
         help="republish a log on the bus with its timing, or re-drive a robot with it (--port)",
         description="Without --port: publish the log's bus messages (epuck/<robot>/…) again with "
-        "their original spacing divided by --speed. With --port: send the log's wheel commands "
+        "their original spacing divided by --speed, each marked as replayed (epuck-hil nodes "
+        "never act on a replayed message). Wheel commands and job requests are left out for a "
+        "robot whose link is alive, unless --actuate. With --port: send the log's wheel commands "
         "to a robot (real or epucksim://) with their original timing, record a new log, stop the "
         "robot, and report how far its step counters and odometry diverge from the recorded ones.",
     )
     parser.add_argument("log", metavar="LOG", help="the MCAP log of a run")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
     bus = parser.add_argument_group("bus replay")
-    bus.add_argument("--speed", type=float, default=1.0, metavar="X",
+    bus.add_argument("--speed", type=_common.non_negative_float, default=1.0, metavar="X",
                      help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     bus.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
     bus.add_argument("--topics", action="append", metavar="GLOB",
                      help="only keys whose suffix (link/*, cmd/wheels) or topic matches "
                           "(repeatable)")
-    bus.add_argument("--robot", default=None, metavar="NAME",
+    bus.add_argument("--robot", default=None, metavar="NAME", type=_common.robot_name,
                      help="publish under epuck/NAME/… instead of the log's robot name")
+    bus.add_argument("--actuate", action="store_true",
+                     help="also publish cmd/wheels and job/request onto a robot whose link is "
+                          "alive (still marked as replayed)")
     where = bus.add_mutually_exclusive_group()
     where.add_argument("--connect", metavar="LOCATOR", default=None,
                        help="Zenoh endpoint to connect to, loopback only "
@@ -53,13 +59,13 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                             "unixsock-stream/PATH); subscribers connect to it")
     where.add_argument("--zenoh-config", metavar="FILE",
                        help="your own Zenoh config (JSON5) for multi-host set-ups")
-    bus.add_argument("--wait-for", metavar="NAME", default=None,
+    bus.add_argument("--wait-for", metavar="NAME", default=None, type=_common.robot_name,
                      help="wait until the liveliness token epuck/<robot>/alive/NAME exists before "
                           "publishing (a subscriber that must see everything)")
-    bus.add_argument("--drain", metavar="NAME", default=None,
+    bus.add_argument("--drain", metavar="NAME", default=None, type=_common.robot_name,
                      help="before closing, wait until the subscriber serving "
                           "epuck/<robot>/sync/NAME confirms it received every message")
-    bus.add_argument("--wait-timeout", type=float, default=10.0, metavar="S",
+    bus.add_argument("--wait-timeout", type=_common.positive_float, default=10.0, metavar="S",
                      help="how long --wait-for and --drain wait (default 10)")
     hil = parser.add_argument_group("re-drive (hardware in the loop)")
     hil.add_argument("--port", metavar="URL", default=None,
@@ -69,11 +75,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                           "D/S transactions); commands: cmd/wheels, each at the recorded link's "
                           "next cycle; published: cmd/wheels at their own times; auto "
                           "(default): wire if the log has it, else commands")
-    hil.add_argument("--rate", type=float, default=None, metavar="HZ",
+    hil.add_argument("--rate", type=_common.positive_float, default=None, metavar="HZ",
                      help="step-counter polling rate (default: the recorded link's rate)")
-    hil.add_argument("--settle", type=float, default=0.5, metavar="S",
+    hil.add_argument("--settle", type=_common.non_negative_float, default=0.5, metavar="S",
                      help="keep polling this long after the last command (default 0.5)")
-    hil.add_argument("--log-dir", default="logs", metavar="DIR",
+    hil.add_argument("--log-dir", default="logs", metavar="DIR", type=_common.log_dir,
                      help="folder for the re-drive's new log (default logs/)")
     hil.add_argument("-o", "--output", metavar="OUT", default=None,
                      help="path of the new log (default DIR/<utc-time>-<robot>-redrive.mcap)")
@@ -108,13 +114,9 @@ def _sleeper(stop: threading.Event) -> Callable[[float], None]:
 
 def run(args: argparse.Namespace) -> int:
     """Replay or re-drive ``args.log``; returns the exit code."""
-    if not (args.speed >= 0 and args.speed != float("inf")):
-        print(f"epuck-hil replay: --speed {args.speed}: must be a finite number ≥ 0",
-              file=sys.stderr)
-        return exitcodes.BAD_INPUT
-    if args.port is not None and (args.speed != 1.0 or args.loop or args.topics):
-        print("epuck-hil replay: --speed, --loop and --topics are for the bus replay; a re-drive "
-              "keeps the original timing", file=sys.stderr)
+    if args.port is not None and (args.speed != 1.0 or args.loop or args.topics or args.actuate):
+        print("epuck-hil replay: --speed, --loop, --topics and --actuate are for the bus replay; "
+              "a re-drive keeps the original timing", file=sys.stderr)
         return exitcodes.BAD_INPUT
     try:
         log = open_log(args.log)
@@ -139,21 +141,51 @@ def _open_bus(args: argparse.Namespace, robot: str) -> Any:
     from epuck_hil.bus import Bus, Endpoint, config_from_file
 
     if args.zenoh_config:
-        return Bus.open(config_from_file(args.zenoh_config), robot, source="replay",
-                        user_config=True)
+        return _common.open_client_bus(config_from_file(args.zenoh_config), robot,
+                                       command="replay", where=args.zenoh_config,
+                                       user_config=True)
     if args.listen:
         return Bus.open(Endpoint(args.listen).listen_config(), robot, source="replay")
-    return Bus.open(Endpoint(args.connect or DEFAULT_CONNECT).client_config(), robot,
-                    source="replay")
+    where = args.connect or DEFAULT_CONNECT
+    return _common.open_client_bus(Endpoint(where).client_config(), robot, command="replay",
+                                   where=where)
+
+
+def _keep_off_live_robots(args: argparse.Namespace, bus: Any, log: RunLog,
+                          replayer_args: dict[str, Any]) -> Any:
+    """The :class:`Replayer` to use: without the actuating keys of robots whose link is alive
+    (unless ``--actuate``, which is then announced); says on stderr what it left out."""
+    from epuck_hil.replay import Replayer, actuating_keys, live_links
+
+    replayer = Replayer(log, **replayer_args)
+    counts = replayer.expected_counts()
+    every_robot = {key.split("/")[1] for key in counts}
+    robots = {key.split("/")[1] for key in actuating_keys(counts, every_robot)}
+    alive = live_links(bus, robots) if robots else []
+    keys = actuating_keys(counts, set(alive))
+    if not keys:
+        return replayer
+    what = ", ".join(f"{counts[k]} {k}" for k in sorted(keys))
+    where = ", ".join(f"epuck/{r}" for r in alive)
+    if args.actuate:
+        print(f"epuck-hil replay: --actuate: publishing {what} onto {where}, where a link is "
+              "alive (marked as replayed: epuck-hil nodes ignore them, other subscribers may "
+              "not)", file=sys.stderr)
+        return replayer
+    print(f"epuck-hil replay: a link is alive on {where}: leaving out {what} "
+          "(--actuate publishes them)", file=sys.stderr)
+    return Replayer(log, exclude=keys, **replayer_args)
 
 
 def _bus_replay(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> int:
     from epuck_hil.bus import BusConfigError
     from epuck_hil.replay import Replayer, publish_replay, wait_for_liveliness
 
+    replayer_args: dict[str, Any] = dict(speed=args.speed, loop=args.loop, topics=args.topics,
+                                         robot=args.robot, sleep=_sleeper(stop),
+                                         stop=stop.is_set)
     try:
-        replayer = Replayer(log, speed=args.speed, loop=args.loop, topics=args.topics,
-                            robot=args.robot, sleep=_sleeper(stop), stop=stop.is_set)
+        replayer = Replayer(log, **replayer_args)
     except ValueError as err:
         print(f"epuck-hil replay: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
@@ -165,6 +197,7 @@ def _bus_replay(args: argparse.Namespace, log: RunLog, stop: threading.Event) ->
         return exitcodes.BAD_INPUT
     started = time.monotonic()
     with bus:
+        replayer = _keep_off_live_robots(args, bus, log, replayer_args)
         if args.wait_for and not wait_for_liveliness(bus, args.wait_for, args.wait_timeout):
             print(f"epuck-hil replay: no epuck/{robot}/alive/{args.wait_for} within "
                   f"{args.wait_timeout:g} s", file=sys.stderr)
@@ -215,9 +248,6 @@ def _redrive(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> in
     )
     from firmware_protocol.link import EpuckLink
 
-    if args.rate is not None and args.rate <= 0:
-        print("epuck-hil replay: --rate must be positive", file=sys.stderr)
-        return exitcodes.BAD_INPUT
     plan = redrive_plan(log, rate_hz=args.rate, timing=args.timing)
     output = Path(args.output) if args.output else default_log_path(
         args.log_dir, f"{plan.robot}-redrive")

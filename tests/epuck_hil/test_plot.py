@@ -43,7 +43,11 @@ def test_plot_of_a_real_run(run_log: Path, tmp_path: Path,
                             capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run.png"
     assert cli.main(["plot", str(run_log), "-o", str(out)]) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    # the only thing not drawn says how to get it, once, on stderr
+    assert captured.err == ("epuck-hil plot: not drawn: distribution area "
+                            "(--area recomputes it)\n")
     assert str(out) in text and "generations 5" in text
     assert out.stat().st_size > 20_000
     image = _image(out)
@@ -64,7 +68,7 @@ def test_plot_of_a_real_run(run_log: Path, tmp_path: Path,
     assert int(drawn["generations"]) == 5
     assert int(drawn["commands"]) == log.counts["epuck/epuck/cmd/wheels"]
     assert int(drawn["encoders"]) == log.counts["epuck/epuck/link/encoders"]
-    assert "not in the log: distribution area (not in the log)" in text
+    assert "not in the log" not in text  # a result on stdout; what is not drawn: stderr
 
 
 def _job_log(path: Path, *, fitness: float, result_path: list[list[float]],
@@ -168,5 +172,6 @@ def test_plot_bad_log_is_one_line_and_exit_2(kind: str, tmp_path: Path,
     path = _bad_logs(tmp_path, good)[kind]
     assert cli.main(["plot", str(path), "-o", str(tmp_path / "out.png")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "recover" in err and str(path) in err
+    assert len(err.splitlines()) == 1 and str(path) in err
+    assert ("recover" in err) == (kind == "truncated"), err  # no recover for a missing file
     assert not (tmp_path / "out.png").exists()

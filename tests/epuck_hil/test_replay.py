@@ -376,7 +376,9 @@ def test_cli_redrive_sigint_stops_the_robot_and_finishes_the_log(
 
 
 def test_cli_replay_argument_errors(sample: Path) -> None:
-    assert cli.main(["replay", str(sample), "--speed", "-2"]) == 2
+    with pytest.raises(SystemExit) as refused:
+        cli.main(["replay", str(sample), "--speed", "-2"])
+    assert refused.value.code == 2
     assert cli.main(["replay", str(sample), "--port", "epucksim://", "--speed", "2"]) == 2
     assert cli.main(["replay", str(sample), "--topics", "nothing/*", "--listen",
                      B.Endpoint.tcp().locator]) == 2
@@ -413,7 +415,18 @@ def test_replay_bad_log_is_one_line_and_exit_2(
     path = _bad_logs(tmp_path, sample)[kind]
     assert cli.main(["replay", str(path), *extra]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "recover" in err and str(path) in err
+    assert len(err.splitlines()) == 1 and str(path) in err
+    # recover is suggested where it can help (a cut file) and only there
+    assert ("recover" in err) == (kind == "truncated"), err
+
+
+BAD_LOG_MESSAGES = {
+    "zero": "{path}: empty file (0 bytes), not an MCAP log",
+    "text": "{path}: not an MCAP file (bad magic bytes)",
+    "missing": "{path}: no such file",
+    "other-profile": "{path}: MCAP profile 'ros1' is not an epuck-hil log (expected 'epuck_hil')",
+}
+"""The exact line of each bad log, after ``epuck-hil COMMAND: ``."""
 
 
 # --------------------------------------------------------------------- info on real run logs
