@@ -406,11 +406,18 @@ def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) ->
     )
 
 
+ENDS_INSIDE_A_RECORD = "the file ends inside a record"
+"""Why reading a cut file stops (mcap's ``EndOfFile``, or ``struct.error`` on a cut header)."""
+
+
 def describe_stop(err: BaseException, n_messages: int) -> str:
-    """One line on why record-by-record reading stopped."""
+    """One line on why record-by-record reading stopped (each part said once)."""
     name = type(err).__name__
     text = str(err).splitlines()[0].strip() if str(err).strip() else ""
-    reason = name if not text or text == name else f"{name}: {text}"
+    if name == "EndOfFile" or isinstance(err, (struct.error, EOFError)):
+        reason = ENDS_INSIDE_A_RECORD
+    else:
+        reason = name if not text or text == name else f"{name}: {text}"
     return f"reading stopped after {n_messages} messages: {reason}"
 
 

@@ -97,3 +97,64 @@ def test_info_names_the_neighbouring_files_of_a_split_session(
     assert cli.main(["info", str(tmp_path / "a.mcap")]) == 0
     assert "session    previous -   next b.mcap" in capsys.readouterr().out
     assert _info_json(tmp_path / "c.mcap", capsys)["next_log"] is None
+
+
+# ------------------------------------------------------------- the exact text of each message
+
+
+def test_info_on_a_cut_log_names_the_stop_once(sample: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """A file cut anywhere inside a record: one plain reason (no ``EndOfFile: EndOfFile``, no
+    ``error: unpack requires…``) and the status line points to recover."""
+    from epuck_hil.logreader import open_log
+
+    cut = tmp_path / "cut.mcap"
+    data = sample.read_bytes()
+    for fraction in (0.3, 0.5, 0.5003, 0.7, 0.9):
+        cut.write_bytes(data[: int(len(data) * fraction)])
+        log = open_log(cut, allow_incomplete=True)
+        n = log.message_count
+        assert log.problem == f"reading stopped after {n} messages: the file ends inside a record"
+        assert cli.main(["info", str(cut)]) == 0
+        out = capsys.readouterr().out
+        assert (f"status     INCOMPLETE (reading stopped after {n} messages: the file ends "
+                f"inside a record): run `epuck-hil recover {cut} -o OUT`") in out.splitlines()
+
+
+def test_info_on_a_log_a_daemon_is_writing(tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """The writer's lock held (as the recorder holds it): ``info`` says the file is being
+    written, not INCOMPLETE, and suggests no recover; released, it is INCOMPLETE again."""
+    from epuck_hil.logformat import lock_for_writing
+
+    path = tmp_path / "live.mcap"
+    write_sample_log(path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])  # a writer mid-file: no footer yet
+    with open(path, "rb+") as writer:
+        lock_for_writing(writer)
+        assert cli.main(["info", str(path)]) == 0
+        out = capsys.readouterr().out
+        assert ("status     being written by a running daemon (read as far as it goes)"
+                in out.splitlines())
+        assert "INCOMPLETE" not in out and "recover" not in out
+        info = _info_json(path, capsys)
+        assert info["being_written"] is True and info["needs_recover"] is False
+        assert info["problem"] == "being written by a running daemon"
+        assert cli.main(["plot", str(path), "-o", str(tmp_path / "x.png")]) == 2
+        assert capsys.readouterr().err == (
+            f"epuck-hil plot: {path}: being written by a running daemon: wait until its job is "
+            "done (or stop the daemon), then try again\n")
+    info = _info_json(path, capsys)
+    assert info["being_written"] is False and info["needs_recover"] is True
+
+
+def test_info_counts_a_message_that_is_not_json(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.epuck_hil.test_recover import log_with_a_non_json_message
+
+    path = log_with_a_non_json_message(tmp_path / "bad.mcap")
+    info = _info_json(path, capsys)
+    assert info["complete"] is True and info["malformed"] == 1
+    wheels = [c for c in info["channels"] if c["topic"] == "epuck/epuck/cmd/wheels"]
+    assert wheels[0]["malformed"] is True

@@ -175,3 +175,10 @@ def test_plot_bad_log_is_one_line_and_exit_2(kind: str, tmp_path: Path,
     assert len(err.splitlines()) == 1 and str(path) in err
     assert ("recover" in err) == (kind == "truncated"), err  # no recover for a missing file
     assert not (tmp_path / "out.png").exists()
+
+
+def test_plot_on_a_missing_file_names_it_and_no_recover(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nope.mcap"
+    assert cli.main(["plot", str(missing), "-o", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err == f"epuck-hil plot: {missing}: no such file\n"

@@ -97,3 +97,55 @@ def test_cli_recover_help(capsys: pytest.CaptureFixture[str]) -> None:
         cli.main(["recover", "--help"])
     assert exit_info.value.code == 0
     assert "-o OUT" in capsys.readouterr().out
+
+
+def log_with_a_non_json_message(path: Path) -> Path:
+    """A finished log of ours whose ``cmd/wheels`` channel holds one message that is not JSON."""
+    from mcap.writer import Writer
+
+    from epuck_hil import messages
+    from epuck_hil.logformat import PROFILE
+
+    with open(path, "wb") as f:
+        writer = Writer(f)
+        writer.start(profile=PROFILE, library="test")
+        sid = writer.register_schema("epuck_hil.WheelCommand", "jsonschema",
+                                     messages.schema_bytes("epuck_hil.WheelCommand"))
+        cid = writer.register_channel("epuck/epuck/cmd/wheels", "json", sid)
+        good = messages.encode(messages.WheelCommand(t_ns=1, seq=0, left=1.0, right=1.0))
+        writer.add_message(cid, 1, good, 1)
+        writer.add_message(cid, 2, b"\xff not json", 2)
+        writer.add_message(cid, 3, good, 3)
+        writer.finish()
+    return path
+
+
+def test_recover_output_that_exists_is_refused_unless_forced(
+        sample: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "precious.mcap"
+    out.write_bytes(b"keep me")
+    assert cli.main(["recover", str(sample), "-o", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"epuck-hil recover: {out}: exists; give another -o, or --force to overwrite it\n")
+    assert out.read_bytes() == b"keep me"
+    assert cli.main(["recover", str(sample), "-o", str(out), "--force"]) == 0
+    assert open_log(out).complete
+    assert str(out) in capsys.readouterr().out
+
+
+def test_recover_keeps_a_non_json_message_apart(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A complete log with a message that is not JSON: not "already complete"; the copy keeps
+    the bytes on a malformed channel and reads cleanly."""
+    source = log_with_a_non_json_message(tmp_path / "bad.mcap")
+    out = tmp_path / "fixed.mcap"
+    assert cli.main(["recover", str(source), "-o", str(out)]) == 0
+    assert capsys.readouterr().out == (
+        f"recovered 3 messages on 1 channels spanning 0.000 s into {out}; the log was "
+        "complete, but 1 message(s) were not JSON: kept on a malformed channel\n")
+    fixed = open_log(out)
+    by_topic = {(c.topic, c.message_encoding): c for c in fixed.channels}
+    assert by_topic[("epuck/epuck/cmd/wheels", "json")].count == 2
+    assert by_topic[("epuck/epuck/cmd/wheels", "application/octet-stream")].count == 1
+    assert all(c.not_json == 0 for c in fixed.channels)
+    assert [m.data for m in fixed.messages][1] == b"\xff not json"

@@ -9,6 +9,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -462,3 +463,109 @@ def test_info_json_on_a_real_finished_and_recovered_log(
     assert recovered["robot"] == "epuck" and recovered["job"] == finished["job"]
     report = recover(cut, tmp_path / "again.mcap")
     assert report.messages == recovered["messages"]
+
+
+# --------------------------------------------------------------- replay never actuates a robot
+
+
+def test_every_replayed_message_carries_the_replay_mark(sample: Path) -> None:
+    """Each sample ``replay`` publishes has the Zenoh attachment ``b"replayed"``."""
+    from epuck_hil.logformat import REPLAYED
+
+    endpoint = B.Endpoint.tcp()
+    attachments: list[bytes | None] = []
+    lock = threading.Lock()
+
+    def on_sample(sample_: object) -> None:
+        attachment = getattr(sample_, "attachment", None)
+        with lock:
+            attachments.append(None if attachment is None else attachment.to_bytes())
+
+    with B.Bus.open(endpoint.listen_config(), "epuck", source="test") as bus:
+        collector = Collector(bus, "marks")
+        bus.session.declare_subscriber("epuck/epuck/**", on_sample)
+        result = run_cli("replay", str(sample), "--speed", "0", "--connect", endpoint.locator,
+                         "--wait-for", "marks", "--drain", "marks", timeout=60)
+        assert result.returncode == 0, result.stderr
+        with collector.lock:
+            received = len(collector.received)
+    with lock:
+        assert len(attachments) == received == len(bus_messages(open_log(sample)))
+        assert set(attachments) == {REPLAYED}
+
+
+def test_replay_with_no_daemon_is_one_line_and_exit_3(sample: Path) -> None:
+    locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
+    result = run_cli("replay", str(sample), "--connect", locator, timeout=60)
+    assert result.returncode == 3, result.stderr
+    assert result.stderr == (
+        f"epuck-hil replay: no daemon reachable at {locator}: start `epuck-hil run --serve` "
+        "(or pass --connect LOCATOR of a running daemon), or replay with --listen LOCATOR for "
+        "viewers that connect to you\n")
+    assert result.stdout == ""
+
+
+def test_replay_into_a_serving_daemon_drives_nothing_and_starts_no_job(
+    run_log: Path, tmp_path: Path, tracker: Any, pty_sim: Any
+) -> None:
+    """The README's default replay, into ``run --serve`` on a simulated e-puck (pty, with its
+    events as ground truth): the live link is seen, the log's wheel commands and job request are
+    left out (said once on stderr); the wheels never turned and the daemon ran no job."""
+    from tests.helpers.daemon import epuck_hil_argv, moving_since, node_pids, read_events, wait_for
+
+    sim = pty_sim()
+    logs = tmp_path / "logs"
+    locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
+    server = tracker.start(epuck_hil_argv("run", "--serve", "--port", sim.path, "--listen",
+                                          locator, "--log-dir", str(logs)))
+    server.start_readers()
+    assert wait_for(lambda: "link: connected" in server.stderr
+                    or server.popen.poll() is not None, 60.0), server.stderr
+    assert wait_for(lambda: len(node_pids(server.pid)) == 2, 30.0), server.stderr
+    tracker.track_children(server.pid)
+    log = open_log(run_log)
+    n_wheels = log.counts["epuck/epuck/cmd/wheels"]
+    result = run_cli("replay", str(run_log), "--speed", "0", "--connect", locator,
+                     "--json", timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == (
+        f"epuck-hil replay: a link is alive on epuck/epuck: leaving out {n_wheels} "
+        "epuck/epuck/cmd/wheels, 1 epuck/epuck/job/request (--actuate publishes them)\n")
+    report = json.loads(result.stdout)
+    assert "epuck/epuck/cmd/wheels" not in report["keys"]
+    assert "epuck/epuck/job/request" not in report["keys"]
+    assert report["keys"]["epuck/epuck/link/encoders"] > 50  # the rest was replayed
+    time.sleep(1.0)  # a replayed command would have reached the robot by now
+    assert server.popen.poll() is None, server.stderr
+    server.popen.send_signal(2)
+    server.wait(60.0)
+    sim.stop()
+    events = read_events(sim.events)
+    assert events, "the simulator wrote no events"
+    assert moving_since(events) is None, "the robot's wheels turned"
+    files = sorted(logs.glob("*.mcap"))
+    assert len(files) == 1, files  # serve mode starts a file per job: there was none
+    daemon_log = open_log(files[0])
+    assert daemon_log.complete
+    assert daemon_log.last("job/request") is None
+    # the only results are the replayed one (the daemon's recorder may keep replayed messages;
+    # none is of a job the daemon ran)
+    replayed_job = log.last("job/request").job
+    assert {r.job for r in daemon_log.typed("exec/result")} <= {replayed_job}
+
+
+def test_a_missing_port_is_said_once(sample: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The reason of a port that cannot be opened appears once (no doubled ``[Errno 2]``)."""
+    assert cli.main(["replay", str(sample), "--port", "/dev/does-not-exist"]) == 3
+    err = capsys.readouterr().err
+    assert err == "epuck-hil replay: /dev/does-not-exist: cannot open: no such device\n"
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_LOG_MESSAGES))
+def test_bad_log_messages_exact(kind: str, sample: Path, tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str]) -> None:
+    path = _bad_logs(tmp_path, sample)[kind]
+    for command in (["replay", str(path)], ["plot", str(path), "-o", str(tmp_path / "o.png")]):
+        assert cli.main(command) == 2
+        expected = BAD_LOG_MESSAGES[kind].format(path=path)
+        assert capsys.readouterr().err == f"epuck-hil {command[0]}: {expected}\n"
