@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from epuck_hil import __version__, exitcodes
 
@@ -29,14 +30,24 @@ COMMANDS: dict[str, str] = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line on stderr (and exit 2), not the usage
+    block: ``epuck-hil run: argument --rate: '0': must be a number > 0 (epuck-hil run --help)``."""
+
+    def error(self, message: str) -> NoReturn:
+        """Print one line and exit with the bad-input code."""
+        self.exit(exitcodes.BAD_INPUT, f"{self.prog}: {message} ({self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the full argument parser with every sub-command."""
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="epuck-hil",
         description="Hardware-in-the-loop controller daemon for the e-puck robot.",
     )
     parser.add_argument("--version", action="version", version=f"epuck-hil {__version__}")
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                       parser_class=OneLineParser)
     for module_name in COMMANDS.values():
         module = importlib.import_module(f"epuck_hil.commands.{module_name}")
         module.add_parser(subparsers)

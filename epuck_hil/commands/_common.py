@@ -96,8 +96,7 @@ def robot_name(text: str) -> str:
     """A robot name that makes valid bus keys and file names (letters, digits, ``_.-``, ≤ 64)."""
     if not ROBOT_NAME_RE.match(text):
         raise argparse.ArgumentTypeError(
-            f"{text[:80]!r}: a robot name is 1-64 letters, digits, '_', '.' or '-' "
-            "(it is a bus key chunk and part of the log's file name)")
+            f"{text[:80]!r}: a robot name is 1-64 letters, digits, '_', '.' or '-'")
     return text
 
 

@@ -7,7 +7,7 @@ import sys
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.commands._common import log_error_line
+from epuck_hil.commands._common import log_error_line, positive_int
 from epuck_hil.logreader import LogError, open_log
 
 
@@ -27,7 +27,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         help="also draw the final distribution area, recomputed by re-running the "
                              "job's learning from its seed (drawn only if it reproduces the "
                              "logged fitness)")
-    parser.add_argument("--dpi", type=int, default=100, help="resolution (default 100)")
+    parser.add_argument("--dpi", type=positive_int, default=100, help="resolution (default 100)")
     parser.set_defaults(func=run)
     return parser
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 from typing import Any
 
 from epuck_hil.commands import _common
@@ -18,10 +17,13 @@ def add_learner_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=["paper", "improved"], default="improved",
                         help="paper: faithful to the paper; improved (default): with elitism, "
                              "a tightening area and gene-level refinement")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--generations", type=int, default=None, help="EDA generations")
-    parser.add_argument("--population", type=int, default=None, help="paths per generation N")
-    parser.add_argument("--selected", type=int, default=None, help="selected paths M")
+    parser.add_argument("--seed", type=_common.seed, default=0, help="random seed (default 0)")
+    parser.add_argument("--generations", type=_common.positive_int, default=None,
+                        help="EDA generations")
+    parser.add_argument("--population", type=_common.positive_int, default=None,
+                        help="paths per generation N")
+    parser.add_argument("--selected", type=_common.positive_int, default=None,
+                        help="selected paths M")
     _common.add_set_option(parser)
 
 
@@ -41,13 +43,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     _common.add_link_options(parser)
     add_learner_options(parser)
     _common.add_robot(parser)
-    parser.add_argument("--log-dir", default="logs", help="folder for the MCAP log (default logs/)")
+    parser.add_argument("--log-dir", default="logs", type=_common.log_dir,
+                        help="folder for the MCAP log (default logs/)")
     parser.add_argument("--log-split-minutes", type=_minutes, default=30.0, metavar="MIN",
                         help="start a new log file when the current one is older than this and "
                              "no job is running (default 30; 0 = never); serve mode also starts "
                              "one per job")
-    parser.add_argument("--scale", type=float, default=None, metavar="M",
-                        help="metres per demonstration unit on the floor (default 0.05)")
+    _common.add_scale(parser)
     parser.add_argument("--serve", action="store_true",
                         help="serve jobs until stopped instead of running the default sine job")
     parser.add_argument("--listen", metavar="LOCATOR", default=None,
@@ -61,13 +63,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
 
 def _minutes(text: str) -> float:
     """A finite, non-negative number of minutes (argparse type)."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"expected minutes >= 0, not {text!r}")
-    return value
+    return _common.non_negative_float(text)
 
 
 def run(args: argparse.Namespace) -> int:
