@@ -15,10 +15,7 @@ Per job it prints VmRSS and its parts (``RssAnon``: heap, the only part a leak g
 shared-memory segments, paged in over the first jobs), and at the end, per process, the
 least-squares growth of VmRSS and of RssAnon in kB per job over the jobs after ``--warmup``
 (default 64: the supervisor's per-job caches, :data:`epuck_hil.supervisor.MAX_KEPT` entries, are
-full by then). Measured (session 4, 181 short jobs back to back, loaded machine): after job 64
-the supervisor still gained ~8 kB of RSS per job, mostly free heap glibc keeps (malloc_trim gave
-back 0.2 MB) plus ~1 kB of live native memory whose source was not found; the Python objects
-stay flat once the per-job file-name lists were bounded. Not shown to level off yet.
+full by then). Current figures: ``benchmarks/README.md``.
 
 Loopback only; every process is started and stopped by pid.
 """
