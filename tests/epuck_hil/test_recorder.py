@@ -247,9 +247,24 @@ def test_record_via_zenoh(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------ crash safety
 
 
+class NotingRecorder(Recorder):
+    """A recorder that writes, after each flush, how many wheel commands that flush covered
+    (into ``note_path``, so the test knows what must survive a kill without timing anything)."""
+
+    def __init__(self, path: str, note_path: str) -> None:
+        self._note = os.open(note_path, os.O_WRONLY | os.O_CREAT, 0o600)
+        super().__init__(path, "epuck")
+
+    def flush(self) -> None:
+        with self._lock:
+            covered = self.counts["epuck/epuck/cmd/wheels"]
+        super().flush()
+        os.pwrite(self._note, f"{covered:20d}".encode(), 0)
+
+
 def record_at_1khz(path: str, ready: Any, stop_path: str) -> None:
     """Spawn target: record a wheel command every millisecond until killed."""
-    rec = Recorder(path, "epuck")
+    rec = NotingRecorder(path, path + ".flushed")
     period = 0.001
     next_t = time.monotonic()
     i = 0
@@ -266,7 +281,9 @@ def record_at_1khz(path: str, ready: Any, stop_path: str) -> None:
     rec.close()
 
 
-def test_sigkill_loses_at_most_a_quarter_second(tmp_path: Path) -> None:
+def test_sigkill_loses_nothing_that_was_flushed(tmp_path: Path) -> None:
+    """Every message a completed flush covered survives ``kill -9`` (the time lost, ~0.1 s on a
+    quiet machine, is printed: it is the flush thread's period plus the machine's delays)."""
     path = tmp_path / "killed.mcap"
     ready = SPAWN.Event()
     child = SPAWN.Process(target=record_at_1khz,
@@ -292,10 +309,12 @@ def test_sigkill_loses_at_most_a_quarter_second(tmp_path: Path) -> None:
     assert len(wheels) == report.messages
     seqs = [json.loads(msg.data)["seq"] for msg in wheels]
     assert seqs == list(range(len(seqs)))  # a prefix, no holes
+    flushed = int(Path(str(path) + ".flushed").read_bytes() or b"0")
     loss_s = (t_kill - max(msg.publish_time for msg in wheels)) / 1e9
-    print(f"kill -9 lost the last {loss_s:.3f} s ({len(seqs)} messages kept)")
-    assert 0 <= loss_s <= 0.25, f"lost the last {loss_s:.3f} s"
-    assert len(seqs) >= 1000
+    print(f"kill -9 lost the last {loss_s:.3f} s ({len(seqs)} messages kept, "
+          f"{flushed} covered by the last completed flush)")
+    assert flushed >= 200  # the child flushed at least once after it said it was ready
+    assert len(seqs) >= flushed
 
 
 # ------------------------------------------------------------------------------ splitting
