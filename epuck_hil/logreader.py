@@ -41,6 +41,7 @@ __all__ = [
     "LogMessage",
     "MessageView",
     "RunLog",
+    "SequenceGaps",
     "TruncatedLogError",
     "check_log_file",
     "describe_stop",
@@ -103,6 +104,8 @@ class ChannelInfo:
     first_log_time: int | None = None
     last_log_time: int | None = None
     not_json: int = 0
+    missing: int = 0
+    """Messages missing between those of this channel (sequence gaps: :class:`SequenceGaps`)."""
 
     @property
     def suffix(self) -> str | None:
@@ -153,6 +156,8 @@ class RunLog:
     problem: str | None = None
     schemas: dict[str, bytes] = field(default_factory=dict)
     message_count: int = 0
+    missing: int = 0
+    """Messages missing between the log's messages, all channels (sequence gaps)."""
     being_written: bool = False
     """The writer still holds its lock on the file: a running daemon is writing it."""
     _last: dict[int, tuple[int, LogMessage]] = field(default_factory=dict, repr=False)
@@ -286,12 +291,48 @@ def iter_records(path: Path) -> Iterator[Any]:
         yield from StreamReader(f, validate_crcs=True).records
 
 
-def _is_json(data: bytes) -> bool:
+_NOT_JSON = object()
+
+
+def _json_or_marker(data: bytes) -> Any:
     try:
-        json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        return False
-    return True
+        return json.loads(data)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return _NOT_JSON
+
+
+class SequenceGaps:
+    """Messages missing from a log, per channel, from two sequence numbers.
+
+    * the record's own sequence (the recorder numbers each channel's messages 1, 2, … per
+      file): a jump means records missing from the file;
+    * the payload's ``seq`` (``link/encoders``, ``cmd/wheels``: each publisher counts its
+      messages): a jump means messages published that never reached the recorder. A ``seq`` that
+      goes back is a new publisher (a restarted node), not a gap.
+    """
+
+    def __init__(self) -> None:
+        self.missing: Counter[int] = Counter()
+        self._record: dict[int, int] = {}
+        self._payload: dict[int, int] = {}
+
+    def add(self, channel_id: int, record_sequence: int, value: Any) -> None:
+        """Account for one message of ``channel_id`` (``value``: its decoded JSON, if any)."""
+        previous = self._record.get(channel_id)
+        if previous is not None and record_sequence > previous + 1:
+            self.missing[channel_id] += record_sequence - previous - 1
+        self._record[channel_id] = record_sequence
+        seq = value.get("seq") if isinstance(value, dict) else None
+        if isinstance(seq, int) and not isinstance(seq, bool):
+            before = self._payload.get(channel_id)
+            if before is not None and seq > before + 1:
+                self.missing[channel_id] += seq - before - 1
+            self._payload[channel_id] = seq
+
+    @property
+    def total(self) -> int:
+        """Messages missing over every channel."""
+        return sum(self.missing.values())
 
 
 def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) -> RunLog:
@@ -312,6 +353,7 @@ def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) ->
     first: dict[int, int] = {}
     last_time: dict[int, int] = {}
     last: dict[int, tuple[int, LogMessage]] = {}
+    gaps = SequenceGaps()
     metadata: dict[str, str] = {}
     header: Header | None = None
     complete = False
@@ -328,11 +370,14 @@ def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) ->
                 counts[cid] += 1
                 first.setdefault(cid, record.log_time)
                 last_time[cid] = record.log_time
-                if channel.message_encoding == "json" and not _is_json(record.data):
+                value = (_json_or_marker(record.data) if channel.message_encoding == "json"
+                         else None)
+                if value is _NOT_JSON:
                     not_json[cid] += 1
                 else:
                     schema = schemas.get(channel.schema_id)
                     last[cid] = (n, _log_message(record, _info(channel, schema)))
+                gaps.add(cid, record.sequence, value)
                 n += 1
             elif isinstance(record, Header):
                 header = record
@@ -390,7 +435,7 @@ def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) ->
             message_encoding=info.message_encoding, count=counts[cid],
             malformed=info.malformed or not_json[cid] > 0,
             first_log_time=first.get(cid), last_log_time=last_time.get(cid),
-            not_json=not_json[cid]))
+            not_json=not_json[cid], missing=gaps.missing[cid]))
     return RunLog(
         path=path,
         profile=header.profile,
@@ -401,6 +446,7 @@ def open_log(path: str | os.PathLike[str], *, allow_incomplete: bool = False) ->
         problem=problem,
         schemas={s.name: s.data for s in schemas.values()},
         message_count=n,
+        missing=gaps.total,
         being_written=writing and not complete,
         _last=last,
     )

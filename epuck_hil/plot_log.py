@@ -20,6 +20,7 @@ learning (deterministic given its seed) and is used only when it reproduces the 
 from __future__ import annotations
 
 import os
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -165,8 +166,21 @@ def _executed(log: RunLog) -> np.ndarray | None:
     return np.asarray(poses, dtype=float) if len(poses) >= 2 else None
 
 
-def _seconds(t_ns: list[int], t0: int) -> np.ndarray:
+def _seconds(t_ns: Any, t0: int) -> np.ndarray:
     return (np.asarray(t_ns, dtype=np.int64) - t0) / NS_PER_S
+
+
+def _series(log: RunLog, suffix: str) -> dict[str, np.ndarray]:
+    """``t_ns``, ``left`` and ``right`` of every valid message of ``suffix``, streamed into
+    compact arrays (8 bytes a value, not a decoded message each)."""
+    t_ns, left, right = array("q"), array("d"), array("d")
+    for msg in log.typed(suffix):
+        t_ns.append(int(msg.t_ns))
+        left.append(float(msg.left))
+        right.append(float(msg.right))
+    return {"t_ns": np.frombuffer(t_ns, dtype=np.int64) if t_ns else np.zeros(0, np.int64),
+            "left": np.frombuffer(left, dtype=float) if left else np.zeros(0),
+            "right": np.frombuffer(right, dtype=float) if right else np.zeros(0)}
 
 
 def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
@@ -250,25 +264,25 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
     ax_fit.set_title("fitness per generation")
 
     # ---- wheel speeds and step counters over time
-    commands = list(log.typed("cmd/wheels"))
-    encoders = list(log.typed("link/encoders"))
+    commands = _series(log, "cmd/wheels")
+    encoders = _series(log, "link/encoders")
+    n_commands, n_encoders = len(commands["t_ns"]), len(encoders["t_ns"])
     # the drive is what matters here: time from the first wheel command (learning came before)
-    t0 = commands[0].t_ns if commands else (log.start_ns or 0)
-    time_label = ("time since the first wheel command (s)" if commands
+    t0 = int(commands["t_ns"][0]) if n_commands else (log.start_ns or 0)
+    time_label = ("time since the first wheel command (s)" if n_commands
                   else "time since the log's start (s)")
-    if commands:
-        t = _seconds([c.t_ns for c in commands], t0)
-        ax_speed.step(t, [c.left for c in commands], where="post", color="tab:blue",
+    if n_commands:
+        t = _seconds(commands["t_ns"], t0)
+        ax_speed.step(t, commands["left"], where="post", color="tab:blue",
                       label="left commanded")
-        ax_speed.step(t, [c.right for c in commands], where="post", color="tab:orange",
+        ax_speed.step(t, commands["right"], where="post", color="tab:orange",
                       label="right commanded")
-        summary.drawn["commands"] = len(commands)
+        summary.drawn["commands"] = n_commands
     else:
         summary.missing.append("cmd/wheels")
-    if len(encoders) >= 2:
-        t = _seconds([e.t_ns for e in encoders], t0)
-        left = np.asarray([e.left for e in encoders], dtype=float)
-        right = np.asarray([e.right for e in encoders], dtype=float)
+    if n_encoders >= 2:
+        t = _seconds(encoders["t_ns"], t0)
+        left, right = encoders["left"], encoders["right"]
         dt = np.diff(t)
         ok = dt > 0
         mid = (t[1:] + t[:-1])[ok] / 2
@@ -279,7 +293,7 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
         ax_steps.plot(t, left - left[0], color="tab:blue", label="left")
         ax_steps.plot(t, right - right[0], color="tab:orange", label="right")
         ax_steps.legend(loc="upper left", fontsize=8)
-        summary.drawn["encoders"] = len(encoders)
+        summary.drawn["encoders"] = n_encoders
     else:
         summary.missing.append("link/encoders")
         ax_steps.text(0.5, 0.5, "no link/encoders messages", ha="center", va="center",
@@ -297,8 +311,8 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
     ax_steps.set_ylabel("steps since the first reading")
     ax_steps.grid(True, alpha=0.3)
     ax_steps.set_title("step counters")
-    if commands and encoders:
-        end = max(_seconds([encoders[-1].t_ns, commands[-1].t_ns], t0))
+    if n_commands and n_encoders:
+        end = max(_seconds(np.array([encoders["t_ns"][-1], commands["t_ns"][-1]]), t0))
         for ax in (ax_speed, ax_steps):
             ax.set_xlim(-0.5, end + 0.5)
 

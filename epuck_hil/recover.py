@@ -15,12 +15,19 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from epuck_hil.logformat import CHUNK_SIZE, MALFORMED_METADATA_KEY, PROFILE
-from epuck_hil.logreader import LogError, check_log_file, describe_stop, iter_records
+from epuck_hil.logreader import (
+    LogError,
+    SequenceGaps,
+    check_log_file,
+    describe_stop,
+    iter_records,
+)
 
 
 @dataclass(frozen=True)
@@ -37,11 +44,13 @@ class RecoverReport:
     last_log_time: int | None
     not_json: int = 0
     """Messages that were not the JSON their channel says (kept on a malformed channel)."""
+    missing: int = 0
+    """Messages missing between the salvaged ones (sequence gaps, see ``SequenceGaps``)."""
 
     @property
     def clean(self) -> bool:
-        """The source was complete and every message readable: the copy changed nothing."""
-        return self.source_complete and self.not_json == 0
+        """The source was complete, every message readable and none missing."""
+        return self.source_complete and self.not_json == 0 and self.missing == 0
 
 
 class OutputExistsError(LogError):
@@ -81,6 +90,7 @@ def _copy(src: Path, out: Path) -> RecoverReport:
     channel_map: dict[int, int] = {}
     pending_channels: dict[int, Channel] = {}
     malformed_map: dict[int, int] = {}
+    gaps = SequenceGaps()
     n_messages = n_metadata = n_not_json = 0
     first: int | None = None
     last: int | None = None
@@ -129,7 +139,9 @@ def _copy(src: Path, out: Path) -> RecoverReport:
                             dict(channel.metadata),
                         )
                     channel = pending_channels[record.channel_id]
-                    if channel.message_encoding == "json" and not _is_json(record.data):
+                    value = _json(record.data) if channel.message_encoding == "json" else None
+                    gaps.add(record.channel_id, record.sequence, value)
+                    if channel.message_encoding == "json" and value is _NOT_JSON:
                         n_not_json += 1
                         if record.channel_id not in malformed_map:
                             malformed_map[record.channel_id] = writer.register_channel(
@@ -166,12 +178,15 @@ def _copy(src: Path, out: Path) -> RecoverReport:
         first_log_time=first,
         last_log_time=last,
         not_json=n_not_json,
+        missing=gaps.total,
     )
 
 
-def _is_json(data: bytes) -> bool:
+_NOT_JSON = object()
+
+
+def _json(data: bytes) -> Any:
     try:
-        json.loads(data)
-    except (ValueError, UnicodeDecodeError):
-        return False
-    return True
+        return json.loads(data)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return _NOT_JSON

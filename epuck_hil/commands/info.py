@@ -57,6 +57,7 @@ def summarise(log: RunLog) -> dict[str, Any]:
             "count": ch.count,
             "rate_hz": round((ch.count - 1) / span, 3) if ch.count > 1 and span > 0 else None,
             "malformed": ch.malformed,
+            "missing": ch.missing,
         })
     request = log.last("job/request")
     learned = log.last("learner/result")
@@ -74,6 +75,7 @@ def summarise(log: RunLog) -> dict[str, Any]:
         "start_utc": _utc(log.start_ns),
         "duration_s": round(log.duration_s, 6),
         "messages": log.message_count,
+        "missing": log.missing,
         "robot": log.robot,
         "dialect": meta.get("dialect"),
         "port": meta.get("port"),
@@ -123,13 +125,19 @@ def _text(info: dict[str, Any]) -> str:
     if info.get("previous_log") or info.get("next_log"):
         lines.append(f"session    previous {info.get('previous_log') or '-'}   "
                      f"next {info.get('next_log') or '-'}")
-    if info["complete"]:
-        lines.append("status     complete (finished summary)")
+    gaps = ", ".join(f"{c['missing']} on {c['topic']}" for c in info["channels"] if c["missing"])
+    if info["complete"] and info["missing"]:
+        lines.append(f"status     finished, but {info['missing']} message(s) missing "
+                     f"(sequence gaps: {gaps})")
+    elif info["complete"]:
+        lines.append("status     complete (finished summary, no sequence gaps)")
     elif info["being_written"]:
         lines.append("status     being written by a running daemon (read as far as it goes)")
     else:
         lines.append(f"status     INCOMPLETE ({info['problem']}): "
                      f"run `epuck-hil recover {info['path']} -o OUT`")
+    if not info["complete"] and info["missing"]:
+        lines.append(f"missing    {info['missing']} message(s) (sequence gaps: {gaps})")
     lines.append(f"start      {info['start_utc']}   duration {info['duration_s']:.3f} s   "
                  f"{info['messages']} messages")
     lines.append(f"robot      {info['robot']}   dialect {info['dialect']}   port {info['port']}"

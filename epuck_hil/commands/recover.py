@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
     elif report.not_json:
         state = (f"the log was complete, but {report.not_json} message(s) were not JSON: "
                  "kept on a malformed channel")
+    elif report.missing:
+        state = (f"the log was finished, but {report.missing} message(s) are missing "
+                 "(sequence gaps; `epuck-hil info` names the keys)")
     else:
         state = "the log was already complete"
     print(f"recovered {report.messages} messages on {report.channels} channels{span} "

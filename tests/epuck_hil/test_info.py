@@ -158,3 +158,53 @@ def test_info_counts_a_message_that_is_not_json(tmp_path: Path,
     assert info["complete"] is True and info["malformed"] == 1
     wheels = [c for c in info["channels"] if c["topic"] == "epuck/epuck/cmd/wheels"]
     assert wheels[0]["malformed"] is True
+
+
+def _log_with_gaps(path: Path) -> Path:
+    """``link/encoders`` with payload seq 0-9 then 13-19 (3 never arrived), ``cmd/wheels``
+    complete."""
+    from epuck_hil import messages as m
+    from epuck_hil.recorder import Recorder
+
+    t0 = 1_800_000_000_000_000_000
+    with Recorder(path, "epuck", clock_ns=lambda: t0) as rec:
+        for seq in [*range(10), *range(13, 20)]:
+            t = t0 + seq * 50_000_000
+            rec.record_message(m.key("epuck", "link/encoders"), m.encode(m.Encoders(
+                t_ns=t, seq=seq, left=seq, right=seq, raw_left=seq, raw_right=seq)), t)
+            rec.record_message(m.key("epuck", "cmd/wheels"), m.encode(
+                m.WheelCommand(t_ns=t, seq=seq if seq < 10 else seq - 3, left=1, right=1)), t)
+    return path
+
+
+def test_info_reports_messages_missing_between_others(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    path = _log_with_gaps(tmp_path / "gaps.mcap")
+    info = _info_json(path, capsys)
+    assert info["complete"] is True and info["missing"] == 3
+    missing = {c["topic"]: c["missing"] for c in info["channels"]}
+    assert missing["epuck/epuck/link/encoders"] == 3 and missing["epuck/epuck/cmd/wheels"] == 0
+    assert cli.main(["info", str(path)]) == 0
+    assert ("status     finished, but 3 message(s) missing (sequence gaps: 3 on "
+            "epuck/epuck/link/encoders)") in capsys.readouterr().out.splitlines()
+
+
+def test_recover_reports_missing_messages_instead_of_complete(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _log_with_gaps(tmp_path / "gaps.mcap")
+    out = tmp_path / "out.mcap"
+    assert cli.main(["recover", str(path), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert text.endswith(f"into {out}; the log was finished, but 3 message(s) are missing "
+                         "(sequence gaps; `epuck-hil info` names the keys)\n"), text
+    assert recover(path, tmp_path / "again.mcap").missing == 3
+
+
+def test_a_restarted_publisher_is_not_a_gap() -> None:
+    from epuck_hil.logreader import SequenceGaps
+
+    gaps = SequenceGaps()
+    for record, seq in enumerate([0, 1, 2, 0, 1, 5]):
+        gaps.add(7, record + 1, {"seq": seq})
+    gaps.add(7, 9, {"seq": 6})  # two records missing from the file
+    assert gaps.missing[7] == 3 + 2 and gaps.total == 5

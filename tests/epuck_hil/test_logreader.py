@@ -7,7 +7,9 @@ from pathlib import Path
 import pytest
 from mcap.writer import Writer
 
+from epuck_hil import messages as m
 from epuck_hil.logreader import LogError, TruncatedLogError, open_log
+from epuck_hil.recorder import Recorder
 from tests.epuck_hil.test_recorder import write_sample_log
 
 pytestmark = pytest.mark.timeout(60)
@@ -114,3 +116,48 @@ def test_corrupt_chunk_fails_the_crc(tmp_path: Path) -> None:
     with pytest.raises(LogError) as err:
         open_log(uncompressed)
     assert "CRC" in _one_line(err)
+
+
+def _wheels_log(path: Path, n: int) -> Path:
+    t0 = 1_800_000_000_000_000_000
+    with Recorder(path, "epuck", clock_ns=lambda: t0, flush_interval=60.0) as rec:
+        for i in range(n):
+            t = t0 + i * 1_000_000
+            rec.record_message(m.key("epuck", "cmd/wheels"), m.encode(
+                m.WheelCommand(t_ns=t, seq=i, left=float(i % 500), right=-1.0)), t)
+    return path
+
+
+def _peak_reading(path: Path) -> tuple[int, int]:
+    """Peak Python allocations (bytes) of info's summary, and of a replay pass, over ``path``."""
+    import tracemalloc
+
+    from epuck_hil.commands.info import summarise
+    from epuck_hil.replay import Replayer
+
+    tracemalloc.start()
+    try:
+        summarise(open_log(path))
+        _, info_peak = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        count = sum(1 for _ in Replayer(open_log(path), speed=0))
+        _, replay_peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert count > 0
+    return info_peak, replay_peak
+
+
+def test_reading_a_log_does_not_grow_with_its_length(tmp_path: Path) -> None:
+    """``info``'s summary and a replay pass stream the file: four times the messages, about the
+    same peak memory (bounded by the chunk size, not by the log)."""
+    from epuck_hil.logformat import CHUNK_SIZE
+
+    small = _peak_reading(_wheels_log(tmp_path / "small.mcap", 5_000))
+    large_path = _wheels_log(tmp_path / "large.mcap", 20_000)
+    large = _peak_reading(large_path)
+    payload = sum(len(msg.data) for msg in open_log(large_path).messages)
+    assert payload > 15 * CHUNK_SIZE  # the log is many chunks long
+    for small_peak, large_peak in zip(small, large, strict=True):
+        assert large_peak < 1.3 * small_peak + 64 * 1024, (small, large)
+        assert large_peak < 20 * CHUNK_SIZE, (small, large)
