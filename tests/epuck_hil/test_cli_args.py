@@ -119,3 +119,14 @@ def test_sigint_at_any_moment_exits_130(delay_s: float, tmp_path: Path) -> None:
     assert proc.returncode in (130, -signal.SIGINT), err
     assert not _traceback_of_ours(err), err
     assert "Traceback" not in err or "<frozen site>" in err, err
+
+
+def test_teach_with_no_daemon_is_one_line_and_exit_3() -> None:
+    from epuck_hil.bus import free_tcp_port
+
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    result = run_cli("teach", "--connect", locator, "--demo", "sine", timeout=60)
+    assert result.returncode == 3, result.stderr
+    assert result.stderr == (f"epuck-hil teach: no daemon reachable at {locator}: start "
+                             "`epuck-hil run --serve` (or pass --connect LOCATOR of a running "
+                             "daemon)\n")
