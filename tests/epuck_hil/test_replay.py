@@ -234,8 +234,7 @@ def test_redrive_the_simulator_with_a_simulator_log(
     assert divergence.fitness >= 0.98, divergence
     if plan.timing == "wire":  # the link's own D/S times: the whole run agrees, not just the end
         # each command leaves on time (virtual clock): it shares its round trip with a reading,
-        # and polls never hold it up (sent as separate D then Q, commands went out 20-46 ms late
-        # and the fitness in demo units fell to 0.954-0.97 on logs recorded under load)
+        # and polls never hold it up (a separate D then Q would put it a round trip late)
         assert run.max_command_late_s < 0.005, run.max_command_late_s
         assert max(w.max_difference_pct for w in divergence.wheels) < 0.5, divergence
         assert divergence.fitness_demo_units is not None
