@@ -541,12 +541,23 @@ def test_replay_into_a_serving_daemon_drives_nothing_and_starts_no_job(
     assert report["keys"]["epuck/epuck/link/encoders"] > 50  # the rest was replayed
     time.sleep(1.0)  # a replayed command would have reached the robot by now
     assert server.popen.poll() is None, server.stderr
+    # asked in so many words, replay publishes them (marked) and says what it does; the
+    # simulator's events (monotonic times, this machine's clock) tell the two replays apart
+    actuate_from = time.monotonic()
+    actuate = run_cli("replay", str(run_log), "--speed", "0", "--connect", locator,
+                      "--topics", "cmd/wheels", "--actuate", timeout=60)
+    assert actuate.returncode == 0, actuate.stderr
+    assert actuate.stderr == (
+        f"epuck-hil replay: --actuate: publishing {n_wheels} epuck/epuck/cmd/wheels onto "
+        "epuck/epuck, where a link is alive (marked as replayed: epuck-hil nodes ignore them, "
+        "other subscribers may not)\n")
     server.popen.send_signal(2)
     server.wait(60.0)
     sim.stop()
     events = read_events(sim.events)
     assert events, "the simulator wrote no events"
-    assert moving_since(events) is None, "the robot's wheels turned"
+    moved = moving_since(events)
+    assert moved is None or moved >= actuate_from, "the default replay turned the wheels"
     files = sorted(logs.glob("*.mcap"))
     assert len(files) == 1, files  # serve mode starts a file per job: there was none
     daemon_log = open_log(files[0])
