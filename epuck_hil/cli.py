@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "plot": "plot",
     "recover": "recover",
     "ports": "ports",
+    "view": "view",
 }
 
 

@@ -1,0 +1,109 @@
+"""``epuck-hil view``: a robot's bus live in Foxglove, or a log with its playback controls."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+from typing import Any
+
+from epuck_hil import exitcodes
+from epuck_hil.commands import _common
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+"""The serving daemon's hub (``run --serve``)."""
+
+
+def add_parser(subparsers: Any) -> None:
+    """Register the ``view`` sub-command."""
+    parser = subparsers.add_parser(
+        "view", help="serve a robot's bus (or a log, --log) to Foxglove over its WebSocket "
+                     "protocol",
+        description="Subscribe to epuck/<robot>/** and serve it to Foxglove (Open connection → "
+                    "Foxglove WebSocket, ws://127.0.0.1:8765): the bus topics with their JSON "
+                    "Schemas, and /viz/scene, /viz/pose, /viz/log as in the log. With --log, serve "
+                    "a finished log with Foxglove's play, pause, seek and speed controls. "
+                    "Layout: docs/foxglove-layout.json. Needs the viewer extra.")
+    parser.add_argument("--foxglove", metavar="HOST:PORT", default=None,
+                        help="where to serve (default 127.0.0.1:8765; another host than "
+                             "loopback exposes the robot's data to that network)")
+    parser.add_argument("--log", metavar="LOG", default=None,
+                        help="serve this MCAP log with playback controls instead of the bus")
+    _common.add_bus(parser, default_connect=DEFAULT_CONNECT)
+    _common.add_robot(parser)
+    parser.add_argument("--parent-pid", type=int, default=None,
+                        help="stop when this process is gone (the daemon starts the viewer so)")
+    parser.set_defaults(func=run)
+
+
+def _parent_gone(pid: int | None) -> bool:
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def run(args: argparse.Namespace) -> int:
+    """Serve until interrupted."""
+    from epuck_hil.viewer import LiveViewer, ViewerError, is_loopback, parse_address, serve_log
+
+    try:
+        host, port = parse_address(args.foxglove)
+    except ViewerError as err:
+        print(f"epuck-hil view: {err}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    stop = _common.stop_on_signals()
+    watchdog = threading.Thread(target=_watch_parent, args=(args.parent_pid, stop), daemon=True)
+    watchdog.start()
+    if not is_loopback(host):
+        print(f"epuck-hil view: serving on {host}, not loopback: anyone who reaches this "
+              "address sees the robot's data", file=sys.stderr)
+    try:
+        if args.log:
+            def ready(player: Any) -> None:
+                print(f"epuck-hil view: serving {args.log} on ws://{host}:{player.port} "
+                      f"({(player.end_ns - player.start_ns) / 1e9:.1f} s; Ctrl-C to stop)",
+                      file=sys.stderr, flush=True)
+
+            counts = serve_log(args.log, args.foxglove, stop, on_ready=ready)
+            print(f"sent {sum(counts.values())} messages on {len(counts)} topics")
+            return exitcodes.INTERRUPTED if not _parent_gone(args.parent_pid) else exitcodes.OK
+        viewer = LiveViewer(args.robot, host, port)
+    except ViewerError as err:
+        print(f"epuck-hil view: {err}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    try:
+        bus = _common.open_node_bus(args, "viewer")
+    except Exception:
+        viewer.close()
+        raise
+    try:
+        viewer.attach(bus)
+        bus.declare_liveliness("viewer")
+        print(f"epuck-hil view: robot {args.robot!r} on ws://{host}:{viewer.port} "
+              "(Foxglove: Open connection → Foxglove WebSocket; Ctrl-C to stop)",
+              file=sys.stderr, flush=True)
+        while not stop.wait(0.2):
+            pass
+    finally:
+        viewer.close()
+        bus.close()
+    stats = viewer.stats
+    print(f"received {stats.received} bus messages, sent {stats.sent}, dropped {stats.dropped}"
+          f" (viewer behind), malformed {stats.malformed}")
+    return exitcodes.OK if _parent_gone(args.parent_pid) else exitcodes.INTERRUPTED
+
+
+def _watch_parent(pid: int | None, stop: threading.Event) -> None:
+    while pid is not None and not stop.is_set():
+        if _parent_gone(pid):
+            stop.set()
+            return
+        time.sleep(0.5)
