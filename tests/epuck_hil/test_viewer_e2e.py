@@ -1,0 +1,149 @@
+"""The viewer node against a serving daemon on the simulator: a Foxglove WebSocket client receives
+``/viz/scene`` and the step counters during a job, then the job's log is played back with a seek;
+the viewer's sockets are loopback only."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from epuck_hil import foxglove as viz
+from epuck_hil import messages as m
+from epuck_hil.bus import free_tcp_port
+from tests.epuck_hil.test_viewer import PLAY, FoxgloveClient
+from tests.helpers.daemon import (
+    ProcessTracker,
+    _read_table,
+    _socket_inodes,
+    epuck_hil_argv,
+    node_pids,
+    read_log,
+    socket_violations,
+    wait_for,
+)
+
+pytestmark = [pytest.mark.timeout(170), pytest.mark.xdist_group("daemon")]
+
+ROBOT = "epuck"
+SMALL_EDA = ("--generations", "12", "--population", "40")
+SHORT_DRIVE = ("--scale", "0.03")
+ENCODERS = m.key(ROBOT, "link/encoders")
+
+
+def listening_addresses(pid: int) -> list[str]:
+    """``/proc/<pid>/net/tcp{,6}`` local addresses of the process's listening sockets."""
+    inodes = _socket_inodes(pid)
+    found = []
+    for table in ("tcp", "tcp6"):
+        for inode, (local, _remote, state) in _read_table(pid, table).items():
+            if inode in inodes and state == "0A":  # TCP_LISTEN
+                found.append(local)
+    return found
+
+
+def _connect(port: int, proc_stderr: object, timeout: float = 30.0) -> FoxgloveClient:
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            return FoxgloveClient(f"ws://127.0.0.1:{port}")
+        except OSError:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no viewer on port {port}: {proc_stderr}") from None
+            time.sleep(0.2)
+
+
+def _wait_viewer(tracker: ProcessTracker, argv: list[str], port: int) -> tuple[object, int]:
+    proc = tracker.start(epuck_hil_argv(*argv))
+    proc.start_readers()
+    assert wait_for(lambda: f":{port}" in proc.stderr or proc.popen.poll() is not None, 60.0), \
+        proc.stderr
+    assert proc.popen.poll() is None, proc.stderr
+    return proc, proc.pid
+
+
+def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTracker,
+                                                          tmp_path: Path) -> None:
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    daemon = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
+                                          str(tmp_path / "logs")))
+    daemon.start_readers()
+    assert wait_for(lambda: "serving jobs" in daemon.stderr or daemon.popen.poll() is not None,
+                    60.0), daemon.stderr
+    assert wait_for(lambda: len(node_pids(daemon.pid)) == 2, 30.0)
+    tracker.track_children(daemon.pid)
+
+    # the live viewer, a node of its own, loopback by default
+    port = free_tcp_port()
+    viewer, viewer_pid = _wait_viewer(
+        tracker, ["view", "--connect", locator, "--foxglove", f":{port}"], port)
+    client = _connect(port, viewer)
+    try:
+        assert client.subprotocol == "foxglove.sdk.v1"
+        assert listening_addresses(viewer_pid) == [f"0100007F:{port:04X}"]
+        assert not socket_violations(viewer_pid)
+        assert client.wait_for(lambda c: {viz.SCENE_TOPIC, ENCODERS} <= set(c.topics()), 10.0)
+        client.subscribe([viz.SCENE_TOPIC, ENCODERS, viz.POSE_TOPIC, viz.LOG_TOPIC])
+        time.sleep(0.3)
+        teach = tracker.start(epuck_hil_argv("teach", "--connect", locator, "--demo", "sine",
+                                             *SMALL_EDA, *SHORT_DRIVE))
+        teach.start_readers()
+        assert client.wait_for(lambda c: c.of(ENCODERS) and len(c.of(viz.SCENE_TOPIC)) >= 3
+                               and c.of(viz.POSE_TOPIC), 120.0), teach.stderr
+        assert teach.wait(120.0) == 0, teach.stderr
+        client.poll(1.0)
+        for received in client.received:
+            client.validate(received)
+        ids = {e["id"] for r in client.of(viz.SCENE_TOPIC) for e in r.value["entities"]}
+        assert {"demonstration", "learned_path", "executed_path"} <= ids
+        assert any(i.startswith("executed_path/") for i in ids), "the path grows while driving"
+        assert any("reached" in r.value["message"] for r in client.of(viz.LOG_TOPIC))
+    finally:
+        client.close()
+    viewer.popen.send_signal(signal.SIGINT)
+    assert viewer.wait(15.0) == 130, viewer.stderr
+    assert "received" in viewer.stdout, viewer.stdout
+    daemon.popen.send_signal(signal.SIGINT)
+    assert daemon.wait(30.0) == 130, daemon.stderr
+
+    # the job's log, played back with Foxglove's controls
+    job_log = max((tmp_path / "logs").glob("*.mcap"), key=lambda p: p.stat().st_size)
+    contents = read_log(job_log)
+    times = [t for topic, *_rest, t in contents.messages if topic == ENCODERS]
+    start, end = contents.messages[0][4], contents.messages[-1][4]
+    port = free_tcp_port()
+    player, player_pid = _wait_viewer(tracker, ["view", "--log", str(job_log),
+                                                "--foxglove", f"127.0.0.1:{port}"], port)
+    client = _connect(port, player)
+    try:
+        assert listening_addresses(player_pid) == [f"0100007F:{port:04X}"]
+        assert client.wait_for(lambda c: {viz.SCENE_TOPIC, ENCODERS} <= set(c.topics()), 10.0)
+        assert client.server_info["dataStartTime"] == viz.timestamp(start)
+        client.subscribe([viz.SCENE_TOPIC, ENCODERS])
+        time.sleep(0.3)
+        poses = [t for topic, *_rest, t in contents.messages if topic == m.key(ROBOT, "exec/pose")]
+        seek = poses[len(poses) // 2]  # half-way through the drive
+        client.playback(PLAY, speed=2.0, seek_ns=seek, request_id="seek")
+        assert client.wait_for(lambda c: c.of(viz.SCENE_TOPIC) and len(c.of(ENCODERS)) >= 5,
+                               30.0), player.stderr
+        scene = client.of(viz.SCENE_TOPIC)[0]
+        assert scene.log_time == seek
+        expected = viz.SceneState()  # the log's scene updates before the seek, folded
+        for topic, _name, _schema, data, t in contents.messages:
+            if topic == viz.SCENE_TOPIC and t < seek:
+                expected.apply(json.loads(data))
+        assert scene.value == json.loads(viz.encode(expected.snapshot()))
+        assert "learned_path" in {e["id"] for e in scene.value["entities"]}
+        assert min(r.log_time for r in client.of(ENCODERS)) >= seek
+        assert [r.log_time for r in client.of(ENCODERS)[:5]] == [t for t in times
+                                                                  if t >= seek][:5]
+        for received in client.received:
+            client.validate(received)
+        assert start <= seek <= end
+    finally:
+        client.close()
+    player.popen.send_signal(signal.SIGINT)
+    assert player.wait(15.0) == 130, player.stderr
