@@ -49,7 +49,6 @@ Color = tuple[float, float, float, float]
 DEMONSTRATION_COLOR: Color = (0.55, 0.55, 0.55, 1.0)
 LEARNED_COLOR: Color = (0.12, 0.47, 0.71, 1.0)
 EXECUTED_COLOR: Color = (1.0, 0.50, 0.05, 1.0)
-BOUNDS_COLOR: Color = (0.35, 0.35, 0.35, 0.6)
 OBSTACLE_COLOR: Color = (0.70, 0.10, 0.10, 1.0)
 GROWN_COLOR: Color = (0.85, 0.45, 0.45, 0.7)
 POPULATION_COLOR: Color = (0.17, 0.63, 0.17, 0.15)
@@ -406,8 +405,8 @@ def offset_polygon(vertices: Sequence[Sequence[float]], margin: float) -> list[l
 
 def arena_outlines(
     arena: Mapping[str, Any], to_floor: Any, grow_m: float | None
-) -> tuple[list[list[list[float]]], list[list[list[float]]], list[list[list[float]]]]:
-    """(bounds, obstacles, body-grown obstacles) of an arena document, as floor polylines.
+) -> tuple[list[list[list[float]]], list[list[list[float]]]]:
+    """(obstacles, body-grown obstacles) of an arena document, as floor polylines.
 
     ``to_floor`` maps demonstration-unit points to metres; ``grow_m`` (the body's radius, metres;
     None: no grown outlines) grows circles exactly, boxes by their bounding box and polygons by
@@ -417,10 +416,7 @@ def arena_outlines(
 
     parsed = arena_from_dict(dict(arena), "job arena")
     if parsed.dim != 2:
-        return [], [], []
-    b = parsed.bounds
-    bounds = [to_floor([[b[0, 0], b[1, 0]], [b[0, 1], b[1, 0]], [b[0, 1], b[1, 1]],
-                        [b[0, 0], b[1, 1]], [b[0, 0], b[1, 0]]])]
+        return [], []
     shapes: list[list[list[float]]] = []
     grown: list[list[list[float]]] = []
     scale = abs(to_floor([[1.0, 0.0]])[0][0] - to_floor([[0.0, 0.0]])[0][0])
@@ -441,7 +437,7 @@ def arena_outlines(
             shapes.append([*vertices, vertices[0]])
             if grow_m is not None:
                 grown.append(offset_polygon(vertices, grow_m))
-    return bounds, shapes, grown
+    return shapes, grown
 
 
 def _drawn(points: Sequence[Sequence[float]]) -> list[list[float]]:
@@ -494,7 +490,7 @@ class VizListener:
     (:meth:`on_liveliness`) and rejected payloads (:meth:`on_malformed`); each call returns the
     :class:`VizMessage` records to write or send, in order. The scene, in the odometry frame
     (metres; demonstration units become ``(p - origin) * scale``, origin the demonstration's
-    first point), holds: ``arena_bounds``, ``obstacles`` and, when the job carries the body's
+    first point), holds: ``obstacles`` and, when the job carries the body's
     radius (``robot_radius_m``), ``obstacles_grown``; ``demonstration``; per generation the
     ``population`` (faint), ``best_path`` and ``distribution_area`` when the generation message
     carries them (fields ``population``, ``best_path``, ``area_outline``, demonstration units);
@@ -633,12 +629,12 @@ class VizListener:
         grow_m = getattr(msg, "robot_radius_m", None)
         if msg.arena:
             try:
-                bounds, shapes, grown = arena_outlines(msg.arena, self._to_floor, grow_m)
+                shapes, grown = arena_outlines(msg.arena, self._to_floor, grow_m)
             except Exception:  # validated by whoever submitted the job; draw nothing then
-                bounds, shapes, grown = [], [], []
-            entities.append(self._entity("arena_bounds", log_time, bounds, BOUNDS_COLOR, 0.002))
-            entities.append(self._entity("obstacles", log_time, shapes, OBSTACLE_COLOR))
-            if grow_m is not None:
+                shapes, grown = [], []
+            if shapes:
+                entities.append(self._entity("obstacles", log_time, shapes, OBSTACLE_COLOR))
+            if grown:
                 entities.append(self._entity("obstacles_grown", log_time, grown, GROWN_COLOR,
                                              0.002))
         names = ", ".join(d.name or f"{len(d.points or [])} points" for d in msg.demonstrations)

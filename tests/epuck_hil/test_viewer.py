@@ -222,7 +222,7 @@ def test_a_job_draws_its_demonstration_arena_and_the_body_grown_obstacles() -> N
     scene, log = checked(out)
     assert scene["deletions"][0]["type"] == 1  # a new job clears the panel
     entities = {e["id"]: e for e in scene["entities"]}
-    assert set(entities) == {"demonstration", "arena_bounds", "obstacles", "obstacles_grown"}
+    assert set(entities) == {"demonstration", "obstacles", "obstacles_grown"}
     demo = xy(entities["demonstration"])
     assert demo[0] == (0.0, 0.0)  # the odometry frame starts at the demonstration's start
     assert demo[-1][0] == pytest.approx(2 * math.pi * 0.05)  # the built-in sine, 0.05 m/unit
