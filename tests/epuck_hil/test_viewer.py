@@ -490,3 +490,39 @@ def test_an_unfinished_log_is_refused_with_the_recover_hint(tmp_path: Path) -> N
     path.write_bytes(path.read_bytes()[:-200])
     with pytest.raises(ViewerError, match="recover"):
         LogPlayer(path, "127.0.0.1", 0)
+
+
+# ---------------------------------------------------------------------------------- layout
+
+LAYOUT = Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json"
+
+
+def _leaves(node: Any) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return _leaves(node["first"]) + _leaves(node["second"])
+
+
+def test_the_layout_opens_the_viewers_topics_and_fields() -> None:
+    """docs/foxglove-layout.json: 3-D on the odometry frame with the scene and the pose, Plot
+    panels on fields that the served schemas have, Log on /viz/log, Raw Messages on a bus key."""
+    layout = json.loads(LAYOUT.read_text())
+    panels = layout["configById"]
+    assert sorted(_leaves(layout["layout"])) == sorted(panels)
+    assert {name.partition("!")[0] for name in panels} == {"3D", "Plot", "RosOut", "RawMessages"}
+    three_d = panels["3D!scene"]
+    assert three_d["followTf"] == viz.FRAME_ID
+    assert set(three_d["topics"]) == {viz.SCENE_TOPIC, viz.POSE_TOPIC}
+    assert panels["RosOut!log"]["topicToRender"] == viz.LOG_TOPIC
+    paths = [s["value"] for name, c in panels.items() if name.startswith("Plot")
+             for s in c["paths"]]
+    paths += [panels["Plot!fitness"]["xAxisPath"]["value"],
+              panels["RawMessages!status"]["topicPath"]]
+    for path in paths:
+        topic, _, field = path.partition(".")
+        suffix = topic.removeprefix(f"{m.KEY_ROOT}/{ROBOT}/")
+        assert suffix in m.KEYS, path
+        if field:
+            assert field in m.SCHEMAS[m.schema_name(m.KEYS[suffix])]["properties"], path
+    assert {p.partition(".")[0] for p in paths} >= {m.key(ROBOT, "learner/generation"),
+                                                     m.key(ROBOT, "cmd/wheels")}
