@@ -434,16 +434,10 @@ class LogPlayer:
     # ------------------------------------------------------------------------ playing
 
     def _scene_at(self, t_ns: int) -> dict[str, Any] | None:
-        """The scene as it stood at ``t_ns``: the log's scene updates before it, folded."""
-        import json
-
-        state = viz.SceneState()
-        with open(self.path, "rb") as f:
-            reader = self._make_reader(f)
-            for _, _, message in reader.iter_messages(topics=[viz.SCENE_TOPIC],
-                                                      ending_before=t_ns):
-                state.apply(json.loads(message.data))
-        return state.snapshot() if state.entities else None
+        """The scene as it stood just before ``t_ns`` (the messages from ``t_ns`` on are played
+        after it), or None when there is none yet."""
+        scene = log_scene(self.path, t_ns - 1)
+        return scene if scene["entities"] else None
 
     def step(self) -> float | None:
         """Do what is due now: a pending seek's scene, the next message. Returns how long the
@@ -508,6 +502,51 @@ class LogPlayer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def log_scene(path: str | os.PathLike[str], t_ns: int | None = None) -> dict[str, Any]:
+    """The ``/viz/scene`` of a finished log as it stands at ``t_ns`` (default: the end), one
+    ``foxglove.SceneUpdate`` (what a seek there sends; empty entities when there is none)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    state = viz.SceneState()
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _, _, message in reader.iter_messages(
+                topics=[viz.SCENE_TOPIC], ending_at=None if t_ns is None else int(t_ns)):
+            state.apply(json.loads(message.data))
+    return state.snapshot()
+
+
+def draw_scene(scene: dict[str, Any], output: str | os.PathLike[str],
+               title: str | None = None) -> int:
+    """Draw a scene's line entities as the 3-D panel shows them from above (the odometry frame,
+    metres) into a PNG; returns the number of lines drawn (needs matplotlib, the plot extra)."""
+    from epuck_hil.plotting import pyplot
+
+    plt = pyplot("the scene picture")
+    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    drawn = 0
+    for entity in scene["entities"]:
+        for line in entity["lines"]:
+            c = line["color"]
+            xs = [p["x"] for p in line["points"]]
+            ys = [p["y"] for p in line["points"]]
+            ax.plot(xs, ys, color=(c["r"], c["g"], c["b"]), alpha=c["a"],
+                    linewidth=max(0.6, line["thickness"] * 400), solid_capstyle="round")
+            drawn += 1
+    ax.set_aspect("equal")
+    ax.grid(True, color="#248eff", alpha=0.15)
+    ax.set_xlabel(f"x (m, {viz.FRAME_ID})")
+    ax.set_ylabel("y (m)")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(output)
+    plt.close(fig)
+    return drawn
 
 
 def _websocket() -> Any:

@@ -31,6 +31,9 @@ def add_parser(subparsers: Any) -> None:
                              "loopback exposes the robot's data to that network)")
     parser.add_argument("--log", metavar="LOG", default=None,
                         help="serve this MCAP log with playback controls instead of the bus")
+    parser.add_argument("--picture", metavar="PNG", default=None,
+                        help="with --log: draw the log's scene at its end (as the 3D panel shows "
+                             "it from above) into PNG and exit (needs the plot extra)")
     _common.add_bus(parser, default_connect=DEFAULT_CONNECT)
     _common.add_robot(parser)
     parser.add_argument("--parent-pid", type=int, default=None,
@@ -59,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     except ViewerError as err:
         print(f"epuck-hil view: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
+    if args.picture:
+        return _picture(args)
     stop = _common.stop_on_signals()
     watchdog = threading.Thread(target=_watch_parent, args=(args.parent_pid, stop), daemon=True)
     watchdog.start()
@@ -107,3 +112,32 @@ def _watch_parent(pid: int | None, stop: threading.Event) -> None:
             stop.set()
             return
         time.sleep(0.5)
+
+
+def _picture(args: argparse.Namespace) -> int:
+    from epuck_hil.plotting import PlotUnavailableError
+    from epuck_hil.viewer import draw_scene, log_scene
+
+    if not args.log:
+        print("epuck-hil view: --picture draws a log's scene: give --log LOG", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    from pathlib import Path
+
+    from epuck_hil.logreader import LogError, check_log_file
+
+    try:
+        check_log_file(Path(args.log))
+        scene = log_scene(args.log)
+    except LogError as err:
+        print(_common.log_error_line("view", err), file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    except Exception as err:  # an MCAP file the indexed reader cannot read
+        print(_common.log_error_line("view", ValueError(f"{args.log}: {err}")), file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    try:
+        lines = draw_scene(scene, args.picture, title=Path(args.log).name)
+    except PlotUnavailableError as err:
+        print(f"epuck-hil view: {err}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    print(f"{args.picture}: {len(scene['entities'])} entities, {lines} lines")
+    return exitcodes.OK

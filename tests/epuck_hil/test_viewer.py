@@ -526,3 +526,15 @@ def test_the_layout_opens_the_viewers_topics_and_fields() -> None:
             assert field in m.SCHEMAS[m.schema_name(m.KEYS[suffix])]["properties"], path
     assert {p.partition(".")[0] for p in paths} >= {m.key(ROBOT, "learner/generation"),
                                                      m.key(ROBOT, "cmd/wheels")}
+
+
+def test_view_draws_a_logs_scene_into_a_picture(tmp_path: Path) -> None:
+    from epuck_hil import cli
+
+    path = tmp_path / "run.mcap"
+    write_run_log(path, 1.0)
+    out = tmp_path / "scene.png"
+    assert cli.main(["view", "--log", str(path), "--picture", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cli.main(["view", "--picture", str(out)]) == 2  # a picture needs a log
+    assert cli.main(["view", "--log", str(tmp_path / "none.mcap"), "--picture", str(out)]) == 2
