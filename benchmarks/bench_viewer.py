@@ -5,8 +5,9 @@ Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 2000] [--generations 20]
 1. Wheel-command latency: this process is the hub (as the supervisor is) and publishes a
    ``WheelCommand`` on ``cmd/wheels`` at 50 Hz; a spawned client (the stand-in for the link node)
    echoes it. Step counters flow at the link's 20 Hz all along. One-way latency = round trip / 2,
-   measured in blocks alternating without and with the viewer: ``epuck-hil view`` connected to
-   the hub, with a Foxglove WebSocket client (another process) subscribed to every channel.
+   measured in blocks alternating: nothing more; a plain Zenoh subscriber of ``epuck/<robot>/**``
+   (the peer: what any extra subscriber costs the hub); ``epuck-hil view`` connected to the hub
+   with a Foxglove WebSocket client (another process) subscribed to every channel.
 2. Learner ms/generation: a serving daemon (``run --serve``) runs the sine job from ``teach``
    without and with the viewer and its client, alternately (``--jobs`` each); the figure is the
    median of the generations' own ``elapsed_ms`` in each condition's logs.
@@ -82,6 +83,36 @@ def foxglove_client(port: int, ready: Any, stop: Any, counts: Any) -> None:
                 counts.value += 1
 
 
+def plain_subscriber(locator: str, ready: Any, stop: Any) -> None:
+    """Spawn target: a client of the hub subscribed to ``epuck/<robot>/**`` doing nothing (what
+    any extra subscriber costs the hub: the peer of the viewer)."""
+    with B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="plain") as bus:
+        bus.subscribe("**", lambda _key, _data: None)
+        ready.set()
+        while not stop.is_set():
+            time.sleep(0.05)
+
+
+class PlainSubscriber:
+    """:func:`plain_subscriber` in a process, for a ``with`` block."""
+
+    def __init__(self, locator: str) -> None:
+        self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
+        self.process = SPAWN.Process(target=plain_subscriber, args=(locator, self.ready,
+                                                                     self.stop), daemon=True)
+
+    def __enter__(self) -> PlainSubscriber:
+        self.process.start()
+        if not self.ready.wait(60):
+            raise RuntimeError("the plain subscriber did not come up")
+        time.sleep(1.0)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.process.join(10)
+
+
 class Viewer:
     """``epuck-hil view`` on the hub plus a Foxglove client process, for a ``with`` block."""
 
@@ -119,14 +150,14 @@ def _encoder_traffic(bus: B.Bus, stop: threading.Event) -> None:
         seq += 1
 
 
-def latency_blocks(n: int, blocks: int) -> tuple[list[float], list[float], str]:
-    """One-way latencies (s) without and with the viewer, in alternating blocks."""
+def latency_blocks(n: int, blocks: int) -> tuple[dict[str, list[float]], str]:
+    """One-way latencies (s) by condition (nothing more, a plain subscriber, the viewer and its
+    client), in alternating blocks; and the viewer's own report."""
     endpoint = B.Endpoint.tcp()
     ready, stop = SPAWN.Event(), SPAWN.Event()
     echo = SPAWN.Process(target=B.echo_node, args=(endpoint.locator, ROBOT, "cmd/wheels",
                                                    "echo/wheels", ready, stop), daemon=True)
-    without: list[float] = []
-    with_viewer: list[float] = []
+    results: dict[str, list[float]] = {"without": [], "plain": [], "viewer": []}
     report = ""
     with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as bus:
         echo.start()
@@ -154,9 +185,11 @@ def latency_blocks(n: int, blocks: int) -> tuple[list[float], list[float], str]:
                     time.sleep(COMMAND_PERIOD_S)
 
             for _ in range(blocks):
-                block(without, n // blocks)
+                block(results["without"], n // blocks)
+                with PlainSubscriber(endpoint.locator):
+                    block(results["plain"], n // blocks)
                 with Viewer(endpoint.locator) as viewer:
-                    block(with_viewer, n // blocks)
+                    block(results["viewer"], n // blocks)
                 report = viewer.report
         finally:
             traffic_stop.set()
@@ -164,7 +197,7 @@ def latency_blocks(n: int, blocks: int) -> tuple[list[float], list[float], str]:
             echo.join(10)
             if echo.is_alive():
                 echo.kill()
-    return without, with_viewer, report
+    return results, report
 
 
 def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
@@ -215,14 +248,20 @@ def main() -> None:
     args = parser.parse_args()
     print(f"{os.cpu_count()} CPUs; wheel-command latency: {args.n} commands per condition in "
           f"{args.blocks} alternating blocks, step counters at 20 Hz")
-    without, with_viewer, report = latency_blocks(args.n, args.blocks)
-    for name, values in (("without viewer", without), ("with viewer + client", with_viewer)):
+    results, report = latency_blocks(args.n, args.blocks)
+    without, with_viewer = results["without"], results["viewer"]
+    for name, values in (("without viewer", without),
+                         ("plain subscriber (peer)", results["plain"]),
+                         ("with viewer + client", with_viewer)):
         us = [v * 1e6 for v in values]
-        print(f"  {name:<22} one way p50 {_percentile(us, 0.5):7.1f} µs  "
+        print(f"  {name:<24} one way p50 {_percentile(us, 0.5):7.1f} µs  "
               f"p99 {_percentile(us, 0.99):7.1f} µs  (n={len(us)})")
     p50 = _percentile(with_viewer, 0.5) / _percentile(without, 0.5)
     p99 = _percentile(with_viewer, 0.99) / _percentile(without, 0.99)
     print(f"  ratio with/without: p50 {p50:.3f}  p99 {p99:.3f}")
+    plain50 = _percentile(results["plain"], 0.5) / _percentile(without, 0.5)
+    plain99 = _percentile(results["plain"], 0.99) / _percentile(without, 0.99)
+    print(f"  ratio plain subscriber/without: p50 {plain50:.3f}  p99 {plain99:.3f}")
     print(f"  viewer: {report}")
     times: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory(prefix="ehv") as d:

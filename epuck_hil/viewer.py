@@ -10,9 +10,10 @@ chunks through the chunk index: its memory follows the chunks, not the log's len
 
 The viewer never slows the link or the learner: it runs in its own process with its own session
 (the daemon starts it as one more node), its Zenoh callback only appends to a bounded queue
-(:data:`QUEUE_SIZE` messages; when the worker falls behind the oldest are dropped and counted),
-and the SDK keeps at most :data:`MESSAGE_BACKLOG` outgoing messages per client, dropping the
-oldest for a slow client. The server listens on 127.0.0.1 unless another host is given.
+(:data:`QUEUE_SIZE` messages; when the worker falls behind the oldest are dropped and counted)
+that a worker empties every :data:`BATCH_S`, and the SDK keeps at most :data:`MESSAGE_BACKLOG`
+outgoing messages per client, dropping the oldest for a slow client. The server listens on
+127.0.0.1 unless another host is given.
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8765
 QUEUE_SIZE = 4096
 """Bus messages waiting for the viewer's worker; beyond this the oldest are dropped."""
+BATCH_S = 0.05
+"""The worker takes what is queued every this long, not at each message: its work (and the
+client's) then happens away from the moments a wheel command crosses the bus."""
 MESSAGE_BACKLOG = 1024
 """Outgoing messages the server keeps per client; it drops the oldest for a slow client."""
 SUBPROTOCOL = "foxglove.sdk.v1"
@@ -159,7 +163,7 @@ class LiveViewer:
 
     def __init__(self, robot: str = "epuck", host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
                  *, queue_size: int = QUEUE_SIZE, message_backlog: int = MESSAGE_BACKLOG,
-                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+                 batch_s: float = BATCH_S, clock_ns: Callable[[], int] = time.time_ns) -> None:
         messages.key(robot, "x")  # validates the robot name
         sdk = _sdk()
         self.robot = robot
@@ -169,6 +173,8 @@ class LiveViewer:
         self._listener = viz.VizListener()
         self._queue: deque[tuple[str, Any, Any, int]] = deque()
         self._queue_size = int(queue_size)
+        self._batch_s = float(batch_s)
+        self._busy = False
         self._cv = threading.Condition()
         self._closed = False
         self._subscriptions: list[Any] = []
@@ -212,7 +218,6 @@ class LiveViewer:
                 self._queue.popleft()
                 self.stats.dropped += 1
             self._queue.append(item)
-            self._cv.notify()
 
     def _on_bus_message(self, key: str, data: bytes) -> None:
         self._put(("bus", key, data, self._clock_ns()))
@@ -233,15 +238,19 @@ class LiveViewer:
     def _work(self) -> None:
         while True:
             with self._cv:
-                while not self._queue and not self._closed:
-                    self._cv.wait()
+                self._cv.wait(self._batch_s)  # close() notifies
                 if self._closed:
                     return
-                kind, key, data, t_ns = self._queue.popleft()
-            try:
-                self._handle(kind, key, data, t_ns)
-            except Exception:  # one bad message must not stop the viewer
-                log.exception("viewer failed on %s %s", kind, key)
+                batch = list(self._queue)
+                self._queue.clear()
+                self._busy = bool(batch)
+            for kind, key, data, t_ns in batch:
+                try:
+                    self._handle(kind, key, data, t_ns)
+                except Exception:  # one bad message must not stop the viewer
+                    log.exception("viewer failed on %s %s", kind, key)
+            with self._cv:
+                self._busy = False
 
     def _handle(self, kind: str, key: Any, data: Any, t_ns: int) -> None:
         if kind == "alive":
@@ -280,7 +289,7 @@ class LiveViewer:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._cv:
-                if not self._queue:
+                if not self._queue and not self._busy:
                     return True
             time.sleep(0.005)
         return False
