@@ -55,6 +55,11 @@ class ViewerError(Exception):
     """The viewer cannot start: the SDK is missing, a bad address, an unreadable log."""
 
 
+def require_sdk() -> None:
+    """Raise :class:`ViewerError` (one line, how to install it) unless ``foxglove-sdk`` is there."""
+    _sdk()
+
+
 def _sdk() -> Any:
     try:
         import foxglove
@@ -571,7 +576,7 @@ def _websocket() -> Any:
 def viewer_argv(connect: str, robot: str, address: str | None = None,
                 parent_pid: int | None = None) -> list[str]:
     """The arguments after ``python -m epuck_hil`` that start the live viewer as a node."""
-    argv = ["view", "--connect", connect, "--robot", robot]
+    argv = ["view", "--connect", connect, "--robot", robot, "--report"]
     if address:
         argv += ["--foxglove", address]
     if parent_pid is not None:

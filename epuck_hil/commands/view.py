@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import threading
@@ -36,8 +37,7 @@ def add_parser(subparsers: Any) -> None:
                              "it from above) into PNG and exit (needs the plot extra)")
     _common.add_bus(parser, default_connect=DEFAULT_CONNECT)
     _common.add_robot(parser)
-    parser.add_argument("--parent-pid", type=int, default=None,
-                        help="stop when this process is gone (the daemon starts the viewer so)")
+    _common.add_node_common(parser)
     parser.set_defaults(func=run)
 
 
@@ -101,8 +101,11 @@ def run(args: argparse.Namespace) -> int:
         viewer.close()
         bus.close()
     stats = viewer.stats
-    print(f"received {stats.received} bus messages, sent {stats.sent}, dropped {stats.dropped}"
-          f" (viewer behind), malformed {stats.malformed}")
+    if args.report:
+        _common.print_report({"node": "viewer", **dataclasses.asdict(stats)})
+    else:
+        print(f"received {stats.received} bus messages, sent {stats.sent}, dropped "
+              f"{stats.dropped} (viewer behind), malformed {stats.malformed}")
     return exitcodes.OK if _parent_gone(args.parent_pid) else exitcodes.INTERRUPTED
 
 

@@ -147,3 +147,56 @@ def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTrack
         client.close()
     player.popen.send_signal(signal.SIGINT)
     assert player.wait(15.0) == 130, player.stderr
+
+
+def _has_option(command: str, option: str) -> bool:
+    from epuck_hil import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    return option in sub.choices[command].format_help()  # type: ignore[attr-defined]
+
+
+@pytest.mark.skipif(not _has_option("run", "--foxglove"), reason="run --foxglove not wired")
+def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Path) -> None:
+    """``run --foxglove`` starts the viewer as one more node; ``replay LOG --foxglove`` plays the
+    log with a seek."""
+    port = free_tcp_port()
+    run = tracker.start(epuck_hil_argv("run", "--demo", "sine", "--foxglove", f":{port}",
+                                       "--log-dir", str(tmp_path / "logs"), *SMALL_EDA,
+                                       *SHORT_DRIVE))
+    run.start_readers()
+    client = _connect(port, run, 60.0)
+    try:
+        assert client.wait_for(lambda c: ENCODERS in c.topics(), 10.0)
+        tracker.track_children(run.pid)
+        client.subscribe([viz.SCENE_TOPIC, ENCODERS])
+        assert client.wait_for(lambda c: c.of(ENCODERS) and c.of(viz.SCENE_TOPIC), 120.0), \
+            run.stderr
+        for received in client.received:
+            client.validate(received)
+    finally:
+        client.close()
+    assert run.wait(150.0) == 0, run.stderr
+    (log,) = (tmp_path / "logs").glob("*.mcap")
+    poses = [t for topic, *_rest, t in read_log(log).messages
+             if topic == m.key(ROBOT, "exec/pose")]
+    port = free_tcp_port()
+    replay = tracker.start(epuck_hil_argv("replay", str(log), "--foxglove", f":{port}"))
+    replay.start_readers()
+    client = _connect(port, replay)
+    try:
+        assert client.wait_for(lambda c: ENCODERS in c.topics(), 10.0)
+        client.subscribe([viz.SCENE_TOPIC, ENCODERS])
+        time.sleep(0.3)
+        seek = poses[len(poses) // 2]
+        client.playback(PLAY, speed=2.0, seek_ns=seek)
+        assert client.wait_for(lambda c: c.of(viz.SCENE_TOPIC) and c.of(ENCODERS), 30.0)
+        assert client.of(viz.SCENE_TOPIC)[0].log_time == seek
+        assert min(r.log_time for r in client.of(ENCODERS)) >= seek
+        for received in client.received:
+            client.validate(received)
+    finally:
+        client.close()
+    replay.popen.send_signal(signal.SIGINT)
+    assert replay.wait(15.0) == 130, replay.stderr
