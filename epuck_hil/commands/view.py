@@ -138,7 +138,8 @@ def _picture(args: argparse.Namespace) -> int:
         print(_common.log_error_line("view", ValueError(f"{args.log}: {err}")), file=sys.stderr)
         return exitcodes.BAD_INPUT
     try:
-        lines = draw_scene(scene, args.picture, title=Path(args.log).name)
+        title = f"/viz/scene at the end of {Path(args.log).name}"
+        lines = draw_scene(scene, args.picture, title=title)
     except PlotUnavailableError as err:
         print(f"epuck-hil view: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
