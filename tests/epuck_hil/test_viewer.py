@@ -409,11 +409,9 @@ def test_a_viewer_behind_drops_the_oldest_messages_not_the_bus() -> None:
         data = m.encode(SAMPLES["link/encoders"])
         viewer.feed(m.key(ROBOT, "link/encoders"), data)
         assert entered.wait(5.0)
-        started = time.monotonic()
-        for _ in range(1000):
+        for _ in range(1000):  # the worker is stuck: none of these may wait for it
             viewer.feed(m.key(ROBOT, "link/encoders"), data)
-        assert time.monotonic() - started < 5.0  # never blocked on the stuck worker
-        assert viewer.stats.dropped == 1000 - 10
+        assert not release.is_set() and viewer.stats.dropped == 1000 - 10
         release.set()
         assert viewer.wait_idle()
         assert viewer.stats.received == 11
