@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "plot": "plot",
     "recover": "recover",
     "ports": "ports",
+    "view": "view",
 }
 
 
