@@ -36,9 +36,24 @@ LEASE_MS = 1000
 TCP = "tcp"
 UNIX = "unixsock-stream"
 
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
+"""Largest payload a subscriber decodes (a job's demonstrations are resampled to 2000 points:
+tens of kB); a larger one is counted in ``Bus.oversized``, reported as a fault and dropped."""
+
+MAX_TRANSPORT_MESSAGE_BYTES = 8 * 1024 * 1024
+"""Zenoh's own receive limit (``transport/link/rx/max_message_size``, default 1 GiB): a larger
+message is refused by the transport before it is reassembled in memory."""
+
+REPLAYED = b"replayed"
+"""Zenoh attachment of every message ``replay`` publishes: no node acts on such a message."""
+
 
 class BusError(Exception):
     """Root error of the bus."""
+
+
+class BusUnreachableError(BusError):
+    """Nothing listens at the endpoint a client session was to connect to."""
 
 
 class BusConfigError(BusError, ValueError):
@@ -103,7 +118,8 @@ def loopback_document(
         },
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connects},
-        "transport": {"link": {"protocols": protocols, "tx": {"lease": LEASE_MS}}},
+        "transport": {"link": {"protocols": protocols, "tx": {"lease": LEASE_MS},
+                               "rx": {"max_message_size": MAX_TRANSPORT_MESSAGE_BYTES}}},
         "adminspace": {"enabled": False},
     }
 
@@ -211,7 +227,15 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:  # e.g. address in use, hub unreachable, refused credentials
-        raise BusError(f"cannot open the Zenoh session: {err}") from err
+        text = str(err)
+        if "Unable to connect" in text:
+            endpoints = _read(config, "connect/endpoints") or []
+            where = ", ".join(map(str, endpoints)) or "the configured endpoints"
+            raise BusUnreachableError(
+                f"no epuck-hil daemon on {where}: start one with `epuck-hil run --serve` "
+                "(or `epuck-hil replay LOG --listen LOCATOR` to watch a log), or give "
+                "--connect its endpoint") from err
+        raise BusError(f"cannot open the Zenoh session: {text.splitlines()[0]}") from err
 
 
 def free_tcp_port() -> int:
@@ -284,6 +308,8 @@ class Bus:
         self.source = source
         self.published: Counter[str] = Counter()
         self.malformed = 0
+        self.oversized = 0
+        self.replayed_ignored = 0
         self._owns_session = owns_session
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -330,19 +356,22 @@ class Bus:
                 self._publishers[suffix] = pub
             return pub
 
-    def publish_raw(self, suffix: str, data: bytes) -> None:
-        """Publish already-encoded bytes on ``suffix``."""
-        self.publisher(suffix).put(data)
+    def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
+        """Publish already-encoded bytes on ``suffix`` (marked :data:`REPLAYED` if ``replayed``)."""
+        if replayed:
+            self.publisher(suffix).put(data, attachment=REPLAYED)
+        else:
+            self.publisher(suffix).put(data)
         with self._lock:
             self.published[suffix] += 1
 
-    def publish(self, suffix: str, msg: Any) -> bytes:
+    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
         """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes sent."""
         expected = messages.KEYS.get(suffix)
         if expected is not None and type(msg) is not expected:
             raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
         data = messages.encode(msg)
-        self.publish_raw(suffix, data)
+        self.publish_raw(suffix, data, replayed=replayed)
         return data
 
     def publish_fault(self, kind: str, detail: str) -> None:
@@ -353,14 +382,29 @@ class Bus:
         except Exception:  # a closed session must not turn a fault into a crash
             log.exception("could not publish fault %s: %s", kind, detail)
 
-    def subscribe(self, suffix_or_glob: str, handler: RawHandler) -> zenoh.Subscriber[None]:
+    def subscribe(self, suffix_or_glob: str, handler: RawHandler, *, replayed: bool = False,
+                  max_bytes: int = MAX_MESSAGE_BYTES) -> zenoh.Subscriber[None]:
         """Subscribe to ``epuck/<robot>/<suffix_or_glob>`` with a plain callback (no drops).
 
         ``handler(key, payload)`` runs on a Zenoh thread; an exception in it is logged, not raised.
+        Messages marked :data:`REPLAYED` reach it only with ``replayed=True`` (a viewer's choice:
+        nothing that actuates asks for them); a payload over ``max_bytes`` never does (counted
+        in ``oversized`` and reported as a ``fault``, before it is copied).
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
+                return
+            if not replayed and is_replayed(sample):
+                with self._lock:
+                    self.replayed_ignored += 1
+                return
+            size = len(sample.payload)
+            if size > max_bytes:
+                with self._lock:
+                    self.oversized += 1
+                self.publish_fault("oversized_message", f"{sample.key_expr}: {size} bytes, at "
+                                                        f"most {max_bytes} taken: dropped")
                 return
             try:
                 handler(str(sample.key_expr), sample.payload.to_bytes())
@@ -373,7 +417,7 @@ class Bus:
         return sub
 
     def subscribe_typed(
-        self, suffix: str, handler: Callable[[Any], None]
+        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False
     ) -> zenoh.Subscriber[None]:
         """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
 
@@ -394,7 +438,7 @@ class Bus:
                 return
             handler(msg)
 
-        return self.subscribe(suffix, on_raw)
+        return self.subscribe(suffix, on_raw, replayed=replayed)
 
     def declare_liveliness(self, name: str) -> zenoh.LivelinessToken:
         """Declare the liveliness token ``epuck/<robot>/alive/<name>``."""
@@ -502,6 +546,12 @@ class Bus:
         if self._owns_session:
             with contextlib.suppress(Exception):
                 self.session.close()
+
+
+def is_replayed(sample: zenoh.Sample) -> bool:
+    """True if ``sample`` carries the :data:`REPLAYED` attachment."""
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == REPLAYED
 
 
 @contextlib.contextmanager

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import queue
 import sys
 import threading
@@ -27,26 +26,26 @@ import numpy as np
 
 from epuck_hil.bus import Bus
 from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, floor_frame
+from epuck_hil.jobs import Job, check_job, learner_parameters_for
 from epuck_hil.messages import (
-    DemoSpec,
     Encoders,
     ExecResult,
     Fault,
     Generation,
+    JobCancel,
     JobRequest,
     LearnerResult,
     LinkStatus,
     WheelCommand,
 )
 from epuck_hil.messages import Pose as PoseMessage
+from epuck_hil.nodes import parent_gone
 from firmware_protocol.constants import DIALECTS, DialectSpec
 from learner import accel
-from learner.arena import arena_from_dict
-from learner.demos import Demonstration, builtin_demo, resample_arc_length
+from learner.demos import Demonstration
 from learner.eda import learn
-from learner.errors import LearnerError
+from learner.errors import LearnerError, LearnerInputError
 from learner.fitness import fitness as path_fitness
-from learner.params import LearnerParameters
 
 log = logging.getLogger(__name__)
 
@@ -94,31 +93,12 @@ class JobAborted(JobFailed):
     """The node was told to stop (signal) or its supervisor is gone: give up the job now."""
 
 
-def demonstrations_of(job: JobRequest) -> list[Demonstration]:
-    """The job's demonstrations as learner objects (built-in names or explicit points)."""
-    demos = []
-    for i, spec in enumerate(job.demonstrations):
-        if spec.points is not None:
-            demos.append(Demonstration(np.asarray(spec.points, dtype=float),
-                                       name=spec.name or f"demo{i}", units=spec.units or "unit"))
-        else:
-            demos.append(builtin_demo(str(spec.name)))
-    return demos
+class JobCancelled(JobAborted):
+    """The job was cancelled on ``job/cancel``."""
 
 
-MAX_JOB_POINTS = 2000
-"""A demonstration goes on the bus with at most this many points (arc-length resampled): the
-fitness compares 100 arc-length points, and a 10⁶-point file would make a 20 MB message."""
-
-
-def demo_spec(demo: Demonstration, builtin: bool) -> DemoSpec:
-    """A :class:`DemoSpec` for a job request: the name for built-ins, else the points."""
-    if builtin:
-        return DemoSpec(name=demo.name)
-    points = demo.points
-    if len(points) > MAX_JOB_POINTS:
-        points = resample_arc_length(points, MAX_JOB_POINTS)
-    return DemoSpec(name=demo.name, points=points.tolist(), units=demo.units)
+CANCELS_KEPT = 256
+"""Cancelled job ids remembered (a cancel may come before its request)."""
 
 
 class LearnerNode:
@@ -130,6 +110,10 @@ class LearnerNode:
         self.bus = bus
         self.stop_event = stop_event or threading.Event()
         self.jobs: queue.Queue[JobRequest] = queue.Queue()
+        self._jobs_lock = threading.Lock()
+        self._queued: set[str] = set()
+        self._cancelled: deque[str] = deque(maxlen=CANCELS_KEPT)
+        self._current: str | None = None
         self._status: LinkStatus | None = None
         self._reading: Encoders | None = None
         self._reading_cv = threading.Condition()
@@ -144,7 +128,22 @@ class LearnerNode:
     # ------------------------------------------------------------------------------ bus side
 
     def _on_job(self, job: JobRequest) -> None:
+        with self._jobs_lock:
+            self._queued.add(job.job)
         self.jobs.put(job)
+
+    def _on_cancel(self, cancel: JobCancel) -> None:
+        """Cancel a queued job at once (its result says so), a running one at its next step."""
+        with self._jobs_lock:
+            if cancel.job in self._cancelled:
+                return
+            self._cancelled.append(cancel.job)
+            queued = cancel.job in self._queued and cancel.job != self._current
+            self._queued.discard(cancel.job)
+        if queued:
+            self.bus.publish("exec/result", ExecResult(
+                job=cancel.job, executed_path=[], fitness=None, final_error_m=None,
+                duration_s=0.0, outcome="cancelled", detail="cancelled before it started"))
 
     def _on_status(self, status: LinkStatus) -> None:
         with self._reading_cv:
@@ -176,6 +175,7 @@ class LearnerNode:
     def run(self) -> int:
         """Serve jobs until stopped (or after one job with ``once``); return an exit code."""
         self.bus.subscribe_typed("job/request", self._on_job)
+        self.bus.subscribe_typed("job/cancel", self._on_cancel)
         self.bus.subscribe_typed("link/status", self._on_status)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
         self.bus.subscribe_typed("fault", self._on_fault)
@@ -191,7 +191,23 @@ class LearnerNode:
                 job = self.jobs.get(timeout=0.2)
             except queue.Empty:
                 continue
-            outcome = self.run_job(job)
+            with self._jobs_lock:
+                if job.job not in self._queued:  # cancelled while queued: already answered
+                    continue
+                self._queued.discard(job.job)
+                self._current = job.job
+            try:
+                outcome = self.run_job(job)
+            except Exception as err:  # a job must not take the node down: fail it, serve on
+                log.debug("job %s crashed", job.job, exc_info=True)
+                detail = f"internal error: {type(err).__name__}: {err}"
+                self.bus.publish_fault("job_crashed", f"job {job.job}: {detail}")
+                self._command(0, 0)
+                self._publish_exec(job, [], None, None, 0.0, "failed", detail)
+                outcome = "failed"
+            finally:
+                with self._jobs_lock:
+                    self._current = None
             self.outcomes.append(outcome)
             code = 0 if outcome == "reached" else 1
             if self.config.once:
@@ -200,26 +216,32 @@ class LearnerNode:
 
     def parent_gone(self) -> bool:
         """True once the supervisor that started this node (``parent_pid``) is gone."""
-        return self.config.parent_pid is not None and _parent_gone(self.config.parent_pid)
+        return parent_gone(self.config.parent_pid)
 
     def _check_abort(self) -> None:
-        """Raise :class:`JobAborted` when stopped by a signal or orphaned."""
+        """Raise :class:`JobAborted` when stopped by a signal or orphaned, or
+        :class:`JobCancelled` when the running job was cancelled."""
         if self.stop_event.is_set():
-            raise JobAborted("stopped")
+            raise JobAborted("the learner node was stopped")
         if self.parent_gone():
-            raise JobAborted("supervisor gone")
+            raise JobAborted("the supervisor is gone")
+        with self._jobs_lock:
+            cancelled = self._current is not None and self._current in self._cancelled
+        if cancelled:
+            raise JobCancelled("cancelled on job/cancel")
 
     def run_job(self, job: JobRequest) -> str:
-        """Learn and execute one job; return its outcome (``reached``, ``failed``, ``lost``…)."""
+        """Check, learn and execute one job; return its outcome (``reached``, ``failed``,
+        ``lost``, ``aborted``, ``cancelled``); every outcome is published on ``exec/result``."""
         started = time.monotonic()
         try:
-            demos = demonstrations_of(job)
-            arena = arena_from_dict(job.arena, f"job {job.job} arena") if job.arena else None
-            params = LearnerParameters.from_dict({**job.parameters, "mode": job.mode})
-        except LearnerError as err:
+            checked: Job = check_job(job)
+        except LearnerInputError as err:
             self.bus.publish_fault("bad_job", f"job {job.job}: {err}")
-            self._publish_exec(job, [], 0.0, math.inf, 0.0, "failed")
+            self._publish_exec(job, [], None, None, 0.0, "failed", f"bad job: {err}")
             return "failed"
+        demos, arena = checked.demos, checked.arena
+        params = learner_parameters_for(checked)
 
         def on_generation(stats: Any) -> None:
             self._check_abort()  # an orphaned or stopped node does not finish learning
@@ -232,12 +254,16 @@ class LearnerNode:
         try:
             result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
         except JobAborted as err:
-            self.bus.publish_fault("job_aborted", f"job {job.job}: {err}")
-            self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "aborted")
-            return "aborted"
+            outcome = "cancelled" if isinstance(err, JobCancelled) else "aborted"
+            if outcome == "aborted":
+                self.bus.publish_fault("job_aborted", f"job {job.job}: {err}")
+            self._publish_exec(job, [], None, None, time.monotonic() - started, outcome,
+                               f"{err} while learning")
+            return outcome
         except LearnerError as err:
             self.bus.publish_fault("learning_failed", f"job {job.job}: {err}")
-            self._publish_exec(job, [], 0.0, math.inf, time.monotonic() - started, "failed")
+            self._publish_exec(job, [], None, None, time.monotonic() - started, "failed",
+                               f"learning failed: {err}")
             return "failed"
         best_path = np.asarray(result.best_path, dtype=float)
         self.bus.publish("learner/result", LearnerResult(
@@ -250,15 +276,19 @@ class LearnerNode:
         except JobFailed as err:
             self._command(0, 0)
             so_far = executed.points.tolist() if len(executed) else []
+            error = self._goal_error(so_far)
+            duration = time.monotonic() - started
             if isinstance(err, JobAborted):
-                self.bus.publish_fault("job_aborted", f"job {job.job}: {err}: robot stopped")
-                self._publish_exec(job, so_far, 0.0, math.inf, time.monotonic() - started,
-                                   "aborted")
-                return "aborted"
+                outcome = "cancelled" if isinstance(err, JobCancelled) else "aborted"
+                if outcome == "aborted":
+                    self.bus.publish_fault("job_aborted", f"job {job.job}: {err}: robot stopped")
+                self._publish_exec(job, so_far, None, error, duration, outcome,
+                                   f"{err} while driving: robot stopped")
+                return outcome
             outcome = "lost" if "lost" in str(err) else "failed"
             self.bus.publish_fault("execution_failed", f"job {job.job}: {err}")
             # the result tells a waiting `teach` (serve mode) and the log that the job is over
-            self._publish_exec(job, so_far, 0.0, math.inf, time.monotonic() - started, outcome)
+            self._publish_exec(job, so_far, None, error, duration, outcome, str(err))
             return outcome
 
     # ------------------------------------------------------------------------------ driving
@@ -365,6 +395,7 @@ class LearnerNode:
         follower = PathFollower(path_m, dialect, max_speed_steps=speed, lookahead_m=lookahead,
                                 max_latency_s=1.0)
         executed = executed if executed is not None else ExecutedPath()
+        self._goal_m = path_m[-1]
         started = time.monotonic()
         reading = first
         # a generous budget: the path at a third of the top speed, plus the approach
@@ -396,8 +427,11 @@ class LearnerNode:
             reading = fresh
             pose = odometry.update(reading.left, reading.right, reading.t_ns)
             executed.add(pose)
+            share = follower.progress_m / follower.total_length_m \
+                if follower.total_length_m > 0 else 0.0
             self.bus.publish("exec/pose", PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y,
-                                                     theta=pose.theta))
+                                                     theta=pose.theta,
+                                                     progress=min(1.0, max(0.0, share))))
         executed.finish(pose)
         points_m = executed.points
         final_error = float(np.hypot(*(points_m[-1] - path_m[-1])))
@@ -408,12 +442,19 @@ class LearnerNode:
                            time.monotonic() - started, "reached")
         return "reached"
 
-    def _publish_exec(self, job: JobRequest, path: list[list[float]], score: float,
-                      final_error: float, duration: float, outcome: str) -> None:
+    def _goal_error(self, path: list[list[float]]) -> float | None:
+        """Distance (m) of the last driven point from the goal, or None if nothing was driven."""
+        goal = getattr(self, "_goal_m", None)
+        if not path or goal is None:
+            return None
+        return float(math.dist(path[-1][:2], goal[:2]))
+
+    def _publish_exec(self, job: JobRequest, path: list[list[float]], score: float | None,
+                      final_error: float | None, duration: float, outcome: str,
+                      detail: str | None = None) -> None:
         self.bus.publish("exec/result", ExecResult(
-            job=job.job, executed_path=path, fitness=score,
-            final_error_m=final_error if math.isfinite(final_error) else -1.0,
-            duration_s=duration, outcome=outcome))
+            job=job.job, executed_path=path, fitness=score, final_error_m=final_error,
+            duration_s=duration, outcome=outcome, detail=detail))
 
     def report(self) -> dict[str, Any]:
         """What this node did, for the supervisor's comparison with the log."""
@@ -444,7 +485,3 @@ def _warm_kernels() -> None:
     finally:
         notice.cancel()
 
-
-def _parent_gone(pid: int) -> bool:
-    """True once the process that started this node is gone (we were re-parented)."""
-    return os.getppid() != pid

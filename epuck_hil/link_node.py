@@ -9,6 +9,7 @@ after every (re)connect, on shutdown, on any unhandled error, when no wheel comm
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import math
 import os
@@ -21,7 +22,8 @@ from typing import Any
 
 from epuck_hil import exitcodes
 from epuck_hil.bus import Bus
-from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
+from epuck_hil.messages import Encoders, Heartbeat, LinkStatus, WheelCommand, Wire
+from epuck_hil.nodes import parent_gone
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
 from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 
@@ -40,6 +42,9 @@ RESYNC_DRAIN_S = 0.1
 
 MIN_RESYNC_DRAIN_S = 0.03
 """Lower bound of the adapted resync drain (0.6 × the slowest recent round trip)."""
+
+HEARTBEAT_PERIOD_S = 0.1
+"""``link/heartbeat`` period: the supervisor declares the node frozen after a few missed ones."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts
@@ -117,6 +122,9 @@ class LinkNode:
         self._reset_seen = False
         self._rtts: deque[float] = deque(maxlen=RTT_WINDOW)
         self.sim_truth: dict[str, Any] | None = None
+        self.cycles = 0
+        """Grows with every control cycle, transaction and reconnect attempt (the heartbeat's
+        progress counter: a node whose heartbeat flows but whose cycles stand still is wedged)."""
 
     # ------------------------------------------------------------------------------ bus side
 
@@ -141,12 +149,18 @@ class LinkNode:
         else:
             # stop at once from this thread's point of view: the control loop sends S next cycle
             with self._slot.lock:
+                driving = self._slot.left != 0 or self._slot.right != 0
                 self._slot.left = self._slot.right = 0.0
                 self._slot.fresh = False
+            driving = driving or self._applied != (0, 0)
             self.stats["learner_lost"] += 1
-            self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
+            # a learner that leaves a standing robot is an orderly stop (its liveliness change
+            # is in the log), one that leaves it driving is a fault
+            if driving:
+                self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
 
     def _on_transaction(self, tx: Transaction) -> None:
+        self.cycles += 1
         if tx.ok and tx.retries == 0 and tx.command in ("D", "S", "Q", "-Q"):
             self._rtts.append(float(tx.rtt_ms) / 1000.0)
             self.adapt_timeout()
@@ -288,8 +302,9 @@ class LinkNode:
         delay, max_delay = self.config.reconnect_backoff_s
         last: Exception = err
         while time.monotonic() < deadline and not self.stop_event.is_set():
+            self.cycles += 1
             try:
-                self.link.reconnect()
+                self._reconnect_once(deadline)
             except LinkError as again:
                 last = again
                 self.stop_event.wait(min(delay, max(0.0, deadline - time.monotonic())))
@@ -308,6 +323,15 @@ class LinkNode:
         raise LinkLostError(f"no robot on {self.config.port} for "
                             f"{self.config.reconnect_budget_s:g} s (reconnect budget spent): "
                             f"{last}") from last
+
+    def _reconnect_once(self, deadline: float) -> None:
+        """One reconnect attempt, told the budget's wall-clock ``deadline`` (monotonic) when the
+        link takes one, so a slow handshake cannot outlast the budget."""
+        assert self.link is not None
+        if _takes_deadline(self.link.reconnect):
+            self.link.reconnect(deadline=deadline)  # type: ignore[call-arg]
+        else:
+            self.link.reconnect()
 
     def _on_reset(self, event: ResetEvent) -> None:
         """The robot reset (banner, counters back to 0): the link keeps counters continuous."""
@@ -376,11 +400,15 @@ class LinkNode:
         if self._status_due or time.monotonic() - self._status_sent >= STATUS_PERIOD_S:
             self.publish_status(self._state)
 
-    def _parent_gone(self) -> bool:
-        pid = self.config.parent_pid
-        if pid is None:
-            return False
-        return os.getppid() != pid
+    def _heartbeat_loop(self, done: threading.Event) -> None:
+        """Publish ``link/heartbeat`` every :data:`HEARTBEAT_PERIOD_S` until ``done``."""
+        while not done.wait(HEARTBEAT_PERIOD_S):
+            try:
+                self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
+                                                             cycles=self.cycles,
+                                                             state=self._state))
+            except Exception:  # a closed session at shutdown
+                return
 
     def run(self) -> int:
         """Connect, run the control loop until stopped, stop the robot; return an exit code."""
@@ -394,12 +422,17 @@ class LinkNode:
             self.publish_status("closed")
             raise
         self.bus.declare_liveliness("link")
+        beating = threading.Event()
+        heart = threading.Thread(target=self._heartbeat_loop, args=(beating,),
+                                 name="link-heartbeat", daemon=True)
+        heart.start()
         period = 1.0 / self.config.rate_hz
         next_t = time.monotonic()
         code = exitcodes.OK
         try:
             while not self.stop_event.is_set():
-                if self._parent_gone():
+                self.cycles += 1
+                if parent_gone(self.config.parent_pid):
                     self.bus.publish_fault("supervisor_lost", "supervisor gone: robot stopped")
                     code = exitcodes.JOB_FAILED
                     break
@@ -420,6 +453,12 @@ class LinkNode:
             code = exitcodes.JOB_FAILED
         finally:
             self._shutdown()
+            beating.set()
+            heart.join(timeout=1.0)
+            # the last heartbeat says "closed": the supervisor leaves a node on its way out alone
+            with contextlib.suppress(Exception):
+                self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
+                                                             cycles=self.cycles, state="closed"))
         return code
 
     def _shutdown(self) -> None:
@@ -441,6 +480,14 @@ class LinkNode:
             "stats": dict(self.stats),
             "sim_truth": self.sim_truth,
         }
+
+
+def _takes_deadline(method: Callable[..., Any]) -> bool:
+    """True if the link's ``reconnect`` accepts a ``deadline`` keyword."""
+    try:
+        return "deadline" in inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _stable_sim_url(url: str) -> str:

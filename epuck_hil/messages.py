@@ -23,7 +23,7 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Union
+from typing import Any, ClassVar, TypeVar, Union, overload
 
 SCHEMA_PREFIX = "epuck_hil."
 """Every payload schema is named ``epuck_hil.<Type>``."""
@@ -37,7 +37,7 @@ KEY_ROOT = "epuck"
 LINK_STATES = ("connecting", "connected", "reconnecting", "lost", "closed")
 """Suggested values of ``LinkStatus.state`` (free text on the wire, these are the ones we use)."""
 
-EXEC_OUTCOMES = ("reached", "failed", "lost", "aborted")
+EXEC_OUTCOMES = ("reached", "failed", "lost", "aborted", "cancelled")
 """Suggested values of ``ExecResult.outcome`` (free text on the wire)."""
 
 LEARNER_MODES = ("paper", "improved")
@@ -143,8 +143,17 @@ class JobRequest:
     arena: dict[str, Any] | None
     parameters: dict[str, Any]
     scale: float = field(metadata={"exclusiveMinimum": 0})
-    seed: int
+    seed: int = field(metadata=_min0())
     mode: str = field(metadata={"enum": list(LEARNER_MODES)})
+    robot_radius_m: float = field(default=0.037, metadata=_min0())
+
+
+@dataclass(frozen=True, slots=True)
+class JobCancel:
+    """``job/cancel``: stop the job ``job`` (queued or running); the robot is stopped."""
+
+    job: str
+    t_ns: int
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,6 +190,8 @@ class Pose:
     x: float
     y: float
     theta: float
+    progress: float | None = None
+    """Share of the path's length the robot has progressed along (0 to 1), when driving one."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,10 +200,23 @@ class ExecResult:
 
     job: str
     executed_path: list[list[float]]
-    fitness: float
-    final_error_m: float
+    fitness: float | None
+    """None when the job did not reach the goal (nothing to score)."""
+    final_error_m: float | None
+    """None when nothing was driven."""
     duration_s: float
     outcome: str
+    detail: str | None = None
+    """Why the job ended this way (the reason of a ``failed``, ``aborted`` or ``cancelled``)."""
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """``link/heartbeat``: the link node is alive; ``cycles`` grows while its control loop runs."""
+
+    t_ns: int
+    cycles: int = field(metadata=_min0())
+    state: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -216,6 +240,8 @@ Message = (
     | Pose
     | ExecResult
     | Fault
+    | JobCancel
+    | Heartbeat
 )
 """Any payload of the key table."""
 
@@ -230,6 +256,8 @@ KEYS: dict[str, type[Any]] = {
     "exec/pose": Pose,
     "exec/result": ExecResult,
     "fault": Fault,
+    "job/cancel": JobCancel,
+    "link/heartbeat": Heartbeat,
 }
 """Key suffix (after ``epuck/<robot>/``) → payload class."""
 
@@ -637,6 +665,13 @@ def parse_json(data: bytes | bytearray | memoryview | str) -> Any:
     return json.loads(data, parse_constant=_reject_constant, parse_float=_parse_float)
 
 
+M = TypeVar("M")
+
+
+@overload
+def from_dict(key_suffix_or_type: type[M], obj: Any) -> M: ...
+@overload
+def from_dict(key_suffix_or_type: str, obj: Any) -> Message: ...
 def from_dict(key_suffix_or_type: str | type[Any], obj: Any) -> Any:
     """Validate a decoded JSON object and build the message of the given key or type."""
     cls = type_for(key_suffix_or_type)
@@ -646,6 +681,10 @@ def from_dict(key_suffix_or_type: str | type[Any], obj: Any) -> Any:
         raise MessageError(cls.__name__, fail.path, fail.problem) from None
 
 
+@overload
+def decode(key_suffix_or_type: type[M], data: bytes | bytearray | memoryview) -> M: ...
+@overload
+def decode(key_suffix_or_type: str, data: bytes | bytearray | memoryview) -> Message: ...
 def decode(key_suffix_or_type: str | type[Any], data: bytes | bytearray | memoryview) -> Any:
     """Decode and validate a payload; raise :class:`MessageError` naming the faulty field."""
     cls = type_for(key_suffix_or_type)

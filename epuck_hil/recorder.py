@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
+import fcntl
 import json
 import logging
 import os
@@ -65,6 +67,22 @@ PATHS_KEPT = 64
 """Files a recorder remembers in ``paths`` (the newest; a serve-mode daemon writes one per job)."""
 
 _OCTET_STREAM = "application/octet-stream"
+
+
+class RecorderError(Exception):
+    """The log cannot be written (disk full, file-size limit, I/O error); one line, naming the
+    file and the reason."""
+
+
+def _describe_os_error(path: Path, err: OSError) -> str:
+    reason = err.strerror or str(err)
+    if err.errno in (errno.ENOSPC, errno.EDQUOT):
+        reason = "no space left on the device"
+    elif err.errno == errno.EFBIG:
+        reason = "file too large (file-size limit)"
+    elif err.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+        reason = "locked by another process writing it"
+    return f"cannot write the log {path}: {reason}"
 
 
 def package_version(name: str) -> str:
@@ -113,6 +131,7 @@ class Recorder:
         max_file_s: float | None = None,
         path_factory: Callable[[], Path] | None = None,
         on_rotate: Callable[[Path, Path], None] | None = None,
+        on_error: Callable[[str], None] | None = None,
     ) -> None:
         messages.key(robot, "x")  # validates the robot name
         if max_file_s is not None and max_file_s <= 0:
@@ -137,6 +156,10 @@ class Recorder:
         self._max_file_s = max_file_s
         self._path_factory = path_factory or (lambda: default_log_path(self.path.parent, robot))
         self._on_rotate = on_rotate
+        self._on_error = on_error
+        self.error: str | None = None
+        """Set once a write failed (the message of :class:`RecorderError`); nothing is written
+        after it, :meth:`close` raises it, and ``on_error`` was called with it."""
         self._job_open: str | None = None  # the job in progress (between request and result)
         self._latched: dict[str, bytes] = {}  # key -> last payload, repeated in each new file
         self._base_metadata: dict[str, Any] = {
@@ -147,8 +170,13 @@ class Recorder:
             "python_version": platform.python_version(),
         }
         self._base_metadata.update({k: v for k, v in (metadata or {}).items() if v is not None})
-        self._open_file(self.path, {})
-        self.flush()
+        try:
+            self._open_file(self.path, {})
+            self._writer.flush()
+            self._file.flush()
+        except OSError as err:  # disk full at start: no empty file left claiming to be a log
+            self._discard_file()
+            raise RecorderError(_describe_os_error(self.path, err)) from err
         self._stop = threading.Event()
         self._flusher = threading.Thread(
             target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
@@ -178,12 +206,38 @@ class Recorder:
         self._origin: list[float] | None = None
         self._link_state: tuple[bool, str] | None = None
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in _finish_file()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        self._file: IO[bytes] = os.fdopen(fd, "wb")  # closed in _finish_file()
+        # readers (info, plot, recover) test this lock to tell a log being written; truncate
+        # only once it is ours
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        self._file.truncate(0)
         self._writer = Writer(self._file, chunk_size=self._chunk_size,
                               compression=self._compression, enable_data_crcs=True)
         self._writer.start(profile=PROFILE, library=f"epuck-hil/{epuck_hil.__version__}")
         started = {"started_utc": _dt.datetime.now(_dt.UTC).isoformat()}
         self.add_metadata({**self._base_metadata, **started, **extra})
+
+    def _discard_file(self) -> None:
+        """Close and delete a file whose start could not be written (lock held or init)."""
+        file = getattr(self, "_file", None)
+        if file is not None:
+            with contextlib.suppress(OSError):
+                file.close()
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+
+    def _fail(self, err: OSError) -> None:
+        """A write failed: stop writing, remember why, tell ``on_error`` once (lock held)."""
+        if self.error is not None:
+            return
+        self.error = _describe_os_error(self.path, err)
+        log.error("%s", self.error)
+        if self._on_error is not None:
+            try:
+                self._on_error(self.error)
+            except Exception:
+                log.exception("recorder error handler failed")
 
     def _finish_file(self) -> None:
         """Summary, footer, fsync and close of the current file (lock held)."""
@@ -206,8 +260,14 @@ class Recorder:
         with self._lock:
             if self._closed:
                 raise ValueError("the recorder is closed")
-            old, new = self._switch_locked(Path(path) if path is not None else None,
-                                           metadata or {}, self._clock_ns())
+            if self.error is not None:
+                raise RecorderError(self.error)
+            try:
+                old, new = self._switch_locked(Path(path) if path is not None else None,
+                                               metadata or {}, self._clock_ns())
+            except OSError as err:
+                self._fail(err)
+                raise RecorderError(self.error) from err
         if self._on_rotate is not None:
             self._on_rotate(old, new)
         return new
@@ -217,7 +277,7 @@ class Recorder:
         if self._max_file_s is None:
             return
         with self._lock:
-            due = (not self._closed and self._job_open is None
+            due = (not self._closed and self.error is None and self._job_open is None
                    and time.monotonic() - self._opened_mono >= self._max_file_s)
         if due:
             self.rotate()
@@ -254,9 +314,12 @@ class Recorder:
         level = foxglove.INFO if alive else foxglove.WARNING
         text = f"{name} is alive" if alive else f"{name} lost its liveliness token"
         with self._lock:
-            if not self._closed:
-                self._write_viz(foxglove.LOG_TOPIC, foxglove.log_entry(now, level, text, name),
-                                now, now)
+            if not self._closed and self.error is None:
+                try:
+                    self._write_viz(foxglove.LOG_TOPIC,
+                                    foxglove.log_entry(now, level, text, name), now, now)
+                except OSError as err:
+                    self._fail(err)
 
     def wait_for_counts(self, published: Mapping[str, int], timeout: float = 5.0) -> bool:
         """Block until at least ``published[suffix]`` messages of each key suffix are recorded."""
@@ -274,24 +337,39 @@ class Recorder:
     def flush(self) -> None:
         """Finish the chunk in progress, write it out and ``fsync`` the file."""
         with self._lock:
-            if self._closed:
+            if self._closed or self.error is not None:
                 return
-            self._writer.flush()
+            try:
+                self._writer.flush()
+                self._file.flush()
+            except OSError as err:
+                self._fail(err)
+                return
             fd = self._file.fileno()
-        with contextlib.suppress(OSError):  # fsync outside the lock: writers keep going
+        try:  # fsync outside the lock: writers keep going
             os.fsync(fd)
+        except OSError as err:
+            if err.errno in (errno.ENOSPC, errno.EDQUOT, errno.EIO):
+                with self._lock:
+                    self._fail(err)
 
     def _flush_loop(self, interval: float) -> None:
         while not self._stop.wait(interval):
             try:
                 self.flush()
                 self._maybe_split_by_age()
+            except RecorderError:
+                return  # on_error was told
             except Exception:  # the file may be gone; keep the daemon alive, say so once
                 log.exception("periodic MCAP flush failed")
                 return
 
     def close(self) -> None:
-        """Stop the flush thread, write the summary and footer, fsync and close; idempotent."""
+        """Stop the flush thread, write the summary and footer, fsync and close; idempotent.
+
+        Raises :class:`RecorderError` when the log could not be written (then or before); the
+        file is closed all the same, and what reached the disk is recoverable.
+        """
         self._stop.set()
         if threading.current_thread() is not self._flusher:
             self._flusher.join(timeout=2.0)
@@ -303,7 +381,17 @@ class Recorder:
             if self._closed:
                 return
             self._closed = True
-            self._finish_file()
+            if self.error is None:
+                try:
+                    self._finish_file()
+                except OSError as err:
+                    self._fail(err)
+            else:
+                with contextlib.suppress(OSError):
+                    self._file.close()
+            error = self.error
+        if error is not None:
+            raise RecorderError(error)
 
     # ------------------------------------------------------------------------------ metadata
 
@@ -315,10 +403,13 @@ class Recorder:
         """
         update = {k: _metadata_value(v) for k, v in values.items() if v is not None}
         with self._lock:
-            if self._closed or not update:
+            if self._closed or not update or self.error is not None:
                 return
             self.metadata.update(update)
-            self._writer.add_metadata(METADATA_NAME, dict(self.metadata))
+            try:
+                self._writer.add_metadata(METADATA_NAME, dict(self.metadata))
+            except OSError as err:
+                self._fail(err)
 
     def _fill_metadata(self, values: Mapping[str, Any]) -> None:
         missing = {k: v for k, v in values.items() if v is not None and k not in self.metadata}
@@ -377,9 +468,13 @@ class Recorder:
         rotated: tuple[Path, Path] | None = None
         with self._lock:
             self._received[key] += 1
-            if self._closed:
+            if self._closed or self.error is not None:
                 return
-            rotated = self._record_locked(key, data, log_time)
+            try:
+                rotated = self._record_locked(key, data, log_time)
+            except OSError as err:
+                self._fail(err)
+                return
         if rotated is not None and self._on_rotate is not None:
             self._on_rotate(*rotated)
 
@@ -492,10 +587,13 @@ class Recorder:
         point, matching an odometry frame that starts at the demonstration's start.
         """
         with self._lock:
-            if self._closed:
+            if self._closed or self.error is not None:
                 return
             self._demo_from_supervisor = True
-            self._set_demo(points, scale, origin)
+            try:
+                self._set_demo(points, scale, origin)
+            except OSError as err:
+                self._fail(err)
 
     def _set_demo(
         self,

@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import json
 import logging
+import math
 import signal
 import subprocess
 import sys
 import threading
 import time
-import tomllib
-import uuid
 from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,22 +26,37 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil import exitcodes
+from epuck_hil._estop import send_emergency_stop
 from epuck_hil.bus import Bus, Endpoint, add_loopback_listener, config_from_file
-from epuck_hil.learner_node import MAX_JOB_POINTS, demo_spec
-from epuck_hil.messages import ExecResult, Fault, Generation, JobRequest, LearnerResult, LinkStatus
-from epuck_hil.recorder import Recorder, default_log_path
-from learner.arena import Arena, arena_from_dict
-from learner.demos import BUILTIN_DEMOS, Demonstration, resample_arc_length, resolve_demonstration
-from learner.errors import ArenaFormatError
-from learner.params import LearnerParameters
+from epuck_hil.jobs import MAX_JOB_POINTS, Job, build_job
+from epuck_hil.messages import (
+    ExecResult,
+    Fault,
+    Generation,
+    Heartbeat,
+    LearnerResult,
+    LinkStatus,
+    Pose,
+    WheelCommand,
+)
+from epuck_hil.recorder import Recorder, RecorderError, default_log_path
+from learner.demos import resample_arc_length
 
 log = logging.getLogger(__name__)
 
 DEFAULT_SERVE_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where a serving daemon listens unless ``--listen`` says otherwise (``teach`` connects here)."""
 
-BUILTIN_SCALE_M = 0.05
-"""Metres per unit for the built-in patterns (the sine is 31 cm long on the floor)."""
+HEARTBEAT_LOST_S = 0.75
+"""No ``link/heartbeat`` for this long (it comes every 0.1 s) while the link process runs: the
+node is frozen (stopped, or its interpreter stuck): the supervisor kills it and stops the robot."""
+
+PROGRESS_LOST_S = 10.0
+"""The heartbeat's cycle counter standing still this long: the link's control loop is wedged
+(longer than any handshake or retried request of the link takes)."""
+
+PROGRESS_PERIOD_S = 1.0
+"""A progress line while driving at most this often."""
 
 LOG_SPLIT_S = 1800.0
 """A log file older than this is finished and a new one started, as soon as no job is running
@@ -72,6 +87,7 @@ class RunConfig:
     robot: str = "epuck"
     log_dir: str = "logs"
     scale: float | None = None
+    robot_radius_m: float = 0.037
     parameters: dict[str, Any] = field(default_factory=dict)
     rate_hz: float = 20.0
     command_timeout_s: float = 0.5
@@ -82,58 +98,6 @@ class RunConfig:
     startup_timeout_s: float = 30.0
     log_split_s: float | None = LOG_SPLIT_S
     quiet: bool = False
-
-
-@dataclass
-class Job:
-    """A validated job ready to submit."""
-
-    request: JobRequest
-    demos: list[Demonstration]
-    arena: Arena | None
-
-
-def build_job(
-    demos: Sequence[str],
-    arena_path: str | None,
-    *,
-    mode: str,
-    seed: int,
-    scale: float | None,
-    parameters: dict[str, Any],
-) -> Job:
-    """Load and validate demonstrations, arena and parameters into a :class:`JobRequest`.
-
-    Raises the learner's input errors (exit code 2) before anything is started.
-    """
-    loaded = [resolve_demonstration(d) for d in demos]
-    builtin = [d in BUILTIN_DEMOS and not Path(d).exists() for d in demos]
-    arena_doc: dict[str, Any] | None = None
-    arena: Arena | None = None
-    if arena_path is not None:
-        path = Path(arena_path)
-        try:
-            arena_doc = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ArenaFormatError(f"{path}: no such file") from None
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
-            raise ArenaFormatError(f"{path.name}: cannot read arena ({err})") from err
-        arena = arena_from_dict(arena_doc, path.name)
-        for demo in loaded:
-            arena.validate_endpoints(demo.start, demo.goal)
-    params = LearnerParameters.from_dict({**parameters, "mode": mode})
-    if scale is None:
-        scale = BUILTIN_SCALE_M
-    request = JobRequest(
-        job=uuid.uuid4().hex[:12],
-        demonstrations=[demo_spec(d, b) for d, b in zip(loaded, builtin, strict=True)],
-        arena=arena_doc,
-        parameters={k: v for k, v in params.to_dict().items() if k != "mode"},
-        scale=float(scale),
-        seed=int(seed),
-        mode=mode,
-    )
-    return Job(request, loaded, arena)
 
 
 class NodeProcess:
@@ -187,21 +151,38 @@ class NodeProcess:
 
 
 class Supervisor:
-    """Runs one ``epuck-hil run``; :meth:`run` returns the process exit code."""
+    """Runs one ``epuck-hil run``; :meth:`run` returns the process exit code.
 
-    def __init__(self, config: RunConfig, *, out: Callable[[str], None] | None = None) -> None:
+    ``out`` takes progress and diagnostics (stderr by default), ``results`` the final lines
+    (stdout by default).
+    """
+
+    def __init__(self, config: RunConfig, *, out: Callable[[str], None] | None = None,
+                 results: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.out = out or _to_stderr
+        self.results = results or _to_stdout
         self.stop_requested = threading.Event()
         self.signal_received: int | None = None
         self._lock = threading.Lock()
         self._alive: dict[str, bool] = {}
+        self._lost_at: dict[str, float] = {}
         # bounded: a serve-mode daemon sees any number of jobs and faults
         self._results: OrderedDict[str, ExecResult] = OrderedDict()
         self._learned: OrderedDict[str, LearnerResult] = OrderedDict()
+        self._generations: OrderedDict[str, int] = OrderedDict()
+        self._driven_m: OrderedDict[str, float] = OrderedDict()
+        self._pending_learned: OrderedDict[str, LearnerResult] = OrderedDict()
         self._status: LinkStatus | None = None
         self._faults: deque[Fault] = deque(maxlen=MAX_KEPT)
         self._fault_count = 0
+        self._heartbeat_at: float | None = None
+        self._heartbeat_state = ""
+        self._cycles = -1
+        self._cycles_at = 0.0
+        self._speed = 0.0
+        self._progress_at = 0.0
+        self._record_error: str | None = None
         self.log_path: Path | None = None
         # the newest MAX_KEPT files only (serve mode writes one per job); log_count counts all
         self.log_paths: list[Path] = []
@@ -216,22 +197,68 @@ class Supervisor:
     def _on_liveliness(self, name: str, alive: bool) -> None:
         with self._lock:
             self._alive[name] = alive
+            if alive:
+                self._lost_at.pop(name, None)
+            else:
+                self._lost_at.setdefault(name, time.monotonic())
+
+    def _on_heartbeat(self, msg: Heartbeat) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self._heartbeat_at = now
+            self._heartbeat_state = msg.state
+            if msg.cycles != self._cycles:
+                self._cycles, self._cycles_at = msg.cycles, now
 
     def _on_exec(self, msg: ExecResult) -> None:
+        self._flush_learned(msg.job)
         with self._lock:  # the outcome and figures only: a serve-mode daemon sees many jobs
             _keep(self._results, msg.job, dataclasses.replace(msg, executed_path=[]))
+            _keep(self._driven_m, msg.job, path_length_m(msg.executed_path))
 
     def _on_learned(self, msg: LearnerResult) -> None:
         with self._lock:  # the fitness is all we use: neither the path nor the parameters
-            _keep(self._learned, msg.job, dataclasses.replace(msg, path=[], parameters={}))
+            slim = dataclasses.replace(msg, path=[], parameters={})
+            _keep(self._learned, msg.job, slim)
+            behind = self._generations.get(msg.job, 0) < msg.generations
+            if behind:  # its generation lines are still on their way: print it after them
+                _keep(self._pending_learned, msg.job, slim)
+        if not behind:
+            self._print_learned(slim)
+
+    def _print_learned(self, msg: LearnerResult) -> None:
         if not self.config.quiet:
             self.out(f"learned: fitness {msg.fitness:.3f} after {msg.generations} generations")
+
+    def _flush_learned(self, job: str) -> None:
+        with self._lock:
+            pending = self._pending_learned.pop(job, None)
+        if pending is not None:
+            self._print_learned(pending)
 
     def _on_generation(self, msg: Generation) -> None:
         if not self.config.quiet:
             self.out(f"generation {msg.generation:3d}: best {msg.best:.3f}  selected "
                      f"{msg.mean_selected:.3f}  population {msg.mean_population:.3f}  area "
                      f"{msg.area_fraction:.1%}  {msg.elapsed_ms:.0f} ms")
+        with self._lock:
+            _keep(self._generations, msg.job, self._generations.get(msg.job, 0) + 1)
+            pending = self._pending_learned.get(msg.job)
+            due = pending is not None and self._generations[msg.job] >= pending.generations
+        if due:
+            self._flush_learned(msg.job)
+
+    def _on_wheels(self, msg: WheelCommand) -> None:
+        self._speed = (abs(msg.left) + abs(msg.right)) / 2
+
+    def _on_pose(self, msg: Pose) -> None:
+        now = time.monotonic()
+        if msg.progress is None or self.config.quiet or now - self._progress_at < PROGRESS_PERIOD_S:
+            return
+        self._progress_at = now
+        state = self._status.state if self._status is not None else "?"
+        self.out(f"driving: {msg.progress:.0%} of the path, {self._speed:.0f} steps/s, "
+                 f"link {state}")
 
     def _on_status(self, msg: LinkStatus) -> None:
         previous = self._status
@@ -244,13 +271,15 @@ class Supervisor:
         with self._lock:
             self._faults.append(msg)
             self._fault_count += 1
-            finished = bool(self._results) and self.config.demos != []
-        # a job-mode learner leaves once its job is done: the link stopping the robot then is
-        # the safety rule doing its job, not news (it is still in the log)
-        if finished and msg.kind == "learner_lost":
-            return
         if not self.config.quiet:
             self.out(f"fault from {msg.source}: {msg.kind}: {msg.detail}")
+
+    def _on_record_error(self, text: str) -> None:
+        """The recorder cannot write (disk full, I/O error): stop the run."""
+        with self._lock:
+            if self._record_error is None:
+                self._record_error = text
+        self.stop_requested.set()
 
     def _on_rotate(self, old: Path, new: Path) -> None:
         with self._lock:
@@ -313,43 +342,103 @@ class Supervisor:
             details = [f.detail for f in self._faults if f.kind == "port_error"]
         return f": {details[-1]}" if details else ""
 
-    def _wait_job(self, job_id: str) -> int:
-        """Wait for the job's ``exec/result``, a node's death, or a signal."""
+    def link_trouble(self) -> str | None:
+        """Why the running link node must be stopped from outside, or None while it is healthy.
+
+        Frozen: no heartbeat for :data:`HEARTBEAT_LOST_S`, or its liveliness token gone for as
+        long while the process runs; wedged: the heartbeat's cycle counter standing still for
+        :data:`PROGRESS_LOST_S`. A node on its way out (state ``closed``) is left alone.
+        """
+        node = self.nodes.get("link")
+        if node is None or node.poll() is not None:
+            return None
+        now = time.monotonic()
+        with self._lock:
+            beat, state, cycles_at = self._heartbeat_at, self._heartbeat_state, self._cycles_at
+            lost_at = self._lost_at.get("link")
+        if state in ("closed", "lost"):
+            return None
+        if beat is not None and now - beat > HEARTBEAT_LOST_S:
+            return f"sent no heartbeat for {now - beat:.1f} s (frozen)"
+        if lost_at is not None and now - lost_at > HEARTBEAT_LOST_S:
+            return f"lost its liveliness token {now - lost_at:.1f} s ago (frozen)"
+        if beat is not None and now - cycles_at > PROGRESS_LOST_S:
+            return f"made no progress for {now - cycles_at:.0f} s (wedged)"
+        return None
+
+    def _fail_link(self, why: str) -> int:
+        """Kill a frozen or wedged link node, stop the robot from here, say so in one line."""
+        node = self.nodes["link"]
+        with contextlib.suppress(ProcessLookupError):
+            node.process.kill()  # SIGKILL also ends a stopped (SIGSTOP) process
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            node.process.wait(1.0)  # its exit releases the port's lock
+        stop = self.emergency_stop(-signal.SIGKILL)
+        line = f"the link node {why}: killed it; {stop}"
+        self.out(f"epuck-hil run: {line}")
+        if self._bus is not None:
+            self._bus.publish_fault("link_frozen", line)
+        return exitcodes.JOB_FAILED
+
+    def _check_nodes(self, job_id: str | None) -> int | None:
+        """One look at the nodes and the recorder: an exit code once the run must end."""
+        with self._lock:
+            record_error = self._record_error
+        if record_error is not None:
+            self.out(f"epuck-hil run: {record_error}; robot stopped")
+            return exitcodes.JOB_FAILED
+        trouble = self.link_trouble()
+        if trouble is not None:
+            return self._fail_link(trouble)
+        for name, node in self.nodes.items():
+            code = node.poll()
+            if code is None:
+                continue
+            stop = self.emergency_stop(code) if name == "link" else ""
+            if job_id is not None:
+                # the other node may still publish the job's result (the learner says "lost"
+                # once it sees the link give up): give it a moment
+                result = self._await_result(job_id, 2.0 if name == "link" else 0.3)
+                if result is not None and result.outcome == "reached":
+                    return exitcodes.OK  # it finished just before the node exited
+            when = "before the job finished" if job_id is not None else "; stopping"
+            why = ("the link node stops the robot when the learner's liveliness token goes"
+                   if name == "learner" else stop)
+            detail = self._fault_detail(("link_lost",), prefix="; ")
+            self.out(f"epuck-hil run: the {name} node {_describe_exit(code, exited=True)} {when}"
+                     + (f"; {why}" if why else "") + detail)
+            return exitcodes.JOB_FAILED
+        return None
+
+    def _await_result(self, job_id: str, grace_s: float) -> ExecResult | None:
+        deadline = time.monotonic() + grace_s
         while True:
+            with self._lock:
+                result = self._results.get(job_id)
+            if result is not None or time.monotonic() >= deadline:
+                return result
+            time.sleep(0.05)
+
+    def _wait_job(self, job_id: str) -> int:
+        """Wait for the job's ``exec/result``, a node's failure, or a signal."""
+        while True:
+            code = self._check_nodes(job_id)
+            if code is not None:
+                return code
             if self.stop_requested.is_set():
                 return exitcodes.INTERRUPTED
             with self._lock:
                 result = self._results.get(job_id)
             if result is not None:
                 return self._outcome_code(result)
-            for name, node in self.nodes.items():
-                code = node.poll()
-                if code is not None:
-                    if name == "link":
-                        self.emergency_stop(code)
-                    # the other node may still publish the job's result (the learner says
-                    # "lost" once it sees the link give up): give it a moment
-                    grace = time.monotonic() + (2.0 if name == "link" else 0.3)
-                    while result is None and time.monotonic() < grace:
-                        time.sleep(0.05)
-                        with self._lock:
-                            result = self._results.get(job_id)
-                    if result is not None and result.outcome == "reached":
-                        return exitcodes.OK  # it finished just before the node exited
-                    self.out(f"epuck-hil run: the {name} node died "
-                             f"({_describe_exit(code)}) before the job finished"
-                             + (" (the link node stops the robot when the learner's "
-                                "liveliness token goes)" if name == "learner" else "")
-                             + self._fault_detail(("link_lost",), prefix="; "))
-                    return exitcodes.JOB_FAILED
             time.sleep(0.05)
 
     def _outcome_code(self, result: ExecResult) -> int:
         """0 when the robot reached the goal; else 1, with a line saying why."""
         if result.outcome == "reached":
             return exitcodes.OK
-        why = self._fault_detail(("link_lost", "execution_failed", "learning_failed", "bad_job"),
-                                 prefix=": ")
+        why = f": {result.detail}" if result.detail else self._fault_detail(
+            ("link_lost", "execution_failed", "learning_failed", "bad_job"), prefix=": ")
         self.out(f"epuck-hil run: the job failed (outcome {result.outcome}){why}")
         return exitcodes.JOB_FAILED
 
@@ -359,54 +448,44 @@ class Supervisor:
             details = [f.detail for f in self._faults if f.kind in kinds]
         return f"{prefix}{details[-1]}" if details else ""
 
-    def emergency_stop(self, link_code: int) -> bool:
-        """The link node died without stopping the robot: open the port ourselves and send ``S``.
+    def emergency_stop(self, link_code: int) -> str:
+        """The link node died without stopping the robot: open the port ourselves and send ``S``
+        (with the zero padding that completes a binary command cut short, repeated, no reply
+        awaited: :func:`send_emergency_stop`).
 
         Only for a real device or a pty (``/dev/…``, ``socket://``…): an in-process
         ``epucksim://`` robot died with the link node's process. A link node that exited by
-        itself (code ≥ 0) stopped the robot on its way out (or could not reach it). ``\\r``
-        first ends any half-sent ASCII line (the link speaks ASCII only), then ``S\\r``.
-        Returns True if the bytes were written.
+        itself (code ≥ 0) stopped the robot on its way out (or could not reach it). Returns what
+        was done, for the supervisor's one line.
         """
         port = self.config.port
-        if link_code >= 0 or port.startswith("epucksim://") or self._estopped:
-            return False
+        if port.startswith("epucksim://"):
+            return "the simulated robot ended with it"
+        if link_code >= 0:
+            return ""
+        if self._estopped:
+            return f"emergency stop already sent on {port}"
         self._estopped = True
-        from firmware_protocol.link import open_serial_port
-
+        dialect = self._status.dialect if self._status is not None else None
         try:
-            serial_port = open_serial_port(port, 0.05)
+            send_emergency_stop(port, dialect)
         except Exception as err:  # any failure: say so, the robot may still be driving
-            self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
-                     f"emergency stop failed, cannot open {port}: {err}")
-            return False
-        try:
-            serial_port.write(b"\rS\r")
-            time.sleep(0.1)  # let the bytes leave before closing
-        except Exception as err:
-            self.out(f"epuck-hil run: emergency stop on {port} failed: {err}")
-            return False
-        finally:
-            with contextlib.suppress(Exception):
-                serial_port.close()
-        self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
-                 f"emergency stop sent on {port}")
+            return f"emergency stop FAILED, cannot write to {port}: {err}"
         if self._bus is not None:
-            self._bus.publish_fault("emergency_stop", f"link node died: S sent on {port}")
-        return True
+            self._bus.publish_fault("emergency_stop", f"link node gone: S sent on {port}")
+        return f"emergency stop sent on {port}"
 
     def _serve(self) -> int:
         while not self.stop_requested.is_set():
-            for name, node in self.nodes.items():
-                code = node.poll()
-                if code is not None:
-                    if name == "link":
-                        self.emergency_stop(code)
-                    self.out(f"epuck-hil run: the {name} node exited "
-                             f"({_describe_exit(code)}); stopping"
-                             + self._fault_detail(("link_lost",), prefix=": "))
-                    return exitcodes.JOB_FAILED
-            time.sleep(0.1)
+            code = self._check_nodes(None)
+            if code is not None:
+                return code
+            time.sleep(0.05)
+        with self._lock:
+            record_error = self._record_error
+        if record_error is not None:
+            self.out(f"epuck-hil run: {record_error}; robot stopped")
+            return exitcodes.JOB_FAILED
         return exitcodes.INTERRUPTED
 
     def run(self) -> int:
@@ -417,7 +496,7 @@ class Supervisor:
         job = None
         if c.demos:
             job = build_job(c.demos, c.arena, mode=c.mode, seed=c.seed, scale=c.scale,
-                            parameters=c.parameters)
+                            parameters=c.parameters, robot_radius_m=c.robot_radius_m)
         if c.zenoh_config:
             hub_config = config_from_file(c.zenoh_config)
             endpoint = add_loopback_listener(hub_config)
@@ -426,19 +505,36 @@ class Supervisor:
             endpoint = locator
             hub_config = Endpoint(locator).listen_config()
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            return self._run(job, hub_config, endpoint, os.getpid())
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+
+    def _run(self, job: Job | None, hub_config: Any, endpoint: str, pid: int) -> int:
+        c = self.config
         self.log_path = default_log_path(c.log_dir, c.robot)
-        bus = Bus.open(hub_config, c.robot, source="supervisor",
-                       user_config=c.zenoh_config is not None)
-        self._bus = bus
         metadata: dict[str, Any] = {"port": c.port, "mode": c.mode, "seed": c.seed,
                                     "command": "run"}
         if job is not None:
             metadata.update(job=job.request.job, demonstrations=c.demos,
                             parameters=job.request.parameters, scale=job.request.scale)
         split = c.log_split_s if c.log_split_s and c.log_split_s > 0 else None
-        recorder = Recorder(self.log_path, c.robot, metadata, split_jobs=job is None,
-                            max_file_s=split, on_rotate=self._on_rotate,
-                            path_factory=lambda: default_log_path(c.log_dir, c.robot))
+        try:
+            recorder = Recorder(self.log_path, c.robot, metadata, split_jobs=job is None,
+                                max_file_s=split, on_rotate=self._on_rotate,
+                                on_error=self._on_record_error,
+                                path_factory=lambda: default_log_path(c.log_dir, c.robot))
+        except RecorderError as err:
+            self.out(f"epuck-hil run: {err}")
+            return exitcodes.JOB_FAILED
+        try:
+            bus = Bus.open(hub_config, c.robot, source="supervisor",
+                           user_config=c.zenoh_config is not None)
+        except BaseException:
+            recorder.close()
+            raise
+        self._bus = bus
         self.log_paths = [self.log_path]
         self.log_count = 1
         code = exitcodes.JOB_FAILED
@@ -453,9 +549,12 @@ class Supervisor:
             bus.subscribe_typed("learner/result", self._on_learned)
             bus.subscribe_typed("learner/generation", self._on_generation)
             bus.subscribe_typed("link/status", self._on_status)
+            bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
+            bus.subscribe_typed("cmd/wheels", self._on_wheels)
+            bus.subscribe_typed("exec/pose", self._on_pose)
             bus.subscribe_typed("fault", self._on_fault)
             bus.watch_liveliness_all(self._on_liveliness)
-            link_argv, learner_argv = self._node_argv(endpoint, os.getpid())
+            link_argv, learner_argv = self._node_argv(endpoint, pid)
             self.nodes["link"] = NodeProcess("link", link_argv)
             self.nodes["learner"] = NodeProcess("learner", learner_argv)
             if not c.quiet:
@@ -474,8 +573,6 @@ class Supervisor:
                 code = self._wait_job(job.request.job)
         finally:
             code = self._shutdown(bus, recorder, code, job)
-            for s, handler in previous.items():
-                signal.signal(s, handler)
         return code
 
     def _shutdown(self, bus: Bus, recorder: Recorder, code: int, job: Job | None) -> int:
@@ -483,48 +580,86 @@ class Supervisor:
         exit_codes = {}
         with self._lock:
             finished = job is not None and job.request.job in self._results
-        for name in ("learner", "link"):
-            node = self.nodes.get(name)
-            if node is not None:
-                # a --once learner that published its result is on its way out: let it finish
-                # (a SIGTERM during interpreter shutdown would kill it with the default action)
-                grace = 5.0 if name == "learner" and finished else 0.0
-                exit_codes[name] = node.stop(grace=grace)
-        if exit_codes.get("link") == exitcodes.PORT_ERROR and code != exitcodes.INTERRUPTED:
-            code = exitcodes.PORT_ERROR
-        time.sleep(0.3)  # the last messages of the nodes reach the recorder
-        reports = {name: node.report for name, node in self.nodes.items()}
-        with self._lock:
-            result = self._results.get(job.request.job) if job else None
-            learned = self._learned.get(job.request.job) if job else None
-            faults = self._fault_count
-        self.summary = {
-            "exit_code": code,
-            "log": str(self.log_path),
-            "logs": [str(p) for p in self.log_paths],  # the newest MAX_KEPT of log_count
-            "log_count": self.log_count,
-            "learned_fitness": learned.fitness if learned else None,
-            "executed_fitness": result.fitness if result else None,
-            "final_error_m": result.final_error_m if result else None,
-            "outcome": result.outcome if result else None,
-            "node_exit_codes": exit_codes,
-            "node_reports": reports,
-            "faults": faults,
-            "recorded": dict(recorder.counts),
-        }
-        recorder.add_metadata({"summary": self.summary})
-        recorder.close()
-        bus.close()
-        if self.signal_received is not None:
+        try:
+            for name in ("learner", "link"):
+                node = self.nodes.get(name)
+                if node is not None:
+                    # a --once learner that published its result is on its way out: let it
+                    # finish (a SIGTERM during interpreter shutdown would kill it)
+                    grace = 5.0 if name == "learner" and finished else 0.0
+                    exit_codes[name] = node.stop(grace=grace)
+            if exit_codes.get("link") == exitcodes.PORT_ERROR and code != exitcodes.INTERRUPTED:
+                code = exitcodes.PORT_ERROR
+            time.sleep(0.3)  # the last messages of the nodes reach the recorder
+            if job is not None:
+                self._flush_learned(job.request.job)
+            reports = {name: node.report for name, node in self.nodes.items()}
+            with self._lock:
+                result = self._results.get(job.request.job) if job else None
+                learned = self._learned.get(job.request.job) if job else None
+                driven_m = self._driven_m.get(job.request.job, 0.0) if job else 0.0
+                faults = self._fault_count
+                record_error = self._record_error
+            self.summary = {
+                "exit_code": code,
+                "log": str(self.log_path),
+                "logs": [str(p) for p in self.log_paths],  # the newest MAX_KEPT of log_count
+                "log_count": self.log_count,
+                "learned_fitness": learned.fitness if learned else None,
+                "executed_fitness": result.fitness if result else None,
+                "final_error_m": result.final_error_m if result else None,
+                "outcome": result.outcome if result else None,
+                "node_exit_codes": exit_codes,
+                "node_reports": reports,
+                "faults": faults,
+                "recorded": dict(recorder.counts),
+            }
+            try:
+                recorder.add_metadata({"summary": self.summary})
+                recorder.close()
+            except RecorderError as err:
+                if record_error is None:
+                    self.out(f"epuck-hil run: {err}")
+                record_error = str(err)
+        finally:
+            bus.close()  # always: the Zenoh threads would keep the process alive
+        if record_error is not None:
+            code = exitcodes.JOB_FAILED
+        if self.signal_received is not None and record_error is None:
             code = exitcodes.INTERRUPTED
-            self.summary["exit_code"] = code
-        self.out(f"epuck-hil run: log written to {self.log_path}")
+        self.summary["exit_code"] = code
+        if record_error is None:
+            self.results(f"epuck-hil run: log written to {self.log_path}")
         if learned is not None:
-            self.out(f"epuck-hil run: learned fitness {learned.fitness:.3f}")
+            self.results(f"epuck-hil run: learned fitness {learned.fitness:.3f}")
         if result is not None:
-            self.out(f"epuck-hil run: executed fitness {result.fitness:.3f}, final error "
-                     f"{result.final_error_m * 1000:.1f} mm, outcome {result.outcome}")
+            self.results("epuck-hil run: " + describe_result(result, driven_m))
         return code
+
+
+def path_length_m(points: Sequence[Sequence[float]]) -> float:
+    """Length of a polyline (metres for an executed path)."""
+    return float(sum(math.dist(a[:2], b[:2]) for a, b in itertools.pairwise(points)))
+
+
+def describe_result(result: ExecResult, driven_m: float | None = None) -> str:
+    """One line of what a job's execution did: the figures when it reached the goal, else the
+    outcome, its reason and what was driven (no made-up numbers)."""
+    if result.fitness is not None and result.final_error_m is not None:
+        return (f"executed fitness {result.fitness:.3f}, final error "
+                f"{result.final_error_m * 1000:.1f} mm, outcome {result.outcome}")
+    if driven_m is None:
+        driven_m = path_length_m(result.executed_path)
+    driven = (f"drove {driven_m:.2f} m in {result.duration_s:.1f} s" if driven_m > 0
+              else f"nothing driven ({result.duration_s:.1f} s)")
+    reason = f" ({result.detail})" if result.detail else ""
+    return f"outcome {result.outcome}{reason}: {driven}"
+
+
+def _to_stdout(text: str) -> None:
+    """Result lines go to stdout."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
 
 
 def _to_stderr(text: str) -> None:

@@ -141,9 +141,12 @@ def check_job_log(watched: Watched, *, dialect: str) -> dict[str, Any]:
     path = only_log(watched.log_dir)
     log = read_log(path)  # make_reader(validate_crcs=True), every message
     # channels: the design's key table and the Foxglove ones
-    expected = {topic(s) for s in messages.KEYS} | set(FOXGLOVE_TOPICS)
+    # a clean run records no fault (an orderly stop is not one) and cancels nothing
+    quiet = {topic("fault"), topic("job/cancel")}
+    expected = {topic(s) for s in messages.KEYS} - quiet | set(FOXGLOVE_TOPICS)
     assert expected <= log.channels, f"missing channels: {sorted(expected - log.channels)}"
-    for name in expected - {topic("fault")}:  # a clean run needs no fault, only the others
+    assert not quiet & log.channels, log.values(topic("fault"))
+    for name in expected:
         assert log.count(name) > 0, f"no message on {name}"
     # every JSON message validates against its channel's schema
     problems = schema_violations(log)

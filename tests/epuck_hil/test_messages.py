@@ -42,7 +42,19 @@ SAMPLES: dict[str, Any] = {
                                 fitness=0.95, final_error_m=0.004, duration_s=12.0,
                                 outcome="reached"),
     "fault": m.Fault(source="link", kind="timeout", detail="no reply to Q", t_ns=5),
+    "job/cancel": m.JobCancel(job="job-1", t_ns=5),
+    "link/heartbeat": m.Heartbeat(t_ns=5, cycles=12, state="connected"),
 }
+
+
+def test_an_aborted_result_has_null_numbers_and_a_reason() -> None:
+    """exec/result of a job that did not reach the goal: no sentinel numbers, a detail."""
+    msg = m.ExecResult(job="j", executed_path=[], fitness=None, final_error_m=None,
+                       duration_s=1.5, outcome="aborted", detail="stopped by SIGINT")
+    obj = json.loads(m.encode(msg))
+    assert obj["fitness"] is None and obj["final_error_m"] is None
+    jsonschema.validate(obj, m.SCHEMAS["epuck_hil.ExecResult"])
+    assert m.decode(m.ExecResult, m.encode(msg)) == msg
 
 
 def test_every_key_has_a_sample_and_a_schema() -> None:
