@@ -28,6 +28,7 @@ from epuck_hil.bus import Bus, Endpoint, free_tcp_port
 from firmware_protocol.codec import decode_drive_command
 from learner.demos import builtin_demo
 from tests.conftest import PtySim
+from tests.faults.conftest import run_cli
 from tests.helpers.daemon import (
     LogContents,
     Proc,
@@ -303,11 +304,11 @@ def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
 # ------------------------------------------------------------------------- processes
 
 
-def start_driving(tracker: ProcessTracker, sim: PtySim, log_dir: Path) -> tuple[Proc,
-                                                                                dict[str, int]]:
+def start_driving(tracker: ProcessTracker, sim: PtySim, log_dir: Path,
+                  *extra: str) -> tuple[Proc, dict[str, int]]:
     """Start a job on the pty simulator and return once the wheels have turned for a while."""
     proc = tracker.start(epuck_hil_argv("run", "--port", sim.path, "--log-dir", str(log_dir),
-                                        "--demo", "sine", *EDA))
+                                        "--demo", "sine", *EDA, *extra))
     proc.start_readers()
     moving = wait_for(lambda: moving_since(read_events(sim.events)) or proc.popen.poll(), 60.0,
                       interval=0.05)
@@ -329,8 +330,9 @@ def test_sigkill_of_the_link_node_emergency_stop(tracker: ProcessTracker, pty_si
     os.kill(roles["link"], signal.SIGKILL)
     code = proc.wait(30.0)
     assert code == 1, proc.stderr
-    assert "the link node was killed by SIGKILL; emergency stop sent" in proc.stderr, proc.stderr
-    assert "the link node died (killed by SIGKILL)" in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "the link node" in line]
+    assert len(lines) == 1, proc.stderr
+    assert "was killed by SIGKILL before the job finished; emergency stop sent on" in lines[0]
     assert wait_for(lambda: not alive(roles["learner"]), 5.0)
     sim.stop()
     events = read_events(sim.events)
@@ -343,6 +345,43 @@ def test_sigkill_of_the_link_node_emergency_stop(tracker: ProcessTracker, pty_si
     assert log.summary()["node_exit_codes"]["link"] == -signal.SIGKILL
     assert faults(log, "emergency_stop")
     report("sigkill-link", stop_latency_s=latency)
+
+
+def info_reads(log_path: Path) -> None:
+    """``epuck-hil info --json LOG`` reads the log (exit 0, no traceback)."""
+    result = run_cli("info", "--json", str(log_path), timeout=60.0)
+    assert result.code == 0 and "Traceback" not in result.stderr, result.stderr
+
+
+def test_frozen_link_node_is_killed_and_the_robot_stopped(tracker: ProcessTracker,
+                                                          pty_sim: Any, tmp_path: Path) -> None:
+    """SIGSTOP of the link node while driving on a pty: its heartbeat stops, the supervisor
+    notices within 1 s, kills it and sends ``S`` on the port itself; the robot's speeds are 0;
+    exit 1 with one line on stderr (``--quiet``); ``info`` reads the log."""
+    sim = pty_sim()
+    proc, roles = start_driving(tracker, sim, tmp_path / "logs", "--quiet")
+    frozen_t = time.monotonic()
+    os.kill(roles["link"], signal.SIGSTOP)
+    code = proc.wait(30.0)
+    assert code == 1, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "the link node sent no heartbeat for" in proc.stderr, proc.stderr
+    assert "(frozen): killed it; emergency stop sent on" in proc.stderr, proc.stderr
+    detected_s = float(proc.stderr.split("heartbeat for ")[1].split(" s")[0])
+    assert detected_s <= 1.0, proc.stderr
+    assert wait_for(lambda: not alive(roles["link"]), 5.0)
+    sim.stop()
+    events = read_events(sim.events)
+    stop_t = stopped_at(events, frozen_t)
+    assert stop_t is not None, "the robot never stopped"
+    assert speeds_at_end(events) == [0, 0]
+    latency = stop_t - frozen_t
+    assert latency <= 1.0 + STOP_LATENCY_S, f"stopped {latency:.3f} s after the freeze"
+    log_path = only_log(tmp_path / "logs")
+    log = read_log(log_path)
+    assert faults(log, "link_frozen") and faults(log, "emergency_stop")
+    info_reads(log_path)
+    report("sigstop-link", stop_latency_s=latency, detected_s=detected_s)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
