@@ -210,7 +210,9 @@ class Recorder:
         self._file: IO[bytes] = os.fdopen(fd, "wb")  # closed in _finish_file()
         # readers (info, plot, recover) test this lock to tell a log being written; truncate
         # only once it is ours
+        self._locked = False
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        self._locked = True
         self._file.truncate(0)
         self._writer = Writer(self._file, chunk_size=self._chunk_size,
                               compression=self._compression, enable_data_crcs=True)
@@ -224,15 +226,16 @@ class Recorder:
         if file is not None:
             with contextlib.suppress(OSError):
                 file.close()
-        with contextlib.suppress(OSError):
-            self.path.unlink()
+        if getattr(self, "_locked", False):  # never another writer's file
+            with contextlib.suppress(OSError):
+                self.path.unlink()
 
     def _fail(self, err: OSError) -> None:
         """A write failed: stop writing, remember why, tell ``on_error`` once (lock held)."""
         if self.error is not None:
             return
         self.error = _describe_os_error(self.path, err)
-        log.error("%s", self.error)
+        log.debug("%s", self.error)  # on_error (the supervisor) says it, once
         if self._on_error is not None:
             try:
                 self._on_error(self.error)

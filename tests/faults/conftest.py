@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from epuck_hil.bus import Bus, Endpoint
+from tests.helpers.daemon import limit_file_size
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -41,7 +42,7 @@ class CliResult:
 
 
 def run_cli(*args: str, timeout: float = 120.0, cwd: str | os.PathLike[str] | None = None,
-            env: dict[str, str] | None = None) -> CliResult:
+            env: dict[str, str] | None = None, file_size_limit: int | None = None) -> CliResult:
     """Run ``sys.executable -m epuck_hil ARGS`` and wait for it with ``os.wait4``.
 
     Output goes to temporary files (no pipe can fill); on timeout the child's process group is
@@ -51,7 +52,9 @@ def run_cli(*args: str, timeout: float = 120.0, cwd: str | os.PathLike[str] | No
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         started = time.monotonic()
         proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
-                                cwd=cwd or REPO, env=env, start_new_session=True)
+                                cwd=cwd or REPO, env=env, start_new_session=True,
+                                preexec_fn=None if file_size_limit is None
+                                else limit_file_size(file_size_limit))
         deadline = started + timeout
         while True:
             pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)

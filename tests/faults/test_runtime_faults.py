@@ -509,3 +509,53 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
            supervisor_rss_kb=(sup_before, sup_after), applied=stats["applied_commands"],
            logged=log.count(topic("cmd/wheels")))
 
+
+
+# ------------------------------------------------------------------------------ disk full
+
+LOG_LIMIT_BYTES = 96 * 1024
+"""File-size limit of the disk-full runs: the log reaches it while the robot drives."""
+
+
+def test_disk_full_while_driving_stops_the_robot_and_exits_1(
+        tracker: ProcessTracker, pty_sim: Any, tmp_path: Path) -> None:
+    """The log cannot grow (``RLIMIT_FSIZE``: writes fail as on a full disk) while the robot
+    drives on a pty: the recorder reports it, the run stops the robot and exits 1 with one line,
+    in bounded time (no hang); what reached the disk is recovered and ``info`` reads it."""
+    sim = pty_sim()
+    log_dir = tmp_path / "logs"
+    proc = tracker.start(epuck_hil_argv("run", "--port", sim.path, "--log-dir", str(log_dir),
+                                        "--demo", "sine", *EDA, "--quiet"),
+                         file_size_limit=LOG_LIMIT_BYTES)
+    proc.start_readers()
+    code = proc.wait(60.0)
+    assert code == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "cannot write the log" in lines[0] and "file too large" in lines[0], lines
+    assert "robot stopped" in lines[0], lines
+    sim.stop()
+    events = read_events(sim.events)
+    assert moving_since(events) is not None, "the robot never drove: the limit came too early"
+    assert speeds_at_end(events) == [0, 0]
+    log_path = only_log(log_dir)
+    recovered = tmp_path / "recovered.mcap"
+    result = run_cli("recover", str(log_path), "-o", str(recovered), timeout=60.0)
+    assert result.code == 0, result.stderr
+    info_reads(recovered)
+
+
+def test_disk_full_at_start_is_one_line_and_leaves_no_file(tracker: ProcessTracker,
+                                                           tmp_path: Path) -> None:
+    """Not one byte of the log can be written: one line naming the file, exit 1, and no
+    0-byte file left behind claiming to be a log. (Output through pipes: the limit applies to
+    every file the process writes.)"""
+    log_dir = tmp_path / "logs"
+    proc = tracker.start(epuck_hil_argv("run", "--demo", "sine", *EDA, "--log-dir",
+                                        str(log_dir)), file_size_limit=0)
+    proc.start_readers()
+    assert proc.wait(60.0) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "cannot write the log" in proc.stderr and str(log_dir) in proc.stderr
+    assert list(log_dir.glob("*.mcap")) == []

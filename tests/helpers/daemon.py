@@ -12,6 +12,7 @@ import itertools
 import json
 import math
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -131,6 +132,17 @@ class Proc:
         return "".join(self.stdout_lines)
 
 
+def limit_file_size(limit_bytes: int) -> Any:
+    """A ``preexec_fn`` that caps the files the child writes at ``limit_bytes`` (``EFBIG`` past
+    it, ``SIGXFSZ`` ignored): a full disk without root or a tmpfs."""
+
+    def preexec() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return preexec
+
+
 def _pump(stream: Any, sink: list[str]) -> None:
     for raw in iter(stream.readline, b""):
         sink.append(raw.decode(errors="replace"))
@@ -145,11 +157,16 @@ class ProcessTracker:
         self.pids: set[int] = set()
 
     def start(self, argv: list[str], *, env: dict[str, str] | None = None,
-              stdout: bool = True) -> Proc:
-        """Start ``argv`` with stdout/stderr captured; the process is tracked."""
+              stdout: bool = True, file_size_limit: int | None = None) -> Proc:
+        """Start ``argv`` with stdout/stderr captured; the process is tracked.
+
+        ``file_size_limit`` (bytes) sets ``RLIMIT_FSIZE`` with ``SIGXFSZ`` ignored: a write past
+        it fails with ``EFBIG``, as a full disk fails with ``ENOSPC``.
+        """
         popen = subprocess.Popen(
             argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if stdout else None,
-            stderr=subprocess.PIPE, env=env, cwd=SRC_ROOT)
+            stderr=subprocess.PIPE, env=env, cwd=SRC_ROOT,
+            preexec_fn=None if file_size_limit is None else limit_file_size(file_size_limit))
         proc = Proc(popen)
         self.procs.append(proc)
         self.pids.add(popen.pid)
