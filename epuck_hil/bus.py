@@ -417,12 +417,14 @@ class Bus:
         return sub
 
     def subscribe_typed(
-        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False
+        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False,
+        on_malformed: Callable[[bytes, MessageError], None] | None = None,
     ) -> zenoh.Subscriber[None]:
         """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
 
         A payload that fails to decode increments ``malformed`` and is published as a ``fault``
-        (kind ``malformed_message``); the handler never sees it and the node keeps running.
+        (kind ``malformed_message``); the handler never sees it (``on_malformed(payload,
+        error)`` does, if given) and the node keeps running.
         """
 
         def on_raw(full_key: str, data: bytes) -> None:
@@ -435,6 +437,8 @@ class Bus:
                     self.malformed += 1
                 log.warning("malformed message on %s: %s", full_key, err)
                 self.publish_fault("malformed_message", f"{full_key}: {err}")
+                if on_malformed is not None:
+                    on_malformed(data, err)
                 return
             handler(msg)
 

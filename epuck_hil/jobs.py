@@ -8,6 +8,7 @@ the bus gets the message the command line would have printed.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import tomllib
@@ -137,6 +138,19 @@ def _check_numbers(value: Any, what: str) -> None:
     elif isinstance(value, list):
         for i, v in enumerate(value):
             _check_numbers(v, f"{what}[{i}]")
+
+
+def job_id_of(data: bytes) -> str | None:
+    """The ``job`` id of a ``job/request`` payload that failed to decode, when it has a valid
+    one (so its sender can be told why), else None. Only small payloads are looked into."""
+    if len(data) > 1_000_000:
+        return None
+    try:
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
+        return None
+    job = doc.get("job") if isinstance(doc, dict) else None
+    return job if isinstance(job, str) and _JOB_ID.match(job) else None
 
 
 def parameters_of(settings: Mapping[str, Any], mode: str) -> LearnerParameters:

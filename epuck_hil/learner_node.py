@@ -26,7 +26,7 @@ import numpy as np
 
 from epuck_hil.bus import Bus
 from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, floor_frame
-from epuck_hil.jobs import Job, check_job, learner_parameters_for
+from epuck_hil.jobs import Job, check_job, job_id_of, learner_parameters_for
 from epuck_hil.messages import (
     Encoders,
     ExecResult,
@@ -36,6 +36,7 @@ from epuck_hil.messages import (
     JobRequest,
     LearnerResult,
     LinkStatus,
+    MessageError,
     WheelCommand,
 )
 from epuck_hil.messages import Pose as PoseMessage
@@ -97,6 +98,9 @@ class JobCancelled(JobAborted):
     """The job was cancelled on ``job/cancel``."""
 
 
+MAX_QUEUED_JOBS = 16
+"""Jobs waiting behind the running one; a request beyond them fails at once ("busy")."""
+
 CANCELS_KEPT = 256
 """Cancelled job ids remembered (a cancel may come before its request)."""
 
@@ -129,8 +133,24 @@ class LearnerNode:
 
     def _on_job(self, job: JobRequest) -> None:
         with self._jobs_lock:
-            self._queued.add(job.job)
+            busy = len(self._queued) >= MAX_QUEUED_JOBS
+            if not busy:
+                self._queued.add(job.job)
+        if busy:
+            self.bus.publish("exec/result", ExecResult(
+                job=job.job, executed_path=[], fitness=None, final_error_m=None, duration_s=0.0,
+                outcome="failed", detail=f"busy: {MAX_QUEUED_JOBS} jobs already queued"))
+            return
         self.jobs.put(job)
+
+    def _on_bad_job(self, data: bytes, err: MessageError) -> None:
+        """A request that is no job: if it names a job id, fail that job with the reason (a
+        waiting ``teach`` learns why at once)."""
+        job_id = job_id_of(data)
+        if job_id is not None:
+            self.bus.publish("exec/result", ExecResult(
+                job=job_id, executed_path=[], fitness=None, final_error_m=None, duration_s=0.0,
+                outcome="failed", detail=f"bad job: {err}"))
 
     def _on_cancel(self, cancel: JobCancel) -> None:
         """Cancel a queued job at once (its result says so), a running one at its next step."""
@@ -174,7 +194,7 @@ class LearnerNode:
 
     def run(self) -> int:
         """Serve jobs until stopped (or after one job with ``once``); return an exit code."""
-        self.bus.subscribe_typed("job/request", self._on_job)
+        self.bus.subscribe_typed("job/request", self._on_job, on_malformed=self._on_bad_job)
         self.bus.subscribe_typed("job/cancel", self._on_cancel)
         self.bus.subscribe_typed("link/status", self._on_status)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)

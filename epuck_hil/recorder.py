@@ -12,13 +12,14 @@ Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` 
 A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
 (Zenoh callbacks run on their own threads); nothing is ever dropped.
 
-Splitting (serve mode): with ``split_jobs`` every ``job/request`` starts a new file (the request is
-the new file's first bus message), and with ``max_file_s`` a file older than that is closed and a
-new one started while no job is running. Each file is complete on its own: the run's metadata, the
-job's, the last ``link/status`` carried over, and ``previous_log``/``next_log`` names linking the
-files of one session. Besides giving every job its own log, this bounds memory: the MCAP writer
-keeps one chunk index (~0.6 KiB) per 0.1 s flush until the file is finished, ~20 MiB per hour.
-What the recorder keeps across files is bounded too: the newest :data:`PATHS_KEPT` file names
+Splitting (serve mode): with ``split_jobs`` every job starts a new file when it starts (its request
+is the new file's first bus message: a request that comes while another job runs is held until that
+job's ``exec/result``, as the learner queues it), and with ``max_file_s`` a file older than that is
+closed and a new one started while no job is running. Each file is complete on its own: the run's
+metadata, the job's, the last ``link/status`` carried over, and ``previous_log``/``next_log`` names
+linking the files of one session. Besides giving every job its own log, this bounds memory: the MCAP
+writer keeps one chunk index (~0.6 KiB) per 0.1 s flush until the file is finished, ~20 MiB per
+hour. What the recorder keeps across files is bounded too: the newest :data:`PATHS_KEPT` file names
 (``paths``; ``files_written`` counts them all), the latched messages and per-key counters.
 """
 
@@ -34,7 +35,7 @@ import os
 import platform
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata as _importlib_metadata
 from pathlib import Path
@@ -161,6 +162,9 @@ class Recorder:
         """Set once a write failed (the message of :class:`RecorderError`); nothing is written
         after it, :meth:`close` raises it, and ``on_error`` was called with it."""
         self._job_open: str | None = None  # the job in progress (between request and result)
+        # requests that came while a job ran (the learner queues them), with their result if
+        # it came before their turn; bounded like the learner's memory of jobs
+        self._queued_jobs: OrderedDict[str, list[tuple[str, bytes]]] = OrderedDict()
         self._latched: dict[str, bytes] = {}  # key -> last payload, repeated in each new file
         self._base_metadata: dict[str, Any] = {
             "robot": robot,
@@ -219,6 +223,16 @@ class Recorder:
         self._writer.start(profile=PROFILE, library=f"epuck-hil/{epuck_hil.__version__}")
         started = {"started_utc": _dt.datetime.now(_dt.UTC).isoformat()}
         self.add_metadata({**self._base_metadata, **started, **extra})
+
+    def _write_held(self) -> None:
+        """Requests still queued at close (their job never started) go into the last file:
+        nothing received is dropped (lock held)."""
+        now = self._clock_ns()
+        for held in self._queued_jobs.values():
+            for key, data in held:
+                cls = messages.KEYS[key[len(self._prefix):]]
+                self._write(key, messages.schema_name(cls), data, now, now)
+        self._queued_jobs.clear()
 
     def _discard_file(self) -> None:
         """Close and delete a file whose start could not be written (lock held or init)."""
@@ -386,6 +400,7 @@ class Recorder:
             self._closed = True
             if self.error is None:
                 try:
+                    self._write_held()
                     self._finish_file()
                 except OSError as err:
                     self._fail(err)
@@ -504,18 +519,34 @@ class Recorder:
                             foxglove.log_entry(log_time, foxglove.WARNING, text, "recorder"),
                             log_time, log_time)
             return None
+        closed_job = False
         if isinstance(msg, messages.JobRequest):
+            if (self._split_jobs and self._job_open is not None and msg.job != self._job_open
+                    and len(self._queued_jobs) < PATHS_KEPT):
+                # queued behind the running job: it starts its own file when its turn comes
+                self._queued_jobs[msg.job] = [(key, bytes(data))]
+                return None
             if self._split_jobs:
                 rotated = self._switch_locked(None, {}, log_time)
             self._job_open = msg.job
-        elif isinstance(msg, messages.ExecResult) and msg.job == self._job_open:
-            self._job_open = None
+        elif isinstance(msg, messages.ExecResult):
+            queued = self._queued_jobs.get(msg.job)
+            if queued is not None:  # cancelled (or failed) before its turn: kept for its file
+                queued.append((key, bytes(data)))
+                return None
+            if msg.job == self._job_open:
+                self._job_open = None
+                closed_job = True
         elif isinstance(msg, messages.LinkStatus):
             self._latched[key] = bytes(data)
         t_ns = messages.publish_time_ns(msg)
         publish_time = t_ns if t_ns is not None and t_ns >= 0 else log_time
         self._write(key, messages.schema_name(cls), data, log_time, publish_time)
         self._derive(msg, log_time, publish_time)
+        while closed_job and self._queued_jobs and self._job_open is None:
+            _job, held = self._queued_jobs.popitem(last=False)
+            for held_key, held_data in held:
+                rotated = self._record_locked(held_key, held_data, log_time) or rotated
         return rotated
 
     def _switch_locked(self, new: Path | None, metadata: Mapping[str, Any],

@@ -1,4 +1,4 @@
-"""``epuck-hil teach``: submit a job to a serving daemon and follow it to the end (or cancel one)."""
+"""``epuck-hil teach``: submit a job to a serving daemon and follow it, or cancel one."""
 
 from __future__ import annotations
 
