@@ -22,6 +22,7 @@ import pytest
 
 from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port, wait_for_subscriber
+from epuck_hil.jobs import job_id_of
 from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.messages import Fault, JobRequest, WheelCommand
 from firmware_protocol.codec import decode_drive_command
@@ -262,6 +263,12 @@ BAD_JOB_PAYLOADS: dict[str, bytes] = {
 }
 """Payloads on ``job/request`` that never become a job (malformed: counted, faulted)."""
 
+NAMED_BAD_PAYLOADS: dict[str, bytes] = {
+    "negative-seed": json.dumps(_job(job="n1", seed=-1)).encode(),
+    "nan-scale": json.dumps(_job(job="n2", scale=float("nan"))).encode(),
+}
+"""Malformed requests that still name a job id: that job fails at once with the reason."""
+
 BAD_JOBS: dict[str, JobRequest] = {
     "unknown-parameter": messages.from_dict("job/request", _job(
         job="p1", parameters={"generations": 1, "population": 10, "selected": 5, "warp": 9})),
@@ -269,6 +276,11 @@ BAD_JOBS: dict[str, JobRequest] = {
         job="p2", demonstrations=[{"points": [[0, 0]]}])),
     "unknown-builtin": messages.from_dict("job/request", _job(
         job="p3", demonstrations=[{"name": "figure-eight"}])),
+    "huge-bounds": messages.from_dict("job/request", _job(
+        job="p4", arena={"bounds": [[-1e308, 1e308], [-1e308, 1e308]]})),
+    "huge-scale": messages.from_dict("job/request", _job(job="p5", scale=1e300)),
+    "generations-1e7": messages.from_dict("job/request", _job(
+        job="p6", parameters={"generations": 10**7, "population": 10, "selected": 5})),
 }
 """Well-formed requests the learner must refuse as jobs (``bad_job`` fault, failed result)."""
 
@@ -294,25 +306,53 @@ def test_serving_daemon_survives_bad_job_requests(serving: Serving) -> None:
         n = len(BAD_JOB_PAYLOADS)
         assert wait_until(lambda: sum(f.kind == "malformed_message" and f.source == "learner"
                                       for f in faults) >= n, 10.0), faults
+        for data in NAMED_BAD_PAYLOADS.values():
+            pub.put(data)
         for job in BAD_JOBS.values():
             bus.publish("job/request", job)
-        assert wait_until(lambda: len(results) >= len(BAD_JOBS), 30.0), (results, faults)
+        # every malformed request that names a job id fails that job (the "bad" ones above too)
+        named_bad = sum(job_id_of(d) is not None for d in BAD_JOB_PAYLOADS.values())
+        expected = len(BAD_JOBS) + len(NAMED_BAD_PAYLOADS) + named_bad
+        assert wait_until(lambda: len(results) >= expected, 30.0), (results, faults)
         bad_job = [f for f in faults if f.kind == "bad_job"]
-        assert {r.job for r in results} == {j.job for j in BAD_JOBS.values()}
+        assert {r.job for r in results} == \
+            {j.job for j in BAD_JOBS.values()} | {"n1", "n2", "bad"}
         assert {r.outcome for r in results} == {"failed"}
+        assert all(r.fitness is None and r.final_error_m is None for r in results), results
         assert len(bad_job) == len(BAD_JOBS), faults
         text = " ".join(f.detail for f in bad_job)
         assert "warp" in text and "figure-eight" in text and "one point" in text
+        reasons = {r.job: r.detail or "" for r in results}
+        assert "seed" in reasons["n1"] and "below the minimum" in reasons["n1"], reasons
+        assert "scale" in reasons["n2"], reasons
+        assert "beyond" in reasons["p4"] and "scale" in reasons["p5"], reasons
+        assert "generations: at most 10000" in reasons["p6"], reasons
+        # a 43 MB request is refused by the hub's transport before it is reassembled; 5 MB
+        # is dropped unread by every subscriber (an oversized_message fault)
+        rss_before = _rss_kb(serving.proc.pid)
+        pub.put(b" " * (43 * 1024 * 1024))
+        pub.put(b" " * (5 * 1024 * 1024))
+        assert wait_until(lambda: any(f.kind == "oversized_message" for f in faults), 20.0)
+        assert _rss_kb(serving.proc.pid) - rss_before < 100_000, "the supervisor took it in"
         assert serving.proc.popen.poll() is None, serving.proc.stderr
         assert len(node_pids(serving.proc.pid)) == 2
     serving.proc.popen.send_signal(signal.SIGINT)
     assert serving.proc.wait(40.0) == 130, serving.proc.stderr
     log = read_session(serving.log_dir)  # one file per valid job request, chained
     learner = log.summary()["node_reports"]["learner"]
-    assert learner["malformed"] == len(BAD_JOB_PAYLOADS), learner
+    named = len(NAMED_BAD_PAYLOADS)
+    assert learner["malformed"] == len(BAD_JOB_PAYLOADS) + named, learner
     assert learner["outcomes"] == ["failed"] * len(BAD_JOBS), learner
     # the recorder kept the malformed payloads too (on a schema-less channel), nothing lost
-    assert log.count(messages.key("epuck", "job/request")) == len(BAD_JOB_PAYLOADS) + len(BAD_JOBS)
+    assert log.count(messages.key("epuck", "job/request")) == \
+        len(BAD_JOB_PAYLOADS) + named + len(BAD_JOBS)
+
+
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError(f"no VmRSS for {pid}")
 
 
 def test_without_a_learner_stray_commands_are_not_obeyed(hub: Hub) -> None:
