@@ -32,6 +32,7 @@ from epuck_hil.messages import (
     ExecResult,
     Fault,
     Generation,
+    Heartbeat,
     JobCancel,
     JobRequest,
     LearnerResult,
@@ -63,6 +64,10 @@ class LearnerNodeConfig:
     link_wait_s: float = 15.0
     reading_timeout_s: float = 1.5
     """A gap without step counters longer than this (and no reconnect under way) fails the job."""
+    request_grace_s: float = 4.0
+    """While the link's heartbeat says it is connected, a gap may last this much longer: one
+    request with all its retries and resyncs, before the link gives up on it and reports
+    ``reconnecting`` (after which the link's reconnect budget decides)."""
     link_lost_grace_s: float = 30.0
     parent_pid: int | None = None
     reset_grace_s: float = 4.0
@@ -119,6 +124,7 @@ class LearnerNode:
         self._cancelled: deque[str] = deque(maxlen=CANCELS_KEPT)
         self._current: str | None = None
         self._status: LinkStatus | None = None
+        self._heartbeat: tuple[float, str] | None = None  # (monotonic time, link state)
         self._reading: Encoders | None = None
         self._reading_cv = threading.Condition()
         self._seq = 0
@@ -165,6 +171,11 @@ class LearnerNode:
                 job=cancel.job, executed_path=[], fitness=None, final_error_m=None,
                 duration_s=0.0, outcome="cancelled", detail="cancelled before it started"))
 
+    def _on_heartbeat(self, beat: Heartbeat) -> None:
+        with self._reading_cv:
+            self._heartbeat = (time.monotonic(), beat.state)
+            self._reading_cv.notify_all()
+
     def _on_status(self, status: LinkStatus) -> None:
         with self._reading_cv:
             self._status = status
@@ -197,6 +208,7 @@ class LearnerNode:
         self.bus.subscribe_typed("job/request", self._on_job, on_malformed=self._on_bad_job)
         self.bus.subscribe_typed("job/cancel", self._on_cancel)
         self.bus.subscribe_typed("link/status", self._on_status)
+        self.bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
         self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.declare_liveliness("learner")
@@ -354,9 +366,19 @@ class LearnerNode:
                     raise JobFailed("robot lost: link gave up reconnecting")
                 self._check_abort()
                 now = time.monotonic()
-                if status is not None and status.state == "reconnecting":
-                    # back from an outage: the first counters come after a handshake
+                beat = self._heartbeat
+                beating = beat is not None and now - beat[0] < self.config.reading_timeout_s
+                reconnecting = (status is not None and status.state == "reconnecting") or (
+                    beating and beat is not None and beat[1] == "reconnecting")
+                if reconnecting:
+                    # the link is on it, within its wall-clock budget (it says "lost" when
+                    # spent): the first counters come after a handshake
                     deadline_box[0] = max(deadline_box[0], now + self.config.reading_timeout_s)
+                elif beating:
+                    # alive and retrying one request: wait for it to succeed or give up
+                    deadline_box[0] = max(deadline_box[0], min(
+                        now + self.config.reading_timeout_s,
+                        since + self.config.reading_timeout_s + self.config.request_grace_s))
                 deadline_box[0] = max(deadline_box[0], self._reset_until)
                 remaining = deadline_box[0] - now
                 if remaining <= 0:
