@@ -14,6 +14,7 @@ import ipaddress
 import json
 import logging
 import os
+import secrets
 import socket
 import threading
 import time
@@ -231,6 +232,12 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
         if "Unable to connect" in text:
             endpoints = _read(config, "connect/endpoints") or []
             where = ", ".join(map(str, endpoints)) or "the configured endpoints"
+            listening = [e for e in endpoints if _something_listens(str(e))]
+            if listening:
+                raise BusError(
+                    f"the daemon on {listening[0]} refused this session: it takes only "
+                    f"sessions with its credentials file (run as the daemon's user, or point "
+                    f"{CREDENTIALS_ENV} at a copy of the file it printed)") from err
             raise BusUnreachableError(
                 f"no epuck-hil daemon on {where}: start one with `epuck-hil run --serve` "
                 "(or `epuck-hil replay LOG --listen LOCATOR` to watch a log), or give "
@@ -238,11 +245,151 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
         raise BusError(f"cannot open the Zenoh session: {text.splitlines()[0]}") from err
 
 
+def _something_listens(locator: str) -> bool:
+    """True if a socket accepts connections at ``locator`` (tcp or unix)."""
+    proto, _, rest = locator.partition("/")
+    family = socket.AF_UNIX if proto == UNIX else socket.AF_INET
+    address: Any = rest
+    if proto == TCP:
+        host, _, port = rest.rpartition(":")
+        address = (host.strip("[]"), int(port)) if port.isdigit() else None
+    if address is None:
+        return False
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.5)
+        try:
+            sock.connect(address)
+        except OSError:
+            return False
+    return True
+
+
 def free_tcp_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago (bind to port 0 and release it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+# -------------------------------------------------------------------------------- credentials
+
+CREDENTIALS_ENV = "EPUCK_HIL_CREDENTIALS"
+"""Environment variable naming a credentials file to use instead of the one found by endpoint."""
+
+BUS_USER = "epuck-hil"
+"""The Zenoh user name of a daemon's own bus (the password is what is secret)."""
+
+
+def runtime_dir() -> Path:
+    """The private folder (0700, this user's) of the credentials files:
+    ``$XDG_RUNTIME_DIR/epuck-hil`` or ``/tmp/epuck-hil-<uid>``; refused if someone else owns
+    it or others may enter it."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    folder = Path(base) / "epuck-hil" if base and Path(base).is_dir() else \
+        Path(f"/tmp/epuck-hil-{os.getuid()}")
+    folder.mkdir(mode=0o700, exist_ok=True)
+    info = folder.stat()
+    if info.st_uid != os.getuid() or info.st_mode & 0o077:
+        raise BusConfigError(f"{folder}: not a private folder of this user (mode "
+                             f"{info.st_mode & 0o777:o}); remove it or fix its permissions")
+    return folder
+
+
+def credentials_path(locator: str) -> Path:
+    """Where the credentials of the daemon listening on ``locator`` are written."""
+    name = "".join(c if c.isalnum() or c in ".-" else "-" for c in locator)[:120]
+    return runtime_dir() / f"bus-{name}.json"
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """The secret a daemon's hub and its clients share (Zenoh user/password authentication).
+
+    The hub reads the password from a dictionary file, the clients from the credentials file;
+    both are 0600 in :func:`runtime_dir`. A process without the file cannot join the bus, so it
+    can neither drive the robot nor forge a result.
+    """
+
+    locator: str
+    user: str
+    password: str
+    path: Path
+    pid: int
+
+    @classmethod
+    def create(cls, locator: str) -> Credentials:
+        """A fresh secret for a hub about to listen on ``locator``, written to its file.
+
+        Raises :class:`BusError` when a live daemon already holds that endpoint's file.
+        """
+        if os.environ.get(CREDENTIALS_ENV) is None:
+            current = cls.find(locator)
+            if current is not None and current.pid != os.getpid():
+                raise BusError(f"a daemon (pid {current.pid}) already serves on {locator}; "
+                               "stop it or give another --listen endpoint")
+        creds = cls(locator, BUS_USER, secrets.token_urlsafe(32), credentials_path(locator),
+                    os.getpid())
+        _write_private(creds.path, json.dumps({
+            "endpoint": locator, "user": creds.user, "password": creds.password,
+            "pid": creds.pid}).encode())
+        _write_private(creds.dictionary_path, f"{creds.user}:{creds.password}\n".encode())
+        return creds
+
+    @property
+    def dictionary_path(self) -> Path:
+        """The hub's Zenoh ``usrpwd`` dictionary file."""
+        return self.path.with_suffix(".dictionary")
+
+    @classmethod
+    def find(cls, locator: str) -> Credentials | None:
+        """The credentials of the live daemon on ``locator`` (or of :data:`CREDENTIALS_ENV`), or
+        None when there is none (the daemon then runs without authentication)."""
+        named = os.environ.get(CREDENTIALS_ENV)
+        path = Path(named) if named else credentials_path(locator)
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+            creds = cls(str(doc["endpoint"]), str(doc["user"]), str(doc["password"]), path,
+                        int(doc["pid"]))
+        except FileNotFoundError:
+            if named:
+                raise BusConfigError(f"{path}: no such credentials file ({CREDENTIALS_ENV})") \
+                    from None
+            return None
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise BusConfigError(f"{path}: not an epuck-hil credentials file ({err})") from err
+        if not named and not _pid_alive(creds.pid):
+            return None  # left by a daemon that was killed
+        return creds
+
+    def remove(self) -> None:
+        """Delete both files (the daemon is stopping)."""
+        for path in (self.path, self.dictionary_path):
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` readable by this user only (0600), replacing it atomically."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _with_auth(config: zenoh.Config, auth: dict[str, str]) -> zenoh.Config:
+    config.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    return config
 
 
 @dataclass(frozen=True)
@@ -264,20 +411,33 @@ class Endpoint:
         """A unix-socket endpoint at ``path`` (keep it short: sun_path holds ~107 bytes)."""
         return cls(f"{UNIX}/{os.fspath(path)}")
 
-    def listen_config(self) -> zenoh.Config:
-        """Config for the session that listens on this endpoint."""
+    def listen_config(self, credentials: Credentials | None = None) -> zenoh.Config:
+        """Config for the session that listens on this endpoint; with ``credentials`` only
+        sessions that present them may join."""
         proto = _check_endpoint(self.locator)
         if proto == UNIX:
-            return loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
-        return loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
+        else:
+            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+        if credentials is not None:
+            _with_auth(config, {"dictionary_file": str(credentials.dictionary_path)})
+        return config
+
+    def _join(self, config: zenoh.Config) -> zenoh.Config:
+        creds = Credentials.find(self.locator)
+        if creds is not None:
+            _with_auth(config, {"user": creds.user, "password": creds.password})
+        return config
 
     def connect_config(self) -> zenoh.Config:
-        """Config for a peer session that connects to this endpoint (and listens nowhere)."""
-        return loopback_config(connect=[self.locator])
+        """Config for a peer session that connects to this endpoint (and listens nowhere),
+        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
+        return self._join(loopback_config(connect=[self.locator]))
 
     def client_config(self) -> zenoh.Config:
-        """Config for a node of the daemon: a client of the hub listening on this endpoint."""
-        return loopback_config(connect=[self.locator], mode="client")
+        """Config for a node of the daemon: a client of the hub listening on this endpoint,
+        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
+        return self._join(loopback_config(connect=[self.locator], mode="client"))
 
 
 # ---------------------------------------------------------------------------------------- Bus

@@ -27,7 +27,7 @@ from typing import Any
 
 from epuck_hil import exitcodes
 from epuck_hil._estop import send_emergency_stop
-from epuck_hil.bus import Bus, Endpoint, add_loopback_listener, config_from_file
+from epuck_hil.bus import Bus, Credentials, Endpoint, add_loopback_listener, config_from_file
 from epuck_hil.jobs import MAX_JOB_POINTS, Job, build_job
 from epuck_hil.messages import (
     ExecResult,
@@ -497,17 +497,26 @@ class Supervisor:
         if c.demos:
             job = build_job(c.demos, c.arena, mode=c.mode, seed=c.seed, scale=c.scale,
                             parameters=c.parameters, robot_radius_m=c.robot_radius_m)
+        credentials = None
         if c.zenoh_config:
             hub_config = config_from_file(c.zenoh_config)
             endpoint = add_loopback_listener(hub_config)
         else:
             locator = c.listen or (Endpoint.tcp().locator if job else DEFAULT_SERVE_ENDPOINT)
             endpoint = locator
-            hub_config = Endpoint(locator).listen_config()
+            # the hub takes only sessions that show this secret: its own nodes, and teach or
+            # replay of the same user (they read the file); nobody else on the machine
+            credentials = Credentials.create(locator)
+            hub_config = Endpoint(locator).listen_config(credentials)
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
+            if credentials is not None and not c.quiet:
+                self.out(f"epuck-hil run: bus credentials in {credentials.path} (0600; teach "
+                         "and replay read them)")
             return self._run(job, hub_config, endpoint, os.getpid())
         finally:
+            if credentials is not None:
+                credentials.remove()
             for s, handler in previous.items():
                 signal.signal(s, handler)
 

@@ -351,7 +351,7 @@ def _listening(pid: int) -> list[str]:
 
 @pytest.mark.timeout(120)
 def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: Path) -> None:
-    """``run --serve --listen tcp/127.0.0.1:P``: over ~3 s of sampling, every socket of the
+    """``run --serve --listen tcp/127.0.0.1:P``: over 20 samples 0.1 s apart, every socket of the
     supervisor and both nodes is TCP on loopback (or unix), none is UDP or raw, no multicast group
     is joined, and the only listener is the hub's on 127.0.0.1:P."""
     baseline = multicast_groups()
@@ -369,8 +369,7 @@ def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: P
     listeners: dict[str, set[str]] = {}
     groups: set[str] = set()
     samples = 0
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline:
+    while samples < 20:  # a count of looks, not a duration: a loaded machine takes longer
         for role, pid in roles.items():
             assert alive(pid), f"{role} died: {proc.stderr}"
             violations += socket_violations(pid)
@@ -383,7 +382,6 @@ def test_serving_daemon_binds_loopback_only(tracker: ProcessTracker, tmp_path: P
         time.sleep(0.1)
     proc.popen.send_signal(signal.SIGINT)
     assert proc.wait(40.0) == 130, proc.stderr
-    assert samples >= 10
     assert not violations, violations[:5]
     for role, k in kinds.items():
         assert k.get("tcp", 0) + k.get("tcp6", 0) > 0, (role, k)
@@ -429,3 +427,90 @@ def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
     assert result.code != 0
     assert "Traceback" not in result.stderr, result.stderr
     assert len(result.stderr_lines) == 1, result.stderr
+
+
+# --------------------------------------------------------------- the daemon's own bus secret
+
+
+def _stranger_configs(locator: str) -> dict[str, Any]:
+    """Sessions a stranger's process on the machine could try: the plain loopback client and
+    peer configs of ``epuck_hil.bus`` without the daemon's credentials, and a guessed password."""
+    from epuck_hil.bus import BUS_USER, loopback_config
+
+    guessed = loopback_config(connect=[locator], mode="client")
+    guessed.insert_json5("transport/auth/usrpwd",
+                         json.dumps({"user": BUS_USER, "password": "guess"}))
+    return {"client, no credentials": loopback_config(connect=[locator], mode="client"),
+            "peer, no credentials": loopback_config(connect=[locator]),
+            "client, guessed password": guessed}
+
+
+@pytest.mark.timeout(150)
+def test_a_stranger_without_the_credentials_cannot_drive_or_forge(
+        tracker: ProcessTracker, pty_sim: Any, tmp_path: Path) -> None:
+    """A serving daemon on the pty simulator writes its credentials file (0600, in a 0700
+    folder) and prints its path; a process without it cannot open a session on the hub (so it
+    can neither declare ``alive/learner`` and publish ``cmd/wheels`` — the robot never moves,
+    by the simulator's own events — nor forge an ``exec/result`` for a running ``teach``, which
+    ends with the real result); a client of the same user with the file joins."""
+    from epuck_hil.bus import BusError, Credentials, Endpoint
+    from epuck_hil.messages import ExecResult
+
+    sim = pty_sim()
+    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
+    proc = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--port",
+                                        sim.path, "--log-dir", str(tmp_path / "logs")))
+    proc.start_readers()
+    assert wait_until(lambda: "serving jobs" in proc.stderr or proc.popen.poll() is not None,
+                      40.0), proc.stderr
+    tracker.track_children(proc.pid)
+    creds = Credentials.find(locator)
+    assert creds is not None and f"bus credentials in {creds.path}" in proc.stderr
+    assert creds.path.stat().st_mode & 0o777 == 0o600
+    assert creds.path.parent.stat().st_mode & 0o777 == 0o700
+    refused = {}
+    for name, config in _stranger_configs(locator).items():
+        try:
+            stranger = Bus.open(config, "epuck", source="stranger")
+        except BusError as err:
+            refused[name] = str(err)
+            continue
+        # a peer session opens even when its connection is refused: it must reach nobody
+        with stranger:
+            stranger.declare_liveliness("learner")
+            for i in range(50):
+                stranger.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=i,
+                                                            left=800.0, right=800.0))
+                time.sleep(0.02)
+    assert {"client, no credentials", "client, guessed password"} <= set(refused), refused
+    assert all("refused this session" in text for text in refused.values()), refused
+    time.sleep(0.5)
+    teach_started = time.monotonic()
+    teach = tracker.start(epuck_hil_argv("teach", "--connect", locator, "--generations", "3",
+                                         "--population", "20"))
+    teach.start_readers()
+    assert wait_until(lambda: "submitted job" in teach.stderr or teach.popen.poll() is not None,
+                      30.0), teach.stderr
+    job = teach.stderr.split("submitted job ")[1].split()[0]
+    forged = ExecResult(job=job, executed_path=[], fitness=1.0, final_error_m=0.0,
+                        duration_s=0.1, outcome="reached")
+    for config in _stranger_configs(locator).values():
+        with contextlib.suppress(BusError), Bus.open(config, "epuck") as stranger:
+            stranger.publish("exec/result", forged)
+    assert teach.wait(120.0) == 0, teach.stderr
+    assert "executed fitness 1.000, final error 0.0 mm" not in teach.stdout, teach.stdout
+    with Bus.open(Endpoint(locator).client_config(), "epuck", source="friend"):
+        pass  # the same user's client, with the file, joins
+    proc.popen.send_signal(signal.SIGINT)
+    assert proc.wait(40.0) == 130, proc.stderr
+    assert not creds.path.exists(), "the credentials file outlived the daemon"
+    sim.stop()
+    from tests.helpers.daemon import read_events
+
+    events = read_events(sim.events)
+    moved_before_teach = [e for e in events if e.get("kind") == "speeds"
+                          and any(e["detail"]["actual"]) and e["t"] < teach_started]
+    assert not moved_before_teach, moved_before_teach[:3]
+    assert any(e.get("kind") == "speeds" and any(e["detail"]["actual"]) for e in events), \
+        "teach's job never drove: the check above proves nothing"
+    print(f"\n[faults daemon auth] refused: {sorted(refused)}")
