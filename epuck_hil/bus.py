@@ -22,7 +22,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -441,6 +441,69 @@ class Endpoint:
 
 
 # ---------------------------------------------------------------------------------------- Bus
+
+class Entity(Protocol):
+    """A subscription, liveliness token or queryable: something to undeclare."""
+
+    def undeclare(self) -> None:
+        """Stop it."""
+
+
+class BusInterface(Protocol):
+    """What the daemon's nodes, recorder and supervisor use of a bus (one robot's keys)."""
+
+    robot: str
+    source: str
+    published: Counter[str]
+    malformed: int
+
+    @property
+    def closed(self) -> bool:
+        """True once closed."""
+
+    def key(self, suffix: str) -> str:
+        """The full key of a suffix."""
+
+    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
+        """Encode and publish a message; return the bytes."""
+
+    def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
+        """Publish bytes as they are."""
+
+    def publish_fault(self, kind: str, detail: str) -> None:
+        """Publish a fault from this bus's source; never raises."""
+
+    def subscribe(self, suffix_or_glob: str, handler: Callable[[str, bytes], None], *,
+                  replayed: bool = False, max_bytes: int = ...) -> Any:
+        """Raw subscription: ``handler(full_key, payload)``."""
+
+    def subscribe_typed(self, suffix: str, handler: Callable[[Any], None], *,
+                        replayed: bool = False,
+                        on_malformed: Callable[[bytes, MessageError], None] | None = None
+                        ) -> Any:
+        """Decoded subscription; malformed payloads are counted and faulted."""
+
+    def declare_liveliness(self, name: str) -> Any:
+        """Declare ``alive/<name>``."""
+
+    def watch_liveliness(self, name: str, on_change: Callable[[bool], None]) -> Any:
+        """Follow ``alive/<name>`` (present tokens reported at once)."""
+
+    def watch_liveliness_all(self, on_change: Callable[[str, bool], None]) -> Any:
+        """Follow every ``alive/*`` token of the robot."""
+
+    def drain(self, timeout: float = 5.0, name: str = "recorder") -> bool:
+        """Wait until the recorder has what this bus published."""
+
+    def serve_drain(self, name: str = "recorder",
+                    wait_for: Callable[[dict[str, int], float], bool] | None = None,
+                    timeout: float = 5.0) -> Any:
+        """Answer :meth:`drain` calls."""
+
+    def close(self) -> None:
+        """Undeclare everything; idempotent."""
+
+
 
 RawHandler = Callable[[str, bytes], None]
 """A raw subscriber: ``handler(key, payload_bytes)``."""

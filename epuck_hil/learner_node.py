@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from epuck_hil.bus import Bus
+from epuck_hil.bus import BusInterface
 from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, floor_frame
 from epuck_hil.jobs import Job, check_job, job_id_of, learner_parameters_for
 from epuck_hil.messages import (
@@ -113,7 +113,7 @@ CANCELS_KEPT = 256
 class LearnerNode:
     """Runs jobs from ``job/request``; :meth:`run` returns the node's exit code."""
 
-    def __init__(self, config: LearnerNodeConfig, bus: Bus,
+    def __init__(self, config: LearnerNodeConfig, bus: BusInterface,
                  stop_event: threading.Event | None = None) -> None:
         self.config = config
         self.bus = bus

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.bus import Bus
+from epuck_hil.bus import BusInterface
 from epuck_hil.messages import Encoders, Heartbeat, LinkStatus, WheelCommand, Wire
 from epuck_hil.nodes import parent_gone
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
@@ -97,7 +97,7 @@ class LinkNode:
     def __init__(
         self,
         config: LinkNodeConfig,
-        bus: Bus,
+        bus: BusInterface,
         *,
         link_factory: Callable[..., EpuckLink] = EpuckLink,
         stop_event: threading.Event | None = None,

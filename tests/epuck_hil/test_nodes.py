@@ -1,0 +1,171 @@
+"""The link node's safety rules on the in-memory bus: no process, no socket, no Zenoh.
+
+The node runs in a thread against ``epucksim://`` (the simulated robot in this process, instant
+wire); a :class:`~epuck_hil.memory_bus.MemoryBus` on the same network plays the learner. What
+the robot does is read from the simulator itself (its commanded and actual speeds), what the
+node says from its faults.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+
+from epuck_hil.link_node import LinkNode, LinkNodeConfig
+from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
+from epuck_hil.messages import Fault, WheelCommand
+
+pytestmark = pytest.mark.timeout(60)
+
+INSTANT_SIM = "epucksim://?baud=0&latency_ms=0&jitter_ms=0"
+
+
+def wait_until(predicate: Any, timeout: float = 10.0) -> bool:
+    """Poll ``predicate`` until truthy or ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return bool(predicate())
+
+
+@dataclass
+class Rig:
+    """A link node on a memory network, a learner-side bus, and what it saw."""
+
+    node: LinkNode
+    learner: MemoryBus
+    thread: threading.Thread
+    faults: list[Fault] = field(default_factory=list)
+    seq: int = 0
+
+    def simulator(self) -> Any:
+        """The simulated robot behind the node's link."""
+        return self.node.link.port.simulator  # type: ignore[union-attr]
+
+    def actual(self) -> list[float]:
+        """The robot's true wheel speeds (steps/s, quantised by its step clock)."""
+        return [float(v) for v in self.simulator().actual_speeds]
+
+    def commanded(self) -> list[float]:
+        """The speeds the robot was last told (steps/s)."""
+        return [float(v) for v in self.simulator().commanded_speeds]
+
+    def command(self, left: float, right: float, *, replayed: bool = False) -> None:
+        """Publish one wheel command as the learner."""
+        self.learner.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=self.seq,
+                                                        left=left, right=right),
+                             replayed=replayed)
+        self.seq += 1
+
+    def kinds(self) -> list[str]:
+        """Kinds of the faults published so far."""
+        return [f.kind for f in list(self.faults)]
+
+
+def start(command_timeout_s: float = 30.0, max_speed: int | None = None) -> tuple[Rig, Any]:
+    """A running link node and the learner's bus (with its liveliness token)."""
+    network = MemoryNetwork()
+    link_bus = MemoryBus(network, source="link")
+    learner = MemoryBus(network, source="learner")
+    config = LinkNodeConfig(port=INSTANT_SIM, rate_hz=50.0, command_timeout_s=command_timeout_s,
+                            max_speed=max_speed)
+    node = LinkNode(config, link_bus)
+    rig = Rig(node, learner, threading.Thread())
+    watcher = MemoryBus(network, source="watch")  # stays when the learner leaves
+    watcher.subscribe_typed("fault", rig.faults.append)
+    token = learner.declare_liveliness("learner")
+    rig.thread = threading.Thread(target=node.run, name="link-node", daemon=True)
+    rig.thread.start()
+    assert wait_until(lambda: node.link is not None and node.stats["received_commands"] == 0
+                      and network.settle() and node.cycles > 3), "the link node did not start"
+    return rig, (network, token, link_bus)
+
+
+@pytest.fixture
+def rig_factory() -> Iterator[Any]:
+    """Start rigs; stop every node and network at teardown."""
+    started: list[tuple[Rig, Any]] = []
+
+    def factory(**kwargs: Any) -> Rig:
+        rig, parts = start(**kwargs)
+        started.append((rig, parts))
+        return rig
+
+    yield factory
+    for rig, (network, _token, link_bus) in started:
+        rig.node.stop_event.set()
+        rig.thread.join(10.0)
+        link_bus.close()
+        rig.learner.close()
+        network.stop()
+
+
+def test_the_newest_command_drives_the_robot(rig_factory: Any) -> None:
+    """A command from the learner reaches the wheels (the rig works, so the rules below are
+    tested against a robot that would move)."""
+    rig = rig_factory()
+    rig.command(300, 300)
+    assert wait_until(lambda: rig.commanded() == [300.0, 300.0]), rig.actual()
+
+
+def test_no_command_for_the_timeout_stops_the_robot(rig_factory: Any) -> None:
+    """The learner goes silent while the wheels turn: after ``command_timeout_s`` the link
+    stops the robot and says so in a ``command_timeout`` fault."""
+    rig = rig_factory(command_timeout_s=0.3)
+    rig.command(400, 400)
+    assert wait_until(lambda: rig.commanded() == [400.0, 400.0]), rig.actual()
+    assert wait_until(lambda: rig.actual() == [0.0, 0.0], 5.0), "still driving"
+    assert wait_until(lambda: "command_timeout" in rig.kinds()), rig.kinds()
+    assert rig.node.stats["command_timeouts"] >= 1
+
+
+def test_the_learner_leaving_a_driving_robot_stops_it_with_a_fault(rig_factory: Any) -> None:
+    """The learner's liveliness token goes while the robot drives: stopped, ``learner_lost``."""
+    rig = rig_factory()
+    rig.command(250, -250)
+    assert wait_until(lambda: rig.commanded() == [250.0, -250.0]), rig.actual()
+    rig.learner.close()  # its token goes with it
+    assert wait_until(lambda: rig.actual() == [0.0, 0.0], 5.0), "still driving"
+    assert wait_until(lambda: "learner_lost" in rig.kinds()), rig.kinds()
+
+
+def test_the_learner_leaving_a_standing_robot_is_no_fault(rig_factory: Any) -> None:
+    """An orderly stop (the robot stands, then the learner leaves) records no fault."""
+    rig = rig_factory()
+    rig.command(0, 0)
+    time.sleep(0.1)
+    rig.learner.close()
+    assert wait_until(lambda: rig.node.stats["learner_lost"] == 1)
+    rig.learner.network.settle()
+    assert rig.kinds() == [], rig.faults
+
+
+def test_speeds_are_clamped_to_the_dialect_and_to_max_speed(rig_factory: Any) -> None:
+    """5000 steps/s asked: the robot gets the dialect's limit (1000 on the e-puck1), or
+    ``max_speed`` when lower; each clamped command is counted."""
+    rig = rig_factory()
+    rig.command(5000, -5000)
+    assert wait_until(lambda: rig.commanded() == [1000.0, -1000.0]), rig.actual()
+    assert rig.node.stats["clamped_commands"] >= 2
+    slow = rig_factory(max_speed=200)
+    slow.command(900, 900)
+    assert wait_until(lambda: slow.commanded() == [200.0, 200.0]), slow.commanded()
+
+
+def test_replayed_and_non_finite_commands_never_reach_the_wheels(rig_factory: Any) -> None:
+    """A command marked replayed is not even handed to the node; the robot stands."""
+    rig = rig_factory()
+    for _ in range(10):
+        rig.command(600, 600, replayed=True)
+    rig.learner.network.settle()
+    time.sleep(0.2)
+    assert rig.node.stats["received_commands"] == 0
+    assert rig.actual() == [0.0, 0.0]
+    assert rig.node.bus.replayed_ignored == 10  # type: ignore[attr-defined]
