@@ -329,10 +329,15 @@ class Credentials:
                                "stop it or give another --listen endpoint")
         creds = cls(locator, BUS_USER, secrets.token_urlsafe(32), credentials_path(locator),
                     os.getpid())
-        _write_private(creds.path, json.dumps({
-            "endpoint": locator, "user": creds.user, "password": creds.password,
-            "pid": creds.pid}).encode())
-        _write_private(creds.dictionary_path, f"{creds.user}:{creds.password}\n".encode())
+        try:
+            _write_private(creds.path, json.dumps({
+                "endpoint": locator, "user": creds.user, "password": creds.password,
+                "pid": creds.pid}).encode())
+            _write_private(creds.dictionary_path, f"{creds.user}:{creds.password}\n".encode())
+        except OSError as err:
+            creds.remove()
+            raise BusError(f"cannot write the bus credentials {creds.path}: "
+                           f"{err.strerror or err}") from err
         return creds
 
     @property

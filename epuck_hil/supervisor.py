@@ -27,7 +27,14 @@ from typing import Any
 
 from epuck_hil import exitcodes
 from epuck_hil._estop import send_emergency_stop
-from epuck_hil.bus import Bus, Credentials, Endpoint, add_loopback_listener, config_from_file
+from epuck_hil.bus import (
+    Bus,
+    BusInterface,
+    Credentials,
+    Endpoint,
+    add_loopback_listener,
+    config_from_file,
+)
 from epuck_hil.jobs import MAX_JOB_POINTS, Job, build_job
 from epuck_hil.messages import (
     ExecResult,
@@ -48,8 +55,13 @@ DEFAULT_SERVE_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where a serving daemon listens unless ``--listen`` says otherwise (``teach`` connects here)."""
 
 HEARTBEAT_LOST_S = 0.75
-"""No ``link/heartbeat`` for this long (it comes every 0.1 s) while the link process runs: the
-node is frozen (stopped, or its interpreter stuck): the supervisor kills it and stops the robot."""
+"""No ``link/heartbeat`` for this long (it comes every 0.1 s) and the link process is stopped
+(``SIGSTOP``, a debugger): it is frozen: the supervisor kills it and stops the robot."""
+
+HEARTBEAT_DEAD_S = 3.0
+"""No heartbeat for this long whatever the process's state says (its interpreter stuck): frozen.
+Longer than :data:`HEARTBEAT_LOST_S`: a running process on a loaded machine (a compile on the
+other core) can miss a second of heartbeats and must not be killed for it."""
 
 PROGRESS_LOST_S = 10.0
 """The heartbeat's cycle counter standing still this long: the link's control loop is wedged
@@ -281,7 +293,8 @@ class Supervisor:
                 self._record_error = text
         self.stop_requested.set()
 
-    def _on_rotate(self, old: Path, new: Path) -> None:
+    def on_rotate(self, old: Path, new: Path) -> None:
+        """The recorder started a new file (serve mode: a job began): follow it, say so."""
         with self._lock:
             self.log_path = new
             self.log_paths.append(new)
@@ -293,6 +306,19 @@ class Supervisor:
     def _on_signal(self, signum: int, frame: Any) -> None:
         self.signal_received = signum
         self.stop_requested.set()
+
+    def attach(self, bus: BusInterface) -> None:
+        """Follow the run on ``bus``: results, progress, link state and heartbeat, faults and
+        liveliness (replayed messages are not the run's own: the bus leaves them out)."""
+        bus.subscribe_typed("exec/result", self._on_exec)
+        bus.subscribe_typed("learner/result", self._on_learned)
+        bus.subscribe_typed("learner/generation", self._on_generation)
+        bus.subscribe_typed("link/status", self._on_status)
+        bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
+        bus.subscribe_typed("cmd/wheels", self._on_wheels)
+        bus.subscribe_typed("exec/pose", self._on_pose)
+        bus.subscribe_typed("fault", self._on_fault)
+        bus.watch_liveliness_all(self._on_liveliness)
 
     # ------------------------------------------------------------------------------ running
 
@@ -359,7 +385,10 @@ class Supervisor:
         if state in ("closed", "lost"):
             return None
         if beat is not None and now - beat > HEARTBEAT_LOST_S:
-            return f"sent no heartbeat for {now - beat:.1f} s (frozen)"
+            stopped = process_stopped(node.pid)
+            if stopped or now - beat > HEARTBEAT_DEAD_S:
+                return (f"sent no heartbeat for {now - beat:.1f} s"
+                        + (" and is stopped" if stopped else "") + " (frozen)")
         if lost_at is not None and now - lost_at > HEARTBEAT_LOST_S:
             return f"lost its liveliness token {now - lost_at:.1f} s ago (frozen)"
         if beat is not None and now - cycles_at > PROGRESS_LOST_S:
@@ -497,30 +526,23 @@ class Supervisor:
         if c.demos:
             job = build_job(c.demos, c.arena, mode=c.mode, seed=c.seed, scale=c.scale,
                             parameters=c.parameters, robot_radius_m=c.robot_radius_m)
-        credentials = None
+        locator = None
         if c.zenoh_config:
             hub_config = config_from_file(c.zenoh_config)
             endpoint = add_loopback_listener(hub_config)
         else:
             locator = c.listen or (Endpoint.tcp().locator if job else DEFAULT_SERVE_ENDPOINT)
             endpoint = locator
-            # the hub takes only sessions that show this secret: its own nodes, and teach or
-            # replay of the same user (they read the file); nobody else on the machine
-            credentials = Credentials.create(locator)
-            hub_config = Endpoint(locator).listen_config(credentials)
+            hub_config = Endpoint(locator).listen_config()
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
-            if credentials is not None and not c.quiet:
-                self.out(f"epuck-hil run: bus credentials in {credentials.path} (0600; teach "
-                         "and replay read them)")
-            return self._run(job, hub_config, endpoint, os.getpid())
+            return self._run(job, hub_config, endpoint, locator, os.getpid())
         finally:
-            if credentials is not None:
-                credentials.remove()
             for s, handler in previous.items():
                 signal.signal(s, handler)
 
-    def _run(self, job: Job | None, hub_config: Any, endpoint: str, pid: int) -> int:
+    def _run(self, job: Job | None, hub_config: Any, endpoint: str, locator: str | None,
+             pid: int) -> int:
         c = self.config
         self.log_path = default_log_path(c.log_dir, c.robot)
         metadata: dict[str, Any] = {"port": c.port, "mode": c.mode, "seed": c.seed,
@@ -531,20 +553,41 @@ class Supervisor:
         split = c.log_split_s if c.log_split_s and c.log_split_s > 0 else None
         try:
             recorder = Recorder(self.log_path, c.robot, metadata, split_jobs=job is None,
-                                max_file_s=split, on_rotate=self._on_rotate,
+                                max_file_s=split, on_rotate=self.on_rotate,
                                 on_error=self._on_record_error,
                                 path_factory=lambda: default_log_path(c.log_dir, c.robot))
         except RecorderError as err:
             self.out(f"epuck-hil run: {err}")
             return exitcodes.JOB_FAILED
+        credentials = None
         try:
+            if locator is not None:
+                # the hub takes only sessions that show this secret: its own nodes, and teach
+                # or replay of the same user (they read the file); nobody else on the machine
+                credentials = Credentials.create(locator)
+                hub_config = Endpoint(locator).listen_config(credentials)
             bus = Bus.open(hub_config, c.robot, source="supervisor",
                            user_config=c.zenoh_config is not None)
         except BaseException:
-            recorder.close()
+            with contextlib.suppress(RecorderError):
+                recorder.close()
+            if credentials is not None:
+                credentials.remove()
             raise
+        if credentials is not None and not c.quiet:
+            self.out(f"epuck-hil run: bus credentials in {credentials.path} (0600; teach and "
+                     "replay read them)")
+        try:
+            return self._serve_with(job, bus, recorder, endpoint, pid)
+        finally:
+            if credentials is not None:
+                credentials.remove()
+
+    def _serve_with(self, job: Job | None, bus: Bus, recorder: Recorder, endpoint: str,
+                    pid: int) -> int:
+        c = self.config
         self._bus = bus
-        self.log_paths = [self.log_path]
+        self.log_paths = [recorder.path]
         self.log_count = 1
         code = exitcodes.JOB_FAILED
         try:
@@ -554,15 +597,7 @@ class Supervisor:
                 if len(first) > MAX_JOB_POINTS:  # the scene needs no more than the bus gets
                     first = resample_arc_length(first, MAX_JOB_POINTS)
                 recorder.set_demonstration(first.tolist(), scale=job.request.scale)
-            bus.subscribe_typed("exec/result", self._on_exec)
-            bus.subscribe_typed("learner/result", self._on_learned)
-            bus.subscribe_typed("learner/generation", self._on_generation)
-            bus.subscribe_typed("link/status", self._on_status)
-            bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
-            bus.subscribe_typed("cmd/wheels", self._on_wheels)
-            bus.subscribe_typed("exec/pose", self._on_pose)
-            bus.subscribe_typed("fault", self._on_fault)
-            bus.watch_liveliness_all(self._on_liveliness)
+            self.attach(bus)
             link_argv, learner_argv = self._node_argv(endpoint, pid)
             self.nodes["link"] = NodeProcess("link", link_argv)
             self.nodes["learner"] = NodeProcess("learner", learner_argv)
@@ -644,6 +679,16 @@ class Supervisor:
         if result is not None:
             self.results("epuck-hil run: " + describe_result(result, driven_m))
         return code
+
+
+def process_stopped(pid: int) -> bool:
+    """True if ``pid`` is stopped (``T``/``t`` in ``/proc/<pid>/stat``: SIGSTOP, a tracer)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    fields = stat.rpartition(")")[2].split()
+    return bool(fields) and fields[0] in ("T", "t")
 
 
 def path_length_m(points: Sequence[Sequence[float]]) -> float:

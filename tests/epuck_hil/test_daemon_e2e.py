@@ -180,8 +180,15 @@ def check_job_log(watched: Watched, *, dialect: str) -> dict[str, Any]:
     assert result["fitness"] >= 0.9, f"executed fitness {result['fitness']:.3f}"
     assert summary["executed_fitness"] == pytest.approx(result["fitness"])
     # the run prints where the log went and both fitness values
-    assert f"log written to {path}" in watched.stderr
-    assert "executed fitness" in watched.stderr and "learned fitness" in watched.stderr
+    # results on stdout, progress on stderr; learned after the last generation line
+    assert f"log written to {path}" in watched.stdout, watched.stdout
+    assert "executed fitness" in watched.stdout and "learned fitness" in watched.stdout
+    assert "log written to" not in watched.stderr and "executed fitness" not in watched.stderr
+    progress = watched.stderr.splitlines()
+    last_generation = max(i for i, line in enumerate(progress) if line.startswith("generation"))
+    learned_at = next(i for i, line in enumerate(progress) if line.startswith("learned: fitness"))
+    assert learned_at > last_generation, progress
+    assert any(line.startswith("driving: ") and "of the path" in line for line in progress)
     return {"log": log, "summary": summary, "result": result}
 
 
@@ -291,7 +298,8 @@ def test_sigkill_of_the_learner_stops_the_robot(tracker: ProcessTracker, pty_sim
     os.kill(roles["learner"], signal.SIGKILL)
     code = proc.wait(30.0)
     assert code == 1, f"exit code {code}; stderr:\n{proc.stderr}"
-    assert "the learner node died (killed by SIGKILL)" in proc.stderr, proc.stderr
+    assert "the learner node was killed by SIGKILL before the job finished" in proc.stderr, \
+        proc.stderr
     assert wait_for(lambda: not alive(roles["link"]), 5.0), "link node outlived the supervisor"
     sim.stop()
     events = read_events(sim.events)

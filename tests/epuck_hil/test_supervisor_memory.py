@@ -1,9 +1,9 @@
 """Serve mode holds a bounded amount per job (issue 6): the supervisor's and the recorder's
 registries stop growing after :data:`~epuck_hil.supervisor.MAX_KEPT` jobs.
 
-No daemon, no Zenoh: the supervisor's bus handlers and a ``split_jobs`` recorder are driven
-directly with the messages of many jobs, then their containers (and, with ``tracemalloc``, the
-Python heap they hold) are checked against the bound. Nothing here is timed.
+No daemon, no Zenoh: a supervisor and a ``split_jobs`` recorder attached to an in-memory bus
+get the messages of many jobs, then their containers and the live objects they hold are checked
+against the bound. Nothing here is timed.
 """
 
 from __future__ import annotations
@@ -11,13 +11,12 @@ from __future__ import annotations
 import dataclasses
 import gc
 import itertools
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path, PurePath
-from typing import Any
 
 import pytest
 
-from epuck_hil import messages as m
+from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
 from epuck_hil.recorder import PATHS_KEPT, Recorder
 from epuck_hil.supervisor import MAX_KEPT, RunConfig, Supervisor
 from tests.epuck_hil.test_messages import SAMPLES
@@ -41,36 +40,38 @@ def _job_messages(job: str) -> list[tuple[str, object]]:
 
 
 class _Serve:
-    """A supervisor's handlers fed from a ``split_jobs`` recorder, as in serve mode."""
+    """A supervisor and a ``split_jobs`` recorder on an in-memory bus, as in serve mode."""
 
     def __init__(self, tmp_path: Path) -> None:
-        self.sup = Supervisor(RunConfig(log_dir=str(tmp_path), quiet=True), out=lambda _: None)
+        self.sup = Supervisor(RunConfig(log_dir=str(tmp_path), quiet=True), out=lambda _: None,
+                              results=lambda _: None)
         self.names = (tmp_path / f"{i:05d}.mcap" for i in itertools.count(1))
         self.first = tmp_path / "00000.mcap"
         self.rec = Recorder(self.first, ROBOT, {"command": "run"}, split_jobs=True,
-                            path_factory=lambda: next(self.names),
-                            on_rotate=self.sup._on_rotate)
+                            path_factory=lambda: next(self.names), on_rotate=self.sup.on_rotate)
         self.sup.log_path, self.sup.log_paths, self.sup.log_count = self.first, [self.first], 1
-        self.handlers: dict[str, Callable[[Any], None]] = {
-            "exec/result": self.sup._on_exec, "learner/result": self.sup._on_learned,
-            "learner/generation": self.sup._on_generation, "link/status": self.sup._on_status,
-            "fault": self.sup._on_fault}
+        self.network = MemoryNetwork()
+        self.hub = MemoryBus(self.network, ROBOT, source="supervisor")
+        self.rec.attach(self.hub)
+        self.sup.attach(self.hub)
+        self.nodes = MemoryBus(self.network, ROBOT, source="nodes")
         self.jobs = 0
 
     def run_jobs(self, count: int) -> None:
-        """Record and handle ``count`` more jobs; each finished file is deleted (disk only)."""
+        """Publish ``count`` more jobs; each finished file is deleted (disk only)."""
         for _ in range(count):
             self.jobs += 1
             for suffix, msg in _job_messages(f"job{self.jobs:05d}"):
-                self.rec.record_message(m.key(ROBOT, suffix), m.encode(msg))
-                handler = self.handlers.get(suffix)
-                if handler is not None:
-                    handler(msg)
+                self.nodes.publish(suffix, msg)  # type: ignore[arg-type]
+            assert self.network.settle()
             for path in self.rec.paths[:-1]:
                 path.unlink(missing_ok=True)
 
     def close(self) -> None:
-        """Close the recorder (finishes the last file)."""
+        """Close the buses and the recorder (finishes the last file)."""
+        self.nodes.close()
+        self.hub.close()
+        self.network.stop()
         self.rec.close()
 
 
