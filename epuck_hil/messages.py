@@ -52,7 +52,8 @@ class MessageError(ValueError):
         self.field = field_path
         self.problem = problem
         where = f"{type_name}.{field_path}" if field_path else type_name
-        super().__init__(f"{where}: {problem}")
+        # one line, whatever a sender put in its field names
+        super().__init__(f"{where}: {problem}".replace("\n", "\\n").replace("\r", "\\r"))
 
 
 def _min0() -> dict[str, Any]:
@@ -536,7 +537,9 @@ class _Spec:
             raise _Fail(path, f"expected object, got {_json_type_name(value)}")
         unknown = [k for k in value if k not in self.names]
         if unknown:
-            raise _Fail(_join(path, str(unknown[0])), "unknown field")
+            name = str(unknown[0])
+            shown = name if name.isidentifier() and len(name) <= 40 else repr(name[:40])
+            raise _Fail(_join(path, shown), "unknown field")
         kwargs = {}
         for name, check, required in self.checkers:
             if name in value:
