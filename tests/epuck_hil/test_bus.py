@@ -333,3 +333,80 @@ def test_echo_node_is_picklable_target() -> None:
     assert B.echo_node.__module__ == "epuck_hil.bus"
     ev = threading.Event()
     assert not ev.is_set()
+
+
+# ------------------------------------------------------------- replay marks, sizes, secrets
+
+
+def test_replayed_messages_reach_only_who_asks_for_them(pair: tuple[B.Bus, B.Bus]) -> None:
+    """A message published with ``replayed=True`` carries the attachment ``b"replayed"``: the
+    default subscriber never sees it (counted in ``replayed_ignored``), a viewer asking for
+    replayed messages does."""
+    a, b = pair
+    plain: list[m.WheelCommand] = []
+    viewer: list[m.WheelCommand] = []
+    b.subscribe_typed("cmd/wheels", plain.append)
+    b.subscribe_typed("cmd/wheels", viewer.append, replayed=True)
+    assert B.wait_for_subscriber(a.publisher("cmd/wheels"))
+    time.sleep(0.1)
+    a.publish("cmd/wheels", _cmd(1), replayed=True)
+    a.publish("cmd/wheels", _cmd(2))
+    assert _wait(lambda: len(viewer) == 2 and len(plain) == 1)
+    assert [c.seq for c in plain] == [2]
+    assert b.replayed_ignored == 1
+
+
+def test_an_oversized_payload_is_dropped_unread_with_a_fault(pair: tuple[B.Bus, B.Bus]) -> None:
+    """Over ``MAX_MESSAGE_BYTES`` a subscriber never decodes it: counted, faulted."""
+    a, b = pair
+    got: list[bytes] = []
+    faults: list[m.Fault] = []
+    b.subscribe("job/request", lambda _k, d: got.append(d))
+    a.subscribe_typed("fault", faults.append)
+    assert B.wait_for_subscriber(a.publisher("job/request"))
+    time.sleep(0.1)
+    a.publish_raw("job/request", b" " * (B.MAX_MESSAGE_BYTES + 1))
+    a.publish_raw("job/request", b"{}")
+    assert _wait(lambda: got == [b"{}"] and b.oversized == 1)
+    assert _wait(lambda: any(f.kind == "oversized_message" for f in faults))
+
+
+def test_nobody_listening_is_bus_unreachable_in_one_line() -> None:
+    """A client of an endpoint where nothing listens: :class:`BusUnreachableError`, one line
+    naming the endpoint and what to start."""
+    locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
+    with pytest.raises(B.BusUnreachableError) as caught:
+        B.Bus.open(B.Endpoint(locator).client_config(), "r1")
+    text = str(caught.value)
+    assert "\n" not in text and locator in text and "epuck-hil run --serve" in text
+
+
+def test_credentials_admit_their_clients_and_no_one_else(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """A hub with fresh credentials: a client config of its endpoint finds the 0600 file and
+    joins; without it (another folder) the session is refused, saying why; a file left by a dead
+    daemon is ignored; ``remove`` deletes both files."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    endpoint = B.Endpoint.tcp()
+    creds = B.Credentials.create(endpoint.locator)
+    assert creds.path.parent == tmp_path / "epuck-hil"
+    assert creds.path.stat().st_mode & 0o777 == 0o600
+    assert creds.dictionary_path.stat().st_mode & 0o777 == 0o600
+    assert creds.path.parent.stat().st_mode & 0o777 == 0o700
+    with B.Bus.open(endpoint.listen_config(creds), "r1", source="hub"):
+        with B.Bus.open(endpoint.client_config(), "r1", source="friend"):
+            pass
+        other = tmp_path / "other"
+        other.mkdir(mode=0o700)
+        monkeypatch.setenv("XDG_RUNTIME_DIR", str(other))
+        with pytest.raises(B.BusError, match="refused this session"):
+            B.Bus.open(endpoint.client_config(), "r1", source="stranger")
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    doc = json.loads(creds.path.read_text())
+    dead = SPAWN.Process(target=time.sleep, args=(0,))
+    dead.start()
+    dead.join()
+    creds.path.write_text(json.dumps({**doc, "pid": dead.pid}))
+    assert B.Credentials.find(endpoint.locator) is None
+    creds.remove()
+    assert not creds.path.exists() and not creds.dictionary_path.exists()
