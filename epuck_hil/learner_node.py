@@ -7,6 +7,12 @@ executed: each ``link/encoders`` reading updates the odometry (unwrapped step co
 dialect's constants), the path follower answers with a ``cmd/wheels`` command, and the pose goes
 out on ``exec/pose``. At the goal the robot is stopped and ``exec/result`` carries the executed path
 (odometry) scored against the demonstration by the learner's own fitness.
+
+Jobs run one at a time; a request during a running job is queued (up to ``MAX_QUEUED_JOBS``).
+Every request is checked by :func:`epuck_hil.jobs.check_job` first, and every job ends with an
+``exec/result``: ``reached``, or ``failed``/``lost``/``aborted``/``cancelled`` with a ``detail``
+and null figures. ``job/cancel`` cancels a queued job at once and a running one at its next step
+(the robot stopped). Replayed requests never reach it.
 """
 
 from __future__ import annotations

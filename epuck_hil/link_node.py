@@ -3,7 +3,11 @@
 It is the only process that talks to the robot, and it carries the safety rules of the design (the
 e-puck has no watchdog and keeps driving when the host goes silent): it sends ``S`` on start and
 after every (re)connect, on shutdown, on any unhandled error, when no wheel command arrived for
-``command_timeout_s`` while the wheels turn, and when the learner's liveliness token disappears.
+``command_timeout_s`` while the wheels turn, and when the learner's liveliness token disappears
+(a fault only when it leaves the robot driving: a learner leaving a standing robot is an orderly
+stop). Replayed ``cmd/wheels`` never reach it (the bus leaves them out). ``link/heartbeat`` goes
+out every 0.1 s with a counter of control cycles, so the supervisor can tell a frozen or wedged
+node and stop the robot from outside.
 """
 
 from __future__ import annotations

@@ -1,9 +1,15 @@
 """The supervisor of ``epuck-hil run``: bus hub, recorder, the two node processes, signals.
 
-It opens the one loopback hub session, records ``epuck/<robot>/**`` to one MCAP file, starts the
-link node and the learner node as their own processes (``subprocess``, never fork), submits the job
-(job mode) or serves jobs until stopped (serve mode), forwards SIGINT/SIGTERM (the link node stops
-the robot), finishes the log and returns the job's exit code.
+It opens the one loopback hub session (authenticated: a fresh secret in a 0600 credentials file
+that its nodes, ``teach`` and ``replay`` read), records ``epuck/<robot>/**`` to one MCAP file,
+starts the link node and the learner node as their own processes (``subprocess``, never fork),
+submits the job (job mode) or serves jobs until stopped (serve mode), forwards SIGINT/SIGTERM (the
+link node stops the robot), finishes the log and returns the job's exit code.
+
+One stop path: a link node that dies, freezes (no heartbeat) or wedges (its cycle counter stands
+still) is killed and the supervisor sends the padded ``S`` on the port itself; a log that cannot
+be written stops the run like a signal. Results go to ``results`` (stdout), progress and
+diagnostics to ``out`` (stderr).
 """
 
 from __future__ import annotations
