@@ -71,6 +71,8 @@ class LinkNodeConfig:
     link_retries: int = 3
     parent_pid: int | None = None
     """Exit (stopping the robot) when this process is gone: the supervisor died."""
+    heartbeat_fd: int | None = None
+    """A pipe to the local watchdog (``epuck-hil link``): one byte per heartbeat."""
     adaptive_timeout: bool = True
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
@@ -407,6 +409,9 @@ class LinkNode:
     def _heartbeat_loop(self, done: threading.Event) -> None:
         """Publish ``link/heartbeat`` every :data:`HEARTBEAT_PERIOD_S` until ``done``."""
         while not done.wait(HEARTBEAT_PERIOD_S):
+            if self.config.heartbeat_fd is not None:
+                with contextlib.suppress(OSError):  # the watchdog is gone: nobody to tell
+                    os.write(self.config.heartbeat_fd, b".")
             try:
                 self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
                                                              cycles=self.cycles,

@@ -1,11 +1,22 @@
-"""What the daemon's nodes share: knowing when the supervisor that started them is gone."""
+"""What the daemon's nodes and their watchers share: is the parent gone, is a process stopped."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 
 def parent_gone(parent_pid: int | None) -> bool:
     """True once the process ``parent_pid`` that started this node is gone (we were re-parented);
     always False without one (a node started by hand)."""
     return parent_pid is not None and os.getppid() != parent_pid
+
+
+def process_stopped(pid: int) -> bool:
+    """True if ``pid`` is stopped (``T``/``t`` in ``/proc/<pid>/stat``: SIGSTOP, a tracer)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    fields = stat.rpartition(")")[2].split()
+    return bool(fields) and fields[0] in ("T", "t")

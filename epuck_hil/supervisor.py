@@ -52,6 +52,7 @@ from epuck_hil.messages import (
     Pose,
     WheelCommand,
 )
+from epuck_hil.nodes import process_stopped
 from epuck_hil.recorder import Recorder, RecorderError, default_log_path
 from learner.demos import resample_arc_length
 
@@ -685,16 +686,6 @@ class Supervisor:
         if result is not None:
             self.results("epuck-hil run: " + describe_result(result, driven_m))
         return code
-
-
-def process_stopped(pid: int) -> bool:
-    """True if ``pid`` is stopped (``T``/``t`` in ``/proc/<pid>/stat``: SIGSTOP, a tracer)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    fields = stat.rpartition(")")[2].split()
-    return bool(fields) and fields[0] in ("T", "t")
 
 
 def path_length_m(points: Sequence[Sequence[float]]) -> float:

@@ -18,7 +18,27 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     _common.add_robot(parser)
     _common.add_bus(parser, default_connect="tcp/127.0.0.1:7447")
     _common.add_node_common(parser)
+    parser.add_argument("--no-watchdog", action="store_true",
+                        help="run the node without its local watchdog (the watchdog sends S "
+                             "when the node dies or freezes, then restarts it)")
+    parser.add_argument("--heartbeat-fd", type=int, default=None, help=argparse.SUPPRESS)
     parser.set_defaults(func=run)
+
+
+def _node_argv(args: argparse.Namespace) -> list[str]:
+    """The ``link`` arguments of the watched node (what the user gave, without the watchdog)."""
+    argv = ["link", "--port", args.port, "--rate", str(args.rate), "--command-timeout",
+            str(args.command_timeout), "--reconnect-budget", str(args.reconnect_budget),
+            "--robot", args.robot]
+    if args.max_speed is not None:
+        argv += ["--max-speed", str(args.max_speed)]
+    if args.zenoh_config:
+        argv += ["--zenoh-config", args.zenoh_config]
+    elif args.connect:
+        argv += ["--connect", args.connect]
+    if args.report:
+        argv.append("--report")
+    return argv
 
 
 def run(args: argparse.Namespace) -> int:
@@ -27,11 +47,16 @@ def run(args: argparse.Namespace) -> int:
     from epuck_hil.link_node import LinkNode, LinkNodeConfig
     from firmware_protocol.errors import PortError
 
+    if args.parent_pid is None and args.heartbeat_fd is None and not args.no_watchdog:
+        # started by hand (not by a supervisor): a watchdog process keeps an eye on the node
+        from epuck_hil.watchdog import Watchdog
+
+        return Watchdog(_node_argv(args), args.port).run()
     stop = _common.stop_on_signals()
     config = LinkNodeConfig(
         port=args.port, rate_hz=args.rate, command_timeout_s=args.command_timeout,
         max_speed=args.max_speed, reconnect_budget_s=args.reconnect_budget,
-        parent_pid=args.parent_pid)
+        parent_pid=args.parent_pid, heartbeat_fd=args.heartbeat_fd)
     bus = _common.open_node_bus(args, "link")
     node = LinkNode(config, bus, stop_event=stop)
     try:

@@ -34,6 +34,7 @@ from tests.helpers.daemon import (
     Proc,
     ProcessTracker,
     alive,
+    children_of,
     epuck_hil_argv,
     floor_error,
     moving_since,
@@ -540,3 +541,55 @@ def test_disk_full_at_start_is_one_line_and_leaves_no_file(tracker: ProcessTrack
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert "cannot write the log" in proc.stderr and str(log_dir) in proc.stderr
     assert list(log_dir.glob("*.mcap")) == []
+
+
+# ----------------------------------------------------------------- the link's own watchdog
+
+
+def test_link_watchdog_stops_a_frozen_node_and_restarts_it(tracker: ProcessTracker,
+                                                           pty_sim: Any) -> None:
+    """``epuck-hil link`` on its own (no supervisor): its watchdog, which holds no bus, sees the
+    node freeze (SIGSTOP) while a stray learner drives the robot, kills it, sends ``S`` on the
+    port (the robot's speeds 0, from the simulator's events), restarts it, and SIGINT ends all
+    with 130."""
+    from epuck_hil.bus import Credentials
+
+    sim = pty_sim()
+    hub_endpoint = Endpoint.tcp()
+    hub = Bus.open(hub_endpoint.listen_config(), ROBOT, source="hub")
+    try:
+        link = tracker.start(epuck_hil_argv("link", "--port", sim.path, "--connect",
+                                            hub_endpoint.locator, "--command-timeout", "30"))
+        link.start_readers()
+        assert Credentials.find(hub_endpoint.locator) is None
+        learner = Bus.open(hub_endpoint.client_config(), ROBOT, source="learner")
+        learner.declare_liveliness("learner")
+        linked = threading.Event()
+        learner.watch_liveliness("link", lambda up: up and linked.set())
+        assert linked.wait(30.0), link.stderr
+        node = wait_for(lambda: [c for c in children_of(link.pid)], 10.0)[0]
+        tracker.track(node)
+        learner.publish("cmd/wheels", messages.WheelCommand(t_ns=time.time_ns(), seq=0,
+                                                            left=300.0, right=300.0))
+        assert wait_for(lambda: moving_since(read_events(sim.events)), 10.0)
+        time.sleep(1.0)  # driving, heartbeats flowing
+        frozen_t = time.monotonic()
+        os.kill(node, signal.SIGSTOP)
+        assert wait_for(lambda: "emergency stop sent on" in link.stderr, 10.0), link.stderr
+        stop_t = stopped_at(read_events(sim.events), frozen_t)
+        assert stop_t is not None and stop_t - frozen_t <= 1.0 + STOP_LATENCY_S, stop_t
+        assert "(frozen): killed it" in link.stderr
+        detected_s = float(link.stderr.split("heartbeat for ")[1].split(" s")[0])
+        assert detected_s <= 1.0, link.stderr
+        assert wait_for(lambda: "restarting the link node" in link.stderr, 5.0), link.stderr
+        assert wait_for(lambda: [c for c in children_of(link.pid) if c != node], 20.0)
+        tracker.track_children(link.pid)
+        learner.close()
+        link.popen.send_signal(signal.SIGINT)
+        assert link.wait(30.0) == 130, link.stderr
+        assert "Traceback" not in link.stderr, link.stderr
+    finally:
+        hub.close()
+    sim.stop()
+    assert speeds_at_end(read_events(sim.events)) == [0, 0]
+    report("watchdog-sigstop", stop_latency_s=stop_t - frozen_t, detected_s=detected_s)
