@@ -88,11 +88,12 @@ def fuzz_daemon(count: int) -> dict[str, object]:
                     pub.put(data)
                 time.sleep(2.0)
                 refused = len(results)
-                bus.publish("job/request", messages.from_dict(messages.JobRequest, VALID_JOB))
+                final = {**VALID_JOB, "job": "fuzz-final"}
+                bus.publish("job/request", messages.from_dict(messages.JobRequest, final))
                 ran = time.monotonic() + 90
-                while time.monotonic() < ran and not any(r.job == "fuzz" for r in results):
+                while time.monotonic() < ran and not any(r.job == "fuzz-final" for r in results):
                     time.sleep(0.2)
-                valid = [r.outcome for r in results if r.job == "fuzz"]
+                valid = [r.outcome for r in results if r.job == "fuzz-final"]
             alive = daemon.poll() is None
         finally:
             daemon.send_signal(signal.SIGINT)
@@ -101,6 +102,8 @@ def fuzz_daemon(count: int) -> dict[str, object]:
             except subprocess.TimeoutExpired:
                 daemon.kill()
                 _, stderr = daemon.communicate()
+    if "Traceback" in stderr:
+        print(stderr[stderr.index("Traceback"):][:3000], file=sys.stderr)
     return {"published": len(payloads), "failed_results": refused, "still_serving": alive,
             "valid_job_after": valid, "exit_code": daemon.returncode,
             "traceback": "Traceback" in stderr}

@@ -1,4 +1,4 @@
-"""Serve mode holds a bounded amount per job (issue 6): the supervisor's and the recorder's
+"""Serve mode holds a bounded amount per job: the supervisor's and the recorder's
 registries stop growing after :data:`~epuck_hil.supervisor.MAX_KEPT` jobs.
 
 No daemon, no Zenoh: a supervisor and a ``split_jobs`` recorder attached to an in-memory bus
@@ -117,8 +117,7 @@ def _census() -> tuple[int, int]:
 def test_live_objects_are_flat_once_the_caches_are_full(serve: _Serve) -> None:
     """Past MAX_KEPT jobs, 200 more jobs leave no more live Python objects behind.
 
-    Before the fix every job kept its log file's ``Path`` (and the path's parts list) for good, in
-    ``Recorder.paths`` and ``Supervisor.log_paths``: +2 objects and ~0.4 KiB per job, unbounded.
+    (``Recorder.paths`` and ``Supervisor.log_paths`` keep the newest file names only.)
     """
     serve.run_jobs(MAX_KEPT + 10)  # every bounded cache full
     objects, paths = _census()

@@ -1,1 +1,1 @@
-"""Fault-injection, bad-input and security tests of the daemon (issue 6)."""
+"""Fault-injection, bad-input and security tests of the daemon."""

@@ -1,5 +1,5 @@
 """Runtime faults of ``epuck-hil run``: a lossy, slow, dropping or resetting robot link, killed
-and signalled processes, and a flood of wheel commands from a stray publisher (issue 6, Faults).
+and signalled processes, and a flood of wheel commands from a stray publisher.
 
 Every case starts the real daemon (``python -m epuck_hil run``) on loopback against a simulated
 robot (``epucksim://`` with fault options, or ``epuck-hil sim`` on a pty when the test needs the
