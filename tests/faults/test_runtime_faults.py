@@ -158,17 +158,8 @@ def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
     """5 % of replies dropped, 1 % of bytes corrupted for the whole job: it completes and the
     executed fitness is within 0.02 of a clean run with the same seed.
 
-    Much closer since the link's adaptive reply deadline (a lost reply costs about two round
-    trips, not the 0.25 s timeout) and since a retried drive-and-read no longer judges its
-    counters by the previous speeds (true readings were rejected until the request failed and
-    the daemon reconnected: the 0.02-0.09 gaps). Under load it still missed (0.021 and more in
-    CI; 3 of 8 runs beyond 0.02 with a CPU burner): each fault stalled the readings ~0.2 s (a
-    resync's two drains, an ASCII retry, ASCII D then Q on the next cycle), the follower adapts
-    its speed to the idle reading period those stalls inflate, and a run of 4 bad ASCII Q
-    replies failed the request (a 2.7 s reconnect). Since the link retries at once (binary
-    behind a marker, ASCII behind a bare CR) with a budget for garbled replies of its own:
-    ~0.1 s per fault; gaps 0.0006-0.0074 in 8 of 8 runs with a CPU burner, the first six
-    while the whole firmware_protocol + faults suite ran at -n 2 (load up to 3.9, 2 cores)."""
+    A lost reply is retried at once after the link's adaptive deadline (binary behind a
+    marker, ASCII behind a bare CR), so each fault stalls the readings ~0.1 s."""
     code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?drop=0.05&corrupt=0.01")
     assert code == 0, stderr
     result = result_of(log)
