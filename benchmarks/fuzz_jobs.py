@@ -61,10 +61,13 @@ def fuzz_daemon(count: int) -> dict[str, object]:
     collect()
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     with TemporaryDirectory() as tmp:
+        # the daemon's output into a file: a pipe nobody reads fills and blocks its writers
+        err_path = Path(tmp) / "stderr.txt"
+        err_file = open(err_path, "w")  # noqa: SIM115 - closed below
         daemon = subprocess.Popen(
             [sys.executable, "-m", "epuck_hil", "run", "--serve", "--listen", locator,
              "--log-dir", tmp, "--port", "epucksim://?baud=0&latency_ms=0&jitter_ms=0",
-             "--quiet"], stderr=subprocess.PIPE, text=True)
+             "--quiet"], stdout=subprocess.DEVNULL, stderr=err_file)
         try:
             results: list[messages.ExecResult] = []
             up = threading.Event()
@@ -79,7 +82,7 @@ def fuzz_daemon(count: int) -> dict[str, object]:
                     time.sleep(0.5)
             with bus:
                 bus.subscribe_typed("exec/result", results.append)
-                bus.watch_liveliness("learner", lambda alive: alive and up.set())
+                bus.watch_liveliness("learner", lambda alive: up.set() if alive else None)
                 if not up.wait(60):
                     raise RuntimeError("the daemon's learner never came up")
                 pub = bus.publisher("job/request")
@@ -90,23 +93,40 @@ def fuzz_daemon(count: int) -> dict[str, object]:
                 refused = len(results)
                 final = {**VALID_JOB, "job": "fuzz-final"}
                 bus.publish("job/request", messages.from_dict(messages.JobRequest, final))
-                ran = time.monotonic() + 90
-                while time.monotonic() < ran and not any(r.job == "fuzz-final" for r in results):
+                asked = time.monotonic()
+                while (time.monotonic() < asked + 300
+                       and not any(r.job == "fuzz-final" for r in results)):
                     time.sleep(0.2)
                 valid = [r.outcome for r in results if r.job == "fuzz-final"]
+                valid_after_s = round(time.monotonic() - asked, 1)
+                answered = len(results)
             alive = daemon.poll() is None
+            nodes = len(_children(daemon.pid)) if alive else 0
         finally:
             daemon.send_signal(signal.SIGINT)
             try:
-                _, stderr = daemon.communicate(timeout=60)
+                daemon.wait(timeout=60)
             except subprocess.TimeoutExpired:
                 daemon.kill()
-                _, stderr = daemon.communicate()
+                daemon.wait()
+            err_file.close()
+            stderr = err_path.read_text(errors="replace")
     if "Traceback" in stderr:
         print(stderr[stderr.index("Traceback"):][:3000], file=sys.stderr)
     return {"published": len(payloads), "failed_results": refused, "still_serving": alive,
-            "valid_job_after": valid, "exit_code": daemon.returncode,
+            "valid_job_after": valid, "valid_job_s": valid_after_s, "results": answered,
+            "nodes_alive": nodes,
+            "exit_code": daemon.returncode,
             "traceback": "Traceback" in stderr}
+
+
+def _children(pid: int) -> list[int]:
+    """Child pids of ``pid`` (the daemon's two nodes while it serves)."""
+    found: list[int] = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        text = (task / "children").read_text()
+        found += [int(p) for p in text.split()]
+    return found
 
 
 def main() -> int:
@@ -125,6 +145,7 @@ def main() -> int:
     report = fuzz_daemon(args.daemon)
     print("daemon: " + json.dumps(report))
     ok = (report["still_serving"] and report["valid_job_after"] == ["reached"]
+          and report["nodes_alive"] == 2
           and not report["traceback"] and report["exit_code"] == 130)
     return 0 if ok else 1
 

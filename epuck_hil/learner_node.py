@@ -23,7 +23,7 @@ import queue
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -126,7 +126,7 @@ class LearnerNode:
         self.stop_event = stop_event or threading.Event()
         self.jobs: queue.Queue[JobRequest] = queue.Queue()
         self._jobs_lock = threading.Lock()
-        self._queued: set[str] = set()
+        self._queued: Counter[str] = Counter()  # job id -> requests of it waiting
         self._cancelled: deque[str] = deque(maxlen=CANCELS_KEPT)
         self._current: str | None = None
         self._status: LinkStatus | None = None
@@ -145,9 +145,9 @@ class LearnerNode:
 
     def _on_job(self, job: JobRequest) -> None:
         with self._jobs_lock:
-            busy = len(self._queued) >= MAX_QUEUED_JOBS
+            busy = self._queued.total() >= MAX_QUEUED_JOBS
             if not busy:
-                self._queued.add(job.job)
+                self._queued[job.job] += 1
         if busy:
             self.bus.publish("exec/result", ExecResult(
                 job=job.job, executed_path=[], fitness=None, final_error_m=None, duration_s=0.0,
@@ -170,8 +170,8 @@ class LearnerNode:
             if cancel.job in self._cancelled:
                 return
             self._cancelled.append(cancel.job)
-            queued = cancel.job in self._queued and cancel.job != self._current
-            self._queued.discard(cancel.job)
+            queued = self._queued[cancel.job] > 0 and cancel.job != self._current
+            self._queued.pop(cancel.job, None)
         if queued:
             self.bus.publish("exec/result", ExecResult(
                 job=cancel.job, executed_path=[], fitness=None, final_error_m=None,
@@ -230,9 +230,12 @@ class LearnerNode:
             except queue.Empty:
                 continue
             with self._jobs_lock:
-                if job.job not in self._queued:  # cancelled while queued: already answered
+                if self._queued[job.job] <= 0:  # cancelled while queued: already answered
+                    self._queued.pop(job.job, None)
                     continue
-                self._queued.discard(job.job)
+                self._queued[job.job] -= 1
+                if self._queued[job.job] <= 0:
+                    del self._queued[job.job]
                 self._current = job.job
             try:
                 outcome = self.run_job(job)
