@@ -87,6 +87,8 @@ class LearnerNodeConfig:
     """Control period (one D and one Q) the follower's default gains are tuned for."""
     min_speed_fraction: float = 0.35
     """On a slow link the top speed is scaled by ``nominal_period_s / period``, not below this."""
+    quiet: bool = False
+    """No progress notice on stderr (the kernel compile)."""
 
 
 ADAPT_MIN_INTERVALS = 4
@@ -220,7 +222,8 @@ class LearnerNode:
         self.bus.declare_liveliness("learner")
         # Compile (first run after an install, ~15 s) or load the learner's kernels while no
         # job is running; a job that comes first waits for it inside numba.
-        threading.Thread(target=_warm_kernels, name="warm-kernels", daemon=True).start()
+        threading.Thread(target=_warm_kernels, args=(self.config.quiet,), name="warm-kernels",
+                         daemon=True).start()
         code = 0
         while not self.stop_event.is_set():
             if self.parent_gone():
@@ -514,8 +517,9 @@ class LearnerNode:
                 "adapted": dict(self.adapted)}
 
 
-def _warm_kernels() -> None:
-    """Compile or load the learner's numba kernels (:mod:`learner.compiled`), logging the time."""
+def _warm_kernels(quiet: bool = False) -> None:
+    """Compile or load the learner's numba kernels (:mod:`learner.compiled`), logging the time
+    (and saying so on stderr when it takes long, unless ``quiet``)."""
     jit = accel.kernels()
     if jit is None:
         log.info("learner kernels: numba not available, the numpy code runs")
@@ -530,7 +534,8 @@ def _warm_kernels() -> None:
         ),
     )
     notice.daemon = True
-    notice.start()
+    if not quiet:
+        notice.start()
     try:
         log.info("learner kernels ready in %.1f s", jit.warm())
     finally:

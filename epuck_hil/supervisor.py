@@ -343,6 +343,8 @@ class Supervisor:
         learner = ["learner", *common]
         if c.demos:
             learner.append("--once")
+        if c.quiet:
+            learner.append("--quiet")
         return link, learner
 
     def _wait_alive(self, names: Sequence[str], timeout: float) -> int | None:

@@ -16,6 +16,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     _common.add_robot(parser)
     _common.add_bus(parser, default_connect="tcp/127.0.0.1:7447")
     parser.add_argument("--once", action="store_true", help="exit after the first job")
+    parser.add_argument("--quiet", action="store_true", help="no progress notices on stderr")
     parser.add_argument("--max-speed", type=float, default=600.0, metavar="STEPS",
                         help="top wheel speed of the path follower in steps/s (default 600)")
     _common.add_node_common(parser)
@@ -28,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
     stop = _common.stop_on_signals()
     config = LearnerNodeConfig(once=args.once, max_speed=args.max_speed,
-                               parent_pid=args.parent_pid)
+                               parent_pid=args.parent_pid, quiet=args.quiet)
     bus = _common.open_node_bus(args, "learner")
     node = LearnerNode(config, bus, stop_event=stop)
     try:

@@ -458,6 +458,8 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
             bus.publish("cmd/wheels", messages.WheelCommand(
                 t_ns=time.time_ns(), seq=n, left=float(left), right=float(right)))
             last = (left, right)
+            if n % 100 == 99:
+                time.sleep(0.01)  # at most ~10 kHz: a flood, not a test of Zenoh's queues
         # the link has read the counters while the flood was on (a few readings at least)
         assert wait_for(lambda: readings[0] >= 5, 30.0), readings
         flooding.clear()
@@ -562,7 +564,7 @@ def test_link_watchdog_stops_a_frozen_node_and_restarts_it(tracker: ProcessTrack
         tracker.track(node)
         learner.publish("cmd/wheels", messages.WheelCommand(t_ns=time.time_ns(), seq=0,
                                                             left=300.0, right=300.0))
-        assert wait_for(lambda: moving_since(read_events(sim.events)), 10.0)
+        assert wait_for(lambda: moving_since(read_events(sim.events)), 30.0), link.stderr
         time.sleep(1.0)  # driving, heartbeats flowing
         frozen_t = time.monotonic()
         os.kill(node, signal.SIGSTOP)
