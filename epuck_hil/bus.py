@@ -14,6 +14,7 @@ import ipaddress
 import json
 import logging
 import os
+import secrets
 import socket
 import threading
 import time
@@ -21,7 +22,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -36,9 +37,24 @@ LEASE_MS = 1000
 TCP = "tcp"
 UNIX = "unixsock-stream"
 
+MAX_MESSAGE_BYTES = 4 * 1024 * 1024
+"""Largest payload a subscriber decodes (a job's demonstrations are resampled to 2000 points:
+tens of kB); a larger one is counted in ``Bus.oversized``, reported as a fault and dropped."""
+
+MAX_TRANSPORT_MESSAGE_BYTES = 8 * 1024 * 1024
+"""Zenoh's own receive limit (``transport/link/rx/max_message_size``, default 1 GiB): a larger
+message is refused by the transport before it is reassembled in memory."""
+
+REPLAYED = b"replayed"
+"""Zenoh attachment of every message ``replay`` publishes: no node acts on such a message."""
+
 
 class BusError(Exception):
     """Root error of the bus."""
+
+
+class BusUnreachableError(BusError):
+    """Nothing listens at the endpoint a client session was to connect to."""
 
 
 class BusConfigError(BusError, ValueError):
@@ -103,7 +119,8 @@ def loopback_document(
         },
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connects},
-        "transport": {"link": {"protocols": protocols, "tx": {"lease": LEASE_MS}}},
+        "transport": {"link": {"protocols": protocols, "tx": {"lease": LEASE_MS},
+                               "rx": {"max_message_size": MAX_TRANSPORT_MESSAGE_BYTES}}},
         "adminspace": {"enabled": False},
     }
 
@@ -211,7 +228,40 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:  # e.g. address in use, hub unreachable, refused credentials
-        raise BusError(f"cannot open the Zenoh session: {err}") from err
+        text = str(err)
+        if "Unable to connect" in text:
+            endpoints = _read(config, "connect/endpoints") or []
+            where = ", ".join(map(str, endpoints)) or "the configured endpoints"
+            listening = [e for e in endpoints if _something_listens(str(e))]
+            if listening:
+                raise BusError(
+                    f"the daemon on {listening[0]} refused this session: it takes only "
+                    f"sessions with its credentials file (run as the daemon's user, or point "
+                    f"{CREDENTIALS_ENV} at a copy of the file it printed)") from err
+            raise BusUnreachableError(
+                f"no epuck-hil daemon on {where}: start one with `epuck-hil run --serve` "
+                "(or `epuck-hil replay LOG --listen LOCATOR` to watch a log), or give "
+                "--connect its endpoint") from err
+        raise BusError(f"cannot open the Zenoh session: {text.splitlines()[0]}") from err
+
+
+def _something_listens(locator: str) -> bool:
+    """True if a socket accepts connections at ``locator`` (tcp or unix)."""
+    proto, _, rest = locator.partition("/")
+    family = socket.AF_UNIX if proto == UNIX else socket.AF_INET
+    address: Any = rest
+    if proto == TCP:
+        host, _, port = rest.rpartition(":")
+        address = (host.strip("[]"), int(port)) if port.isdigit() else None
+    if address is None:
+        return False
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.5)
+        try:
+            sock.connect(address)
+        except OSError:
+            return False
+    return True
 
 
 def free_tcp_port() -> int:
@@ -219,6 +269,132 @@ def free_tcp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
+
+
+# -------------------------------------------------------------------------------- credentials
+
+CREDENTIALS_ENV = "EPUCK_HIL_CREDENTIALS"
+"""Environment variable naming a credentials file to use instead of the one found by endpoint."""
+
+BUS_USER = "epuck-hil"
+"""The Zenoh user name of a daemon's own bus (the password is what is secret)."""
+
+
+def runtime_dir() -> Path:
+    """The private folder (0700, this user's) of the credentials files:
+    ``$XDG_RUNTIME_DIR/epuck-hil`` or ``/tmp/epuck-hil-<uid>``; refused if someone else owns
+    it or others may enter it."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    folder = Path(base) / "epuck-hil" if base and Path(base).is_dir() else \
+        Path(f"/tmp/epuck-hil-{os.getuid()}")
+    folder.mkdir(mode=0o700, exist_ok=True)
+    info = folder.stat()
+    if info.st_uid != os.getuid() or info.st_mode & 0o077:
+        raise BusConfigError(f"{folder}: not a private folder of this user (mode "
+                             f"{info.st_mode & 0o777:o}); remove it or fix its permissions")
+    return folder
+
+
+def credentials_path(locator: str) -> Path:
+    """Where the credentials of the daemon listening on ``locator`` are written."""
+    name = "".join(c if c.isalnum() or c in ".-" else "-" for c in locator)[:120]
+    return runtime_dir() / f"bus-{name}.json"
+
+
+@dataclass(frozen=True)
+class Credentials:
+    """The secret a daemon's hub and its clients share (Zenoh user/password authentication).
+
+    The hub reads the password from a dictionary file, the clients from the credentials file;
+    both are 0600 in :func:`runtime_dir`. A process without the file cannot join the bus, so it
+    can neither drive the robot nor forge a result.
+    """
+
+    locator: str
+    user: str
+    password: str
+    path: Path
+    pid: int
+
+    @classmethod
+    def create(cls, locator: str) -> Credentials:
+        """A fresh secret for a hub about to listen on ``locator``, written to its file.
+
+        Raises :class:`BusError` when a live daemon already holds that endpoint's file.
+        """
+        if os.environ.get(CREDENTIALS_ENV) is None:
+            current = cls.find(locator)
+            if current is not None and current.pid != os.getpid():
+                raise BusError(f"a daemon (pid {current.pid}) already serves on {locator}; "
+                               "stop it or give another --listen endpoint")
+        creds = cls(locator, BUS_USER, secrets.token_urlsafe(32), credentials_path(locator),
+                    os.getpid())
+        try:
+            _write_private(creds.path, json.dumps({
+                "endpoint": locator, "user": creds.user, "password": creds.password,
+                "pid": creds.pid}).encode())
+            _write_private(creds.dictionary_path, f"{creds.user}:{creds.password}\n".encode())
+        except OSError as err:
+            creds.remove()
+            raise BusError(f"cannot write the bus credentials {creds.path}: "
+                           f"{err.strerror or err}") from err
+        return creds
+
+    @property
+    def dictionary_path(self) -> Path:
+        """The hub's Zenoh ``usrpwd`` dictionary file."""
+        return self.path.with_suffix(".dictionary")
+
+    @classmethod
+    def find(cls, locator: str) -> Credentials | None:
+        """The credentials of the live daemon on ``locator`` (or of :data:`CREDENTIALS_ENV`), or
+        None when there is none (the daemon then runs without authentication)."""
+        named = os.environ.get(CREDENTIALS_ENV)
+        path = Path(named) if named else credentials_path(locator)
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+            creds = cls(str(doc["endpoint"]), str(doc["user"]), str(doc["password"]), path,
+                        int(doc["pid"]))
+        except FileNotFoundError:
+            if named:
+                raise BusConfigError(f"{path}: no such credentials file ({CREDENTIALS_ENV})") \
+                    from None
+            return None
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise BusConfigError(f"{path}: not an epuck-hil credentials file ({err})") from err
+        if not named and not _pid_alive(creds.pid):
+            return None  # left by a daemon that was killed
+        return creds
+
+    def remove(self) -> None:
+        """Delete both files (the daemon is stopping)."""
+        for path in (self.path, self.dictionary_path):
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` readable by this user only (0600), replacing it atomically."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _with_auth(config: zenoh.Config, auth: dict[str, str]) -> zenoh.Config:
+    config.insert_json5("transport/auth/usrpwd", json.dumps(auth))
+    return config
 
 
 @dataclass(frozen=True)
@@ -240,23 +416,99 @@ class Endpoint:
         """A unix-socket endpoint at ``path`` (keep it short: sun_path holds ~107 bytes)."""
         return cls(f"{UNIX}/{os.fspath(path)}")
 
-    def listen_config(self) -> zenoh.Config:
-        """Config for the session that listens on this endpoint."""
+    def listen_config(self, credentials: Credentials | None = None) -> zenoh.Config:
+        """Config for the session that listens on this endpoint; with ``credentials`` only
+        sessions that present them may join."""
         proto = _check_endpoint(self.locator)
         if proto == UNIX:
-            return loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
-        return loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
+        else:
+            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+        if credentials is not None:
+            _with_auth(config, {"dictionary_file": str(credentials.dictionary_path)})
+        return config
+
+    def _join(self, config: zenoh.Config) -> zenoh.Config:
+        creds = Credentials.find(self.locator)
+        if creds is not None:
+            _with_auth(config, {"user": creds.user, "password": creds.password})
+        return config
 
     def connect_config(self) -> zenoh.Config:
-        """Config for a peer session that connects to this endpoint (and listens nowhere)."""
-        return loopback_config(connect=[self.locator])
+        """Config for a peer session that connects to this endpoint (and listens nowhere),
+        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
+        return self._join(loopback_config(connect=[self.locator]))
 
     def client_config(self) -> zenoh.Config:
-        """Config for a node of the daemon: a client of the hub listening on this endpoint."""
-        return loopback_config(connect=[self.locator], mode="client")
+        """Config for a node of the daemon: a client of the hub listening on this endpoint,
+        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
+        return self._join(loopback_config(connect=[self.locator], mode="client"))
 
 
 # ---------------------------------------------------------------------------------------- Bus
+
+class Entity(Protocol):
+    """A subscription, liveliness token or queryable: something to undeclare."""
+
+    def undeclare(self) -> None:
+        """Stop it."""
+
+
+class BusInterface(Protocol):
+    """What the daemon's nodes, recorder and supervisor use of a bus (one robot's keys)."""
+
+    robot: str
+    source: str
+    published: Counter[str]
+    malformed: int
+
+    @property
+    def closed(self) -> bool:
+        """True once closed."""
+
+    def key(self, suffix: str) -> str:
+        """The full key of a suffix."""
+
+    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
+        """Encode and publish a message; return the bytes."""
+
+    def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
+        """Publish bytes as they are."""
+
+    def publish_fault(self, kind: str, detail: str) -> None:
+        """Publish a fault from this bus's source; never raises."""
+
+    def subscribe(self, suffix_or_glob: str, handler: Callable[[str, bytes], None], *,
+                  replayed: bool = False, max_bytes: int = ...) -> Any:
+        """Raw subscription: ``handler(full_key, payload)``."""
+
+    def subscribe_typed(self, suffix: str, handler: Callable[[Any], None], *,
+                        replayed: bool = False,
+                        on_malformed: Callable[[bytes, MessageError], None] | None = None
+                        ) -> Any:
+        """Decoded subscription; malformed payloads are counted and faulted."""
+
+    def declare_liveliness(self, name: str) -> Any:
+        """Declare ``alive/<name>``."""
+
+    def watch_liveliness(self, name: str, on_change: Callable[[bool], None]) -> Any:
+        """Follow ``alive/<name>`` (present tokens reported at once)."""
+
+    def watch_liveliness_all(self, on_change: Callable[[str, bool], None]) -> Any:
+        """Follow every ``alive/*`` token of the robot."""
+
+    def drain(self, timeout: float = 5.0, name: str = "recorder") -> bool:
+        """Wait until the recorder has what this bus published."""
+
+    def serve_drain(self, name: str = "recorder",
+                    wait_for: Callable[[dict[str, int], float], bool] | None = None,
+                    timeout: float = 5.0) -> Any:
+        """Answer :meth:`drain` calls."""
+
+    def close(self) -> None:
+        """Undeclare everything; idempotent."""
+
+
 
 RawHandler = Callable[[str, bytes], None]
 """A raw subscriber: ``handler(key, payload_bytes)``."""
@@ -284,6 +536,8 @@ class Bus:
         self.source = source
         self.published: Counter[str] = Counter()
         self.malformed = 0
+        self.oversized = 0
+        self.replayed_ignored = 0
         self._owns_session = owns_session
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -330,19 +584,22 @@ class Bus:
                 self._publishers[suffix] = pub
             return pub
 
-    def publish_raw(self, suffix: str, data: bytes) -> None:
-        """Publish already-encoded bytes on ``suffix``."""
-        self.publisher(suffix).put(data)
+    def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
+        """Publish already-encoded bytes on ``suffix`` (marked :data:`REPLAYED` if ``replayed``)."""
+        if replayed:
+            self.publisher(suffix).put(data, attachment=REPLAYED)
+        else:
+            self.publisher(suffix).put(data)
         with self._lock:
             self.published[suffix] += 1
 
-    def publish(self, suffix: str, msg: Any) -> bytes:
+    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
         """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes sent."""
         expected = messages.KEYS.get(suffix)
         if expected is not None and type(msg) is not expected:
             raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
         data = messages.encode(msg)
-        self.publish_raw(suffix, data)
+        self.publish_raw(suffix, data, replayed=replayed)
         return data
 
     def publish_fault(self, kind: str, detail: str) -> None:
@@ -353,14 +610,29 @@ class Bus:
         except Exception:  # a closed session must not turn a fault into a crash
             log.exception("could not publish fault %s: %s", kind, detail)
 
-    def subscribe(self, suffix_or_glob: str, handler: RawHandler) -> zenoh.Subscriber[None]:
+    def subscribe(self, suffix_or_glob: str, handler: RawHandler, *, replayed: bool = False,
+                  max_bytes: int = MAX_MESSAGE_BYTES) -> zenoh.Subscriber[None]:
         """Subscribe to ``epuck/<robot>/<suffix_or_glob>`` with a plain callback (no drops).
 
         ``handler(key, payload)`` runs on a Zenoh thread; an exception in it is logged, not raised.
+        Messages marked :data:`REPLAYED` reach it only with ``replayed=True`` (a viewer's choice:
+        nothing that actuates asks for them); a payload over ``max_bytes`` never does (counted
+        in ``oversized`` and reported as a ``fault``, before it is copied).
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
+                return
+            if not replayed and is_replayed(sample):
+                with self._lock:
+                    self.replayed_ignored += 1
+                return
+            size = len(sample.payload)
+            if size > max_bytes:
+                with self._lock:
+                    self.oversized += 1
+                self.publish_fault("oversized_message", f"{sample.key_expr}: {size} bytes, at "
+                                                        f"most {max_bytes} taken: dropped")
                 return
             try:
                 handler(str(sample.key_expr), sample.payload.to_bytes())
@@ -373,12 +645,14 @@ class Bus:
         return sub
 
     def subscribe_typed(
-        self, suffix: str, handler: Callable[[Any], None]
+        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False,
+        on_malformed: Callable[[bytes, MessageError], None] | None = None,
     ) -> zenoh.Subscriber[None]:
         """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
 
         A payload that fails to decode increments ``malformed`` and is published as a ``fault``
-        (kind ``malformed_message``); the handler never sees it and the node keeps running.
+        (kind ``malformed_message``); the handler never sees it (``on_malformed(payload,
+        error)`` does, if given) and the node keeps running.
         """
 
         def on_raw(full_key: str, data: bytes) -> None:
@@ -391,10 +665,12 @@ class Bus:
                     self.malformed += 1
                 log.warning("malformed message on %s: %s", full_key, err)
                 self.publish_fault("malformed_message", f"{full_key}: {err}")
+                if on_malformed is not None:
+                    on_malformed(data, err)
                 return
             handler(msg)
 
-        return self.subscribe(suffix, on_raw)
+        return self.subscribe(suffix, on_raw, replayed=replayed)
 
     def declare_liveliness(self, name: str) -> zenoh.LivelinessToken:
         """Declare the liveliness token ``epuck/<robot>/alive/<name>``."""
@@ -502,6 +778,12 @@ class Bus:
         if self._owns_session:
             with contextlib.suppress(Exception):
                 self.session.close()
+
+
+def is_replayed(sample: zenoh.Sample) -> bool:
+    """True if ``sample`` carries the :data:`REPLAYED` attachment."""
+    attachment = sample.attachment
+    return attachment is not None and attachment.to_bytes() == REPLAYED
 
 
 @contextlib.contextmanager

@@ -3,12 +3,17 @@
 It is the only process that talks to the robot, and it carries the safety rules of the design (the
 e-puck has no watchdog and keeps driving when the host goes silent): it sends ``S`` on start and
 after every (re)connect, on shutdown, on any unhandled error, when no wheel command arrived for
-``command_timeout_s`` while the wheels turn, and when the learner's liveliness token disappears.
+``command_timeout_s`` while the wheels turn, and when the learner's liveliness token disappears
+(a fault only when it leaves the robot driving: a learner leaving a standing robot is an orderly
+stop). Replayed ``cmd/wheels`` never reach it (the bus leaves them out). ``link/heartbeat`` goes
+out every 0.1 s with a counter of control cycles, so the supervisor can tell a frozen or wedged
+node and stop the robot from outside.
 """
 
 from __future__ import annotations
 
 import contextlib
+import inspect
 import logging
 import math
 import os
@@ -20,8 +25,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.bus import Bus
-from epuck_hil.messages import Encoders, LinkStatus, WheelCommand, Wire
+from epuck_hil.bus import BusInterface
+from epuck_hil.messages import Encoders, Heartbeat, LinkStatus, WheelCommand, Wire
+from epuck_hil.nodes import parent_gone
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
 from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 
@@ -40,6 +46,9 @@ RESYNC_DRAIN_S = 0.1
 
 MIN_RESYNC_DRAIN_S = 0.03
 """Lower bound of the adapted resync drain (0.6 × the slowest recent round trip)."""
+
+HEARTBEAT_PERIOD_S = 0.1
+"""``link/heartbeat`` period: the supervisor declares the node frozen after a few missed ones."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts
@@ -62,6 +71,8 @@ class LinkNodeConfig:
     link_retries: int = 3
     parent_pid: int | None = None
     """Exit (stopping the robot) when this process is gone: the supervisor died."""
+    heartbeat_fd: int | None = None
+    """A pipe to the local watchdog (``epuck-hil link``): one byte per heartbeat."""
     adaptive_timeout: bool = True
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
@@ -92,7 +103,7 @@ class LinkNode:
     def __init__(
         self,
         config: LinkNodeConfig,
-        bus: Bus,
+        bus: BusInterface,
         *,
         link_factory: Callable[..., EpuckLink] = EpuckLink,
         stop_event: threading.Event | None = None,
@@ -117,6 +128,9 @@ class LinkNode:
         self._reset_seen = False
         self._rtts: deque[float] = deque(maxlen=RTT_WINDOW)
         self.sim_truth: dict[str, Any] | None = None
+        self.cycles = 0
+        """Grows with every control cycle, transaction and reconnect attempt (the heartbeat's
+        progress counter: a node whose heartbeat flows but whose cycles stand still is wedged)."""
 
     # ------------------------------------------------------------------------------ bus side
 
@@ -141,12 +155,18 @@ class LinkNode:
         else:
             # stop at once from this thread's point of view: the control loop sends S next cycle
             with self._slot.lock:
+                driving = self._slot.left != 0 or self._slot.right != 0
                 self._slot.left = self._slot.right = 0.0
                 self._slot.fresh = False
+            driving = driving or self._applied != (0, 0)
             self.stats["learner_lost"] += 1
-            self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
+            # a learner that leaves a standing robot is an orderly stop (its liveliness change
+            # is in the log), one that leaves it driving is a fault
+            if driving:
+                self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
 
     def _on_transaction(self, tx: Transaction) -> None:
+        self.cycles += 1
         if tx.ok and tx.retries == 0 and tx.command in ("D", "S", "Q", "-Q"):
             self._rtts.append(float(tx.rtt_ms) / 1000.0)
             self.adapt_timeout()
@@ -288,8 +308,9 @@ class LinkNode:
         delay, max_delay = self.config.reconnect_backoff_s
         last: Exception = err
         while time.monotonic() < deadline and not self.stop_event.is_set():
+            self.cycles += 1
             try:
-                self.link.reconnect()
+                self._reconnect_once(deadline)
             except LinkError as again:
                 last = again
                 self.stop_event.wait(min(delay, max(0.0, deadline - time.monotonic())))
@@ -308,6 +329,15 @@ class LinkNode:
         raise LinkLostError(f"no robot on {self.config.port} for "
                             f"{self.config.reconnect_budget_s:g} s (reconnect budget spent): "
                             f"{last}") from last
+
+    def _reconnect_once(self, deadline: float) -> None:
+        """One reconnect attempt, told the budget's wall-clock ``deadline`` (monotonic) when the
+        link takes one, so a slow handshake cannot outlast the budget."""
+        assert self.link is not None
+        if _takes_deadline(self.link.reconnect):
+            self.link.reconnect(deadline=deadline)  # type: ignore[call-arg]
+        else:
+            self.link.reconnect()
 
     def _on_reset(self, event: ResetEvent) -> None:
         """The robot reset (banner, counters back to 0): the link keeps counters continuous."""
@@ -376,11 +406,18 @@ class LinkNode:
         if self._status_due or time.monotonic() - self._status_sent >= STATUS_PERIOD_S:
             self.publish_status(self._state)
 
-    def _parent_gone(self) -> bool:
-        pid = self.config.parent_pid
-        if pid is None:
-            return False
-        return os.getppid() != pid
+    def _heartbeat_loop(self, done: threading.Event) -> None:
+        """Publish ``link/heartbeat`` every :data:`HEARTBEAT_PERIOD_S` until ``done``."""
+        while not done.wait(HEARTBEAT_PERIOD_S):
+            if self.config.heartbeat_fd is not None:
+                with contextlib.suppress(OSError):  # the watchdog is gone: nobody to tell
+                    os.write(self.config.heartbeat_fd, b".")
+            try:
+                self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
+                                                             cycles=self.cycles,
+                                                             state=self._state))
+            except Exception:  # a closed session at shutdown
+                return
 
     def run(self) -> int:
         """Connect, run the control loop until stopped, stop the robot; return an exit code."""
@@ -394,12 +431,17 @@ class LinkNode:
             self.publish_status("closed")
             raise
         self.bus.declare_liveliness("link")
+        beating = threading.Event()
+        heart = threading.Thread(target=self._heartbeat_loop, args=(beating,),
+                                 name="link-heartbeat", daemon=True)
+        heart.start()
         period = 1.0 / self.config.rate_hz
         next_t = time.monotonic()
         code = exitcodes.OK
         try:
             while not self.stop_event.is_set():
-                if self._parent_gone():
+                self.cycles += 1
+                if parent_gone(self.config.parent_pid):
                     self.bus.publish_fault("supervisor_lost", "supervisor gone: robot stopped")
                     code = exitcodes.JOB_FAILED
                     break
@@ -420,6 +462,12 @@ class LinkNode:
             code = exitcodes.JOB_FAILED
         finally:
             self._shutdown()
+            beating.set()
+            heart.join(timeout=1.0)
+            # the last heartbeat says "closed": the supervisor leaves a node on its way out alone
+            with contextlib.suppress(Exception):
+                self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
+                                                             cycles=self.cycles, state="closed"))
         return code
 
     def _shutdown(self) -> None:
@@ -441,6 +489,14 @@ class LinkNode:
             "stats": dict(self.stats),
             "sim_truth": self.sim_truth,
         }
+
+
+def _takes_deadline(method: Callable[..., Any]) -> bool:
+    """True if the link's ``reconnect`` accepts a ``deadline`` keyword."""
+    try:
+        return "deadline" in inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _stable_sim_url(url: str) -> str:

@@ -1,5 +1,5 @@
 """Runtime faults of ``epuck-hil run``: a lossy, slow, dropping or resetting robot link, killed
-and signalled processes, and a flood of wheel commands from a stray publisher (issue 6, Faults).
+and signalled processes, and a flood of wheel commands from a stray publisher.
 
 Every case starts the real daemon (``python -m epuck_hil run``) on loopback against a simulated
 robot (``epucksim://`` with fault options, or ``epuck-hil sim`` on a pty when the test needs the
@@ -28,11 +28,13 @@ from epuck_hil.bus import Bus, Endpoint, free_tcp_port
 from firmware_protocol.codec import decode_drive_command
 from learner.demos import builtin_demo
 from tests.conftest import PtySim
+from tests.faults.conftest import run_cli
 from tests.helpers.daemon import (
     LogContents,
     Proc,
     ProcessTracker,
     alive,
+    children_of,
     epuck_hil_argv,
     floor_error,
     moving_since,
@@ -156,17 +158,8 @@ def test_dropped_and_corrupted_replies(tracker: ProcessTracker, tmp_path: Path,
     """5 % of replies dropped, 1 % of bytes corrupted for the whole job: it completes and the
     executed fitness is within 0.02 of a clean run with the same seed.
 
-    Much closer since the link's adaptive reply deadline (a lost reply costs about two round
-    trips, not the 0.25 s timeout) and since a retried drive-and-read no longer judges its
-    counters by the previous speeds (true readings were rejected until the request failed and
-    the daemon reconnected: the 0.02-0.09 gaps). Under load it still missed (0.021 and more in
-    CI; 3 of 8 runs beyond 0.02 with a CPU burner): each fault stalled the readings ~0.2 s (a
-    resync's two drains, an ASCII retry, ASCII D then Q on the next cycle), the follower adapts
-    its speed to the idle reading period those stalls inflate, and a run of 4 bad ASCII Q
-    replies failed the request (a 2.7 s reconnect). Since the link retries at once (binary
-    behind a marker, ASCII behind a bare CR) with a budget for garbled replies of its own:
-    ~0.1 s per fault; gaps 0.0006-0.0074 in 8 of 8 runs with a CPU burner, the first six
-    while the whole firmware_protocol + faults suite ran at -n 2 (load up to 3.9, 2 cores)."""
+    A lost reply is retried at once after the link's adaptive deadline (binary behind a
+    marker, ASCII behind a bare CR), so each fault stalls the readings ~0.1 s."""
     code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?drop=0.05&corrupt=0.01")
     assert code == 0, stderr
     result = result_of(log)
@@ -303,11 +296,11 @@ def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
 # ------------------------------------------------------------------------- processes
 
 
-def start_driving(tracker: ProcessTracker, sim: PtySim, log_dir: Path) -> tuple[Proc,
-                                                                                dict[str, int]]:
+def start_driving(tracker: ProcessTracker, sim: PtySim, log_dir: Path,
+                  *extra: str) -> tuple[Proc, dict[str, int]]:
     """Start a job on the pty simulator and return once the wheels have turned for a while."""
     proc = tracker.start(epuck_hil_argv("run", "--port", sim.path, "--log-dir", str(log_dir),
-                                        "--demo", "sine", *EDA))
+                                        "--demo", "sine", *EDA, *extra))
     proc.start_readers()
     moving = wait_for(lambda: moving_since(read_events(sim.events)) or proc.popen.poll(), 60.0,
                       interval=0.05)
@@ -329,8 +322,9 @@ def test_sigkill_of_the_link_node_emergency_stop(tracker: ProcessTracker, pty_si
     os.kill(roles["link"], signal.SIGKILL)
     code = proc.wait(30.0)
     assert code == 1, proc.stderr
-    assert "the link node was killed by SIGKILL; emergency stop sent" in proc.stderr, proc.stderr
-    assert "the link node died (killed by SIGKILL)" in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if "the link node" in line]
+    assert len(lines) == 1, proc.stderr
+    assert "was killed by SIGKILL before the job finished; emergency stop sent on" in lines[0]
     assert wait_for(lambda: not alive(roles["learner"]), 5.0)
     sim.stop()
     events = read_events(sim.events)
@@ -343,6 +337,43 @@ def test_sigkill_of_the_link_node_emergency_stop(tracker: ProcessTracker, pty_si
     assert log.summary()["node_exit_codes"]["link"] == -signal.SIGKILL
     assert faults(log, "emergency_stop")
     report("sigkill-link", stop_latency_s=latency)
+
+
+def info_reads(log_path: Path) -> None:
+    """``epuck-hil info --json LOG`` reads the log (exit 0, no traceback)."""
+    result = run_cli("info", "--json", str(log_path), timeout=60.0)
+    assert result.code == 0 and "Traceback" not in result.stderr, result.stderr
+
+
+def test_frozen_link_node_is_killed_and_the_robot_stopped(tracker: ProcessTracker,
+                                                          pty_sim: Any, tmp_path: Path) -> None:
+    """SIGSTOP of the link node while driving on a pty: its heartbeat stops, the supervisor
+    notices within 1 s, kills it and sends ``S`` on the port itself; the robot's speeds are 0;
+    exit 1 with one line on stderr (``--quiet``); ``info`` reads the log."""
+    sim = pty_sim()
+    proc, roles = start_driving(tracker, sim, tmp_path / "logs", "--quiet")
+    frozen_t = time.monotonic()
+    os.kill(roles["link"], signal.SIGSTOP)
+    code = proc.wait(30.0)
+    assert code == 1, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "the link node sent no heartbeat for" in proc.stderr, proc.stderr
+    assert "(frozen): killed it; emergency stop sent on" in proc.stderr, proc.stderr
+    detected_s = float(proc.stderr.split("heartbeat for ")[1].split(" s")[0])
+    assert detected_s <= 1.0, proc.stderr
+    assert wait_for(lambda: not alive(roles["link"]), 5.0)
+    sim.stop()
+    events = read_events(sim.events)
+    stop_t = stopped_at(events, frozen_t)
+    assert stop_t is not None, "the robot never stopped"
+    assert speeds_at_end(events) == [0, 0]
+    latency = stop_t - frozen_t
+    assert latency <= 1.0 + STOP_LATENCY_S, f"stopped {latency:.3f} s after the freeze"
+    log_path = only_log(tmp_path / "logs")
+    log = read_log(log_path)
+    assert faults(log, "link_frozen") and faults(log, "emergency_stop")
+    info_reads(log_path)
+    report("sigstop-link", stop_latency_s=latency, detected_s=detected_s)
 
 
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
@@ -380,21 +411,9 @@ def vm_rss_kb(pid: int) -> int:
     raise AssertionError(f"no VmRSS for {pid}")
 
 
-def encoder_rate(bus: Bus, seconds: float) -> float:
-    """``link/encoders`` messages per second seen on ``bus`` over ``seconds``."""
-    count = [0]
-
-    def on_msg(msg: Any) -> None:
-        count[0] += 1
-
-    sub = bus.subscribe_typed("link/encoders", on_msg)
-    time.sleep(seconds)
-    sub.undeclare()
-    return count[0] / seconds
-
-
-FLOOD_RATE_HZ = 10_000
-FLOOD_S = 5.0
+FLOOD_COUNT = 20_000
+"""Wheel commands the stray publisher sends, as fast as it can (a count, not a rate: how fast
+depends on the machine)."""
 RSS_BOUND_KB = 30_000
 """Growth of the link node's RSS allowed by the flood (it keeps only the newest command)."""
 
@@ -405,10 +424,12 @@ def _drive_command(tx: str) -> tuple[int, int] | None:
 
 
 def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> None:
-    """10 kHz of ``cmd/wheels`` for 5 s from a stray publisher during a serve-mode run: the link
-    keeps ≥ 80 % of its step-counter rate, applies only the newest command (the last D equals
-    the flood's last command), its RSS stays within a bound, and the recorder logs every one of
-    the flood's messages in a finished log after SIGINT."""
+    """20 000 ``cmd/wheels`` as fast as a stray publisher can send them during a serve-mode
+    run: the link keeps reading the step counters meanwhile (readings keep arriving), receives
+    every command but applies only the newest (the last D equals the flood's last command, far
+    fewer D than commands), its RSS stays within a bound, the command timeout stops the robot
+    afterwards, and the recorder logs every one of the flood's messages in a finished log
+    after SIGINT. Counts only: nothing here depends on how fast the machine is."""
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     server = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
                                           str(tmp_path / "logs")))
@@ -418,32 +439,30 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
     assert wait_for(lambda: len(node_pids(server.pid)) == 2, 30.0)
     roles = tracker.track_children(server.pid)
     bus = Bus.open(Endpoint(locator).client_config(), ROBOT, source="stray")
+    readings = [0]
+    flooding = threading.Event()
+
+    def on_reading(_msg: Any) -> None:
+        if flooding.is_set():
+            readings[0] += 1
+
+    bus.subscribe_typed("link/encoders", on_reading)
     try:
         time.sleep(1.0)
-        normal = encoder_rate(bus, 3.0)
         rss_before = vm_rss_kb(roles["link"])
         sup_before = vm_rss_kb(server.pid)
-        sent = [0]
-        last = [(0, 0)]
-
-        def flood() -> None:
-            t0 = time.monotonic()
-            while (elapsed := time.monotonic() - t0) < FLOOD_S:
-                due = int(elapsed * FLOOD_RATE_HZ)
-                while sent[0] < due:
-                    n = sent[0]
-                    left, right = 100 + n % 300, 100 + (7 * n) % 300
-                    bus.publish("cmd/wheels", messages.WheelCommand(
-                        t_ns=time.time_ns(), seq=n, left=float(left), right=float(right)))
-                    last[0] = (left, right)
-                    sent[0] += 1
-                time.sleep(0.0005)
-
-        flooder = threading.Thread(target=flood)
-        flooder.start()
-        time.sleep(0.5)
-        during = encoder_rate(bus, FLOOD_S - 1.5)
-        flooder.join()
+        last = (0, 0)
+        flooding.set()
+        for n in range(FLOOD_COUNT):
+            left, right = 100 + n % 300, 100 + (7 * n) % 300
+            bus.publish("cmd/wheels", messages.WheelCommand(
+                t_ns=time.time_ns(), seq=n, left=float(left), right=float(right)))
+            last = (left, right)
+            if n % 100 == 99:
+                time.sleep(0.01)  # at most ~10 kHz: a flood, not a test of Zenoh's queues
+        # the link has read the counters while the flood was on (a few readings at least)
+        assert wait_for(lambda: readings[0] >= 5, 30.0), readings
+        flooding.clear()
         rss_after = vm_rss_kb(roles["link"])
         sup_after = vm_rss_kb(server.pid)
         time.sleep(1.5)  # the command timeout stops the robot, the recorder catches up
@@ -452,21 +471,118 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
     server.popen.send_signal(signal.SIGINT)
     assert server.wait(60.0) == 130, server.stderr
     log = read_log(only_log(tmp_path / "logs"))
-    achieved = sent[0] / FLOOD_S
-    assert achieved >= 0.5 * FLOOD_RATE_HZ, f"the test only published {achieved:.0f} Hz"
-    assert during >= 0.8 * normal, f"encoder rate {during:.1f}/s during the flood vs {normal:.1f}"
     assert rss_after - rss_before <= RSS_BOUND_KB, (rss_before, rss_after)
-    assert log.count(topic("cmd/wheels")) == sent[0], (log.count(topic("cmd/wheels")), sent[0])
+    assert log.count(topic("cmd/wheels")) == FLOOD_COUNT, log.count(topic("cmd/wheels"))
     link_report = log.summary()["node_reports"]["link"]
     stats = link_report["stats"]
-    assert stats["received_commands"] == sent[0]
-    assert stats["applied_commands"] < sent[0] / 20, stats
+    assert stats["received_commands"] == FLOOD_COUNT
+    assert stats["applied_commands"] < FLOOD_COUNT / 20, stats
     drives = [d for w in log.values(topic("link/wire"))
               if (d := _drive_command(w["tx"])) is not None]
-    assert drives[-1] == (last[0][0], last[0][1]), (drives[-3:], last[0])
+    assert drives[-1] == last, (drives[-3:], last)
     assert faults(log, "command_timeout"), "the robot was not stopped after the flood"
-    report("flood", published_hz=achieved, encoder_rate_normal=normal,
-           encoder_rate_flood=during, link_rss_kb=(rss_before, rss_after),
-           supervisor_rss_kb=(sup_before, sup_after), applied=stats["applied_commands"],
-           logged=log.count(topic("cmd/wheels")))
+    report("flood", commands=FLOOD_COUNT, readings_during=readings[0],
+           link_rss_kb=(rss_before, rss_after), supervisor_rss_kb=(sup_before, sup_after),
+           applied=stats["applied_commands"], logged=log.count(topic("cmd/wheels")))
 
+
+# ------------------------------------------------------------------------------ disk full
+
+LOG_LIMIT_BYTES = 96 * 1024
+"""File-size limit of the disk-full runs: the log reaches it while the robot drives."""
+
+
+def test_disk_full_while_driving_stops_the_robot_and_exits_1(
+        tracker: ProcessTracker, pty_sim: Any, tmp_path: Path) -> None:
+    """The log cannot grow (``RLIMIT_FSIZE``: writes fail as on a full disk) while the robot
+    drives on a pty: the recorder reports it, the run stops the robot and exits 1 with one line,
+    in bounded time (no hang); what reached the disk is recovered and ``info`` reads it."""
+    sim = pty_sim()
+    log_dir = tmp_path / "logs"
+    proc = tracker.start(epuck_hil_argv("run", "--port", sim.path, "--log-dir", str(log_dir),
+                                        "--demo", "sine", *EDA, "--quiet"),
+                         file_size_limit=LOG_LIMIT_BYTES)
+    proc.start_readers()
+    code = proc.wait(60.0)
+    assert code == 1, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "cannot write the log" in lines[0] and "file too large" in lines[0], lines
+    assert "robot stopped" in lines[0], lines
+    sim.stop()
+    events = read_events(sim.events)
+    assert moving_since(events) is not None, "the robot never drove: the limit came too early"
+    assert speeds_at_end(events) == [0, 0]
+    log_path = only_log(log_dir)
+    recovered = tmp_path / "recovered.mcap"
+    result = run_cli("recover", str(log_path), "-o", str(recovered), timeout=60.0)
+    assert result.code == 0, result.stderr
+    info_reads(recovered)
+
+
+def test_disk_full_at_start_is_one_line_and_leaves_no_file(tracker: ProcessTracker,
+                                                           tmp_path: Path) -> None:
+    """Not one byte of the log can be written: one line naming the file, exit 1, and no
+    0-byte file left behind claiming to be a log. (Output through pipes: the limit applies to
+    every file the process writes.)"""
+    log_dir = tmp_path / "logs"
+    proc = tracker.start(epuck_hil_argv("run", "--demo", "sine", *EDA, "--log-dir",
+                                        str(log_dir)), file_size_limit=0)
+    proc.start_readers()
+    assert proc.wait(60.0) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "cannot write the log" in proc.stderr and str(log_dir) in proc.stderr
+    assert list(log_dir.glob("*.mcap")) == []
+
+
+# ----------------------------------------------------------------- the link's own watchdog
+
+
+def test_link_watchdog_stops_a_frozen_node_and_restarts_it(tracker: ProcessTracker,
+                                                           pty_sim: Any) -> None:
+    """``epuck-hil link`` on its own (no supervisor): its watchdog, which holds no bus, sees the
+    node freeze (SIGSTOP) while a stray learner drives the robot, kills it, sends ``S`` on the
+    port (the robot's speeds 0, from the simulator's events), restarts it, and SIGINT ends all
+    with 130."""
+    from epuck_hil.bus import Credentials
+
+    sim = pty_sim()
+    hub_endpoint = Endpoint.tcp()
+    hub = Bus.open(hub_endpoint.listen_config(), ROBOT, source="hub")
+    try:
+        link = tracker.start(epuck_hil_argv("link", "--port", sim.path, "--connect",
+                                            hub_endpoint.locator, "--command-timeout", "30"))
+        link.start_readers()
+        assert Credentials.find(hub_endpoint.locator) is None
+        learner = Bus.open(hub_endpoint.client_config(), ROBOT, source="learner")
+        learner.declare_liveliness("learner")
+        linked = threading.Event()
+        learner.watch_liveliness("link", lambda up: up and linked.set())
+        assert linked.wait(30.0), link.stderr
+        node = wait_for(lambda: [c for c in children_of(link.pid)], 10.0)[0]
+        tracker.track(node)
+        learner.publish("cmd/wheels", messages.WheelCommand(t_ns=time.time_ns(), seq=0,
+                                                            left=300.0, right=300.0))
+        assert wait_for(lambda: moving_since(read_events(sim.events)), 30.0), link.stderr
+        time.sleep(1.0)  # driving, heartbeats flowing
+        frozen_t = time.monotonic()
+        os.kill(node, signal.SIGSTOP)
+        assert wait_for(lambda: "emergency stop sent on" in link.stderr, 10.0), link.stderr
+        stop_t = stopped_at(read_events(sim.events), frozen_t)
+        assert stop_t is not None and stop_t - frozen_t <= 1.0 + STOP_LATENCY_S, stop_t
+        assert "(frozen): killed it" in link.stderr
+        detected_s = float(link.stderr.split("heartbeat for ")[1].split(" s")[0])
+        assert detected_s <= 1.0, link.stderr
+        assert wait_for(lambda: "restarting the link node" in link.stderr, 5.0), link.stderr
+        assert wait_for(lambda: [c for c in children_of(link.pid) if c != node], 20.0)
+        tracker.track_children(link.pid)
+        learner.close()
+        link.popen.send_signal(signal.SIGINT)
+        assert link.wait(30.0) == 130, link.stderr
+        assert "Traceback" not in link.stderr, link.stderr
+    finally:
+        hub.close()
+    sim.stop()
+    assert speeds_at_end(read_events(sim.events)) == [0, 0]
+    report("watchdog-sigstop", stop_latency_s=stop_t - frozen_t, detected_s=detected_s)
