@@ -34,9 +34,6 @@ MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 """The eight bytes every MCAP file starts and ends with."""
 
-REPLAYED = b"replayed"
-"""Zenoh attachment of every message ``epuck-hil replay`` publishes (nodes never act on them)."""
-
 
 def lock_for_writing(file: IO[bytes]) -> None:
     """Take the writer's exclusive lock on an open log file (released when the file is closed).

@@ -166,6 +166,7 @@ class Recorder:
         # it came before their turn; bounded like the learner's memory of jobs
         self._queued_jobs: OrderedDict[str, list[tuple[str, bytes]]] = OrderedDict()
         self._latched: dict[str, bytes] = {}  # key -> last payload, repeated in each new file
+        self._viz = foxglove.VizListener()  # the /viz channels, carried across files
         self._base_metadata: dict[str, Any] = {
             "robot": robot,
             "epuck_hil_version": epuck_hil.__version__,
@@ -201,14 +202,6 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._sequences: Counter[int] = Counter()
         self._opened_mono = time.monotonic()
-        # scene state, in floor coordinates (metres, odometry frame)
-        self._demo_points: list[list[float]] | None = None
-        self._demo_from_supervisor = False
-        self._learned_raw: list[list[float]] | None = None
-        self._executed: list[list[float]] | None = None
-        self._scale: float | None = None
-        self._origin: list[float] | None = None
-        self._link_state: tuple[bool, str] | None = None
         path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
         self._file: IO[bytes] = os.fdopen(fd, "wb")  # closed in _finish_file()
@@ -328,13 +321,10 @@ class Recorder:
 
     def _on_liveliness(self, name: str, alive: bool) -> None:
         now = self._clock_ns()
-        level = foxglove.INFO if alive else foxglove.WARNING
-        text = f"{name} is alive" if alive else f"{name} lost its liveliness token"
         with self._lock:
             if not self._closed and self.error is None:
                 try:
-                    self._write_viz(foxglove.LOG_TOPIC,
-                                    foxglove.log_entry(now, level, text, name), now, now)
+                    self._write_derived(self._viz.on_liveliness(name, alive, now))
                 except OSError as err:
                     self._fail(err)
 
@@ -468,8 +458,10 @@ class Recorder:
                                  self._sequences[cid] & 0xFFFFFFFF)
         self.counts[topic] += 1
 
-    def _write_viz(self, topic: str, obj: dict[str, Any], log_time: int, publish_time: int) -> None:
-        self._write(topic, foxglove.TOPICS[topic], foxglove.encode(obj), log_time, publish_time)
+    def _write_derived(self, derived: Sequence[foxglove.VizMessage]) -> None:
+        for item in derived:
+            self._write(item.topic, item.schema_name, item.data, item.log_time_ns,
+                        item.publish_time_ns)
 
     # ----------------------------------------------------------------------------- recording
 
@@ -514,10 +506,7 @@ class Recorder:
         except MessageError as err:
             self.malformed += 1
             self._write(key, "malformed", data, log_time, log_time)
-            text = f"malformed message on {key}: {err}"
-            self._write_viz(foxglove.LOG_TOPIC,
-                            foxglove.log_entry(log_time, foxglove.WARNING, text, "recorder"),
-                            log_time, log_time)
+            self._write_derived(self._viz.on_malformed(key, str(err), log_time))
             return None
         closed_job = False
         if isinstance(msg, messages.JobRequest):
@@ -526,8 +515,8 @@ class Recorder:
                 # queued behind the running job: it starts its own file when its turn comes
                 self._queued_jobs[msg.job] = [(key, bytes(data))]
                 return None
-            if self._split_jobs:
-                rotated = self._switch_locked(None, {}, log_time)
+            if self._split_jobs:  # the job clears the scene: nothing to carry into its file
+                rotated = self._switch_locked(None, {}, log_time, carry_scene=False)
             self._job_open = msg.job
         elif isinstance(msg, messages.ExecResult):
             queued = self._queued_jobs.get(msg.job)
@@ -550,9 +539,9 @@ class Recorder:
         return rotated
 
     def _switch_locked(self, new: Path | None, metadata: Mapping[str, Any],
-                       log_time: int) -> tuple[Path, Path]:
+                       log_time: int, *, carry_scene: bool = True) -> tuple[Path, Path]:
         """Finish the current file, open ``new`` (or the next from ``path_factory``) with the
-        chaining metadata and the latched messages (lock held); returns (old, new)."""
+        chaining metadata, the latched messages and the scene (lock held); returns (old, new)."""
         old = self.path
         new = new if new is not None else self._path_factory()
         if new in self.paths:  # the newest PATHS_KEPT (path_factory() names are time stamps)
@@ -562,48 +551,22 @@ class Recorder:
         self._open_file(new, {"previous_log": old.name, **metadata})
         for latched_key, latched in self._latched.items():
             self._record_locked(latched_key, latched, log_time)
+        if carry_scene and self._viz.scene.entities:
+            self._write_derived([self._viz.snapshot(log_time)])
         return old, new
 
     def _derive(self, msg: Any, log_time: int, publish_time: int) -> None:
-        """Foxglove messages and metadata derived from one recorded message (lock held)."""
-        if isinstance(msg, messages.Pose):
-            self._write_viz(foxglove.POSE_TOPIC,
-                            foxglove.pose_in_frame(msg.t_ns, msg.x, msg.y, msg.theta),
-                            log_time, publish_time)
-        elif isinstance(msg, messages.Fault):
-            text = f"{msg.kind}: {msg.detail}"
-            self._write_viz(foxglove.LOG_TOPIC,
-                            foxglove.log_entry(msg.t_ns, foxglove.ERROR, text, msg.source),
-                            log_time, publish_time)
-        elif isinstance(msg, messages.LinkStatus):
+        """Metadata and the Foxglove messages derived from one recorded message (lock held)."""
+        if isinstance(msg, messages.LinkStatus):
             self._fill_metadata({"dialect": msg.dialect, "port": msg.port,
                                  "firmware": msg.firmware})
-            state = (msg.connected, msg.state)
-            if state != self._link_state:
-                self._link_state = state
-                level = foxglove.INFO if msg.connected else foxglove.WARNING
-                text = (f"link {msg.state} ({'connected' if msg.connected else 'not connected'})"
-                        f" on {msg.port}, dialect {msg.dialect}, firmware {msg.firmware}")
-                self._write_viz(foxglove.LOG_TOPIC,
-                                foxglove.log_entry(msg.t_ns, level, text, "link"),
-                                log_time, publish_time)
         elif isinstance(msg, messages.JobRequest):
             # the job's own values win over the daemon's defaults (serve mode: one file per job)
             self.add_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed,
                                "mode": msg.mode, "scale": msg.scale})
-            if self._scale is None:
-                self._scale = msg.scale
-            if not self._demo_from_supervisor:
-                first = msg.demonstrations[0]
-                if first.points is not None:
-                    self._set_demo(first.points, None, None)
         elif isinstance(msg, messages.LearnerResult):
             self._fill_metadata({"job": msg.job, "parameters": msg.parameters, "seed": msg.seed})
-            self._learned_raw = [list(p) for p in msg.path]
-            self._write_scene(log_time)
-        elif isinstance(msg, messages.ExecResult):
-            self._executed = [list(p) for p in msg.executed_path]
-            self._write_scene(log_time)
+        self._write_derived(self._viz.on_message(msg, log_time, publish_time))
 
     # --------------------------------------------------------------------------------- scene
 
@@ -623,43 +586,8 @@ class Recorder:
         with self._lock:
             if self._closed or self.error is not None:
                 return
-            self._demo_from_supervisor = True
             try:
-                self._set_demo(points, scale, origin)
+                self._write_derived(self._viz.set_demonstration(points, self._clock_ns(),
+                                                                scale=scale, origin=origin))
             except OSError as err:
                 self._fail(err)
-
-    def _set_demo(
-        self,
-        points: Sequence[Sequence[float]],
-        scale: float | None,
-        origin: Sequence[float] | None,
-    ) -> None:
-        self._demo_points = [[float(v) for v in p] for p in points]
-        if scale is not None:
-            self._scale = float(scale)
-        self._origin = [float(v) for v in (origin if origin is not None else points[0])]
-        self._write_scene(self._clock_ns())
-
-    def _to_floor(self, points: Sequence[Sequence[float]]) -> list[list[float]]:
-        scale = self._scale if self._scale is not None else 1.0
-        origin = self._origin if self._origin is not None else [0.0] * len(points[0])
-        return [[(p[i] - origin[i]) * scale for i in range(min(2, len(p)))] for p in points]
-
-    def _write_scene(self, t_ns: int) -> None:
-        entities = []
-        if self._demo_points:
-            entities.append(foxglove.scene_entity(
-                "demonstration", t_ns,
-                [foxglove.line_strip(self._to_floor(self._demo_points),
-                                     foxglove.DEMONSTRATION_COLOR)]))
-        if self._learned_raw:
-            entities.append(foxglove.scene_entity(
-                "learned_path", t_ns,
-                [foxglove.line_strip(self._to_floor(self._learned_raw), foxglove.LEARNED_COLOR)]))
-        if self._executed:
-            entities.append(foxglove.scene_entity(
-                "executed_path", t_ns,
-                [foxglove.line_strip(self._executed, foxglove.EXECUTED_COLOR)]))
-        if entities:
-            self._write_viz(foxglove.SCENE_TOPIC, foxglove.scene_update(entities), t_ns, t_ns)

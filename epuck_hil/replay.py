@@ -42,7 +42,6 @@ import numpy as np
 from epuck_hil import messages
 from epuck_hil.controller import Odometry, floor_frame
 from epuck_hil.controller import Pose as OdometryPose
-from epuck_hil.logformat import REPLAYED
 from epuck_hil.logreader import LogMessage, RunLog
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import DIALECTS, DialectSpec
@@ -66,7 +65,6 @@ __all__ = [
     "job_demonstrations",
     "live_links",
     "odometry_path",
-    "publish_marked",
     "publish_replay",
     "record_job",
     "record_result",
@@ -293,13 +291,6 @@ def actuating_keys(replayer_keys: Iterable[str], robots: Collection[str]) -> lis
     return out
 
 
-def publish_marked(bus: Any, suffix: str, data: bytes) -> None:
-    """Publish ``data`` on ``suffix`` with the replay mark (:data:`~epuck_hil.logformat.REPLAYED`
-    as the Zenoh attachment), counted in ``bus.published`` like any publication."""
-    bus.publisher(suffix).put(data, attachment=REPLAYED)
-    bus.published[suffix] += 1
-
-
 def publish_replay(
     replayer: Replayer,
     bus: Any,
@@ -327,7 +318,7 @@ def publish_replay(
             if target is None:
                 target = buses[robot] = Bus(bus.session, robot, source="replay",
                                             owns_session=False)
-            publish_marked(target, suffix, item.message.data)
+            target.publish_raw(suffix, item.message.data, replayed=True)
             counts[item.key] += 1
             if on_item is not None:
                 on_item(item)

@@ -117,6 +117,8 @@ class RunConfig:
     startup_timeout_s: float = 30.0
     log_split_s: float | None = LOG_SPLIT_S
     quiet: bool = False
+    foxglove: str | None = None
+    """``HOST:PORT`` for the live Foxglove viewer node (None: no viewer)."""
 
 
 class NodeProcess:
@@ -207,6 +209,7 @@ class Supervisor:
         self.log_paths: list[Path] = []
         self.log_count = 0
         self.nodes: dict[str, NodeProcess] = {}
+        self.viewer: NodeProcess | None = None  # not a node the job depends on
         self.summary: dict[str, Any] = {}
         self._estopped = False
         self._bus: Bus | None = None
@@ -610,6 +613,14 @@ class Supervisor:
             link_argv, learner_argv = self._node_argv(endpoint, pid)
             self.nodes["link"] = NodeProcess("link", link_argv)
             self.nodes["learner"] = NodeProcess("learner", learner_argv)
+            if c.foxglove is not None:
+                from epuck_hil.viewer import viewer_argv
+
+                self.viewer = NodeProcess("viewer", viewer_argv(endpoint, c.robot, c.foxglove,
+                                                                os.getpid()))
+                if not c.quiet:
+                    self.out(f"epuck-hil run: Foxglove viewer on ws://{c.foxglove} "
+                             "(layout: docs/foxglove-layout.json)")
             if not c.quiet:
                 self.out(f"epuck-hil run: recording to {self.log_path}")
                 if job is None:
@@ -641,6 +652,8 @@ class Supervisor:
                     # finish (a SIGTERM during interpreter shutdown would kill it)
                     grace = 5.0 if name == "learner" and finished else 0.0
                     exit_codes[name] = node.stop(grace=grace)
+            if self.viewer is not None:
+                exit_codes["viewer"] = self.viewer.stop()
             if exit_codes.get("link") == exitcodes.PORT_ERROR and code != exitcodes.INTERRUPTED:
                 code = exitcodes.PORT_ERROR
             time.sleep(0.3)  # the last messages of the nodes reach the recorder

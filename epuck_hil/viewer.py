@@ -210,7 +210,7 @@ class LiveViewer:
         only queue)."""
         if bus.robot != self.robot:
             raise ValueError(f"bus robot {bus.robot!r} is not the viewer's {self.robot!r}")
-        self._subscriptions.append(bus.subscribe("**", self._on_bus_message))
+        self._subscriptions.append(bus.subscribe("**", self._on_bus_message, replayed=True))
         self._subscriptions.append(bus.watch_liveliness_all(self._on_liveliness))
 
     # ------------------------------------------------------------------- producer side

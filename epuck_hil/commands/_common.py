@@ -217,12 +217,9 @@ def unreachable_message(command: str, where: str) -> str:
 
 def is_unreachable(err: BaseException) -> bool:
     """True when opening a client session failed because nothing listens at the endpoint."""
-    from epuck_hil import bus
+    from epuck_hil.bus import BusUnreachableError
 
-    unreachable = getattr(bus, "BusUnreachableError", None)
-    if unreachable is not None and isinstance(err, unreachable):
-        return True
-    return isinstance(err, bus.BusError) and "Unable to connect" in str(err)
+    return isinstance(err, BusUnreachableError)
 
 
 def open_client_bus(config: Any, robot: str, *, command: str, where: str,

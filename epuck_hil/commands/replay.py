@@ -42,6 +42,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     bus.add_argument("--speed", type=_common.non_negative_float, default=1.0, metavar="X",
                      help="time scale: 2 = twice as fast, 0 = as fast as possible (default 1)")
     bus.add_argument("--loop", action="store_true", help="start again at the end, until stopped")
+    bus.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                     metavar="HOST:PORT",
+                     help="instead of the bus, serve the log to Foxglove with its play, pause, "
+                          "seek and speed controls (default 127.0.0.1:8765; needs the viewer "
+                          "extra)")
     bus.add_argument("--topics", action="append", metavar="GLOB",
                      help="only keys whose suffix (link/*, cmd/wheels) or topic matches "
                           "(repeatable)")
@@ -118,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
         print("epuck-hil replay: --speed, --loop, --topics and --actuate are for the bus replay; "
               "a re-drive keeps the original timing", file=sys.stderr)
         return exitcodes.BAD_INPUT
+    if args.foxglove is not None:
+        return _foxglove(args)
     try:
         log = open_log(args.log)
     except LogError as err:
@@ -132,6 +139,34 @@ def run(args: argparse.Namespace) -> int:
     except ReplayError as err:
         print(f"epuck-hil replay: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
+
+
+# ------------------------------------------------------------------------------- Foxglove
+
+
+def _foxglove(args: argparse.Namespace) -> int:
+    """Serve the log with playback controls until interrupted (read chunk by chunk: the log is
+    never loaded whole, unlike the bus replay)."""
+    from epuck_hil.viewer import ViewerError, serve_log
+
+    if args.port is not None or args.loop or args.topics:
+        print("epuck-hil replay: --foxglove serves the log with Foxglove's own controls; "
+              "--port, --loop and --topics are for the other replays", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    stop = threading.Event()
+
+    def ready(player: Any) -> None:
+        print(f"epuck-hil replay: serving {args.log} to Foxglove on "
+              f"ws://{player.host}:{player.port}; Ctrl-C to stop", file=sys.stderr, flush=True)
+
+    try:
+        with _signals_set(stop):
+            counts = serve_log(args.log, args.foxglove, stop, on_ready=ready)
+    except ViewerError as err:
+        print(f"epuck-hil replay: {err}", file=sys.stderr)
+        return exitcodes.BAD_INPUT
+    print(f"sent {sum(counts.values())} messages on {len(counts)} topics to Foxglove")
+    return exitcodes.INTERRUPTED
 
 
 # ------------------------------------------------------------------------------- bus replay

@@ -57,6 +57,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
                              "tcp/127.0.0.1:7447 in serve mode)")
     parser.add_argument("--zenoh-config", metavar="FILE",
                         help="your own Zenoh config for the hub (multi-host; see the README)")
+    parser.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None,
+                        metavar="HOST:PORT",
+                        help="also serve the run live to Foxglove (default 127.0.0.1:8765; "
+                             "another host than loopback exposes the robot's data); needs the "
+                             "viewer extra")
     parser.add_argument("--quiet", action="store_true", help="only the final summary")
     parser.set_defaults(func=run)
 
@@ -68,7 +73,21 @@ def _minutes(text: str) -> float:
 
 def run(args: argparse.Namespace) -> int:
     """Run the supervisor."""
+    import sys
+
+    from epuck_hil import exitcodes
     from epuck_hil.supervisor import RunConfig, Supervisor
+
+    if args.foxglove is not None:
+        from epuck_hil.viewer import ViewerError, parse_address, require_sdk
+
+        try:
+            require_sdk()
+            host, port = parse_address(args.foxglove)
+        except ViewerError as err:
+            print(f"epuck-hil run: {err}", file=sys.stderr)
+            return exitcodes.BAD_INPUT
+        args.foxglove = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
     demos = args.demo if args.demo else ([] if args.serve else ["sine"])
     config = RunConfig(
@@ -77,6 +96,6 @@ def run(args: argparse.Namespace) -> int:
         parameters=learner_parameters(args), rate_hz=args.rate,
         command_timeout_s=args.command_timeout, max_speed=args.max_speed,
         reconnect_budget_s=args.reconnect_budget, listen=args.listen,
-        zenoh_config=args.zenoh_config, quiet=args.quiet,
+        zenoh_config=args.zenoh_config, quiet=args.quiet, foxglove=args.foxglove,
         log_split_s=args.log_split_minutes * 60.0 if args.log_split_minutes > 0 else None)
     return Supervisor(config).run()

@@ -84,13 +84,7 @@ def run(args: argparse.Namespace) -> int:
                   f"{job_id} within {CANCEL_WAIT_S:.0f} s", file=sys.stderr)
         return exitcodes.JOB_FAILED
 
-    from epuck_hil.bus import BusUnreachableError
-
-    try:
-        bus = _common.open_node_bus(args, "teach")
-    except BusUnreachableError as err:  # LEAD: drop once cli.error_exit_code maps it to 3
-        print(f"epuck-hil teach: {err}", file=sys.stderr)
-        return exitcodes.PORT_ERROR
+    bus = _common.open_node_bus(args, "teach")
     try:
         bus.subscribe_typed("learner/generation", on_generation)
         bus.subscribe_typed("learner/result", on_learned)

@@ -474,7 +474,7 @@ def test_info_json_on_a_real_finished_and_recovered_log(
 
 def test_every_replayed_message_carries_the_replay_mark(sample: Path) -> None:
     """Each sample ``replay`` publishes has the Zenoh attachment ``b"replayed"``."""
-    from epuck_hil.logformat import REPLAYED
+    from epuck_hil.bus import REPLAYED
 
     endpoint = B.Endpoint.tcp()
     attachments: list[bytes | None] = []
