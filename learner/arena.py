@@ -1,12 +1,16 @@
 """The arena: bounds, obstacles (circle/sphere, box, 2-D polygon), TOML, exact collision checks.
 
-Obstacles are closed sets: a point on an obstacle's boundary collides. Every check is vectorised
-over points or segments and exact for the three shapes (no sampling along segments), with an
-optional ``margin`` that inflates each obstacle (circles exactly; boxes by their bounding box, which
-is conservative; polygons exactly, by the distance to their edges). Bounds are never inflated.
+Obstacles are closed sets: a point on an obstacle's boundary collides. Every check is exact for the
+three shapes (the distance from a segment to each obstacle, :mod:`learner.compiled`), with an
+optional ``margin``: a segment is free if it is farther than ``margin`` from every obstacle (the
+obstacles grown by the robot's radius and the clearance: the configuration space). Bounds hold the
+robot's centre and are never grown. A polygon may be self-intersecting (even-odd rule).
 
-TOML format (DESIGN.md)::
+TOML format (DESIGN.md); ``units`` (m, cm or mm, optional) is the unit of every number in the
+file, converted to demonstration units by the scale (metres per unit); without it the numbers are
+already in demonstration units::
 
+    units = "m"
     bounds = [[-0.5, 6.8], [-2.0, 2.0]]          # one [min, max] per dimension
     [[obstacles]]
     circle = { center = [1.57, 0.9], radius = 0.3 }
@@ -26,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.errors import ArenaFormatError
+from learner import compiled
+from learner.errors import ArenaFormatError, LearnerInputError
 
 __all__ = ["Arena", "Box", "Circle", "Obstacle", "Polygon", "load_arena"]
 
@@ -49,35 +54,33 @@ class Box:
 
 @dataclass(frozen=True, eq=False)
 class Polygon:
-    """A simple 2-D polygon (convex or not): ``vertices`` (k, 2), k ≥ 3, implicitly closed."""
+    """A 2-D polygon: ``vertices`` (k, 2), k ≥ 3, implicitly closed; convex or not, and
+    self-intersecting allowed (even-odd rule)."""
 
     vertices: np.ndarray
 
 
 Obstacle = Circle | Box | Polygon
 CompiledGeometry = tuple[
-    bool, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int
 ]
-"""An arena as flat arrays for the compiled planner (see :meth:`Arena.compiled_geometry`)."""
+"""An arena as flat arrays for :mod:`learner.compiled` (see :meth:`Arena.compiled_geometry`)."""
+
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+"""The length units a demonstration or arena file may state, in metres."""
 
 
-def _point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points p to segments a-b, broadcast over leading axes (last axis =
-    coordinates)."""
-    d = b - a
-    dd = (d * d).sum(-1)
-    t = ((p - a) * d).sum(-1) / np.where(dd > 0, dd, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    closest = a + t[..., None] * d
-    return np.sqrt(((p - closest) ** 2).sum(-1))
-
-
-def _cross2(ax: np.ndarray, ay: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
-    return ax * by - ay * bx
+def unit_factor(units: object, scale: float, where: str) -> float:
+    """Demonstration units per file unit: ``units`` (m, cm, mm) in metres ÷ ``scale`` (m/unit);
+    an unknown unit raises :class:`LearnerInputError` naming ``where``."""
+    if not isinstance(units, str) or units not in UNITS_M:
+        known = ", ".join(UNITS_M)
+        raise LearnerInputError(f"{where}: units: {units!r} is not a known unit ({known})")
+    return UNITS_M[units] / scale
 
 
 class Arena:
-    """Bounds (m, 2) and a list of obstacles, with vectorised point and segment collision checks."""
+    """Bounds (m, 2) and a list of obstacles, with exact point and segment collision checks."""
 
     def __init__(
         self,
@@ -95,28 +98,30 @@ class Arena:
         self.source = source
         self.obstacles: list[Obstacle] = list(obstacles)
         m = self.dim
-        circles = [o for o in self.obstacles if isinstance(o, Circle)]
-        boxes = [o for o in self.obstacles if isinstance(o, Box)]
-        self._polygons = [o for o in self.obstacles if isinstance(o, Polygon)]
-        if self._polygons and m != 2:
+        polygons = [o for o in self.obstacles if isinstance(o, Polygon)]
+        if polygons and m != 2:
             raise ArenaFormatError(
                 f"{source}: polygon obstacles need a 2-D arena, this one is {m}-D"
             )
-        self._centers = np.array([c.center for c in circles], dtype=float).reshape(-1, m)
-        self._radii = np.array([c.radius for c in circles], dtype=float)
-        self._box_lo = np.array([x.min for x in boxes], dtype=float).reshape(-1, m)
-        self._box_hi = np.array([x.max for x in boxes], dtype=float).reshape(-1, m)
+        circles = [o for o in self.obstacles if isinstance(o, Circle)]
+        boxes = [o for o in self.obstacles if isinstance(o, Box)]
         edges = []
-        owners = []
-        for k, poly in enumerate(self._polygons):
+        for k, poly in enumerate(polygons):
             v = np.asarray(poly.vertices, dtype=float)
-            edges.append(np.concatenate((v, np.roll(v, -1, axis=0)), axis=1))
-            owners.append(np.full(len(v), k))
-        self._edges = np.concatenate(edges) if edges else np.zeros((0, 4))
-        self._edge_owner = np.concatenate(owners) if owners else np.zeros(0, dtype=int)
-        self._compiled: CompiledGeometry | None = None
+            edges.append(np.column_stack((v, np.roll(v, -1, axis=0), np.full(len(v), k))))
+        e = np.concatenate(edges) if edges else np.zeros((0, 5))
+        f64 = np.ascontiguousarray
+        self._geometry: CompiledGeometry = (
+            f64(b),
+            f64(np.array([c.center for c in circles], dtype=float).reshape(-1, m)),
+            f64(np.array([c.radius for c in circles], dtype=float)),
+            f64(np.array([x.min for x in boxes], dtype=float).reshape(-1, m)),
+            f64(np.array([x.max for x in boxes], dtype=float).reshape(-1, m)),
+            f64(e[:, :4]),
+            f64(e[:, 4].astype(np.int64)),
+            len(polygons),
+        )
 
-    # ------------------------------------------------------------------ construction
     @property
     def dim(self) -> int:
         """Number of dimensions m."""
@@ -127,44 +132,25 @@ class Arena:
         """True if the arena has at least one obstacle."""
         return bool(self.obstacles)
 
-    @property
-    def volume(self) -> float:
-        """Area (volume in m dimensions) of the bounding box."""
-        return float(np.prod(self.bounds[:, 1] - self.bounds[:, 0]))
-
     def compiled_geometry(self) -> CompiledGeometry:
-        """The arena as flat arrays for the compiled planner (:mod:`learner.compiled`):
-        (has_obstacles, bounds (m, 2), centres (C, m), radii (C,), box corners (B, m) twice,
-        polygon edges (E, 4), their owners (E,), number of polygons)."""
-        cached = self._compiled
-        if cached is None:
-            f64 = np.ascontiguousarray
-            cached = (
-                self.has_obstacles,
-                f64(self.bounds, dtype=float),
-                f64(self._centers, dtype=float),
-                f64(self._radii, dtype=float),
-                f64(self._box_lo, dtype=float),
-                f64(self._box_hi, dtype=float),
-                f64(self._edges, dtype=float),
-                f64(self._edge_owner, dtype=np.int64),
-                len(self._polygons),
-            )
-            self._compiled = cached
-        return cached
+        """(bounds (m, 2), circle centres (C, m), radii (C,), box corners (B, m) twice, polygon
+        edges (E, 4), the polygon of each edge (E,), number of polygons)."""
+        return self._geometry
 
     @classmethod
-    def around(cls, demos: Sequence[object], pad: float = 0.1) -> Arena:
-        """The demonstrations' bounding box, padded by ``pad`` of its extent per side."""
+    def around(cls, demos: Sequence[object], pad: float = 0.1, room: float = 0.0) -> Arena:
+        """The demonstrations' bounding box, padded by ``pad`` of its extent and ``room`` units
+        per side."""
         pts = np.vstack([np.asarray(getattr(d, "points", d), dtype=float) for d in demos])
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         extent = hi - lo
         # A flat dimension (all points share a coordinate) still needs some room.
         extent = np.where(extent > 0, extent, max(float(extent.max()), 1.0))
-        return cls(np.column_stack((lo - pad * extent, hi + pad * extent)), source="default arena")
+        grow = pad * extent + room
+        return cls(np.column_stack((lo - grow, hi + grow)), source="default arena")
 
     def to_dict(self) -> dict[str, object]:
-        """The arena in the TOML layout, as plain lists (for JSON)."""
+        """The arena in the TOML layout (demonstration units), as plain lists (for JSON)."""
         obs: list[dict[str, object]] = []
         for o in self.obstacles:
             if isinstance(o, Circle):
@@ -175,7 +161,6 @@ class Arena:
                 obs.append({"polygon": o.vertices.tolist()})
         return {"bounds": self.bounds.tolist(), "obstacles": obs}
 
-    # ------------------------------------------------------------------ checks
     def _as_points(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=float)
         if p.shape[-1] != self.dim:
@@ -187,179 +172,40 @@ class Arena:
         p = self._as_points(points)
         return np.asarray(((p >= self.bounds[:, 0]) & (p <= self.bounds[:, 1])).all(axis=-1))
 
-    def points_free(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Boolean array: points (…, m) inside the bounds and outside every (inflated) obstacle."""
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """Distance of points (…, m) to the nearest obstacle (0 inside one, inf if none)."""
         p = self._as_points(points)
-        shape = p.shape[:-1]
-        flat = p.reshape(-1, self.dim)
-        free = self.in_bounds(flat)
-        if len(self._radii):
-            d = np.sqrt(((flat[:, None, :] - self._centers[None]) ** 2).sum(-1))
-            free &= ~(d <= self._radii[None] + margin).any(axis=1)
-        if len(self._box_lo):
-            inside = (flat[:, None, :] >= self._box_lo[None] - margin) & (
-                flat[:, None, :] <= self._box_hi[None] + margin
-            )
-            free &= ~np.any(np.all(inside, axis=2), axis=1)
-        if self._polygons:
-            free &= ~self._points_in_polygons(flat, margin)
-        return free.reshape(shape)
+        flat = np.ascontiguousarray(p.reshape(-1, self.dim))
+        out = compiled.point_distances(flat, self._geometry)
+        return np.asarray(out).reshape(p.shape[:-1])
 
-    def _points_in_polygons(self, p: np.ndarray, margin: float) -> np.ndarray:
-        e = self._edges
-        x0, y0, x1, y1 = (e[:, k][None] for k in range(4))
-        px, py = p[:, 0:1], p[:, 1:2]
-        crosses = ((y0 > py) != (y1 > py)) & (
-            px < x0 + (py - y0) * (x1 - x0) / np.where(y1 != y0, y1 - y0, 1.0)
-        )
-        hit = np.zeros(len(p), dtype=bool)
-        for k in range(len(self._polygons)):
-            sel = self._edge_owner == k
-            hit |= (crosses[:, sel].sum(axis=1) % 2) == 1
-        d = _point_segment_distance(p[:, None, :], e[None, :, :2], e[None, :, 2:])
-        hit |= (d <= margin).any(axis=1)
-        return hit
+    def points_free(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Boolean array: points (…, m) inside the bounds and farther than ``margin`` from every
+        obstacle."""
+        return np.asarray(self.in_bounds(points) & (self.distances(points) > margin))
 
     def segments_free(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Boolean array: segments a→b (…, m) inside the bounds, touching no obstacle (exact)."""
-        pa = self._as_points(a)
-        pb = self._as_points(b)
-        shape = np.broadcast_shapes(pa.shape, pb.shape)[:-1]
-        fa = np.broadcast_to(pa, (*shape, self.dim)).reshape(-1, self.dim)
-        fb = np.broadcast_to(pb, (*shape, self.dim)).reshape(-1, self.dim)
-        # Bounds are convex: both endpoints inside means the whole segment is.
-        free = self.in_bounds(fa) & self.in_bounds(fb)
-        if len(self._radii):
-            d = _point_segment_distance(self._centers[None], fa[:, None, :], fb[:, None, :])
-            free &= ~(d <= self._radii[None] + margin).any(axis=1)
-        if len(self._box_lo):
-            free &= ~self._segments_hit_boxes(fa, fb, margin)
-        if self._polygons:
-            free &= ~self._segments_hit_polygons(fa, fb, margin)
-        return free.reshape(shape)
-
-    def _segments_hit_boxes(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
-        lo = self._box_lo[None] - margin  # (1, B, m)
-        hi = self._box_hi[None] + margin
-        a3 = a[:, None, :]
-        d = (b - a)[:, None, :]
-        zero = d == 0
-        safe = np.where(zero, 1.0, d)
-        t0 = (lo - a3) / safe
-        t1 = (hi - a3) / safe
-        tlo = np.where(zero, -np.inf, np.minimum(t0, t1))
-        thi = np.where(zero, np.inf, np.maximum(t0, t1))
-        # A dimension where the segment does not move must already be inside the slab.
-        outside_flat = zero & ((a3 < lo) | (a3 > hi))
-        tmin = np.maximum(tlo.max(axis=2), 0.0)
-        tmax = np.minimum(thi.min(axis=2), 1.0)
-        hit = (tmin <= tmax) & ~outside_flat.any(axis=2)
-        return hit.any(axis=1)
-
-    def _segments_hit_polygons(self, a: np.ndarray, b: np.ndarray, margin: float) -> np.ndarray:
-        e = self._edges
-        # A segment that does not cross any edge touches a polygon only if it lies inside it.
-        hit = self._points_in_polygons(a, margin) | self._points_in_polygons(b, margin)
-        ax, ay = a[:, 0:1], a[:, 1:2]
-        rx, ry = (b - a)[:, 0:1], (b - a)[:, 1:2]
-        cx, cy = e[None, :, 0], e[None, :, 1]
-        sx, sy = e[None, :, 2] - cx, e[None, :, 3] - cy
-        denom = _cross2(rx, ry, sx, sy)
-        qpx, qpy = cx - ax, cy - ay
-        par = denom == 0
-        sd = np.where(par, 1.0, denom)
-        t = _cross2(qpx, qpy, sx, sy) / sd
-        u = _cross2(qpx, qpy, rx, ry) / sd
-        cross = ~par & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-        hit |= cross.any(axis=1)
-        if margin > 0 or par.any():
-            # Segment–edge distance (covers collinear overlaps and the margin).
-            p0, p1 = e[None, :, :2], e[None, :, 2:]
-            a2, b2 = a[:, None, :], b[:, None, :]
-            d = np.minimum.reduce(
-                [
-                    _point_segment_distance(a2, p0, p1),
-                    _point_segment_distance(b2, p0, p1),
-                    _point_segment_distance(p0, a2, b2),
-                    _point_segment_distance(p1, a2, b2),
-                ]
-            )
-            hit |= (d <= margin).any(axis=1)
-        return hit
+        """Boolean array: segments a→b (…, m) inside the bounds and farther than ``margin`` from
+        every obstacle (exact)."""
+        pa, pb = np.broadcast_arrays(self._as_points(a), self._as_points(b))
+        seg = np.ascontiguousarray(np.stack((pa, pb), axis=-2).reshape(-1, 2, self.dim))
+        return np.asarray(compiled.paths_clear(seg, self._geometry, float(margin))).reshape(
+            pa.shape[:-1]
+        )
 
     def paths_free(self, paths: np.ndarray, margin: float = 0.0) -> np.ndarray:
         """Boolean (B,): every segment of each polyline in the batch (B, R, m) is free."""
-        p = self._as_points(paths)
-        return self.paths_free_coords(np.ascontiguousarray(p.transpose(2, 0, 1)), margin)
+        p = np.ascontiguousarray(self._as_points(paths), dtype=float)
+        return np.asarray(compiled.paths_clear(p, self._geometry, float(margin)))
 
-    def paths_free_coords(self, c: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """:meth:`paths_free` of polylines given coordinate-first, (m, B, R)."""
-        b, r = c.shape[1], c.shape[2]
-        if r < 2:
-            return np.ones(b, dtype=bool)  # no segment
-        if not self.obstacles:
-            # Bounds are convex: a polyline is inside iff its points are.
-            return np.asarray(self._in_bounds_coords(c).all(axis=-1))
-        a = c[:, :, :-1].reshape(self.dim, -1)
-        e = c[:, :, 1:].reshape(self.dim, -1)
-        return np.asarray(self.segments_free_coords(a, e, margin).reshape(b, r - 1).all(axis=1))
+    def clearance(self, path: np.ndarray) -> float:
+        """Smallest distance from the polyline (R, m) to the obstacles (inf if none)."""
+        p = np.ascontiguousarray(self._as_points(path), dtype=float)
+        return float(compiled.path_clearance(p, self._geometry))
 
-    def _in_bounds_coords(self, c: np.ndarray) -> np.ndarray:
-        inside = (c[0] >= self.bounds[0, 0]) & (c[0] <= self.bounds[0, 1])
-        for k in range(1, self.dim):
-            inside &= c[k] >= self.bounds[k, 0]
-            inside &= c[k] <= self.bounds[k, 1]
-        return inside
-
-    def segments_free_coords(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """:meth:`segments_free` of segments given coordinate-first, a and b (m, N): the same exact
-        tests, computed row by row (no tiny innermost axis)."""
-        m = self.dim
-        free = self._in_bounds_coords(a) & self._in_bounds_coords(b)
-        if not self.obstacles or not free.any():
-            return free
-        d = b - a
-        dd = d[0] * d[0]
-        for k in range(1, m):
-            dd += d[k] * d[k]
-        dd_safe = np.where(dd > 0, dd, 1.0)
-        for center, radius in zip(self._centers, self._radii, strict=True):
-            # Distance from the centre to the closest point of each segment (as in segments_free).
-            pa = center[0] - a[0]
-            t = pa * d[0]
-            for k in range(1, m):
-                t += (center[k] - a[k]) * d[k]
-            t /= dd_safe
-            np.clip(t, 0.0, 1.0, out=t)
-            diff = center[0] - (a[0] + t * d[0])
-            dist = diff * diff
-            for k in range(1, m):
-                diff = center[k] - (a[k] + t * d[k])
-                dist += diff * diff
-            free &= ~(np.sqrt(dist) <= radius + margin)
-        for lo_box, hi_box in zip(self._box_lo, self._box_hi, strict=True):
-            tmin = np.zeros_like(dd)
-            tmax = np.ones_like(dd)
-            outside = np.zeros(dd.shape, dtype=bool)
-            for k in range(m):
-                lo_k = lo_box[k] - margin
-                hi_k = hi_box[k] + margin
-                zero = d[k] == 0
-                safe = np.where(zero, 1.0, d[k])
-                t0 = (lo_k - a[k]) / safe
-                t1 = (hi_k - a[k]) / safe
-                tmin = np.maximum(tmin, np.where(zero, -np.inf, np.minimum(t0, t1)))
-                tmax = np.minimum(tmax, np.where(zero, np.inf, np.maximum(t0, t1)))
-                outside |= zero & ((a[k] < lo_k) | (a[k] > hi_k))
-            free &= ~((tmin <= tmax) & ~outside)
-        if self._polygons:
-            rows = np.flatnonzero(free)
-            if rows.size:
-                free[rows] = ~self._segments_hit_polygons(a[:, rows].T, b[:, rows].T, margin)
-        return free
-
-    def validate_endpoints(self, start: np.ndarray, goal: np.ndarray) -> None:
-        """Raise ArenaFormatError if start or goal is outside the bounds or inside an obstacle."""
+    def validate_endpoints(self, start: np.ndarray, goal: np.ndarray, margin: float = 0.0) -> None:
+        """Raise ArenaFormatError if start or goal is outside the bounds or within ``margin`` of
+        an obstacle."""
         for label, point in (("start", start), ("goal", goal)):
             p = np.asarray(point, dtype=float)
             if p.shape != (self.dim,):
@@ -373,6 +219,12 @@ class Arena:
                 )
             if not bool(self.points_free(p)):
                 raise ArenaFormatError(f"{self.source}: {label} {p.tolist()} is inside an obstacle")
+            if not bool(self.points_free(p, margin)):
+                d = float(self.distances(p))
+                raise ArenaFormatError(
+                    f"{self.source}: {label} {p.tolist()} is {d:.3g} units from an obstacle, "
+                    f"closer than the robot's radius plus the clearance ({margin:.3g})"
+                )
 
 
 # ---------------------------------------------------------------------- TOML
@@ -417,18 +269,18 @@ def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
         if not isinstance(value, list) or len(value) < 3:
             raise ArenaFormatError(f"{where}.polygon: expected at least 3 [x, y] vertices")
         verts = np.array([_number_list(v, f"{where}.polygon[{i}]", 2) for i, v in enumerate(value)])
-        area2 = np.sum(
-            verts[:, 0] * np.roll(verts[:, 1], -1) - np.roll(verts[:, 0], -1) * verts[:, 1]
-        )
-        if abs(area2) == 0:
-            raise ArenaFormatError(f"{where}.polygon: the vertices enclose no area")
+        if np.linalg.matrix_rank(verts - verts[0]) < 2:
+            raise ArenaFormatError(f"{where}.polygon: the vertices lie on one line")
         return Polygon(verts)
     raise ArenaFormatError(f"{where}: unknown obstacle kind {kind!r} (circle, box, polygon)")
 
 
-def arena_from_dict(doc: dict[str, object], source: str = "arena") -> Arena:
-    """Build an arena from the parsed TOML layout, with errors that name the field."""
-    unknown = set(doc) - {"bounds", "obstacles"}
+def arena_from_dict(
+    doc: dict[str, object], source: str = "arena", scale: float = 0.05
+) -> Arena:
+    """Build an arena from the parsed TOML layout, with errors that name the field; a ``units``
+    field converts every number to demonstration units (``scale`` metres per unit)."""
+    unknown = set(doc) - {"bounds", "obstacles", "units"}
     if unknown:
         raise ArenaFormatError(f"{source}: unknown field {sorted(unknown)[0]!r}")
     if "bounds" not in doc:
@@ -447,11 +299,27 @@ def arena_from_dict(doc: dict[str, object], source: str = "arena") -> Arena:
     obstacles = [
         _parse_obstacle(o, f"{source}: obstacles[{i}]", m) for i, o in enumerate(obstacles_raw)
     ]
+    if "units" in doc:
+        try:
+            f = unit_factor(doc["units"], scale, source)
+        except LearnerInputError as err:
+            raise ArenaFormatError(str(err)) from None
+        bounds = bounds * f
+        obstacles = [_scaled(o, f) for o in obstacles]
     return Arena(bounds, obstacles, source=source)
 
 
-def load_arena(path: str | Path) -> Arena:
-    """Load an arena TOML file; errors are ArenaFormatError naming the file and the field."""
+def _scaled(o: Obstacle, f: float) -> Obstacle:
+    if isinstance(o, Circle):
+        return Circle(o.center * f, o.radius * f)
+    if isinstance(o, Box):
+        return Box(o.min * f, o.max * f)
+    return Polygon(o.vertices * f)
+
+
+def load_arena(path: str | Path, scale: float = 0.05) -> Arena:
+    """Load an arena TOML file (``scale``: metres per demonstration unit, for ``units``); errors
+    are ArenaFormatError naming the file and the field."""
     p = Path(path)
     try:
         data = p.read_bytes()
@@ -463,4 +331,4 @@ def load_arena(path: str | Path) -> Arena:
         doc = tomllib.loads(data.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ArenaFormatError(f"{p.name}: not valid TOML ({err})") from err
-    return arena_from_dict(doc, p.name)
+    return arena_from_dict(doc, p.name, scale)

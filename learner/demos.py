@@ -19,9 +19,10 @@ Built-in patterns (units are the demonstration's own; the three share one scale,
     1.5); length 6.785, extent x ∈ [0, 4], y ∈ [−1.5, 1.5]. Arena x ∈ [−0.5, 4.5], y ∈ [−2, 2].
 
 File formats (DESIGN.md): CSV with one point per row ``x,y[,z…]``, an optional header row and ``#``
-comments; JSON ``{"points": [[x, y], …], "units": "…"}``. Errors are :class:`DemoFormatError` with a
-one-line message naming the file, the line (or point index) and the reason. Large files (10⁶ points)
-are parsed with numpy and kept whole; the fitness resamples them.
+comments; JSON ``{"points": [[x, y], …], "units": "m" | "cm" | "mm"}`` (``units`` optional: the
+points are converted to demonstration units, ``scale`` metres each; CSV is in demonstration units).
+Errors are :class:`DemoFormatError` with a one-line message naming the file, the line (or point
+index) and the reason. Large files (10⁶ points) are parsed with numpy and kept whole.
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.errors import DemoFormatError
+from learner import compiled
+from learner.arena import unit_factor
+from learner.errors import DemoFormatError, LearnerInputError
 
 __all__ = [
     "BUILTIN_DEMOS",
@@ -117,52 +120,14 @@ def path_length(points: np.ndarray) -> float:
 
 def resample_arc_length(points: np.ndarray, n: int) -> np.ndarray:
     """Resample a polyline to ``n`` points equally spaced by arc length (endpoints kept exactly)."""
-    pts = np.asarray(points, dtype=float)
     if n < 2:
         raise ValueError("n must be at least 2")
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate(([True], seg > 0))
-    pts = pts[keep]
-    seg = seg[seg > 0]
-    if len(pts) < 2:
-        return np.repeat(pts[:1], n, axis=0)
-    cum = np.concatenate(([0.0], np.cumsum(seg)))
-    targets = np.linspace(0.0, cum[-1], n)
-    out = np.empty((n, pts.shape[1]))
-    for j in range(pts.shape[1]):
-        out[:, j] = np.interp(targets, cum, pts[:, j])
-    out[0] = pts[0]
-    out[-1] = pts[-1]
-    return out
+    return resample_batch(np.asarray(points, dtype=float)[None], n)[0]
 
 
 def resample_batch(paths: np.ndarray, n: int) -> np.ndarray:
-    """Resample polylines (B, R, m) to (B, n, m) equally spaced by arc length, vectorised."""
-    paths = np.asarray(paths, dtype=float)
-    b, r, _ = paths.shape
-    seg = np.sqrt((np.diff(paths, axis=1) ** 2).sum(axis=2))  # (B, R-1)
-    cum = np.concatenate((np.zeros((b, 1)), np.cumsum(seg, axis=1)), axis=1)
-    total = cum[:, -1:]
-    safe = np.where(total > 0, total, 1.0)
-    u = cum / safe  # (B, R) in [0, 1], non-decreasing
-    t = np.linspace(0.0, 1.0, n)
-    # One searchsorted over all rows: offset row k by 2k so rows never interleave.
-    offsets = 2.0 * np.arange(b)[:, None]
-    flat_u = (u + offsets).ravel()
-    flat_t = (t[None, :] + offsets).ravel()
-    idx = np.searchsorted(flat_u, flat_t, side="right") - 1
-    idx = idx.reshape(b, n) - (np.arange(b) * r)[:, None]
-    idx = np.clip(idx, 0, r - 2)
-    rows = np.arange(b)[:, None]
-    u0 = u[rows, idx]
-    u1 = u[rows, idx + 1]
-    du = u1 - u0
-    w = np.where(du > 0, (t[None, :] - u0) / np.where(du > 0, du, 1.0), 0.0)
-    w = np.clip(w, 0.0, 1.0)[..., None]
-    out = paths[rows, idx] * (1.0 - w) + paths[rows, idx + 1] * w
-    out[:, 0] = paths[:, 0]
-    out[:, -1] = paths[:, -1]
-    return out
+    """Resample polylines (B, R, m) to (B, n, m) equally spaced by arc length."""
+    return np.asarray(compiled.resample(np.ascontiguousarray(paths, dtype=float), n))
 
 
 # --- built-in patterns ----------------------------------------------------------------------------
@@ -206,18 +171,22 @@ def builtin_demo(name: str) -> Demonstration:
     return Demonstration(make(), name=name, units="unit", arena_bounds=np.array(bounds))
 
 
-def resolve_demonstration(name_or_path: str | Path) -> Demonstration:
-    """A built-in name, or else a CSV/JSON file path."""
+def resolve_demonstration(name_or_path: str | Path, scale: float = 0.05) -> Demonstration:
+    """A built-in name, or else a CSV/JSON file path (``scale``: see :func:`load_demonstration`)."""
     if isinstance(name_or_path, str) and name_or_path in _BUILTINS:
         return builtin_demo(name_or_path)
-    return load_demonstration(name_or_path)
+    return load_demonstration(name_or_path, scale)
 
 
 # --- loaders --------------------------------------------------------------------------------------
 
 
-def load_demonstration(path: str | Path) -> Demonstration:
-    """Load a demonstration file: ``.json`` is JSON, anything else CSV."""
+def load_demonstration(path: str | Path, scale: float = 0.05) -> Demonstration:
+    """Load a demonstration file: ``.json`` is JSON, anything else CSV.
+
+    A JSON file's ``units`` (m, cm, mm) converts its points to demonstration units, ``scale``
+    metres each; without ``units`` (and in CSV) the points are in demonstration units already.
+    """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -227,23 +196,28 @@ def load_demonstration(path: str | Path) -> Demonstration:
         raise DemoFormatError(f"{p}: is a directory, not a demonstration file") from None
     except (OSError, UnicodeDecodeError) as err:
         raise DemoFormatError(f"{p}: cannot read ({err})") from err
+    units = "unit"
     if p.suffix.lower() == ".json":
-        pts, units = _parse_json(text, p.name)
+        pts, stated = _parse_json(text, p.name)
+        if stated is not None:
+            try:
+                pts = pts * unit_factor(stated, scale, p.name)
+            except LearnerInputError as err:
+                raise DemoFormatError(str(err)) from None
+            units = stated
     else:
-        pts, units = _parse_csv(text, p.name), "unit"
+        pts = _parse_csv(text, p.name)
     return Demonstration(validate_points(pts, p.name), name=p.stem, units=units)
 
 
-def _parse_json(text: str, where: str) -> tuple[np.ndarray, str]:
+def _parse_json(text: str, where: str) -> tuple[np.ndarray, str | None]:
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
         raise DemoFormatError(f"{where} line {err.lineno}: not valid JSON ({err.msg})") from err
     if not isinstance(doc, dict) or "points" not in doc:
         raise DemoFormatError(f'{where}: expected an object {{"points": [[x, y], ...]}}')
-    units = doc.get("units", "unit")
-    if not isinstance(units, str):
-        raise DemoFormatError(f"{where}: units: must be a string")
+    units = doc.get("units")
     raw = doc["points"]
     if not isinstance(raw, list):
         raise DemoFormatError(f"{where}: points: must be a list of [x, y, ...] lists")

@@ -25,3 +25,8 @@ class ParameterError(LearnerInputError):
 
 class PlanningError(LearnerError):
     """PRRT-Connect did not connect start and goal within its iteration cap."""
+
+
+class NoRoomError(PlanningError):
+    """No way from start to goal (or between two sub-goals) fits the robot's body: the message
+    names the narrowest place."""

@@ -50,8 +50,7 @@ class LearnerParameters:
     - ``mutation_probability`` P_m = 0.5: a node outside the area is accepted iff u > P_m with u ~
       U(0, Acceptance).
     - ``smoothing`` = 0.25 units: standard deviation (in arc length) of the Gaussian smoothing of
-      each generated path; 0 disables it. ``shortcut_rounds`` = 0 and ``shortcut_window`` = 1.0:
-      optional random local shortcuts (inside the area) before it.
+      each generated path; 0 disables it.
     - ``generations`` = 36: the maximum number of generations (the first population included).
     - ``target_fitness`` = None: stop once the best fitness reaches it.
     - ``stall`` = None: stop after this many generations without a better best fitness.
@@ -59,14 +58,17 @@ class LearnerParameters:
     Implementation choices (not in the paper):
 
     - ``max_iterations`` = 4000: PRRT-Connect iteration cap per planner.
-    - ``clearance`` = 0.05 units: the planner keeps this distance from obstacles, so smoothing
-      (which moves a path by less) stays free; 0 is used when the start or goal is closer.
+    - ``robot_radius`` = 0 units: the robot's body; obstacles are grown by it (configuration
+      space). ``clearance`` = 0.05 units: every path keeps this much more from obstacles (0 when
+      the start or goal is closer). The planner keeps step/4 more still, which smoothing may cut.
     - ``path_points`` = 200: every chromosome is stored as this many equally spaced points.
-    - ``oversample`` = 0.2: plan N·(1 + oversample) paths in lockstep, keep the first N to finish
-      (cuts the straggler tail; 0 uses every planner, as the paper does).
-    - ``speculation`` = 4: iterations evaluated per lockstep step (exact, see learner.prrt).
-    - ``max_turn`` = 10 degrees: smoothness bound of the returned path (on a 200-point resampling)
-      and of refined paths.
+    - ``max_turn`` = 10 degrees: smoothness bound of the returned path (on a 200-point resampling;
+      the demonstration's own largest turn where it is sharper) and of refined paths.
+    - ``subgoal_spacing`` = 1.0 units (improved mode): the chromosome is built along the
+      demonstration, PRRT-Connect joining sub-goals this far apart along its arc length, so any
+      demonstration (closed, crossing itself, spiralling, round walls) can be imitated.
+    - ``demo_band`` = 0.3 units (improved mode): the first distribution area is the demonstration
+      dilated by this, in free space.
 
     Improved mode:
 
@@ -109,17 +111,16 @@ class LearnerParameters:
     impedance_scale: float = 1.0
     mutation_probability: float = 0.5
     smoothing: float = 0.25
-    shortcut_rounds: int = 0
-    shortcut_window: float = 1.0
     generations: int = 36
     target_fitness: float | None = None
     stall: int | None = None
     max_iterations: int = 4000
+    robot_radius: float = 0.0
     clearance: float = 0.05
     path_points: int = 200
-    oversample: float = 0.2
-    speculation: int = 4
     max_turn: float = 10.0
+    subgoal_spacing: float = 1.0
+    demo_band: float = 0.3
     elites: int | None = None
     tighten: float = 1.5
     min_dilation: float = 0.05
@@ -195,8 +196,6 @@ def _validate(p: LearnerParameters) -> None:
         "generations": 1,
         "max_iterations": 1,
         "path_points": 3,
-        "speculation": 1,
-        "shortcut_rounds": 0,
         "refine_steps": 0,
         "refine_offspring": 1,
         "refine_modes": 1,
@@ -205,11 +204,11 @@ def _validate(p: LearnerParameters) -> None:
         v = getattr(p, name)
         need(_is_int(v) and v >= low, name, f"must be an integer ≥ {low}")
     need(p.selected < p.population, "selected", f"must be smaller than population ({p.population})")
-    positive = ("step", "grid", "impedance_scale", "min_dilation", "shortcut_window")
+    positive = ("step", "grid", "impedance_scale", "min_dilation", "subgoal_spacing", "demo_band")
     for name in positive:
         v = getattr(p, name)
         need(_is_num(v) and v > 0, name, "must be a positive number")
-    non_negative = ("dilation", "smoothing", "clearance", "oversample", "tighten", "refine_sigma")
+    non_negative = ("dilation", "smoothing", "robot_radius", "clearance", "tighten", "refine_sigma")
     for name in non_negative:
         v = getattr(p, name)
         need(_is_num(v) and v >= 0, name, "must be a number ≥ 0")

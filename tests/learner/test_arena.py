@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from learner.arena import Arena, Box, Circle, Polygon, load_arena
 from learner.demos import builtin_demo
 from learner.errors import ArenaFormatError
-from learner.prrt import plan_paths
+from learner.prrt import PlanOptions, plan_paths
 from learner.smoothing import smooth_paths
 
 GOOD = """
@@ -182,10 +182,10 @@ def test_planned_and_smoothed_paths_never_touch_obstacles(circles, boxes, seed):
     if not arena.points_free(np.stack((sine.start, sine.goal)), 0.05).all():
         return
     rng = np.random.default_rng(seed)
-    raw, _ = plan_paths(arena, sine.start, sine.goal, 12, rng, clearance=0.05, max_iterations=3000)
-    done = [p for p in raw if p is not None]
+    options = PlanOptions(margin=0.05, max_iterations=3000)
+    done = plan_paths(arena, sine.start, sine.goal, 12, rng, options)
     for p in done:
-        assert arena.segments_free(p[:-1], p[1:]).all()
+        assert arena.segments_free(p[:-1], p[1:], 0.05).all()
         assert arena.points_free(p).all()
         assert np.array_equal(p[0], sine.start) and np.array_equal(p[-1], sine.goal)
     if done:
@@ -194,38 +194,74 @@ def test_planned_and_smoothed_paths_never_touch_obstacles(circles, boxes, seed):
         assert np.allclose(smooth[:, 0], sine.start) and np.allclose(smooth[:, -1], sine.goal)
 
 
-@pytest.mark.parametrize("margin", [0.0, 0.05])
-def test_coordinate_first_checks_agree(margin):
-    arenas = [
-        Arena([[-1, 7], [-2, 2]]),
-        Arena(
-            [[-1, 7], [-2, 2]],
-            [
-                Circle(np.array([1.5, 0.9]), 0.3),
-                Box(np.array([2.0, -2.0]), np.array([2.3, 1.0])),
-                Polygon(np.array([[4.0, 1.0], [4.5, 1.6], [4.2, 1.8]])),
-            ],
-        ),
-        Arena(
-            [[-1, 7], [-2, 2], [-1, 1]],
-            [
-                Circle(np.array([1.5, 0.9, 0.0]), 0.3),
-                Box(np.array([2.0, -2.0, -1.0]), np.array([2.3, 1.0, 0.5])),
-            ],
-        ),
-    ]
+def _distance_brute_force(arena, a, b, n=4000):
+    t = np.linspace(0, 1, n)[:, None]
+    return float(arena.distances(a + (b - a) * t).min())
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_segment_distance_is_the_exact_distance(dim):
+    if dim == 2:
+        obstacles = [
+            Circle(np.array([1.5, 0.9]), 0.3),
+            Box(np.array([2.0, -2.0]), np.array([2.3, 1.0])),
+            Polygon(np.array([[4.0, 1.0], [4.5, 1.6], [4.2, 1.8]])),
+        ]
+        bounds = [[-1, 7], [-2, 2]]
+    else:
+        obstacles = [
+            Circle(np.array([1.5, 0.9, 0.0]), 0.3),
+            Box(np.array([2.0, -2.0, -1.0]), np.array([2.3, 1.0, 0.5])),
+        ]
+        bounds = [[-1, 7], [-2, 2], [-1, 1]]
+    arena = Arena(bounds, obstacles)
     rng = np.random.default_rng(7)
-    for arena in arenas:
-        m = arena.dim
-        a = rng.uniform(-1.5, 7.5, (3000, m))
-        a[:, 1:] = rng.uniform(-2.2, 2.2, (3000, m - 1))
-        b = a + rng.normal(0.0, 0.3, (3000, m))
-        b[:50] = a[:50]  # points
-        b[50:100, 1:] = a[50:100, 1:]  # axis-parallel
-        expected = arena.segments_free(a, b, margin)
-        assert np.array_equal(arena.segments_free_coords(a.T.copy(), b.T.copy(), margin), expected)
-        starts = rng.uniform(0.0, 0.8, (30, 1, m)) + np.eye(m)[0] * rng.uniform(0, 5, (30, 1, 1))
-        paths = np.cumsum(rng.normal(0.0, 0.05, (30, 80, m)), axis=1) + starts
-        per_segment = arena.segments_free(paths[:, :-1], paths[:, 1:], margin).all(axis=1)
-        assert np.array_equal(arena.paths_free(paths, margin), per_segment)
-        assert per_segment.any() and (not per_segment.all() or not arena.obstacles)
+    for _ in range(40):
+        a = rng.uniform([-1, -2, -1][:dim], [7, 2, 1][:dim])
+        b = a + rng.normal(0.0, 1.0, dim)
+        exact = arena.clearance(np.stack((a, b)))
+        # Dense sampling is never closer than the exact distance, and close to it.
+        sampled = _distance_brute_force(arena, a, b)
+        assert exact <= sampled + 1e-9
+        assert sampled - exact < 2e-3
+        for margin in (0.0, 0.1):
+            free = arena.segments_free(a, b, margin)
+            inside = arena.in_bounds(np.stack((a, b))).all()
+            assert bool(free) == bool(inside and exact > margin)
+
+
+def test_bowtie_polygon_is_accepted(tmp_path):
+    f = tmp_path / "a.toml"
+    f.write_text(
+        "bounds = [[0, 4], [0, 4]]\n[[obstacles]]\npolygon = [[1, 1], [3, 3], [3, 1], [1, 3]]\n"
+    )
+    arena = load_arena(f)
+    # Even-odd: the two triangles of the bowtie are inside, the notches between them are not.
+    assert arena.points_free(np.array([[2.0, 1.5], [2.0, 2.5]])).tolist() == [True, True]
+    assert arena.points_free(np.array([[1.2, 2.0], [2.8, 2.0]])).tolist() == [False, False]
+
+
+def test_collinear_polygon_is_refused(tmp_path):
+    f = tmp_path / "a.toml"
+    f.write_text("bounds = [[0, 4], [0, 4]]\n[[obstacles]]\npolygon = [[1, 1], [2, 2], [3, 3]]\n")
+    with pytest.raises(ArenaFormatError, match="on one line"):
+        load_arena(f)
+
+
+@pytest.mark.parametrize(("units", "factor"), [("m", 20.0), ("cm", 0.2), ("mm", 0.02)])
+def test_arena_units_are_converted(tmp_path, units, factor):
+    f = tmp_path / "a.toml"
+    f.write_text(
+        f'units = "{units}"\nbounds = [[0, 4], [0, 2]]\n'
+        "[[obstacles]]\ncircle = { center = [1, 1], radius = 0.5 }\n"
+    )
+    arena = load_arena(f, scale=0.05)
+    np.testing.assert_allclose(arena.bounds, [[0, 4 * factor], [0, 2 * factor]])
+    assert arena.obstacles[0].radius == pytest.approx(0.5 * factor)
+
+
+def test_unknown_arena_unit_is_refused(tmp_path):
+    f = tmp_path / "a.toml"
+    f.write_text('units = "furlongs"\nbounds = [[0, 4], [0, 2]]\n')
+    with pytest.raises(ArenaFormatError, match="furlongs"):
+        load_arena(f)

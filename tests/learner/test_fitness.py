@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from learner.demos import builtin_demo, resample_arc_length
+from learner.demos import builtin_demo, resample_batch
 from learner.fitness import DemoSet, fitness, normalised_distance, path_distance
 
 
@@ -62,29 +62,29 @@ def test_mean_over_demos_and_batch():
     assert d[0] == pytest.approx(-math.log(f[0]), rel=1e-9)
 
 
-def test_batch_resampling_is_the_single_path_resampling():
-    from learner.fitness import coords, resample_coords
+def _interp_reference(p, n):
+    cum = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))))
+    t = np.linspace(0.0, cum[-1], n)
+    return np.column_stack([np.interp(t, cum, p[:, k]) for k in range(p.shape[1])])
 
+
+def test_resampling_edge_cases_against_interpolation():
     rng = np.random.default_rng(0)
     paths = np.cumsum(rng.random((12, 40, 2)) - [0.2, 0.5], axis=1)
     paths[1, 5] = paths[1, 4]  # a zero-length segment
     paths[2] = paths[2, :1]  # a single point, repeated
     paths[3, -3:] = paths[3, -4]  # a repeated end
     for n in (2, 7, 100):
-        batch = resample_coords(coords(paths), n).transpose(1, 2, 0)
+        batch = resample_batch(paths, n)
         for p, b in zip(paths, batch, strict=True):
-            assert np.allclose(b, resample_arc_length(p, n), rtol=0, atol=1e-12)
+            assert np.allclose(b, _interp_reference(p, n), rtol=0, atol=1e-9)
             assert np.array_equal(b[0], p[0]) and np.array_equal(b[-1], p[-1])
 
 
-def test_evaluate_coordinate_first():
-    from learner.fitness import coords
-
+def test_batch_fitness_is_the_single_path_fitness():
     ds = DemoSet([builtin_demo("sine")], weights=[1.0, 2.0])
     rng = np.random.default_rng(1)
     paths = np.cumsum(rng.normal(0, 0.1, (5, 60, 2)), axis=1)
-    f, d = ds.evaluate(paths)
-    f2, d2 = ds.evaluate_coords(coords(paths))
-    assert np.array_equal(f, f2) and np.array_equal(d, d2)
+    f, _ = ds.evaluate(paths)
     for p, fp in zip(paths, f, strict=True):
         assert fp == pytest.approx(fitness(p, builtin_demo("sine"), weights=[1.0, 2.0]), rel=1e-12)
