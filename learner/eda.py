@@ -439,7 +439,7 @@ def _check_room(grid: Grid, points: np.ndarray, margin: float, source: str) -> N
             f"{source}: the robot does not fit: the widest way from "
             f"{np.round(points[k], 3).tolist()} to {np.round(points[k + 1], 3).tolist()} narrows "
             f"to a gap of {2 * lo:.3g} units near {np.round(place, 3).tolist()}; the body needs "
-            f"{2 * margin:.3g} (2 × (robot radius + clearance))"
+            f"{2 * margin:.3g} (2 × (robot radius + clearance + room to smooth))"
         )
 
 

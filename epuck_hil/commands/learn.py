@@ -1,9 +1,11 @@
-"""``epuck-hil learn``: learning alone (no robot, no bus), progress on stderr, JSON, a plot."""
+"""``epuck-hil learn``: learning alone (no robot, no bus): results on stdout, progress on stderr,
+JSON, a plot."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -25,13 +27,31 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
         required=True,
         metavar="NAME|FILE",
         help="demonstration: sine, inverse-w, inverse-l, or a CSV/JSON file "
-        "(repeat for several; fitness is the mean over them)",
+        "(repeat for several; fitness is the mean over them). A JSON file may state "
+        '"units": "m", "cm" or "mm"; CSV has no units field: its numbers are demonstration '
+        "units (--scale metres each)",
     )
     parser.add_argument(
         "--arena",
         metavar="FILE",
-        help="arena TOML (bounds and obstacles); default: the built-in pattern's "
-        "arena, or the demonstrations' bounding box padded by 10%% per side",
+        help="arena TOML (bounds, obstacles, optional units = m|cm|mm); default: the "
+        "built-in pattern's arena, or the demonstrations' bounding box padded by 10%% per side",
+    )
+    parser.add_argument(
+        "--scale",
+        type=_positive,
+        default=0.05,
+        metavar="M",
+        help="metres per demonstration unit (default 0.05): converts files with units, the "
+        "robot's radius and the reported clearance",
+    )
+    parser.add_argument(
+        "--robot-radius",
+        type=_non_negative,
+        default=0.0,
+        metavar="M",
+        help="the robot's radius in metres (default 0: a point robot; the e-puck is 0.037, "
+        "the default of run and teach): obstacles are grown by it plus the clearance",
     )
     parser.add_argument(
         "--mode",
@@ -46,9 +66,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     parser.add_argument("--selected", type=int, default=None, help="selected paths M (10)")
     _common.add_set_option(parser)
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    parser.add_argument("--plot", metavar="PNG", help="write a picture like the paper's Figs. 6-7")
+    parser.add_argument(
+        "--plot", metavar="PNG", help="write a picture like the paper's Figs. 6-7 to PNG"
+    )
     parser.add_argument("--quiet", action="store_true", help="no per-generation progress lines")
     parser.set_defaults(func=run)
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number ≥ 0, got {text}")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
@@ -72,14 +108,17 @@ def run(args: argparse.Namespace) -> int:
             print(f"epuck-hil learn: --plot {args.plot}: folder {folder} does not exist",
                   file=sys.stderr)
             return exitcodes.BAD_INPUT
-    demos = [resolve_demonstration(d) for d in args.demo]
-    arena = load_arena(args.arena) if args.arena else None
-    params = LearnerParameters.from_dict({**_common.parameter_settings(args), "mode": args.mode})
+    demos = [resolve_demonstration(d, args.scale) for d in args.demo]
+    arena = load_arena(args.arena, args.scale) if args.arena else None
+    settings = {"robot_radius": args.robot_radius / args.scale, **_common.parameter_settings(args)}
+    params = LearnerParameters.from_dict({**settings, "mode": args.mode})
 
     def progress(stats: GenerationStats) -> None:
         if not args.quiet:
+            best = "none yet" if math.isnan(stats.best_so_far) else f"{stats.best_so_far:.3f}"
+            note = f" ({stats.excluded}: not returned)" if stats.excluded else ""
             print(
-                f"generation {stats.generation:3d}: best {stats.best:.3f} "
+                f"generation {stats.generation:3d}: best {best}{note} "
                 f"selected {stats.mean_selected:.3f} population {stats.mean_population:.3f} "
                 f"area {100 * stats.area_fraction:.1f}% {stats.elapsed_ms:.0f} ms",
                 file=sys.stderr,
@@ -96,14 +135,19 @@ def run(args: argparse.Namespace) -> int:
         except PlotUnavailableError as err:
             print(f"epuck-hil learn: {err}", file=sys.stderr)
             return exitcodes.BAD_INPUT
+        print(f"picture written to {Path(args.plot).resolve()}", file=sys.stderr)
     if args.json:
-        print(json.dumps(result.to_json()))
+        print(json.dumps(result.to_json(args.scale)))
     else:
+        clearance = (
+            f"smallest clearance {result.clearance * args.scale:.4f} m"
+            if math.isfinite(result.clearance)
+            else "no obstacles"
+        )
         print(
             f"best fitness {result.best_fitness:.4f}, mean distance {result.mean_distance:.4f} "
             f"units ({100 * result.normalised_distance:.2f}% of the demo's length), "
-            f"{len(result.history)} generations, collision-free {result.collision_free}, "
-            f"{result.elapsed_s:.2f} s",
-            file=sys.stderr,
+            f"{len(result.history)} generations, collision-free {result.collision_free} "
+            f"({clearance}), {result.elapsed_s:.2f} s"
         )
     return exitcodes.OK
