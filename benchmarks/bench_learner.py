@@ -44,14 +44,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from learner import accel
+from learner import compiled
 from learner.area import DistributionArea, Grid
 from learner.arena import Arena, Circle
 from learner.demos import Demonstration, builtin_demo, resample_arc_length
 from learner.eda import generate_paths, learn
 from learner.fitness import DemoSet
 from learner.params import LearnerParameters
-from learner.prrt import plan_paths
+from learner.prrt import PlanOptions, plan_paths
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from peers import (
@@ -143,45 +143,33 @@ def med(values: list[float]) -> float:
 
 
 def time_per_generation(sine: Demonstration, repeats: int, generations: int) -> list[Row]:
-    """Interleaved learn() runs per mode, on the compiled kernels and on the numpy code (the
-    same results, bit for bit); medians of history elapsed_ms, wall and CPU per generation."""
-    jit = accel.kernels()
-    kinds = [("improved", True), ("paper", True)] if jit is not None else []
-    kinds += [("improved", False), ("paper", False)]
-    hist: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
-    wall: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
-    cpu: dict[tuple[str, bool], list[float]] = {k: [] for k in kinds}
+    """Interleaved learn() runs per mode (compiled kernels); medians of history elapsed_ms, wall
+    and CPU per generation."""
+    kinds = ["improved", "paper"]
+    hist: dict[str, list[float]] = {k: [] for k in kinds}
+    wall: dict[str, list[float]] = {k: [] for k in kinds}
+    cpu: dict[str, list[float]] = {k: [] for k in kinds}
     for rep in range(repeats):
-        for mode, compiled in kinds if rep % 2 == 0 else kinds[::-1]:
+        for mode in kinds if rep % 2 == 0 else kinds[::-1]:
             params = LearnerParameters(mode=mode, generations=generations)
-            with contextlib.ExitStack() as stack:
-                if not compiled:
-                    stack.callback(setattr, accel, "kernels", accel.kernels)
-                    accel.kernels = lambda: None  # type: ignore[method-assign]
-                c0, t0 = time.process_time(), time.perf_counter()
-                result = learn(sine, params=params, seed=rep)
-                w, c = time.perf_counter() - t0, time.process_time() - c0
+            c0, t0 = time.process_time(), time.perf_counter()
+            result = learn(sine, params=params, seed=rep)
+            w, c = time.perf_counter() - t0, time.process_time() - c0
             gens = len(result.history)
-            hist[mode, compiled].extend(h.elapsed_ms for h in result.history)
-            wall[mode, compiled].append(1000.0 * w / gens)
-            cpu[mode, compiled].append(1000.0 * c / gens)
+            hist[mode].extend(h.elapsed_ms for h in result.history)
+            wall[mode].append(1000.0 * w / gens)
+            cpu[mode].append(1000.0 * c / gens)
     rows = []
-    for mode, compiled in kinds:
-        ms = med(hist[mode, compiled])
-        code = "compiled kernels" if compiled else "numpy code"
-        peer, ratio = "—", "—"
-        if compiled:
-            ref = med(hist[mode, False])
-            peer, ratio = f"numpy code {ref:.1f} ms", f"{ms / ref:.2f}"
+    for mode in kinds:
+        ms = med(hist[mode])
         rows.append(
             Row(
-                f"1. ms/generation, N 50, sine, {mode}, {code}",
-                f"{ms:.1f} ms (wall/gen {med(wall[mode, compiled]):.1f}, "
-                f"CPU/gen {med(cpu[mode, compiled]):.1f})",
-                peer,
-                ratio,
-                f"≤ {TARGET_MS:.0f} ms" if compiled or jit is None else "info",
-                verdict(ms <= TARGET_MS) if compiled or jit is None else "—",
+                f"1. ms/generation, N 50, sine, {mode}",
+                f"{ms:.1f} ms (wall/gen {med(wall[mode]):.1f}, CPU/gen {med(cpu[mode]):.1f})",
+                "—",
+                "—",
+                f"≤ {TARGET_MS:.0f} ms",
+                verdict(ms <= TARGET_MS),
             )
         )
     return rows
@@ -211,7 +199,7 @@ def population_vs_ompl(sine: Demonstration, repeats: int) -> tuple[list[Row], li
     free_arena = Arena(sine.arena_bounds)
     disc_arena = Arena(sine.arena_bounds, [DISC])
     band = band_area(sine, free_arena)
-    everywhere = DistributionArea.everywhere(Grid(disc_arena, 0.025))
+    everywhere = DistributionArea.everywhere(Grid(disc_arena, 0.025, margin=0.0))
     start, goal = sine.start, sine.goal
     count = 50
     notes.append(
@@ -223,12 +211,10 @@ def population_vs_ompl(sine: Demonstration, repeats: int) -> tuple[list[Row], li
         def run(rep: int) -> float:
             rng = np.random.default_rng(1000 + rep)
             t0 = time.perf_counter()
-            paths, stats = plan_paths(
-                arena, start, goal, count, rng, step=0.1, area=area, mutation_probability=pm
-            )
+            options = PlanOptions(step=0.1, mutation_probability=pm)
+            done = plan_paths(arena, start, goal, count, rng, options, area=area)
             dt = time.perf_counter() - t0
-            done = [p for p in paths if p is not None]
-            extra.setdefault(f"learner {id(run)} failed", []).append(float(stats.failed))
+            extra.setdefault(f"learner {id(run)} failed", []).append(float(count - len(done)))
             if area is not None:
                 extra.setdefault(f"learner {id(run)} inside", []).append(
                     inside_fraction(done, area)
@@ -422,7 +408,8 @@ def fitness_vs_cma(
                 peer = [f for f, _ in at[(mode, q)]]
                 peer_free = sum(ok for _, ok in at[(mode, q)])
                 ratio = med(fits) / med(peer)
-                target = obstacle and q == "CMA-ES"
+                # The learner keeps its 0.05 clearance: the peer that keeps it too is the target.
+                target = obstacle and q == "CMA-ES 0.05"
                 g = ""
                 if mode in budgets:
                     g = f", {med([float(x) for x in gens_used[mode]]):.0f} gen"
@@ -527,11 +514,8 @@ def main() -> None:
     rows: list[Row] = []
     notes: list[str] = []
 
-    jit = accel.kernels()
-    if jit is not None:  # compile or load the kernels before anything is timed
-        print(f"  learner kernels (numba) ready in {jit.warm():.1f} s", flush=True)
-    else:
-        print("  learner kernels: numba not available, timing the numpy code", flush=True)
+    # Compile or load the kernels before anything is timed.
+    print(f"  learner kernels (numba) ready in {compiled.warm():.1f} s", flush=True)
     rows += time_per_generation(sine, repeats=3 if quick else 6, generations=12)
     print(f"  part 1 done ({time.perf_counter() - t_start:.0f} s)", flush=True)
     r2, n2 = population_vs_ompl(sine, repeats=3 if quick else 11)

@@ -62,8 +62,18 @@ def plot_learn_result(result: Any, path: str | Path) -> None:
             )
     ax_demo.set_title("demonstration")
     best = result.best_path
+    radius = float(result.parameters.robot_radius)
+    if radius > 0:  # the robot's body along the path
+        from matplotlib.patches import Circle
+
+        for point in best[:: max(1, len(best) // 40), :2]:
+            ax_best.add_patch(Circle(tuple(point), radius, color="tab:red", alpha=0.08, lw=0))
     ax_best.plot(best[:, 0], best[:, 1], color="tab:red", lw=2)
-    ax_best.set_title(f"selected best path (fitness {result.best_fitness:.3f})")
+    if result.subgoals is not None and len(result.subgoals) > 2:
+        sub = result.subgoals
+        ax_best.plot(sub[:, 0], sub[:, 1], "o", color="tab:orange", ms=3, label="sub-goals")
+        ax_best.legend(loc="lower right", fontsize=8)
+    ax_best.set_title(f"returned path (fitness {result.best_fitness:.3f})")
     area = result.final_area
     if area is not None and area.mask.ndim == 2:
         g = area.grid
@@ -86,7 +96,11 @@ def plot_learn_result(result: Any, path: str | Path) -> None:
         ax_pop.plot(p[:, 0], p[:, 1], color="0.4", lw=0.6, alpha=0.6)
     ax_pop.set_title(f"last population ({len(result.final_population)} paths)")
     gens = [h.generation for h in result.history]
-    ax_curve.plot(gens, [h.best for h in result.history], label="best", color="tab:red")
+    ax_curve.plot(
+        gens, [h.best_so_far for h in result.history], label="best returned", color="tab:red"
+    )
+    best_selected = [h.best for h in result.history]
+    ax_curve.plot(gens, best_selected, ":", label="best selected", color="tab:red")
     ax_curve.plot(
         gens, [h.mean_selected for h in result.history], label="mean of selected", color="tab:green"
     )
@@ -109,7 +123,8 @@ def plot_learn_result(result: Any, path: str | Path) -> None:
         f"best fitness {result.best_fitness:.4f}",
         f"mean distance {result.mean_distance:.4f} units",
         f"normalised distance {100 * result.normalised_distance:.2f} % of the demo length",
-        f"collision-free {result.collision_free}",
+        f"collision-free {result.collision_free}, robot radius {radius:.3g} units",
+        f"smallest clearance {result.clearance:.3g} units",
         f"largest turn {result.max_turn_deg:.1f}° (200 points)",
         f"{len(result.history)} generations, {ms:.0f} ms per generation",
     ]

@@ -112,6 +112,12 @@ class DistributionArea:
         """Distance (units) of each cell of the window to the area's envelope, 0 inside."""
 
     @classmethod
+    def everywhere(cls, grid: Grid) -> DistributionArea:
+        """The whole free space (no area constraint)."""
+        full = tuple(slice(0, n) for n in grid.shape)
+        return cls(grid, grid.free.copy(), full, np.where(grid.free, 0.0, np.inf))
+
+    @classmethod
     def from_paths(
         cls,
         paths: np.ndarray,

@@ -105,6 +105,21 @@ class Arena:
             )
         circles = [o for o in self.obstacles if isinstance(o, Circle)]
         boxes = [o for o in self.obstacles if isinstance(o, Box)]
+        if m == 2:  # a box is a polygon: exact edge distances instead of a search
+            polygons += [
+                Polygon(
+                    np.array(
+                        [
+                            [b.min[0], b.min[1]],
+                            [b.max[0], b.min[1]],
+                            [b.max[0], b.max[1]],
+                            [b.min[0], b.max[1]],
+                        ]
+                    )
+                )
+                for b in boxes
+            ]
+            boxes = []
         edges = []
         for k, poly in enumerate(polygons):
             v = np.asarray(poly.vertices, dtype=float)
@@ -275,9 +290,7 @@ def _parse_obstacle(spec: object, where: str, m: int) -> Obstacle:
     raise ArenaFormatError(f"{where}: unknown obstacle kind {kind!r} (circle, box, polygon)")
 
 
-def arena_from_dict(
-    doc: dict[str, object], source: str = "arena", scale: float = 0.05
-) -> Arena:
+def arena_from_dict(doc: dict[str, object], source: str = "arena", scale: float = 0.05) -> Arena:
     """Build an arena from the parsed TOML layout, with errors that name the field; a ``units``
     field converts every number to demonstration units (``scale`` metres per unit)."""
     unknown = set(doc) - {"bounds", "obstacles", "units"}

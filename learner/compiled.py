@@ -31,6 +31,7 @@ __all__ = [
     "bends",
     "crossings",
     "distances",
+    "joint_bends",
     "path_clearance",
     "paths_clear",
     "plan",
@@ -539,13 +540,13 @@ def turns(paths):  # type: ignore[no-untyped-def]
 
 
 @_njit
-def bends(paths):  # type: ignore[no-untyped-def]
-    """Largest turn (degrees) per polyline (B, R, m), each joint's turn rescaled to the path's
-    mean segment length: the turn it would have on an equally spaced resampling, so bunched
-    points cannot hide a corner."""
+def joint_bends(paths):  # type: ignore[no-untyped-def]
+    """The turn (degrees) at every joint of each polyline (B, R, m) → (B, R − 2), rescaled to the
+    path's mean segment length: the turn it would have on an equally spaced resampling, so
+    bunched points cannot hide a corner."""
     m = paths.shape[2]
     r = paths.shape[1]
-    out = np.zeros(paths.shape[0])
+    out = np.zeros((paths.shape[0], max(r - 2, 0)))
     seg = np.empty(r - 1)
     for b in range(paths.shape[0]):
         total = 0.0
@@ -556,7 +557,6 @@ def bends(paths):  # type: ignore[no-untyped-def]
             seg[i] = math.sqrt(d2)
             total += seg[i]
         mean = total / (r - 1)
-        worst = 0.0
         for i in range(r - 2):
             if seg[i] == 0 or seg[i + 1] == 0:
                 continue
@@ -566,8 +566,18 @@ def bends(paths):  # type: ignore[no-untyped-def]
                     paths[b, i + 2, k] - paths[b, i + 1, k]
                 )
             angle = math.acos(min(max(dot / (seg[i] * seg[i + 1]), -1.0), 1.0))
-            worst = max(worst, angle * 2.0 * mean / (seg[i] + seg[i + 1]))
-        out[b] = math.degrees(worst)
+            out[b, i] = math.degrees(angle * 2.0 * mean / (seg[i] + seg[i + 1]))
+    return out
+
+
+@_njit
+def bends(paths):  # type: ignore[no-untyped-def]
+    """Largest of :func:`joint_bends` per polyline (B,)."""
+    joints = joint_bends(paths)
+    out = np.zeros(paths.shape[0])
+    for b in range(paths.shape[0]):
+        for i in range(joints.shape[1]):
+            out[b] = max(out[b], joints[b, i])
     return out
 
 
@@ -646,6 +656,7 @@ def warm() -> float:
     distances(path, resampled, np.ones(2))
     turns(resampled)
     bends(resampled)
+    joint_bends(resampled)
     crossings(resampled[0])
     paths_clear(path, geometry, 0.01)
     path_clearance(path[0], geometry)

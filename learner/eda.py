@@ -49,7 +49,7 @@ from learner.errors import (
 from learner.fitness import DemoSet
 from learner.params import LearnerParameters
 from learner.prrt import PlanOptions, plan_paths
-from learner.smoothing import max_turn_deg, self_crossings, smooth_batch, smooth_paths
+from learner.smoothing import max_turn_deg, self_crossings, smooth_paths
 
 __all__ = ["GenerationStats", "LearnResult", "default_arena", "generate_paths", "learn"]
 
@@ -81,7 +81,8 @@ class GenerationStats:
 @dataclass
 class LearnResult:
     """The outcome of :func:`learn`; ``clearance``: the smallest distance between the robot's body
-    (radius ``parameters.robot_radius``, centred on the path) and an obstacle, in units."""
+    (radius ``parameters.robot_radius``, centred on the path) and an obstacle, in units;
+    ``evaluations``: how many paths were scored (every fitness evaluation counts)."""
 
     best_path: np.ndarray
     best_fitness: float
@@ -100,6 +101,7 @@ class LearnResult:
     self_intersecting: bool = False
     clearance: float = math.inf
     subgoals: np.ndarray | None = None
+    evaluations: int = 0
     elapsed_s: float = 0.0
 
     def to_json(self, scale: float | None = None) -> dict[str, Any]:
@@ -116,6 +118,7 @@ class LearnResult:
             "self_intersecting": self.self_intersecting,
             "parameters": self.parameters.to_dict(),
             "seed": self.seed,
+            "evaluations": self.evaluations,
             "elapsed_s": self.elapsed_s,
             "demos": [d.name for d in self.demos],
             "arena": self.arena.to_dict(),
@@ -164,7 +167,7 @@ class _Context:
 
 
 # The planner keeps this many steps more from obstacles than the paths must: room for smoothing.
-_PLAN_EXTRA = 0.5
+_PLAN_EXTRA = 1.0
 
 
 def _plan_options(p: LearnerParameters, margin: float) -> PlanOptions:
@@ -237,6 +240,8 @@ def _generate(
             guides=guides,
             guide_span=span,
         )
+        if not got and area is not None:  # the area leaves no way round: plan without it
+            got = plan_paths(ctx.arena, sub[k], sub[k + 1], p.population, ctx.rng, options)
         if not got:
             raise PlanningError(
                 f"PRRT-Connect connected none of {p.population} planners from "
@@ -252,7 +257,7 @@ def _generate(
     paths, valid = smooth_paths(
         joined, ctx.arena, length=p.smoothing, points=r, step=p.step, margin=ctx.margin
     )
-    return paths[valid]
+    return _ease(ctx, paths[valid], 0.9 * ctx.turn_limit)
 
 
 # Gene-level refinement (improved mode). After a round a path's step size is multiplied by
@@ -388,21 +393,27 @@ def _why_excluded(ctx: _Context, path: np.ndarray) -> str:
 def _subgoals(
     demo: np.ndarray, p: LearnerParameters, grid: Grid, arena: Arena, margin: float
 ) -> np.ndarray:
-    """Start, sub-goals every ``subgoal_spacing`` along the mean demonstration, goal (S + 1, m);
-    a sub-goal where the body does not fit moves to the nearest grid cell where it does."""
-    n_seg = max(1, round(path_length(demo) / p.subgoal_spacing)) if p.improved else 1
-    sub = resample_arc_length(demo, n_seg + 1)
-    inner = sub[1:-1]
-    bad = np.flatnonzero(~arena.points_free(inner, margin))
-    if bad.size:
-        roomy = grid.obstacle_distance > margin + grid.cell
-        if not roomy.any():
-            raise NoRoomError(f"{arena.source}: no place in the arena fits the robot's body")
-        _, nearest = ndimage.distance_transform_edt(~roomy, return_indices=True)
-        idx, _ = grid.cells(inner[bad])
-        cell = tuple(nearest[(k, *idx)] for k in range(len(idx)))
-        inner[bad] = grid.centers[cell]
-    return sub
+    """Start, sub-goals along the mean demonstration, goal (S + 1, m): at most
+    ``subgoal_spacing`` of arc length and 30° of turning apart (so the straight chords between
+    them stay close to it); where the body does not fit, the sub-goals are left out and
+    PRRT-Connect finds the way round between their neighbours."""
+    if p.improved:
+        seg = np.linalg.norm(np.diff(demo, axis=0), axis=1)
+        heading = np.diff(demo, axis=0)
+        cos = (heading[:-1] * heading[1:]).sum(axis=1) / np.maximum(seg[:-1] * seg[1:], 1e-300)
+        turn = np.concatenate(([0.0], np.arccos(np.clip(cos, -1.0, 1.0)), [0.0]))
+        step = seg / p.subgoal_spacing + 0.5 * (turn[:-1] + turn[1:]) / _SUBGOAL_TURN
+        measure = np.concatenate(([0.0], np.cumsum(step)))
+        n_seg = max(1, math.ceil(measure[-1]))
+        at = np.searchsorted(measure, np.linspace(0.0, measure[-1], n_seg + 1)[1:-1])
+        sub = np.vstack((demo[0], demo[at], demo[-1]))
+    else:
+        sub = np.stack((demo[0], demo[-1]))
+    keep = np.concatenate(([True], arena.points_free(sub[1:-1], margin), [True]))
+    return sub[keep]
+
+
+_SUBGOAL_TURN = math.radians(20.0)  # the most the demonstration turns between two sub-goals
 
 
 def _check_room(grid: Grid, points: np.ndarray, margin: float, source: str) -> None:
@@ -615,21 +626,50 @@ def learn(
         self_intersecting=bool(m == 2 and self_crossings(check) > 0),
         clearance=arena.clearance(best_path) - p.robot_radius,
         subgoals=subgoals,
+        evaluations=ctx.demo_set.evaluations,
         elapsed_s=time.perf_counter() - t_start,
     )
 
 
 def _smoother(ctx: _Context, path: np.ndarray) -> np.ndarray | None:
-    """The path smoothed harder until it meets the turn bound clear of the obstacles, or None."""
-    p = ctx.params
-    dense = resample_batch(path[None], 4 * p.path_points)
-    length = max(p.smoothing, p.step)
-    for _ in range(4):
-        cand = resample_batch(smooth_batch(dense, length), p.path_points)[0]
-        why = _why_excluded(ctx, cand)
-        if not why:
-            return cand
-        if not why.startswith("turns"):
-            return None
-        length *= 1.5
-    return None
+    """The path eased until it meets the turn bound clear of the obstacles, or None."""
+    cand = _ease(ctx, path[None], 0.9 * ctx.turn_limit, iterations=60)[0]
+    return None if _why_excluded(ctx, cand) else cand
+
+
+def _ease(ctx: _Context, paths: np.ndarray, limit: float, iterations: int = 20) -> np.ndarray:
+    """Ease the corners sharper than ``limit`` (degrees, :func:`compiled.joint_bends`): each
+    round moves the points within five of such a corner halfway to the midpoint of their
+    neighbours, and a point that comes closer to an obstacle than the margin is pushed back out
+    along the distance's gradient (so a corner pressed against an obstacle becomes an arc round
+    it); a path is changed only if it stays clear. Local, so the rest of the path does not shrink
+    as a global low-pass would. Then resample."""
+    out = paths.copy()
+    m = paths.shape[2]
+    arena = ctx.arena
+    target = ctx.margin + 0.02 * ctx.params.step
+    for _ in range(iterations):
+        sharp = compiled.joint_bends(out) > limit
+        if not sharp.any():
+            break
+        near = ndimage.binary_dilation(sharp, structure=np.ones((1, 11), dtype=bool))
+        rows = np.flatnonzero(near.any(axis=1))
+        new = out[rows].copy()
+        mid = 0.5 * (new[:, :-2] + new[:, 2:])
+        new[:, 1:-1] = np.where(near[rows, :, None], 0.5 * (new[:, 1:-1] + mid), new[:, 1:-1])
+        if arena.has_obstacles:
+            inner = new[:, 1:-1].reshape(-1, m)
+            d = arena.distances(inner)
+            close = np.flatnonzero(d < target)
+            if close.size:
+                h = 1e-4
+                grad = np.stack(
+                    [arena.distances(inner[close] + h * e) - d[close] for e in np.eye(m)], axis=1
+                )
+                norm = np.linalg.norm(grad, axis=1, keepdims=True)
+                push = (target - d[close])[:, None] * grad / np.where(norm > 0, norm, np.inf)
+                inner[close] += push
+                new[:, 1:-1] = inner.reshape(len(rows), -1, m)
+        ok = arena.paths_free(new, ctx.margin)
+        out[rows[ok]] = new[ok]
+    return resample_batch(out, paths.shape[1])
