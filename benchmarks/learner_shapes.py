@@ -10,7 +10,8 @@ plus the learner's clearance 0.05 units):
 - round walls and through corridors: ``hairpin`` (start and goal either side of a wall, the
   demonstration round its far end), ``corridor`` (the demonstration hugs a wall; the body fits
   through the corridor only off its line);
-- obstacles on the pattern: ``eight-disc`` (a figure eight with a disc on one lobe).
+- obstacles on the pattern: ``eight-disc`` (a figure eight with a disc 0.2 from one lobe's tip,
+  under the robot's body) and ``eight-on-disc`` (a disc on the top of a lobe, on the line).
 
 Per shape, improved mode, 36 generations, medians over the seeds: best fitness, whether every path
 keeps the body clear (checked here by the exact distance from each segment to each obstacle,
@@ -104,7 +105,8 @@ def shapes() -> dict[str, Shape]:
         Box(np.array([5.0, -3.0]), np.array([7.0, -0.6])),
         Polygon(np.array([[5.0, 1.3], [7.0, 1.3], [7.0, 4.0], [5.0, 4.0]])),
     ]
-    disc = Circle(np.array([2.12, 1.5]), 0.3)  # on the top of the right lobe
+    beside = Circle(np.array([3.55, 0.0]), 0.35)  # 0.2 from the right lobe's tip: on its body
+    on_line = Circle(np.array([2.12, 1.5]), 0.3)  # on the top of the right lobe
     return {
         "circle": Shape("circle", "free", [circle], _around([circle], []), 0.95),
         "figure-eight": Shape("figure-eight", "free", [eight], _around([eight], []), 0.95),
@@ -113,7 +115,10 @@ def shapes() -> dict[str, Shape]:
         "two-demos": Shape("two-demos", "free", two, _around(two, []), 0.95),
         "hairpin": Shape("hairpin", "walls", [hairpin], _around([hairpin], [wall]), 0.93),
         "corridor": Shape("corridor", "walls", [line], _around([line], corridor_walls, 3.0), 0.93),
-        "eight-disc": Shape("eight-disc", "obstacles", [eight], _around([eight], [disc]), None),
+        "eight-disc": Shape("eight-disc", "obstacles", [eight], _around([eight], [beside]), None),
+        "eight-on-disc": Shape(
+            "eight-on-disc", "obstacles", [eight], _around([eight], [on_line]), None
+        ),
     }
 
 

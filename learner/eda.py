@@ -541,7 +541,10 @@ def learn(
         pool = np.concatenate((elites, population))
         pool_fit = np.concatenate((elite_fit, fit))
         pool_sizes = np.concatenate((elite_sizes, np.full(len(population), p.refine_sigma)))
-        order = np.argsort(-pool_fit, kind="stable")[: min(p.selected, len(pool))]
+        rank = -pool_fit
+        if p.improved:  # paths too sharp to be returned rank after every path smooth enough
+            rank = rank + 2.0 * (compiled.bends(pool) > ctx.turn_limit)
+        order = np.argsort(rank, kind="stable")[: min(p.selected, len(pool))]
         selected, sel_fit, sel_sizes = pool[order], pool_fit[order], pool_sizes[order]
         if p.improved:
             selected, sel_fit, sel_sizes = _refine(ctx, selected, sel_fit, sel_sizes)
@@ -643,33 +646,47 @@ def _ease(ctx: _Context, paths: np.ndarray, limit: float, iterations: int = 20) 
     neighbours, and a point that comes closer to an obstacle than the margin is pushed back out
     along the distance's gradient (so a corner pressed against an obstacle becomes an arc round
     it); a path is changed only if it stays clear. Local, so the rest of the path does not shrink
-    as a global low-pass would. Then resample."""
+    as a global low-pass would; each round ends with a resampling to equal spacing."""
     out = paths.copy()
     m = paths.shape[2]
     arena = ctx.arena
     target = ctx.margin + 0.02 * ctx.params.step
+    bends = compiled.joint_bends(out)
+    active = np.ones(len(out), dtype=bool)  # paths still getting smoother
     for _ in range(iterations):
-        sharp = compiled.joint_bends(out) > limit
-        if not sharp.any():
+        sharp = bends > limit
+        rows = np.flatnonzero(active & sharp.any(axis=1))
+        if rows.size == 0:
             break
-        near = ndimage.binary_dilation(sharp, structure=np.ones((1, 11), dtype=bool))
-        rows = np.flatnonzero(near.any(axis=1))
+        near = ndimage.binary_dilation(sharp[rows], structure=np.ones((1, 11), dtype=bool))
         new = out[rows].copy()
         mid = 0.5 * (new[:, :-2] + new[:, 2:])
-        new[:, 1:-1] = np.where(near[rows, :, None], 0.5 * (new[:, 1:-1] + mid), new[:, 1:-1])
+        moved = np.where(near[:, :, None], 0.5 * (new[:, 1:-1] + mid), new[:, 1:-1])
         if arena.has_obstacles:
-            inner = new[:, 1:-1].reshape(-1, m)
-            d = arena.distances(inner)
+            idx = np.nonzero(near)
+            points = moved[idx]
+            d = arena.distances(points)
             close = np.flatnonzero(d < target)
             if close.size:
                 h = 1e-4
                 grad = np.stack(
-                    [arena.distances(inner[close] + h * e) - d[close] for e in np.eye(m)], axis=1
+                    [arena.distances(points[close] + h * e) - d[close] for e in np.eye(m)], axis=1
                 )
                 norm = np.linalg.norm(grad, axis=1, keepdims=True)
-                push = (target - d[close])[:, None] * grad / np.where(norm > 0, norm, np.inf)
-                inner[close] += push
-                new[:, 1:-1] = inner.reshape(len(rows), -1, m)
+                points[close] += (
+                    (target - d[close])[:, None] * grad / np.where(norm > 0, norm, np.inf)
+                )
+                # Where the push did not clear it (a concave corner), the point stays put.
+                still = close[arena.distances(points[close]) < ctx.margin]
+                points[still] = new[:, 1:-1][idx][still]
+                moved[idx] = points
+        new[:, 1:-1] = moved
+        new = resample_batch(new, paths.shape[1])  # equal spacing: the bends are true turns
+        new_bends = compiled.joint_bends(new)
         ok = arena.paths_free(new, ctx.margin)
-        out[rows[ok]] = new[ok]
-    return resample_batch(out, paths.shape[1])
+        old_max, new_max = bends[rows].max(axis=1), new_bends.max(axis=1)
+        better = ok & (new_max <= old_max)
+        out[rows[better]] = new[better]
+        bends[rows[better]] = new_bends[better]
+        active[rows[~better]] = False  # blocked or worse: leave it
+    return out
