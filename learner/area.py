@@ -110,6 +110,7 @@ class DistributionArea:
         self.window = window
         self.impedance = impedance
         """Distance (units) of each cell of the window to the area's envelope, 0 inside."""
+        self._thresholds: dict[tuple[float, float], np.ndarray] = {}
 
     @classmethod
     def everywhere(cls, grid: Grid) -> DistributionArea:
@@ -145,14 +146,18 @@ class DistributionArea:
     ) -> np.ndarray:
         """Per-cell form of Fig. 4's test, flat over ``grid.padded_shape``: accept iff U(0, 1) >
         it. −1 in the area; outside, Acceptance A = exp(−impedance/ℓ) and u ~ U(0, A) > P_m is
-        U(0, 1) > P_m/A; +inf where that can never hold and outside the window."""
+        U(0, 1) > P_m/A; +inf where that can never hold and outside the window. Cached."""
+        key = (float(impedance_scale), float(mutation_probability))
+        if key in self._thresholds:
+            return self._thresholds[key]
         table = np.full(self.grid.padded_shape, np.inf)
         with np.errstate(over="ignore"):
             thr = mutation_probability * np.exp(self.impedance / impedance_scale)
         thr = np.where(thr < 1.0, thr, np.inf)
         inside = self.mask[self.window]
         table[self.window] = np.where(inside, -1.0, thr)
-        return table.ravel()
+        self._thresholds[key] = table.ravel()
+        return self._thresholds[key]
 
     @property
     def fraction(self) -> float:

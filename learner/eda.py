@@ -317,9 +317,8 @@ def _refine(
         n_off[order] = by_rank
         owner = np.repeat(np.arange(count), n_off)
         step = sizes[owner]
-        delta = np.einsum(
-            "nmk,kr->nrm", rng.standard_normal((total, m, modes)) * step[:, None, None], basis
-        )
+        coef = rng.standard_normal((total, m, modes)) * step[:, None, None]
+        delta = (coef.reshape(-1, modes) @ basis).reshape(total, m, r).transpose(0, 2, 1)
         local = np.flatnonzero(rng.random(total) < p.refine_local)
         if local.size:
             centre = rng.random(local.size)

@@ -104,5 +104,5 @@ def plan_paths(
         arena.compiled_geometry(),
         float(o.margin),
     )
-    ends = np.cumsum(lengths[lengths > 0])
-    return np.split(points, ends[:-1]) if len(ends) else []
+    ends = np.cumsum(lengths[lengths > 0]).tolist()
+    return [points[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
