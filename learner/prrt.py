@@ -105,4 +105,4 @@ def plan_paths(
         float(o.margin),
     )
     ends = np.cumsum(lengths[lengths > 0]).tolist()
-    return [points[a:b] for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+    return [points[a:b] for a, b in zip([0, *ends][:-1], ends, strict=True)]
