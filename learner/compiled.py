@@ -666,14 +666,24 @@ def warm() -> float:
     return time.perf_counter() - started
 
 
+def _compiled_now() -> int:
+    """How many kernel specialisations numba compiled (rather than loaded from its cache)."""
+    kernels: tuple[Any, ...] = (
+        plan, resample, distances, turns, joint_bends, bends, crossings, paths_clear,
+        path_clearance, point_distances, segment_free,
+    )  # fmt: skip
+    return sum(int(sum(k.stats.cache_misses.values())) for k in kernels)
+
+
 if __name__ == "__main__":  # pragma: no cover - ``python -m learner.compiled``: fill the cache
     sys.stderr.write(
-        "learner kernels: compiling or loading from numba's cache "
-        "(~30 s to compile after an install, under 1 s from the cache) ...\n"
+        "learner kernels: loading from numba's cache or compiling (under 1 s from the cache; "
+        "~30-60 s to compile after an install or a change) ...\n"
     )
     sys.stderr.flush()
     seconds = warm()
-    what = "loaded from the cache" if seconds < 5.0 else "compiled"
     if not _JIT:
         what = "not compiled (EPUCK_HIL_NO_JIT is set)"
+    else:
+        what = "compiled" if _compiled_now() else "loaded from the cache"
     sys.stderr.write(f"learner kernels {what} in {seconds:.1f} s\n")
