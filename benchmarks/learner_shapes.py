@@ -1,6 +1,7 @@
 """The learner on demonstrations of every kind, with a body, beside CMA-ES at equal evaluations.
 
-Run: ``.venv/bin/python benchmarks/learner_shapes.py [--seeds 5] [--only NAME …] [--no-cma]``.
+Run: ``.venv/bin/python benchmarks/learner_shapes.py [--seeds 5] [--only NAME …] [--no-cma]
+[--cma-free]`` (CMA-ES runs on the shapes with obstacles, and on the others with ``--cma-free``).
 
 Shapes (demonstration units, 0.05 m each; the robot is the e-puck, radius 0.037 m = 0.74 units,
 plus the learner's clearance 0.05 units):
@@ -16,7 +17,8 @@ plus the learner's clearance 0.05 units):
 Per shape, improved mode, 36 generations, medians over the seeds: best fitness, whether every path
 keeps the body clear (checked here by the exact distance from each segment to each obstacle,
 independently of the learner's geometry), the largest turn (200-point resampling) against the
-demonstration's own, self-crossings against the demonstration's, seconds per ``learn``. Beside
+demonstration's own, self-crossings against the demonstration's, seconds per ``learn`` (wall,
+the target's figure, and CPU: the machine is shared, and the load is printed). Beside
 it, CMA-ES over waypoints (fitness − a penalty for coming closer to an obstacle than the body
 allows, from the straight start–goal line and from the demonstration) at the learner's number of
 fitness evaluations. Targets: ≥ 0.95 in free space, ≥ 0.93 round walls and through corridors,
@@ -239,18 +241,19 @@ class Run:
     crossings: int
     seconds: float
     evaluations: int
+    cpu_seconds: float = math.nan
 
 
 def run_shape(shape: Shape, seed: int, params: LearnerParameters) -> Run:
     """Learn ``shape`` with ``seed`` and check the result independently (a run that returns no
     path counts as fitness 0, not clear)."""
     demos = [Demonstration(d, name=shape.name) for d in shape.demos]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         r = learn(demos, shape.arena, params, seed=seed)
     except PlanningError:
         return Run(0.0, False, -math.inf, math.nan, 0, time.perf_counter() - t0, 0)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     path = r.best_path
     clearance = exact_clearance(path, shape.arena)
     inside = bool(shape.arena.in_bounds(path).all())
@@ -263,6 +266,7 @@ def run_shape(shape: Shape, seed: int, params: LearnerParameters) -> Run:
         crossings=self_crossings(check),
         seconds=seconds,
         evaluations=r.evaluations,
+        cpu_seconds=cpu,
     )
 
 
@@ -279,6 +283,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--no-cma", action="store_true", help="skip CMA-ES")
+    parser.add_argument(
+        "--cma-free", action="store_true", help="run CMA-ES on the free-space shapes too"
+    )
     args = parser.parse_args()
     params = LearnerParameters(robot_radius=ROBOT_RADIUS)
     load = " ".join(f"{x:.2f}" for x in os.getloadavg())
@@ -302,7 +309,7 @@ def main() -> None:
         evals = int(np.median([r.evaluations for r in runs])) or 10_000
         demo_turn, demo_cross = demo_figures(shape)
         cma_line = cma_demo = float("nan")
-        if not args.no_cma:
+        if not args.no_cma and (shape.kind != "free" or args.cma_free):
             margin = ROBOT_RADIUS + CLEARANCE
             cma_line = float(np.median(
                 [cma_waypoints(shape, evals, s, "line", margin)[0] for s in range(args.seeds)]
@@ -327,7 +334,8 @@ def main() -> None:
             f"{name:13s} {shape.kind:9s} {fit:7.4f} {target:>6s} "
             f"{sum(r.clear for r in runs)}/{len(runs):<3d} {gap:6.3f} "
             f"{max(r.turn for r in runs):5.1f} {demo_turn:5.1f} "
-            f"{max(r.crossings for r in runs)}/{demo_cross:<3d} {seconds:7.2f} {evals:6d} "
+            f"{max(r.crossings for r in runs)}/{demo_cross:<3d} {seconds:7.2f} "
+            f"{float(np.median([r.cpu_seconds for r in runs])):6.2f} {evals:6d} "
             f"{cma_line:8.4f} {cma_demo:8.4f}  {verdict}",
             flush=True,
         )

@@ -434,7 +434,7 @@ def _check_room(grid: Grid, points: np.ndarray, margin: float, source: str) -> N
         if not joined(lo, a, b)[0]:
             raise NoRoomError(
                 f"{source}: no way from {np.round(points[k], 3).tolist()} to "
-                f"{np.round(points[k + 1], 3).tolist()}: the obstacles close it off"
+                f"{np.round(points[k + 1], 3).tolist()}: not reachable, the obstacles close it off"
             )
         while hi - lo > 0.25 * grid.cell:
             mid = 0.5 * (lo + hi)
