@@ -289,8 +289,9 @@ def _refine(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``refine_steps`` rounds of a (1+λ) evolution strategy per selected path (M, R, m) over
     waypoint moves (sine modes of the arc length, or a local Gaussian bump), with (M + λ)
-    replacement of the least fit. Offspring that turn more than the limit (and their parent) or
-    come within the margin of an obstacle are dropped before scoring; endpoints never move.
+    replacement of the least fit by offspring within the turn limit. Offspring that turn more
+    than the limit (and their parent) or come within the margin of an obstacle are dropped
+    before scoring; endpoints never move.
     Returns (paths, fitness, step sizes)."""
     p = ctx.params
     if p.refine_steps == 0 or len(sel) == 0:
@@ -352,7 +353,7 @@ def _refine(
             sizes * np.exp(np.where(improved, _STEP_GAIN * (1 - q), -_STEP_GAIN * q)), *_STEP_RANGE
         )
         # (M + λ): the other scored offspring replace the least fit paths they beat.
-        rest = np.isfinite(f_c)
+        rest = np.isfinite(f_c) & (b_c <= limit)  # only smooth offspring displace other paths
         rest[taken] = False
         ri = np.flatnonzero(rest)
         ri = ri[np.argsort(-f_c[ri], kind="stable")[:count]]
@@ -547,7 +548,8 @@ def learn(
         selected, sel_fit, sel_sizes = pool[order], pool_fit[order], pool_sizes[order]
         if p.improved:
             selected, sel_fit, sel_sizes = _refine(ctx, selected, sel_fit, sel_sizes)
-            order = np.argsort(-sel_fit, kind="stable")
+            sharp = compiled.bends(selected) > ctx.turn_limit
+            order = np.argsort(2.0 * sharp - sel_fit, kind="stable")
             selected, sel_fit, sel_sizes = selected[order], sel_fit[order], sel_sizes[order]
         excluded = ""
         for i in np.flatnonzero(sel_fit > best_fit):

@@ -24,16 +24,7 @@ _SPEC.loader.exec_module(shapes_module)
 SHAPES = shapes_module.shapes()
 
 
-MISSED = pytest.mark.xfail(
-    reason="no returned path meets the 10° turn bound round a disc on the top of a lobe "
-    "(the fittest turns 13.0°)",
-    strict=True,
-)
-
-
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=MISSED) if n == "eight-on-disc" else n for n in sorted(SHAPES)]
-)
+@pytest.mark.parametrize("name", sorted(SHAPES))
 def test_shape(name):
     shape = SHAPES[name]
     params = LearnerParameters(robot_radius=shapes_module.ROBOT_RADIUS)
