@@ -184,7 +184,8 @@ def check_job(request: JobRequest) -> Job:
         _check_numbers(request.arena, "arena")
     parameters = parameters_of(request.parameters, request.mode)
     demos = demonstrations_of(request)
-    arena = arena_from_dict(request.arena, f"job {request.job} arena") if request.arena else None
+    arena = (arena_from_dict(request.arena, f"job {request.job} arena", request.scale)
+             if request.arena else None)
     if arena is not None:
         for demo in demos:
             arena.validate_endpoints(demo.start, demo.goal)
@@ -220,8 +221,8 @@ def demo_spec(demo: Demonstration, builtin: bool) -> DemoSpec:
     return DemoSpec(name=demo.name, points=points.tolist(), units=demo.units)
 
 
-def load_arena(arena_path: str) -> tuple[dict[str, Any], Arena]:
-    """Read an arena TOML file: its document (for the bus) and the arena."""
+def load_arena(arena_path: str, scale: float) -> tuple[dict[str, Any], Arena]:
+    """Read an arena TOML file: its document (for the bus) and the arena (``scale`` m/unit)."""
     path = Path(arena_path)
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -229,7 +230,7 @@ def load_arena(arena_path: str) -> tuple[dict[str, Any], Arena]:
         raise ArenaFormatError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise ArenaFormatError(f"{path.name}: cannot read arena ({err})") from err
-    return doc, arena_from_dict(doc, path.name)
+    return doc, arena_from_dict(doc, path.name, scale)
 
 
 def build_job(
@@ -247,11 +248,12 @@ def build_job(
     Raises the learner's input errors and :class:`JobError` (exit code 2) before anything
     is started; the request passes :func:`check_job` as the learner node will apply it.
     """
-    loaded = [resolve_demonstration(d) for d in demos]
+    scale = check_scale(BUILTIN_SCALE_M if scale is None else scale)
+    loaded = [resolve_demonstration(d, scale) for d in demos]
     builtin = [d in BUILTIN_DEMOS and not Path(d).exists() for d in demos]
     arena_doc: dict[str, Any] | None = None
     if arena_path is not None:
-        arena_doc, arena = load_arena(arena_path)
+        arena_doc, arena = load_arena(arena_path, scale)
         for demo in loaded:
             arena.validate_endpoints(demo.start, demo.goal)
     params = parameters_of(parameters, mode)
@@ -260,7 +262,7 @@ def build_job(
         demonstrations=[demo_spec(d, b) for d, b in zip(loaded, builtin, strict=True)],
         arena=arena_doc,
         parameters={k: v for k, v in params.to_dict().items() if k != "mode"},
-        scale=check_scale(BUILTIN_SCALE_M if scale is None else scale),
+        scale=scale,
         seed=check_seed(seed),
         mode=mode,
         robot_radius_m=check_robot_radius(robot_radius_m),
@@ -272,8 +274,5 @@ def build_job(
 
 def learner_parameters_for(job: Job) -> LearnerParameters:
     """The parameters the learner runs the job with: the job's, plus the robot's body radius
-    in demonstration units (``robot_radius_m / scale``) where the learner has that field."""
-    params = job.parameters
-    if "robot_radius" in {f for f in type(params).__dataclass_fields__}:
-        params = params.replace(robot_radius=job.request.robot_radius_m / job.request.scale)
-    return params
+    in demonstration units (``robot_radius_m / scale``)."""
+    return job.parameters.replace(robot_radius=job.request.robot_radius_m / job.request.scale)

@@ -49,7 +49,7 @@ from epuck_hil.messages import (
 from epuck_hil.messages import Pose as PoseMessage
 from epuck_hil.nodes import parent_gone
 from firmware_protocol.constants import DIALECTS, DialectSpec
-from learner import accel
+from learner import compiled
 from learner.demos import Demonstration
 from learner.eda import learn
 from learner.errors import LearnerError, LearnerInputError
@@ -290,10 +290,12 @@ class LearnerNode:
         def on_generation(stats: Any) -> None:
             self._check_abort()  # an orphaned or stopped node does not finish learning
             self.bus.publish("learner/generation", Generation(
-                job=job.job, generation=int(stats.generation), best=float(stats.best),
+                job=job.job, generation=int(stats.generation),
+                best=None if math.isnan(stats.best_so_far) else float(stats.best_so_far),
                 mean_selected=float(stats.mean_selected),
                 mean_population=float(stats.mean_population),
-                area_fraction=float(stats.area_fraction), elapsed_ms=float(stats.elapsed_ms)))
+                area_fraction=float(stats.area_fraction), elapsed_ms=float(stats.elapsed_ms),
+                excluded=stats.excluded))
 
         try:
             result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
@@ -520,16 +522,12 @@ class LearnerNode:
 def _warm_kernels(quiet: bool = False) -> None:
     """Compile or load the learner's numba kernels (:mod:`learner.compiled`), logging the time
     (and saying so on stderr when it takes long, unless ``quiet``)."""
-    jit = accel.kernels()
-    if jit is None:
-        log.info("learner kernels: numba not available, the numpy code runs")
-        return
     # Loading them from numba's cache takes well under a second; compiling them (the first run
-    # after an install, or with an unwritable cache) ~15 s, which deserves a word on the terminal.
+    # after an install, or with an unwritable cache) takes tens of seconds: worth a word.
     notice = threading.Timer(
         1.5,
         lambda: sys.stderr.write(
-            "learner: compiling the planner's kernels (first run after an install, ~15 s; "
+            "learner: compiling the planner's kernels (first run after an install, ~30-60 s; "
             "cached afterwards)\n"
         ),
     )
@@ -537,7 +535,7 @@ def _warm_kernels(quiet: bool = False) -> None:
     if not quiet:
         notice.start()
     try:
-        log.info("learner kernels ready in %.1f s", jit.warm())
+        log.info("learner kernels ready in %.1f s", compiled.warm())
     finally:
         notice.cancel()
 

@@ -163,11 +163,14 @@ class Generation:
 
     job: str
     generation: int = field(metadata=_min0())
-    best: float
+    best: float | None
+    """The fitness of the path the learner would return now (None until one qualifies)."""
     mean_selected: float
     mean_population: float
     area_fraction: float
     elapsed_ms: float
+    excluded: str = ""
+    """Why the generation's fittest path is not the one returned ("" when it is)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -483,20 +483,13 @@ def redrive_plan(
 def job_demonstrations(job: Any) -> list[Any]:
     """The demonstrations of a ``job/request`` as learner objects (built-in names or points);
     empty when one cannot be built (an unknown built-in name in an old log)."""
-    from learner.demos import Demonstration, builtin_demo
+    from epuck_hil.jobs import JobError, demonstrations_of
+    from learner.errors import LearnerInputError
 
-    demos = []
     try:
-        for i, spec in enumerate(job.demonstrations):
-            if spec.points is not None:
-                demos.append(Demonstration(np.asarray(spec.points, dtype=float),
-                                           name=spec.name or f"demo{i}",
-                                           units=spec.units or "unit"))
-            else:
-                demos.append(builtin_demo(str(spec.name)))
-    except Exception:  # the learner's own input errors: nothing to draw or score against
+        return demonstrations_of(job)
+    except (JobError, LearnerInputError):  # nothing to draw or score against
         return []
-    return demos
 
 
 def _float_or_none(text: str | None) -> float | None:

@@ -260,9 +260,7 @@ class Supervisor:
 
     def _on_generation(self, msg: Generation) -> None:
         if not self.config.quiet:
-            self.out(f"generation {msg.generation:3d}: best {msg.best:.3f}  selected "
-                     f"{msg.mean_selected:.3f}  population {msg.mean_population:.3f}  area "
-                     f"{msg.area_fraction:.1%}  {msg.elapsed_ms:.0f} ms")
+            self.out(describe_generation(msg))
         with self._lock:
             _keep(self._generations, msg.job, self._generations.get(msg.job, 0) + 1)
             pending = self._pending_learned.get(msg.job)
@@ -706,6 +704,16 @@ class Supervisor:
 def path_length_m(points: Sequence[Sequence[float]]) -> float:
     """Length of a polyline (metres for an executed path)."""
     return float(sum(math.dist(a[:2], b[:2]) for a, b in itertools.pairwise(points)))
+
+
+def describe_generation(msg: Generation) -> str:
+    """The progress line of one generation: the fitness of the path returned so far, and why
+    the generation's fittest path is not that one when it is not."""
+    best = "none yet" if msg.best is None else f"{msg.best:.3f}"
+    note = f" ({msg.excluded}: not returned)" if msg.excluded else ""
+    return (f"generation {msg.generation:3d}: best {best}{note}  selected "
+            f"{msg.mean_selected:.3f}  population {msg.mean_population:.3f}  area "
+            f"{msg.area_fraction:.1%}  {msg.elapsed_ms:.0f} ms")
 
 
 def describe_result(result: ExecResult, driven_m: float | None = None) -> str:

@@ -23,13 +23,6 @@ from typing import Any
 ROBOT_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 """A robot name: one Zenoh key chunk that is also safe in a file name (it is in the log's)."""
 
-MAX_SEED = 2**63 - 1
-"""Largest seed (a JSON integer every consumer reads exactly)."""
-
-MAX_SCALE_M = 1000.0
-"""Largest ``--scale`` (metres per demonstration unit)."""
-
-
 def _number(text: str, kind: Callable[[str], float]) -> float:
     try:
         return kind(text)
@@ -62,10 +55,24 @@ def non_negative_float(text: str) -> float:
 
 
 def scale_m(text: str) -> float:
-    """Metres per demonstration unit: finite, > 0 and at most :data:`MAX_SCALE_M`."""
+    """Metres per demonstration unit: finite, > 0 and at most the job limit
+    (:data:`epuck_hil.jobs.MAX_SCALE_M`, the same rule the daemon applies to a job)."""
+    from epuck_hil.jobs import MAX_SCALE_M
+
     value = positive_float(text)
     if value > MAX_SCALE_M:
         raise argparse.ArgumentTypeError(f"{text!r}: at most {MAX_SCALE_M:g} m per unit")
+    return value
+
+
+def robot_radius_m(text: str) -> float:
+    """The robot's body radius in metres: finite, ≥ 0 and at most the job limit
+    (:data:`epuck_hil.jobs.MAX_ROBOT_RADIUS_M`)."""
+    from epuck_hil.jobs import MAX_ROBOT_RADIUS_M
+
+    value = non_negative_float(text)
+    if value > MAX_ROBOT_RADIUS_M:
+        raise argparse.ArgumentTypeError(f"{text!r}: at most {MAX_ROBOT_RADIUS_M:g} m")
     return value
 
 
@@ -85,7 +92,9 @@ def positive_int(text: str) -> int:
 
 
 def seed(text: str) -> int:
-    """A random seed: a whole number from 0 to :data:`MAX_SEED`."""
+    """A random seed: a whole number from 0 to :data:`epuck_hil.jobs.MAX_SEED`."""
+    from epuck_hil.jobs import MAX_SEED
+
     value = _integer(text)
     if not 0 <= value <= MAX_SEED:
         raise argparse.ArgumentTypeError(f"{text!r}: a seed is a whole number from 0 to 2**63-1")
@@ -129,7 +138,16 @@ def add_robot(parser: argparse.ArgumentParser) -> None:
 def add_scale(parser: argparse.ArgumentParser) -> None:
     """``--scale M``: metres per demonstration unit on the floor."""
     parser.add_argument("--scale", type=scale_m, default=None, metavar="M",
-                        help="metres per demonstration unit on the floor (default 0.05)")
+                        help="metres per demonstration unit on the floor (default 0.05): "
+                             "converts files that state units, and the robot's radius")
+
+
+def add_robot_radius(parser: argparse.ArgumentParser, default: float = 0.037) -> None:
+    """``--robot-radius M``: the body that obstacles are grown by when planning."""
+    parser.add_argument("--robot-radius", type=robot_radius_m, default=default, metavar="M",
+                        help=f"the robot's radius in metres (default {default:g}"
+                             + (": the e-puck" if default == 0.037 else "") + "): planning "
+                             "grows obstacles by it plus the clearance")
 
 
 def add_bus(parser: argparse.ArgumentParser, *, default_connect: str | None = None) -> None:

@@ -39,7 +39,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     )
     parser.add_argument(
         "--scale",
-        type=_positive,
+        type=_common.scale_m,
         default=0.05,
         metavar="M",
         help="metres per demonstration unit (default 0.05): converts files with units, the "
@@ -47,7 +47,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     )
     parser.add_argument(
         "--robot-radius",
-        type=_non_negative,
+        type=_common.robot_radius_m,
         default=0.0,
         metavar="M",
         help="the robot's radius in metres (default 0: a point robot; the e-puck is 0.037, "
@@ -60,10 +60,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
         help="paper: faithful to the paper; improved (default): elitism, a "
         "tightening area, biased sampling and gene-level refinement",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--generations", type=int, default=None, help="generations (default 36)")
-    parser.add_argument("--population", type=int, default=None, help="paths per generation N (50)")
-    parser.add_argument("--selected", type=int, default=None, help="selected paths M (10)")
+    parser.add_argument("--seed", type=_common.seed, default=0, help="random seed (default 0)")
+    parser.add_argument("--generations", type=_common.positive_int, default=None,
+                        help="generations (default 36)")
+    parser.add_argument("--population", type=_common.positive_int, default=None,
+                        help="paths per generation N (50)")
+    parser.add_argument("--selected", type=_common.positive_int, default=None,
+                        help="selected paths M (10)")
     _common.add_set_option(parser)
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object")
     parser.add_argument(
@@ -71,20 +74,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
     )
     parser.add_argument("--quiet", action="store_true", help="no per-generation progress lines")
     parser.set_defaults(func=run)
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number ≥ 0, got {text}")
-    return value
 
 
 def run(args: argparse.Namespace) -> int:

@@ -50,6 +50,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
                              "no job is running (default 30; 0 = never); serve mode also starts "
                              "one per job")
     _common.add_scale(parser)
+    _common.add_robot_radius(parser)
     parser.add_argument("--serve", action="store_true",
                         help="serve jobs until stopped instead of running the default sine job")
     parser.add_argument("--listen", metavar="LOCATOR", default=None,
@@ -93,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     config = RunConfig(
         port=args.port, demos=demos, arena=args.arena, mode=args.mode, seed=args.seed,
         robot=args.robot, log_dir=args.log_dir, scale=args.scale,
+        robot_radius_m=args.robot_radius,
         parameters=learner_parameters(args), rate_hz=args.rate,
         command_timeout_s=args.command_timeout, max_speed=args.max_speed,
         reconnect_budget_s=args.reconnect_budget, listen=args.listen,

@@ -24,9 +24,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
                     "job at a time: a job submitted while another runs waits its turn. Ctrl-C "
                     "cancels the job on the daemon (the robot is stopped).")
     add_learner_options(parser)
-    parser.add_argument("--scale", type=float, default=None, metavar="M",
-                        help="metres per demonstration unit on the floor (default 0.05)")
-    parser.add_argument("--timeout", type=float, default=600.0, metavar="S",
+    _common.add_scale(parser)
+    _common.add_robot_radius(parser)
+    parser.add_argument("--timeout", type=_common.positive_float, default=600.0, metavar="S",
                         help="give up after this long, cancelling the job (default 600 s)")
     parser.add_argument("--cancel", metavar="JOB", default=None,
                         help="cancel the job JOB on the daemon (queued or running) and exit")
@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from epuck_hil import exitcodes
     from epuck_hil.jobs import build_job
     from epuck_hil.messages import ExecResult, Fault, Generation, JobCancel, LearnerResult
-    from epuck_hil.supervisor import describe_result
+    from epuck_hil.supervisor import describe_generation, describe_result
 
     job_id: str
     job = None
@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         job_id = args.cancel
     else:
         job = build_job(args.demo or ["sine"], args.arena, mode=args.mode, seed=args.seed,
-                        scale=args.scale, parameters=learner_parameters(args))
+                        scale=args.scale, parameters=learner_parameters(args),
+                        robot_radius_m=args.robot_radius)
         job_id = job.request.job
     done = threading.Event()
     alive = threading.Event()
@@ -59,8 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     def on_generation(msg: Generation) -> None:
         if msg.job == job_id:
-            print(f"generation {msg.generation:3d}: best {msg.best:.3f}  selected "
-                  f"{msg.mean_selected:.3f}", file=sys.stderr)
+            print(describe_generation(msg), file=sys.stderr)
 
     def on_learned(msg: LearnerResult) -> None:
         if msg.job == job_id:
