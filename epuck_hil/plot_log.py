@@ -245,8 +245,8 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
     generations = list(log.typed("learner/generation"))
     if generations:
         gens = [g.generation for g in generations]
-        ax_fit.plot(gens, [np.nan if g.best is None else g.best for g in generations], marker="o", ms=3, color="tab:red",
-                    label="best")
+        best = [np.nan if g.best is None else g.best for g in generations]
+        ax_fit.plot(gens, best, marker="o", ms=3, color="tab:red", label="best")
         ax_fit.plot(gens, [g.mean_selected for g in generations], marker="o", ms=3,
                     color="tab:green", label="mean of the selected")
         ax_fit.plot(gens, [g.mean_population for g in generations], marker="o", ms=3,

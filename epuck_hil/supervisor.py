@@ -614,8 +614,7 @@ class Supervisor:
             if c.foxglove is not None:
                 from epuck_hil.viewer import viewer_argv
 
-                self.viewer = NodeProcess("viewer", viewer_argv(endpoint, c.robot, c.foxglove,
-                                                                os.getpid()))
+                self.viewer = NodeProcess("viewer", viewer_argv(endpoint, c.robot, c.foxglove, pid))
                 if not c.quiet:
                     self.out(f"epuck-hil run: Foxglove viewer on ws://{c.foxglove} "
                              "(layout: docs/foxglove-layout.json)")
