@@ -404,7 +404,7 @@ def offset_polygon(vertices: Sequence[Sequence[float]], margin: float) -> list[l
 
 
 def arena_outlines(
-    arena: Mapping[str, Any], to_floor: Any, grow_m: float | None
+    arena: Mapping[str, Any], to_floor: Any, grow_m: float | None, scale: float = 0.05
 ) -> tuple[list[list[list[float]]], list[list[list[float]]]]:
     """(obstacles, body-grown obstacles) of an arena document, as floor polylines.
 
@@ -414,7 +414,7 @@ def arena_outlines(
     """
     from learner.arena import Box, Circle, arena_from_dict
 
-    parsed = arena_from_dict(dict(arena), "job arena")
+    parsed = arena_from_dict(dict(arena), "job arena", scale)
     if parsed.dim != 2:
         return [], []
     shapes: list[list[list[float]]] = []
@@ -626,10 +626,10 @@ class VizListener:
             self._origin = [float(points[0][0]), float(points[0][1])]
             entities.append(self._entity("demonstration", log_time,
                                          [self._to_floor(_drawn(points))], DEMONSTRATION_COLOR))
-        grow_m = getattr(msg, "robot_radius_m", None)
+        grow_m = msg.robot_radius_m or None  # a point robot: no grown outlines
         if msg.arena:
             try:
-                shapes, grown = arena_outlines(msg.arena, self._to_floor, grow_m)
+                shapes, grown = arena_outlines(msg.arena, self._to_floor, grow_m, msg.scale)
             except Exception:  # validated by whoever submitted the job; draw nothing then
                 shapes, grown = [], []
             if shapes:

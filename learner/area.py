@@ -36,9 +36,11 @@ class Grid:
     def __init__(self, arena: Arena, cell: float, margin: float = 0.0) -> None:
         lo, hi = arena.bounds[:, 0], arena.bounds[:, 1]
         extent = hi - lo
-        cells = float(np.prod(np.ceil(extent / cell)))
-        if cells > MAX_CELLS:
-            cell = cell * (cells / MAX_CELLS) ** (1.0 / arena.dim)
+        # an axis never has fewer than one cell, so a long thin arena may need several passes
+        cells = float(np.prod(np.maximum(np.ceil(extent / cell), 1.0)))
+        while cells > MAX_CELLS:
+            cell *= max((cells / MAX_CELLS) ** (1.0 / arena.dim), 1.01)
+            cells = float(np.prod(np.maximum(np.ceil(extent / cell), 1.0)))
         self.cell = float(cell)
         self.origin = lo.astype(float)
         self.shape = tuple(int(s) for s in np.maximum(np.ceil(extent / self.cell), 1))

@@ -215,6 +215,8 @@ def _parse_json(text: str, where: str) -> tuple[np.ndarray, str | None]:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
         raise DemoFormatError(f"{where} line {err.lineno}: not valid JSON ({err.msg})") from err
+    except RecursionError:
+        raise DemoFormatError(f"{where}: nested too deeply to be a demonstration") from None
     if not isinstance(doc, dict) or "points" not in doc:
         raise DemoFormatError(f'{where}: expected an object {{"points": [[x, y], ...]}}')
     units = doc.get("units")

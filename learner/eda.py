@@ -458,6 +458,23 @@ def _mean_demo(demos: list[Demonstration], points: int) -> np.ndarray:
     return np.mean([resample_arc_length(d.points, points) for d in demos], axis=0)
 
 
+MAX_EXTENT_STEPS = 100_000
+"""The arena may span at most this many planner steps per axis: beyond it no plan is feasible
+(a tree grows by one step at a time) and the grid and sub-goals would not fit in memory."""
+
+
+def _check_extent(arena: Arena, step: float) -> None:
+    """Refuse an arena (given, or the demonstrations' padded box) too large for the step."""
+    extent = arena.bounds[:, 1] - arena.bounds[:, 0]
+    widest = int(np.argmax(np.where(np.isfinite(extent), extent, np.inf)))
+    if not np.isfinite(extent[widest]) or extent[widest] > MAX_EXTENT_STEPS * step:
+        raise ArenaFormatError(
+            f"{arena.source}: bounds span {float(extent[widest]):.3g} units on axis {widest}, more "
+            f"than {MAX_EXTENT_STEPS} planner steps of {step:g} (use smaller units, or a larger "
+            f"step: --set step=…)"
+        )
+
+
 def learn(
     demos: Demonstration | Sequence[Demonstration] | np.ndarray,
     arena: Arena | None = None,
@@ -486,6 +503,7 @@ def learn(
     arena = arena if arena is not None else default_arena(demo_list)
     if arena.dim != m:
         raise ArenaFormatError(f"{arena.source}: {arena.dim}-D arena, demonstrations are {m}-D")
+    _check_extent(arena, p.step)
     start = np.mean([d.start for d in demo_list], axis=0)
     goal = np.mean([d.goal for d in demo_list], axis=0)
     demo = _mean_demo(demo_list, 4 * p.path_points)

@@ -44,24 +44,24 @@ def test_random_arena_files(text: str) -> None:
     assert code in F.EXIT_CODES and "Traceback" not in err, (text, code, err)
 
 
-@pytest.mark.xfail(reason="learner.demos: a JSON demonstration nested 10^5 deep raises "
-                          "RecursionError (learner branch)", strict=False)
 def test_a_deeply_nested_json_demonstration(tmp_path: Path) -> None:
     text = '{"points": ' + "[" * 100_000 + "]" * 100_000 + "}"
     code, _out, err = F.learn_with_demo(tmp_path, ".json", text)
     assert code == 2 and len(err.strip().splitlines()) == 1, err
 
 
-@pytest.mark.skip(reason="learner: a 3-D demonstration 5 units long (0,0,0 → 0,5,0) takes > 3 GB "
-                         "(a 3-D grid at 0.025): exercised by benchmarks/fuzz_cli.py under a "
-                         "memory cap (learner branch)")
 def test_a_small_3d_demonstration(tmp_path: Path) -> None:
     code, _out, err = F.learn_with_demo(tmp_path, ".csv", "0,0,0\n0,5,0\n")
     assert code in (0, 2), err
 
 
-@pytest.mark.xfail(reason="learner.arena: bounds of ±1e308 end in 'cannot convert float NaN "
-                          "to integer' (learner branch)", strict=False)
 def test_arena_bounds_of_1e308(tmp_path: Path) -> None:
     code, _out, err = F.learn_with_arena(tmp_path, "bounds = [[-1e308, 1e308], [-1e308, 1e308]]\n")
-    assert code in (0, 2) and "Traceback" not in err, err
+    assert code == 2 and "Traceback" not in err and "planner steps" in err, err
+
+
+def test_a_demonstration_too_large_for_the_step(tmp_path: Path) -> None:
+    """A demonstration 10^16 units wide would need more grid cells and sub-goals than memory
+    holds: refused in one line naming the bounds, exit 2."""
+    code, _out, err = F.learn_with_demo(tmp_path, ".csv", "0,1.9\n-1.07e16,0\n")
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "planner steps" in err, err

@@ -406,10 +406,12 @@ def test_split_under_concurrent_writers_loses_nothing(tmp_path: Path) -> None:
         threads = [threading.Thread(target=writer, args=(rec, t)) for t in range(3)]
         for t in threads:
             t.start()
-        for j in range(10):
+        for j in range(10):  # each job ends (its exec/result) before the next one starts
             job = dataclasses.replace(SAMPLES["job/request"], job=f"j{j}")
             rec.record_message("job/request", m.encode(job))
             time.sleep(0.005)
+            done = dataclasses.replace(SAMPLES["exec/result"], job=f"j{j}")
+            rec.record_message("exec/result", m.encode(done))
         for t in threads:
             t.join()
         paths = list(rec.paths)

@@ -131,7 +131,7 @@ class Collector:
         self.lock = threading.Lock()
         self.received: list[tuple[str, bytes]] = []
         self.counts: Counter[str] = Counter()
-        bus.subscribe("**", self.on_sample)
+        bus.subscribe("**", self.on_sample, replayed=True)  # a viewer: sees replayed messages
         bus.serve_drain(name, self.wait_for)
         bus.declare_liveliness(name)
 

@@ -173,13 +173,6 @@ SCHEMA_CHECKERS = {name: jsonschema.Draft202012Validator(doc) for name, doc in v
 
 
 @dataclass(frozen=True, slots=True)
-class JobWithBody(m.JobRequest):
-    """A job request carrying the body's radius (the field the job contract adds)."""
-
-    robot_radius_m: float = 0.037
-
-
-@dataclass(frozen=True, slots=True)
 class GenerationWithPaths(m.Generation):
     """A generation message carrying the population, its best path and the area's outline."""
 
@@ -198,7 +191,7 @@ def job(**fields: Any) -> m.JobRequest:
     base = dataclasses.asdict(SAMPLES["job/request"])
     base["demonstrations"] = [m.DemoSpec(**d) for d in base["demonstrations"]]
     base.update(arena=ARENA, **fields)
-    return JobWithBody(**base) if "robot_radius_m" in fields else m.JobRequest(**base)
+    return m.JobRequest(**base)
 
 
 def checked(out: list[viz.VizMessage]) -> list[dict[str, Any]]:
@@ -242,7 +235,7 @@ def test_a_job_draws_its_demonstration_arena_and_the_body_grown_obstacles() -> N
 
 
 def test_without_the_body_radius_there_is_no_grown_outline() -> None:
-    (scene, _log) = checked(viz.VizListener().on_message(job(), T0))
+    (scene, _log) = checked(viz.VizListener().on_message(job(robot_radius_m=0.0), T0))
     assert "obstacles_grown" not in {e["id"] for e in scene["entities"]}
 
 

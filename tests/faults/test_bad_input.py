@@ -269,7 +269,7 @@ def test_run_unreachable_goal_fails_the_job(tmp_path: Path) -> None:
     arena = _write(tmp_path / "walled.toml", WALLED)
     logs = tmp_path / "logs"
     result = run_cli("run", "--demo", str(demo), "--arena", str(arena), "--log-dir", str(logs),
-                     "--quiet", *TINY, timeout=110)
+                     "--robot-radius", "0", "--quiet", *TINY, timeout=110)
     assert_clean_error(result, 1, "reachable", one_line=False)
     (path,) = logs.glob("*.mcap")
     log = open_log(path)

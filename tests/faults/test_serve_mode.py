@@ -130,7 +130,7 @@ def test_a_failing_job_ends_teach_at_once_with_the_reason(tracker: ProcessTracke
     took = time.monotonic() - started
     assert code == 1, teach.stderr
     assert "outcome failed (learning failed:" in teach.stdout, (teach.stdout, teach.stderr)
-    assert "PRRT-Connect" in teach.stderr and "Traceback" not in teach.stderr, teach.stderr
+    assert "not reachable" in teach.stderr and "Traceback" not in teach.stderr, teach.stderr
     assert took < 60.0, f"teach took {took:.1f} s to report a failed job"
     refused = run_cli("teach", "--connect", serving.locator, "--generations", "20000",
                       timeout=60.0)
