@@ -9,6 +9,7 @@ loss) are printed with ``-s`` and asserted against the issue's limits.
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -193,12 +194,13 @@ def check_job_log(watched: Watched, *, dialect: str) -> dict[str, Any]:
 
 
 def check_ground_truth(figures: dict[str, Any], pose: list[float],
-                       actual_speeds: list[float]) -> float:
-    """Within 1 cm of the goal on the floor, and stopped; returns the true final error (m)."""
+                       actual_speeds: list[float], goal: list[float] | None = None) -> float:
+    """Within 1 cm of the goal (the sine's, unless given) on the floor, and stopped; returns the
+    true final error (m)."""
     log = figures["log"]
     learned = log.values(topic("learner/result"))[-1]
     job = log.values(topic("job/request"))[-1]
-    goal = builtin_demo("sine").points[-1]
+    goal = builtin_demo("sine").points[-1] if goal is None else goal
     error = floor_error(pose, learned["path"], job["scale"], list(goal))
     assert list(actual_speeds) == [0, 0], f"robot still driving: {actual_speeds}"
     assert error <= GOAL_TOLERANCE_M, f"robot ended {error * 1000:.1f} mm from the goal"
@@ -269,6 +271,36 @@ def test_job_with_the_epuck2_dialect(tracker: ProcessTracker, tmp_path: Path) ->
     truth = figures["summary"]["node_reports"]["link"]["sim_truth"]
     error = check_ground_truth(figures, truth["pose"], truth["actual_speeds"])
     report("epucksim-epuck2", executed_fitness=figures["result"]["fitness"], true_error_m=error)
+
+
+def closed_loop(shape: str, n: int = 160) -> list[tuple[float, float]]:
+    """A closed demonstration (start = goal): a circle of radius 1.5 units, or a figure eight
+    1.5 × 0.75 units that starts at a lobe's tip and crosses itself at the origin."""
+    points = []
+    for i in range(n + 1):
+        t = 2 * math.pi * i / n
+        if shape == "circle":
+            points.append((1.5 * math.cos(t) - 1.5, 1.5 * math.sin(t)))
+        else:
+            points.append((1.5 * math.cos(t), 0.75 * math.sin(2 * t)))
+    points[-1] = points[0]
+    return points
+
+
+@pytest.mark.parametrize("shape", ["circle", "figure-eight"])
+def test_closed_loop_on_the_simulated_robot(tracker: ProcessTracker, tmp_path: Path,
+                                            shape: str) -> None:
+    """A closed demonstration driven on ``epucksim://``: executed fitness ≥ 0.9, the true robot
+    back within 1 cm of where it started, stopped."""
+    points = closed_loop(shape)
+    demo = tmp_path / f"{shape}.csv"
+    demo.write_text("".join(f"{x:.6f},{y:.6f}\n" for x, y in points))
+    watched = run_watched(tracker, tmp_path / "logs", "--demo", str(demo), *SMALL_EDA)
+    figures = check_job_log(watched, dialect="epuck1")
+    truth = figures["summary"]["node_reports"]["link"]["sim_truth"]
+    error = check_ground_truth(figures, truth["pose"], truth["actual_speeds"],
+                               goal=list(points[-1]))
+    report(f"closed-{shape}", executed_fitness=figures["result"]["fitness"], true_error_m=error)
 
 
 def _start_and_wait_driving(tracker: ProcessTracker, sim: Any, log_dir: Path,
