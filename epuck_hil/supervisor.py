@@ -364,31 +364,24 @@ class Supervisor:
 
         Only for a real device or a pty (``/dev/…``, ``socket://``…): an in-process
         ``epucksim://`` robot died with the link node's process. A link node that exited by
-        itself (code ≥ 0) stopped the robot on its way out (or could not reach it). ``\\r``
-        first ends any half-sent ASCII line (the link speaks ASCII only), then ``S\\r``.
-        Returns True if the bytes were written.
+        itself (code ≥ 0) stopped the robot on its way out (or could not reach it). The link
+        speaks binary as well as ASCII, and may have died half-way through a binary packet:
+        :func:`firmware_protocol.send_emergency_stop` writes zero bytes that complete any such
+        packet, then ``\\rS\\r``, three times. Returns True if the bytes were written.
         """
         port = self.config.port
         if link_code >= 0 or port.startswith("epucksim://") or self._estopped:
             return False
         self._estopped = True
-        from firmware_protocol.link import open_serial_port
+        from firmware_protocol import send_emergency_stop
 
+        dialect = self._status.dialect if self._status is not None else None
         try:
-            serial_port = open_serial_port(port, 0.05)
+            send_emergency_stop(port, dialect)
         except Exception as err:  # any failure: say so, the robot may still be driving
             self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
-                     f"emergency stop failed, cannot open {port}: {err}")
+                     f"emergency stop on {port} failed: {err}")
             return False
-        try:
-            serial_port.write(b"\rS\r")
-            time.sleep(0.1)  # let the bytes leave before closing
-        except Exception as err:
-            self.out(f"epuck-hil run: emergency stop on {port} failed: {err}")
-            return False
-        finally:
-            with contextlib.suppress(Exception):
-                serial_port.close()
         self.out(f"epuck-hil run: the link node {_describe_exit(link_code, exited=True)}; "
                  f"emergency stop sent on {port}")
         if self._bus is not None:

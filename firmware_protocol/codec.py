@@ -1,4 +1,4 @@
-"""Pure e-puck protocol codec: command encoders, line framing, reply parsers (protocol doc §1–§3).
+"""Pure e-puck protocol codec: command encoders, line framing, reply parsers (docs/protocol.md §1–§3).
 
 Nothing here does I/O or imports ``serial``: the link and the simulated e-puck sit on top of it.
 Every parser either returns a small frozen dataclass or raises :class:`ProtocolError` carrying the
@@ -42,6 +42,7 @@ __all__ = [
     "decode_binary_speeds",
     "decode_binary_steps",
     "detect_dialect",
+    "emergency_stop_bytes",
     "encode_ascii",
     "encode_binary",
     "encode_binary_query",
@@ -65,7 +66,7 @@ __all__ = [
     "expected_reply_lines",
     "is_banner_line",
     "is_command_not_found",
-    "parse_line",
+    "padding",
     "parse_reply",
 ]
 
@@ -373,6 +374,34 @@ def encode_binary_query(*letters: str) -> bytes:
     if not letters:
         raise ValueError("at least one binary query letter is needed")
     return encode_binary(*(binary_command(letter) for letter in letters))
+
+
+def padding(dialect: str | None = None) -> bytes:
+    """Zero bytes that bring the firmware back to its idle loop from any cut-short binary command.
+
+    The firmware reads a binary command's payload blockingly, whatever the bytes, then reads on
+    to a 0x00 (§3.1): after a command cut short (a lost byte, a partial write) the next bytes
+    sent would complete its payload (an ``\r`` and ``V`` as wheel speeds: full speed). As many
+    zeros as the dialect's longest payload complete any payload, one more ends the sequence; a
+    0x00 received while idle is ignored (§1.2). ``dialect`` None: the longest of both.
+    """
+    if dialect is None:
+        longest = max(spec.longest_binary_payload for spec in DIALECTS.values())
+    else:
+        try:
+            longest = DIALECTS[dialect].longest_binary_payload
+        except KeyError as err:
+            raise ValueError(f"unknown dialect {dialect!r}") from err
+    return bytes(longest + 1)
+
+
+def emergency_stop_bytes(dialect: str | None = None) -> bytes:
+    """:func:`padding`, then ``\rS\r``: stops the robot from whatever state its parser is in.
+
+    The ``\r`` ends a half-received ASCII line (which then runs, and is answered or refused);
+    ``S`` sets both motors to 0 (§2).
+    """
+    return padding(dialect) + ASCII_TERMINATOR + encode_stop()
 
 
 def decode_drive_command(tx: bytes) -> tuple[int, int] | None:

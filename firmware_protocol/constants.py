@@ -1,4 +1,4 @@
-"""e-puck physical constants and per-dialect limits (protocol doc §2.1, §4)."""
+"""e-puck physical constants and per-dialect limits (docs/protocol.md §2.1, §3.2, §4)."""
 
 from __future__ import annotations
 
@@ -44,6 +44,9 @@ class DialectSpec:
     """Tick rate that quantises the step period (e-puck1 agenda 10 kHz; e-puck2 50 kHz per step)."""
     reset_replies: bool = True
     """e-puck1 answers R with `r` and a banner; e-puck2 ignores R silently."""
+    longest_binary_payload: int = 35
+    """Payload bytes of the dialect's longest binary command (§3.2: e-puck1 −w 35, e-puck2
+    0x09 19): the firmware reads a binary command's payload blockingly, whatever the bytes."""
 
     @property
     def metres_per_step(self) -> float:
@@ -70,6 +73,7 @@ EPUCK2 = DialectSpec(
     ascii_counter_bits=32,
     step_clock_hz=50000.0,
     reset_replies=False,
+    longest_binary_payload=19,
 )
 DIALECTS: dict[str, DialectSpec] = {EPUCK1.name: EPUCK1, EPUCK2.name: EPUCK2}
 

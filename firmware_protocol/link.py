@@ -59,6 +59,7 @@ __all__ = [
     "SerialLike",
     "Transaction",
     "open_serial_port",
+    "send_emergency_stop",
 ]
 
 _WELCOME = b"WELCOME to the SerCom protocol"
@@ -240,6 +241,7 @@ class _Status(Enum):
     GARBAGE = "garbage"
     NOT_FOUND = "not found"
     REJECTED = "rejected"
+    UNCONFIRMED = "unconfirmed"  # a first reading, read again to confirm it (not a retry)
 
 
 class _Synced(Enum):
@@ -338,6 +340,30 @@ def open_serial_port(url: str, timeout: float) -> SerialLike:
         raise PortError(f"{url}: cannot open: {_reason(err)}") from err
 
 
+def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) -> None:
+    """Open ``port_url``, write :func:`codec.emergency_stop_bytes` ``repeat`` times without
+    waiting for replies, close it.
+
+    For whoever must stop the robot without a link (the supervisor when the link node died):
+    the padding ends any binary command the dead link left cut short. Each repetition stands on
+    its own, so one that a full e-puck1 receive ring garbled is followed by a whole one.
+    Raises PortError when the port cannot be opened, LinkError when writing fails.
+    """
+    data = codec.emergency_stop_bytes(dialect) * max(1, repeat)
+    port = open_serial_port(port_url, 0.05)
+    try:
+        port.write(data)
+        flush = getattr(port, "flush", None)
+        if callable(flush):
+            flush()  # (a real port: until the bytes have left)
+        time.sleep(0.05)
+    except (serial.SerialException, OSError) as err:
+        raise LinkError(f"{port_url}: emergency stop failed: {_reason(err)}") from err
+    finally:
+        with contextlib.suppress(Exception):
+            port.close()
+
+
 class EpuckLink:
     """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
 
@@ -428,6 +454,7 @@ class EpuckLink:
         self._info: FirmwareInfo | None = None
         self._spec: DialectSpec | None = None
         self._in_handshake = False
+        self._deadline: float | None = None  # the caller's bound on a handshake (link clock)
         self._binary_safe = False
         # kinds (ASCII letter, or _BINARY_KIND) of tries whose reply never came or came garbled
         # and may still be on its way; empty once a reply no such try can send has arrived
@@ -479,15 +506,19 @@ class EpuckLink:
         """The underlying port object (e.g. ``port.simulator`` for ``epucksim://``)."""
         return self._port
 
-    def open(self) -> FirmwareInfo:
-        """Open the port and do the handshake; returns the detected firmware."""
+    def open(self, *, deadline: float | None = None) -> FirmwareInfo:
+        """Open the port and do the handshake; returns the detected firmware.
+
+        ``deadline`` (the link's clock, ``time.monotonic`` by default) bounds the whole
+        handshake: past it the link gives up (NotAnEpuckError) whatever its retries.
+        """
         with self._lock:
             if self._port is not None:
                 assert self._info is not None
                 return self._info
             self._port = self._port_factory(self.url, self.poll_s)
             try:
-                info = self._handshake()
+                info = self._bounded_handshake(deadline)
             except BaseException:
                 self._close_port()
                 raise
@@ -511,34 +542,52 @@ class EpuckLink:
     ) -> None:
         self.close()
 
-    def reconnect(self) -> FirmwareInfo:
+    def reconnect(self, *, deadline: float | None = None) -> FirmwareInfo:
         """Close, reopen and handshake again (``reconnect_attempts`` tries), re-basing odometry.
 
-        Raises LinkLostError when every attempt failed.
+        ``deadline`` (the link's clock) bounds every attempt, handshakes included: no attempt
+        starts after it and none outlasts it by more than one port read. Raises LinkLostError
+        when every attempt failed or the deadline passed.
         """
         with self._lock:
             last_error: Exception | None = None
+            info: FirmwareInfo | None = None
+            attempt = 0
             for attempt in range(max(1, self.reconnect_attempts)):
                 self._close_port()
                 if attempt:
-                    self._sleep(self.reconnect_delay_s)
+                    delay = self.reconnect_delay_s
+                    if deadline is not None:
+                        delay = min(delay, deadline - self._clock())
+                    if delay > 0:
+                        self._sleep(delay)
+                if deadline is not None and self._clock() >= deadline:
+                    break
                 try:
                     self._port = self._port_factory(self.url, self.poll_s)
                     self._rebase_pending = True
-                    info = self._handshake()
+                    info = self._bounded_handshake(deadline)
                 except LinkError as err:
                     last_error = err
                     continue
                 self.stats.reconnects += 1
                 break
-            else:
+            if info is None:
                 self._close_port()
                 raise LinkLostError(
-                    f"{self.url}: robot unreachable after {max(1, self.reconnect_attempts)} "
-                    f"reconnect attempts: {last_error}"
+                    f"{self.url}: robot unreachable after {attempt + 1} reconnect "
+                    f"attempt{'s' if attempt else ''}: {last_error or 'deadline passed'}"
                 ) from last_error
         self._flush_events()
         return info
+
+    def _bounded_handshake(self, deadline: float | None) -> FirmwareInfo:
+        """:meth:`_handshake` with every request and drain of it ending by ``deadline``."""
+        self._deadline = deadline
+        try:
+            return self._handshake()
+        finally:
+            self._deadline = None
 
     def _flush_events(self) -> None:
         """Call ``on_reset`` for queued events, outside any read in progress."""
@@ -603,6 +652,14 @@ class EpuckLink:
         return info
 
     def _handshake_exchange(self) -> FirmwareInfo:
+        """§5.2 with the padding first: zeros (end any cut-short binary command), ``\r`` and,
+        with ``stop_on_connect``, ``S\r`` (the robot stops before anything else), a drain, then
+        ``V\r`` until a version reply comes.
+
+        A V reply that comes late (after its try's deadline) is taken by a later try: the tries
+        after the first are sent without draining, behind the padding and a ``\r``, and the
+        reader keeps what it has read of the reply across tries.
+        """
         port = self._require_port()
         with contextlib.suppress(serial.SerialException, OSError):
             if port.in_waiting:
@@ -611,56 +668,73 @@ class EpuckLink:
             port.reset_input_buffer()
         self._framer.clear()
         self._lines.clear()
-        self._resync(self.drain_s, count=False, label="handshake")
+        t0 = self._clock()
+        t_ns = self._wall_ns()
+        opening = self._padding() + b"\r" + (codec.encode_stop() if self.stop_on_connect else b"")
+        self._write(opening)
+        self._emit("handshake", opening, self._drain(self.drain_s), t_ns, t0, 0, True)
+        self._framer.clear()
+        self._lines.clear()
         self._suspect.clear()
         received = bytearray()
         problem = "no reply"
-        tx = codec.encode_version()
-        for attempt in range(self.retries + 1):
-            if attempt:
-                self._resync(self.drain_s, count=False, label="handshake")
+        first: list[bytes] = []  # the reply's first line, once read (kept across tries)
+        attempts = 0
+        for attempts in range(1, self.retries + 2):
+            if self._past_deadline():
+                problem = "deadline passed"
+                break
+            tx = codec.encode_version()
+            if attempts > 1:
+                tx = self._padding() + b"\r" + tx
             t0 = self._clock()
             t_ns = self._wall_ns()
             self._write(tx)
-            outcome = self._read_version(t0 + self.timeout)
+            outcome = self._read_version(self._try_deadline(t0 + self.timeout), first)
             received += outcome.rx
-            self._emit("handshake", tx, outcome.rx, t_ns, t0, attempt, outcome.status is _Status.OK)
-            if outcome.status is _Status.OK:
+            ok = outcome.status is _Status.OK
+            self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
+            if ok:
                 return outcome.reply  # type: ignore[no-any-return]
             self._suspect.add("V")  # its reply may still come, during a later try
             problem = outcome.detail or outcome.status.value
+            if outcome.status is _Status.GARBAGE:
+                first.clear()
         shown = bytes(received[:48])
         got = f"; got {shown!r}" + ("…" if len(received) > 48 else "") if received else ""
         raise NotAnEpuckError(
             f"{self.url} does not answer like an e-puck ({problem} to V after "
-            f"{self.retries + 1} attempts{got})"
+            f"{attempts} attempt{'s' if attempts != 1 else ''}{got})"
         )
 
-    def _read_version(self, deadline: float) -> _Outcome:
+    def _read_version(self, deadline: float, first: list[bytes]) -> _Outcome:
+        """Read a V reply by ``deadline``; ``first`` holds its first line once read (a reply
+        that straddles two tries is completed by the second)."""
         rx = bytearray()
-        first: bytes | None = None
-        info: FirmwareInfo | None = None
         while True:
             while self._lines:
                 line = self._lines.popleft()
                 if codec.is_banner_line(line) or codec.is_command_not_found(line):
                     continue
-                if first is None:
+                if not first:
                     if line.startswith(b"v,"):
                         try:
                             info = codec.detect_dialect([line])
                         except ProtocolError as err:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        first = line
+                        first.append(line)
                         if info.reply_lines == 1:
                             self._finish_line(rx, deadline)
                             return _Outcome(_Status.OK, bytes(rx), info)
                         continue
-                    if _looks_like_reply(line):
-                        continue  # a late reply to something else
+                    if _looks_like_reply(line) or line.startswith(b"HW version"):
+                        continue  # a late reply to something else, or an earlier V's end
                     return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                if line.startswith(b"v,"):  # a second V reply (an earlier try's): start again
+                    first[:] = [line]
+                    continue
                 try:
-                    info = codec.detect_dialect([first, line])
+                    info = codec.detect_dialect([first[0], line])
                 except ProtocolError as err:
                     return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
                 self._finish_line(rx, deadline)
@@ -672,11 +746,24 @@ class EpuckLink:
                 rx[-1:] == b"\r",
                 b"v",
                 0,
-                _MIN_REPLY_LEN["V"] if first is None else 3,
+                _MIN_REPLY_LEN["V"] if not first else 3,
             )
             chunk = self._read_chunk(want)
             rx += chunk
             self._lines.extend(_feed_framer(self._framer, chunk))
+
+    def _padding(self) -> bytes:
+        """:func:`codec.padding` of the connected dialect (before the handshake: the expected
+        one, else the longest of both)."""
+        return codec.padding(self._spec.name if self._spec is not None else self.expected_dialect)
+
+    def _past_deadline(self) -> bool:
+        """True once the caller's deadline on a handshake or reconnect has passed."""
+        return self._deadline is not None and self._clock() >= self._deadline
+
+    def _try_deadline(self, deadline: float) -> float:
+        """A try's own deadline, no later than the caller's (:meth:`_bounded_handshake`)."""
+        return deadline if self._deadline is None else min(deadline, self._deadline)
 
     # ------------------------------------------------------------------ transport helpers
 
@@ -741,7 +828,7 @@ class EpuckLink:
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
         received = bytearray()
-        end = self._clock() + duration
+        end = self._try_deadline(self._clock() + duration)
         port = self._require_port()
         while True:
             remaining = end - self._clock()
@@ -753,11 +840,13 @@ class EpuckLink:
                 self._sleep(min(remaining, 0.001))
 
     def _resync(self, duration: float, *, count: bool = True, label: str = "resync") -> None:
-        """Drain, send a single ``\\r`` (ends any half-received ASCII line), drain again."""
+        """Drain, send the padding and a single ``\\r`` (end any cut-short binary command and
+        any half-received ASCII line), drain again."""
         t0 = self._clock()
         t_ns = self._wall_ns()
         rx = self._drain(duration)
-        self._write(b"\r")
+        tx = self._padding() + b"\r"
+        self._write(tx)
         rx += self._drain(duration)
         self._framer.clear()
         self._lines.clear()
@@ -766,7 +855,7 @@ class EpuckLink:
         self._binary_safe = False
         if count:
             self.stats.resyncs += 1
-        self._emit(label, b"\r", rx, t_ns, t0, 0, True)
+        self._emit(label, tx, rx, t_ns, t0, 0, True)
 
     def _discard_stale(self) -> None:
         """Before a request: drop leftover lines and bytes (late replies); note banners."""
@@ -827,7 +916,7 @@ class EpuckLink:
             estimator: RttEstimator | None = None
             resumed = False  # the loop takes over a first try made by the shortcut below
             failed: BaseException | None = None  # ... that ended with this port error
-            if timeout is None and not self._suspect:
+            if timeout is None and not self._suspect and self._deadline is None:
                 # the loop's first try in the usual case, nothing suspect (so no marker, no
                 # CR, no "unsynced"): the same steps without the branches that cannot apply;
                 # any other outcome than a valid reply is handed over to the loop below
@@ -888,12 +977,14 @@ class EpuckLink:
             unsynced = needs_marker = False  # (needs: this request's own, from earlier ones)
             failures = 0  # tries in a row whose reply was lost or garbled
             answered = 0  # tries whose reply came but was garbled or rejected: their own budget
+            confirming = plain = False  # the last try's reading is read again to confirm it
             quick = True  # this try waits as long as round trips suggest (adaptive deadline)
             free = True  # ... and ending at that deadline does not count against the retries
-            while attempt < attempts and answered < attempts:
+            while attempt < attempts and answered < attempts and not self._past_deadline():
                 if not resumed:  # (else the shortcut's try: its outcome or port error is handled)
-                    if number:
+                    if number and not confirming:
                         self.stats.retries += 1
+                    plain, confirming = confirming, False  # (a confirming try: no CR ahead)
                     tx, label, reader = build()
                     kind = _BINARY_KIND if label[0] == "-" else label
                     if number == 0:  # a late reply to an earlier request could pass for its
@@ -916,13 +1007,15 @@ class EpuckLink:
                         if quick:
                             estimator = self.stats.rtt.get(label)
                             if adaptive and estimator is not None:
-                                wire = len(tx) + (_MARKER_WIRE_BYTES if marked else 0)
+                                wire = len(tx) + (
+                                    _MARKER_WIRE_BYTES + len(self._padding()) if marked else 0
+                                )
                                 deadline_s = self._reply_deadline(estimator, wire, per_try)
                                 early = deadline_s < per_try
                             if number == 0:
                                 self.stats.reply_deadline_s = deadline_s
                         if marked:
-                            synced, heard = self._sync(t0 + deadline_s, tx)
+                            synced, heard = self._sync(self._try_deadline(t0 + deadline_s), tx)
                             if synced is not _Synced.OK:
                                 problems.append("no marker reply")
                                 if synced is _Synced.LOST:
@@ -940,17 +1033,18 @@ class EpuckLink:
                                 number += 1
                                 continue
                             unsynced = needs_marker = False
-                        elif failures % 3 and kind != _BINARY_KIND:  # (every third: resynced)
-                            # an ASCII retry: a bare CR ends any half-received line first (§5.2),
-                            # in the same write (no drains)
+                        elif failures % 3 and kind != _BINARY_KIND and not plain:  # (3rd: resynced)
+                            # an ASCII retry: the padding and a bare CR end any cut-short binary
+                            # command and half-received line first (§5.2), in the same write
                             self._discard_stale()
-                            self._write(b"\r" + tx)
+                            resync = self._padding() + b"\r"
+                            self._write(resync + tx)
                             self.stats.resyncs += 1
-                            self._emit("resync", b"\r", b"", t_ns, t0, 0, True)
+                            self._emit("resync", resync, b"", t_ns, t0, 0, True)
                         else:
                             self._discard_stale()
                             self._write(tx)
-                        outcome = reader(t0 + deadline_s)
+                        outcome = reader(self._try_deadline(t0 + deadline_s))
                         status = outcome.status
                         if status is _Status.OK and number == 0 and timeout is None and not marked:
                             if estimator is None:
@@ -992,6 +1086,9 @@ class EpuckLink:
                         self.stats.rejected_replies += 1
                         answered += 1
                         attempt -= 1
+                    elif outcome.status is _Status.UNCONFIRMED:
+                        attempt -= 1
+                        confirming = True
                     elif outcome.status is _Status.NOT_FOUND:
                         not_found += 1
                 except (serial.SerialException, OSError) as err:
@@ -1086,6 +1183,7 @@ class EpuckLink:
         t0 = self._clock()
         t_ns = self._wall_ns()
         self._discard_stale()
+        tx = self._padding() + tx  # a binary try before it may have been cut short
         self._write(tx + request)
         outcome = self._read_marker(letter, deadline)
         ok = outcome.status is _Status.OK
@@ -1364,9 +1462,84 @@ class EpuckLink:
             return reading
 
     def stop(self) -> None:
-        """S: both motors to 0 (and the ring LEDs off)."""
-        self._commanded("S", (0, 0))
+        """S: both motors to 0 (and the ring LEDs off), confirmed by the robot's ``s``.
+
+        ``S`` goes out at once behind the padding and a ``\\r`` (whatever state a fault left
+        the firmware's parser in), and again every reply deadline without waiting for the
+        earlier ones' replies, until an ``s`` comes (:meth:`_stop_until_confirmed`): a lost
+        reply delays the confirmation, never the stop. Raises LinkTimeoutError when no ``s``
+        came within ``timeout`` × (``retries`` + 1).
+        """
+        with self._lock:
+            either = _either(self._speed_timeline[-1][2], (0, 0))
+            t0 = self._clock()
+            try:
+                self._stop_until_confirmed()
+            except BaseException:
+                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
+                raise
+            finally:
+                if self._events:
+                    self._flush_events()
+            self._note_speeds(t0, self._clock(), (0, 0))
         self.last_commanded = (0, 0)
+
+    def _stop_until_confirmed(self) -> None:
+        """Write S (padded first), re-send it every reply deadline, return at the first ``s``."""
+        try:
+            port = self._require_port()
+            self._discard_stale()
+            estimator = self.stats.rtt.get("S")
+            stop = codec.encode_stop()
+            interval = self.timeout
+            if self.adaptive_deadline and estimator is not None:
+                interval = self._reply_deadline(estimator, len(stop), self.timeout)
+            t0 = self._clock()
+            t_ns = self._wall_ns()
+            end = self._try_deadline(t0 + self.timeout * (self.retries + 1))
+            tx = bytearray(self._padding() + b"\r" + stop)
+            self._write(bytes(tx))
+            sends, next_send = 1, t0 + interval
+            rx = bytearray()
+            while True:
+                chunk = self._read_chunk(3)
+                rx += chunk
+                if any(line == b"s" for line in _feed_framer(self._framer, chunk)):
+                    self._finish_line(rx, end)  # its \n too: nothing of it left unread
+                    break
+                now = self._clock()
+                if now >= end and not port.in_waiting:
+                    self.stats.timeouts += 1
+                    self._suspect.add("S")
+                    self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, False)
+                    raise LinkTimeoutError(
+                        f"{self.url}: no reply to S after {sends} S sent in "
+                        f"{now - t0:.2f} s"
+                    )
+                if now >= next_send:
+                    self._write(stop)
+                    tx += stop
+                    sends, next_send = sends + 1, now + interval
+        except (serial.SerialException, OSError) as err:
+            if self._in_handshake:
+                raise
+            if not self.auto_reconnect:
+                raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
+            self.reconnect()  # its handshake stops the robot (and confirms it)
+            return
+        self._lines.clear()
+        self._framer.clear()
+        self._account("S")
+        self._binary_safe = True  # the parser is idle after a line (later S lines: markers)
+        if sends == 1:  # Karn: a round trip only from a reply that can be told apart
+            if estimator is None:
+                estimator = self.stats.rtt["S"] = RttEstimator()
+            estimator.add(self._clock() - t0 - (len(tx) + len(rx)) * _BYTE_S, len(rx))
+        else:
+            self.stats.retries += sends - 1
+            self._suspect.add("S")  # the other S's replies may still come
+        self.stats.transactions += 1
+        self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, True)
 
     def _commanded(self, command: str, speeds: tuple[int, int]) -> None:
         """Send D or S and note when the wheels took the new speeds (for reply validation)."""
@@ -1666,6 +1839,12 @@ class EpuckLink:
             outcome.reply = reading  # (an outcome of this try's reader: ours to reuse)
             return outcome
         if self._fresh:
+            # nothing to judge the very first reading by (a corrupted byte would be the base of
+            # every later one): it must be confirmed by a second, consistent reading
+            candidate = self._candidate
+            if candidate is None or not self._consistent(candidate, sample):
+                self._candidate = sample
+                return _Outcome(_Status.UNCONFIRMED, outcome.rx, detail="first reading")
             ul.reset(left)
             ur.reset(right)
         elif prev is None or self._rebase_pending:

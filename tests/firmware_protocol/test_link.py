@@ -19,6 +19,7 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_protocol.codec import emergency_stop_bytes, padding
 from firmware_protocol.errors import (
     LinkError,
     LinkLostError,
@@ -341,9 +342,10 @@ def test_handshake_detects_dialect(firmware: str, dialect: str, family: str, lin
     link, rig = make_link(firmware)
     info = link.open()
     assert (info.dialect, info.firmware, info.reply_lines) == (dialect, family, lines)
-    # §5.2: a single \r first, then V\r, then S (design safety rule) – nothing before the \r
-    assert rig.port.written[:3] == [b"\r", b"V\r", b"S\r"]
-    assert rig.robot.received == [b"V", b"S"]
+    # the padding, \r and S first (before anything else: the robot stops), then V\r, then the
+    # confirmed S (design safety rule)
+    assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", emergency_stop_bytes(dialect)]
+    assert rig.robot.received == [b"S", b"V", b"S"]
     assert not rig.robot.violations
     assert [t.command for t in rig.transactions][:2] == ["handshake", "handshake"]
     link.close()
@@ -363,6 +365,8 @@ def test_every_ascii_command_has_one_cr_and_no_lf() -> None:
         link.read_speeds()
         link.stop()
     for tx in rig.port.written:
+        if tx.startswith(padding()):  # the padded stop: ``\rS\r``
+            tx = tx[len(padding()) + 1 :]
         assert tx.endswith(b"\r") and tx.count(b"\r") == 1 and b"\n" not in tx
 
 
@@ -556,12 +560,13 @@ def test_binary_q_is_used_when_safe_and_ascii_after_resync() -> None:
         assert reading.raw_left == 70000 - 65536
         rig.robot.drop_binary = 1
         once = link.read_steps()
-        assert rig.port.written[-2:] == [b"\xaf\x00", b"C\r\xaf\x00"]
+        marked = padding("epuck2") + b"C\r\xaf\x00"  # padded: the lost try may have been cut
+        assert rig.port.written[-2:] == [b"\xaf\x00", marked]
         assert once.left == reading.left and link.stats.resyncs == 0
         rig.robot.drop_binary = 3
         again = link.read_steps()
-        marked = b"C\r\xaf\x00"
-        assert rig.port.written[-5:] == [b"\xaf\x00", marked, marked, b"\r", b"Q\r"]
+        resync = padding("epuck2") + b"\r"
+        assert rig.port.written[-5:] == [b"\xaf\x00", marked, marked, resync, b"Q\r"]
         assert again.left == reading.left  # ASCII 32-bit value reduced to the same 16-bit base
         link.read_steps()
         assert rig.port.written[-1] == b"\xaf\x00"
@@ -581,15 +586,19 @@ def test_garbage_reply_is_retried_at_once_then_resynced() -> None:
         reading = link.read_steps()
         assert (reading.left, reading.right) == (0, 0)
         assert link.stats.retries == 1 and link.stats.resyncs == 1
-        assert rig.port.written[-2:] == [b"Q\r", b"\rQ\r"]
+        resync = padding("epuck1") + b"\r"
+        # the garbled reply, its retry behind the padding and a CR, the confirming read of the
+        # link's very first reading
+        assert rig.port.written[-3:] == [b"Q\r", resync + b"Q\r", b"Q\r"]
         assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, True]
-        assert any(t.command == "resync" and t.tx == b"\r" for t in rig.transactions)
+        assert any(t.command == "resync" and t.tx == resync for t in rig.transactions)
         link.read_steps()
-        assert rig.port.written[-1] == b"C\rQ\r" and link.stats.syncs == 1
+        assert rig.port.written[-1] == padding("epuck1") + b"C\rQ\r" and link.stats.syncs == 1
         rig.robot.override("Q", *[b"q,1\xff34,1029\r\n"] * 3)
         reading = link.read_steps()
         assert (reading.left, reading.right) == (0, 0)
-        assert rig.port.written[-5:] == [b"Q\r", b"\rQ\r", b"\rQ\r", b"\r", b"Q\r"]
+        retry = resync + b"Q\r"
+        assert rig.port.written[-5:] == [b"Q\r", retry, retry, resync, b"Q\r"]
         assert link.stats.retries == 4 and link.stats.resyncs == 4
 
 
@@ -739,7 +748,8 @@ def test_port_loss_reconnects_and_keeps_odometry() -> None:
         after = link.read_steps()
         assert link.stats.reconnects == 1
         assert len(rig.ports) == 2 and rig.ports[0].closed
-        assert rig.port.written[:3] == [b"\r", b"V\r", b"S\r"]  # handshake again, then S
+        # handshake again: the padded S first, V, then the confirmed S
+        assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", emergency_stop_bytes("epuck1")]
         assert after.left == before.left
 
 
@@ -812,6 +822,8 @@ def test_concurrent_callers_never_overlap_transactions() -> None:
 def test_transaction_records() -> None:
     link, rig = make_link()
     with link:
+        link.read_steps()  # the very first reading is read twice (confirmed by the second)
+        assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, True]
         link.read_steps()
     record = rig.transactions[-1]
     assert record.command == "Q" and record.ok and record.retries == 0

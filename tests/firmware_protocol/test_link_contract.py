@@ -180,10 +180,10 @@ def test_handshake_identifies_the_robot(transport: Transport) -> None:
         assert info.version_text.startswith("Version ")
         assert link.spec.speed_limit in (1000, 1100)
         assert link.version() == info
-    # single-\r ASCII everywhere: the handshake's \r, V\r, S\r, V\r
-    sent = [r.tx for r in records if r.command != "resync"]
-    assert sent[:3] == [b"\r", b"V\r", b"S\r"]
-    assert all(tx.count(b"\r") == 1 and b"\n" not in tx for tx in sent)
+    # single-\r ASCII everywhere: the handshake's padded \rS\r, V\r, the padded S\r, V\r
+    sent = [r.tx.lstrip(b"\x00") for r in records if r.command != "resync"]
+    assert sent[:3] == [b"\rS\r", b"V\r", b"\rS\r"]
+    assert all(tx.removeprefix(b"\rS").count(b"\r") == 1 and b"\n" not in tx for tx in sent)
 
 
 def test_drive_count_and_stop(transport: Transport) -> None:

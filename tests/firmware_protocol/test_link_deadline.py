@@ -15,6 +15,7 @@ from collections.abc import Callable
 import pytest
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.codec import padding
 from firmware_protocol.errors import LinkTimeoutError
 from firmware_protocol.link import EpuckLink, RttEstimator, Transaction
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
@@ -445,7 +446,7 @@ def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> Non
         assert [(t.command, t.ok) for t in records] == [
             ("-D-Q", False), ("sync", True), ("-D-Q", True)
         ]
-        assert records[1].tx + records[2].tx == b"C\r" + records[0].tx
+        assert records[1].tx + records[2].tx == padding("epuck1") + b"C\r" + records[0].tx
         assert link.stats.resyncs == 0 and link.last_commanded == (100, 100)
         truth = sim.step_counters
         assert truth[0] - SLACK <= reading.raw_left <= truth[0]
