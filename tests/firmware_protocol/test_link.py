@@ -590,7 +590,7 @@ def test_garbage_reply_is_retried_at_once_then_resynced() -> None:
         # the garbled reply, its retry behind the padding and a CR, the confirming read of the
         # link's very first reading
         assert rig.port.written[-3:] == [b"Q\r", resync + b"Q\r", b"Q\r"]
-        assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, True]
+        assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, False, True]
         assert any(t.command == "resync" and t.tx == resync for t in rig.transactions)
         link.read_steps()
         assert rig.port.written[-1] == padding("epuck1") + b"C\rQ\r" and link.stats.syncs == 1

@@ -22,6 +22,7 @@ def test_one_packet_per_cycle_with_the_documented_bytes() -> None:
     sent: list[Transaction] = []
     with EpuckLink(sim_url("epuck1"), on_transaction=sent.append, timeout=0.5) as link:
         truth = link.port.simulator  # type: ignore[union-attr]
+        link.read_steps()  # the very first reading (confirmed by a second one)
         sent.clear()
         reading = link.drive_and_read(500, -500)
         # −'D' = 0xBC, 500 = f4 01, −500 = 0c fe, −'Q' = 0xAF, terminator 0x00 (protocol doc §3)
