@@ -10,7 +10,7 @@ import serial
 if "firmware_protocol.urlhandler" not in serial.protocol_handler_packages:
     serial.protocol_handler_packages.append("firmware_protocol.urlhandler")
 
-from firmware_protocol.codec import emergency_stop_bytes, padding  # noqa: E402
-from firmware_protocol.link import send_emergency_stop  # noqa: E402
+from firmware_protocol.codec import emergency_stop_bytes, padding
+from firmware_protocol.link import send_emergency_stop
 
 __all__ = ["emergency_stop_bytes", "padding", "send_emergency_stop"]

@@ -1,4 +1,4 @@
-"""Pure e-puck protocol codec: command encoders, line framing, reply parsers (docs/protocol.md §1–§3).
+"""Pure e-puck protocol codec: command encoders, line framing, reply parsers (docs/protocol.md).
 
 Nothing here does I/O or imports ``serial``: the link and the simulated e-puck sit on top of it.
 Every parser either returns a small frozen dataclass or raises :class:`ProtocolError` carrying the

@@ -749,7 +749,8 @@ def test_port_loss_reconnects_and_keeps_odometry() -> None:
         assert link.stats.reconnects == 1
         assert len(rig.ports) == 2 and rig.ports[0].closed
         # handshake again: the padded S first, V, then the confirmed S
-        assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", emergency_stop_bytes("epuck1")]
+        resync = emergency_stop_bytes  # the padded S first, V, then the confirmed S
+        assert rig.port.written[:3] == [resync(), b"V\r", resync("epuck1")]
         assert after.left == before.left
 
 
