@@ -129,7 +129,7 @@ def _driving_then_cut(link: EpuckLink, sim: SimulatedEpuck, name: str, cut: int)
 def _works_again(link: EpuckLink, sim: SimulatedEpuck) -> None:
     first = link.read_steps()
     second = link.drive_and_read(200, 200)
-    assert sim.commanded_speeds == (200, 200)
+    assert sim.clamped_speeds == (200, 200)
     assert second.left >= first.left
     link.stop()
     assert sim.actual_speeds == (0.0, 0.0)
@@ -180,10 +180,10 @@ def test_a_cut_try_is_recovered_by_its_retry(dialect: str, name: str, cut: int) 
     port.cut_next = cut
     if name == "-Q":
         link.read_steps()
-        assert sim.commanded_speeds == (500, 500)
+        assert sim.clamped_speeds == (500, 500)
     else:
         link.drive_and_read(300, -300)  # the packet of PACKETS["-D l r -Q"]
-        assert sim.commanded_speeds == (300, -300)
+        assert sim.clamped_speeds == (300, -300)
     assert port.cut_next is None and link.stats.syncs >= 1
     link.stop()
     assert sim.actual_speeds == (0.0, 0.0)

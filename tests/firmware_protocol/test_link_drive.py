@@ -39,7 +39,7 @@ def test_one_packet_per_cycle_with_the_documented_bytes() -> None:
 def test_clamped_to_the_dialect_limit() -> None:
     with EpuckLink(sim_url("epuck2"), timeout=0.5) as link:
         link.drive_and_read(5000, -5000)
-        assert link.port.simulator.commanded_speeds == (1100, -1100)  # type: ignore[union-attr]
+        assert link.port.simulator.clamped_speeds == (1100, -1100)  # type: ignore[union-attr]
         link.stop()
 
 
@@ -69,11 +69,13 @@ def test_faults_are_retried_and_readings_stay_true(dialect: str) -> None:
 
 def test_reset_during_an_outage_keeps_counters_continuous() -> None:
     """The robot resets and boots (1 s of silence) while we retry: the link gives up, reconnects,
-    and finds the counters back at 0 with the banner long gone: still a reset, not a jump."""
+    and finds the counters back at 0 with the banner long gone: still a reset, not a jump.
+    (An e-puck2: it loses the bytes sent while it boots; an e-puck1's bootloader ends at the
+    first byte that is not its own.)"""
     from firmware_protocol.errors import LinkTimeoutError
 
     resets = []
-    with EpuckLink("epucksim://drive-reset?latency_ms=0&jitter_ms=0&baud=0&reset_at=0.6",
+    with EpuckLink("epucksim://drive-reset?dialect=epuck2&latency_ms=0&jitter_ms=0&baud=0&reset_at=0.6",
                    on_reset=resets.append, auto_reconnect=False, timeout=0.1,
                    resync_drain_s=0.02, drain_s=0.05) as link:
         readings = []
