@@ -9,18 +9,15 @@ from __future__ import annotations
 
 import contextlib
 import errno
-import itertools
-import math
 import re
-import struct
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from enum import Enum
 from types import TracebackType
-from typing import Any, Protocol, cast
+from typing import Any, Protocol
 
 import serial
 
@@ -39,6 +36,7 @@ from firmware_protocol.codec import (
     Version,
 )
 from firmware_protocol.constants import BAUD, DIALECTS, DialectSpec
+from firmware_protocol.counters import CounterChecker, OdometerReading, ResetEvent
 from firmware_protocol.errors import (
     LinkError,
     LinkLostError,
@@ -47,7 +45,6 @@ from firmware_protocol.errors import (
     PortError,
     ProtocolError,
 )
-from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
 
 __all__ = [
     "EpuckLink",
@@ -63,23 +60,12 @@ __all__ = [
 ]
 
 _WELCOME = b"WELCOME to the SerCom protocol"
-_RATE_TOLERANCE = 1.05
-"""Allowed excess over the quantised speed limit (clock differences between host and robot)."""
-_STEP_SLACK = 3
-"""Steps of slack in the rate invariant (counter phase, e-puck2 microstep rounding)."""
 _REPLY_FIELDS = {"Q": 2, "E": 2, "N": 8, "A": 3, "C": 1}
 """Comma-separated values in the one-line reply of these commands (``q,left,right``)."""
 _MIN_REPLY_LEN = {"V": 12, "K": 10, **{c: 1 + 2 * n + 2 for c, n in _REPLY_FIELDS.items()}}
 """Shortest possible reply per command incl. CRLF: lets a read ask for that many bytes at once."""
 _Q_ASCII = codec.encode_get_steps()
 _Q_BINARY = codec.encode_binary_query("Q")
-_ACK_LINES = {c: c.lower().encode() for c in "DPSLBFTR"}
-"""Commands acknowledged by their lowercase letter alone (``D,l,r`` → ``d``)."""
-_BANNER_MIN_LEN = len(b"the EPFL education robot")
-"""No line shorter than the shortest banner marker of ``codec.is_banner_line`` is a banner."""
-_INT16_PAIR = struct.Struct("<hh")
-_TimelineSpeeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
-"""Speeds of a speed-timeline entry: one pair, a choice of pairs, or None (unknown)."""
 _BYTE_S = 10.0 / BAUD
 """Wire time of one byte at 115200 8N1 (the e-puck's UART; the floor of every exchange)."""
 _SYNC_MARKERS = ("C", "E", "A", "N")
@@ -215,26 +201,6 @@ class Transaction:
     command: str
 
 
-@dataclass(frozen=True)
-class OdometerReading:
-    """Step counters: unwrapped (monotonic, continuous across wraps and resets) and as reported."""
-
-    left: int
-    right: int
-    raw_left: int
-    raw_right: int
-    t_ns: int
-
-
-@dataclass(frozen=True)
-class ResetEvent:
-    """The robot was reset (banner seen, or counters back near 0): speeds are 0 again."""
-
-    t_ns: int
-    reason: str
-    last_reading: OdometerReading | None
-
-
 class _Status(Enum):
     OK = "ok"
     TIMEOUT = "timeout"
@@ -242,6 +208,68 @@ class _Status(Enum):
     NOT_FOUND = "not found"
     REJECTED = "rejected"
     UNCONFIRMED = "unconfirmed"  # a first reading, read again to confirm it (not a retry)
+    RESYNCED = "resynced"  # a marker could not be sent: resynced instead, nothing sent
+
+
+@dataclass(frozen=True)
+class _NextTry:
+    """How the next try of a request goes out after a lost or garbled reply."""
+
+    adaptive: bool
+    """It waits as long as round trips suggest (else the per-try timeout)."""
+    free: bool
+    """Ending at that adaptive deadline does not count against the retries."""
+    marker: bool | None
+    """A marker goes ahead of it; None after a resync: as the request needed from the start."""
+
+
+@dataclass
+class _Retry:
+    """The state of one request's retry loop (:meth:`EpuckLink._exchange`).
+
+    ``attempt`` counts the tries charged to the retries, ``number`` every try; ``answered`` the
+    garbled or rejected replies (a budget of their own: the robot is answering); ``failures``
+    the tries in a row whose reply was lost or garbled. ``unsynced``: the next try needs a
+    marker; ``needs_marker``: the request needed one from the start. ``quick``: the next try has
+    the adaptive deadline, ``free``: ending at it is not charged. ``confirming``: the last try's
+    reading is read again (the link's first reading). The rest describes the current try.
+    """
+
+    attempts: int
+    per_try: float
+    sample: bool
+    """The request has the default timeout: its first try samples the RTT, and with
+    ``adaptive_deadline`` its tries may have the adaptive deadline."""
+    attempt: int = 0
+    number: int = 0
+    answered: int = 0
+    failures: int = 0
+    not_found: int = 0
+    unsynced: bool = False
+    needs_marker: bool = False
+    quick: bool = True
+    free: bool = True
+    confirming: bool = False
+    t_first: float | None = None
+    problems: list[str] = field(default_factory=list)
+    kind: str = ""
+    label: str = ""
+    tx: bytes = b""
+    t0: float = 0.0
+    t_ns: int = 0
+    heard: bool = False
+    free_try: bool = True
+    early: bool = False
+
+    def more(self) -> bool:
+        """True while both budgets (lost replies, garbled or rejected ones) last."""
+        return self.attempt < self.attempts and self.answered < self.attempts
+
+    def try_started(self, kind: str, label: str, tx: bytes, t0: float, t_ns: int) -> None:
+        """A new try of ``kind`` goes out."""
+        self.kind, self.label, self.tx, self.t0, self.t_ns = kind, label, tx, t0, t_ns
+        self.heard = self.early = False
+        self.free_try = self.free
 
 
 class _Synced(Enum):
@@ -256,45 +284,10 @@ class _Outcome:
     rx: bytes
     reply: Any = None
     detail: str = ""
-    t_rx: float | None = None  # when a reader that prepared the judge took the reply's time
 
 
-class _Reader(Protocol):
-    """A reply reader: reads and parses one reply by ``deadline`` (link clock).
-
-    With ``split`` (ASCII readers) it may return as soon as the reply's last line has ended in
-    ``\r``, before its ``\n`` arrives one byte time later: ``rx`` then ends in ``\r`` and the
-    caller reads the ``\n`` (:meth:`EpuckLink._finish_reply`) after it has judged the reply, so
-    that work overlaps the last byte's time on the wire. Binary readers ignore it; given
-    ``prepare``, they call it with the link clock once all but the reply's last byte are in
-    (while that byte is on the wire) and return that time as the outcome's ``t_rx``.
-    """
-
-    def __call__(
-        self,
-        deadline: float,
-        split: bool = False,
-        prepare: Callable[[float], None] | None = None,
-    ) -> _Outcome: ...
-
-
-@dataclass(slots=True)
-class _Sample:
-    """A step-counter sample and the window [t_from, t_to] (link clock) in which it was taken.
-
-    Treated as immutable (``dataclasses.replace`` for variants); not frozen only because frozen
-    instances are several times slower to create, and one is made per reading.
-
-    ``t_from`` is the start of the attempt that got the reply. ``t_earliest`` allows for a reply
-    that came late from an earlier attempt of the same request; it is only used to decide whether
-    a jump confirmed by a second reading is real motion.
-    """
-
-    left: int
-    right: int
-    t_from: float
-    t_to: float
-    t_earliest: float
+_Reader = Callable[[float], _Outcome]
+"""A reply reader: reads and parses one reply by its deadline (link clock)."""
 
 
 _REASONS = {
@@ -449,8 +442,6 @@ class EpuckLink:
         self._framer = LineFramer()
         self._lines: deque[bytes] = deque()
         self._pushback = b""  # read after a marker reply: the start of the next reply
-        self._readers: dict[tuple[str, int, str | None], _Reader] = {}
-        self._max_rate: tuple[DialectSpec, float] | None = None
         self._info: FirmwareInfo | None = None
         self._spec: DialectSpec | None = None
         self._in_handshake = False
@@ -461,26 +452,8 @@ class EpuckLink:
         self._suspect: set[str] = set()
         self.stats = LinkStats()
         self.last_commanded: tuple[int, int] = (0, 0)
-        # odometry state
-        self._unwrap = (CounterUnwrapper(16), CounterUnwrapper(16))
-        self._fresh = True
-        self._last_good: _Sample | None = None
-        self._last_reading: OdometerReading | None = None
-        self._candidate: _Sample | None = None
-        self._rebase_pending = False
-        self._reset_pending = False
-        self._events: list[ResetEvent] = []
+        self._checker = CounterChecker(clock, wall_clock_ns)
         self._banner_tail = b""
-        self._rates: dict[int, float] = {}
-        # the last settled window (:meth:`_settled_window`): (prev, timeline entry, t_from,
-        # t_to, spec, ranges)
-        self._window: tuple[Any, ...] | None = None
-        # (t_from, t_to, speeds): the robot took these speeds within the window; speeds are a
-        # pair, a tuple of candidate pairs (one of them: a command that may or may not have run),
-        # or None (unknown)
-        self._speed_timeline: list[tuple[float, float, _TimelineSpeeds]] = [
-            (-math.inf, -math.inf, None)
-        ]
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -565,7 +538,7 @@ class EpuckLink:
                     break
                 try:
                     self._port = self._port_factory(self.url, self.poll_s)
-                    self._rebase_pending = True
+                    self._checker.rebase_pending = True
                     info = self._bounded_handshake(deadline)
                 except LinkError as err:
                     last_error = err
@@ -591,8 +564,8 @@ class EpuckLink:
 
     def _flush_events(self) -> None:
         """Call ``on_reset`` for queued events, outside any read in progress."""
-        while self._events:
-            event = self._events.pop(0)
+        while self._checker.events:
+            event = self._checker.events.pop(0)
             if self.on_reset is not None:
                 self.on_reset(event)
 
@@ -625,17 +598,8 @@ class EpuckLink:
             )
         self._info = info
         spec = DIALECTS[info.dialect]
-        bits = 16 if self.binary_steps else spec.ascii_counter_bits
-        if self._spec is None or bits != self._unwrap[0].bits:
-            carried = (self._unwrap[0].value, self._unwrap[1].value)
-            self._unwrap = (CounterUnwrapper(bits), CounterUnwrapper(bits))
-            for unwrapper, value in zip(self._unwrap, carried, strict=True):
-                unwrapper.reset(0, unwrapped=value)
-            self._last_good = None
-        if spec is not self._spec:
-            self._rates = {}
+        self._checker.configure(spec, 16 if self.binary_steps else spec.ascii_counter_bits)
         self._spec = spec
-        self._candidate = None
         self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
         if self.stop_on_connect:
             self._in_handshake = True
@@ -750,7 +714,7 @@ class EpuckLink:
             )
             chunk = self._read_chunk(want)
             rx += chunk
-            self._lines.extend(_feed_framer(self._framer, chunk))
+            self._lines.extend(self._framer.feed(chunk))
 
     def _padding(self) -> bytes:
         """:func:`codec.padding` of the connected dialect (before the handshake: the expected
@@ -812,18 +776,7 @@ class EpuckLink:
         if rx[-1:] == b"\r" and self._clock() < deadline:
             chunk = self._read_chunk(1)
             rx += chunk
-            self._lines.extend(_feed_framer(self._framer, chunk))
-
-    def _finish_reply(self, outcome: _Outcome, deadline: float) -> None:
-        """:meth:`_finish_line` for a reply a reader returned with ``split`` (``rx`` ends in
-        ``\r``): read its ``\n`` into ``outcome.rx``; anything else that came is framed (and
-        dropped before the next request)."""
-        if self._clock() < deadline:
-            chunk = self._read_chunk(1)
-            if chunk:
-                outcome.rx += chunk
-                if chunk != b"\n":
-                    self._lines.extend(_feed_framer(self._framer, chunk))
+            self._lines.extend(self._framer.feed(chunk))
 
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
@@ -872,9 +825,9 @@ class EpuckLink:
     ) -> None:
         if self.on_transaction is not None:
             rtt_ms = (self._clock() - t0) * 1000.0
-            self.on_transaction(_transaction(t_ns, tx, rx, rtt_ms, attempt, ok, command))
+            self.on_transaction(Transaction(t_ns, tx, rx, rtt_ms, attempt, ok, command))
 
-    # ------------------------------------------------------------------ the transaction loop
+    # ------------------------------------------------------------------ the retry state machine
 
     def _exchange(
         self,
@@ -883,261 +836,182 @@ class EpuckLink:
         *,
         timeout: float | None = None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None = None,
-        prepare: Callable[[float, float], None] | None = None,
     ) -> Any:
-        """Run one request with deadline, retries, resync and reconnect; return the reply.
+        """Run one request with deadlines, retries, markers, resyncs and reconnects; return the
+        reply (validated by ``judge(outcome, t_attempt, t_first, t_rx)`` when given).
 
-        ``judge(outcome, t_attempt, t_first, t_rx)`` validates a reply; ``prepare(t_attempt,
-        t_rx)``, if given, is what of that can be worked out before the reply's last byte is in
-        (binary readers call it then, on the first try).
+        Each turn of the loop is one try (:meth:`_try`); what it came to moves the request's
+        :class:`_Retry` state on (:meth:`_after_try`), which decides how the next try goes out.
         """
         try:
-            return self._exchange_locked(
-                command, build, timeout=timeout, judge=judge, prepare=prepare
-            )
+            with self._lock:
+                self._require_port()
+                per_try = self.timeout if timeout is None else timeout
+                state = _Retry(self.retries + 1, per_try, timeout is None)
+                while state.more() and not self._past_deadline():
+                    try:
+                        outcome = self._try(state, build, judge)
+                    except (serial.SerialException, OSError) as err:
+                        self._on_port_error(state, err)
+                        continue
+                    if outcome.status is _Status.OK:
+                        self.stats.transactions += 1
+                        return outcome.reply
+                    self._after_try(state, outcome)
+                self.stats.transactions += 1
+                if state.not_found == state.attempts:
+                    raise ProtocolError(
+                        f"{self.url}: firmware does not know {command}", b"z,Command not found"
+                    )
+                raise LinkTimeoutError(
+                    f"{self.url}: no valid reply to {command} after {state.number} attempts "
+                    f"({', '.join(state.problems)})"
+                )
         finally:
-            if self._events:
+            if self._checker.events:
                 self._flush_events()
 
-    def _exchange_locked(
+    def _try(
         self,
-        command: str,
+        state: _Retry,
         build: Callable[[], tuple[bytes, str, _Reader]],
-        *,
-        timeout: float | None,
         judge: Callable[[_Outcome, float, float, float], _Outcome] | None,
-        prepare: Callable[[float, float], None] | None = None,
-    ) -> Any:
-        with self._lock:
-            self._require_port()
-            per_try = self.timeout if timeout is None else timeout
-            adaptive = self.adaptive_deadline and timeout is None
-            t_first: float | None = None
-            estimator: RttEstimator | None = None
-            resumed = False  # the loop takes over a first try made by the shortcut below
-            failed: BaseException | None = None  # ... that ended with this port error
-            if timeout is None and not self._suspect and self._deadline is None:
-                # the loop's first try in the usual case, nothing suspect (so no marker, no
-                # CR, no "unsynced"): the same steps without the branches that cannot apply;
-                # any other outcome than a valid reply is handed over to the loop below
-                tx, label, reader = build()
-                kind = _BINARY_KIND if label[0] == "-" else label
-                early = heard = marked = False
-                t0 = t_first = self._clock()
-                t_ns = self._wall_ns()
-                free_try = True
-                try:
-                    self._discard_stale()
-                    self._write(tx)
-                    # the deadline (relative to t0) is worked out while the bytes are on the
-                    # wire, not before they go out
-                    deadline_s = per_try
-                    estimator = self.stats.rtt.get(label)
-                    if adaptive and estimator is not None:
-                        deadline_s = self._reply_deadline(estimator, len(tx), per_try)
-                        early = deadline_s < per_try
-                    self.stats.reply_deadline_s = deadline_s
-                    outcome = reader(
-                        t0 + deadline_s,
-                        True,
-                        None if prepare is None else (lambda t_rx: prepare(t0, t_rx)),
-                    )
-                    status = outcome.status
-                    if status is _Status.OK:
-                        if judge is not None:  # (while the reply's \n may still be on its way)
-                            t_rx = self._clock() if outcome.t_rx is None else outcome.t_rx
-                            outcome = judge(outcome, t0, t_first, t_rx)
-                        if outcome.rx[-1:] == b"\r":
-                            self._finish_reply(outcome, t0 + deadline_s)
-                        if estimator is None:
-                            estimator = self.stats.rtt[label] = RttEstimator()
-                        rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
-                        estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
-                        ok = outcome.status is _Status.OK
-                        self._emit(label, tx, outcome.rx, t_ns, t0, 0, ok)
-                        if self._suspect:  # (else _account has nothing to clear)
-                            self._account(kind)
-                        if ok:
-                            self.stats.transactions += 1
-                            if kind != _BINARY_KIND:  # the firmware's parser is idle again
-                                self._binary_safe = True
-                            return outcome.reply
-                    else:
-                        if outcome.rx[-1:] == b"\r":
-                            self._finish_reply(outcome, t0 + deadline_s)
-                        self._emit(label, tx, outcome.rx, t_ns, t0, 0, False)
-                except (serial.SerialException, OSError) as err:
-                    failed = err
-                resumed = True
-            problems: list[str] = []
-            not_found = 0
-            attempts = self.retries + 1
-            attempt = 0  # tries that count against the retries
-            number = 0  # every try, for the transaction records
-            unsynced = needs_marker = False  # (needs: this request's own, from earlier ones)
-            failures = 0  # tries in a row whose reply was lost or garbled
-            answered = 0  # tries whose reply came but was garbled or rejected: their own budget
-            confirming = plain = False  # the last try's reading is read again to confirm it
-            quick = True  # this try waits as long as round trips suggest (adaptive deadline)
-            free = True  # ... and ending at that deadline does not count against the retries
-            while attempt < attempts and answered < attempts and not self._past_deadline():
-                if not resumed:  # (else the shortcut's try: its outcome or port error is handled)
-                    if number and not confirming:
-                        self.stats.retries += 1
-                    plain, confirming = confirming, False  # (a confirming try: no CR ahead)
-                    tx, label, reader = build()
-                    kind = _BINARY_KIND if label[0] == "-" else label
-                    if number == 0:  # a late reply to an earlier request could pass for its
-                        unsynced = needs_marker = bool(self._suspect) and kind in self._suspect
-                    early = False
-                    t0 = self._clock()
-                    t_first = t0 if t_first is None else t_first
-                    t_ns = self._wall_ns()
-                    heard = False  # bytes came during this try: the robot is talking
-                    free_try = free
-                try:
-                    if resumed:
-                        resumed = False
-                        if failed is not None:
-                            error, failed = failed, None
-                            raise error
-                    else:
-                        marked = bool(self._suspect) and (unsynced or kind == _BINARY_KIND)
-                        deadline_s = per_try
-                        if quick:
-                            estimator = self.stats.rtt.get(label)
-                            if adaptive and estimator is not None:
-                                wire = len(tx) + (
-                                    _MARKER_WIRE_BYTES + len(self._padding()) if marked else 0
-                                )
-                                deadline_s = self._reply_deadline(estimator, wire, per_try)
-                                early = deadline_s < per_try
-                            if number == 0:
-                                self.stats.reply_deadline_s = deadline_s
-                        if marked:
-                            synced, heard = self._sync(self._try_deadline(t0 + deadline_s), tx)
-                            if synced is not _Synced.OK:
-                                problems.append("no marker reply")
-                                if synced is _Synced.LOST:
-                                    self._suspect.add(kind)  # it went out behind the marker
-                                    if early:
-                                        self.stats.early_timeouts += 1
-                                        attempt -= free_try
-                                    failures += 1
-                                    quick, free, mark = self._after_failure(failures, heard, kind)
-                                    # cleared by a marker only
-                                    unsynced = needs_marker if mark is None else unsynced or mark
-                                    attempt += 1
-                                else:  # resynced instead, nothing sent: not a try of the retries
-                                    quick = free = False
-                                number += 1
-                                continue
-                            unsynced = needs_marker = False
-                        elif failures % 3 and kind != _BINARY_KIND and not plain:  # (3rd: resynced)
-                            # an ASCII retry: the padding and a bare CR end any cut-short binary
-                            # command and half-received line first (§5.2), in the same write
-                            self._discard_stale()
-                            resync = self._padding() + b"\r"
-                            self._write(resync + tx)
-                            self.stats.resyncs += 1
-                            self._emit("resync", resync, b"", t_ns, t0, 0, True)
-                        else:
-                            self._discard_stale()
-                            self._write(tx)
-                        outcome = reader(self._try_deadline(t0 + deadline_s))
-                        status = outcome.status
-                        if status is _Status.OK and number == 0 and timeout is None and not marked:
-                            if estimator is None:
-                                estimator = self.stats.rtt[label] = RttEstimator()
-                            rx_bytes = len(outcome.rx)  # Karn: a first try, never a retry
-                            estimator.add(
-                                self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes
-                            )
-                        if status is _Status.OK and judge is not None:
-                            assert t_first is not None  # (set by this try at the latest)
-                            outcome = judge(outcome, t0, t_first, self._clock())
-                        ok = outcome.status is _Status.OK
-                        self._emit(label, tx, outcome.rx, t_ns, t0, number, ok)
-                        if status is _Status.OK:  # a reply of this kind came (judged or not)
-                            self._account(kind)
-                        if ok:
-                            self.stats.transactions += 1
-                            if kind != _BINARY_KIND:  # the firmware's parser is idle again
-                                self._binary_safe = True
-                            return outcome.reply
-                    problems.append(outcome.detail or outcome.status.value)
-                    quick = free = False
-                    if status is _Status.TIMEOUT or status is _Status.GARBAGE:
-                        if status is _Status.TIMEOUT:
-                            self.stats.timeouts += 1
-                            if early:  # retried with the full timeout, not counted as a retry
-                                self.stats.early_timeouts += 1
-                                attempt -= free_try
-                        else:
-                            self.stats.rejected_replies += 1
-                            answered += 1
-                            attempt -= 1
-                        self._suspect.add(kind)
-                        failures += 1
-                        heard = heard or bool(outcome.rx)
-                        quick, free, mark = self._after_failure(failures, heard, kind)
-                        unsynced = needs_marker if mark is None else unsynced or mark
-                    elif outcome.status is _Status.REJECTED:
-                        self.stats.rejected_replies += 1
-                        answered += 1
-                        attempt -= 1
-                    elif outcome.status is _Status.UNCONFIRMED:
-                        attempt -= 1
-                        confirming = True
-                    elif outcome.status is _Status.NOT_FOUND:
-                        not_found += 1
-                except (serial.SerialException, OSError) as err:
-                    self._emit(label, tx, b"", t_ns, t0, number, False)
-                    if self._in_handshake:
-                        raise
-                    if not self.auto_reconnect:
-                        raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
-                    problems.append("port lost")
-                    self.reconnect()
-                    t_first = None
-                    quick = free = False
-                attempt += 1
-                number += 1
-            self.stats.transactions += 1
-            if not_found == attempts:
-                raise ProtocolError(
-                    f"{self.url}: firmware does not know {command}", b"z,Command not found"
-                )
-            raise LinkTimeoutError(
-                f"{self.url}: no valid reply to {command} after {number} attempts "
-                f"({', '.join(problems)})"
+    ) -> _Outcome:
+        """One try of a request: write it (behind a marker, or the padding and a CR, as
+        ``state`` says), read its reply by the try's deadline, judge it, record it."""
+        if state.number and not state.confirming:
+            self.stats.retries += 1
+        plain, state.confirming = state.confirming, False
+        tx, label, reader = build()
+        kind = _BINARY_KIND if label[0] == "-" else label
+        if state.number == 0:  # a late reply to an earlier request could pass for its own
+            state.unsynced = state.needs_marker = bool(self._suspect) and kind in self._suspect
+        t0 = self._clock()
+        state.t_first = t0 if state.t_first is None else state.t_first
+        state.try_started(kind, label, tx, t0, self._wall_ns())
+        marked = bool(self._suspect) and (state.unsynced or kind == _BINARY_KIND)
+        wire = len(tx) + (_MARKER_WIRE_BYTES + len(self._padding()) if marked else 0)
+        deadline = self._try_deadline(t0 + self._deadline_s(state, label, wire))
+        if marked:
+            synced, state.heard = self._sync(deadline, tx)
+            if synced is _Synced.RESYNCED:
+                return _Outcome(_Status.RESYNCED, b"", detail="resynced")
+            if synced is _Synced.LOST:
+                return _Outcome(_Status.TIMEOUT, b"", detail="no marker reply")
+            state.unsynced = state.needs_marker = False
+        elif state.failures % 3 and kind != _BINARY_KIND and not plain:  # (3rd: resynced)
+            # an ASCII retry: the padding and a bare CR end any cut-short binary command and
+            # any half-received line first (§5.2), in the same write (no drains)
+            self._discard_stale()
+            resync = self._padding() + b"\r"
+            self._write(resync + tx)
+            self.stats.resyncs += 1
+            self._emit("resync", resync, b"", state.t_ns, t0, 0, True)
+        else:
+            self._discard_stale()
+            self._write(tx)
+        outcome = reader(deadline)
+        if outcome.status is _Status.OK:
+            if state.number == 0 and state.sample and not marked:  # Karn: first tries only
+                estimator = self.stats.rtt.setdefault(label, RttEstimator())
+                rx_bytes = len(outcome.rx)
+                estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
+            if judge is not None:
+                outcome = judge(outcome, t0, state.t_first, self._clock())
+            self._account(kind)
+        ok = outcome.status is _Status.OK
+        self._emit(label, tx, outcome.rx, state.t_ns, t0, state.number, ok)
+        if ok and kind != _BINARY_KIND:
+            self._binary_safe = True  # the firmware's parser is idle again
+        return outcome
+
+    def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
+        """A try's reply deadline (seconds after it starts): the adaptive one while ``state``
+        allows it (:meth:`_reply_deadline`), else the per-try timeout."""
+        deadline_s = state.per_try
+        if state.quick:
+            estimator = self.stats.rtt.get(label)
+            if self.adaptive_deadline and state.sample and estimator is not None:
+                deadline_s = self._reply_deadline(estimator, wire_bytes, state.per_try)
+            if state.number == 0:
+                self.stats.reply_deadline_s = deadline_s
+        state.early = deadline_s < state.per_try
+        return deadline_s
+
+    def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
+        """Move the retry state on after a try that brought no valid reply."""
+        status = outcome.status
+        if status is _Status.RESYNCED:  # nothing was sent: not a try of the retries
+            state.problems.append("no marker reply")
+            state.quick = state.free = False
+            state.number += 1
+            return
+        state.problems.append(outcome.detail or status.value)
+        if status is _Status.TIMEOUT or status is _Status.GARBAGE:
+            if status is _Status.TIMEOUT:
+                self.stats.timeouts += 1
+                if state.early:  # retried with the full timeout, not counted as a retry
+                    self.stats.early_timeouts += 1
+                    state.attempt -= state.free_try
+            else:
+                self.stats.rejected_replies += 1
+                state.answered += 1
+                state.attempt -= 1
+            self._suspect.add(state.kind)
+            state.failures += 1
+            state.heard = state.heard or bool(outcome.rx)
+            plan = self._next_try(state.failures, state.heard, state.kind)
+            state.quick, state.free = plan.adaptive, plan.free
+            state.unsynced = state.needs_marker if plan.marker is None else (
+                state.unsynced or plan.marker
             )
+        else:
+            state.quick = state.free = False
+            if status is _Status.REJECTED:
+                self.stats.rejected_replies += 1
+                state.answered += 1
+                state.attempt -= 1
+            elif status is _Status.UNCONFIRMED:
+                state.attempt -= 1
+                state.confirming = True
+            elif status is _Status.NOT_FOUND:
+                state.not_found += 1
+        state.attempt += 1
+        state.number += 1
 
-    # ------------------------------------------------------------------ deadlines and sync
+    def _on_port_error(self, state: _Retry, err: BaseException) -> None:
+        """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
+        self._emit(state.label, state.tx, b"", state.t_ns, state.t0, state.number, False)
+        if self._in_handshake:
+            raise err
+        if not self.auto_reconnect:
+            raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
+        state.problems.append("port lost")
+        self.reconnect()
+        state.t_first = None
+        state.quick = state.free = False
+        state.attempt += 1
+        state.number += 1
 
-    def _after_failure(
-        self, failures: int, heard: bool, kind: str
-    ) -> tuple[bool, bool, bool | None]:
-        """What the next try of a request does after ``failures`` tries in a row lost or
-        garbled their reply (of ``kind``); returns (adaptive deadline, an early end not counted
-        against the retries, a marker ahead of it: None after a resync, as the request needs).
+    def _next_try(self, failures: int, heard: bool, kind: str) -> _NextTry:
+        """How the next try of a request goes out after ``failures`` tries in a row lost or
+        garbled their reply (of ``kind``).
 
         The retry goes at once, without the resync's drains: a binary one right behind a marker
         (one write, one round trip; a binary reply has no letter to tell a late one by), an ASCII
-        one right behind a bare CR (ends a half-received line; a late reply to an earlier try
-        of the same request may serve it, as after a resync's drains; the next request of that
-        kind is preceded by a marker). The first retry waits as
-        long as round trips suggest and ending early does not count (like the first try: a
-        silent robot is still waited for as long as before); later ones have the adaptive
-        deadline only while the robot is talking (bytes came). Every third failure in a row,
-        and any later one while the robot is silent (a reboot, an outage: as before the
-        markers), resyncs (§5.2: drains and a bare CR, which ends a half-received ASCII line;
-        binary is unsafe after it, so the tries after it are ASCII).
+        one right behind the padding and a bare CR (a late reply to an earlier try of the same
+        request may serve it; the next request of that kind is preceded by a marker). The first
+        retry waits as long as round trips suggest and ending early does not count (a silent
+        robot is still waited for as long as before); later ones have the adaptive deadline only
+        while the robot is talking (bytes came). Every third failure in a row, and any later one
+        while the robot is silent (a reboot, an outage), resyncs (§5.2: drains, padding and a
+        bare CR; binary is unsafe after it, so the tries after it are ASCII).
         """
         if failures % 3 == 0 or (failures > 1 and not heard):
             self._resync(self.resync_drain_s)
-            return heard, False, None
-        return failures == 1 or heard, failures == 1, kind == _BINARY_KIND
+            return _NextTry(adaptive=heard, free=False, marker=None)
+        return _NextTry(adaptive=failures == 1 or heard, free=failures == 1,
+                        marker=kind == _BINARY_KIND)
 
     def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
         """Per-try reply deadline (seconds after the write) of a first try of the estimator's
@@ -1192,7 +1066,6 @@ class EpuckLink:
             self.stats.syncs += 1
             self._suspect.clear()
             return _Synced.OK, True
-        self.stats.timeouts += 1
         self._suspect.add(letter)
         return _Synced.LOST, bool(outcome.rx)
 
@@ -1224,78 +1097,25 @@ class EpuckLink:
                 return _Outcome(_Status.OK, bytes(rx[: match.end()]))
 
     def _ascii_reader(self, command: str, n_lines: int) -> _Reader:
-        """The reader of an ASCII reply (one per command, line count and dialect, reused)."""
-        dialect = self._info.dialect if self._info is not None else None
-        key = (command, n_lines, dialect)
-        reader = self._readers.get(key)
-        if reader is None:
-            reader = self._readers[key] = self._make_ascii_reader(command, n_lines, dialect)
-        return reader
-
-    def _make_ascii_reader(self, command: str, n_lines: int, dialect: str | None) -> _Reader:
+        """The reader of the ``n_lines``-line ASCII reply to ``command``: skips banner lines
+        and late replies to other commands, reads until the last line has ended."""
         letter = command.lower().encode()
         min_len = _MIN_REPLY_LEN.get(command, 3)
         fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
-        fast = n_lines == 1
-        whole = fast and letter != b"z"  # (a z line may be "Command not found": the loop's)
+        dialect = self._info.dialect if self._info is not None else None
         lines = self._lines
-        framer = self._framer
 
-        def read(
-            deadline: float,
-            split: bool = False,
-            prepare: Callable[[float], None] | None = None,  # (the judge runs during the \n)
-        ) -> _Outcome:
+        def read(deadline: float) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
             last_look = False
-            early = split and fast  # ask for the line up to its \r; the caller reads the \n
-            if whole and not lines and self._clock() < deadline:
-                # the loop's first read, for the usual case taken apart here: the reply comes
-                # whole in one chunk, the line of the expected letter and nothing else
-                chunk = self._read_chunk(
-                    (
-                        _bytes_still_due(framer.pending, False, letter, fields, min_len)
-                        if framer.has_partial
-                        else min_len
-                    )
-                    - early
-                )
-                if chunk[-1:] == b"\n":
-                    end = len(chunk) - 2
-                    one_line = chunk.find(b"\r") == end and chunk.find(b"\n") == end + 1
-                else:  # (with early: the line so far, and it may have ended in its \r)
-                    end = len(chunk) - 1
-                    one_line = early and chunk.find(b"\r") == end and b"\n" not in chunk
-                if (
-                    one_line
-                    and 0 < end < codec.MAX_LINE
-                    and chunk[:1] == letter
-                    and not framer.has_partial
-                ):  # one whole line (as _feed_framer's shortcut)
-                    framer.clear()
-                    line = chunk[:end]
-                    if line[1:2] in (b"", b",") and not (
-                        len(line) >= _BANNER_MIN_LEN and codec.is_banner_line(line)
-                    ):
-                        try:
-                            reply = _parse_line(command, line, dialect)
-                        except ProtocolError as err:
-                            return _Outcome(_Status.GARBAGE, chunk, detail=_short(err))
-                        if isinstance(reply, CommandNotFound):
-                            return _Outcome(_Status.NOT_FOUND, chunk, reply)
-                        return _Outcome(_Status.OK, chunk, reply)
-                    lines.append(line)  # the loop below takes it from here
-                else:
-                    lines.extend(_feed_framer(framer, chunk))
-                rx += chunk
             while True:
                 while lines:
                     line = lines.popleft()
-                    if len(line) >= _BANNER_MIN_LEN and codec.is_banner_line(line):
+                    if codec.is_banner_line(line):
                         continue
                     if not got:
-                        if line[:1] == b"z" and codec.is_command_not_found(line):
+                        if codec.is_command_not_found(line):
                             self._finish_line(rx, deadline)
                             return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
                         if line[:1] != letter or line[1:2] not in (b"", b","):
@@ -1306,29 +1126,16 @@ class EpuckLink:
                     got.append(line)
                     if len(got) == n_lines:
                         try:
-                            if fast:
-                                reply = _parse_line(command, line, dialect)
-                            else:
-                                reply = codec.parse_reply(command, got, dialect=dialect)
+                            reply = codec.parse_reply(command, got, dialect=dialect)
                         except ProtocolError as err:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        if not early:
-                            self._finish_line(rx, deadline)
-                        if isinstance(reply, CommandNotFound):
-                            return _Outcome(_Status.NOT_FOUND, bytes(rx), reply)
+                        self._finish_line(rx, deadline)
                         return _Outcome(_Status.OK, bytes(rx), reply)
                 if self._clock() < deadline:
                     # ask for all the reply must still contain: one wake-up, not one per byte
-                    # (with early, but its last \n: the caller reads that after judging)
-                    want = (
-                        _bytes_still_due(
-                            framer.pending,
-                            rx[-1:] == b"\r",
-                            letter,
-                            fields if not got else 0,
-                            min_len if not got else 3,
-                        )
-                        - early
+                    want = _bytes_still_due(
+                        self._framer.pending, rx[-1:] == b"\r", letter,
+                        fields if not got else 0, min_len if not got else 3,
                     )
                 elif last_look or not (self._pushback or self._require_port().in_waiting):
                     return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
@@ -1336,43 +1143,26 @@ class EpuckLink:
                     last_look, want = True, 0
                 chunk = self._read_chunk(want)
                 rx += chunk
-                lines.extend(_feed_framer(framer, chunk))
+                lines.extend(self._framer.feed(chunk))
 
         return read
 
     def _binary_reader(self, size: int) -> _Reader:
-        """The reader of a fixed-size binary reply (one per size, reused)."""
-        key = ("", size, None)
-        reader = self._readers.get(key)
-        if reader is None:
-            reader = self._readers[key] = self._make_binary_reader(size)
-        return reader
+        """The reader of a fixed-size binary reply: exactly ``size`` bytes by the deadline."""
 
-    def _make_binary_reader(self, size: int) -> _Reader:
-        def read(
-            deadline: float,
-            split: bool = False,
-            prepare: Callable[[float], None] | None = None,
-        ) -> _Outcome:
+        def read(deadline: float) -> _Outcome:
             rx = b""
             last_look = False
-            t_rx: float | None = None
             while len(rx) < size:
                 want = size - len(rx)
-                if prepare is not None and want > 1:
-                    want -= 1  # all but the last byte first: prepare while it is on the wire
                 if self._clock() >= deadline:
                     if last_look or not (self._pushback or self._require_port().in_waiting):
                         return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
                     last_look, want = True, 0  # bytes that came by the deadline count
                 rx += self._read_chunk(want, exact=True)
-                if prepare is not None and len(rx) >= size - 1:
-                    t_rx = self._clock()
-                    prepare(t_rx)
-                    prepare = None
             if len(rx) > size or _WELCOME in rx:
                 return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
-            return _Outcome(_Status.OK, rx, rx, t_rx=t_rx)
+            return _Outcome(_Status.OK, rx, rx)
 
         return read
 
@@ -1439,24 +1229,24 @@ class EpuckLink:
                     # a retry: an earlier try's D may have been executed (its reply lost or
                     # rejected), so since t0 the wheels turn at the old or at the new speeds;
                     # judging the retry's counters by the old ones alone rejects true readings
-                    self._note_speeds(t0, self._clock(), either)
+                    self._checker.note_speeds(t0, self._clock(), either)
                 label = "-D-Q" if self._binary_safe else "Q"
                 labels.append(label)
                 if label == "Q":
                     return ascii_tx, label, ascii_reader
                 return binary_tx, label, binary_reader
 
-            either = _either(self._speed_timeline[-1][2], clamped)
+            either = self._checker.either(clamped)
             t0 = self._clock()
             try:
                 reading: OdometerReading = self._exchange(
-                    "-D-Q", build, judge=self._judge_steps, prepare=self._prepare_steps
+                    "-D-Q", build, judge=self._judge_steps
                 )
             except BaseException:
-                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
+                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
             sent = labels[-1] == "-D-Q"
-            self._note_speeds(t0, self._clock(), clamped if sent else either)
+            self._checker.note_speeds(t0, self._clock(), clamped if sent else either)
             if sent:
                 self.last_commanded = clamped
             return reading
@@ -1471,17 +1261,17 @@ class EpuckLink:
         came within ``timeout`` × (``retries`` + 1).
         """
         with self._lock:
-            either = _either(self._speed_timeline[-1][2], (0, 0))
+            either = self._checker.either((0, 0))
             t0 = self._clock()
             try:
                 self._stop_until_confirmed()
             except BaseException:
-                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
+                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
             finally:
-                if self._events:
+                if self._checker.events:
                     self._flush_events()
-            self._note_speeds(t0, self._clock(), (0, 0))
+            self._checker.note_speeds(t0, self._clock(), (0, 0))
         self.last_commanded = (0, 0)
 
     def _stop_until_confirmed(self) -> None:
@@ -1504,7 +1294,7 @@ class EpuckLink:
             while True:
                 chunk = self._read_chunk(3)
                 rx += chunk
-                if any(line == b"s" for line in _feed_framer(self._framer, chunk)):
+                if any(line == b"s" for line in self._framer.feed(chunk)):
                     self._finish_line(rx, end)  # its \n too: nothing of it left unread
                     break
                 now = self._clock()
@@ -1544,7 +1334,7 @@ class EpuckLink:
     def _commanded(self, command: str, speeds: tuple[int, int]) -> None:
         """Send D or S and note when the wheels took the new speeds (for reply validation)."""
         with self._lock:
-            either = _either(self._speed_timeline[-1][2], speeds)
+            either = self._checker.either(speeds)
             t0 = self._clock()
             try:
                 if command == "D":
@@ -1552,17 +1342,9 @@ class EpuckLink:
                 else:
                     self.request("S")
             except BaseException:
-                self._note_speeds(t0, self._clock(), either)  # may or may not have been executed
+                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
-            self._note_speeds(t0, self._clock(), speeds)
-
-    def _note_speeds(self, t_from: float, t_to: float, speeds: _TimelineSpeeds) -> None:
-        timeline = self._speed_timeline
-        timeline.append((t_from, t_to, speeds))
-        keep_after = self._last_good.t_from if self._last_good is not None else t_from
-        # keep the last entry settled before keep_after, and everything later
-        while len(timeline) > 2 and timeline[1][1] <= keep_after:
-            timeline.pop(0)
+            self._checker.note_speeds(t0, self._clock(), speeds)
 
     def read_speeds(self) -> Speeds:
         """E: the last commanded speeds as the firmware remembers them."""
@@ -1606,19 +1388,12 @@ class EpuckLink:
             t0 = self._clock()
             self.request("P", 0, 0)
             t1 = self._clock()
-            for unwrapper in self._unwrap:
-                unwrapper.reset(0, unwrapped=0)
-            self._fresh = False
-            self._last_good = _Sample(0, 0, t0, t1, t0)
-            self._candidate = None
-            self._rebase_pending = False
-            self._reset_pending = False
-            self._last_reading = OdometerReading(0, 0, 0, 0, self._wall_ns())
+            self._checker.zeroed(t0, t1)
 
     def read_steps(self) -> OdometerReading:
         """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
         reading: OdometerReading = self._exchange(
-            "Q", self._build_steps, judge=self._judge_steps, prepare=self._prepare_steps
+            "Q", self._build_steps, judge=self._judge_steps
         )
         return reading
 
@@ -1630,418 +1405,37 @@ class EpuckLink:
     @property
     def last_reading(self) -> OdometerReading | None:
         """The last accepted odometer reading."""
-        return self._last_reading
+        return self._checker.last_reading
 
-    # ------------------------------------------------------------------ odometry invariants
-
-    def _note_reset(self, reason: str) -> None:
-        if self._in_handshake and self._last_good is None:
-            return  # a banner before we ever read the counters is just the robot booting
-        self._reset_pending = True
-        self.stats.resets_detected += 1
-        since = self._last_good.t_from if self._last_good is not None else self._clock()
-        self._speed_timeline.append((since, self._clock(), (0, 0)))  # a reset stops the wheels
-        self._events.append(ResetEvent(self._wall_ns(), reason, self._last_reading))
-
-    def _max_steps(self, t_from: float, t_to: float) -> float:
-        spec = self.spec
-        cached = self._max_rate
-        if cached is None or cached[0] is not spec:
-            cached = self._max_rate = (spec, spec.quantise(spec.speed_limit) * _RATE_TOLERANCE)
-        return cached[1] * max(0.0, t_to - t_from) + _STEP_SLACK
-
-    def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
-        """True when the robot could have driven half the counter range in between."""
-        half = 1 << (self._unwrap[0].bits - 1)
-        return self._max_steps(since.t_from, sample.t_to) >= half
-
-    def _consistent(self, before: _Sample, after: _Sample) -> bool:
-        bits = self._unwrap[0].bits
-        allowed = self._max_steps(before.t_from, after.t_to)
-        if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
-            allowed = _STEP_SLACK
-        return (
-            abs(wrap_delta(before.left, after.left, bits)) <= allowed
-            and abs(wrap_delta(before.right, after.right, bits)) <= allowed
-        )
-
-    def _rate(self, speed: int) -> float:
-        rate = self._rates.get(speed)
-        if rate is None:
-            rate = self._rates[speed] = self.spec.quantise(speed)
-        return rate
-
-    def _motion_bounds(
-        self, a0: float, a1: float, b0: float, b1: float
-    ) -> list[tuple[float, float]] | None:
-        """Per wheel, the range of steps made between a sample taken in [a0, a1] and one in
-        [b0, b1], from the acknowledged speed commands; None when a speed was unknown."""
-        timeline = self._speed_timeline
-        last = timeline[-1][2]
-        if timeline[-1][1] <= a0 and not _is_choice(last):  # one settled speed all along
-            if last is None:
-                return None
-            edges = (a1 - a0) + (b1 - b0)
-            core = b0 - a1
-            pair = cast("tuple[int, int]", last)
-            return [_settled_bounds(self._rate(speed), core, edges) for speed in pair]
-        points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
-        low = [0.0, 0.0]
-        high = [0.0, 0.0]
-        for x, y in itertools.pairwise(points):
-            if y <= x:
-                continue
-            settled: _TimelineSpeeds = None
-            possible: list[_TimelineSpeeds] = []
-            for t_from, t_to, entry in timeline:
-                if t_to <= x:
-                    settled = entry
-                elif t_from < y:
-                    possible.append(entry)
-            possible.append(settled)
-            if any(p is None for p in possible):
-                return None
-            known = [q for p in possible for q in _candidates(p)]
-            edge = x < a1 or y > b0  # inside a sample window: may or may not count
-            for wheel in (0, 1):
-                rates = [self._rate(p[wheel]) for p in known]
-                lo, hi = min(rates), max(rates)
-                if edge:
-                    lo, hi = min(lo, 0.0), max(hi, 0.0)
-                low[wheel] += lo * (y - x)
-                high[wheel] += hi * (y - x)
-        return list(zip(low, high, strict=True))
-
-    def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
-        """Counters moved as the acknowledged speed commands predict (else: as physics allows).
-
-        Runs on every reading: the common case (one settled speed since the previous sample)
-        is a range per wheel from :meth:`_settled_window` (worked out once per window, possibly
-        before the counters came), the rest by :meth:`_motion_bounds`.
-        """
-        full = 1 << self._unwrap[0].bits
-        half = full >> 1
-        d_left = (sample.left - prev.left + half) % full - half  # wrap_delta, inlined
-        d_right = (sample.right - prev.right + half) % full - half
-        window = self._settled_window(prev, sample.t_from, sample.t_to)
-        if window is not None:
-            return window[0] <= d_left <= window[1] and window[2] <= d_right <= window[3]
-        allowed = self._max_steps(prev.t_from, sample.t_to)  # as _consistent(prev, sample)
-        if allowed >= half:  # a wrap cannot be told apart: only "did not move"
-            allowed = _STEP_SLACK
-        if abs(d_left) > allowed or abs(d_right) > allowed:
-            return False
-        bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
-        if bounds is None:
-            return True
-        return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
-
-    def _settled_window(
-        self, prev: _Sample, t_from: float, t_to: float
-    ) -> tuple[float, float, float, float] | None:
-        """The counter deltas per wheel (left low, high, right low, high) that :meth:`_plausible`
-        accepts between ``prev`` and a sample taken in [``t_from``, ``t_to``] when one settled
-        speed pair (or an unknown one) held since ``prev``; None otherwise.
-
-        The same tests as :func:`_within` on :func:`_settled_bounds` and the bound of
-        :meth:`_consistent`, folded into one range per wheel (the deltas are integers). It does
-        not depend on the counters, so the first try of a binary reading works it out while the
-        reply's last byte is on the wire (:meth:`_prepare_steps`); it is kept for one window.
-        """
-        entry = self._speed_timeline[-1]
-        spec = self._spec
-        kept = self._window
-        if (
-            kept is not None
-            and kept[0] is prev
-            and kept[1] is entry
-            and kept[2] == t_from
-            and kept[3] == t_to
-            and kept[4] is spec
-        ):
-            return kept[5]
-        speeds = entry[2]
-        if entry[1] > prev.t_from or (speeds is not None and isinstance(speeds[0], tuple)):
-            return None  # the speeds changed since prev, or may have: _motion_bounds
-        allowed = self._max_steps(prev.t_from, t_to)
-        if allowed >= 1 << (self._unwrap[0].bits - 1):  # a wrap cannot be told apart
-            allowed = _STEP_SLACK
-        if speeds is None:  # unknown speeds: as fast as physics allows
-            window = (-allowed, allowed, -allowed, allowed)
-        else:
-            edges = (prev.t_to - prev.t_from) + (t_to - t_from)
-            core = t_from - prev.t_to
-            window = (
-                *_settled_range(self._rate(speeds[0]), core, edges, allowed),
-                *_settled_range(self._rate(speeds[1]), core, edges, allowed),
-            )
-        self._window = (prev, entry, t_from, t_to, spec, window)
-        return window
-
-    def _prepare_steps(self, t_attempt: float, t_rx: float) -> None:
-        """Before a reading's counters are in (its last byte still due): work out the judge's
-        common-case window for a sample taken in [``t_attempt``, ``t_rx``]."""
-        prev = self._last_good
-        if prev is not None and not (self._fresh or self._rebase_pending or self._reset_pending):
-            self._settled_window(prev, t_attempt, t_rx)
-
-    def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
-        t_from = since.t_from if since is not None else sample.t_from
-        allowed = self._max_steps(t_from, sample.t_to)
-        return abs(sample.left) <= allowed and abs(sample.right) <= allowed
+    # ------------------------------------------------------------------ odometry
 
     def _judge_steps(
         self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
     ) -> _Outcome:
+        """Judge a step-counter reply by the :class:`CounterChecker` (the reader's outcome
+        becomes the accepted reading, or a rejection)."""
         reply = outcome.reply
-        raw_left: int
-        raw_right: int
         if isinstance(reply, bytes):
-            if len(reply) == _INT16_PAIR.size:  # codec.decode_binary_steps, minus its checks
-                raw_left, raw_right = _INT16_PAIR.unpack(reply)
-            else:
-                try:
-                    counters = codec.decode_binary_steps(reply)
-                except ProtocolError as err:
-                    return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
-                raw_left, raw_right = counters.left, counters.right
+            try:
+                reply = codec.decode_binary_steps(reply)
+            except ProtocolError as err:
+                return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
+            low16 = True
         else:
-            assert isinstance(reply, StepCounters)
-            raw_left, raw_right = reply.left, reply.right
-        ul, ur = self._unwrap
-        bits = ul.bits
-        prev = self._last_good
-        if bits > 16 and isinstance(reply, bytes):
-            # e-puck2's binary counters are the low 16 bits of its 32-bit ones (§2 Q): extend
-            # them from the last counters known in full (one cycle moves < 100 steps), unless
-            # a reset is pending and they read near 0 (as they do after one)
-            as_read = _Sample(raw_left, raw_right, t_attempt, t_rx, t_first - self.timeout)
-            if not (self._reset_pending and self._near_zero(prev, as_read)):
-                ref_l = prev.left if prev is not None else (ul.last_raw or 0)
-                ref_r = prev.right if prev is not None else (ur.last_raw or 0)
-                raw_left = ref_l + wrap_delta(ref_l, raw_left, 16)
-                raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
-        half = 1 << (bits - 1)  # _to_width, for counters not already in range
-        left = raw_left if -half <= raw_left < half else _to_width(raw_left, bits)
-        right = raw_right if -half <= raw_right < half else _to_width(raw_right, bits)
-        sample = _Sample(left, right, t_attempt, t_rx, t_first - self.timeout)
-        if (
-            prev is not None
-            and not (self._fresh or self._rebase_pending or self._reset_pending)
-            and self._plausible(prev, sample)
-        ):  # the common case: the counters moved as commanded
-            reading = _reading(  # (left, right: ints in the counters' range)
-                ul.advance(left), ur.advance(right), raw_left, raw_right, self._wall_ns()
-            )
-            self._candidate = None
-            self._last_good = sample
-            self._last_reading = reading
-            outcome.reply = reading  # (an outcome of this try's reader: ours to reuse)
-            return outcome
-        if self._fresh:
-            # nothing to judge the very first reading by (a corrupted byte would be the base of
-            # every later one): it must be confirmed by a second, consistent reading
-            candidate = self._candidate
-            if candidate is None or not self._consistent(candidate, sample):
-                self._candidate = sample
-                return _Outcome(_Status.UNCONFIRMED, outcome.rx, detail="first reading")
-            ul.reset(left)
-            ur.reset(right)
-        elif prev is None or self._rebase_pending:
-            # after a reconnect: the counters moved as the acknowledged commands allow (not just
-            # by a plausible magnitude: counters back near 0 while driving forward are a reset
-            # whose banner was lost during the outage or the boot)
-            if prev is not None and self._reset_pending and self._near_zero(prev, sample):
-                self._counted_reset(sample, from_banner=True)
-            elif prev is not None and _at_origin(sample) and not _at_origin(prev):
-                # both counters back at 0 after an outage: the robot reset meanwhile (its
-                # banner lost during the outage or the boot); a reset robot stands still
-                self._counted_reset(sample, from_banner=False)
-            elif prev is not None and self._plausible(prev, sample):
-                ul.update(left)
-                ur.update(right)
-            elif prev is not None and self._reset_pending:
-                self._counted_reset(sample, from_banner=True)
-            elif (
-                prev is not None
-                and not self._ambiguous(prev, sample)
-                and self._near_zero(prev, sample)
-            ):
-                self._counted_reset(sample, from_banner=False)
-            else:  # unknown gap (new robot, long outage): keep the totals, lose the gap
-                self.stats.discontinuities += prev is not None
-                ul.reset(left, unwrapped=ul.value)
-                ur.reset(right, unwrapped=ur.value)
-        elif self._reset_pending and self._near_zero(prev, sample):
-            self._counted_reset(sample, from_banner=True)
-        elif self._plausible(prev, sample):
-            ul.update(left)
-            ur.update(right)
-        elif self._candidate is not None and self._consistent(self._candidate, sample):
-            candidate = self._candidate
-            if self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
-                # real motion: the TV remote drove the wheels, or the last sample was a late reply
-                ul.update(candidate.left)
-                ur.update(candidate.right)
-            elif self._near_zero(prev, candidate):
-                self._counted_reset(candidate, from_banner=self._reset_pending)
-            else:
-                self.stats.discontinuities += 1
-                ul.reset(candidate.left, unwrapped=ul.value)
-                ur.reset(candidate.right, unwrapped=ur.value)
-            ul.update(left)
-            ur.update(right)
-        else:
-            self._candidate = sample
-            return _Outcome(_Status.REJECTED, outcome.rx, detail="counters moved too fast")
-        self._fresh = False
-        self._rebase_pending = False
-        self._reset_pending = False
-        self._candidate = None
-        self._last_good = sample
-        reading = _reading(ul.value, ur.value, raw_left, raw_right, self._wall_ns())
-        self._last_reading = reading
-        return _Outcome(_Status.OK, outcome.rx, reading)
+            low16 = False
+        assert isinstance(reply, StepCounters)
+        verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
+                                      t_to=t_rx, t_earliest=t_first - self.timeout)
+        self.stats.resets_detected = self._checker.resets
+        self.stats.discontinuities = self._checker.discontinuities
+        if verdict.reading is not None:
+            return _Outcome(_Status.OK, outcome.rx, verdict.reading)
+        status = _Status.UNCONFIRMED if verdict.unconfirmed else _Status.REJECTED
+        return _Outcome(status, outcome.rx, detail=verdict.reason)
 
-    def _counted_reset(self, sample: _Sample, *, from_banner: bool) -> None:
-        """Counters restarted from 0: continue the totals from where they were."""
-        ul, ur = self._unwrap
-        if not from_banner:
-            self._note_reset("counters")
-        ul.reset(0, unwrapped=ul.value)
-        ur.reset(0, unwrapped=ur.value)
-        ul.update(sample.left)
-        ur.update(sample.right)
-
-
-_new_object = object.__new__
-
-
-def _reading(left: int, right: int, raw_left: int, raw_right: int, t_ns: int) -> OdometerReading:
-    """``OdometerReading(left, right, raw_left, raw_right, t_ns)``, built as its frozen
-    dataclass ``__init__`` does (the fields stored past the frozen ``__setattr__``), without a
-    call of ``object.__setattr__`` per field: one is made per reading."""
-    reading = _new_object(OdometerReading)
-    fields = reading.__dict__
-    fields["left"] = left
-    fields["right"] = right
-    fields["raw_left"] = raw_left
-    fields["raw_right"] = raw_right
-    fields["t_ns"] = t_ns
-    return reading
-
-
-def _transaction(
-    t_ns: int, tx: bytes, rx: bytes, rtt_ms: float, retries: int, ok: bool, command: str
-) -> Transaction:
-    """``Transaction(t_ns, tx, rx, rtt_ms, retries, ok, command)``, built as :func:`_reading`
-    builds a reading: one is made per try while ``on_transaction`` is set."""
-    record = _new_object(Transaction)
-    fields = record.__dict__
-    fields["t_ns"] = t_ns
-    fields["tx"] = tx
-    fields["rx"] = rx
-    fields["rtt_ms"] = rtt_ms
-    fields["retries"] = retries
-    fields["ok"] = ok
-    fields["command"] = command
-    return record
-
-
-def _settled_bounds(rate: float, core: float, edges: float) -> tuple[float, float]:
-    """Range of steps at a constant ``rate`` between two samples: ``core`` seconds surely in
-    between, ``edges`` seconds inside the two sample windows (may or may not count)."""
-    return rate * core + min(rate, 0.0) * edges, rate * core + max(rate, 0.0) * edges
-
-
-def _settled_range(rate: float, core: float, edges: float, allowed: float) -> tuple[float, float]:
-    """The integer deltas ``d`` with ``_within(d, *_settled_bounds(rate, core, edges))`` and
-    ``abs(d) <= allowed``, as one range [low, high] (empty if low > high)."""
-    if rate >= 0.0:
-        low = rate * core
-        high = low + rate * edges
-    else:
-        high = rate * core
-        low = high + rate * edges
-    margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
-    lowest = max(low - margin, -allowed)
-    highest = min(high + margin, allowed)
-    if low >= 0.0:  # only forward (or standing) possible: not a single step back
-        lowest = max(lowest, 0.0)
-    if high <= 0.0:
-        highest = min(highest, 0.0)
-    return lowest, highest
-
-
-def _is_choice(speeds: _TimelineSpeeds) -> bool:
-    """True for a timeline entry that is a choice of speed pairs (not one pair, not None)."""
-    return speeds is not None and isinstance(speeds[0], tuple)
-
-
-def _candidates(speeds: _TimelineSpeeds) -> tuple[tuple[int, int], ...]:
-    """The speed pairs a known timeline entry allows (one, or the choice)."""
-    assert speeds is not None
-    if _is_choice(speeds):
-        return speeds  # type: ignore[return-value]
-    return (speeds,)  # type: ignore[return-value]
-
-
-def _either(old: _TimelineSpeeds, new: tuple[int, int]) -> _TimelineSpeeds:
-    """Timeline entry of a command that may or may not have run: ``old`` or ``new`` (unknown if
-    ``old`` is)."""
-    if old is None:
-        return None
-    if not isinstance(old[0], tuple):  # one pair (what the dict below gives, more cheaply)
-        return old if old == new else (old, new)
-    pairs = tuple(dict.fromkeys((*_candidates(old), new)))
-    return pairs[0] if len(pairs) == 1 else pairs
-
-
-def _within(delta: int, low: float, high: float) -> bool:
-    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack, and never
-    against the direction of every possible speed: a wheel that can only have turned forward (or
-    stood still) has not gone back a single step (the slack is for the magnitude; a corrupted
-    reply a step or two below the last one used to pass it)."""
-    margin = max(abs(low), abs(high)) * (_RATE_TOLERANCE - 1.0) + _STEP_SLACK
-    if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):
-        return False
-    return low - margin <= delta <= high + margin
-
-
-def _at_origin(sample: _Sample) -> bool:
-    """Both counters within the slack of 0 (what a robot that just reset reports)."""
-    return abs(sample.left) <= _STEP_SLACK and abs(sample.right) <= _STEP_SLACK
-
-
-def _to_width(value: int, bits: int) -> int:
-    """Reduce a counter to a signed ``bits``-wide value (e-puck2 ASCII 32-bit mixed with binary)."""
-    full = 1 << bits
-    return (value + (full >> 1)) % full - (full >> 1)
-
-
-def _parse_line(command: str, line: bytes, dialect: str | None) -> Reply:
-    """``codec.parse_reply(command, [line], dialect=dialect)``, fast for well-formed lines
-    (:func:`codec.parse_line`): replies come on every control cycle."""
-    return codec.parse_line(command, line, dialect=dialect)
-
-
-def _feed_framer(framer: LineFramer, chunk: bytes) -> list[bytes]:
-    """``framer.feed(chunk)``, without the per-byte loop when ``chunk`` is one whole line.
-
-    A chunk ``text\r\n`` with no other terminator, arriving with no partial line buffered,
-    yields exactly ``[text]`` and leaves the framer empty, whatever the framer held before (a
-    pending ``\r`` only swallows a ``\n`` that comes first). Everything else goes to the framer.
-    """
-    end = len(chunk) - 2
-    if (
-        0 < end < codec.MAX_LINE
-        and chunk.find(b"\r") == end
-        and chunk.find(b"\n") == end + 1
-        and not framer.pending
-    ):
-        framer.clear()
-        return [chunk[:end]]
-    return framer.feed(chunk)
+    def _note_reset(self, reason: str) -> None:
+        self._checker.note_reset(reason, booting=self._in_handshake)
+        self.stats.resets_detected = self._checker.resets
 
 
 def _bytes_still_due(

@@ -5,12 +5,11 @@ a lower bound for ASCII lines). These tests run it against a scripted port that 
 in random chunks or one at a time, with blocking (pyserial-like) or short (socket-like) reads, on
 a fake clock: results, resync and reset detection must not depend on the chunking, and a
 well-formed reply must never make a read wait for the port timeout (asking for more than the
-reply has). They also pin the fast paths of the read loop to the codec they stand in for.
+reply has).
 """
 
 from __future__ import annotations
 
-import itertools
 import random
 from collections import deque
 from collections.abc import Callable
@@ -19,19 +18,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_protocol import codec
-from firmware_protocol.codec import LineFramer, StepCounters
-from firmware_protocol.errors import ProtocolError
+from firmware_protocol.codec import LineFramer
 from firmware_protocol.link import (
-    _ACK_LINES,
-    _BANNER_MIN_LEN,
-    _INT16_PAIR,
     _MIN_REPLY_LEN,
     _REPLY_FIELDS,
     EpuckLink,
     _bytes_still_due,
-    _feed_framer,
-    _parse_line,
 )
 from tests.firmware_protocol.test_link import BANNER, FakeClock, FakeEpuck, fake_clock_options
 
@@ -184,45 +176,10 @@ def test_binary_replies_are_read_in_exactly_their_length(chunking: str) -> None:
         robot.clock.sleep(0.21)
         reading = link.read_steps()
     assert reading.left == int(robot.left_counter)
-    assert robot.received.count(b"\xaf") == 10
+    assert robot.received.count(b"\xaf") == 11  # (the first reading is read twice)
     assert port.over_asks == 0 and robot.violations == []
     if not chunking.endswith("short"):
-        # per request one read of all but the last byte (the judge is prepared while that one
-        # is on the wire), then one of the last: never more than the reply has
-        sizes = port.read_sizes
-        pairs = sum(1 for pair in itertools.pairwise(sizes) if pair == (3, 1))
-        assert pairs >= 10
-
-
-def test_binary_first_try_prepares_the_judge_while_the_last_byte_is_on_the_wire() -> None:
-    """The judge's window is worked out with three of the four counter bytes in and the last
-    still in flight; the judge then takes that window (same reply time) and the reading is
-    the one the general code gives."""
-    link, robot, ports = make_chunk_link("bytes", binary_steps=True, seed=23)
-    link.open()
-    port = ports[-1]
-    prepared: list[tuple[int, int]] = []
-    prepare = link._prepare_steps
-
-    def spy(t_attempt: float, t_rx: float) -> None:
-        port._release()
-        prepared.append((len(port.in_flight), len(port.arrived)))
-        prepare(t_attempt, t_rx)
-
-    link._prepare_steps = spy  # type: ignore[method-assign]
-    link.set_speeds(300, -600)
-    windows = []
-    for _ in range(8):
-        robot.clock.sleep(0.23)
-        reading = link.read_steps()
-        windows.append(link._window)
-    assert (reading.left, reading.right) == (int(robot.left_counter), int(robot.right_counter))
-    assert len(prepared) == 8 and all(p == (1, 0) for p in prepared), prepared
-    # (the first reading after the D is judged by _motion_bounds: the speeds changed since prev)
-    assert all(w is not None and w[5][0] > 0 and w[5][3] < 0 for w in windows[1:]), windows
-    assert len({id(w) for w in windows[1:]}) == 7  # one window per reading
-    assert robot.violations == [] and port.over_asks == 0
-    assert link.stats.retries == link.stats.rejected_replies == 0
+        assert port.read_sizes.count(4) >= 11  # one read of the whole reply per request
 
 
 @pytest.mark.parametrize("chunking", CHUNKINGS)
@@ -264,40 +221,6 @@ def test_truncated_reply_times_out_then_retries(chunking: str) -> None:
     assert link.stats.timeouts == 1 and link.stats.retries == 1
 
 
-@pytest.mark.parametrize("firmware", ["asercom", "epuck2"])
-def test_first_try_judges_an_ascii_reply_while_its_newline_is_on_the_wire(firmware: str) -> None:
-    """The first try reads an ASCII reply up to its \r, judges it while the \n is still on the
-    wire (bytes arriving one at a time at 115200 baud), then reads the \n: the record holds the
-    whole reply and nothing is left unread when the next request goes out, whatever the
-    counters' length."""
-    link, robot, ports = make_chunk_link("bytes", firmware, seed=13)
-    link.open()
-    port = ports[-1]
-    seen: list[tuple[bytes, bytes]] = []
-    judge = link._judge_steps
-
-    def spy(outcome, t_attempt, t_first, t_rx):  # type: ignore[no-untyped-def]
-        port._release()
-        seen.append((outcome.rx, bytes(port.arrived)))  # read, and come but unread, by then
-        return judge(outcome, t_attempt, t_first, t_rx)
-
-    link._judge_steps = spy  # type: ignore[method-assign]
-    records = []
-    link.on_transaction = records.append
-    link.set_speeds(650, -420)
-    for _ in range(12):
-        robot.clock.sleep(0.29)
-        reading = link.read_steps()
-    assert reading.left == int(robot.left_counter) and reading.right == int(robot.right_counter)
-    assert len(seen) == 12
-    assert all(rx.endswith(b"\r") and unread == b"" for rx, unread in seen), seen
-    steps = [r for r in records if r.command == "Q"]
-    assert [r.rx for r in steps] == [rx + b"\n" for rx, _ in seen]
-    assert all(r.ok for r in steps)
-    assert robot.violations == [] and port.over_asks == 0
-    assert link.stats.retries == link.stats.rejected_replies == 0
-
-
 @pytest.mark.parametrize("chunking", ["bytes", "random"])
 def test_rejected_first_reply_reads_its_newline_before_the_retry(chunking: str) -> None:
     link, robot, ports = make_chunk_link(chunking, seed=17)
@@ -310,15 +233,18 @@ def test_rejected_first_reply_reads_its_newline_before_the_retry(chunking: str) 
 
 
 def test_reply_lines_ending_in_a_bare_cr_still_read() -> None:
-    """A device that ends its lines with \r alone: the first try waits one port timeout for
-    the \n that does not come (as before the reply was split), and the reading is taken."""
+    """A device that ends its lines with \r alone: each reply costs two port read timeouts
+    (waiting for a \n that does not come), and the reading is taken."""
     link, robot, ports = make_chunk_link("random", seed=19)
     link.open()
+    link.read_steps()
+    over_asks = ports[-1].over_asks
     robot.override("Q", b"q,0,0\r", b"q,0,0\r")
     assert link.read_steps().left == 0
     assert link.read_steps().left == 0
     assert link.stats.retries == link.stats.rejected_replies == 0
-    assert robot.violations == [] and ports[-1].over_asks == 2  # one wait for each \n
+    # per reply: one read asks for the \n of the shortest well-formed reply, one for the \n
+    assert robot.violations == [] and ports[-1].over_asks - over_asks == 4
 
 
 # ---------------------------------------------------------------- the lower bound itself
@@ -370,85 +296,3 @@ def test_bytes_still_due_after_other_lines() -> None:
     assert _bytes_still_due(b"z,Command", False, b"q", 2, 7) == 2  # any line ends with \r\n
     assert _bytes_still_due(b"q,1,2", False, b"q", 2, 7) == 2
     assert _bytes_still_due(b"v,Version", False, b"v", 0, 12) == 2
-
-
-# ---------------------------------------------------------------- fast paths == codec
-
-
-@settings(max_examples=400, deadline=None)
-@given(st.lists(st.binary(max_size=20) | st.sampled_from(
-    [b"q,1,2\r\n", b"\r\n", b"\r", b"\n", b"n,1\r\n", b"\x0c\x07W\r\n", b"x" * 600 + b"\r\n"]),
-    max_size=12))
-def test_feed_framer_splits_exactly_like_the_line_framer(chunks: list[bytes]) -> None:
-    reference, fast = LineFramer(), LineFramer()
-    for chunk in chunks:
-        assert _feed_framer(fast, chunk) == reference.feed(chunk)
-        assert fast.pending == reference.pending
-    # the state after the last chunk is the same too (a pending \r swallows a leading \n)
-    assert _feed_framer(fast, b"\nq,1,2\r\n") == reference.feed(b"\nq,1,2\r\n")
-
-
-_Q_LIKE = st.one_of(
-    st.builds(
-        lambda a, b: f"q,{a},{b}".encode(),
-        st.integers(-(1 << 33), 1 << 33),
-        st.integers(-(1 << 33), 1 << 33),
-    ),
-    st.builds(
-        lambda parts: b"q," + b",".join(parts),
-        st.lists(st.sampled_from([b"", b"-", b"12", b"-0", b"007", b"1 ", b"+3", b"99999999999",
-                                  b"123456789012", b"\xff", b"a"]), max_size=4),
-    ),
-    st.binary(max_size=16),
-)
-
-
-@settings(max_examples=500, deadline=None)
-@given(line=_Q_LIKE, dialect=st.sampled_from([None, "epuck1", "epuck2"]))
-def test_steps_fast_parser_agrees_with_the_codec(line: bytes, dialect: str | None) -> None:
-    _assert_parses_like_the_codec("Q", line, dialect)
-    got = _parse_line("Q", line, dialect) if _q_ok(line, dialect) else None
-    if isinstance(got, StepCounters):
-        assert type(got.left) is int and type(got.right) is int
-
-
-def _q_ok(line: bytes, dialect: str | None) -> bool:
-    try:
-        codec.parse_reply("Q", [line], dialect=dialect)
-    except ProtocolError:
-        return False
-    return True
-
-
-def _assert_parses_like_the_codec(command: str, line: bytes, dialect: str | None) -> None:
-    try:
-        expected: object = codec.parse_reply(command, [line], dialect=dialect)
-    except ProtocolError as err:
-        expected = ("error", str(err))
-    try:
-        got: object = _parse_line(command, line, dialect)
-    except ProtocolError as err:
-        got = ("error", str(err))
-    assert got == expected and type(got) is type(expected)
-
-
-@settings(max_examples=300, deadline=None)
-@given(
-    command=st.sampled_from(sorted(_ACK_LINES) + ["E", "N", "C"]),
-    line=st.sampled_from([b"d", b"s", b"p", b"l", b"b", b"f", b"t", b"r", b"D", b"d,", b"dd",
-                          b"z,Command not found", b"e,1,2", b"c,3", b"n,1,2,3,4,5,6,7,8", b""])
-    | st.binary(max_size=6),
-)
-def test_other_fast_parses_agree_with_the_codec(command: str, line: bytes) -> None:
-    _assert_parses_like_the_codec(command, line, "epuck1")
-
-
-def test_short_lines_are_never_banner_lines() -> None:
-    markers = codec._BANNER_MARKERS  # the fast path skips the check below this length
-    assert min(len(m) for m in markers) == _BANNER_MIN_LEN
-    assert codec.is_banner_line(b"the EPFL education robot")
-
-
-@given(st.binary(min_size=4, max_size=4))
-def test_binary_steps_fast_decode_agrees_with_the_codec(data: bytes) -> None:
-    assert StepCounters(*_INT16_PAIR.unpack(data)) == codec.decode_binary_steps(data)

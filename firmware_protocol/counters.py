@@ -1,0 +1,350 @@
+"""Plausibility of the robot's step counters: are these readings what the commanded speeds allow?
+
+Neither the ASCII nor the binary replies carry a checksum (docs/protocol.md §3), so the link
+judges every step-counter reading by physics: since the previous reading the counters may have
+moved only as the acknowledged speed commands (each known to have taken effect within a time
+window) allow. :class:`CounterChecker` keeps that timeline and the last good sample, unwraps the
+wrapping counters (:mod:`firmware_protocol.unwrap`), notices resets (banner, counters back near
+0) and keeps the unwrapped totals continuous across them. It does no I/O.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+from firmware_protocol.constants import DialectSpec
+from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
+
+__all__ = ["CounterChecker", "OdometerReading", "ResetEvent", "Verdict"]
+
+RATE_TOLERANCE = 1.05
+"""Allowed excess over the quantised speed (clock differences between host and robot)."""
+STEP_SLACK = 3
+"""Steps of slack (counter phase, e-puck2 microstep rounding)."""
+
+Speeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
+"""Speeds of a timeline entry: one pair, a choice of pairs (a command that may or may not have
+run), or None (unknown)."""
+
+
+@dataclass(frozen=True)
+class OdometerReading:
+    """Step counters: unwrapped (monotonic, continuous across wraps and resets) and as reported."""
+
+    left: int
+    right: int
+    raw_left: int
+    raw_right: int
+    t_ns: int
+
+
+@dataclass(frozen=True)
+class ResetEvent:
+    """The robot was reset (banner seen, or counters back near 0): speeds are 0 again."""
+
+    t_ns: int
+    reason: str
+    last_reading: OdometerReading | None
+
+
+@dataclass(frozen=True)
+class _Sample:
+    """A counter sample and the window [t_from, t_to] (link clock) in which it was taken.
+
+    ``t_from`` is the start of the try that got the reply; ``t_earliest`` allows for a reply
+    that came late from an earlier try of the same request (only used to decide whether a jump
+    confirmed by a second reading is real motion).
+    """
+
+    left: int
+    right: int
+    t_from: float
+    t_to: float
+    t_earliest: float
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What :meth:`CounterChecker.judge` made of a reading: ``reading`` when accepted, else
+    ``unconfirmed`` (the very first reading, to be read again) or a rejection (``reason``)."""
+
+    reading: OdometerReading | None
+    unconfirmed: bool = False
+    reason: str = ""
+
+
+class CounterChecker:
+    """Judges step-counter readings against the commanded speeds and unwraps them.
+
+    ``resets`` and ``discontinuities`` count what it noticed; ``events`` holds the resets not
+    yet reported (the link hands them to its ``on_reset``).
+    """
+
+    def __init__(self, clock: Callable[[], float], wall_clock_ns: Callable[[], int]) -> None:
+        self._clock = clock
+        self._wall_ns = wall_clock_ns
+        self.spec: DialectSpec | None = None
+        self.unwrap = (CounterUnwrapper(16), CounterUnwrapper(16))
+        self.fresh = True  # no reading yet: the first one is confirmed by a second
+        self.rebase_pending = False  # after a reconnect
+        self.reset_pending = False  # a banner was seen
+        self.last_good: _Sample | None = None
+        self.last_reading: OdometerReading | None = None
+        self.candidate: _Sample | None = None
+        self.events: list[ResetEvent] = []
+        self.resets = 0
+        self.discontinuities = 0
+        self.timeline: list[tuple[float, float, Speeds]] = [(-math.inf, -math.inf, None)]
+
+    def configure(self, spec: DialectSpec, bits: int) -> None:
+        """After a handshake: the dialect's limits and the counters' width (totals carried)."""
+        if self.spec is None or bits != self.unwrap[0].bits:
+            carried = (self.unwrap[0].value, self.unwrap[1].value)
+            self.unwrap = (CounterUnwrapper(bits), CounterUnwrapper(bits))
+            for unwrapper, value in zip(self.unwrap, carried, strict=True):
+                unwrapper.reset(0, unwrapped=value)
+            self.last_good = None
+        self.spec = spec
+        self.candidate = None
+
+    @property
+    def bits(self) -> int:
+        """Width of the counters being judged (16, or 32 for e-puck2 ASCII)."""
+        return self.unwrap[0].bits
+
+    # ------------------------------------------------------------------ the speed timeline
+
+    def either(self, speeds: tuple[int, int]) -> Speeds:
+        """The timeline entry of a command that may or may not have run: old or ``speeds``."""
+        old = self.timeline[-1][2]
+        if old is None:
+            return None
+        pairs = tuple(dict.fromkeys((*_candidates(old), speeds)))
+        return pairs[0] if len(pairs) == 1 else pairs
+
+    def note_speeds(self, t_from: float, t_to: float, speeds: Speeds) -> None:
+        """The wheels took ``speeds`` at some time within [``t_from``, ``t_to``]."""
+        timeline = self.timeline
+        timeline.append((t_from, t_to, speeds))
+        keep_after = self.last_good.t_from if self.last_good is not None else t_from
+        while len(timeline) > 2 and timeline[1][1] <= keep_after:  # the last settled one stays
+            timeline.pop(0)
+
+    def note_reset(self, reason: str, *, booting: bool = False) -> None:
+        """A reset was seen (``reason``); ``booting``: during a handshake (a banner before any
+        reading is just the robot starting up)."""
+        if booting and self.last_good is None:
+            return
+        self.reset_pending = True
+        self.resets += 1
+        now = self._clock()
+        since = self.last_good.t_from if self.last_good is not None else now
+        self.timeline.append((since, now, (0, 0)))  # a reset stops the wheels
+        self.events.append(ResetEvent(self._wall_ns(), reason, self.last_reading))
+
+    def zeroed(self, t0: float, t1: float) -> None:
+        """The counters were set to 0 (``P,0,0`` acknowledged within [t0, t1])."""
+        for unwrapper in self.unwrap:
+            unwrapper.reset(0, unwrapped=0)
+        self.fresh = self.rebase_pending = self.reset_pending = False
+        self.last_good = _Sample(0, 0, t0, t1, t0)
+        self.candidate = None
+        self.last_reading = OdometerReading(0, 0, 0, 0, self._wall_ns())
+
+    # ------------------------------------------------------------------ judging a reading
+
+    def judge(
+        self, raw_left: int, raw_right: int, *, low16: bool, t_from: float, t_to: float,
+        t_earliest: float,
+    ) -> Verdict:
+        """Judge counters read by a try in [``t_from``, ``t_to``]; ``low16``: the low 16 bits of
+        wider counters (e-puck2 binary), extended from the last known full ones."""
+        bits = self.bits
+        prev = self.last_good
+        if low16 and bits > 16:
+            sample = _Sample(raw_left, raw_right, t_from, t_to, t_earliest)
+            if not (self.reset_pending and self._near_zero(prev, sample)):  # a reset: near 0
+                ref_l = prev.left if prev is not None else (self.unwrap[0].last_raw or 0)
+                ref_r = prev.right if prev is not None else (self.unwrap[1].last_raw or 0)
+                raw_left = ref_l + wrap_delta(ref_l, raw_left, 16)
+                raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
+        sample = _Sample(_to_width(raw_left, bits), _to_width(raw_right, bits),
+                         t_from, t_to, t_earliest)
+        if self.fresh:
+            if self.candidate is None or not self._consistent(self.candidate, sample):
+                self.candidate = sample
+                return Verdict(None, unconfirmed=True, reason="first reading")
+            for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
+                unwrapper.reset(value)
+        elif prev is None or self.rebase_pending:
+            self._rebase(prev, sample)
+        elif self.reset_pending and self._near_zero(prev, sample):
+            self._counted_reset(sample, from_banner=True)
+        elif self._plausible(prev, sample):
+            self._update(sample)
+        elif self.candidate is not None and self._consistent(self.candidate, sample):
+            self._confirmed_jump(prev, self.candidate)
+            self._update(sample)
+        else:
+            self.candidate = sample
+            return Verdict(None, reason="counters moved too fast")
+        self.fresh = self.rebase_pending = self.reset_pending = False
+        self.candidate = None
+        self.last_good = sample
+        reading = OdometerReading(self.unwrap[0].value, self.unwrap[1].value,
+                                  raw_left, raw_right, self._wall_ns())
+        self.last_reading = reading
+        return Verdict(reading)
+
+    def _update(self, sample: _Sample) -> None:
+        self.unwrap[0].update(sample.left)
+        self.unwrap[1].update(sample.right)
+
+    def _rebase(self, prev: _Sample | None, sample: _Sample) -> None:
+        """After a reconnect: the counters moved as the acknowledged commands allow (not just by
+        a plausible magnitude: counters back near 0 while driving forward are a reset whose
+        banner was lost during the outage or the boot)."""
+        if prev is not None and self.reset_pending and self._near_zero(prev, sample):
+            self._counted_reset(sample, from_banner=True)
+        elif prev is not None and _at_origin(sample) and not _at_origin(prev):
+            self._counted_reset(sample, from_banner=False)  # back at 0: it reset meanwhile
+        elif prev is not None and self._plausible(prev, sample):
+            self._update(sample)
+        elif prev is not None and self.reset_pending:
+            self._counted_reset(sample, from_banner=True)
+        elif prev is not None and not self._ambiguous(prev, sample) and self._near_zero(
+            prev, sample
+        ):
+            self._counted_reset(sample, from_banner=False)
+        else:  # unknown gap (new robot, long outage): keep the totals, lose the gap
+            self.discontinuities += prev is not None
+            self._restart(sample)
+
+    def _confirmed_jump(self, prev: _Sample, candidate: _Sample) -> None:
+        """A jump the next reading confirmed: real motion (the TV remote drove the wheels, or
+        the last sample was a late reply), a reset, or a discontinuity."""
+        if self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
+            self._update(candidate)
+        elif self._near_zero(prev, candidate):
+            self._counted_reset(candidate, from_banner=self.reset_pending)
+        else:
+            self.discontinuities += 1
+            self._restart(candidate)
+
+    def _restart(self, sample: _Sample) -> None:
+        for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
+            unwrapper.reset(value, unwrapped=unwrapper.value)
+
+    def _counted_reset(self, sample: _Sample, *, from_banner: bool) -> None:
+        """Counters restarted from 0: continue the totals from where they were."""
+        if not from_banner:
+            self.note_reset("counters")
+        for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
+            unwrapper.reset(0, unwrapped=unwrapper.value)
+            unwrapper.update(value)
+
+    # ------------------------------------------------------------------ the bounds
+
+    def _max_steps(self, t_from: float, t_to: float) -> float:
+        assert self.spec is not None
+        fastest = self.spec.quantise(self.spec.speed_limit) * RATE_TOLERANCE
+        return fastest * max(0.0, t_to - t_from) + STEP_SLACK
+
+    def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
+        """True when the robot could have driven half the counter range in between."""
+        return self._max_steps(since.t_from, sample.t_to) >= 1 << (self.bits - 1)
+
+    def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
+        t_from = since.t_from if since is not None else sample.t_from
+        allowed = self._max_steps(t_from, sample.t_to)
+        return abs(sample.left) <= allowed and abs(sample.right) <= allowed
+
+    def _consistent(self, before: _Sample, after: _Sample) -> bool:
+        """The counters moved no more than the speed limit allows in between."""
+        bits = self.bits
+        allowed = self._max_steps(before.t_from, after.t_to)
+        if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
+            allowed = STEP_SLACK
+        return (
+            abs(wrap_delta(before.left, after.left, bits)) <= allowed
+            and abs(wrap_delta(before.right, after.right, bits)) <= allowed
+        )
+
+    def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
+        """The counters moved as the acknowledged speed commands predict (else: as physics
+        allows), and never against the direction of every possible speed."""
+        if not self._consistent(prev, sample):
+            return False
+        bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
+        if bounds is None:
+            return True
+        d_left = wrap_delta(prev.left, sample.left, self.bits)
+        d_right = wrap_delta(prev.right, sample.right, self.bits)
+        return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
+
+    def _motion_bounds(
+        self, a0: float, a1: float, b0: float, b1: float
+    ) -> list[tuple[float, float]] | None:
+        """Per wheel, the range of steps made between a sample taken in [a0, a1] and one in
+        [b0, b1], from the acknowledged speed commands; None when a speed was unknown."""
+        assert self.spec is not None
+        rate = self.spec.quantise
+        timeline = self.timeline
+        points = sorted({a0, a1, b0, b1, *(t for e in timeline for t in e[:2] if a0 < t < b1)})
+        low = [0.0, 0.0]
+        high = [0.0, 0.0]
+        for x, y in itertools.pairwise(points):
+            if y <= x:
+                continue
+            settled: Speeds = None
+            possible: list[Speeds] = []
+            for t_from, t_to, entry in timeline:
+                if t_to <= x:
+                    settled = entry
+                elif t_from < y:
+                    possible.append(entry)
+            possible.append(settled)
+            if any(p is None for p in possible):
+                return None
+            known = [q for p in possible for q in _candidates(p)]
+            edge = x < a1 or y > b0  # inside a sample window: may or may not count
+            for wheel in (0, 1):
+                rates = [rate(p[wheel]) for p in known]
+                lo, hi = min(rates), max(rates)
+                if edge:
+                    lo, hi = min(lo, 0.0), max(hi, 0.0)
+                low[wheel] += lo * (y - x)
+                high[wheel] += hi * (y - x)
+        return list(zip(low, high, strict=True))
+
+
+def _candidates(speeds: Speeds) -> tuple[tuple[int, int], ...]:
+    """The speed pairs a known timeline entry allows (one, or the choice)."""
+    assert speeds is not None
+    if isinstance(speeds[0], tuple):
+        return speeds  # type: ignore[return-value]
+    return (speeds,)  # type: ignore[return-value]
+
+
+def _within(delta: int, low: float, high: float) -> bool:
+    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack, and never
+    against the direction of every possible speed: a wheel that can only have turned forward (or
+    stood still) has not gone back a single step (the slack is for the magnitude)."""
+    margin = max(abs(low), abs(high)) * (RATE_TOLERANCE - 1.0) + STEP_SLACK
+    if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):
+        return False
+    return low - margin <= delta <= high + margin
+
+
+def _at_origin(sample: _Sample) -> bool:
+    """Both counters within the slack of 0 (what a robot that just reset reports)."""
+    return abs(sample.left) <= STEP_SLACK and abs(sample.right) <= STEP_SLACK
+
+
+def _to_width(value: int, bits: int) -> int:
+    """Reduce a counter to a signed ``bits``-wide value (e-puck2 ASCII 32-bit mixed with binary)."""
+    full = 1 << bits
+    return (value + (full >> 1)) % full - (full >> 1)
