@@ -228,10 +228,6 @@ def _check_int(value: object, low: int, high: int, what: str) -> int:
     return value
 
 
-_BARE_COMMANDS = {letter: letter.encode("ascii") + ASCII_TERMINATOR for letter in ASCII_COMMANDS}
-"""Each ASCII command without arguments, encoded."""
-
-
 def encode_ascii(letter: str, *args: int) -> bytes:
     """Encode one ASCII command: ``letter[,arg…]`` and exactly one ``\\r`` terminator.
 
@@ -239,22 +235,6 @@ def encode_ascii(letter: str, *args: int) -> bytes:
     """
     if letter not in ASCII_COMMANDS:
         raise ValueError(f"unsupported ASCII command {letter!r}")
-    if not args:
-        return _BARE_COMMANDS[letter]
-    if len(args) == 2:  # D, P, L: the usual case, plain ints in range (one per control cycle)
-        left, right = args
-        if (
-            type(left) is int
-            and type(right) is int
-            and INT32_MIN <= left <= INT32_MAX
-            and INT32_MIN <= right <= INT32_MAX
-        ):
-            return f"{letter},{left},{right}\r".encode("ascii")
-    for arg in args:  # plain ints in range (a loop: cheaper than all())
-        if type(arg) is not int or not INT32_MIN <= arg <= INT32_MAX:
-            break
-    else:
-        return (",".join((letter, *map(str, args)))).encode("ascii") + ASCII_TERMINATOR
     parts = [letter]
     for arg in args:
         parts.append(str(_check_int(arg, INT32_MIN, INT32_MAX, f"{letter} argument")))
@@ -576,94 +556,6 @@ def expected_reply_lines(command: str, info: FirmwareInfo | None = None) -> int:
 
 
 _ACKS = frozenset("DPSLBFTR")
-_ACK_REPLIES = {c: (c.lower().encode(), Ack(c.lower())) for c in _ACKS}
-_NUM = rb"(-?[0-9]{1,11})"
-_LINE_PATTERNS = {
-    c: re.compile(c.lower().encode() + b"," + b",".join([_NUM] * n))
-    for c, n in (("Q", 2), ("E", 2), ("N", 8), ("A", 3), ("C", 1))
-}
-"""Well-formed one-line replies with ``n`` integers (the syntax :func:`_ints` accepts)."""
-
-
-_new_object = object.__new__
-_PAIR_REPLIES: dict[str, type[StepCounters] | type[Speeds]] = {"Q": StepCounters, "E": Speeds}
-_PAIR_LIMITS: dict[str | None, tuple[int, int]] = {
-    None: (INT32_MIN, INT32_MAX),
-    **{
-        name: (-(1 << (spec.ascii_counter_bits - 1)), (1 << (spec.ascii_counter_bits - 1)) - 1)
-        for name, spec in DIALECTS.items()
-    },
-}
-"""The range of the values of ``q,l,r`` and ``e,l,r`` per dialect (None: int32), as
-:func:`_fast_values` derives it; a dialect not listed goes to the generic parser."""
-
-
-def parse_line(command: str, line: bytes, *, dialect: str | None = None) -> Reply:
-    """``parse_reply(command, [line], dialect=dialect)`` for a one-line reply, faster.
-
-    The replies of every control cycle (``q,l,r``, ``e,l,r``, ``n,…``, acknowledgements) are
-    recognised by one comparison or one precompiled pattern; a line that is not plainly
-    well-formed and in range goes to the generic parser: same result, same ProtocolError.
-    """
-    ack = _ACK_REPLIES.get(command)
-    if ack is not None:
-        if line == ack[0]:
-            return ack[1]
-    else:
-        pattern = _LINE_PATTERNS.get(command)
-        if pattern is not None and type(line) is bytes:
-            match = pattern.fullmatch(line)
-            if match is not None:
-                pair = _PAIR_REPLIES.get(command)
-                limits = _PAIR_LIMITS.get(dialect) if pair is not None else None
-                if pair is not None and limits is not None:  # _fast_values, for q,l,r / e,l,r
-                    left, right = match.groups()
-                    low, high = limits
-                    left_value, right_value = int(left), int(right)
-                    if low <= left_value <= high and low <= right_value <= high:
-                        return _pair_reply(pair, left_value, right_value)
-                    return _parse_reply_generic(command, [line], dialect=dialect)
-                reply = _fast_values(command, [int(v) for v in match.groups()], dialect)
-                if reply is not None:
-                    return reply
-    return _parse_reply_generic(command, [line], dialect=dialect)
-
-
-def _pair_reply(cls: type[StepCounters] | type[Speeds], left: int, right: int) -> Reply:
-    """``cls(left, right)`` for StepCounters or Speeds, built as their frozen dataclass
-    ``__init__`` does (the fields stored past the frozen ``__setattr__``) but in one step: one
-    is made per control cycle."""
-    reply = _new_object(cls)
-    fields = reply.__dict__
-    fields["left"] = left
-    fields["right"] = right
-    return reply
-
-
-def _fast_values(command: str, values: list[int], dialect: str | None) -> Reply | None:
-    """The reply for in-range ``values`` of a well-formed line; None to leave it to the
-    generic parser (out of range, unknown dialect)."""
-    if command == "N":
-        return Proximity(tuple(values)) if all(0 <= v <= 0xFFFF for v in values) else None
-    if command == "A":
-        if all(INT16_MIN <= v <= INT16_MAX for v in values):
-            return Accelerometer(*values)
-        return None
-    if command == "C":
-        return Selector(values[0]) if 0 <= values[0] <= 15 else None
-    if dialect is None:
-        low, high = INT32_MIN, INT32_MAX
-    elif dialect in DIALECTS:
-        high = (1 << (DIALECTS[dialect].ascii_counter_bits - 1)) - 1
-        low = -high - 1
-    else:
-        return None
-    left, right = values
-    if not (low <= left <= high and low <= right <= high):
-        return None
-    return StepCounters(left, right) if command == "Q" else Speeds(left, right)
-
-
 def parse_reply(
     command: str, lines: Sequence[bytes] | bytes, *, dialect: str | None = None
 ) -> Reply:
@@ -674,15 +566,6 @@ def parse_reply(
     (int16 / int32); None accepts int32. ``z,Command not found`` gives :class:`CommandNotFound`.
     Anything else that is not the expected reply raises :class:`ProtocolError`.
     """
-    if type(lines) is list and len(lines) == 1 and type(lines[0]) is bytes:
-        return parse_line(command, lines[0], dialect=dialect)  # same result, faster
-    return _parse_reply_generic(command, lines, dialect=dialect)
-
-
-def _parse_reply_generic(
-    command: str, lines: Sequence[bytes] | bytes, *, dialect: str | None = None
-) -> Reply:
-    """:func:`parse_reply` without the fast path (the reference it must agree with)."""
     if isinstance(lines, bytes | bytearray):
         lines = _split_lines(bytes(lines))
     lines = list(lines)
@@ -795,13 +678,8 @@ def _unpack(fmt: str, data: bytes, what: str) -> tuple[int | float, ...]:
     return struct.unpack(fmt, data)
 
 
-_INT16_PAIR = struct.Struct("<hh")
-
-
 def decode_binary_steps(data: bytes) -> StepCounters:
     """Binary −Q reply: 4 bytes, two little-endian int16 step counters."""
-    if type(data) is bytes and len(data) == 4:  # the usual case, without the generic checks
-        return StepCounters(*_INT16_PAIR.unpack(data))
     left, right = _unpack("<hh", data, "-Q")
     return StepCounters(int(left), int(right))
 

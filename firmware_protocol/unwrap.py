@@ -62,28 +62,11 @@ class CounterUnwrapper:
     def update(self, raw: int) -> int:
         """Feed one raw reading; return the unwrapped value."""
         last = self._last_raw
-        if type(raw) is int and last is not None and self._low <= raw < self._full:
-            # the common case, checked and computed inline (a reading per control cycle)
-            half = self._half
-            self._value += (raw - last + half) % self._full - half
-            self._last_raw = raw
-            return self._value
         raw = self._check(raw)
         if last is None:
             self._value = self._signed(raw)
         else:
             self._value += wrap_delta(last, raw, self._bits)
-        self._last_raw = raw
-        return self._value
-
-    def advance(self, raw: int) -> int:
-        """:meth:`update` for a reading the caller knows to be an ``int`` in the counter's
-        signed range (−2**(bits−1) … 2**(bits−1) − 1): the same result without the checks."""
-        last = self._last_raw
-        if last is None:
-            return self.update(raw)
-        half = self._half
-        self._value += (raw - last + half) % self._full - half
         self._last_raw = raw
         return self._value
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import struct
 
 import pytest
 from hypothesis import given, settings
@@ -11,7 +10,6 @@ from hypothesis import strategies as st
 
 from firmware_protocol import codec
 from firmware_protocol.codec import (
-    MAX_LINE,
     Acceleration,
     Accelerometer,
     Ack,
@@ -462,98 +460,3 @@ def test_binary_set_speed_matches_hand_packing(left: int, right: int) -> None:
     lo_l, hi_l = left & 0xFF, (left >> 8) & 0xFF
     lo_r, hi_r = right & 0xFF, (right >> 8) & 0xFF
     assert encoded == bytes([0xBC, lo_l, hi_l, lo_r, hi_r, 0x00])
-
-
-# ---------------------------------------------------------------- fast paths agree with the slow
-
-
-def _feed_byte_by_byte(framer_state: dict[str, object], data: bytes, max_line: int) -> list[bytes]:
-    """The framer's rules, one byte at a time (the reference for ``LineFramer.feed``)."""
-    buffer: bytearray = framer_state["buffer"]  # type: ignore[assignment]
-    lines: list[bytes] = []
-    for byte in data:
-        if byte == 0x0A and framer_state["after_cr"]:
-            framer_state["after_cr"] = False
-            continue
-        framer_state["after_cr"] = byte == 0x0D
-        if byte in (0x0A, 0x0D):
-            if buffer:
-                lines.append(bytes(buffer))
-                buffer.clear()
-            continue
-        buffer.append(byte)
-        if len(buffer) >= max_line:
-            lines.append(bytes(buffer))
-            buffer.clear()
-    return lines
-
-
-_FRAMER_BYTES = st.lists(
-    st.one_of(
-        st.binary(max_size=12),
-        st.lists(st.sampled_from([b"\r", b"\n", b"\r\n", b"q,1,2", b"d", b"x" * 7]),
-                 max_size=6).map(b"".join),
-    ),
-    max_size=8,
-)
-
-
-@settings(max_examples=400, deadline=None)
-@given(chunks=_FRAMER_BYTES, max_line=st.sampled_from([3, 8, MAX_LINE]))
-def test_framer_feed_matches_a_byte_by_byte_reading(chunks: list[bytes], max_line: int) -> None:
-    framer = LineFramer(max_line=max_line)
-    state: dict[str, object] = {"buffer": bytearray(), "after_cr": False}
-    for chunk in chunks:
-        assert framer.feed(chunk) == _feed_byte_by_byte(state, chunk, max_line)
-        assert framer.pending == bytes(state["buffer"])  # type: ignore[arg-type]
-
-
-_LINE_LIKE = st.one_of(
-    st.builds(
-        lambda letter, values: (letter + "," + ",".join(map(str, values))).encode(),
-        st.sampled_from(["q", "e", "n", "a", "c", "d", "x"]),
-        st.lists(st.integers(-(1 << 33), 1 << 33) | st.integers(-40000, 70000), max_size=9),
-    ),
-    st.sampled_from([b"d", b"s", b"p", b"l", b"b", b"f", b"t", b"r", b"z,Command not found",
-                     b"q,1,2\r", b"q,-0,007", b"n,1,2,3,4,5,6,7,-0", b"c,15", b"c,16", b""]),
-    st.binary(max_size=12),
-)
-
-
-@settings(max_examples=600, deadline=None)
-@given(
-    command=st.sampled_from(["Q", "E", "N", "A", "C", "D", "S", "P", "L", "V"]),
-    line=_LINE_LIKE,
-    dialect=st.sampled_from([None, "epuck1", "epuck2"]),
-)
-def test_parse_line_agrees_with_the_generic_parser(
-    command: str, line: bytes, dialect: str | None
-) -> None:
-    def outcome(parse: object) -> object:
-        try:
-            return parse()  # type: ignore[operator]
-        except ProtocolError as err:
-            return ("error", str(err), err.data)
-
-    fast = outcome(lambda: codec.parse_line(command, line, dialect=dialect))
-    slow = outcome(lambda: codec._parse_reply_generic(command, [line], dialect=dialect))
-    assert fast == slow and type(fast) is type(slow)
-
-
-@given(st.binary(max_size=6))
-def test_binary_steps_fast_path_agrees(data: bytes) -> None:
-    try:
-        fast: object = codec.decode_binary_steps(data)
-    except ProtocolError as err:
-        fast = ("error", str(err), err.data)
-    try:
-        left, right = struct.unpack("<hh", data)
-        slow: object = StepCounters(left, right)
-    except struct.error:
-        slow = fast  # the generic error path is exercised by test_binary_decoders_reject
-    assert fast == slow
-
-
-@pytest.mark.parametrize("args", [(), (0, 0), (-1100, 1100), (2**31 - 1, -(2**31))])
-def test_ascii_fast_encoding_matches_the_checked_one(args: tuple[int, ...]) -> None:
-    assert codec.encode_ascii("D", *args) == ("D" + "".join(f",{a}" for a in args)).encode() + b"\r"
