@@ -14,7 +14,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import TracebackType
 from typing import Any, Protocol
@@ -48,6 +48,7 @@ from firmware_protocol.errors import (
 
 __all__ = [
     "EpuckLink",
+    "LinkSettings",
     "LinkStats",
     "OdometerReading",
     "PortFactory",
@@ -333,6 +334,50 @@ def open_serial_port(url: str, timeout: float) -> SerialLike:
         raise PortError(f"{url}: cannot open: {_reason(err)}") from err
 
 
+@dataclass
+class LinkSettings:
+    """Everything that tunes an :class:`EpuckLink` (times in seconds)."""
+
+    timeout: float = 0.5
+    """Per-try reply deadline (the longest; see ``adaptive_deadline``)."""
+    retries: int = 3
+    """Tries after lost replies (and as many after garbled or rejected ones)."""
+    expected_dialect: str | None = None
+    """Refuse a robot of the other dialect (``epuck1``/``epuck2``)."""
+    max_speed: int | None = None
+    """Clamp wheel speeds below the dialect's limit."""
+    binary_steps: bool = False
+    """``read_steps`` uses binary −Q (16-bit counters) instead of ASCII Q."""
+    drain_s: float = 0.5
+    """Drain after the handshake's opening bytes (§5.2)."""
+    resync_drain_s: float = 0.1
+    """Each of the two drains of a resync."""
+    calibrate_timeout: float = 3.0
+    """Per-try deadline of K (calibration blocks the firmware)."""
+    stop_on_connect: bool = True
+    """The handshake stops the robot (before V, and confirmed after it)."""
+    auto_reconnect: bool = True
+    """A failed port reconnects (``reconnect_attempts``) instead of raising."""
+    reconnect_attempts: int = 3
+    reconnect_delay_s: float = 0.5
+    poll_s: float = 0.01
+    """Read timeout of the port (at most ``timeout``): how often a blocked read looks again."""
+    adaptive_deadline: bool = True
+    """First tries wait SRTT + 4·RTTVAR beyond their wire time (RFC 6298), not ``timeout``."""
+    deadline_floor_s: float = 0.05
+    """The adaptive deadline is at least the wire time plus this."""
+    deadline_samples: int = 8
+    """Round trips sampled before the adaptive deadline applies."""
+
+    def __post_init__(self) -> None:
+        if self.expected_dialect is not None and self.expected_dialect not in DIALECTS:
+            raise ValueError(f"unknown dialect {self.expected_dialect!r}")
+        if self.retries < 0 or self.timeout <= 0:
+            raise ValueError("retries must be >= 0 and timeout > 0")
+        if self.deadline_floor_s < 0 or self.deadline_samples < 1:
+            raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
+
+
 def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) -> None:
     """Open ``port_url``, write :func:`codec.emergency_stop_bytes` ``repeat`` times without
     waiting for replies, close it.
@@ -384,55 +429,21 @@ class EpuckLink:
     def __init__(
         self,
         url: str,
+        settings: LinkSettings | None = None,
         *,
-        timeout: float = 0.5,
-        retries: int = 3,
         on_transaction: Callable[[Transaction], None] | None = None,
-        expected_dialect: str | None = None,
-        max_speed: int | None = None,
         on_reset: Callable[[ResetEvent], None] | None = None,
-        binary_steps: bool = False,
-        drain_s: float = 0.5,
-        resync_drain_s: float = 0.1,
-        calibrate_timeout: float = 3.0,
-        stop_on_connect: bool = True,
-        auto_reconnect: bool = True,
-        reconnect_attempts: int = 3,
-        reconnect_delay_s: float = 0.5,
-        poll_s: float = 0.01,
-        adaptive_deadline: bool = True,
-        deadline_floor_s: float = 0.05,
-        deadline_samples: int = 8,
         port_factory: PortFactory | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall_clock_ns: Callable[[], int] = time.time_ns,
         sleep: Callable[[float], None] = time.sleep,
+        **changes: Any,
     ) -> None:
-        if expected_dialect is not None and expected_dialect not in DIALECTS:
-            raise ValueError(f"unknown dialect {expected_dialect!r}")
-        if retries < 0 or timeout <= 0:
-            raise ValueError("retries must be >= 0 and timeout > 0")
-        if deadline_floor_s < 0 or deadline_samples < 1:
-            raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
         self.url = url
-        self.timeout = timeout
-        self.retries = retries
+        self.settings = replace(settings or LinkSettings(), **changes)
+        """The link's settings (:class:`LinkSettings`; keyword arguments change single ones)."""
         self.on_transaction = on_transaction
         self.on_reset = on_reset
-        self.expected_dialect = expected_dialect
-        self.max_speed = max_speed
-        self.binary_steps = binary_steps
-        self.drain_s = drain_s
-        self.resync_drain_s = resync_drain_s
-        self.calibrate_timeout = calibrate_timeout
-        self.stop_on_connect = stop_on_connect
-        self.auto_reconnect = auto_reconnect
-        self.reconnect_attempts = reconnect_attempts
-        self.reconnect_delay_s = reconnect_delay_s
-        self.poll_s = min(poll_s, timeout)
-        self.adaptive_deadline = adaptive_deadline
-        self.deadline_floor_s = deadline_floor_s
-        self.deadline_samples = deadline_samples
         self._port_factory: PortFactory = port_factory or open_serial_port
         self._clock = clock
         self._wall_ns = wall_clock_ns
@@ -454,6 +465,27 @@ class EpuckLink:
         self.last_commanded: tuple[int, int] = (0, 0)
         self._checker = CounterChecker(clock, wall_clock_ns)
         self._banner_tail = b""
+
+    @property
+    def timeout(self) -> float:
+        """``settings.timeout``: the per-try reply deadline (the link node adapts it)."""
+        return self.settings.timeout
+
+    @timeout.setter
+    def timeout(self, value: float) -> None:
+        self.settings.timeout = value
+
+    @property
+    def resync_drain_s(self) -> float:
+        """``settings.resync_drain_s`` (the link node adapts it)."""
+        return self.settings.resync_drain_s
+
+    @resync_drain_s.setter
+    def resync_drain_s(self, value: float) -> None:
+        self.settings.resync_drain_s = value
+
+    def _poll_s(self) -> float:
+        return min(self.settings.poll_s, self.settings.timeout)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -489,7 +521,7 @@ class EpuckLink:
             if self._port is not None:
                 assert self._info is not None
                 return self._info
-            self._port = self._port_factory(self.url, self.poll_s)
+            self._port = self._port_factory(self.url, self._poll_s())
             try:
                 info = self._bounded_handshake(deadline)
             except BaseException:
@@ -526,10 +558,10 @@ class EpuckLink:
             last_error: Exception | None = None
             info: FirmwareInfo | None = None
             attempt = 0
-            for attempt in range(max(1, self.reconnect_attempts)):
+            for attempt in range(max(1, self.settings.reconnect_attempts)):
                 self._close_port()
                 if attempt:
-                    delay = self.reconnect_delay_s
+                    delay = self.settings.reconnect_delay_s
                     if deadline is not None:
                         delay = min(delay, deadline - self._clock())
                     if delay > 0:
@@ -537,7 +569,7 @@ class EpuckLink:
                 if deadline is not None and self._clock() >= deadline:
                     break
                 try:
-                    self._port = self._port_factory(self.url, self.poll_s)
+                    self._port = self._port_factory(self.url, self._poll_s())
                     self._checker.rebase_pending = True
                     info = self._bounded_handshake(deadline)
                 except LinkError as err:
@@ -591,17 +623,18 @@ class EpuckLink:
             raise PortError(f"{self.url}: port failed during handshake: {_reason(err)}") from err
         finally:
             self._in_handshake = False
-        if self.expected_dialect is not None and info.dialect != self.expected_dialect:
+        expected = self.settings.expected_dialect
+        if expected is not None and info.dialect != expected:
             raise NotAnEpuckError(
-                f"{self.url}: expected an {self.expected_dialect} but the firmware is "
+                f"{self.url}: expected an {expected} but the firmware is "
                 f"{info.version_text!r} ({info.dialect})"
             )
         self._info = info
         spec = DIALECTS[info.dialect]
-        self._checker.configure(spec, 16 if self.binary_steps else spec.ascii_counter_bits)
+        self._checker.configure(spec, 16 if self.settings.binary_steps else spec.ascii_counter_bits)
         self._spec = spec
         self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
-        if self.stop_on_connect:
+        if self.settings.stop_on_connect:
             self._in_handshake = True
             try:
                 self.stop()
@@ -634,9 +667,10 @@ class EpuckLink:
         self._lines.clear()
         t0 = self._clock()
         t_ns = self._wall_ns()
-        opening = self._padding() + b"\r" + (codec.encode_stop() if self.stop_on_connect else b"")
+        stop = codec.encode_stop() if self.settings.stop_on_connect else b""
+        opening = self._padding() + b"\r" + stop
         self._write(opening)
-        self._emit("handshake", opening, self._drain(self.drain_s), t_ns, t0, 0, True)
+        self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
         self._framer.clear()
         self._lines.clear()
         self._suspect.clear()
@@ -644,7 +678,7 @@ class EpuckLink:
         problem = "no reply"
         first: list[bytes] = []  # the reply's first line, once read (kept across tries)
         attempts = 0
-        for attempts in range(1, self.retries + 2):
+        for attempts in range(1, self.settings.retries + 2):
             if self._past_deadline():
                 problem = "deadline passed"
                 break
@@ -654,7 +688,7 @@ class EpuckLink:
             t0 = self._clock()
             t_ns = self._wall_ns()
             self._write(tx)
-            outcome = self._read_version(self._try_deadline(t0 + self.timeout), first)
+            outcome = self._read_version(self._try_deadline(t0 + self.settings.timeout), first)
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
@@ -719,7 +753,8 @@ class EpuckLink:
     def _padding(self) -> bytes:
         """:func:`codec.padding` of the connected dialect (before the handshake: the expected
         one, else the longest of both)."""
-        return codec.padding(self._spec.name if self._spec is not None else self.expected_dialect)
+        spec = self._spec
+        return codec.padding(spec.name if spec is not None else self.settings.expected_dialect)
 
     def _past_deadline(self) -> bool:
         """True once the caller's deadline on a handshake or reconnect has passed."""
@@ -846,8 +881,8 @@ class EpuckLink:
         try:
             with self._lock:
                 self._require_port()
-                per_try = self.timeout if timeout is None else timeout
-                state = _Retry(self.retries + 1, per_try, timeout is None)
+                per_try = self.settings.timeout if timeout is None else timeout
+                state = _Retry(self.settings.retries + 1, per_try, timeout is None)
                 while state.more() and not self._past_deadline():
                     try:
                         outcome = self._try(state, build, judge)
@@ -931,7 +966,7 @@ class EpuckLink:
         deadline_s = state.per_try
         if state.quick:
             estimator = self.stats.rtt.get(label)
-            if self.adaptive_deadline and state.sample and estimator is not None:
+            if self.settings.adaptive_deadline and state.sample and estimator is not None:
                 deadline_s = self._reply_deadline(estimator, wire_bytes, state.per_try)
             if state.number == 0:
                 self.stats.reply_deadline_s = deadline_s
@@ -984,7 +1019,7 @@ class EpuckLink:
         self._emit(state.label, state.tx, b"", state.t_ns, state.t0, state.number, False)
         if self._in_handshake:
             raise err
-        if not self.auto_reconnect:
+        if not self.settings.auto_reconnect:
             raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
         state.problems.append("port lost")
         self.reconnect()
@@ -1008,7 +1043,7 @@ class EpuckLink:
         bare CR; binary is unsafe after it, so the tries after it are ASCII).
         """
         if failures % 3 == 0 or (failures > 1 and not heard):
-            self._resync(self.resync_drain_s)
+            self._resync(self.settings.resync_drain_s)
             return _NextTry(adaptive=heard, free=False, marker=None)
         return _NextTry(adaptive=failures == 1 or heard, free=failures == 1,
                         marker=kind == _BINARY_KIND)
@@ -1020,10 +1055,10 @@ class EpuckLink:
         SRTT + 4·RTTVAR of this kind of exchange beyond its wire time, within [wire time +
         ``deadline_floor_s``, ``timeout``]; ``timeout`` until ``deadline_samples`` samples.
         """
-        if estimator.samples < self.deadline_samples:
+        if estimator.samples < self.settings.deadline_samples:
             return timeout
         wire = (tx_bytes + estimator.rx_bytes) * _BYTE_S
-        deadline = min(timeout, wire + max(self.deadline_floor_s, estimator.bound_s))
+        deadline = min(timeout, wire + max(self.settings.deadline_floor_s, estimator.bound_s))
         estimator.deadline_s = deadline
         return deadline
 
@@ -1050,7 +1085,7 @@ class EpuckLink:
         letter = next((c for c in _SYNC_MARKERS if c not in self._suspect), None)
         if letter is None:  # every marker may have a late reply on its way: start over,
             # draining for as long as a reply may be late (the full per-try timeout)
-            self._resync(max(self.drain_s, self.timeout))
+            self._resync(max(self.settings.drain_s, self.settings.timeout))
             self._suspect.clear()
             return _Synced.RESYNCED, False
         tx = codec.encode_ascii(letter)
@@ -1177,7 +1212,7 @@ class EpuckLink:
         tx = codec.encode_ascii(command, *args)
         n_lines = codec.expected_reply_lines(command, self._info)
         if command == "K" and timeout is None:
-            timeout = self.calibrate_timeout
+            timeout = self.settings.calibrate_timeout
         reader = self._ascii_reader(command, n_lines)
         reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout)
         return reply
@@ -1185,8 +1220,8 @@ class EpuckLink:
     def _clamp_speeds(self, left: float, right: float) -> tuple[int, int]:
         """Wheel speeds as integers within the dialect's limit and ``max_speed``."""
         limit = self.spec.speed_limit
-        if self.max_speed is not None:
-            limit = min(limit, abs(int(self.max_speed)))
+        if self.settings.max_speed is not None:
+            limit = min(limit, abs(int(self.settings.max_speed)))
         if type(left) is int and type(right) is int and -limit <= left <= limit >= right >= -limit:
             return (left, right)  # what the rounding and clamping below give for these
         return (
@@ -1281,12 +1316,12 @@ class EpuckLink:
             self._discard_stale()
             estimator = self.stats.rtt.get("S")
             stop = codec.encode_stop()
-            interval = self.timeout
-            if self.adaptive_deadline and estimator is not None:
-                interval = self._reply_deadline(estimator, len(stop), self.timeout)
+            interval = self.settings.timeout
+            if self.settings.adaptive_deadline and estimator is not None:
+                interval = self._reply_deadline(estimator, len(stop), self.settings.timeout)
             t0 = self._clock()
             t_ns = self._wall_ns()
-            end = self._try_deadline(t0 + self.timeout * (self.retries + 1))
+            end = self._try_deadline(t0 + self.settings.timeout * (self.settings.retries + 1))
             tx = bytearray(self._padding() + b"\r" + stop)
             self._write(bytes(tx))
             sends, next_send = 1, t0 + interval
@@ -1313,7 +1348,7 @@ class EpuckLink:
         except (serial.SerialException, OSError) as err:
             if self._in_handshake:
                 raise
-            if not self.auto_reconnect:
+            if not self.settings.auto_reconnect:
                 raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
             self.reconnect()  # its handshake stops the robot (and confirms it)
             return
@@ -1398,7 +1433,7 @@ class EpuckLink:
         return reading
 
     def _build_steps(self) -> tuple[bytes, str, _Reader]:
-        if self.binary_steps and self._binary_safe:
+        if self.settings.binary_steps and self._binary_safe:
             return _Q_BINARY, "-Q", self._binary_reader(4)
         return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
 
@@ -1425,7 +1460,7 @@ class EpuckLink:
             low16 = False
         assert isinstance(reply, StepCounters)
         verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
-                                      t_to=t_rx, t_earliest=t_first - self.timeout)
+                                      t_to=t_rx, t_earliest=t_first - self.settings.timeout)
         self.stats.resets_detected = self._checker.resets
         self.stats.discontinuities = self._checker.discontinuities
         if verdict.reading is not None:

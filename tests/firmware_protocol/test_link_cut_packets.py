@@ -102,7 +102,7 @@ PACKETS = {
 CASES = [(name, cut) for name, packet in PACKETS.items() for cut in range(1, len(packet))]
 
 
-def _link(dialect: str) -> tuple[EpuckLink, SimulatedEpuck, FakeClock]:
+def _link(dialect: str, **settings: object) -> tuple[EpuckLink, SimulatedEpuck, FakeClock]:
     clock = FakeClock()
     sim = SimulatedEpuck(dialect, clock=clock, seed=5,
                          options=SimOptions(latency_ms=10.0, jitter_ms=2.0))
@@ -112,7 +112,7 @@ def _link(dialect: str) -> tuple[EpuckLink, SimulatedEpuck, FakeClock]:
 
     link = EpuckLink("cut://robot", timeout=0.2, retries=3, drain_s=0.05, resync_drain_s=0.02,
                      reconnect_delay_s=0.01, port_factory=factory, clock=clock,
-                     sleep=clock.sleep, wall_clock_ns=clock.ns)
+                     sleep=clock.sleep, wall_clock_ns=clock.ns, **settings)
     return link, sim, clock
 
 
@@ -170,8 +170,7 @@ def test_a_cut_try_is_recovered_by_its_retry(dialect: str, name: str, cut: int) 
     """The link's own packet loses its tail on the way (the link does not know): its reply
     never comes, the retry goes behind the padding and a marker, and the wheels end at the
     speeds the request asked for, not at what the cut packet made of the next bytes."""
-    link, sim, _ = _link(dialect)
-    link.binary_steps = True
+    link, sim, _ = _link(dialect, binary_steps=True)
     link.open()
     link.drive_and_read(500, 500)
     link.drive_and_read(500, 500)

@@ -150,7 +150,7 @@ def test_a_silent_robot_is_waited_for_as_long_as_without_adaptation() -> None:
             t0 = clock.now
             with pytest.raises(LinkTimeoutError):
                 link.read_steps()
-            assert clock.now - t0 >= (link.retries + 1) * link.timeout
+            assert clock.now - t0 >= (link.settings.retries + 1) * link.timeout
 
 
 # ---------------------------------------------------------------- late replies
