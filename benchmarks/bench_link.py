@@ -1,67 +1,167 @@
-"""Link throughput against the simulated e-puck at 115200 baud and zero latency vs the wire limit.
+"""Link benchmark at what a real link sees: Bluetooth-like latency, jitter and loss, both dialects.
 
-The wire limit of a transaction is the time its bytes (request + reply) take at 115200 8N1:
-bytes × 10 / 115200 s (target: the link reaches ≥ 90 % of it). For reference the "port floor" is
-a bare write + exact-length read loop on the same ``epucksim://`` port with no link at all: what
-the URL handler itself allows (floor/wire: where the machine's load holds that below 90 %, no
-link can meet the target); link/floor is the share the link keeps of it, the two measured
-alternately so that both see the same load. Each figure is the best of ``--repeat`` runs; the
-ratio's median over those runs is printed too (a shared machine's load mostly makes runs slower,
-so best-of is the closer estimate, the median the steadier one).
-Run: ``.venv/bin/python benchmarks/bench_link.py [--transactions N]``.
+For each round trip R (10, 20, 40 ms: one-way latency R/4 plus a uniform jitter of up to R/2,
+so round trips spread over R ± 50 %) with 1 % of the replies lost, on ``epucksim://`` at 115200
+baud:
+
+* **cycles/s**: ``drive_and_read`` back to back (one ``−D l r −Q`` packet per control cycle, the
+  speeds changing every cycle) against the limit of one round trip per cycle, 1/R
+  (target ≥ 90 % at 20 and 40 ms); the wire time of the packet and its reply is part of what
+  the link spends, not of the limit.
+* **command latency**: the link node (``epuck_hil.link_node.LinkNode``, unmodified, in this
+  process on a small in-memory stand-in for the bus, cycling back to back) gets a
+  ``cmd/wheels`` every 10 ms; the latency of a command is the time from its delivery to the
+  node to the start of the first write that carries it or a newer one (the node applies the
+  newest command only): p50, p99; target p99 ≤ one cycle (the mean time between writes).
+
+The same on zero latency (and no loss) against the wire limit (bytes × 10 / 115200 s), for
+reference (no target). Figures depend on the machine's load: it is printed with them.
+Run: ``.venv/bin/python benchmarks/bench_link.py [--seconds S]``.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
+import itertools
+import math
 import os
 import statistics
+import threading
 import time
 from collections.abc import Callable, Sequence
-
-import serial
+from typing import Any
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
+from epuck_hil.link_node import LinkNode, LinkNodeConfig
+from epuck_hil.messages import WheelCommand
+from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import BAUD
 from firmware_protocol.link import EpuckLink, Transaction
 
-URL = "epucksim://?dialect={dialect}&baud=115200&latency_ms=0&jitter_ms=0&sensor_noise=0"
+ROUND_TRIPS_MS = (10.0, 20.0, 40.0)
+LOSS = 0.01
+PACKET_BYTES = 7 + 4
+"""``−D l r −Q 0x00`` and its 4-byte reply."""
 
 
-def measure(
-    link: EpuckLink, operation: Callable[[], object], transactions: int
-) -> tuple[float, float]:
-    """Run ``operation`` ``transactions`` times; return (tx/s, wire-limit tx/s)."""
-    sent, received = link.stats.bytes_sent, link.stats.bytes_received
-    start = time.perf_counter()
-    for _ in range(transactions):
-        operation()
-    elapsed = time.perf_counter() - start
-    wire_bytes = link.stats.bytes_sent - sent + link.stats.bytes_received - received
-    wire_s = wire_bytes * 10.0 / BAUD
-    return transactions / elapsed, transactions / wire_s
+def sim_url(dialect: str, rtt_ms: float, loss: float, seed: int) -> str:
+    """``epucksim://`` with round trips of ``rtt_ms`` ± 50 % and ``loss`` of the replies lost
+    (a robot of its own: named after its settings)."""
+    name = f"bench-{dialect}-{rtt_ms:g}-{seed}"
+    return (f"epucksim://{name}?dialect={dialect}&baud={BAUD}&latency_ms={rtt_ms / 4:g}"
+            f"&jitter_ms={rtt_ms / 2:g}&drop={loss:g}&seed={seed}&sensor_noise=0")
 
 
-def port_floor(url: str, tx: bytes, reply_len: int, transactions: int) -> float:
-    """Transactions/s of a bare write + read(reply_len) loop on a fresh port (no link)."""
-    port = serial.serial_for_url(url, timeout=0.5)
-    try:
-        port.write(b"V\r")  # an ASCII command, never a bare \r, before binary (§5.1)
-        time.sleep(0.02)
-        port.reset_input_buffer()
+def speeds(i: int) -> tuple[int, int]:
+    """A new speed pair every cycle (the path follower's)."""
+    return 300 + (i * 37) % 400, 700 - (i * 53) % 400
+
+
+def cycles_per_second(url: str, seconds: float) -> tuple[float, dict[str, int]]:
+    """``drive_and_read`` back to back for ``seconds``: cycles/s and the link's fault counters."""
+    with EpuckLink(url) as link:
+        for i in range(20):  # warm up: the adaptive deadline needs its samples
+            link.drive_and_read(*speeds(i))
+        base = (link.stats.timeouts, link.stats.retries, link.stats.rejected_replies)
+        count = 0
         start = time.perf_counter()
-        for _ in range(transactions):
-            port.write(tx)
-            if len(port.read(reply_len)) != reply_len:
-                raise RuntimeError(f"short reply to {tx!r}")
-        return transactions / (time.perf_counter() - start)
-    finally:
-        port.close()
+        while time.perf_counter() - start < seconds:
+            link.drive_and_read(*speeds(count))
+            count += 1
+        elapsed = time.perf_counter() - start
+        faults = {"timeouts": link.stats.timeouts - base[0],
+                  "retries": link.stats.retries - base[1],
+                  "rejected": link.stats.rejected_replies - base[2], "cycles": count}
+        link.stop()
+    return count / elapsed, faults
+
+
+class _Bus:
+    """The part of ``epuck_hil.bus.Bus`` the link node uses, in memory: it keeps the handlers."""
+
+    def __init__(self) -> None:
+        self.handlers: dict[str, Callable[[Any], None]] = {}
+        self.published: dict[str, int] = {}
+        self.malformed = 0
+
+    def subscribe_typed(self, key: str, handler: Callable[[Any], None]) -> None:
+        self.handlers[key] = handler
+
+    def watch_liveliness(self, name: str, handler: Callable[[bool], None]) -> None:
+        handler(True)  # the learner is there
+
+    def declare_liveliness(self, name: str) -> None:
+        pass
+
+    def publish(self, key: str, message: object) -> None:
+        self.published[key] = self.published.get(key, 0) + 1
+
+    def publish_fault(self, kind: str, detail: str) -> None:
+        self.published["fault"] = self.published.get("fault", 0) + 1
+
+
+def command_latency(url: str, seconds: float) -> tuple[float, float, float, int]:
+    """The link node under a ``cmd/wheels`` every 10 ms: latency p50, p99 (ms) from a command's
+    delivery to the start of the first write that carries it or a newer command (the node
+    applies the newest only), the mean cycle time (ms), and how many commands were measured."""
+    bus = _Bus()
+    seq_of: dict[tuple[int, int], int] = {}
+    deliveries: list[tuple[int, int]] = []  # (delivery ns, seq)
+    writes: list[tuple[int, int]] = []  # (write ns, seq of the command it carries)
+
+    def on_wire(record: Transaction) -> None:
+        commanded = decode_drive_command(record.tx)
+        if commanded is not None and commanded in seq_of:
+            writes.append((record.t_ns, seq_of[commanded]))
+
+    def factory(link_url: str, **kwargs: Any) -> EpuckLink:
+        node_hook = kwargs.pop("on_transaction")
+
+        def both(record: Transaction) -> None:
+            on_wire(record)
+            node_hook(record)
+
+        return EpuckLink(link_url, on_transaction=both, **kwargs)
+
+    config = LinkNodeConfig(port=url, rate_hz=1000.0, record_wire=False)  # cycles back to back
+    node = LinkNode(config, bus, link_factory=factory)  # type: ignore[arg-type]
+    runner = threading.Thread(target=node.run)
+    runner.start()
+    while "cmd/wheels" not in bus.handlers or node.link is None or not node.link.is_open:
+        time.sleep(0.01)
+    time.sleep(0.5)
+    end = time.monotonic() + seconds
+    seq = 0
+    while time.monotonic() < end:
+        left, right = speeds(seq)
+        seq_of[(left, right)] = seq
+        deliveries.append((time.time_ns(), seq))
+        bus.handlers["cmd/wheels"](WheelCommand(t_ns=time.time_ns(), seq=seq, left=left,
+                                                right=right))
+        seq += 1
+        time.sleep(0.01)
+    node.stop_event.set()
+    runner.join(timeout=10)
+    latencies: list[float] = []
+    index = 0
+    for delivered, number in deliveries:
+        while index < len(writes) and (writes[index][0] < delivered or writes[index][1] < number):
+            index += 1
+        if index < len(writes):
+            latencies.append((writes[index][0] - delivered) / 1e6)
+    starts = sorted({t for t, _ in writes})
+    cycle_ms = statistics.mean(b - a for a, b in itertools.pairwise(starts)) / 1e6
+    return _percentile(latencies, 50), _percentile(latencies, 99), cycle_ms, len(latencies)
+
+
+def _percentile(values: list[float], q: float) -> float:
+    if not values:
+        return math.nan
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
 
 
 def _load() -> str:
-    """The 1/5/15-minute load averages: timings on a shared machine depend on them."""
     try:
         one, five, fifteen = os.getloadavg()
     except OSError:
@@ -70,57 +170,37 @@ def _load() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Print transactions per second, the wire limit and the ratio for each operation."""
+    """Print cycles/s against 1/RTT and the command latency, per round trip and dialect."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--transactions", type=int, default=1000)
-    parser.add_argument("--repeat", type=int, default=3, help="best of N runs (noise from load)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="per measurement")
     args = parser.parse_args(argv)
-    print(
-        f"EpuckLink vs epucksim:// at {BAUD} baud, zero latency, "
-        f"{args.transactions} transactions, best of {args.repeat}; {_load()}"
-    )
-    header = f"{'dialect':8} {'operation':18} {'tx/s':>7} {'wire tx/s':>9} {'ratio':>6}"
-    print(header + f" {'median':>6} {'port floor':>10} {'floor/wire':>10} {'link/floor':>10}")
-    worst = worst_median = worst_floor = 1.0
-    for dialect in ("epuck1", "epuck2"):
-        url = URL.format(dialect=dialect)
-        for binary in (False, True):
-            records: list[Transaction] = []
-            with EpuckLink(url, binary_steps=binary, drain_s=0.05) as link:
-                link.on_transaction = records.append
-                cases: list[tuple[str, Callable[[], object]]] = [
-                    ("read_steps -Q" if binary else "read_steps Q", link.read_steps)
-                ]
-                if not binary:
-                    cases += [
-                        ("set_speeds D", functools.partial(link.set_speeds, 0, 0)),
-                        ("read_proximity N", link.read_proximity),
-                    ]
-                for name, operation in cases:
-                    operation()  # warm up, and one exchange to size the floor loop
-                    sample = records[-1]
-                    runs, floors = [], []
-                    for _ in range(args.repeat):  # alternated: both see the same load
-                        runs.append(measure(link, operation, args.transactions))
-                        floors.append(port_floor(url, sample.tx, len(sample.rx), args.transactions))
-                    rate, wire_rate = max(runs)
-                    median = statistics.median(r / w for r, w in runs)
-                    floor = max(floors)
-                    ratio = rate / wire_rate
-                    worst = min(worst, ratio)
-                    worst_median = min(worst_median, median)
-                    worst_floor = min(worst_floor, floor / wire_rate)
-                    print(
-                        f"{dialect:8} {name:18} {rate:7.0f} {wire_rate:9.0f} {ratio:6.1%}"
-                        f" {median:6.1%} {floor:10.0f} {floor / wire_rate:10.1%}"
-                        f" {rate / floor:10.1%}"
-                    )
-                link.stop()
-    print(f"worst ratio {worst:.1%} (target >= 90%), of the medians {worst_median:.1%}; {_load()}")
-    print(
-        f"the bare port loop alone reached {worst_floor:.1%} of the wire limit at worst: below 90 %"
-        " no link can meet the target on this machine at this load"
-    )
+    wire_ms = PACKET_BYTES * 10.0 / BAUD * 1000.0
+    print(f"EpuckLink on epucksim:// at {BAUD} baud, {LOSS:.0%} of replies lost, round trips "
+          f"R ± 50 %; {args.seconds:g} s per figure; {_load()}")
+    print(f"{'dialect':8} {'R ms':>5} {'cycles/s':>9} {'1/R':>6} {'ratio':>6}  "
+          f"{'lat p50':>7} {'lat p99':>7} {'cycle':>6} {'p99/cycle':>9}  faults")
+    results = []
+    for rtt_ms in ROUND_TRIPS_MS:
+        for dialect in ("epuck1", "epuck2"):
+            url = sim_url(dialect, rtt_ms, LOSS, seed=3)
+            rate, faults = cycles_per_second(url, args.seconds)
+            p50, p99, cycle_ms, count = command_latency(sim_url(dialect, rtt_ms, LOSS, seed=4),
+                                                        args.seconds)
+            limit = 1000.0 / rtt_ms
+            results.append((rtt_ms, rate / limit, p99 / cycle_ms))
+            print(f"{dialect:8} {rtt_ms:5.0f} {rate:9.1f} {limit:6.1f} {rate / limit:6.1%}  "
+                  f"{p50:7.1f} {p99:7.1f} {cycle_ms:6.1f} {p99 / cycle_ms:9.2f}  {faults}"
+                  f" ({count} commands)")
+    for dialect in ("epuck1", "epuck2"):  # reference: zero latency, no loss, vs the wire
+        url = f"epucksim://?dialect={dialect}&baud={BAUD}&latency_ms=0&jitter_ms=0&sensor_noise=0"
+        rate, faults = cycles_per_second(url, args.seconds)
+        limit = 1000.0 / wire_ms
+        print(f"{dialect:8} {0:5.0f} {rate:9.1f} {limit:6.1f} {rate / limit:6.1%}  "
+              f"(reference: against the wire limit, {PACKET_BYTES} bytes = {wire_ms:.2f} ms)")
+    met = all(ratio >= 0.9 for rtt, ratio, _ in results if rtt >= 20.0)
+    latency_met = all(p99_ratio <= 1.0 for *_, p99_ratio in results)
+    print(f"target >= 90 % of 1/R at 20 and 40 ms: {'met' if met else 'MISSED'}; "
+          f"command latency p99 <= one cycle: {'met' if latency_met else 'MISSED'}; {_load()}")
     return 0
 
 
