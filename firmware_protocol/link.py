@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import math
 import re
 import threading
 import time
@@ -90,6 +91,8 @@ _MARKER_WIRE_BYTES = 2 + 6
 """Wire bytes a marker adds to an exchange (``C\r``, ``c,NN\r\n``): its share of a deadline."""
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0
 """Gains of the smoothed RTT and of its mean deviation (RFC 6298)."""
+_POWER_SAVE_BELOW = 601
+"""e-puck1 wheel speeds (steps/s) below which the motors' power save applies (``e_motors.c``)."""
 _BINARY_KIND = "binary"
 """The unaccounted-try kind of every binary request (its reply has no letter)."""
 
@@ -368,6 +371,15 @@ class LinkSettings:
     """The adaptive deadline is at least the wire time plus this."""
     deadline_samples: int = 8
     """Round trips sampled before the adaptive deadline applies."""
+    power_save: str = "off"
+    """e-puck1 only: every D re-arms the motors' power-save cycle below 601 steps/s and delays
+    the next step (docs/protocol.md, addendum). ``deadband``: ``drive_and_read`` sends no D
+    while no wheel speed changed by more than ``power_save_deadband``; ``rate``: at most
+    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle."""
+    power_save_deadband: int = 25
+    """steps/s (``power_save`` ``deadband``)."""
+    power_save_rate_hz: float = 5.0
+    """(``power_save`` ``rate``)."""
 
     def __post_init__(self) -> None:
         if self.expected_dialect is not None and self.expected_dialect not in DIALECTS:
@@ -376,6 +388,8 @@ class LinkSettings:
             raise ValueError("retries must be >= 0 and timeout > 0")
         if self.deadline_floor_s < 0 or self.deadline_samples < 1:
             raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
+        if self.power_save not in ("off", "deadband", "rate"):
+            raise ValueError(f"power_save {self.power_save!r}: off, deadband or rate")
 
 
 def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) -> None:
@@ -465,6 +479,7 @@ class EpuckLink:
         self.last_commanded: tuple[int, int] = (0, 0)
         self._checker = CounterChecker(clock, wall_clock_ns)
         self._banner_tail = b""
+        self._last_drive = -math.inf  # when drive_and_read last sent speeds
 
     @property
     def timeout(self) -> float:
@@ -1248,6 +1263,9 @@ class EpuckLink:
         """
         clamped = self._clamp_speeds(left, right)
         with self._lock:
+            if self._keeps_speeds(clamped):
+                return self._exchange("-Q", self._build_binary_steps, judge=self._judge_steps)
+            self._last_drive = self._clock()
             if not self._binary_safe:
                 self._commanded("D", clamped)
                 self.last_commanded = clamped
@@ -1285,6 +1303,27 @@ class EpuckLink:
             if sent:
                 self.last_commanded = clamped
             return reading
+
+    def _keeps_speeds(self, wanted: tuple[int, int]) -> bool:
+        """True when ``drive_and_read`` leaves the speeds as they are, for the e-puck1's power
+        save (``settings.power_save``): some wheel below 601 steps/s, no start or stop."""
+        answer = self.settings.power_save
+        sent = self.last_commanded
+        if answer == "off" or self._spec is None or self._spec.name != "epuck1":
+            return False
+        if wanted == sent or 0 in wanted or 0 in sent or not self._binary_safe:
+            return False
+        if min(abs(v) for v in (*wanted, *sent)) >= _POWER_SAVE_BELOW:
+            return False
+        if answer == "deadband":
+            band = self.settings.power_save_deadband
+            return all(abs(w - s) <= band for w, s in zip(wanted, sent, strict=True))
+        return self._clock() - self._last_drive < 1.0 / self.settings.power_save_rate_hz
+
+    def _build_binary_steps(self) -> tuple[bytes, str, _Reader]:
+        if self._binary_safe:
+            return _Q_BINARY, "-Q", self._binary_reader(4)
+        return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
 
     def stop(self) -> None:
         """S: both motors to 0 (and the ring LEDs off), confirmed by the robot's ``s``.
