@@ -4,7 +4,7 @@ Every D re-arms the e-puck1 motors' power-save cycle below 601 steps/s, delaying
 by 1.5–18.5 ms; the simulator models it (``power_save`` option, on by default). For each seed
 this runs ``epuck-hil run --demo sine`` on ``epucksim://`` with the model off (the ideal robot),
 and with it on under each ``LinkSettings.power_save`` answer (``off``: a D every cycle;
-``deadband``: no D while no wheel changed by more than ``power_save_deadband`` steps/s;
+``deadband``, the default: no D while no wheel changed by more than ``power_save_deadband`` steps/s;
 ``rate``: at most ``power_save_rate_hz`` Ds per second), and prints the executed fitness.
 The daemon's nodes are processes of their own; the answer reaches the link node through a
 ``sitecustomize`` module on ``PYTHONPATH`` that sets the setting's default (no CLI flag for
@@ -39,11 +39,13 @@ def _with_answer(self, url, settings=None, **changes):
 _link.EpuckLink.__init__ = _with_answer
 '''
 CASES = [  # (label, simulator power_save, answer, deadband, rate)
-    ("model off (ideal robot)", 0, "off", 0, 0.0),
+    ("model off, D every cycle", 0, "off", 0, 0.0),
+    ("model off, deadband 50", 0, "deadband", 50, 0.0),
     ("model on, D every cycle", 1, "off", 0, 0.0),
     ("model on, deadband 10", 1, "deadband", 10, 0.0),
     ("model on, deadband 25", 1, "deadband", 25, 0.0),
     ("model on, deadband 50", 1, "deadband", 50, 0.0),
+    ("model on, deadband 100", 1, "deadband", 100, 0.0),
     ("model on, rate 10 Hz", 1, "rate", 0, 10.0),
     ("model on, rate 5 Hz", 1, "rate", 0, 5.0),
 ]

@@ -1,8 +1,9 @@
-"""Host side of the e-puck link: request/response over any pyserial port (protocol doc §5, §7).
+"""Host side of the e-puck link: request/response over any pyserial port (docs/protocol.md §5, §7).
 
-:class:`EpuckLink` owns the port, the handshake, deadlines, bounded retries, resync after garbage,
-reply validation against protocol invariants, reconnects and the odometry counter unwrapping.
-The byte-level work (encoding, framing, parsing) is done by :mod:`firmware_protocol.codec`.
+:class:`EpuckLink` owns the port, the handshake, deadlines, the retry state machine (markers,
+resyncs, reconnects) and the zero-byte padding that brings the firmware back from a cut-short
+binary command. Step-counter plausibility and unwrapping are :mod:`firmware_protocol.counters`;
+the byte-level work (encoding, framing, parsing) is :mod:`firmware_protocol.codec`.
 """
 
 from __future__ import annotations
@@ -371,12 +372,13 @@ class LinkSettings:
     """The adaptive deadline is at least the wire time plus this."""
     deadline_samples: int = 8
     """Round trips sampled before the adaptive deadline applies."""
-    power_save: str = "off"
+    power_save: str = "deadband"
     """e-puck1 only: every D re-arms the motors' power-save cycle below 601 steps/s and delays
     the next step (docs/protocol.md, addendum). ``deadband``: ``drive_and_read`` sends no D
     while no wheel speed changed by more than ``power_save_deadband``; ``rate``: at most
-    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle."""
-    power_save_deadband: int = 25
+    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle. The deadband tracks the
+    sine best on the modelled robot (``benchmarks/bench_power_save.py``)."""
+    power_save_deadband: int = 50
     """steps/s (``power_save`` ``deadband``)."""
     power_save_rate_hz: float = 5.0
     """(``power_save`` ``rate``)."""
@@ -419,25 +421,22 @@ def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) 
 class EpuckLink:
     """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
 
-    ``open()`` does the §5.2 handshake and detects the dialect. Every operation is a transaction
-    with a deadline (``timeout``), up to ``retries`` retries after lost replies (and as many
-    again after garbled or rejected ones: the robot is answering), resync after garbage (a bare
-    CR ahead of an ASCII retry, a marker ahead of a binary one, drains every third failure in a
-    row), and validation (right reply letter; step counters may not move faster than the speed limit
-    allows). I/O failure triggers a reconnect (``auto_reconnect``) with ``reconnect_attempts``
-    attempts, then :class:`LinkLostError`. Clocks, sleep and the port factory are injectable so
-    tests run on a scripted fake without sleeping.
+    ``open()`` does the §5.2 handshake (padded, the robot stopped first) and detects the
+    dialect. Every operation is a request (:meth:`_exchange`) with a per-try deadline, up to
+    ``retries`` retries after lost replies (and as many after garbled or rejected ones: the
+    robot is answering), markers or the padding and a CR ahead of retries, a resync every third
+    failure in a row, and validation (the right reply letter; step counters judged by the
+    :class:`CounterChecker`). I/O failure reconnects (``auto_reconnect``), then raises
+    :class:`LinkLostError`. Settings are one :class:`LinkSettings`; clocks, sleep and the port
+    factory are injectable so tests run on a fake clock without sleeping.
 
-    With ``adaptive_deadline`` (default) the first try of a request waits for its reply only as
-    long as the round trips of that kind of exchange suggest (TCP's SRTT + 4·RTTVAR, sampled
-    from first tries only), at least the wire time of its bytes plus ``deadline_floor_s`` and
-    at most ``timeout``; until ``deadline_samples`` samples exist it waits ``timeout``. A first
-    try that ends at such a shorter deadline is retried with the full ``timeout`` and does not
-    count against ``retries``, so a request still lasts as long as before when the robot is
-    really silent (a reboot). A reply that was only late, not lost, may then arrive during a
-    later try: the link tracks which kinds of reply may still be on their way, never reads a
-    binary reply (which has no letter) while any may, and before a request whose reply letter
-    could be confused with a late one it makes a marker exchange (:meth:`_sync`).
+    With ``adaptive_deadline`` the first try of a request waits only as long as the round trips
+    of that kind of exchange suggest (RFC 6298's SRTT + 4·RTTVAR, sampled from first tries only:
+    Karn's rule), at least its wire time plus ``deadline_floor_s``, at most ``timeout``; ending
+    there does not count against ``retries``. A reply that was only late may then arrive during
+    a later try: the link tracks which kinds of reply may still be on their way (``_suspect``),
+    never reads a binary reply (which has no letter) while any may, and makes a marker exchange
+    (:meth:`_sync`) before a request whose reply could be confused with a late one.
     """
 
     def __init__(

@@ -25,7 +25,7 @@ def test_one_packet_per_cycle_with_the_documented_bytes() -> None:
         link.read_steps()  # the very first reading (confirmed by a second one)
         sent.clear()
         reading = link.drive_and_read(500, -500)
-        # −'D' = 0xBC, 500 = f4 01, −500 = 0c fe, −'Q' = 0xAF, terminator 0x00 (protocol doc §3)
+        # −'D' = 0xBC, 500 = f4 01, −500 = 0c fe, −'Q' = 0xAF, terminator 0x00 (docs/protocol.md §3)
         assert [t.tx for t in sent] == [b"\xbc\xf4\x01\x0c\xfe\xaf\x00"]
         assert len(sent[0].rx) == 4
         assert truth.commanded_speeds == (500, -500)
