@@ -652,12 +652,12 @@ class EpuckLink:
             self._in_handshake = True
             try:
                 self.stop()
+            except LinkError as err:  # (before OSError: a LinkTimeoutError is one too)
+                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
             except (serial.SerialException, OSError) as err:
                 raise PortError(
                     f"{self.url}: port failed during handshake: {_reason(err)}"
                 ) from err
-            except LinkError as err:
-                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
             finally:
                 self._in_handshake = False
         return info
@@ -1371,7 +1371,7 @@ class EpuckLink:
                     self._finish_line(rx, end)  # its \n too: nothing of it left unread
                     break
                 now = self._clock()
-                if now >= end and not port.in_waiting:
+                if now >= end and (not port.in_waiting or now >= end + self.settings.timeout):
                     self.stats.timeouts += 1
                     self._suspect.add("S")
                     self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, False)
@@ -1383,6 +1383,8 @@ class EpuckLink:
                     self._write(stop)
                     tx += stop
                     sends, next_send = sends + 1, now + interval
+        except LinkError:
+            raise  # (a LinkTimeoutError is an OSError too: not a port failure)
         except (serial.SerialException, OSError) as err:
             if self._in_handshake:
                 raise

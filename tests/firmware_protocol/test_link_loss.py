@@ -109,3 +109,17 @@ def test_stop_after_a_fault_reaches_the_robot_within_half_a_second(dialect: str,
              if kind == "speeds" and t >= t0 and detail["actual"] == [0.0, 0.0]]
     assert stops and stops[0] - t0 <= 0.5
     assert sim.actual_speeds == (0.0, 0.0)
+
+
+def test_stop_on_a_line_that_streams_garbage_gives_up_in_bounded_time() -> None:
+    """S re-sent into a line that never stops bringing bytes, none of them ``s``: a timeout
+    after the stop's budget (and one more per-try timeout for what keeps coming), not a hang."""
+    from firmware_protocol.errors import LinkTimeoutError
+
+    link, rig = make_link(timeout=0.2, retries=3)
+    link.open()
+    rig.port.stream_garbage = True
+    t0 = rig.clock.now
+    with pytest.raises(LinkTimeoutError):
+        link.stop()
+    assert rig.clock.now - t0 <= 0.2 * 4 + 0.2 + 0.05
