@@ -208,9 +208,9 @@ def test_supervisor_stop_bytes_alone_stop_the_robot(dialect: str, name: str, cut
 
 def test_without_the_padding_a_cut_packet_drives_at_full_speed() -> None:
     """The failure the padding prevents, on the simulator: ``BC 2C 01`` (−D cut after 2 of its
-    4 payload bytes), then a bare ``\\r`` and ``V\\r`` as the handshake used to send: the right
-    wheel takes ``\\r V`` as its speed (clamped to the limit) and the S that follows is read as
-    binary and ignored."""
+    4 payload bytes), then a bare ``\\r`` and ``V\\r`` (a handshake without the padding): the
+    right wheel takes ``\\r V`` as its speed (clamped to the limit) and the S that follows is
+    read as binary and ignored."""
     clock = FakeClock()
     sim = SimulatedEpuck("epuck1", clock=clock, options=SimOptions.instant())
     sim.write(b"\xbc\x2c\x01" + b"\r" + b"V\r" + b"S\r")

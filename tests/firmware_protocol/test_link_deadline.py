@@ -1,5 +1,5 @@
 """The adaptive per-try reply deadline of EpuckLink and what keeps late replies from being
-mistaken for the reply to a later try (issue 6).
+mistaken for the reply to a later try.
 
 Scripted cases run on the fake port and clock of ``test_link`` (no real time); the simulator
 cases use ``epucksim://`` with latency spikes longer than the adaptive deadline, and check every
@@ -435,7 +435,7 @@ class _DelayingSim(_DroppingSim):
 def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> None:
     """No bare \r after a lost −D −Q reply: the retry is the marker and the same binary packet
     in one write (one round trip), the speeds count as sent, and the next cycle is binary
-    again (before: a resync, an ASCII Q retry, and ASCII D then Q on the next cycle)."""
+    again."""
     sim, link, clock = _driving_link(_DroppingSim)
     records: list[Transaction] = []
     with link:
@@ -476,7 +476,7 @@ def test_late_binary_reply_ahead_of_the_marker_is_never_taken_for_the_retry() ->
 def test_epuck2_binary_counters_past_16_bits_are_extended_not_wrapped() -> None:
     """e-puck2 answers −Q with the low 16 bits of its 32-bit counters (§2 Q): driving across
     ±32768 with binary drive_and_read, every reading follows the true counters, and an ASCII
-    read after it agrees (before the fix: rejections and a 65 536-step discontinuity)."""
+    read after it agrees."""
     # counters just inside 16 bits before the link opens
     sim, link, clock = _driving_link(_DroppingSim, "epuck2", b"P,32000,-32000\r")
     with link:
