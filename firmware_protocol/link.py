@@ -479,6 +479,9 @@ class EpuckLink:
         self._checker = CounterChecker(clock, wall_clock_ns)
         self._banner_tail = b""
         self._last_drive = -math.inf  # when drive_and_read last sent speeds
+        # a try failed since the last valid reply: the firmware may be inside a cut-short
+        # binary command, so a stop goes behind the padding
+        self._faulted = True
 
     @property
     def timeout(self) -> float:
@@ -707,6 +710,7 @@ class EpuckLink:
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
             if ok:
+                self._faulted = False
                 return outcome.reply  # type: ignore[no-any-return]
             self._suspect.add("V")  # its reply may still come, during a later try
             problem = outcome.detail or outcome.status.value
@@ -905,6 +909,7 @@ class EpuckLink:
                         continue
                     if outcome.status is _Status.OK:
                         self.stats.transactions += 1
+                        self._faulted = False
                         return outcome.reply
                     self._after_try(state, outcome)
                 self.stats.transactions += 1
@@ -990,6 +995,8 @@ class EpuckLink:
     def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
         """Move the retry state on after a try that brought no valid reply."""
         status = outcome.status
+        lost = (_Status.TIMEOUT, _Status.GARBAGE, _Status.RESYNCED)
+        self._faulted = self._faulted or status in lost
         if status is _Status.RESYNCED:  # nothing was sent: not a try of the retries
             state.problems.append("no marker reply")
             state.quick = state.free = False
@@ -1030,6 +1037,7 @@ class EpuckLink:
 
     def _on_port_error(self, state: _Retry, err: BaseException) -> None:
         """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
+        self._faulted = True
         self._emit(state.label, state.tx, b"", state.t_ns, state.t0, state.number, False)
         if self._in_handshake:
             raise err
@@ -1327,11 +1335,11 @@ class EpuckLink:
     def stop(self) -> None:
         """S: both motors to 0 (and the ring LEDs off), confirmed by the robot's ``s``.
 
-        ``S`` goes out at once behind the padding and a ``\\r`` (whatever state a fault left
-        the firmware's parser in), and again every reply deadline without waiting for the
-        earlier ones' replies, until an ``s`` comes (:meth:`_stop_until_confirmed`): a lost
-        reply delays the confirmation, never the stop. Raises LinkTimeoutError when no ``s``
-        came within ``timeout`` × (``retries`` + 1).
+        ``S`` goes out at once, behind the padding and a ``\\r`` after a fault (whatever state
+        it left the firmware's parser in), and again so padded every reply deadline without
+        waiting for the earlier ones' replies, until an ``s`` comes
+        (:meth:`_stop_until_confirmed`): a lost reply delays the confirmation, never the stop.
+        Raises LinkTimeoutError when no ``s`` came within ``timeout`` × (``retries`` + 1).
         """
         with self._lock:
             either = self._checker.either((0, 0))
@@ -1360,7 +1368,7 @@ class EpuckLink:
             t0 = self._clock()
             t_ns = self._wall_ns()
             end = self._try_deadline(t0 + self.settings.timeout * (self.settings.retries + 1))
-            tx = bytearray(self._padding() + b"\r" + stop)
+            tx = bytearray((self._padding() + b"\r" if self._faulted else b"") + stop)
             self._write(bytes(tx))
             sends, next_send = 1, t0 + interval
             rx = bytearray()
@@ -1372,6 +1380,7 @@ class EpuckLink:
                     break
                 now = self._clock()
                 if now >= end and (not port.in_waiting or now >= end + self.settings.timeout):
+                    self._faulted = True
                     self.stats.timeouts += 1
                     self._suspect.add("S")
                     self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, False)
@@ -1379,9 +1388,10 @@ class EpuckLink:
                         f"{self.url}: no reply to S after {sends} S sent in "
                         f"{now - t0:.2f} s"
                     )
-                if now >= next_send:
-                    self._write(stop)
-                    tx += stop
+                if now >= next_send:  # no s yet: the padding first (a cut command may eat S)
+                    again = self._padding() + b"\r" + stop
+                    self._write(again)
+                    tx += again
                     sends, next_send = sends + 1, now + interval
         except LinkError:
             raise  # (a LinkTimeoutError is an OSError too: not a port failure)
@@ -1395,6 +1405,7 @@ class EpuckLink:
         self._lines.clear()
         self._framer.clear()
         self._account("S")
+        self._faulted = False
         self._binary_safe = True  # the parser is idle after a line (later S lines: markers)
         if sends == 1:  # Karn: a round trip only from a reply that can be told apart
             if estimator is None:

@@ -344,7 +344,7 @@ def test_handshake_detects_dialect(firmware: str, dialect: str, family: str, lin
     assert (info.dialect, info.firmware, info.reply_lines) == (dialect, family, lines)
     # the padding, \r and S first (before anything else: the robot stops), then V\r, then the
     # confirmed S (design safety rule)
-    assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", emergency_stop_bytes(dialect)]
+    assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", b"S\r"]
     assert rig.robot.received == [b"S", b"V", b"S"]
     assert not rig.robot.violations
     assert [t.command for t in rig.transactions][:2] == ["handshake", "handshake"]
@@ -749,8 +749,7 @@ def test_port_loss_reconnects_and_keeps_odometry() -> None:
         assert link.stats.reconnects == 1
         assert len(rig.ports) == 2 and rig.ports[0].closed
         # handshake again: the padded S first, V, then the confirmed S
-        resync = emergency_stop_bytes  # the padded S first, V, then the confirmed S
-        assert rig.port.written[:3] == [resync(), b"V\r", resync("epuck1")]
+        assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", b"S\r"]
         assert after.left == before.left
 
 

@@ -180,9 +180,9 @@ def test_handshake_identifies_the_robot(transport: Transport) -> None:
         assert info.version_text.startswith("Version ")
         assert link.spec.speed_limit in (1000, 1100)
         assert link.version() == info
-    # single-\r ASCII everywhere: the handshake's padded \rS\r, V\r, the padded S\r, V\r
+    # single-\r ASCII everywhere: the handshake's padded \rS\r, V\r, S\r, V\r
     sent = [r.tx.lstrip(b"\x00") for r in records if r.command != "resync"]
-    assert sent[:3] == [b"\rS\r", b"V\r", b"\rS\r"]
+    assert sent[:3] == [b"\rS\r", b"V\r", b"S\r"]
     assert all(tx.removeprefix(b"\rS").count(b"\r") == 1 and b"\n" not in tx for tx in sent)
 
 
