@@ -376,9 +376,10 @@ class LinkSettings:
     """e-puck1 only: every D re-arms the motors' power-save cycle below 601 steps/s and delays
     the next step (docs/protocol.md, addendum). ``deadband``: ``drive_and_read`` sends no D
     while no wheel speed changed by more than ``power_save_deadband``; ``rate``: at most
-    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle. The deadband tracks the
-    sine best on the modelled robot (``benchmarks/bench_power_save.py``)."""
-    power_save_deadband: int = 50
+    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle. A 25 steps/s deadband
+    recovers the sine's executed fitness on the modelled robot (``benchmarks/bench_power_save.py``);
+    50 does better there but makes the follower oscillate at 80 ± 40 ms of latency."""
+    power_save_deadband: int = 25
     """steps/s (``power_save`` ``deadband``)."""
     power_save_rate_hz: float = 5.0
     """(``power_save`` ``rate``)."""
