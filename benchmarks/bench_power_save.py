@@ -4,9 +4,9 @@ Every D re-arms the e-puck1 motors' power-save cycle below 601 steps/s, delaying
 by 1.5–18.5 ms; the simulator models it (``power_save`` option, on by default). For each seed
 this runs ``epuck-hil run --demo sine`` on ``epucksim://`` with the model off (the ideal robot),
 and with it on under each ``LinkSettings.power_save`` answer (``off``: a D every cycle;
-``deadband``, the default at 25: no D while no wheel changed by more than
-``power_save_deadband`` steps/s;
-``rate``: at most ``power_save_rate_hz`` Ds per second), and prints the executed fitness.
+``deadband``: no D while no wheel changed by more than ``power_save_deadband`` steps/s;
+``rate``, the default at 10 Hz: at most ``power_save_rate_hz`` Ds per second), and prints the
+executed fitness.
 The daemon's nodes are processes of their own; the answer reaches the link node through a
 ``sitecustomize`` module on ``PYTHONPATH`` that sets the setting's default (no CLI flag for
 it). Run: ``.venv/bin/python benchmarks/bench_power_save.py [--seeds N]``.

@@ -372,16 +372,18 @@ class LinkSettings:
     """The adaptive deadline is at least the wire time plus this."""
     deadline_samples: int = 8
     """Round trips sampled before the adaptive deadline applies."""
-    power_save: str = "deadband"
+    power_save: str = "rate"
     """e-puck1 only: every D re-arms the motors' power-save cycle below 601 steps/s and delays
-    the next step (docs/protocol.md, addendum). ``deadband``: ``drive_and_read`` sends no D
-    while no wheel speed changed by more than ``power_save_deadband``; ``rate``: at most
-    ``power_save_rate_hz`` Ds per second; ``off``: a D every cycle. A 25 steps/s deadband
-    recovers the sine's executed fitness on the modelled robot (``benchmarks/bench_power_save.py``);
-    50 does better there but makes the follower oscillate at 80 ± 40 ms of latency."""
-    power_save_deadband: int = 25
+    the next step (docs/protocol.md, addendum). ``rate``: ``drive_and_read`` sends at most
+    ``power_save_rate_hz`` Ds per second while a wheel is below 601 steps/s (reading the
+    counters alone in between); ``deadband``: no D while no wheel speed changed by more than
+    ``power_save_deadband``; ``off``: a D every cycle. On the modelled robot 10 Hz brings the
+    sine's executed fitness from 0.97 back to 0.98–0.99 (``benchmarks/bench_power_save.py``) and
+    does nothing when the link cycles slower than that (high latency); a 50 steps/s deadband
+    does as well there but makes the follower oscillate at 80 ± 40 ms of latency."""
+    power_save_deadband: int = 50
     """steps/s (``power_save`` ``deadband``)."""
-    power_save_rate_hz: float = 5.0
+    power_save_rate_hz: float = 10.0
     """(``power_save`` ``rate``)."""
 
     def __post_init__(self) -> None:

@@ -112,7 +112,8 @@ def _link(dialect: str, **settings: object) -> tuple[EpuckLink, SimulatedEpuck, 
 
     link = EpuckLink("cut://robot", timeout=0.2, retries=3, drain_s=0.05, resync_drain_s=0.02,
                      reconnect_delay_s=0.01, port_factory=factory, clock=clock,
-                     sleep=clock.sleep, wall_clock_ns=clock.ns, **settings)
+                     sleep=clock.sleep, wall_clock_ns=clock.ns,
+                     **{"power_save": "off", **settings})  # (a D every cycle: PACKETS' packet)
     return link, sim, clock
 
 

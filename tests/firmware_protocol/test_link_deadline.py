@@ -347,6 +347,7 @@ def _driving_link(
         sim.read(64)
     link = EpuckLink(
         "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
+        power_save="off",  # a D every cycle: these tests follow the −D −Q packet's retries
         sleep=clock.sleep, wall_clock_ns=clock.ns,
         port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
     )
