@@ -15,7 +15,10 @@ baud:
   newest command only): p50, p99; target p99 ≤ one cycle (the mean time between writes).
 
 The same on zero latency (and no loss) against the wire limit (bytes × 10 / 115200 s), for
-reference (no target). Figures depend on the machine's load: it is printed with them.
+reference (no target). The link sends a D every cycle here (``power_save="off"``): its default
+on an e-puck1 sends one at most 10 times a second below 601 steps/s (the motors' power save),
+which caps a slow wheel command's latency at 100 ms by design. Figures depend on the machine's
+load: it is printed with them.
 Run: ``.venv/bin/python benchmarks/bench_link.py [--seconds S]``.
 """
 
@@ -59,7 +62,7 @@ def speeds(i: int) -> tuple[int, int]:
 
 def cycles_per_second(url: str, seconds: float) -> tuple[float, dict[str, int]]:
     """``drive_and_read`` back to back for ``seconds``: cycles/s and the link's fault counters."""
-    with EpuckLink(url) as link:
+    with EpuckLink(url, power_save="off") as link:
         for i in range(20):  # warm up: the adaptive deadline needs its samples
             link.drive_and_read(*speeds(i))
         base = (link.stats.timeouts, link.stats.retries, link.stats.rejected_replies)
@@ -121,7 +124,7 @@ def command_latency(url: str, seconds: float) -> tuple[float, float, float, int]
             on_wire(record)
             node_hook(record)
 
-        return EpuckLink(link_url, on_transaction=both, **kwargs)
+        return EpuckLink(link_url, on_transaction=both, power_save="off", **kwargs)
 
     config = LinkNodeConfig(port=url, rate_hz=1000.0, record_wire=False)  # cycles back to back
     node = LinkNode(config, bus, link_factory=factory)  # type: ignore[arg-type]
