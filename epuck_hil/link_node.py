@@ -13,7 +13,6 @@ node and stop the robot from outside.
 from __future__ import annotations
 
 import contextlib
-import inspect
 import logging
 import math
 import os
@@ -331,13 +330,10 @@ class LinkNode:
                             f"{last}") from last
 
     def _reconnect_once(self, deadline: float) -> None:
-        """One reconnect attempt, told the budget's wall-clock ``deadline`` (monotonic) when the
-        link takes one, so a slow handshake cannot outlast the budget."""
+        """One reconnect attempt, bounded by the budget's wall-clock ``deadline`` (monotonic), so a
+        slow handshake cannot outlast the budget."""
         assert self.link is not None
-        if _takes_deadline(self.link.reconnect):
-            self.link.reconnect(deadline=deadline)  # type: ignore[call-arg]
-        else:
-            self.link.reconnect()
+        self.link.reconnect(deadline=deadline)
 
     def _on_reset(self, event: ResetEvent) -> None:
         """The robot reset (banner, counters back to 0): the link keeps counters continuous."""
@@ -489,14 +485,6 @@ class LinkNode:
             "stats": dict(self.stats),
             "sim_truth": self.sim_truth,
         }
-
-
-def _takes_deadline(method: Callable[..., Any]) -> bool:
-    """True if the link's ``reconnect`` accepts a ``deadline`` keyword."""
-    try:
-        return "deadline" in inspect.signature(method).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _stable_sim_url(url: str) -> str:

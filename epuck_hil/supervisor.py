@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil._estop import send_emergency_stop
 from epuck_hil.bus import (
     Bus,
     BusInterface,
@@ -54,6 +53,7 @@ from epuck_hil.messages import (
 )
 from epuck_hil.nodes import process_stopped
 from epuck_hil.recorder import Recorder, RecorderError, default_log_path
+from firmware_protocol import send_emergency_stop
 from learner.demos import resample_arc_length
 
 log = logging.getLogger(__name__)

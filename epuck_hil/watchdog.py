@@ -23,8 +23,8 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from epuck_hil._estop import send_emergency_stop
 from epuck_hil.nodes import process_stopped
+from firmware_protocol import send_emergency_stop
 
 HEARTBEAT_LOST_S = 0.75
 """No heartbeat byte for this long and the node's process is stopped: frozen."""

@@ -291,7 +291,7 @@ def _redrive(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> in
     if plan.job is not None:
         metadata.update({"job": plan.job.job, "seed": plan.job.seed, "mode": plan.job.mode,
                          "scale": plan.job.scale, "parameters": plan.job.parameters})
-    link = EpuckLink(args.port)
+    link = EpuckLink(args.port, power_save="off")  # every recorded D re-sent, none held back
     link.open()  # PortError → exit 3 (cli); the handshake stops the robot
     try:
         with Recorder(output, plan.robot, metadata) as recorder:

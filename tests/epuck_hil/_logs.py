@@ -52,7 +52,11 @@ def real_run_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
             failures = []
             for _attempt in range(2):  # the daemon's own tests judge its flakes; we need a log
                 log_dir = tmp_path_factory.mktemp("real-run")
+                # the e-puck1 power-save cycle off: with it, each wheel's steps depend on
+                # where in its step period every D lands (0.1 ms ticks), which no log holds,
+                # so a re-drive of the log could not be held to 0.5 %
                 result = run_cli("run", "--demo", "sine", "--generations", "5",
+                                 "--port", "epucksim://?power_save=off",
                                  "--log-dir", str(log_dir), "--quiet", timeout=150)
                 logs = sorted(log_dir.glob("*.mcap"))
                 if result.returncode == 0 and len(logs) == 1:
@@ -145,6 +149,7 @@ def virtual_link(
     def factory(url: str, timeout: float) -> VirtualSimPort:
         return VirtualSimPort(simulator, clock, timeout)
 
+    link_kwargs.setdefault("power_save", "off")  # a re-drive sends every recorded D
     link = EpuckLink("epucksim://virtual", port_factory=factory, clock=clock,
                      wall_clock_ns=clock.wall_ns, sleep=clock.sleep, **link_kwargs)
     return link, simulator

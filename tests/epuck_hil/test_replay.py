@@ -200,8 +200,9 @@ def _virtual_redrive(run_log: Path, tmp_path: Path, timing: str, seed: int = 0):
     log = open_log(run_log)
     plan = redrive_plan(log, timing=timing)
     clock = VirtualClock()
-    # the daemon's default simulator: Bluetooth-like latency (20 ms) and jitter, 115200 baud
-    link, simulator = virtual_link(clock, options=SimOptions(), seed=seed)
+    # the daemon's default simulator: Bluetooth-like latency (20 ms) and jitter, 115200 baud;
+    # the power-save cycle off, as in the recorded run (see real_run_log)
+    link, simulator = virtual_link(clock, options=SimOptions(power_save=False), seed=seed)
     link.open()
     out = tmp_path / f"redrive-{timing}-{seed}.mcap"
     started = time.monotonic()

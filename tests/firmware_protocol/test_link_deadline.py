@@ -1,5 +1,5 @@
 """The adaptive per-try reply deadline of EpuckLink and what keeps late replies from being
-mistaken for the reply to a later try (issue 6).
+mistaken for the reply to a later try.
 
 Scripted cases run on the fake port and clock of ``test_link`` (no real time); the simulator
 cases use ``epucksim://`` with latency spikes longer than the adaptive deadline, and check every
@@ -15,6 +15,7 @@ from collections.abc import Callable
 import pytest
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.codec import padding
 from firmware_protocol.errors import LinkTimeoutError
 from firmware_protocol.link import EpuckLink, RttEstimator, Transaction
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
@@ -149,7 +150,7 @@ def test_a_silent_robot_is_waited_for_as_long_as_without_adaptation() -> None:
             t0 = clock.now
             with pytest.raises(LinkTimeoutError):
                 link.read_steps()
-            assert clock.now - t0 >= (link.retries + 1) * link.timeout
+            assert clock.now - t0 >= (link.settings.retries + 1) * link.timeout
 
 
 # ---------------------------------------------------------------- late replies
@@ -346,6 +347,7 @@ def _driving_link(
         sim.read(64)
     link = EpuckLink(
         "fake://sim", timeout=0.25, drain_s=0.05, resync_drain_s=0.05, clock=clock,
+        power_save="off",  # a D every cycle: these tests follow the −D −Q packet's retries
         sleep=clock.sleep, wall_clock_ns=clock.ns,
         port_factory=lambda url, timeout: _SimPort(sim, clock, timeout),
     )
@@ -434,7 +436,7 @@ class _DelayingSim(_DroppingSim):
 def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> None:
     """No bare \r after a lost −D −Q reply: the retry is the marker and the same binary packet
     in one write (one round trip), the speeds count as sent, and the next cycle is binary
-    again (before: a resync, an ASCII Q retry, and ASCII D then Q on the next cycle)."""
+    again."""
     sim, link, clock = _driving_link(_DroppingSim)
     records: list[Transaction] = []
     with link:
@@ -445,7 +447,7 @@ def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> Non
         assert [(t.command, t.ok) for t in records] == [
             ("-D-Q", False), ("sync", True), ("-D-Q", True)
         ]
-        assert records[1].tx + records[2].tx == b"C\r" + records[0].tx
+        assert records[1].tx + records[2].tx == padding("epuck1") + b"C\r" + records[0].tx
         assert link.stats.resyncs == 0 and link.last_commanded == (100, 100)
         truth = sim.step_counters
         assert truth[0] - SLACK <= reading.raw_left <= truth[0]
@@ -475,7 +477,7 @@ def test_late_binary_reply_ahead_of_the_marker_is_never_taken_for_the_retry() ->
 def test_epuck2_binary_counters_past_16_bits_are_extended_not_wrapped() -> None:
     """e-puck2 answers −Q with the low 16 bits of its 32-bit counters (§2 Q): driving across
     ±32768 with binary drive_and_read, every reading follows the true counters, and an ASCII
-    read after it agrees (before the fix: rejections and a 65 536-step discontinuity)."""
+    read after it agrees."""
     # counters just inside 16 bits before the link opens
     sim, link, clock = _driving_link(_DroppingSim, "epuck2", b"P,32000,-32000\r")
     with link:
