@@ -107,12 +107,48 @@ def _main(argv: Sequence[str] | None) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI and return the process exit code (130 for SIGINT at any moment)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)  # commands may install their own
     try:
         return _main(argv)
     except KeyboardInterrupt:
-        ignore_further_interrupts()
-        print("epuck-hil: interrupted", file=sys.stderr)
-        return exitcodes.INTERRUPTED
+        return _interrupted()
+    except Exception as err:
+        # an extension module hit by SIGINT while it loads may turn the KeyboardInterrupt into
+        # an ImportError (numpy does): it is still the interrupt
+        if _caused_by_interrupt(err):
+            return _interrupted()
+        raise
+
+
+_SIGINT_SEEN: list[bool] = []
+
+
+def _on_sigint(signum: int, frame: object) -> None:
+    _SIGINT_SEEN.append(True)
+    raise KeyboardInterrupt
+
+
+def _caused_by_interrupt(err: BaseException) -> bool:
+    if _SIGINT_SEEN:
+        return True
+    seen: BaseException | None = err
+    for _ in range(16):
+        if seen is None:
+            return False
+        if isinstance(seen, KeyboardInterrupt):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
+def _interrupted() -> int:
+    ignore_further_interrupts()
+    print("epuck-hil: interrupted", file=sys.stderr)
+    return exitcodes.INTERRUPTED
 
 
 def ignore_further_interrupts() -> None:

@@ -14,7 +14,7 @@ Frames and units
 
 Latency model
 -------------
-The step counters are *commanded* steps (protocol doc §4), so the robot's motion is a known
+The step counters are *commanded* steps (docs/protocol.md §4), so the robot's motion is a known
 function of the wheel commands. A command issued at time ``σ`` is visible in a reading stamped
 ``t`` iff ``σ ≤ t − D``, where ``D`` (``latency_s``) is the whole loop delay: actuation (link node
 cycle, wire) plus sensing (age of the counters when stamped). :class:`PathFollower` predicts the

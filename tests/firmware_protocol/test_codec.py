@@ -1,4 +1,4 @@
-"""Golden tests of the codec: byte strings written by hand from docs/epuck-protocol.md."""
+"""Golden tests of the codec: byte strings written by hand from docs/protocol.md."""
 
 from __future__ import annotations
 

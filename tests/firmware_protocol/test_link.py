@@ -1,6 +1,6 @@
 """EpuckLink against a tiny scripted fake port: handshake, retries, resync, invariants, reconnect.
 
-The fake replays canned firmware replies (strings from docs/epuck-protocol.md) on a fake clock:
+The fake replays canned firmware replies (strings from docs/protocol.md) on a fake clock:
 reads that find nothing advance the clock by the port timeout, so timeouts cost no real time.
 """
 
