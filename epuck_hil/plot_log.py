@@ -170,17 +170,29 @@ def _seconds(t_ns: Any, t0: int) -> np.ndarray:
     return (np.asarray(t_ns, dtype=np.int64) - t0) / NS_PER_S
 
 
-def _series(log: RunLog, suffix: str) -> dict[str, np.ndarray]:
-    """``t_ns``, ``left`` and ``right`` of every valid message of ``suffix``, streamed into
-    compact arrays (8 bytes a value, not a decoded message each)."""
+SERIES_POINTS = 20_000
+"""A time series keeps at most twice this many points (a figure is ~1 300 pixels wide), so the
+memory of ``plot`` does not grow with the length of the log."""
+
+
+def _series(log: RunLog, suffix: str) -> tuple[dict[str, np.ndarray], int]:
+    """(``t_ns``, ``left`` and ``right`` of the valid messages of ``suffix``, how many there
+    were), streamed into compact arrays (8 bytes a value); a long series keeps every k-th
+    message, k doubling whenever the arrays reach ``2 * SERIES_POINTS``."""
     t_ns, left, right = array("q"), array("d"), array("d")
+    stride, count = 1, 0
     for msg in log.typed(suffix):
-        t_ns.append(int(msg.t_ns))
-        left.append(float(msg.left))
-        right.append(float(msg.right))
-    return {"t_ns": np.frombuffer(t_ns, dtype=np.int64) if t_ns else np.zeros(0, np.int64),
-            "left": np.frombuffer(left, dtype=float) if left else np.zeros(0),
-            "right": np.frombuffer(right, dtype=float) if right else np.zeros(0)}
+        if count % stride == 0:
+            t_ns.append(int(msg.t_ns))
+            left.append(float(msg.left))
+            right.append(float(msg.right))
+            if len(t_ns) >= 2 * SERIES_POINTS:
+                t_ns, left, right = t_ns[::2], left[::2], right[::2]
+                stride *= 2
+        count += 1
+    return ({"t_ns": np.frombuffer(t_ns, dtype=np.int64) if t_ns else np.zeros(0, np.int64),
+             "left": np.frombuffer(left, dtype=float) if left else np.zeros(0),
+             "right": np.frombuffer(right, dtype=float) if right else np.zeros(0)}, count)
 
 
 def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
@@ -264,9 +276,8 @@ def plot_log(log: RunLog, output: str | os.PathLike[str], *, area: Any = None,
     ax_fit.set_title("fitness per generation")
 
     # ---- wheel speeds and step counters over time
-    commands = _series(log, "cmd/wheels")
-    encoders = _series(log, "link/encoders")
-    n_commands, n_encoders = len(commands["t_ns"]), len(encoders["t_ns"])
+    commands, n_commands = _series(log, "cmd/wheels")
+    encoders, n_encoders = _series(log, "link/encoders")
     # the drive is what matters here: time from the first wheel command (learning came before)
     t0 = int(commands["t_ns"][0]) if n_commands else (log.start_ns or 0)
     time_label = ("time since the first wheel command (s)" if n_commands

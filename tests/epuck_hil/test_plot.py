@@ -182,3 +182,21 @@ def test_plot_on_a_missing_file_names_it_and_no_recover(
     missing = tmp_path / "nope.mcap"
     assert cli.main(["plot", str(missing), "-o", str(tmp_path / "x.png")]) == 2
     assert capsys.readouterr().err == f"epuck-hil plot: {missing}: no such file\n"
+
+
+def test_a_long_series_is_thinned_to_a_bounded_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``plot`` keeps at most ``2 * SERIES_POINTS`` points of a series however long the log,
+    evenly spaced in message order, and still counts every message."""
+    from epuck_hil import plot_log as P
+
+    class FakeLog:
+        def typed(self, suffix: str) -> object:
+            return (m.WheelCommand(t_ns=i, seq=i, left=i, right=-i) for i in range(10_001))
+
+    monkeypatch.setattr(P, "SERIES_POINTS", 100)
+    series, count = P._series(FakeLog(), "cmd/wheels")  # type: ignore[arg-type]
+    assert count == 10_001
+    assert 100 <= len(series["t_ns"]) < 200
+    steps = np.diff(series["t_ns"])
+    assert len(set(steps.tolist())) == 1  # one stride: every k-th message
+    assert series["t_ns"][0] == 0 and np.array_equal(series["right"], -series["left"])
