@@ -132,6 +132,8 @@ class LearnerNode:
         self._cancelled: deque[str] = deque(maxlen=CANCELS_KEPT)
         self._current: str | None = None
         self._status: LinkStatus | None = None
+        self._link_gave_up = False
+        """A ``lost`` status came (sticky until ``connected``: ``closed`` follows it at once)."""
         self._heartbeat: tuple[float, str] | None = None  # (monotonic time, link state)
         self._reading: Encoders | None = None
         self._reading_cv = threading.Condition()
@@ -187,6 +189,10 @@ class LearnerNode:
     def _on_status(self, status: LinkStatus) -> None:
         with self._reading_cv:
             self._status = status
+            if status.state == "lost":
+                self._link_gave_up = True
+            elif status.state == "connected":
+                self._link_gave_up = False
             self._reading_cv.notify_all()
 
     def _on_encoders(self, reading: Encoders) -> None:
@@ -376,7 +382,7 @@ class LearnerNode:
                 if reading is not None and (reading.t_ns > after_t_ns):
                     return reading
                 status = self._status
-                if status is not None and status.state == "lost":
+                if self._link_gave_up:
                     raise JobFailed("robot lost: link gave up reconnecting")
                 self._check_abort()
                 now = time.monotonic()

@@ -465,7 +465,8 @@ MAX_EXTENT_STEPS = 100_000
 
 def _check_extent(arena: Arena, step: float) -> None:
     """Refuse an arena (given, or the demonstrations' padded box) too large for the step."""
-    extent = arena.bounds[:, 1] - arena.bounds[:, 0]
+    with np.errstate(over="ignore"):  # ±1e308 bounds: an infinite extent, refused below
+        extent = arena.bounds[:, 1] - arena.bounds[:, 0]
     widest = int(np.argmax(np.where(np.isfinite(extent), extent, np.inf)))
     if not np.isfinite(extent[widest]) or extent[widest] > MAX_EXTENT_STEPS * step:
         raise ArenaFormatError(
