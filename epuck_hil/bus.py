@@ -22,7 +22,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
 import zenoh
 
@@ -514,7 +514,93 @@ RawHandler = Callable[[str, bytes], None]
 """A raw subscriber: ``handler(key, payload_bytes)``."""
 
 
-class Bus:
+class BusBase:
+    """What every bus does the same way on top of its transport's ``publish_raw`` and
+    ``subscribe`` (python-can's ``BusABC``): keys, validated publishing, faults, decoded
+    subscriptions, the context manager. Subclasses set ``robot``, ``source``, ``malformed``,
+    ``_lock`` and ``_closed``."""
+
+    robot: str
+    source: str
+    malformed: int
+    _lock: threading.Lock
+    _closed: bool
+
+    def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
+        """Publish bytes as they are (the transport's part)."""
+        raise NotImplementedError
+
+    def subscribe(self, suffix_or_glob: str, handler: Callable[[str, bytes], None], *,
+                  replayed: bool = False, max_bytes: int = 0) -> Any:
+        """Raw subscription (the transport's part)."""
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Undeclare everything; idempotent (the transport's part)."""
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` ran."""
+        return self._closed
+
+    def key(self, suffix: str) -> str:
+        """The full key of a suffix for this robot."""
+        return messages.key(self.robot, suffix)
+
+    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
+        """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes sent."""
+        expected = messages.KEYS.get(suffix)
+        if expected is not None and type(msg) is not expected:
+            raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
+        data = messages.encode(msg)
+        self.publish_raw(suffix, data, replayed=replayed)
+        return data
+
+    def publish_fault(self, kind: str, detail: str) -> None:
+        """Publish a :class:`Fault` from this bus's ``source``; never raises."""
+        try:
+            self.publish("fault", Fault(source=self.source, kind=kind, detail=detail,
+                                        t_ns=time.time_ns()))
+        except Exception:  # a closed session must not turn a fault into a crash
+            log.exception("could not publish fault %s: %s", kind, detail)
+
+    def subscribe_typed(
+        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False,
+        on_malformed: Callable[[bytes, MessageError], None] | None = None,
+    ) -> Any:
+        """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
+
+        A payload that fails to decode increments ``malformed`` and is published as a ``fault``
+        (kind ``malformed_message``); the handler never sees it (``on_malformed(payload,
+        error)`` does, if given) and the node keeps running.
+        """
+
+        def on_raw(full_key: str, data: bytes) -> None:
+            parts = messages.split_key(full_key)
+            key_suffix = parts[1] if parts else full_key
+            try:
+                msg = messages.decode(key_suffix, data)
+            except MessageError as err:
+                with self._lock:
+                    self.malformed += 1
+                log.warning("malformed message on %s: %s", full_key, err)
+                self.publish_fault("malformed_message", f"{full_key}: {err}")
+                if on_malformed is not None:
+                    on_malformed(data, err)
+                return
+            handler(msg)
+
+        return self.subscribe(suffix, on_raw, replayed=replayed)
+
+
+class Bus(BusBase):
     """A Zenoh session seen by one robot: keys are ``epuck/<robot>/<suffix>``.
 
     Everything published goes through declared publishers with ``CongestionControl.BLOCK`` (never
@@ -556,21 +642,6 @@ class Bus:
         """Open a session from ``config`` (see :func:`open_session`) and wrap it."""
         return cls(open_session(config, user_config=user_config), robot, source=source)
 
-    def __enter__(self) -> Bus:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        """True once :meth:`close` ran."""
-        return self._closed
-
-    def key(self, suffix: str) -> str:
-        """The full key of a suffix for this robot."""
-        return messages.key(self.robot, suffix)
-
     def publisher(self, suffix: str) -> zenoh.Publisher:
         """The (cached) publisher of ``suffix``, declared with ``CongestionControl.BLOCK``."""
         with self._lock:
@@ -592,23 +663,6 @@ class Bus:
             self.publisher(suffix).put(data)
         with self._lock:
             self.published[suffix] += 1
-
-    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
-        """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes sent."""
-        expected = messages.KEYS.get(suffix)
-        if expected is not None and type(msg) is not expected:
-            raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
-        data = messages.encode(msg)
-        self.publish_raw(suffix, data, replayed=replayed)
-        return data
-
-    def publish_fault(self, kind: str, detail: str) -> None:
-        """Publish a :class:`Fault` from this bus's ``source``; never raises."""
-        try:
-            self.publish("fault", Fault(source=self.source, kind=kind, detail=detail,
-                                        t_ns=time.time_ns()))
-        except Exception:  # a closed session must not turn a fault into a crash
-            log.exception("could not publish fault %s: %s", kind, detail)
 
     def subscribe(self, suffix_or_glob: str, handler: RawHandler, *, replayed: bool = False,
                   max_bytes: int = MAX_MESSAGE_BYTES) -> zenoh.Subscriber[None]:
@@ -643,34 +697,6 @@ class Bus:
         with self._lock:
             self._entities.append(sub)
         return sub
-
-    def subscribe_typed(
-        self, suffix: str, handler: Callable[[Any], None], *, replayed: bool = False,
-        on_malformed: Callable[[bytes, MessageError], None] | None = None,
-    ) -> zenoh.Subscriber[None]:
-        """Subscribe to ``suffix`` (or a glob of catalogue keys) and hand over decoded messages.
-
-        A payload that fails to decode increments ``malformed`` and is published as a ``fault``
-        (kind ``malformed_message``); the handler never sees it (``on_malformed(payload,
-        error)`` does, if given) and the node keeps running.
-        """
-
-        def on_raw(full_key: str, data: bytes) -> None:
-            parts = messages.split_key(full_key)
-            key_suffix = parts[1] if parts else full_key
-            try:
-                msg = messages.decode(key_suffix, data)
-            except MessageError as err:
-                with self._lock:
-                    self.malformed += 1
-                log.warning("malformed message on %s: %s", full_key, err)
-                self.publish_fault("malformed_message", f"{full_key}: {err}")
-                if on_malformed is not None:
-                    on_malformed(data, err)
-                return
-            handler(msg)
-
-        return self.subscribe(suffix, on_raw, replayed=replayed)
 
     def declare_liveliness(self, name: str) -> zenoh.LivelinessToken:
         """Declare the liveliness token ``epuck/<robot>/alive/<name>``."""

@@ -14,13 +14,12 @@ import contextlib
 import logging
 import queue
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
 from epuck_hil import messages
-from epuck_hil.messages import Fault, MessageError
+from epuck_hil.bus import BusBase
 
 log = logging.getLogger(__name__)
 
@@ -162,7 +161,7 @@ def _matches(pattern: str, key: str) -> bool:
     return match(0, 0)
 
 
-class MemoryBus:
+class MemoryBus(BusBase):
     """A :class:`epuck_hil.bus.BusInterface` on a :class:`MemoryNetwork`: same keys, validation,
     replay marking, malformed counting and faults as the Zenoh bus, no process, no socket."""
 
@@ -179,21 +178,6 @@ class MemoryBus:
         self._entities: list[Any] = []
         self._closed = False
 
-    def __enter__(self) -> MemoryBus:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @property
-    def closed(self) -> bool:
-        """True once :meth:`close` ran."""
-        return self._closed
-
-    def key(self, suffix: str) -> str:
-        """The full key of a suffix for this robot."""
-        return messages.key(self.robot, suffix)
-
     def _keep(self, entity: Any) -> Any:
         with self._lock:
             self._entities.append(entity)
@@ -206,23 +190,6 @@ class MemoryBus:
         with self._lock:
             self.published[suffix] += 1
         self.network.put(self.key(suffix), bytes(data), replayed)
-
-    def publish(self, suffix: str, msg: messages.Message, *, replayed: bool = False) -> bytes:
-        """Encode ``msg`` (validated) and publish it on ``suffix``; return the bytes."""
-        expected = messages.KEYS.get(suffix)
-        if expected is not None and type(msg) is not expected:
-            raise MessageError(type(msg).__name__, "", f"{suffix} carries {expected.__name__}")
-        data = messages.encode(msg)
-        self.publish_raw(suffix, data, replayed=replayed)
-        return data
-
-    def publish_fault(self, kind: str, detail: str) -> None:
-        """Publish a :class:`Fault` from this bus's ``source``; never raises."""
-        try:
-            self.publish("fault", Fault(source=self.source, kind=kind, detail=detail,
-                                        t_ns=time.time_ns()))
-        except Exception:
-            log.exception("could not publish fault %s: %s", kind, detail)
 
     def subscribe(self, suffix_or_glob: str, handler: Callable[[str, bytes], None], *,
                   replayed: bool = False, max_bytes: int = 4 * 1024 * 1024) -> Any:
@@ -239,27 +206,6 @@ class MemoryBus:
             handler(key, data)
 
         return self._keep(self.network.add_subscriber(self.key(suffix_or_glob), on_message))
-
-    def subscribe_typed(self, suffix: str, handler: Callable[[Any], None], *,
-                        replayed: bool = False,
-                        on_malformed: Callable[[bytes, MessageError], None] | None = None
-                        ) -> Any:
-        """Decoded subscription; a malformed payload is counted, faulted and not handed over."""
-
-        def on_raw(full_key: str, data: bytes) -> None:
-            parts = messages.split_key(full_key)
-            try:
-                msg = messages.decode(parts[1] if parts else full_key, data)
-            except MessageError as err:
-                with self._lock:
-                    self.malformed += 1
-                self.publish_fault("malformed_message", f"{full_key}: {err}")
-                if on_malformed is not None:
-                    on_malformed(data, err)
-                return
-            handler(msg)
-
-        return self.subscribe(suffix, on_raw, replayed=replayed)
 
     def declare_liveliness(self, name: str) -> Any:
         """Declare ``alive/<name>``."""
