@@ -33,6 +33,7 @@ from firmware_protocol.simulator import SimOptions, SimulatedEpuck, parse_sim_qu
 from learner.arena import arena_from_dict, load_arena
 from learner.demos import load_demonstration
 from learner.errors import ArenaFormatError, DemoFormatError
+from tests.helpers.clock import FakeClock
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -42,21 +43,6 @@ FIXTURE_OK = [HealthCheck.function_scoped_fixture, HealthCheck.too_slow]
 BYTE_TIME_S = 10 / 115200
 """Each byte on the fake wire costs this much fake time (a streaming device cannot freeze time)."""
 
-
-class FakeClock:
-    """Fake monotonic time, advanced by the port and by the link's sleeps."""
-
-    def __init__(self) -> None:
-        self.now = 100.0
-
-    def __call__(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        self.now += max(0.0, seconds)
-
-    def ns(self) -> int:
-        return int(self.now * 1e9)
 
 
 class MangledPort:
@@ -179,7 +165,7 @@ def test_link_request_path_only_raises_link_errors(dialect: str, binary: bool,
                                                    speeds: tuple[int, int], seed: int) -> None:
     """Handshake and every operation against mangled replies: a result or a documented error,
     each within a bounded fake time; after the mangling stops, the link works again."""
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     sim = SimulatedEpuck(dialect, clock=clock, seed=seed, options=SimOptions.instant())
     ports: list[MangledPort] = []
 
@@ -244,7 +230,7 @@ def test_simulator_with_faults_survives_random_streams(dialect: str, reset_at: f
                                                        chunks: list[tuple[bytes, float]]) -> None:
     """Reset and disconnect faults under random input: nothing raises, the robot never drives
     faster than its dialect allows, and the state stays finite."""
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     options = SimOptions.instant(reset_at=reset_at, disconnect_at=disconnect_at,
                                  reconnect_after=reconnect_after, rx_buffer=rx_buffer,
                                  boot_s=0.1, calibration_s=0.05)

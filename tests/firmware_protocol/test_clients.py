@@ -9,21 +9,11 @@ import struct
 
 from firmware_protocol.constants import BANNER
 from firmware_protocol.simulator import APP_START_S, CAPTURE_S, SimOptions, SimulatedEpuck
-
-
-class FakeClock:
-    def __init__(self, t: float = 50.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-    def advance(self, dt: float) -> None:
-        self.t += dt
+from tests.helpers.clock import FakeClock
 
 
 def robot(dialect: str = "epuck1", **changes: object) -> tuple[SimulatedEpuck, FakeClock]:
-    clock = FakeClock()
+    clock = FakeClock(50.0)
     options = SimOptions.instant(sensor_noise=0.0, **changes)
     return SimulatedEpuck(dialect, clock=clock, seed=5, options=options), clock
 

@@ -29,6 +29,7 @@ from firmware_protocol.errors import (
     ProtocolError,
 )
 from firmware_protocol.link import EpuckLink, ResetEvent, Transaction
+from tests.helpers.clock import FakeClock
 
 V_LINES = {
     "btcom113": b"v,Version 1.1.3 September 2006\r\n",
@@ -42,21 +43,6 @@ BANNER = (
     b'the EPFL education robot type "H" for help\r\n'
 )
 
-
-class FakeClock:
-    """Monotonic fake time in seconds, advanced only by the fake port and fake sleeps."""
-
-    def __init__(self) -> None:
-        self.now = 1000.0
-
-    def __call__(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        self.now += seconds
-
-    def ns(self) -> int:
-        return int(self.now * 1e9)
 
 
 Override = bytes | Callable[[bytes], bytes] | None
@@ -287,7 +273,7 @@ class Rig:
 def make_link(
     firmware: str = "asercom", *, stream_garbage: bool = False, **kwargs: object
 ) -> tuple[EpuckLink, Rig]:
-    clock = FakeClock()
+    clock = FakeClock(1000.0)
     robot = FakeEpuck(clock, firmware=firmware)
     rig = Rig(clock, robot, [], [], [])
 

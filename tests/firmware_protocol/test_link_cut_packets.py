@@ -18,22 +18,7 @@ from firmware_protocol import codec
 from firmware_protocol.codec import emergency_stop_bytes, padding
 from firmware_protocol.link import EpuckLink, send_emergency_stop
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
-
-
-class FakeClock:
-    """Fake monotonic time, advanced by the port's blocking reads and by the link's sleeps."""
-
-    def __init__(self) -> None:
-        self.now = 50.0
-
-    def __call__(self) -> float:
-        return self.now
-
-    def sleep(self, seconds: float) -> None:
-        self.now += max(0.0, seconds)
-
-    def ns(self) -> int:
-        return int(self.now * 1e9)
+from tests.helpers.clock import FakeClock
 
 
 class SimPort:
@@ -103,7 +88,7 @@ CASES = [(name, cut) for name, packet in PACKETS.items() for cut in range(1, len
 
 
 def _link(dialect: str, **settings: object) -> tuple[EpuckLink, SimulatedEpuck, FakeClock]:
-    clock = FakeClock()
+    clock = FakeClock(50.0)
     sim = SimulatedEpuck(dialect, clock=clock, seed=5,
                          options=SimOptions(latency_ms=10.0, jitter_ms=2.0))
 
@@ -212,7 +197,7 @@ def test_without_the_padding_a_cut_packet_drives_at_full_speed() -> None:
     4 payload bytes), then a bare ``\\r`` and ``V\\r`` (a handshake without the padding): the
     right wheel takes ``\\r V`` as its speed (clamped to the limit) and the S that follows is
     read as binary and ignored."""
-    clock = FakeClock()
+    clock = FakeClock(50.0)
     sim = SimulatedEpuck("epuck1", clock=clock, options=SimOptions.instant())
     sim.write(b"\xbc\x2c\x01" + b"\r" + b"V\r" + b"S\r")
     clock.sleep(0.1)

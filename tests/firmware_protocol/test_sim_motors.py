@@ -9,6 +9,7 @@ import pytest
 
 from firmware_protocol.sim_motors import AgendaMotor
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck, parse_sim_query
+from tests.helpers.clock import FakeClock
 
 
 def steps_at(motor: AgendaMotor, ticks: list[int]) -> list[int]:
@@ -69,13 +70,6 @@ def test_stopped_agenda_keeps_its_counter() -> None:
 # ------------------------------------------------------------------ inside the simulator
 
 
-class FakeClock:
-    def __init__(self, t: float = 100.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
 
 def slowdown(
     speed: int, rate_hz: float, *, dialect: str = "epuck1", power_save: bool = True
@@ -85,7 +79,7 @@ def slowdown(
     The host's timing is uncorrelated with the wheels' step phase: each D comes at a random
     point of a step period after its slot.
     """
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     options = SimOptions.instant(sensor_noise=0.0, power_save=power_save)
     sim = SimulatedEpuck(dialect, clock=clock, seed=1, options=options)
     rng = random.Random(7)
@@ -142,7 +136,7 @@ def test_no_slowdown_without_power_save_or_on_the_e_puck2(dialect: str) -> None:
 def test_the_pose_follows_the_delayed_wheels() -> None:
     """The ground-truth pose stands while a re-armed wheel waits, then rolls one step period
     before the delayed step."""
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     sim = SimulatedEpuck(clock=clock, options=SimOptions.instant(sensor_noise=0.0))
     step_m = sim.spec.metres_per_step
     sim.write(b"D,50,50\r")

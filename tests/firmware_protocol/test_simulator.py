@@ -21,21 +21,11 @@ from firmware_protocol.simulator import (
     c_sscanf_ints,
     parse_sim_query,
 )
-
-
-class FakeClock:
-    def __init__(self, t: float = 100.0) -> None:
-        self.t = t
-
-    def __call__(self) -> float:
-        return self.t
-
-    def advance(self, dt: float) -> None:
-        self.t += dt
+from tests.helpers.clock import FakeClock
 
 
 def make(dialect: str = "epuck1", *, seed: int = 0, **changes):
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     options = SimOptions.instant(sensor_noise=0.0, **changes)
     return SimulatedEpuck(dialect, clock=clock, seed=seed, options=options), clock
 
@@ -679,7 +669,7 @@ _FIRMWARE_CASES = [
 )
 def test_random_byte_streams_never_raise(case, chunks, seed) -> None:
     dialect, firmware = case
-    clock = FakeClock()
+    clock = FakeClock(100.0)
     options = SimOptions(
         firmware=firmware, drop=0.05, corrupt=0.002, rx_buffer=0, calibration_s=0.1
     )
