@@ -24,8 +24,8 @@ from typing import Any
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
-from epuck_hil.logreader import open_log
-from epuck_hil.recorder import Recorder
+from epuck_hil.logs.reader import open_log
+from epuck_hil.logs.recorder import Recorder
 
 SPAWN = multiprocessing.get_context("spawn")
 ROBOT = "bench"

@@ -8,7 +8,7 @@ baud:
   speeds changing every cycle) against the limit of one round trip per cycle, 1/R
   (target ≥ 90 % at 20 and 40 ms); the wire time of the packet and its reply is part of what
   the link spends, not of the limit.
-* **command latency**: the link node (``epuck_hil.link_node.LinkNode``, unmodified, in this
+* **command latency**: the link node (``epuck_hil.nodes.link.LinkNode``, unmodified, in this
   process on a small in-memory stand-in for the bus, cycling back to back) gets a
   ``cmd/wheels`` every 10 ms; the latency of a command is the time from its delivery to the
   node to the start of the first write that carries it or a newer one (the node applies the
@@ -35,8 +35,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
-from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.messages import WheelCommand
+from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import BAUD
 from firmware_protocol.link import EpuckLink, Transaction

@@ -22,7 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from epuck_hil import messages as m  # noqa: E402
-from epuck_hil.recorder import Recorder  # noqa: E402
+from epuck_hil.logs.recorder import Recorder  # noqa: E402
 
 
 def write_log(path: Path, megabytes: float) -> int:

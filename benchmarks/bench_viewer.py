@@ -227,7 +227,7 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
     finally:
         daemon.send_signal(signal.SIGINT)
         daemon.wait(60)
-    from epuck_hil.logreader import open_log
+    from epuck_hil.logs.reader import open_log
 
     elapsed = []
     for path in sorted(logs.glob("*.mcap")):

@@ -14,8 +14,8 @@ Per job it prints VmRSS and its parts (``RssAnon``: heap, the only part a leak g
 ``RssFile``: mapped libraries, paged in as code paths are first used; ``RssShmem``: Zenoh's
 shared-memory segments, paged in over the first jobs), and at the end, per process, the
 least-squares growth of VmRSS and of RssAnon in kB per job over the jobs after ``--warmup``
-(default 64: the supervisor's per-job caches, :data:`epuck_hil.supervisor.MAX_KEPT` entries, are
-full by then). Current figures: ``benchmarks/README.md``.
+(default 64: the supervisor's per-job caches, :data:`epuck_hil.nodes.supervisor.MAX_KEPT`
+entries, are full by then). Current figures: ``benchmarks/README.md``.
 
 Loopback only; every process is started and stopped by pid.
 """

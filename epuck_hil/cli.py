@@ -59,7 +59,7 @@ def error_exit_code(err: BaseException) -> int | None:
     """Map a known error class to the design's exit code, or None for an unexpected error."""
     from epuck_hil.bus import BusConfigError, BusError
     from epuck_hil.commands._common import DaemonUnreachableError, is_unreachable
-    from epuck_hil.logreader import LogError
+    from epuck_hil.logs.reader import LogError
     from firmware_protocol.errors import LinkError, PortError
     from learner.errors import LearnerInputError, PlanningError
 

@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.logreader import LogError, RunLog, open_log
+from epuck_hil.logs.reader import LogError, RunLog, open_log
 
 MAX_FAULTS_SHOWN = 20
 """Faults listed in full (all of them are counted)."""

@@ -84,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
     from learner.params import LearnerParameters
 
     if args.plot:
-        from epuck_hil.plot_learn import require_matplotlib
-        from epuck_hil.plotting import PlotUnavailableError
+        from epuck_hil.viz.plot_learn import require_matplotlib
+        from epuck_hil.viz.plotting import PlotUnavailableError
 
         try:
             require_matplotlib()  # fail before learning, not after
@@ -116,8 +116,8 @@ def run(args: argparse.Namespace) -> int:
 
     result = learn(demos, arena, params, seed=args.seed, on_generation=progress)
     if args.plot:
-        from epuck_hil.plot_learn import plot_learn_result
-        from epuck_hil.plotting import PlotUnavailableError
+        from epuck_hil.viz.plot_learn import plot_learn_result
+        from epuck_hil.viz.plotting import PlotUnavailableError
 
         try:
             plot_learn_result(result, args.plot)

@@ -25,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
 
 def run(args: argparse.Namespace) -> int:
     """Serve jobs until SIGINT/SIGTERM (or one job with --once)."""
-    from epuck_hil.learner_node import LearnerNode, LearnerNodeConfig
+    from epuck_hil.nodes.learner import LearnerNode, LearnerNodeConfig
 
     stop = _common.stop_on_signals()
     config = LearnerNodeConfig(once=args.once, max_speed=args.max_speed,

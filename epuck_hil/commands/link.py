@@ -44,12 +44,12 @@ def _node_argv(args: argparse.Namespace) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """Run the link node until SIGINT/SIGTERM; exit 3 if the port cannot be opened."""
     from epuck_hil import exitcodes
-    from epuck_hil.link_node import LinkNode, LinkNodeConfig
+    from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
     from firmware_protocol.errors import PortError
 
     if args.parent_pid is None and args.heartbeat_fd is None and not args.no_watchdog:
         # started by hand (not by a supervisor): a watchdog process keeps an eye on the node
-        from epuck_hil.watchdog import Watchdog
+        from epuck_hil.nodes.watchdog import Watchdog
 
         return Watchdog(_node_argv(args), args.port).run()
     stop = _common.stop_on_signals()

@@ -8,7 +8,7 @@ from typing import Any
 
 from epuck_hil import exitcodes
 from epuck_hil.commands._common import log_error_line, positive_int
-from epuck_hil.logreader import LogError, open_log
+from epuck_hil.logs.reader import LogError, open_log
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -34,8 +34,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Plot ``args.log`` into ``args.output``."""
-    from epuck_hil.plot_log import plot_log, relearn_area
-    from epuck_hil.plotting import PlotUnavailableError
+    from epuck_hil.viz.plot_log import plot_log, relearn_area
+    from epuck_hil.viz.plotting import PlotUnavailableError
 
     try:
         log = open_log(args.log)

@@ -7,8 +7,8 @@ import sys
 from typing import Any
 
 from epuck_hil import exitcodes
-from epuck_hil.logreader import LogError
-from epuck_hil.recover import recover
+from epuck_hil.logs.reader import LogError
+from epuck_hil.logs.recover import recover
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

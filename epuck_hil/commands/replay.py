@@ -17,8 +17,8 @@ from typing import Any
 from epuck_hil import exitcodes
 from epuck_hil.commands import _common
 from epuck_hil.commands._common import log_error_line
-from epuck_hil.logreader import LogError, RunLog, open_log
-from epuck_hil.replay import TIMINGS, ReplayError
+from epuck_hil.logs.reader import LogError, RunLog, open_log
+from epuck_hil.logs.replay import TIMINGS, ReplayError
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 """Where ``replay`` looks for the bus without ``--connect``/``--listen``: the daemon's hub."""
@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
 def _foxglove(args: argparse.Namespace) -> int:
     """Serve the log with playback controls until interrupted (read chunk by chunk: the log is
     never loaded whole, unlike the bus replay)."""
-    from epuck_hil.viewer import ViewerError, serve_log
+    from epuck_hil.viz.viewer import ViewerError, serve_log
 
     if args.port is not None or args.loop or args.topics:
         print("epuck-hil replay: --foxglove serves the log with Foxglove's own controls; "
@@ -190,7 +190,7 @@ def _keep_off_live_robots(args: argparse.Namespace, bus: Any, log: RunLog,
                           replayer_args: dict[str, Any]) -> Any:
     """The :class:`Replayer` to use: without the actuating keys of robots whose link is alive
     (unless ``--actuate``, which is then announced); says on stderr what it left out."""
-    from epuck_hil.replay import Replayer, actuating_keys, live_links
+    from epuck_hil.logs.replay import Replayer, actuating_keys, live_links
 
     replayer = Replayer(log, **replayer_args)
     counts = replayer.expected_counts()
@@ -214,7 +214,7 @@ def _keep_off_live_robots(args: argparse.Namespace, bus: Any, log: RunLog,
 
 def _bus_replay(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> int:
     from epuck_hil.bus import BusConfigError
-    from epuck_hil.replay import Replayer, publish_replay, wait_for_liveliness
+    from epuck_hil.logs.replay import Replayer, publish_replay, wait_for_liveliness
 
     replayer_args: dict[str, Any] = dict(speed=args.speed, loop=args.loop, topics=args.topics,
                                          robot=args.robot, sleep=_sleeper(stop),
@@ -272,8 +272,8 @@ def _bus_replay(args: argparse.Namespace, log: RunLog, stop: threading.Event) ->
 
 
 def _redrive(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> int:
-    from epuck_hil.recorder import Recorder, default_log_path
-    from epuck_hil.replay import (
+    from epuck_hil.logs.recorder import Recorder, default_log_path
+    from epuck_hil.logs.replay import (
         RedriveRecorder,
         compare,
         record_job,

@@ -77,10 +77,10 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from epuck_hil import exitcodes
-    from epuck_hil.supervisor import RunConfig, Supervisor
+    from epuck_hil.nodes.supervisor import RunConfig, Supervisor
 
     if args.foxglove is not None:
-        from epuck_hil.viewer import ViewerError, parse_address, require_sdk
+        from epuck_hil.viz.viewer import ViewerError, parse_address, require_sdk
 
         try:
             require_sdk()

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from epuck_hil import exitcodes
     from epuck_hil.jobs import build_job
     from epuck_hil.messages import ExecResult, Fault, Generation, JobCancel, LearnerResult
-    from epuck_hil.supervisor import describe_generation, describe_result
+    from epuck_hil.nodes.supervisor import describe_generation, describe_result
 
     job_id: str
     job = None

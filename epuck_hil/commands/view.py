@@ -55,7 +55,7 @@ def _parent_gone(pid: int | None) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until interrupted."""
-    from epuck_hil.viewer import LiveViewer, ViewerError, is_loopback, parse_address, serve_log
+    from epuck_hil.viz.viewer import LiveViewer, ViewerError, is_loopback, parse_address, serve_log
 
     try:
         host, port = parse_address(args.foxglove)
@@ -118,15 +118,15 @@ def _watch_parent(pid: int | None, stop: threading.Event) -> None:
 
 
 def _picture(args: argparse.Namespace) -> int:
-    from epuck_hil.plotting import PlotUnavailableError
-    from epuck_hil.viewer import draw_scene, log_scene
+    from epuck_hil.viz.plotting import PlotUnavailableError
+    from epuck_hil.viz.viewer import draw_scene, log_scene
 
     if not args.log:
         print("epuck-hil view: --picture draws a log's scene: give --log LOG", file=sys.stderr)
         return exitcodes.BAD_INPUT
     from pathlib import Path
 
-    from epuck_hil.logreader import LogError, check_log_file
+    from epuck_hil.logs.reader import LogError, check_log_file
 
     try:
         check_log_file(Path(args.log))

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from epuck_hil.controller import (
+from epuck_hil.nodes.controller import (
     ExecutedPath,
     Odometry,
     PathFollower,

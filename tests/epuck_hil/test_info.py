@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from epuck_hil import cli
-from epuck_hil.recover import recover
+from epuck_hil.logs.recover import recover
 from tests.epuck_hil.test_recorder import write_sample_log
 
 pytestmark = pytest.mark.timeout(60)
@@ -87,7 +87,7 @@ def test_info_help(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_info_names_the_neighbouring_files_of_a_split_session(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from epuck_hil.recorder import Recorder
+    from epuck_hil.logs.recorder import Recorder
 
     with Recorder(tmp_path / "a.mcap", "epuck") as rec:
         rec.rotate(tmp_path / "b.mcap")
@@ -106,7 +106,7 @@ def test_info_on_a_cut_log_names_the_stop_once(sample: Path, tmp_path: Path,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     """A file cut anywhere inside a record: one plain reason (no ``EndOfFile: EndOfFile``, no
     ``error: unpack requires…``) and the status line points to recover."""
-    from epuck_hil.logreader import open_log
+    from epuck_hil.logs.reader import open_log
 
     cut = tmp_path / "cut.mcap"
     data = sample.read_bytes()
@@ -125,7 +125,7 @@ def test_info_on_a_log_a_daemon_is_writing(tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     """The writer's lock held (as the recorder holds it): ``info`` says the file is being
     written, not INCOMPLETE, and suggests no recover; released, it is INCOMPLETE again."""
-    from epuck_hil.logformat import lock_for_writing
+    from epuck_hil.logs.format import lock_for_writing
 
     path = tmp_path / "live.mcap"
     write_sample_log(path)
@@ -164,7 +164,7 @@ def _log_with_gaps(path: Path) -> Path:
     """``link/encoders`` with payload seq 0-9 then 13-19 (3 never arrived), ``cmd/wheels``
     complete."""
     from epuck_hil import messages as m
-    from epuck_hil.recorder import Recorder
+    from epuck_hil.logs.recorder import Recorder
 
     t0 = 1_800_000_000_000_000_000
     with Recorder(path, "epuck", clock_ns=lambda: t0) as rec:
@@ -201,7 +201,7 @@ def test_recover_reports_missing_messages_instead_of_complete(
 
 
 def test_a_restarted_publisher_is_not_a_gap() -> None:
-    from epuck_hil.logreader import SequenceGaps
+    from epuck_hil.logs.reader import SequenceGaps
 
     gaps = SequenceGaps()
     for record, seq in enumerate([0, 1, 2, 0, 1, 5]):

@@ -16,9 +16,9 @@ from typing import Any
 
 import pytest
 
-from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
 from epuck_hil.messages import Fault, WheelCommand
+from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -11,10 +11,10 @@ import pytest
 
 from epuck_hil import cli
 from epuck_hil import messages as m
-from epuck_hil.logreader import open_log
-from epuck_hil.plot_log import plot_log, relearn_area
-from epuck_hil.plotting import PlotUnavailableError
-from epuck_hil.recorder import Recorder
+from epuck_hil.logs.reader import open_log
+from epuck_hil.logs.recorder import Recorder
+from epuck_hil.viz.plot_log import plot_log, relearn_area
+from epuck_hil.viz.plotting import PlotUnavailableError
 from tests.epuck_hil._logs import real_run_log
 from tests.epuck_hil.test_recorder import write_sample_log
 
@@ -187,7 +187,7 @@ def test_plot_on_a_missing_file_names_it_and_no_recover(
 def test_a_long_series_is_thinned_to_a_bounded_size(monkeypatch: pytest.MonkeyPatch) -> None:
     """``plot`` keeps at most ``2 * SERIES_POINTS`` points of a series however long the log,
     evenly spaced in message order, and still counts every message."""
-    from epuck_hil import plot_log as P
+    from epuck_hil.viz import plot_log as P
 
     class FakeLog:
         def typed(self, suffix: str) -> object:

@@ -18,10 +18,10 @@ import pytest
 from mcap.reader import make_reader
 
 from epuck_hil import bus as B
-from epuck_hil import foxglove
 from epuck_hil import messages as m
-from epuck_hil.recorder import PROFILE, Recorder
-from epuck_hil.recover import recover
+from epuck_hil.logs.recorder import PROFILE, Recorder
+from epuck_hil.logs.recover import recover
+from epuck_hil.viz import scene as foxglove
 from tests.epuck_hil.test_messages import SAMPLES
 
 pytestmark = pytest.mark.timeout(60)

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from epuck_hil import cli
-from epuck_hil.logreader import LogError, open_log
-from epuck_hil.recover import recover
+from epuck_hil.logs.reader import LogError, open_log
+from epuck_hil.logs.recover import recover
 from tests.epuck_hil.test_recorder import (
     assert_every_message_validates,
     read_all,
@@ -104,7 +104,7 @@ def log_with_a_non_json_message(path: Path) -> Path:
     from mcap.writer import Writer
 
     from epuck_hil import messages
-    from epuck_hil.logformat import PROFILE
+    from epuck_hil.logs.format import PROFILE
 
     with open(path, "wb") as f:
         writer = Writer(f)

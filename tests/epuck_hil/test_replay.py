@@ -16,10 +16,10 @@ import pytest
 from epuck_hil import bus as B
 from epuck_hil import cli
 from epuck_hil import messages as m
-from epuck_hil.logreader import open_log
-from epuck_hil.recorder import Recorder
-from epuck_hil.recover import recover
-from epuck_hil.replay import (
+from epuck_hil.logs.reader import open_log
+from epuck_hil.logs.recorder import Recorder
+from epuck_hil.logs.recover import recover
+from epuck_hil.logs.replay import (
     RedriveRecorder,
     Replayer,
     ReplayError,
@@ -179,7 +179,7 @@ def test_publish_replay_under_another_robot_name(run_log: Path) -> None:
     with B.Bus.open(endpoint.listen_config(), "robot2", source="test") as sub_bus:
         collector = Collector(sub_bus, "sink")
         with B.Bus.open(endpoint.client_config(), "robot2", source="replay") as pub_bus:
-            from epuck_hil.replay import wait_for_liveliness
+            from epuck_hil.logs.replay import wait_for_liveliness
 
             assert wait_for_liveliness(pub_bus, "sink", 5.0)
             replayer = Replayer(log, speed=0, robot="robot2", topics=["link/*"])

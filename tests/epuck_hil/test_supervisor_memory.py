@@ -1,5 +1,5 @@
 """Serve mode holds a bounded amount per job: the supervisor's and the recorder's
-registries stop growing after :data:`~epuck_hil.supervisor.MAX_KEPT` jobs.
+registries stop growing after :data:`~epuck_hil.nodes.supervisor.MAX_KEPT` jobs.
 
 No daemon, no Zenoh: a supervisor and a ``split_jobs`` recorder attached to an in-memory bus
 get the messages of many jobs, then their containers and the live objects they hold are checked
@@ -16,9 +16,9 @@ from pathlib import Path, PurePath
 
 import pytest
 
+from epuck_hil.logs.recorder import PATHS_KEPT, Recorder
 from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
-from epuck_hil.recorder import PATHS_KEPT, Recorder
-from epuck_hil.supervisor import MAX_KEPT, RunConfig, Supervisor
+from epuck_hil.nodes.supervisor import MAX_KEPT, RunConfig, Supervisor
 from tests.epuck_hil.test_messages import SAMPLES
 
 pytestmark = pytest.mark.timeout(120)

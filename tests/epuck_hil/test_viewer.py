@@ -21,13 +21,13 @@ import jsonschema
 import pytest
 from websockets.sync.client import ClientConnection, connect
 
-from epuck_hil import foxglove as viz
 from epuck_hil import messages as m
-from epuck_hil.recorder import Recorder
-from epuck_hil.viewer import (
+from epuck_hil.logs.recorder import Recorder
+from epuck_hil.viz import scene as viz
+from epuck_hil.viz.viewer import (
     SUBPROTOCOL as SERVED_SUBPROTOCOL,
 )
-from epuck_hil.viewer import (
+from epuck_hil.viz.viewer import (
     LiveViewer,
     LogPlayer,
     ViewerError,

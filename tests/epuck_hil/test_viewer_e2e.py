@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from epuck_hil import foxglove as viz
 from epuck_hil import messages as m
 from epuck_hil.bus import free_tcp_port
+from epuck_hil.viz import scene as viz
 from tests.epuck_hil.test_viewer import PLAY, FoxgloveClient
 from tests.helpers.daemon import (
     ProcessTracker,

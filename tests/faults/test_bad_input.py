@@ -23,8 +23,8 @@ import serial
 from mcap.writer import Writer as McapWriter
 
 from epuck_hil import cli, messages
-from epuck_hil.logreader import open_log
-from epuck_hil.recorder import Recorder
+from epuck_hil.logs.reader import open_log
+from epuck_hil.logs.recorder import Recorder
 from firmware_protocol import link as link_module
 from firmware_protocol.errors import NotAnEpuckError, PortError
 from firmware_protocol.link import EpuckLink

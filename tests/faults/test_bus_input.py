@@ -23,8 +23,8 @@ import pytest
 from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port, wait_for_subscriber
 from epuck_hil.jobs import job_id_of
-from epuck_hil.link_node import LinkNode, LinkNodeConfig
 from epuck_hil.messages import Fault, JobRequest, WheelCommand
+from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.link import EpuckLink, Transaction
 from tests.faults.conftest import Hub, wait_until

@@ -25,8 +25,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from epuck_hil import messages
-from epuck_hil.logreader import LogError, open_log
-from epuck_hil.recorder import Recorder
+from epuck_hil.logs.reader import LogError, open_log
+from epuck_hil.logs.recorder import Recorder
 from firmware_protocol.errors import LinkError, ProtocolError
 from firmware_protocol.link import EpuckLink
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck, parse_sim_query

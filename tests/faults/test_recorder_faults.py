@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from epuck_hil import messages
-from epuck_hil.recorder import Recorder, RecorderError
+from epuck_hil.logs.recorder import Recorder, RecorderError
 
 
 def _fault(i: int) -> bytes:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from epuck_hil.controller import initial_heading
+from epuck_hil.nodes.controller import initial_heading
 
 SRC_ROOT = Path(__file__).resolve().parents[2]
 

@@ -107,7 +107,7 @@ def test_set_needs_name_and_value_and_not_the_mode(bad, capsys):
 def test_run_and_teach_pass_set_into_the_job():
     from epuck_hil.cli import build_parser
     from epuck_hil.commands.run import learner_parameters
-    from epuck_hil.supervisor import build_job
+    from epuck_hil.nodes.supervisor import build_job
 
     for command in ("run", "teach"):
         args = build_parser().parse_args(

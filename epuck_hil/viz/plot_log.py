@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from epuck_hil.logreader import RunLog
-from epuck_hil.plotting import pyplot
+from epuck_hil.logs.reader import RunLog
+from epuck_hil.viz.plotting import pyplot
 
 NS_PER_S = 1_000_000_000
 
@@ -67,7 +67,7 @@ class FloorMap:
 
 
 def _demonstrations(log: RunLog) -> list[Any]:
-    from epuck_hil.replay import job_demonstrations
+    from epuck_hil.logs.replay import job_demonstrations
 
     job = log.last("job/request")
     return job_demonstrations(job) if job is not None else []

@@ -8,8 +8,8 @@ import pytest
 from mcap.writer import Writer
 
 from epuck_hil import messages as m
-from epuck_hil.logreader import LogError, TruncatedLogError, open_log
-from epuck_hil.recorder import Recorder
+from epuck_hil.logs.reader import LogError, TruncatedLogError, open_log
+from epuck_hil.logs.recorder import Recorder
 from tests.epuck_hil.test_recorder import write_sample_log
 
 pytestmark = pytest.mark.timeout(60)
@@ -102,7 +102,7 @@ def test_other_profile(tmp_path: Path) -> None:
 def test_corrupt_chunk_fails_the_crc(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     write_sample_log(path, n_wheels=10)
-    from epuck_hil import recorder
+    from epuck_hil.logs import recorder
 
     # an uncompressed log, so that flipping one byte of a message is a CRC error, not a zstd one
     uncompressed = tmp_path / "plain.mcap"
@@ -133,7 +133,7 @@ def _peak_reading(path: Path) -> tuple[int, int]:
     import tracemalloc
 
     from epuck_hil.commands.info import summarise
-    from epuck_hil.replay import Replayer
+    from epuck_hil.logs.replay import Replayer
 
     tracemalloc.start()
     try:
@@ -151,7 +151,7 @@ def _peak_reading(path: Path) -> tuple[int, int]:
 def test_reading_a_log_does_not_grow_with_its_length(tmp_path: Path) -> None:
     """``info``'s summary and a replay pass stream the file: four times the messages, about the
     same peak memory (bounded by the chunk size, not by the log)."""
-    from epuck_hil.logformat import CHUNK_SIZE
+    from epuck_hil.logs.format import CHUNK_SIZE
 
     small = _peak_reading(_wheels_log(tmp_path / "small.mcap", 5_000))
     large_path = _wheels_log(tmp_path / "large.mcap", 20_000)

@@ -20,8 +20,8 @@ from typing import Any
 from mcap.records import Attachment, Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from epuck_hil.logformat import CHUNK_SIZE, MALFORMED_METADATA_KEY, PROFILE
-from epuck_hil.logreader import (
+from epuck_hil.logs.format import CHUNK_SIZE, MALFORMED_METADATA_KEY, PROFILE
+from epuck_hil.logs.reader import (
     LogError,
     SequenceGaps,
     check_log_file,
@@ -62,7 +62,7 @@ def recover(
 ) -> RecoverReport:
     """Copy every completed record of ``source`` into a finished MCAP file at ``output``.
 
-    Raises :class:`~epuck_hil.logreader.LogError` if ``source`` is not an MCAP file at all, or if
+    Raises :class:`~epuck_hil.logs.reader.LogError` if ``source`` is not an MCAP file at all, or if
     ``output`` is the same file; :class:`OutputExistsError` if ``output`` exists and ``force`` is
     not set.
     """

@@ -26,7 +26,7 @@ from typing import Any
 from epuck_hil import exitcodes
 from epuck_hil.bus import BusInterface
 from epuck_hil.messages import Encoders, Heartbeat, LinkStatus, WheelCommand, Wire
-from epuck_hil.nodes import parent_gone
+from epuck_hil.nodes.common import parent_gone
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
 from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 

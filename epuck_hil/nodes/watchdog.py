@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from epuck_hil.nodes import process_stopped
+from epuck_hil.nodes.common import process_stopped
 from firmware_protocol import send_emergency_stop
 
 HEARTBEAT_LOST_S = 0.75

@@ -40,9 +40,9 @@ from typing import Any
 import numpy as np
 
 from epuck_hil import messages
-from epuck_hil.controller import Odometry, floor_frame
-from epuck_hil.controller import Pose as OdometryPose
-from epuck_hil.logreader import LogMessage, RunLog
+from epuck_hil.nodes.controller import Odometry, floor_frame
+from epuck_hil.nodes.controller import Pose as OdometryPose
+from epuck_hil.logs.reader import LogMessage, RunLog
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import DIALECTS, DialectSpec
 
@@ -500,7 +500,7 @@ def _float_or_none(text: str | None) -> float | None:
 
 
 class RedriveRecorder:
-    """Writes a re-drive into a :class:`~epuck_hil.recorder.Recorder` as bus messages would be.
+    """Writes a re-drive into a :class:`~epuck_hil.logs.recorder.Recorder` as bus messages would be.
 
     The new log reads like a run: ``link/status``, ``link/wire`` (pass :meth:`wire` as the link's
     ``on_transaction``), ``cmd/wheels``, ``link/encoders``, ``exec/pose`` and ``exec/result``, plus
@@ -805,7 +805,7 @@ def compare(plan: RedrivePlan, run: RedriveRun) -> Divergence:
         score = fitness(new_moving, rec_moving)
         score_units = (fitness(new_moving / plan.scale, rec_moving / plan.scale)
                        if plan.scale else None)
-        from epuck_hil.controller import distances_to_path
+        from epuck_hil.nodes.controller import distances_to_path
 
         distances = distances_to_path(new_moving, rec_moving)
         mean_d, max_d = float(distances.mean()), float(distances.max())

@@ -8,7 +8,7 @@ has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene`
 liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
 
 Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` every 0.1 s, so a
-``kill -9`` loses at most the last ~0.1 s; :func:`epuck_hil.recover.recover` salvages such a file.
+``kill -9`` loses at most the last ~0.1 s; :func:`epuck_hil.logs.recover.recover` salvages such a file.
 A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
 (Zenoh callbacks run on their own threads); nothing is ever dropped.
 
@@ -44,7 +44,8 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 import epuck_hil
-from epuck_hil import foxglove, messages
+from epuck_hil import messages
+from epuck_hil.viz import scene as foxglove
 from epuck_hil.messages import MessageError
 
 log = logging.getLogger(__name__)

@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 from epuck_hil.bus import BusInterface
-from epuck_hil.controller import ExecutedPath, Odometry, PathFollower, floor_frame
 from epuck_hil.jobs import Job, check_job, job_id_of, learner_parameters_for
 from epuck_hil.messages import (
     Encoders,
@@ -47,7 +46,8 @@ from epuck_hil.messages import (
     WheelCommand,
 )
 from epuck_hil.messages import Pose as PoseMessage
-from epuck_hil.nodes import parent_gone
+from epuck_hil.nodes.common import parent_gone
+from epuck_hil.nodes.controller import ExecutedPath, Odometry, PathFollower, floor_frame
 from firmware_protocol.constants import DIALECTS, DialectSpec
 from learner import compiled
 from learner.demos import Demonstration

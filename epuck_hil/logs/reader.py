@@ -26,7 +26,7 @@ from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Sc
 from mcap.stream_reader import CRCValidationError, StreamReader
 
 from epuck_hil import messages
-from epuck_hil.logformat import (
+from epuck_hil.logs.format import (
     MALFORMED_METADATA_KEY,
     MCAP_MAGIC,
     METADATA_NAME,

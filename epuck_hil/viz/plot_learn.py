@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from epuck_hil.plotting import pyplot
+from epuck_hil.viz.plotting import pyplot
 
 
 def _pyplot() -> Any:

@@ -41,6 +41,7 @@ from epuck_hil.bus import (
     config_from_file,
 )
 from epuck_hil.jobs import MAX_JOB_POINTS, Job, build_job
+from epuck_hil.logs.recorder import Recorder, RecorderError, default_log_path
 from epuck_hil.messages import (
     ExecResult,
     Fault,
@@ -51,8 +52,7 @@ from epuck_hil.messages import (
     Pose,
     WheelCommand,
 )
-from epuck_hil.nodes import process_stopped
-from epuck_hil.recorder import Recorder, RecorderError, default_log_path
+from epuck_hil.nodes.common import process_stopped
 from firmware_protocol import send_emergency_stop
 from learner.demos import resample_arc_length
 
@@ -612,7 +612,7 @@ class Supervisor:
             self.nodes["link"] = NodeProcess("link", link_argv)
             self.nodes["learner"] = NodeProcess("learner", learner_argv)
             if c.foxglove is not None:
-                from epuck_hil.viewer import viewer_argv
+                from epuck_hil.viz.viewer import viewer_argv
 
                 self.viewer = NodeProcess("viewer", viewer_argv(endpoint, c.robot, c.foxglove, pid))
                 if not c.quiet:

@@ -1,7 +1,7 @@
 """The epuck-hil MCAP log format: the constants and the file lock its writer and readers share.
 
-The writer (:mod:`epuck_hil.recorder`), the reader (:mod:`epuck_hil.logreader`) and the salvager
-(:mod:`epuck_hil.recover`) import these names from here and nowhere else.
+The writer (:mod:`epuck_hil.logs.recorder`), the reader (:mod:`epuck_hil.logs.reader`) and the salvager
+(:mod:`epuck_hil.logs.recover`) import these names from here and nowhere else.
 
 A log being written is locked: the writer holds an exclusive ``fcntl.flock`` on the file for as
 long as it writes it (:func:`lock_for_writing`); a reader that cannot take a shared lock without

@@ -3,7 +3,7 @@
 :class:`LiveViewer` subscribes to ``epuck/<robot>/**`` like the recorder and serves, with the
 ``foxglove-sdk`` server (``foxglove.start_server``), the same channels as the log: every bus key
 with its ``epuck_hil.<Type>`` JSON Schema, and ``/viz/scene``, ``/viz/pose``, ``/viz/log`` built by
-:class:`epuck_hil.foxglove.VizListener`, the recorder's own source. :class:`LogPlayer` serves a
+:class:`epuck_hil.viz.scene.VizListener`, the recorder's own source. :class:`LogPlayer` serves a
 finished log with Foxglove's playback controls (play, pause, seek, speed) over the log's time
 range; it reads the log with mcap's indexed reader, one chunk at a time, and a seek finds its
 chunks through the chunk index: its memory follows the chunks, not the log's length.
@@ -30,9 +30,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from epuck_hil import foxglove as viz
 from epuck_hil import messages
 from epuck_hil.messages import MessageError
+from epuck_hil.viz import scene as viz
 
 log = logging.getLogger(__name__)
 
@@ -342,7 +342,7 @@ class LogPlayer:
     arrive in :meth:`on_playback_control_request`. :meth:`run` logs the messages at their log
     times divided by the speed and broadcasts the playback time. A seek re-opens the indexed
     iterator at the new time and first sends the scene as it stood then (the ``/viz/scene``
-    updates before that time, folded by :class:`epuck_hil.foxglove.SceneState`).
+    updates before that time, folded by :class:`epuck_hil.viz.scene.SceneState`).
     """
 
     def __init__(self, path: str | os.PathLike[str], host: str = DEFAULT_HOST,
@@ -350,7 +350,7 @@ class LogPlayer:
         sdk = _sdk()
         from mcap.reader import make_reader
 
-        from epuck_hil.logreader import check_log_file
+        from epuck_hil.logs.reader import check_log_file
 
         self.path = Path(path)
         try:
@@ -538,7 +538,7 @@ def draw_scene(scene: dict[str, Any], output: str | os.PathLike[str],
                title: str | None = None) -> int:
     """Draw a scene's line entities as the 3-D panel shows them from above (the odometry frame,
     metres) into a PNG; returns the number of lines drawn (needs matplotlib, the plot extra)."""
-    from epuck_hil.plotting import pyplot
+    from epuck_hil.viz.plotting import pyplot
 
     plt = pyplot("the scene picture")
     fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
