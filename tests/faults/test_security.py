@@ -11,9 +11,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import shutil
 import signal
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -24,7 +22,7 @@ import pytest
 
 from epuck_hil.bus import Bus, BusConfigError, config_from_file, free_tcp_port
 from epuck_hil.messages import WheelCommand
-from tests.faults.conftest import REPO, run_cli, wait_until
+from tests.faults.conftest import run_cli, wait_until
 from tests.helpers.daemon import (
     ProcessTracker,
     alive,
@@ -34,72 +32,25 @@ from tests.helpers.daemon import (
     socket_kinds,
     socket_violations,
 )
+from tests.helpers.tls import (
+    EXAMPLE_FILES,
+    EXAMPLE_PASSWORD,
+    EXAMPLES,
+    example,
+    make_test_certs,
+    needs_openssl,
+)
 
 pytestmark = pytest.mark.timeout(90)
 
-EXAMPLES = REPO / "docs" / "zenoh-config"
-EXAMPLE_FILES = ("multihost-tls-hub.json5", "multihost-tls-link.json5", "userpass-hub.json5",
-                 "userpass-client.json5")
-PLACEHOLDER_ENDPOINT = "192.0.2.10:7447"
-PLACEHOLDER_TLS_DIR = "/etc/epuck-hil/tls/"
-PLACEHOLDER_DICTIONARY = "/etc/epuck-hil/credentials.txt"
-EXAMPLE_PASSWORD = "a-long-random-password"
-
-needs_openssl = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not found")
-
-
-# --------------------------------------------------------------------------------- helpers
-
-
-def _openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
-
-
-def _make_ca(directory: Path, name: str) -> None:
-    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
-             f"{name}.pem", "-days", "30", "-subj", f"/CN=epuck-hil test {name}", cwd=directory)
-
-
-def _make_cert(directory: Path, name: str, ca: str) -> None:
-    _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out",
-             f"{name}.csr", "-subj", f"/CN={name}", cwd=directory)
-    (directory / f"{name}.ext").write_text(
-        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-        "keyUsage=digitalSignature,keyEncipherment\nextendedKeyUsage=serverAuth,clientAuth\n")
-    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
-             "-CAcreateserial", "-days", "30", "-extfile", f"{name}.ext", "-out", f"{name}.pem",
-             cwd=directory)
-
-
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A test CA with hub and link certificates (as in README.md), plus a rogue CA and a cert it
+    """A test CA with hub and link certificates (as in the recipe), plus a rogue CA and a cert it
     signed (``rogue-link``), in one folder named like the examples' placeholders."""
-    if shutil.which("openssl") is None:
-        pytest.skip("openssl not found")
-    directory = tmp_path_factory.mktemp("tls")
-    _make_ca(directory, "ca")
-    _make_cert(directory, "hub", "ca")
-    _make_cert(directory, "link", "ca")
-    _make_ca(directory, "rogue-ca")
-    _make_cert(directory, "rogue-link", "rogue-ca")
-    return directory
+    return make_test_certs(tmp_path_factory.mktemp("tls"))
 
 
-def _example(name: str, tmp_path: Path, port: int, certs: Path | None = None,
-             dictionary: Path | None = None, edit: Any = None) -> Path:
-    """A copy of an example with the placeholders replaced (loopback port, generated files)."""
-    text = (EXAMPLES / name).read_text()
-    text = text.replace(PLACEHOLDER_ENDPOINT, f"127.0.0.1:{port}")
-    if certs is not None:
-        text = text.replace(PLACEHOLDER_TLS_DIR, f"{certs}/")
-    if dictionary is not None:
-        text = text.replace(PLACEHOLDER_DICTIONARY, str(dictionary))
-    if edit is not None:
-        text = edit(text)
-    out = tmp_path / name
-    out.write_text(text)
-    return out
+_example = example
 
 
 def _get(config: Any, key: str) -> Any:
