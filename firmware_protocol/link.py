@@ -233,11 +233,11 @@ class _Retry:
     """The state of one request's retry loop (:meth:`EpuckLink._exchange`).
 
     ``attempt`` counts the tries charged to the retries, ``number`` every try; ``answered`` the
-    garbled or rejected replies (a budget of their own: the robot is answering); ``failures``
-    the tries in a row whose reply was lost or garbled. ``unsynced``: the next try needs a
-    marker; ``needs_marker``: the request needed one from the start. ``quick``: the next try has
-    the adaptive deadline, ``free``: ending at it is not charged. ``confirming``: the last try's
-    reading is read again (the link's first reading). The rest describes the current try.
+    garbled, rejected or unconfirmed replies (a budget of their own: the robot is answering);
+    ``failures`` the tries in a row whose reply was lost or garbled. ``unsynced``: the next try
+    needs a marker; ``needs_marker``: the request needed one from the start. ``quick``: the next
+    try has the adaptive deadline, ``free``: ending at it is not charged. ``confirming``: the
+    last try's reading is read again (the link's first reading). The rest describes the current try.
     """
 
     attempts: int
@@ -1030,7 +1030,8 @@ class EpuckLink:
                 self.stats.rejected_replies += 1
                 state.answered += 1
                 state.attempt -= 1
-            elif status is _Status.UNCONFIRMED:
+            elif status is _Status.UNCONFIRMED:  # the robot answers: its budget, not the lost one's
+                state.answered += 1
                 state.attempt -= 1
                 state.confirming = True
             elif status is _Status.NOT_FOUND:

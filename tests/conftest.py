@@ -11,7 +11,6 @@ from hypothesis import Phase, settings
 
 from tests.helpers.daemon import Proc, ProcessTracker, epuck_hil_argv, wait_for
 
-
 # Hypothesis's explain phase re-runs a failing example under a line tracer; on a loaded machine
 # that can outlast any timeout, so the suite runs without it (a failure still shows its example).
 settings.register_profile("suite", phases=[p for p in Phase if p is not Phase.explain])

@@ -21,7 +21,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, event, given, settings
+from hypothesis import HealthCheck, event, example, given, settings
 from hypothesis import strategies as st
 
 from epuck_hil import messages
@@ -160,6 +160,10 @@ def _operations(link: EpuckLink, left: int, right: int) -> list[tuple[str, objec
     speeds=st.tuples(st.integers(-5000, 5000), st.integers(-5000, 5000)),
     seed=st.integers(0, 3),
 )
+# readings that are never confirmed (a flipped byte in every other reply): the read must end
+# within its budget, not confirm for ever
+@example(dialect="epuck1", binary=True, actions=[("keep", b"\x00"), ("prepend", b"\t"),
+                                                ("flip", b"\x01")], speeds=(0, 0), seed=0)
 def test_link_request_path_only_raises_link_errors(dialect: str, binary: bool,
                                                    actions: list[tuple[str, bytes]],
                                                    speeds: tuple[int, int], seed: int) -> None:
