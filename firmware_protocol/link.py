@@ -233,11 +233,14 @@ class _Retry:
     """The state of one request's retry loop (:meth:`EpuckLink._exchange`).
 
     ``attempt`` counts the tries charged to the retries, ``number`` every try; ``answered`` the
-    garbled, rejected or unconfirmed replies (a budget of their own: the robot is answering);
-    ``failures`` the tries in a row whose reply was lost or garbled. ``unsynced``: the next try
-    needs a marker; ``needs_marker``: the request needed one from the start. ``quick``: the next
-    try has the adaptive deadline, ``free``: ending at it is not charged. ``confirming``: the
-    last try's reading is read again (the link's first reading). The rest describes the current try.
+    garbled or rejected replies (a budget of their own: the robot is answering); ``unconfirmed``
+    the readings read again to confirm them (a third budget, one more than the retries: a robot
+    that resets in every reply never confirms one); ``failures`` the tries in a row whose reply
+    was lost or garbled.
+    ``unsynced``: the next try needs a marker; ``needs_marker``: the request needed one from the
+    start. ``quick``: the next try has the adaptive deadline, ``free``: ending at it is not
+    charged. ``confirming``: the last try's reading is read again (the link's first reading).
+    The rest describes the current try.
     """
 
     attempts: int
@@ -248,6 +251,7 @@ class _Retry:
     attempt: int = 0
     number: int = 0
     answered: int = 0
+    unconfirmed: int = 0
     failures: int = 0
     not_found: int = 0
     unsynced: bool = False
@@ -267,8 +271,10 @@ class _Retry:
     early: bool = False
 
     def more(self) -> bool:
-        """True while both budgets (lost replies, garbled or rejected ones) last."""
-        return self.attempt < self.attempts and self.answered < self.attempts
+        """True while the three budgets (lost replies, garbled or rejected ones, unconfirmed
+        readings) last."""
+        return (self.attempt < self.attempts and self.answered < self.attempts
+                and self.unconfirmed <= self.attempts)
 
     def try_started(self, kind: str, label: str, tx: bytes, t0: float, t_ns: int) -> None:
         """A new try of ``kind`` goes out."""
@@ -1030,8 +1036,8 @@ class EpuckLink:
                 self.stats.rejected_replies += 1
                 state.answered += 1
                 state.attempt -= 1
-            elif status is _Status.UNCONFIRMED:  # the robot answers: its budget, not the lost one's
-                state.answered += 1
+            elif status is _Status.UNCONFIRMED:
+                state.unconfirmed += 1
                 state.attempt -= 1
                 state.confirming = True
             elif status is _Status.NOT_FOUND:
