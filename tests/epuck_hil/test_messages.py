@@ -223,10 +223,10 @@ def _strategy_for(tp: Any, meta: dict[str, Any]) -> st.SearchStrategy[Any]:
     if tp is int:
         return st.integers(min_value=meta.get("minimum", -(2**63)), max_value=2**63)
     if tp is float:
-        low = meta.get("exclusiveMinimum")
+        low = meta.get("exclusiveMinimum", meta.get("minimum"))
         if low is not None:
-            return st.floats(min_value=low, exclude_min=True, allow_nan=False,
-                             allow_infinity=False)
+            return st.floats(min_value=low, exclude_min="exclusiveMinimum" in meta,
+                             allow_nan=False, allow_infinity=False)
         return finite
     if tp is str:
         return st.text(max_size=10)
