@@ -15,7 +15,7 @@ import logging
 import queue
 import threading
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from epuck_hil import messages
@@ -242,4 +242,58 @@ class MemoryBus(BusBase):
             self._closed = True
             entities, self._entities = list(self._entities), []
         for entity in reversed(entities):
+            entity.undeclare()
+
+
+class MemoryNetworkBus:
+    """:class:`epuck_hil.bus.NetworkBusInterface` on a :class:`MemoryNetwork` (every robot's
+    keys), for the tests of ``record`` and ``status``."""
+
+    def __init__(self, network: MemoryNetwork, *, source: str = "network") -> None:
+        self.network = network
+        self.source = source
+        self._entities: list[Any] = []
+        self._buses: dict[str, MemoryBus] = {}
+
+    def subscribe_robots(self, handler: Callable[[str, str, bytes], None],
+                         robots: Sequence[str] = ()) -> list[Any]:
+        """Every message of the robots (all if empty), replayed ones left out."""
+        from epuck_hil.bus import robot_key_exprs
+
+        def on_message(key: str, data: bytes, replayed: bool) -> None:
+            parts = messages.split_key(key)
+            if parts is not None and not replayed:
+                handler(parts[0], key, data)
+
+        subs = [self.network.add_subscriber(e, on_message) for e in robot_key_exprs(robots, "**")]
+        self._entities += subs
+        return subs
+
+    def watch_robots(self, on_change: Callable[[str, str, bool], None],
+                     robots: Sequence[str] = ()) -> list[Any]:
+        """Every robot's ``alive/<name>`` tokens (present ones at once)."""
+        from epuck_hil.bus import robot_key_exprs
+
+        def on_token(key: str, alive: bool) -> None:
+            parts = messages.split_key(key)
+            if parts is not None:
+                on_change(parts[0], parts[1][len("alive/"):], alive)
+
+        subs = [self.network.watch(e, on_token) for e in robot_key_exprs(robots, "alive/**")]
+        self._entities += subs
+        return subs
+
+    def robot_bus(self, robot: str) -> MemoryBus:
+        """The :class:`MemoryBus` of ``robot`` (one per robot, closed with this)."""
+        bus = self._buses.get(robot)
+        if bus is None:
+            bus = self._buses[robot] = MemoryBus(self.network, robot, source=self.source)
+        return bus
+
+    def close(self) -> None:
+        """Undeclare everything; idempotent."""
+        entities, self._entities = self._entities, []
+        for bus in self._buses.values():
+            bus.close()
+        for entity in entities:
             entity.undeclare()
