@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "ports": "ports",
     "view": "view",
     "record": "record",
+    "status": "status",
 }
 
 
