@@ -88,18 +88,19 @@ class StatusBoard:
             self._robots.setdefault(robot, _Robot()).tokens[name] = alive
 
     def on_message(self, robot: str, key: str, data: bytes) -> None:
-        """One message of ``robot`` (full key or suffix); malformed ones are ignored."""
+        """One message of ``robot`` (full key or suffix); malformed ones only make it known."""
         parts = messages.split_key(key)
         suffix = parts[1] if parts else key
-        if suffix not in messages.KEYS:
-            return
-        try:
-            msg: Any = messages.decode(suffix, data)
-        except messages.MessageError:
-            return
+        msg: Any = None
+        if suffix in messages.KEYS:
+            try:
+                msg = messages.decode(suffix, data)
+            except messages.MessageError:
+                msg = None
         with self._lock:
-            entry = self._robots.setdefault(robot, _Robot())
-            self._fold(entry, msg)
+            entry = self._robots.setdefault(robot, _Robot())  # any message makes it known
+            if msg is not None:
+                self._fold(entry, msg)
 
     @staticmethod
     def _fold(entry: _Robot, msg: Any) -> None:
