@@ -522,6 +522,7 @@ class BusBase:
 
     robot: str
     source: str
+    published: Counter[str]
     malformed: int
     _lock: threading.Lock
     _closed: bool
@@ -567,7 +568,7 @@ class BusBase:
         """Publish a :class:`Fault` from this bus's ``source``; never raises."""
         try:
             self.publish("fault", Fault(source=self.source, kind=kind, detail=detail,
-                                        t_ns=time.time_ns()))
+                                        t_ns=time.time_ns(), seq=self.published["fault"]))
         except Exception:  # a closed session must not turn a fault into a crash
             log.exception("could not publish fault %s: %s", kind, detail)
 

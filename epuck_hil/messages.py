@@ -102,6 +102,8 @@ class Wire:
     rtt_ms: float
     retries: int = field(metadata=_min0())
     ok: bool
+    seq: int | None = None
+    """Counts the wire messages of one publisher (a jump in a log: messages missing)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,6 +233,8 @@ class Fault:
     kind: str
     detail: str
     t_ns: int
+    seq: int | None = None
+    """Counts the faults of one publisher (``source``; a jump in a log: faults missing)."""
 
 
 Message = (

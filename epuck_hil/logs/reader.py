@@ -306,15 +306,16 @@ class SequenceGaps:
 
     * the record's own sequence (the recorder numbers each channel's messages 1, 2, … per
       file): a jump means records missing from the file;
-    * the payload's ``seq`` (``link/encoders``, ``cmd/wheels``: each publisher counts its
-      messages): a jump means messages published that never reached the recorder. A ``seq`` that
+    * the payload's ``seq`` (``link/encoders``, ``link/wire``, ``cmd/wheels``, ``fault``: each
+      publisher counts its messages; a ``fault``'s per ``source``, since every node publishes
+      them): a jump means messages published that never reached the recorder. A ``seq`` that
       goes back is a new publisher (a restarted node), not a gap.
     """
 
     def __init__(self) -> None:
         self.missing: Counter[int] = Counter()
         self._record: dict[int, int] = {}
-        self._payload: dict[int, int] = {}
+        self._payload: dict[tuple[int, str | None], int] = {}
 
     def add(self, channel_id: int, record_sequence: int, value: Any) -> None:
         """Account for one message of ``channel_id`` (``value``: its decoded JSON, if any)."""
@@ -322,12 +323,16 @@ class SequenceGaps:
         if previous is not None and record_sequence > previous + 1:
             self.missing[channel_id] += record_sequence - previous - 1
         self._record[channel_id] = record_sequence
-        seq = value.get("seq") if isinstance(value, dict) else None
+        if not isinstance(value, dict):
+            return
+        seq = value.get("seq")
         if isinstance(seq, int) and not isinstance(seq, bool):
-            before = self._payload.get(channel_id)
+            source = value.get("source")
+            publisher = (channel_id, source if isinstance(source, str) else None)
+            before = self._payload.get(publisher)
             if before is not None and seq > before + 1:
                 self.missing[channel_id] += seq - before - 1
-            self._payload[channel_id] = seq
+            self._payload[publisher] = seq
 
     @property
     def total(self) -> int:

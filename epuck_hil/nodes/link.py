@@ -180,6 +180,7 @@ class LinkNode:
                 rtt_ms=float(tx.rtt_ms),
                 retries=int(tx.retries),
                 ok=bool(tx.ok),
+                seq=self.bus.published["link/wire"],
             ),
         )
 

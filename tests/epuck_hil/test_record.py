@@ -8,7 +8,7 @@ import errno
 import json
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ def _status(robot: str) -> LinkStatus:
                       state="connected", t_ns=time.time_ns())
 
 
-def _encoders(bus: MemoryBus, seqs: range) -> None:
+def _encoders(bus: MemoryBus, seqs: Iterable[int]) -> None:
     for seq in seqs:
         bus.publish("link/encoders", Encoders(t_ns=time.time_ns(), seq=seq, left=seq, right=seq,
                                               raw_left=seq, raw_right=seq))
@@ -236,3 +236,51 @@ def test_record_with_nothing_to_reach_is_one_line_exit_3(tmp_path: Path) -> None
         "--connect / --zenoh-config"], result.stderr
     assert not list(tmp_path.iterdir())
 
+
+
+def test_info_and_recover_name_the_messages_that_never_reached_the_log(
+        network: MemoryNetwork, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A recording with messages removed on their way (the publisher counted them, the recorder
+    never got them): 2 encoders, 3 wire transactions and 1 fault of the link (the learner's
+    faults, counted apart, all there) are reported as missing per key by ``info`` and
+    ``recover``, not as complete; restarted counters are no gap."""
+    from epuck_hil import cli
+    from epuck_hil.messages import Wire
+
+    recorder = NetworkRecorder(tmp_path / "logs")
+    net = MemoryNetworkBus(network)
+    recorder.attach(net)
+    link, learner = MemoryBus(network, "r1", source="link"), MemoryBus(network, "r1",
+                                                                        source="learner")
+
+    def lost(bus: MemoryBus, suffix: str) -> None:  # counted by its publisher, never delivered
+        bus.published[suffix] += 1
+
+    _encoders(link, [*range(0, 4), *range(6, 10), *range(0, 3)])  # 4, 5 lost; then a restart
+    for i in range(10):
+        if i in (2, 3, 7):
+            lost(link, "link/wire")
+            continue
+        link.publish("link/wire", Wire(t_ns=i, tx="Q\\r", rx="q,1,2\\r\\n", rtt_ms=1.0,
+                                       retries=0, ok=True, seq=link.published["link/wire"]))
+    link.publish_fault("timeout", "one")
+    lost(link, "fault")
+    link.publish_fault("timeout", "three")
+    for _ in range(3):
+        learner.publish_fault("bad_job", "kept")
+    assert network.settle()
+    (path,) = recorder.close()["r1"]
+    net.close()
+    assert cli.main(["info", "--json", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["complete"] is True and info["missing"] == 6, info
+    missing = {c["topic"]: c["missing"] for c in info["channels"] if c["missing"]}
+    assert missing == {"epuck/r1/link/encoders": 2, "epuck/r1/link/wire": 3,
+                       "epuck/r1/fault": 1}, missing
+    assert cli.main(["info", str(path)]) == 0
+    assert ("status     finished, but 6 message(s) missing (sequence gaps: 2 on "
+            "epuck/r1/link/encoders, 3 on epuck/r1/link/wire, 1 on epuck/r1/fault)"
+            ) in capsys.readouterr().out.splitlines()
+    out = tmp_path / "out.mcap"
+    assert cli.main(["recover", str(path), "-o", str(out)]) == 0
+    assert "but 6 message(s) are missing" in capsys.readouterr().out
