@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     alive = threading.Event()
     outcome: dict[str, Any] = {}
     stop = _common.stop_on_signals()
-    where = args.connect or args.zenoh_config
+    where = args.zenoh_config or args.connect
 
     def on_generation(msg: Generation) -> None:
         if msg.job == job_id:
@@ -94,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
         # cannot declare it on an authenticated bus
         bus.watch_liveliness("learner", lambda up: alive.set() if up else alive.clear())
         if not alive.wait(10.0):
-            print(f"epuck-hil teach: no learner node on {where} "
-                  "(is `epuck-hil run --serve` running?)", file=sys.stderr)
+            print(f"epuck-hil teach: no learner node for robot {args.robot} on {where} "
+                  f"({_learners_hint(bus)})", file=sys.stderr)
             return exitcodes.JOB_FAILED
         if job is None:
             time.sleep(0.2)
@@ -127,3 +127,24 @@ def run(args: argparse.Namespace) -> int:
         return exitcodes.OK
     finally:
         bus.close()
+
+
+def _learners_hint(bus: Any, listen_s: float = 0.5) -> str:
+    """What to do when the robot has no learner: the robots that have one (``--robot``), or
+    what to start."""
+    from epuck_hil.bus import NetworkBus
+
+    robots: set[str] = set()
+    session = getattr(bus, "session", None)
+    if session is not None:
+        net = NetworkBus(session, source="teach", owns_session=False)
+        try:
+            net.watch_robots(lambda robot, name, up: robots.add(robot)
+                             if up and name == "learner" else None)
+            time.sleep(listen_s)
+        finally:
+            net.close()
+    if robots:
+        return f"learners serve {', '.join(sorted(robots))}: pick one with --robot NAME"
+    return ("start `epuck-hil run --serve`, `epuck-hil fleet FILE` or `epuck-hil learner`, "
+            "or give the endpoint of one with --connect / --zenoh-config")

@@ -3,7 +3,7 @@ under its watchdog next to a simulated robot on a pty, ``record`` and ``teach`` 
 own client certificates (the ``docs/zenoh-config/`` examples). A job reaches the goal and its log
 is complete; then the link node is SIGKILLed while the robot drives: the watchdog's ``S`` reaches
 the robot's wire (the simulator's events), the node is restarted and the next job reaches the
-goal, its log complete too."""
+goal, its log complete too; ``status`` and ``teach --robot`` over TLS."""
 
 from __future__ import annotations
 
@@ -168,6 +168,19 @@ def test_multihost_recipe_records_and_survives_a_killed_link_node(
     third_id = _job_id(third)
     assert third.wait(300.0) == 0, (third.stderr, learner.stderr, link.stderr)
     assert "outcome reached" in third.stdout, third.stdout
+
+    # status over TLS: the robot, its link up, both nodes; teach for a robot without a learner
+    status = run_cli("status", "--zenoh-config", str(teach_config), "--json", timeout=60)
+    assert status.code == 0, status.stderr
+    (row,) = json.loads(status.stdout)
+    assert row["robot"] == ROBOT and row["link_up"] and row["nodes"] == ["learner", "link"], row
+    assert row["dialect"] == "epuck1" and row["rate_hz"], row
+    stranger = run_cli("teach", "--zenoh-config", str(teach_config), "--robot", "r2", *EDA,
+                       timeout=90)
+    assert stranger.code == 1, stranger.stderr
+    assert stranger.stderr_lines == [
+        f"epuck-hil teach: no learner node for robot r2 on {teach_config} (learners serve "
+        f"{ROBOT}: pick one with --robot NAME)"], stranger.stderr
 
     record.popen.send_signal(signal.SIGTERM)
     assert record.wait(60.0) == 0, record.stderr
