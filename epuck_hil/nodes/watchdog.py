@@ -32,6 +32,10 @@ HEARTBEAT_LOST_S = 0.75
 HEARTBEAT_DEAD_S = 3.0
 """No heartbeat byte for this long, whatever the process's state: frozen."""
 
+STARTUP_GRACE_S = 30.0
+"""Before its first heartbeat byte (the node has not driven yet: it beats from the end of its
+handshake, which stops the robot), a node starting on a busy machine is given this long."""
+
 FIRST_BACKOFF_S = 0.5
 MAX_BACKOFF_S = 10.0
 
@@ -83,6 +87,7 @@ class Watchdog:
     def _watch(self, child: subprocess.Popen[bytes], read_fd: int) -> str | None:
         """Follow one node until it exits (None) or must be killed (the reason)."""
         last = time.monotonic()
+        limit = STARTUP_GRACE_S  # HEARTBEAT_DEAD_S from the first heartbeat on
         while True:
             ready, _, _ = select.select([read_fd], [], [], 0.05)
             if ready:
@@ -92,13 +97,14 @@ class Watchdog:
                     data = b""
                 if data:
                     last = time.monotonic()
+                    limit = HEARTBEAT_DEAD_S
             if child.poll() is not None:
                 return None
             if self._signal is not None:
                 continue  # the node is stopping the robot on SIGTERM: let it
             silent = time.monotonic() - last
             if silent > HEARTBEAT_LOST_S and (process_stopped(child.pid)
-                                               or silent > HEARTBEAT_DEAD_S):
+                                               or silent > limit):
                 return f"sent no heartbeat for {silent:.1f} s (frozen)"
 
     def run(self) -> int:

@@ -161,7 +161,8 @@ def test_a_write_error_is_reported_once_and_the_other_logs_are_finished(
 # ------------------------------------------------------------------------------ the command
 
 
-def _serve(tracker: ProcessTracker, log_dir: Path) -> tuple[Proc, str]:
+def serve_daemon(tracker: ProcessTracker, log_dir: Path) -> tuple[Proc, str]:
+    """``epuck-hil run --serve`` on a free loopback port, both nodes up: (process, locator)."""
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     proc = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
                                         str(log_dir), "--port", INSTANT_SIM))
@@ -189,7 +190,7 @@ def test_record_against_a_serving_daemon(tracker: ProcessTracker, tmp_path: Path
     recorder exits 0 printing its files; the job's file is complete for ``info``, holds the
     job and the channels of the daemon's own log of it; a second ``record`` whose files may
     not grow past 40 kB (a full disk) ends with one line, exit 1, its file recoverable."""
-    daemon, locator = _serve(tracker, tmp_path / "daemon")
+    daemon, locator = serve_daemon(tracker, tmp_path / "daemon")
     record = tracker.start(epuck_hil_argv("record", "--connect", locator, "--log-dir",
                                           str(tmp_path / "rec")))
     record.start_readers()

@@ -22,10 +22,10 @@ from epuck_hil.messages import (
     Pose,
 )
 from epuck_hil.status import StatusBoard, format_table
+from tests.epuck_hil.test_record import serve_daemon
 from tests.faults.conftest import run_cli, wait_until
-from tests.helpers.daemon import ProcessTracker, epuck_hil_argv, node_pids
+from tests.helpers.daemon import ProcessTracker
 
-INSTANT_SIM = "epucksim://?baud=0&latency_ms=0&jitter_ms=0"
 S = 1_000_000_000
 
 
@@ -148,14 +148,7 @@ def test_malformed_and_foreign_messages_are_ignored(network: MemoryNetwork) -> N
 def test_status_of_a_serving_daemon(tracker: ProcessTracker, tmp_path: Path) -> None:
     """Against ``run --serve``: one row, robot ``epuck``, link up, its dialect, a rate, both
     nodes; the text table has the same row; exit 0. Nothing listening: exit 3."""
-    locator = f"tcp/127.0.0.1:{free_tcp_port()}"
-    proc = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
-                                        str(tmp_path), "--port", INSTANT_SIM))
-    proc.start_readers()
-    assert wait_until(lambda: "serving jobs" in proc.stderr or proc.popen.poll() is not None,
-                      60.0), proc.stderr
-    assert wait_until(lambda: len(node_pids(proc.pid)) == 2, 30.0)
-    tracker.track_children(proc.pid)
+    proc, locator = serve_daemon(tracker, tmp_path)
     assert wait_until(lambda: "link: connected" in proc.stderr, 30.0), proc.stderr
     result = run_cli("status", "--connect", locator, "--json", timeout=60)
     assert result.code == 0, result.stderr

@@ -163,24 +163,34 @@ def test_multihost_recipe_records_and_survives_a_killed_link_node(
     assert "restarting the link node" in link.stderr, link.stderr
     assert second.wait(300.0) in (0, 1), second.stderr  # it may fail: its robot was lost
 
+    # status over TLS sees the restarted node up: the robot, its link, both nodes
+    rows: list[dict[str, Any]] = []
+
+    def link_up() -> bool:
+        status = run_cli("status", "--zenoh-config", str(teach_config), "--json", timeout=60)
+        assert status.code == 0, status.stderr
+        rows[:] = json.loads(status.stdout)
+        return bool(rows) and bool(rows[0]["link_up"])
+
+    assert wait_for(link_up, 120.0, interval=0.5), (rows, link.stderr)
+    (row,) = rows
+    assert row["robot"] == ROBOT and row["nodes"] == ["learner", "link"], row
+    assert row["dialect"] == "epuck1" and row["rate_hz"], row
+
     # the restarted node drives the next job to the goal
     third = _teach(tracker, teach_config)
     third_id = _job_id(third)
     assert third.wait(300.0) == 0, (third.stderr, learner.stderr, link.stderr)
     assert "outcome reached" in third.stdout, third.stdout
 
-    # status over TLS: the robot, its link up, both nodes; teach for a robot without a learner
-    status = run_cli("status", "--zenoh-config", str(teach_config), "--json", timeout=60)
-    assert status.code == 0, status.stderr
-    (row,) = json.loads(status.stdout)
-    assert row["robot"] == ROBOT and row["link_up"] and row["nodes"] == ["learner", "link"], row
-    assert row["dialect"] == "epuck1" and row["rate_hz"], row
+    # teach for a robot without a learner says which robots have one
     stranger = run_cli("teach", "--zenoh-config", str(teach_config), "--robot", "r2", *EDA,
                        timeout=90)
     assert stranger.code == 1, stranger.stderr
-    assert stranger.stderr_lines == [
+    assert stranger.stderr_lines[-1] == (  # after the config's summary line, if any
         f"epuck-hil teach: no learner node for robot r2 on {teach_config} (learners serve "
-        f"{ROBOT}: pick one with --robot NAME)"], stranger.stderr
+        f"{ROBOT}: pick one with --robot NAME)"), stranger.stderr
+    assert "Traceback" not in stranger.stderr
 
     record.popen.send_signal(signal.SIGTERM)
     assert record.wait(60.0) == 0, record.stderr
