@@ -140,3 +140,37 @@ def apply_access_control(config: zenoh.Config, section: Mapping[str, Any]) -> ze
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise AccessControlError(f"access_control section refused by Zenoh: {first}") from err
     return config
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m epuck_hil.acl [--cert-common-names] NAME=ROBOT[,ROBOT…]…``: print the
+    ``access_control`` section for those grants as JSON, to paste into a hub's config."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(
+        prog="python -m epuck_hil.acl",
+        description="Print the Zenoh access_control section that lets each NAME drive only its "
+                    "robots (paste it into the hub's config).")
+    parser.add_argument("--cert-common-names", action="store_true",
+                        help="NAMEs are certificate common names (mutual TLS), not user names")
+    parser.add_argument("grants", nargs="+", metavar="NAME=ROBOT[,ROBOT...]",
+                        help="who may drive which robots ('*': every robot)")
+    args = parser.parse_args(argv)
+    drivers: dict[str, list[str]] = {}
+    for grant in args.grants:
+        name, sep, robots = grant.partition("=")
+        if not sep or not name or not robots:
+            parser.error(f"{grant!r}: expected NAME=ROBOT[,ROBOT...]")
+        drivers.setdefault(name, []).extend(r for r in robots.split(",") if r)
+    try:
+        section = access_control(drivers, subject="cert_common_names" if args.cert_common_names
+                                 else "usernames")
+    except AccessControlError as err:
+        parser.error(str(err))
+    sys.stdout.write(json.dumps({"access_control": section}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
