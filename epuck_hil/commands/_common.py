@@ -243,13 +243,14 @@ def is_unreachable(err: BaseException) -> bool:
 def open_client_bus(config: Any, robot: str, *, command: str, where: str,
                     user_config: bool = False) -> Any:
     """Open a :class:`~epuck_hil.bus.Bus` from ``config``; nothing listening at ``where`` raises
-    :class:`DaemonUnreachableError` with :func:`unreachable_message`."""
-    from epuck_hil.bus import Bus
+    :class:`DaemonUnreachableError` with :func:`unreachable_message` (a user's config keeps the
+    bus's own diagnosis, and so does a refusal)."""
+    from epuck_hil.bus import Bus, BusRefusedError
 
     try:
         return Bus.open(config, robot, source=command, user_config=user_config)
     except Exception as err:
-        if is_unreachable(err):
+        if is_unreachable(err) and not user_config and not isinstance(err, BusRefusedError):
             raise DaemonUnreachableError(unreachable_message(command, where)) from err
         raise
 

@@ -83,7 +83,7 @@ def test_certificate_names_every_robot_and_refusals() -> None:
     with pytest.raises(acl.AccessControlError, match="non-empty"):
         acl.access_control({"": ["r1"]})
     config = config_from_file(EXAMPLES / "userpass-hub.json5", announce=False)
-    with pytest.raises(acl.AccessControlError, match="refused by Zenoh: .*unknown field"):
+    with pytest.raises(acl.AccessControlError, match=r"refused by Zenoh: .*unknown field"):
         acl.apply_access_control(config, {"enabled": True, "bogus": 1})
 
 

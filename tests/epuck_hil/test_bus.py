@@ -86,17 +86,18 @@ def test_a_config_that_breaks_the_rules_is_not_opened(key: str, value: str) -> N
         B.open_session(config)
 
 
-def test_user_config_file_is_loaded_and_logged(tmp_path: Path, caplog: pytest.LogCaptureFixture
-                                                ) -> None:
+def test_user_config_file_is_loaded_and_announced(tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """A ``--zenoh-config`` file is used as given and what it enables is one line on stderr."""
     path = tmp_path / "zenoh.json5"
     doc = B.loopback_document(listen_port=B.free_tcp_port())
-    doc["scouting"]["multicast"]["enabled"] = True  # the user's choice: logged, not forbidden
+    doc["scouting"]["multicast"]["enabled"] = True  # the user's choice: said, not forbidden
     path.write_text(json.dumps(doc))
-    with caplog.at_level("INFO", logger="epuck_hil.bus"):
-        config = B.config_from_file(path)
+    config = B.config_from_file(path)
     assert _read(config, "scouting/multicast/enabled") is True
-    assert "multicast" in caplog.text
-    with pytest.raises(B.BusConfigError):
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "multicast ON" in lines[0], lines
+    with pytest.raises(B.BusConfigError, match="no such file"):
         B.config_from_file(tmp_path / "missing.json5")
 
 
