@@ -294,10 +294,12 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
     it. When Zenoh cannot connect, probes of the connect endpoints say why (:func:`diagnose`):
     :class:`BusUnreachableError` when nothing listens, :class:`BusRefusedError` when something
     listens and refuses (a certificate, the credentials, TLS against plain TCP), a
-    :class:`BusConfigError` for a certificate file that cannot be read.
+    :class:`BusConfigError` for a certificate file that cannot be read, or for access control
+    whose subjects the config cannot authenticate (:func:`check_access_control`).
     """
     if not user_config:
         check_loopback(config)
+    check_access_control(config)
     try:
         return zenoh.open(config)
     except zenoh.ZError as err:  # e.g. address in use, hub unreachable, refused credentials
@@ -317,6 +319,26 @@ def open_session(config: zenoh.Config, *, user_config: bool = False) -> zenoh.Se
             f"no epuck-hil daemon on {where}: start one with `epuck-hil run --serve` "
             "(or `epuck-hil replay LOG --listen LOCATOR` to watch a log), or give "
             "--connect its endpoint") from None
+
+
+def check_access_control(config: zenoh.Config) -> None:
+    """Raise :class:`BusConfigError` when the config's ``access_control`` names user names but
+    the hub has no ``transport/auth/usrpwd/dictionary_file``, or certificate common names
+    without mutual TLS: no session could be recognised as those subjects."""
+    section = _read(config, "access_control") or {}
+    if not section.get("enabled") or not _endpoints(config, "listen/endpoints"):
+        return
+    subjects = section.get("subjects") or []
+    users = sorted({u for s in subjects for u in s.get("usernames") or []})
+    names = sorted({c for s in subjects for c in s.get("cert_common_names") or []})
+    if users and not (_read(config, "transport/auth/usrpwd") or {}).get("dictionary_file"):
+        raise BusConfigError(f"zenoh config access_control names the users {', '.join(users)} "
+                             "but transport/auth/usrpwd has no dictionary_file: no session "
+                             "could log in as them")
+    if names and not (_read(config, "transport/link/tls") or {}).get("enable_mtls"):
+        raise BusConfigError(f"zenoh config access_control names the certificates "
+                             f"{', '.join(names)} but transport/link/tls/enable_mtls is not "
+                             "true: no session shows a certificate")
 
 
 PROBE_TIMEOUT_S = 1.5

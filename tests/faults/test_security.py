@@ -11,16 +11,26 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from epuck_hil.bus import Bus, BusConfigError, config_from_file, free_tcp_port
+from epuck_hil.bus import (
+    Bus,
+    BusConfigError,
+    BusError,
+    BusRefusedError,
+    BusUnreachableError,
+    config_from_file,
+    describe_config,
+    free_tcp_port,
+)
 from epuck_hil.messages import WheelCommand
 from tests.faults.conftest import run_cli, wait_until
 from tests.helpers.daemon import (
@@ -359,10 +369,179 @@ def test_run_with_a_user_zenoh_config_starts_its_nodes(tmp_path: Path) -> None:
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.timeout(60)
-def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
-    """``link --zenoh-config`` with wrong credentials: one line naming the problem, no traceback,
-    a non-zero exit code."""
+# ------------------------------------------------------ operating messages: start and refusals
+
+
+def _summary(path: Path) -> str:
+    return describe_config(config_from_file(path, announce=False))
+
+
+def test_the_loaded_config_is_one_line_on_stderr(capsys: pytest.CaptureFixture[str],
+                                                 tmp_path: Path) -> None:
+    """``config_from_file`` prints what the file enables as one line on stderr (mode, endpoints,
+    protocols, multicast, gossip, TLS and mutual TLS, user/password, access control)."""
+    config_from_file(EXAMPLES / "multihost-tls-hub.json5")
+    assert capsys.readouterr().err == (
+        f"epuck-hil: zenoh config {EXAMPLES / 'multihost-tls-hub.json5'}: mode peer, listen "
+        "tls/192.0.2.10:7447, connect none, protocols tls, multicast off, gossip off, TLS on, "
+        "mutual, no user/password, access control off\n")
+    assert _summary(EXAMPLES / "multihost-tls-link.json5") == (
+        "mode client, listen none, connect tls/192.0.2.10:7447, protocols tls, multicast off, "
+        "gossip off, TLS on, mutual, no user/password, access control off")
+    assert _summary(EXAMPLES / "userpass-hub.json5") == (
+        "mode peer, listen tls/192.0.2.10:7447, connect none, protocols tls, multicast off, "
+        "gossip off, TLS on, server certificate only, user/password from "
+        "/etc/epuck-hil/credentials.txt, access control off")
+    assert _summary(EXAMPLES / "userpass-client.json5") == (
+        "mode client, listen none, connect tls/192.0.2.10:7447, protocols tls, multicast off, "
+        "gossip off, TLS on, no client certificate, user/password as 'link', access control off")
+    bare = tmp_path / "bare.json5"
+    bare.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }')
+    assert _summary(bare) == (
+        "mode client, listen none, connect tcp/127.0.0.1:7447, protocols all (default), "
+        "multicast ON (unset: on by default), gossip ON (unset: on by default), TLS off, "
+        "no user/password, access control off")
+
+
+def test_a_broken_config_names_line_and_column(tmp_path: Path) -> None:
+    """A JSON5 syntax error and an unknown field: the file, then where and what, one line, no
+    build path of the Zenoh library."""
+    bad = tmp_path / "broken.json5"
+    bad.write_text("{ mode: 'peer', listen: { endpoints: [ }")
+    with pytest.raises(BusConfigError) as caught:
+        config_from_file(bad)
+    assert str(caught.value) == (f"{bad}: cannot load zenoh config: line 1 column 40: expected "
+                                 "array, boolean, null, number, object, or string")
+    unknown = tmp_path / "unknown.json5"
+    unknown.write_text("{ mode: 'peer', colour: 'blue' }")
+    with pytest.raises(BusConfigError) as caught:
+        config_from_file(unknown)
+    text = str(caught.value)
+    assert re.match(re.escape(f"{unknown}: cannot load zenoh config: line 1 column ")
+                    + r"\d+: unknown field `colour`, expected one of `id`", text), text
+    assert ".rs:" not in text and "\n" not in text
+
+
+def _refusal(path: Path) -> BusError:
+    """The error of opening a session from ``path`` (it must fail)."""
+    try:
+        bus = Bus.open(config_from_file(path, announce=False), "epuck", source="test",
+                       user_config=True)
+    except BusError as err:
+        text = str(err)
+        assert "\n" not in text and ".rs:" not in text and "Unable to connect" not in text, text
+        return err
+    bus.close()
+    pytest.fail(f"{path.name} opened a session")
+
+
+@pytest.fixture(scope="module")
+def tls_hubs(certs: Path, tmp_path_factory: pytest.TempPathFactory
+             ) -> Iterator[dict[str, Any]]:
+    """A mutual-TLS hub of the examples on 127.0.0.1 and 127.0.0.2 (its certificate names only
+    127.0.0.1 and localhost), and a TLS + user/password hub."""
+    folder = tmp_path_factory.mktemp("hubs")
+    mtls, userpass = free_tcp_port(), free_tcp_port()
+    dictionary = folder / "credentials.txt"
+    dictionary.write_text(f"link:{EXAMPLE_PASSWORD}\n")
+    dictionary.chmod(0o600)
+    hub = _example("multihost-tls-hub.json5", folder, mtls, certs, edit=lambda t: t.replace(
+        f'["tls/127.0.0.1:{mtls}"]', f'["tls/127.0.0.1:{mtls}", "tls/127.0.0.2:{mtls}"]'))
+    (folder / "up").mkdir()
+    up = _example("userpass-hub.json5", folder / "up", userpass, certs, dictionary)
+    with _hub(hub), _hub(up):
+        yield {"mtls": mtls, "userpass": userpass, "folder": folder}
+
+
+@needs_openssl
+def test_refusals_say_what_was_tried_and_why(tls_hubs: dict[str, Any], certs: Path,
+                                             tmp_path: Path) -> None:
+    """One refusal per likely cause, each with its exact text: nothing listening (unreachable),
+    the hub's certificate from an unknown CA, the hub's certificate not naming the host, no
+    client certificate for a mutual-TLS hub, a client certificate the hub does not trust, a
+    wrong password, plain tcp against a TLS hub (refused); an unreadable CA file is bad
+    input."""
+    mtls, userpass = tls_hubs["mtls"], tls_hubs["userpass"]
+    prefix = "cannot join the Zenoh network: "
+
+    def client(name: str, port: int, edit: Callable[[str], str] | None = None,
+               example_name: str = "multihost-tls-link.json5") -> Path:
+        (tmp_path / name).mkdir()
+        return _example(example_name, tmp_path / name, port, certs, edit=edit)
+
+    down = free_tcp_port()
+    err = _refusal(client("down", down))
+    assert type(err) is BusUnreachableError
+    assert str(err) == f"{prefix}nothing listens at tls/127.0.0.1:{down} (connection refused)"
+
+    cases: dict[str, tuple[Path, str]] = {
+        "unknown CA": (client("ca", mtls, lambda t: t.replace("/ca.pem", "/rogue-ca.pem")),
+                       f"tls/127.0.0.1:{mtls}: the hub's certificate is not trusted: unable to "
+                       f"get local issuer certificate (unknown CA: is it signed by "
+                       f"root_ca_certificate {certs}/rogue-ca.pem?)"),
+        "wrong host name": (
+            client("name", mtls, lambda t: t.replace("tls/127.0.0.1:", "tls/127.0.0.2:")),
+            f"tls/127.0.0.2:{mtls}: the hub's certificate is not valid for 127.0.0.2 (wrong "
+            "host name: the address the nodes connect to must be in the hub certificate's "
+            "subjectAltName)"),
+        "no client certificate": (
+            client("nocert", mtls, lambda t: "\n".join(
+                line for line in t.splitlines() if "connect_certificate" not in line
+                and "connect_private_key" not in line)),
+            f"tls/127.0.0.1:{mtls}: the hub requires a client certificate (mutual TLS): set "
+            "transport/link/tls/connect_certificate and connect_private_key"),
+        "wrong password": (
+            client("pw", userpass, lambda t: t.replace(EXAMPLE_PASSWORD, "guess"),
+                   "userpass-client.json5"),
+            f"tls/127.0.0.1:{userpass}: the hub refused user 'link' (wrong password, or a "
+            "user its dictionary_file does not list)"),
+        "plain tcp against TLS": (
+            client("tcp", userpass, lambda t: t.replace('"tls/', '"tcp/')
+                   .replace('protocols: ["tls"]', 'protocols: ["tcp"]'),
+                   "userpass-client.json5"),
+            f"tcp/127.0.0.1:{userpass}: the hub speaks TLS there, not plain tcp: connect to "
+            f"tls/127.0.0.1:{userpass} with a root_ca_certificate"),
+    }
+    for name, (path, expected) in cases.items():
+        err = _refusal(path)
+        assert type(err) is BusRefusedError, (name, err)
+        assert str(err) == prefix + expected, name
+
+    rogue = client("rogue", mtls, lambda t: t.replace("/link.pem", "/rogue-link.pem")
+                   .replace("/link.key", "/rogue-link.key"))
+    err = _refusal(rogue)
+    assert type(err) is BusRefusedError
+    assert re.fullmatch(
+        re.escape(f"{prefix}tls/127.0.0.1:{mtls}: the hub refused this node's certificate "
+                  f"{certs}/rogue-link.pem (") + r"[^()]*alert[^()]*"
+        + re.escape(": not signed by the hub's root_ca_certificate?)"), str(err)), str(err)
+
+    missing = client("missing", mtls, lambda t: t.replace("/ca.pem", "/no-such-ca.pem"))
+    err = _refusal(missing)
+    assert type(err) is BusConfigError
+    assert str(err) == ("zenoh config transport/link/tls/root_ca_certificate: cannot read "
+                        f"{certs}/no-such-ca.pem")
+
+
+def test_access_control_without_authentication_is_bad_input(tmp_path: Path) -> None:
+    """A hub whose access control names users it cannot authenticate is refused at open."""
+    from epuck_hil.acl import access_control, apply_access_control
+
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps(_doc("peer", free_tcp_port(), listen=True, auth=None)))
+    config = apply_access_control(config_from_file(hub, announce=False),
+                                  access_control({"u1": ["r1"]}))
+    with pytest.raises(BusConfigError) as caught:
+        Bus.open(config, "r1", user_config=True)
+    assert str(caught.value) == (
+        "zenoh config access_control names the users u1 but transport/auth/usrpwd has no "
+        "dictionary_file: no session could log in as them")
+
+
+@pytest.mark.timeout(90)
+def test_a_node_refused_by_the_hub_exits_3_saying_why(tmp_path: Path) -> None:
+    """``link --zenoh-config`` with wrong credentials, then with no hub at all: the config's
+    line, then one line naming the endpoint and the cause; exit 3, no traceback."""
     port = free_tcp_port()
     dictionary = tmp_path / "dictionary.txt"
     dictionary.write_text("link:correct-horse\n")
@@ -372,12 +551,20 @@ def test_a_node_refused_by_the_hub_exits_with_one_line(tmp_path: Path) -> None:
     wrong = tmp_path / "wrong.json5"
     wrong.write_text(json.dumps(_doc("client", port, listen=False,
                                      auth={"user": "link", "password": "guess"})))
+    summary = f"epuck-hil: zenoh config {wrong}: {describe_config(config_from_file(wrong))}"
     with _hub(hub):
         result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://",
-                         timeout=50)
-    assert result.code != 0
-    assert "Traceback" not in result.stderr, result.stderr
-    assert len(result.stderr_lines) == 1, result.stderr
+                         timeout=60)
+    assert result.code == 3, result.stderr
+    assert result.stderr_lines == [
+        summary, f"epuck-hil link: cannot join the Zenoh network: tcp/127.0.0.1:{port}: the hub "
+                 "refused user 'link' (wrong password, or a user its dictionary_file does not "
+                 "list)"], result.stderr
+    result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://", timeout=60)
+    assert result.code == 3, result.stderr
+    assert result.stderr_lines == [
+        summary, f"epuck-hil link: cannot join the Zenoh network: nothing listens at "
+                 f"tcp/127.0.0.1:{port} (connection refused)"], result.stderr
 
 
 # --------------------------------------------------------------- the daemon's own bus secret
