@@ -32,7 +32,7 @@ from epuck_hil.bus import (
     free_tcp_port,
 )
 from epuck_hil.messages import WheelCommand
-from tests.faults.conftest import run_cli, wait_until
+from tests.faults.conftest import REPO, run_cli, wait_until
 from tests.helpers.daemon import (
     ProcessTracker,
     alive,
@@ -61,6 +61,9 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 _example = example
+
+ALL_EXAMPLES = tuple(sorted(p.name for p in EXAMPLES.glob("*.json5")))
+"""Every example config of ``docs/zenoh-config/`` (the four of the helpers and the others)."""
 
 
 def _get(config: Any, key: str) -> Any:
@@ -121,19 +124,27 @@ def _hub(config_path: Path) -> Iterator[tuple[Bus, Sink]]:
 
 
 def test_examples_exist_and_are_documented() -> None:
-    """The four examples and the README with the openssl recipe."""
+    """The examples and the README with the openssl recipe, which lists every example and
+    every placeholder (the hub certificate's address in ``hub.ext`` too)."""
     for name in EXAMPLE_FILES:
         assert (EXAMPLES / name).is_file(), name
     readme = (EXAMPLES / "README.md").read_text()
     assert "openssl req" in readme and "subjectAltName" in readme
-    for name in EXAMPLE_FILES:
+    for name in ALL_EXAMPLES:
         assert name in readme
+    placeholders = readme[readme.index("Placeholders to replace"):].split("\n\n")[0]
+    assert "`192.0.2.10`" in placeholders and "`hub.ext`" in placeholders
+    recipe = (REPO / "docs" / "multihost.md").read_text()
+    assert "IP:192.0.2.10" in recipe and "hub.ext" in recipe
+    named = set(re.findall(r"(?:multihost|userpass)-[\w-]+\.json5", recipe))
+    assert "multihost-acl-hub.json5" in named
+    assert all((EXAMPLES / name).is_file() for name in named), named
 
 
-@pytest.mark.parametrize("name", EXAMPLE_FILES)
+@pytest.mark.parametrize("name", ALL_EXAMPLES)
 def test_example_loads_as_given(name: str) -> None:
     """Each example loads through ``config_from_file`` unchanged (paths are only read at open)."""
-    config = config_from_file(EXAMPLES / name)
+    config = config_from_file(EXAMPLES / name, announce=False)
     assert _get(config, "scouting/multicast/enabled") is False
     assert _get(config, "scouting/multicast/listen") is False
     assert _get(config, "scouting/gossip/enabled") is False
@@ -148,7 +159,7 @@ def test_example_loads_as_given(name: str) -> None:
 
 
 @needs_openssl
-@pytest.mark.parametrize("name", EXAMPLE_FILES)
+@pytest.mark.parametrize("name", ALL_EXAMPLES)
 def test_example_with_generated_certificates(name: str, certs: Path, tmp_path: Path) -> None:
     """With the placeholders replaced by generated files, the TLS and auth settings read back as
     the README says."""
