@@ -373,6 +373,8 @@ def probe_listener(locator: str, timeout: float = PROBE_TIMEOUT_S) -> str | None
             socket.create_connection(address, timeout=timeout).close()
     except TimeoutError:
         return "timed out"
+    except socket.gaierror as err:
+        return f"host name not found: {err.strerror or err}".lower()
     except OSError as err:
         return (err.strerror or str(err)).lower()
     return None
@@ -482,7 +484,8 @@ def diagnose(config: zenoh.Config, endpoints: Sequence[str]) -> BusError:
         proto = locator.partition("/")[0]
         down = probe_listener(locator)
         if down is not None:
-            causes.append(f"nothing listens at {locator} ({down})")
+            verb = "nothing listens at" if down == "connection refused" else "cannot reach"
+            causes.append(f"{verb} {locator} ({down})")
             continue
         nothing = False
         cause = None
