@@ -31,25 +31,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
 
 def open_network_bus(args: argparse.Namespace, command: str) -> Any:
     """A :class:`~epuck_hil.bus.NetworkBus` from ``--zenoh-config`` or a client of
-    ``--connect`` (with a loopback daemon's credentials); nothing listening raises
-    :class:`~epuck_hil.commands._common.DaemonUnreachableError` (exit 3)."""
+    ``--connect`` (with a loopback daemon's credentials); a network that cannot be joined
+    raises the bus's error that says what was tried (exit 3)."""
     from epuck_hil.bus import Endpoint, NetworkBus, config_from_file
 
     if args.zenoh_config:
-        config, where, user = config_from_file(args.zenoh_config), args.zenoh_config, True
-    elif args.connect:
-        config, where, user = Endpoint(args.connect).client_config(), args.connect, False
-    else:
+        return NetworkBus.open(config_from_file(args.zenoh_config), source=command,
+                               user_config=True)
+    if not args.connect:
         raise SystemExit(f"epuck-hil {command}: give --connect LOCATOR or --zenoh-config FILE")
-    try:
-        return NetworkBus.open(config, source=command, user_config=user)
-    except Exception as err:
-        if _common.is_unreachable(err):
-            raise _common.DaemonUnreachableError(
-                f"nothing reachable at {where}: start the hub first (`epuck-hil run --serve`, "
-                "`epuck-hil fleet FILE`, or the multi-host hub), or give its endpoint with "
-                "--connect / --zenoh-config") from err
-        raise
+    return NetworkBus.open(Endpoint(args.connect).client_config(), source=command)
 
 
 def run(args: argparse.Namespace) -> int:

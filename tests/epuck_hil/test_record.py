@@ -231,10 +231,8 @@ def test_record_with_nothing_to_reach_is_one_line_exit_3(tmp_path: Path) -> None
     where = f"tcp/127.0.0.1:{free_tcp_port()}"
     result = run_cli("record", "--connect", where, "--log-dir", str(tmp_path), timeout=60)
     assert result.code == 3, result.stderr
-    assert result.stderr_lines == [
-        f"epuck-hil record: nothing reachable at {where}: start the hub first (`epuck-hil run "
-        "--serve`, `epuck-hil fleet FILE`, or the multi-host hub), or give its endpoint with "
-        "--connect / --zenoh-config"], result.stderr
+    assert len(result.stderr_lines) == 1, result.stderr
+    assert result.stderr_lines[0].startswith(f"epuck-hil record: no epuck-hil daemon on {where}:")
     assert not list(tmp_path.iterdir())
 
 
