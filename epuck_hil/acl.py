@@ -128,6 +128,29 @@ def access_control(drivers: Mapping[str, Sequence[str]], *,
             "subjects": subjects, "policies": policies}
 
 
+LOOPBACK_NODES = "loopback-tcp-nodes"
+"""Id of the subject, rule and policy :func:`with_loopback_nodes` adds."""
+
+
+def with_loopback_nodes(section: Mapping[str, Any]) -> dict[str, Any]:
+    """``section`` plus a grant of every robot's drive keys to the sessions that join over
+    plain tcp on the loopback interface (``lo``/``lo0``): the daemon's own nodes, which
+    ``epuck-hil run --zenoh-config`` lets join its hub on a ``tcp/127.0.0.1`` listener. Remote
+    sessions (TLS, another interface) keep the grants of ``section``."""
+    out = dict(section)
+    keys = _drive_keys(ALL_ROBOTS)
+    out["subjects"] = [*(section.get("subjects") or []),
+                       {"id": LOOPBACK_NODES, "link_protocols": ["tcp"],
+                        "interfaces": ["lo", "lo0"]}]
+    out["rules"] = [*(section.get("rules") or []),
+                    {"id": LOOPBACK_NODES, "permission": "allow", "flows": ["ingress"],
+                     "messages": list(WRITE_MESSAGES), "key_exprs": keys}]
+    out["policies"] = [*(section.get("policies") or []),
+                       {"id": LOOPBACK_NODES, "subjects": [LOOPBACK_NODES],
+                        "rules": [LOOPBACK_NODES]}]
+    return out
+
+
 def apply_access_control(config: zenoh.Config, section: Mapping[str, Any]) -> zenoh.Config:
     """Put ``section`` (from :func:`access_control`) into ``config`` as its ``access_control``
     and return ``config``. Zenoh checks the section's shape here (a malformed one raises

@@ -271,7 +271,8 @@ def add_loopback_listener(config: zenoh.Config) -> str:
     """Add a ``tcp/127.0.0.1:<free port>`` listener to a user's hub config; return its locator.
 
     ``epuck-hil run --zenoh-config HUB`` uses the user's config for the hub (TLS, credentials,
-    remote peers) and lets its own two nodes join on this loopback endpoint as clients.
+    remote peers) and lets its own two nodes join on this loopback endpoint as clients; if the
+    config has access control, those loopback sessions may drive (:func:`acl.with_loopback_nodes`).
     """
     protocols = _read(config, "transport/link/protocols")
     if protocols is not None and TCP not in protocols:
@@ -284,6 +285,11 @@ def add_loopback_listener(config: zenoh.Config) -> str:
         raise BusConfigError("zenoh config listen/endpoints: use a plain list for the hub")
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     config.insert_json5("listen/endpoints", json.dumps([*endpoints, locator]))
+    section = _read(config, "access_control") or {}
+    if section.get("enabled"):
+        from epuck_hil import acl
+
+        acl.apply_access_control(config, acl.with_loopback_nodes(section))
     return locator
 
 

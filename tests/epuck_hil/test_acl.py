@@ -302,3 +302,23 @@ def test_a_real_link_node_of_r2_never_moves_for_u1(tracker: ProcessTracker, pty_
     moving = [e for e in before if e.get("kind") == "speeds" and any(e["detail"]["actual"])]
     assert not moving, f"r2 moved for u1: {moving[:3]}"
     assert "Traceback" not in link.stderr, link.stderr
+
+
+@needs_openssl
+@pytest.mark.timeout(180)
+def test_run_on_an_access_controlled_hub_drives_its_own_robot(tmp_path: Path) -> None:
+    """``run --zenoh-config`` with the access-controlled mutual-TLS example (plus ``tcp`` for
+    its own loopback listener): its link and learner nodes join on 127.0.0.1 and the job is
+    driven to the end, although no grant names robot ``epuck``."""
+    from tests.faults.conftest import run_cli
+
+    (tmp_path / "tls").mkdir()
+    certs = make_test_certs(tmp_path / "tls")
+    hub = example("multihost-acl-hub.json5", tmp_path, free_tcp_port(), certs,
+                  edit=lambda t: t.replace('protocols: ["tls"]', 'protocols: ["tls", "tcp"]'))
+    result = run_cli("run", "--zenoh-config", str(hub), "--demo", "sine", "--generations", "2",
+                     "--population", "20", "--selected", "5", "--log-dir", str(tmp_path / "logs"),
+                     "--quiet", timeout=170)
+    assert result.code == 0, result.stderr
+    assert "outcome reached" in result.stdout, result.stdout
+    assert "access control on" in result.stderr.splitlines()[0], result.stderr
