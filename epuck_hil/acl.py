@@ -160,8 +160,10 @@ def apply_access_control(config: zenoh.Config, section: Mapping[str, Any]) -> ze
     try:
         config.insert_json5("access_control", json.dumps(dict(section)))
     except Exception as err:  # zenoh.ZError: a field of the wrong type or an unknown field
-        first = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise AccessControlError(f"access_control section refused by Zenoh: {first}") from err
+        from epuck_hil.bus import zenoh_reason
+
+        raise AccessControlError(f"access_control section refused by Zenoh: "
+                                 f"{zenoh_reason(err)}") from None
     return config
 
 
