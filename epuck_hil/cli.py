@@ -28,6 +28,8 @@ COMMANDS: dict[str, str] = {
     "recover": "recover",
     "ports": "ports",
     "view": "view",
+    "record": "record",
+    "status": "status",
 }
 
 
