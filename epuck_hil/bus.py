@@ -196,6 +196,7 @@ def zenoh_reason(err: BaseException) -> str:
     """Zenoh's error text in one line, without the library's build paths (``at …/x.rs:447``);
     a parse error of a config document as ``line L column C: what was expected``."""
     text = _BUILD_PATH_RE.sub("", str(err)).strip()
+    text = re.sub(r"(\S+:) \1", r"\1", text)  # "127.0.0.1:7447: 127.0.0.1:7447: Address …"
     pest = _PEST_RE.search(text)
     if pest:
         return f"line {pest[1]} column {pest[2]}: {' '.join(pest[3].split())}"

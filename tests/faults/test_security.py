@@ -30,6 +30,7 @@ from epuck_hil.bus import (
     config_from_file,
     describe_config,
     free_tcp_port,
+    zenoh_reason,
 )
 from epuck_hil.messages import WheelCommand
 from tests.faults.conftest import REPO, run_cli, wait_until
@@ -532,6 +533,26 @@ def test_refusals_say_what_was_tried_and_why(tls_hubs: dict[str, Any], certs: Pa
     assert type(err) is BusConfigError
     assert str(err) == ("zenoh config transport/link/tls/root_ca_certificate: cannot read "
                         f"{certs}/no-such-ca.pem")
+
+
+def test_a_hub_that_cannot_listen_says_where_and_why(tmp_path: Path) -> None:
+    """A second hub on a taken port: one line with Zenoh's reason, no build path, the
+    address said once."""
+    port = free_tcp_port()
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps(_doc("peer", port, listen=True, auth=None)))
+    with _hub(hub):
+        err = _refusal(hub)
+    assert type(err) is BusError
+    assert str(err) == ("cannot open the Zenoh session: Can not create a new TCP listener bound "
+                        f"to tcp/127.0.0.1:{port}: [127.0.0.1:{port}: Address already in use "
+                        "(os error 98)]")
+    assert zenoh_reason(Exception(
+        f"Can not create a new TLS listener on 127.0.0.1:{port}: 127.0.0.1:{port}: Address "
+        "already in use (os error 98) at /root/.cargo/git/x/io/zenoh-link-commons/src/tcp.rs:61."
+        " at /root/.cargo/git/x/zenoh-link-tls/src/unicast.rs:432.")) == (
+        f"Can not create a new TLS listener on 127.0.0.1:{port}: Address already in use "
+        "(os error 98)")
 
 
 def test_access_control_without_authentication_is_bad_input(tmp_path: Path) -> None:
