@@ -196,23 +196,25 @@ def _check_enforcement(hub_path: Path, section: dict[str, Any], clients: dict[st
                 "epuck/*/alive/**", lambda s: seen.append(str(s.key_expr)), history=True)
             faults: list[Fault] = []
             u1_r1.subscribe_typed("fault", faults.append)
-            assert _drive(u1_r1, on_r1, "epuck/r1/cmd/wheels", until=True, seconds=10.0), \
+            assert _drive(u1_r1, on_r1, "epuck/r1/cmd/wheels", until=True, seconds=30.0), \
                 "u1 could not drive its own robot r1"
             u1_r2 = Bus(u1_r1.session, "r2", source="u1", owns_session=False)
+            u1_r2.publish_fault("test", "u1 may publish r2's other keys")
+            link_r1.publish_fault("test", "r1's link reaches u1")
+            # u1's messages reach r2's side (the fault): the commands below could too
+            assert _wait(lambda: on_r2.count("epuck/r2/fault") == 1, 30.0), on_r2.keys
+            assert _wait(lambda: any(f.detail == "r1's link reaches u1" for f in faults), 30.0)
+            assert _wait(lambda: "epuck/r2/alive/link" in seen, 30.0), seen
             drove = _drive(u1_r2, on_r2, "epuck/r2/cmd/wheels", until=False, seconds=1.5)
             for key in ("epuck/*/cmd/wheels", "epuck/**", "epuck/r2/cmd/**",
                         "epuck/r2/job/request", "epuck/r2/job/cancel"):
                 u1_r1.session.put(key, b"{}")
-            u1_r2.publish_fault("test", "u1 may publish r2's other keys")
-            link_r1.publish_fault("test", "r1's link reaches u1")
-            assert _wait(lambda: on_r2.count("epuck/r2/fault") == 1, 10.0), on_r2.keys
-            assert _wait(lambda: any(f.detail == "r1's link reaches u1" for f in faults), 10.0)
-            assert _wait(lambda: "epuck/r2/alive/link" in seen, 10.0), seen
-            time.sleep(0.3)
+            u1_r2.publish_fault("test", "after the refused puts")
+            assert _wait(lambda: on_r2.count("epuck/r2/fault") == 2, 30.0), on_r2.keys
             assert drove == 0, f"{drove} wheel commands of u1 reached r2"
             assert [k for k in on_r2.keys if "/cmd/" in k or "/job/" in k or "*" in k] == []
         with _session(clients["u2"], "r2", "u2") as u2:
-            assert _drive(u2, on_r2, "epuck/r2/cmd/wheels", until=True, seconds=10.0), \
+            assert _drive(u2, on_r2, "epuck/r2/cmd/wheels", until=True, seconds=30.0), \
                 "u2 could not drive r2: the checks above prove nothing"
 
 
@@ -277,9 +279,12 @@ def test_a_real_link_node_of_r2_never_moves_for_u1(tracker: ProcessTracker, pty_
         link.start_readers()
         assert _wait(lambda: "connected" in statuses or link.popen.poll() is not None, 60.0), \
             link.stderr
+        learners: list[bool] = []
+        hub_bus.watch_liveliness("learner", learners.append)
         with _session(clients["u1"], "r2", "u1") as u1:
             u1.declare_liveliness("learner")  # tokens are not drive keys: allowed
-            time.sleep(0.5)
+            assert _wait(lambda: learners and learners[-1], 30.0), learners
+            time.sleep(0.5)  # the link, another client of the hub, sees the token too
             for seq in range(40):
                 u1.publish("cmd/wheels", WheelCommand(t_ns=time.time_ns(), seq=seq,
                                                       left=600.0, right=600.0))
