@@ -44,7 +44,10 @@ def open_network_bus(args: argparse.Namespace, command: str) -> Any:
     try:
         return NetworkBus.open(config, source=command, user_config=user)
     except Exception as err:
-        if _common.is_unreachable(err):
+        from epuck_hil.bus import BusRefusedError
+
+        # a user's config and a refusal keep the bus's own line: the endpoint and the cause
+        if _common.is_unreachable(err) and not user and not isinstance(err, BusRefusedError):
             raise _common.DaemonUnreachableError(
                 f"nothing reachable at {where}: start the hub first (`epuck-hil run --serve`, "
                 "`epuck-hil fleet FILE`, or the multi-host hub), or give its endpoint with "

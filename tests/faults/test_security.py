@@ -572,8 +572,9 @@ def test_access_control_without_authentication_is_bad_input(tmp_path: Path) -> N
 
 @pytest.mark.timeout(90)
 def test_a_node_refused_by_the_hub_exits_3_saying_why(tmp_path: Path) -> None:
-    """``link --zenoh-config`` with wrong credentials, then with no hub at all: the config's
-    line, then one line naming the endpoint and the cause; exit 3, no traceback."""
+    """``link --zenoh-config`` (and ``status``) with wrong credentials, then with no hub at
+    all: the config's line, then one line naming the endpoint and the cause; exit 3, no
+    traceback."""
     port = free_tcp_port()
     dictionary = tmp_path / "dictionary.txt"
     dictionary.write_text("link:correct-horse\n")
@@ -585,13 +586,14 @@ def test_a_node_refused_by_the_hub_exits_3_saying_why(tmp_path: Path) -> None:
                                      auth={"user": "link", "password": "guess"})))
     summary = f"epuck-hil: zenoh config {wrong}: {describe_config(config_from_file(wrong))}"
     with _hub(hub):
-        result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://",
-                         timeout=60)
-    assert result.code == 3, result.stderr
-    assert result.stderr_lines == [
-        summary, f"epuck-hil link: cannot join the Zenoh network: tcp/127.0.0.1:{port}: the hub "
-                 "refused user 'link' (wrong password, or a user its dictionary_file does not "
-                 "list)"], result.stderr
+        refused = {command: run_cli(command, "--zenoh-config", str(wrong), *extra, timeout=60)
+                   for command, extra in (("link", ("--port", "epucksim://")), ("status", ()))}
+    for command, result in refused.items():
+        assert result.code == 3, result.stderr
+        assert result.stderr_lines == [
+            summary, f"epuck-hil {command}: cannot join the Zenoh network: tcp/127.0.0.1:{port}: "
+                     "the hub refused user 'link' (wrong password, or a user its dictionary_file "
+                     "does not list)"], result.stderr
     result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://", timeout=60)
     assert result.code == 3, result.stderr
     assert result.stderr_lines == [
