@@ -30,6 +30,7 @@ from epuck_hil.bus import (
     config_from_file,
     describe_config,
     free_tcp_port,
+    zenoh_reason,
 )
 from epuck_hil.messages import WheelCommand
 from tests.faults.conftest import REPO, run_cli, wait_until
@@ -534,6 +535,26 @@ def test_refusals_say_what_was_tried_and_why(tls_hubs: dict[str, Any], certs: Pa
                         f"{certs}/no-such-ca.pem")
 
 
+def test_a_hub_that_cannot_listen_says_where_and_why(tmp_path: Path) -> None:
+    """A second hub on a taken port: one line with Zenoh's reason, no build path, the
+    address said once."""
+    port = free_tcp_port()
+    hub = tmp_path / "hub.json5"
+    hub.write_text(json.dumps(_doc("peer", port, listen=True, auth=None)))
+    with _hub(hub):
+        err = _refusal(hub)
+    assert type(err) is BusError
+    assert str(err) == ("cannot open the Zenoh session: Can not create a new TCP listener bound "
+                        f"to tcp/127.0.0.1:{port}: [127.0.0.1:{port}: Address already in use "
+                        "(os error 98)]")
+    assert zenoh_reason(Exception(
+        f"Can not create a new TLS listener on 127.0.0.1:{port}: 127.0.0.1:{port}: Address "
+        "already in use (os error 98) at /root/.cargo/git/x/io/zenoh-link-commons/src/tcp.rs:61."
+        " at /root/.cargo/git/x/zenoh-link-tls/src/unicast.rs:432.")) == (
+        f"Can not create a new TLS listener on 127.0.0.1:{port}: Address already in use "
+        "(os error 98)")
+
+
 def test_access_control_without_authentication_is_bad_input(tmp_path: Path) -> None:
     """A hub whose access control names users it cannot authenticate is refused at open."""
     from epuck_hil.acl import access_control, apply_access_control
@@ -551,8 +572,9 @@ def test_access_control_without_authentication_is_bad_input(tmp_path: Path) -> N
 
 @pytest.mark.timeout(90)
 def test_a_node_refused_by_the_hub_exits_3_saying_why(tmp_path: Path) -> None:
-    """``link --zenoh-config`` with wrong credentials, then with no hub at all: the config's
-    line, then one line naming the endpoint and the cause; exit 3, no traceback."""
+    """``link --zenoh-config`` (and ``status``) with wrong credentials, then with no hub at
+    all: the config's line, then one line naming the endpoint and the cause; exit 3, no
+    traceback."""
     port = free_tcp_port()
     dictionary = tmp_path / "dictionary.txt"
     dictionary.write_text("link:correct-horse\n")
@@ -564,13 +586,14 @@ def test_a_node_refused_by_the_hub_exits_3_saying_why(tmp_path: Path) -> None:
                                      auth={"user": "link", "password": "guess"})))
     summary = f"epuck-hil: zenoh config {wrong}: {describe_config(config_from_file(wrong))}"
     with _hub(hub):
-        result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://",
-                         timeout=60)
-    assert result.code == 3, result.stderr
-    assert result.stderr_lines == [
-        summary, f"epuck-hil link: cannot join the Zenoh network: tcp/127.0.0.1:{port}: the hub "
-                 "refused user 'link' (wrong password, or a user its dictionary_file does not "
-                 "list)"], result.stderr
+        refused = {command: run_cli(command, "--zenoh-config", str(wrong), *extra, timeout=60)
+                   for command, extra in (("link", ("--port", "epucksim://")), ("status", ()))}
+    for command, result in refused.items():
+        assert result.code == 3, result.stderr
+        assert result.stderr_lines == [
+            summary, f"epuck-hil {command}: cannot join the Zenoh network: tcp/127.0.0.1:{port}: "
+                     "the hub refused user 'link' (wrong password, or a user its dictionary_file "
+                     "does not list)"], result.stderr
     result = run_cli("link", "--zenoh-config", str(wrong), "--port", "epucksim://", timeout=60)
     assert result.code == 3, result.stderr
     assert result.stderr_lines == [
