@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "recover": "recover",
     "ports": "ports",
     "view": "view",
+    "fleet": "fleet",
 }
 
 

@@ -124,17 +124,20 @@ class RunConfig:
 class NodeProcess:
     """One node started as ``python -m epuck_hil <node> …``; its last stdout line is its report."""
 
-    def __init__(self, name: str, argv: list[str]) -> None:
+    def __init__(self, name: str, argv: list[str], *,
+                 launcher: Sequence[str] | None = None) -> None:
         self.name = name
         self.argv = argv
         # own session: a Ctrl-C on the terminal reaches the supervisor only, which forwards it
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "epuck_hil", *argv],
+            [*(launcher or (sys.executable, "-m", "epuck_hil")), *argv],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             start_new_session=True,
         )
         self.report: dict[str, Any] | None = None
+        self.lines: deque[str] = deque(maxlen=MAX_KEPT)
+        """The newest stdout lines that are not a JSON report (a ``record`` child's paths)."""
         self._reader = threading.Thread(target=self._read_reports, daemon=True)
         self._reader.start()
 
@@ -146,12 +149,24 @@ class NodeProcess:
     def _read_reports(self) -> None:
         assert self.process.stdout is not None
         for line in self.process.stdout:
-            with contextlib.suppress(ValueError):
-                self.report = json.loads(line)
+            try:
+                report = json.loads(line)
+            except ValueError:
+                report = None
+            if isinstance(report, dict):
+                self.report = report
+            elif line.strip():
+                self.lines.append(line.decode(errors="replace").rstrip("\n"))
 
     def poll(self) -> int | None:
         """The exit code, or None while running."""
         return self.process.poll()
+
+    def terminate(self) -> None:
+        """Send SIGTERM if it still runs, without waiting (stop several nodes at once)."""
+        if self.process.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.process.send_signal(signal.SIGTERM)
 
     def stop(self, timeout: float = 8.0, grace: float = 0.0) -> int:
         """Wait ``grace`` s for the node to exit by itself, then SIGTERM, wait, then SIGKILL if
@@ -362,7 +377,7 @@ class Supervisor:
                                  f"or does not answer as an e-puck{self._port_detail()}")
                     else:
                         self.out(f"epuck-hil run: the {name} node "
-                                 f"{_describe_exit(code, exited=True)} during start-up")
+                                 f"{describe_exit(code, exited=True)} during start-up")
                     return code if code in (exitcodes.BAD_INPUT, exitcodes.PORT_ERROR) \
                         else exitcodes.JOB_FAILED
             with self._lock:
@@ -444,7 +459,7 @@ class Supervisor:
             why = ("the link node stops the robot when the learner's liveliness token goes"
                    if name == "learner" else stop)
             detail = self._fault_detail(("link_lost",), prefix="; ")
-            self.out(f"epuck-hil run: the {name} node {_describe_exit(code, exited=True)} {when}"
+            self.out(f"epuck-hil run: the {name} node {describe_exit(code, exited=True)} {when}"
                      + (f"; {why}" if why else "") + detail)
             return exitcodes.JOB_FAILED
         return None
@@ -741,8 +756,9 @@ def _to_stderr(text: str) -> None:
     sys.stderr.flush()
 
 
-def _describe_exit(code: int, *, exited: bool = False) -> str:
-    """``killed by SIGKILL`` for a signal death, else ``exit code N`` (``exited with code N``)."""
+def describe_exit(code: int, *, exited: bool = False) -> str:
+    """How a process ended: ``killed by SIGKILL`` for a signal death, else ``exit code N``
+    (``was killed by …`` / ``exited with code N`` with ``exited``)."""
     if code < 0:
         with contextlib.suppress(ValueError):
             name = signal.Signals(-code).name
