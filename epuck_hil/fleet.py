@@ -340,10 +340,16 @@ def parse_fleet(text: str, path: str | os.PathLike[str] = "fleet.toml") -> Fleet
         raise where.fail("driver: write each driver as a [[driver]] table", None, key="driver")
     names = [r.name for r in robots]
     drivers = [_parse_driver(where, i, t, names) for i, t in enumerate(driver_tables)]
-    if len({d.kind for d in drivers}) > 1:
-        index = next(i for i, d in enumerate(drivers) if d.kind != drivers[0].kind)
-        raise where.fail(f"driver[{index + 1}]: every driver names a user, or every one a "
-                         "common_name (one kind of credentials per hub)", "driver", index)
+    if drivers and bus.zenoh_config is None:
+        raise where.fail("driver[1]: access control needs bus.zenoh_config (a hub that "
+                         "authenticates users); on the loopback bus every process shares the "
+                         "fleet's one credentials file", "driver", 0)
+    if any(d.kind != "usernames" for d in drivers):
+        index = next(i for i, d in enumerate(drivers) if d.kind != "usernames")
+        raise where.fail(f"driver[{index + 1}].common_name: the fleet's own nodes join its hub "
+                         "under a user name, so drivers are users too (transport/auth/usrpwd); "
+                         "certificate names are for links and learners started on their own "
+                         "hosts", "driver", index, "common_name")
     log_dir = doc.get("log_dir", "logs")
     if not isinstance(log_dir, str) or not log_dir.strip():
         raise where.fail(f"log_dir: {log_dir!r} is not a folder name", None, key="log_dir")
@@ -393,25 +399,49 @@ def access_control_section(spec: FleetSpec, internal: Sequence[str] = ()) -> dic
     """
     if not spec.drivers:
         return None
-    try:
-        from epuck_hil import acl  # type: ignore[attr-defined]
-    except ImportError:
-        raise FleetFileError(f"{spec.path.name}: [[driver]] needs access control, which this "
-                             "build of epuck-hil lacks (epuck_hil.acl)") from None
+    from epuck_hil import acl
+
     drivers: dict[str, list[str]] = spec.drivers_by_subject()
-    every = [r.name for r in spec.robots]
-    for subject in internal:
-        drivers[subject] = every
+    for subject in internal:  # robots added by a reload included
+        drivers[subject] = [acl.ALL_ROBOTS]
     section: dict[str, Any] = acl.access_control(drivers, subject=spec.drivers[0].kind)
     return section
 
 
-def hub_config(spec: FleetSpec) -> tuple[Any, str]:
-    """The hub's Zenoh config and the loopback locator the fleet's own nodes join it on.
+def _merged_dictionary(config: Any, credentials: Any) -> Path | None:
+    """With a user's hub config that authenticates users (``transport/auth/usrpwd``), the
+    dictionary the hub reads: the user's lines plus the fleet's own user (0600, next to the
+    fleet's credentials), so the fleet's nodes join on loopback under their own name."""
+    try:
+        named = json.loads(config.get_json("transport/auth/usrpwd/dictionary_file"))
+    except Exception:  # never set
+        return None
+    if not isinstance(named, str) or not named:
+        return None
+    try:
+        lines = Path(named).read_text(encoding="utf-8").splitlines()
+    except OSError as err:
+        raise FleetFileError(f"bus.zenoh_config: cannot read its usrpwd dictionary {named}: "
+                             f"{err.strerror or err}") from None
+    own = f"{credentials.user}:"
+    lines = [line for line in lines if not line.startswith(own)]
+    merged = Path(credentials.path).with_suffix(".hub-dictionary")
+    fd = os.open(merged, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write("\n".join([*lines, f"{credentials.user}:{credentials.password}"]) + "\n")
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(merged)))
+    return merged
 
-    Loopback: listens on ``bus.listen`` with the fleet's credentials (:func:`fleet_credentials`
-    must have written them). Zenoh config: the user's file plus a loopback listener for the
-    fleet's nodes. The drivers' access control is applied to either.
+
+def hub_config(spec: FleetSpec) -> tuple[Any, str, Any, list[Path]]:
+    """The hub's Zenoh config, the loopback locator the fleet's own nodes join it on, the fleet's
+    credentials for it (written here, 0600, found by ``teach`` and the nodes; None when the
+    user's config authenticates nobody) and extra files to remove on exit.
+
+    Loopback: listens on ``bus.listen``, admitting only sessions with the credentials. Zenoh
+    config: the user's file plus a loopback listener for the fleet's nodes (the user's usrpwd
+    dictionary gains the fleet's own user). The drivers' access control is applied, the
+    fleet's own user allowed every robot.
     """
     from epuck_hil.bus import (
         BUS_USER,
@@ -421,40 +451,53 @@ def hub_config(spec: FleetSpec) -> tuple[Any, str]:
         config_from_file,
     )
 
+    section = access_control_section(spec, [BUS_USER])  # before any file is written
+    extra: list[Path] = []
+    credentials: Credentials | None
     if spec.bus.zenoh_config is not None:
         config = config_from_file(spec.bus.zenoh_config)
         locator = add_loopback_listener(config)
-        internal: list[str] = []
+        credentials = Credentials.create(locator)
+        try:
+            merged = _merged_dictionary(config, credentials)
+        except BaseException:
+            credentials.remove()
+            raise
+        if merged is None:  # nobody is authenticated: the nodes join without credentials
+            credentials.remove()
+            credentials = None
+        else:
+            extra.append(merged)
     else:
         locator = spec.bus.listen
-        credentials = Credentials.find(locator)
-        if credentials is None:
-            raise FleetFileError(f"{spec.path.name}: no credentials for {locator} (the hub is "
-                                 "started by `epuck-hil fleet`)")
+        credentials = Credentials.create(locator)
         config = Endpoint(locator).listen_config(credentials)
-        internal = [BUS_USER]
-    section = access_control_section(spec, internal)
     if section is not None:
-        from epuck_hil import acl  # type: ignore[attr-defined]
+        from epuck_hil import acl
 
         config = acl.apply_access_control(config, section)
-    return config, locator
+    return config, locator, credentials, extra
 
 
-def run_hub(path: str, locator_file: str | None = None) -> int:
-    """The hub process: open the hub session of the fleet file ``path``, say where it listens
-    (one JSON line on stdout), and hold it until SIGTERM/SIGINT."""
+def run_hub(path: str) -> int:
+    """The hub process: open the hub session of the fleet file ``path`` with fresh credentials,
+    say where it listens (one JSON line on stdout), and hold it until SIGTERM/SIGINT."""
     from epuck_hil import exitcodes
+    from epuck_hil.acl import AccessControlError
     from epuck_hil.bus import BusError, open_session
     from epuck_hil.commands._common import stop_on_signals
 
     stop = stop_on_signals()
+    credentials: Any = None
+    extra: list[Path] = []
     try:
         spec = load_fleet(path)
-        config, locator = hub_config(spec)
+        config, locator, credentials, extra = hub_config(spec)
         session = open_session(config, user_config=spec.bus.zenoh_config is not None)
-    except (FleetFileError, BusError) as err:
+    except (FleetFileError, BusError, AccessControlError) as err:
         _to_stderr(f"epuck-hil fleet: the hub cannot start: {err}")
+        if credentials is not None:
+            credentials.remove()
         return exitcodes.PORT_ERROR
     try:
         _to_stdout(json.dumps({"listening": locator}))
@@ -462,6 +505,11 @@ def run_hub(path: str, locator_file: str | None = None) -> int:
             pass
     finally:
         session.close()
+        if credentials is not None:
+            credentials.remove()
+        for file in extra:
+            with contextlib.suppress(OSError):
+                file.unlink()
     return exitcodes.OK
 
 
@@ -727,7 +775,6 @@ class Fleet:
 
         handled = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
         previous = {s: signal.signal(s, self._on_signal) for s in handled}
-        credentials = None
         pid_path = pid_file(self.spec.path)
         try:
             other = running_fleet(self.spec.path)
@@ -737,19 +784,9 @@ class Fleet:
                 return exitcodes.BAD_INPUT
             pid_path.write_text(json.dumps({"pid": self._pid,
                                             "file": str(self.spec.path.resolve())}))
-            if self.spec.bus.zenoh_config is None:
-                from epuck_hil.bus import BusError, Credentials
-
-                try:
-                    credentials = Credentials.create(self.spec.bus.listen)
-                except BusError as err:
-                    self._say(str(err))
-                    return exitcodes.PORT_ERROR
             return self._run()
         finally:
             self._shutdown()
-            if credentials is not None:
-                credentials.remove()
             with contextlib.suppress(OSError):
                 if running_fleet(self.spec.path) in (self._pid, None):
                     pid_path.unlink()
