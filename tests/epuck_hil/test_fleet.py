@@ -346,7 +346,12 @@ def test_reload_adds_and_removes_a_robot_without_touching_the_other(
     fleet.wait_said("r2: stopped (removed from the file)")
     assert wait_for(lambda: not any(alive(pid) for pid in r2.values()), 30.0), r2
     assert fleet.pids("r1") == before
-    assert fleet.stop() == 0, fleet.proc.stderr
+    # a fleet killed outright still takes every child with it (each gets SIGTERM)
+    children = children_of(fleet.proc.pid)
+    assert children
+    fleet.stop(signal.SIGKILL)
+    assert wait_for(lambda: not any(alive(pid) for pid in [*children, *before.values()]),
+                    60.0), [cmdline(pid) for pid in children if alive(pid)]
 
 
 @pytest.mark.timeout(300)
@@ -376,3 +381,42 @@ def test_sigkill_of_one_link_node_stops_that_robot_only(tracker: ProcessTracker,
     assert stopped_at(read_events(sims["r1"].events), killed_at) is not None
     jobs["r1"].wait(240)
     assert fleet.stop() == 0, fleet.proc.stderr
+
+
+class _StubNode:
+    """Stands for a NodeProcess: records that it was stopped."""
+
+    def __init__(self) -> None:
+        self.stopped = False
+
+    def stop(self, timeout: float = 8.0, grace: float = 0.0) -> int:
+        self.stopped = True
+        return 0
+
+    def poll(self) -> int | None:
+        return 0 if self.stopped else None
+
+
+def test_a_robot_of_the_wrong_dialect_is_stopped_and_kept_stopped(tmp_path: Path) -> None:
+    from epuck_hil.fleet import Fleet, _Robot
+    from epuck_hil.messages import LinkStatus
+
+    spec = parse_fleet(ROBOT + 'dialect = "epuck2"\n', tmp_path / "fleet.toml")
+    lines: list[str] = []
+    fleet = Fleet(spec, out=lines.append)
+    robot = _Robot(spec.robots[0])
+    link, learner = _StubNode(), _StubNode()
+    robot.link, robot.learner = link, learner  # type: ignore[assignment]
+    fleet.robots["r1"] = robot
+
+    def status(dialect: str) -> LinkStatus:
+        return LinkStatus(connected=True, port="epucksim://", dialect=dialect,
+                          firmware="asercom", retries=0, timeouts=0, reconnects=0, resyncs=0,
+                          transactions=1, state="connected", t_ns=1)
+
+    fleet._on_status(robot, status("epuck2"))
+    assert not link.stopped and robot.refused is None
+    fleet._on_status(robot, status("epuck1"))
+    assert link.stopped and learner.stopped
+    assert robot.refused is not None and robot.link is None
+    assert any("answers as an epuck1, the file says epuck2" in line for line in lines), lines
