@@ -181,6 +181,7 @@ class RobotLog:
     rtts: list[float] = field(default_factory=list)
     rate_hz: float | None = None
     missing: int = 0
+    missing_by_topic: dict[str, int] = field(default_factory=dict)
     files: int = 0
 
 
@@ -192,6 +193,11 @@ def read_robot_logs(log_dir: Path, robot: str, rate: float) -> RobotLog:
         log = open_log(path, allow_incomplete=True)
         info.files += 1
         info.missing += log.missing
+        for channel in log.channels:
+            if channel.missing:
+                suffix = channel.topic.split("/", 2)[-1]
+                info.missing_by_topic[suffix] = info.missing_by_topic.get(suffix, 0) + \
+                    channel.missing
         for msg in log.iter_messages():
             suffix = msg.topic.split("/", 2)[-1]
             if suffix in ("cmd/wheels", "exec/result", "link/encoders", "link/wire"):
@@ -360,7 +366,9 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
                 f"{info.rate_hz or 0:.1f} Hz of {possible or 0:.1f} achievable "
                 f"(median rtt {statistics.median(info.rtts) if info.rtts else 0:.0f} ms), "
                 f"driving {(info.end or 0) - (info.start or 0):.1f} s, {info.files} log(s), "
-                f"{info.missing} missing")
+                f"{info.missing} missing"
+                + (f" ({', '.join(f'{t} {n}' for t, n in sorted(info.missing_by_topic.items()))})"
+                   if info.missing else ""))
         if span is not None:
             result.sims = sampler.share(lambda r: r.startswith("sim"), span[0], span[1]) / k
         for name, (p, _out, err) in teach.items():
