@@ -346,6 +346,10 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
                 result.ok += 1
         fleet.send_signal(signal.SIGTERM)
         fleet.wait(120)
+        (workdir / f"fleet-{k}.stderr").write_text("".join(fleet_err))
+        for line in fleet_err:
+            if any(word in line for word in ("gone", "restarting", "fault", "lost", "refused")):
+                result.detail.append("fleet said: " + line.strip())
         infos = {name: read_robot_logs(log_dir, name, args.rate) for name in sims}
         windows = [(i.start, i.end) for i in infos.values() if i.start and i.end]
         span = (min(w[0] for w in windows), max(w[1] for w in windows)) if windows else None
@@ -403,6 +407,8 @@ def main() -> int:
     parser.add_argument("--set", dest="sets", action="append", default=[],
                         metavar="NAME=VALUE", help="learner parameter for every job (teach --set)")
     parser.add_argument("--verbose", action="store_true", help="per-robot lines")
+    parser.add_argument("--keep", metavar="DIR", default=None,
+                        help="keep the fleet files, logs and the fleets' stderr in DIR")
     args = parser.parse_args()
     args.sim = []
     args.teach = [x for s in args.sets for x in ("--set", s)]
@@ -416,6 +422,9 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     results = {}
     with tempfile.TemporaryDirectory(prefix="fleet-bench-") as tmp:
+        if args.keep:
+            tmp = args.keep
+            Path(tmp).mkdir(parents=True, exist_ok=True)
         for k in ks:
             try:
                 r = run_k(k, args, Path(tmp))
