@@ -203,6 +203,7 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._sequences: Counter[int] = Counter()
         self._opened_mono = time.monotonic()
+        self._dirty = True  # written since the last flush (a flush with nothing new is skipped)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
         self._file: IO[bytes] = os.fdopen(fd, "wb")  # closed in _finish_file()
@@ -343,10 +344,12 @@ class Recorder:
             time.sleep(0.001)
 
     def flush(self) -> None:
-        """Finish the chunk in progress, write it out and ``fsync`` the file."""
+        """Finish the chunk in progress, write it out and ``fsync`` the file (nothing to do when
+        nothing was written since the last flush)."""
         with self._lock:
-            if self._closed or self.error is not None:
+            if self._closed or self.error is not None or not self._dirty:
                 return
+            self._dirty = False
             try:
                 self._writer.flush()
                 self._file.flush()
@@ -415,6 +418,7 @@ class Recorder:
             if self._closed or not update or self.error is not None:
                 return
             self.metadata.update(update)
+            self._dirty = True
             try:
                 self._writer.add_metadata(METADATA_NAME, dict(self.metadata))
             except OSError as err:
@@ -457,6 +461,7 @@ class Recorder:
         self._sequences[cid] += 1
         self._writer.add_message(cid, log_time, data, publish_time,
                                  self._sequences[cid] & 0xFFFFFFFF)
+        self._dirty = True
         self.counts[topic] += 1
 
     def _write_derived(self, derived: Sequence[foxglove.VizMessage]) -> None:

@@ -141,6 +141,8 @@ class LearnerNode:
         self._last_wheels: tuple[int, int] = (0, 0)
         self._reset_until = 0.0
         self._intervals: deque[float] = deque(maxlen=30)
+        self._skip_interval = False
+        """The next interval straddles the link's switch from its idle poll rate: not kept."""
         self.outcomes: list[str] = []
         self.adapted: dict[str, float] = {}
         """How the follower was adapted to the link for the last job (speed, look-ahead)."""
@@ -199,7 +201,10 @@ class LearnerNode:
         with self._reading_cv:
             previous = self._reading
             if previous is not None and reading.t_ns > previous.t_ns:
-                self._intervals.append((reading.t_ns - previous.t_ns) / NS_PER_S)
+                if self._skip_interval:
+                    self._skip_interval = False
+                else:
+                    self._intervals.append((reading.t_ns - previous.t_ns) / NS_PER_S)
             self._reading = reading
             self._reading_cv.notify_all()
 
@@ -222,7 +227,6 @@ class LearnerNode:
         self.bus.subscribe_typed("job/request", self._on_job, on_malformed=self._on_bad_job)
         self.bus.subscribe_typed("job/cancel", self._on_cancel)
         self.bus.subscribe_typed("link/status", self._on_status)
-        self.bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
         self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.declare_liveliness("learner")
@@ -323,6 +327,9 @@ class LearnerNode:
             generations=len(result.history), parameters=result.parameters.to_dict(),
             seed=int(result.seed), mean_distance=float(result.mean_distance)))
         executed = ExecutedPath()
+        # the link's heartbeat matters while driving only (a gap in the counters with the link
+        # alive is a retried request): no need to decode it ten times a second between drives
+        beats = self.bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
         try:
             return self.execute(job, best_path, demos, executed)
         except JobFailed as err:
@@ -342,6 +349,8 @@ class LearnerNode:
             # the result tells a waiting `teach` (serve mode) and the log that the job is over
             self._publish_exec(job, so_far, None, error, duration, outcome, str(err))
             return outcome
+        finally:
+            beats.undeclare()
 
     # ------------------------------------------------------------------------------ driving
 
@@ -418,14 +427,20 @@ class LearnerNode:
     def _adapt(self, dialect: DialectSpec) -> tuple[float, float]:
         """Top speed and look-ahead for the link's measured period (the follower adapts).
 
-        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean idle step-counter
-        period measured before the drive (retries of lost replies included). On a slow link
+        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean step-counter
+        period of a standing robot polled at the link's full rate, measured before the drive
+        (retries of lost replies included): a zero wheel command first wakes a link that polls
+        a standing robot at its idle rate, and the interval across that switch is left out.
+        On a slow link
         (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s per cycle) pure pursuit at full speed
         over-steers between readings and oscillates: the top speed is scaled by
         ``nominal_period_s / period`` (not below ``min_speed_fraction``) and the look-ahead
         grows to the distance covered in 1.5 periods.
         """
-        # a job learned fast may start before the link's period is known: measure it first
+        with self._reading_cv:
+            self._intervals.clear()
+            self._skip_interval = True
+        self._command(0, 0)  # the link polls at its full rate from its next cycle
         deadline = time.monotonic() + ADAPT_WAIT_S
         with self._reading_cv:
             while len(self._intervals) < ADAPT_MIN_INTERVALS and time.monotonic() < deadline:

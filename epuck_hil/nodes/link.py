@@ -8,6 +8,14 @@ after every (re)connect, on shutdown, on any unhandled error, when no wheel comm
 stop). Replayed ``cmd/wheels`` never reach it (the bus leaves them out). ``link/heartbeat`` goes
 out every 0.1 s with a counter of control cycles, so the supervisor can tell a frozen or wedged
 node and stop the robot from outside.
+
+Idle polling: while the robot stands (stopped and confirmed so, its counters still) and no wheel
+command came for ``idle_after_s``, the node polls at ``idle_rate_hz`` instead of ``rate_hz``
+(most of a fleet stands most of the time: every poll is a round trip, two messages and their
+recording). A wheel command wakes it at once: it is applied in the next cycle, and the node
+polls at the full rate again. Every safety rule holds in both modes: a robot that moves is never
+idle, so the command timeout and a lost learner are checked at the full rate. While idle the
+heartbeat goes out every 0.25 s instead of 0.1 s.
 """
 
 from __future__ import annotations
@@ -47,7 +55,19 @@ MIN_RESYNC_DRAIN_S = 0.03
 """Lower bound of the adapted resync drain (0.6 × the slowest recent round trip)."""
 
 HEARTBEAT_PERIOD_S = 0.1
-"""``link/heartbeat`` period: the supervisor declares the node frozen after a few missed ones."""
+"""``link/heartbeat`` period (not idle): the supervisor declares the node frozen after a few
+missed ones."""
+
+IDLE_RATE_HZ = 2.0
+"""Poll rate of a standing robot that no command addressed for ``idle_after_s``."""
+
+IDLE_AFTER_S = 5.0
+"""A robot polled at the full rate stays so this long after the last wheel command or motion
+(longer than the learner's measurement of the link's period before a drive)."""
+
+HEARTBEAT_IDLE_PERIOD_S = 0.25
+"""``link/heartbeat`` period while idle: still 3 beats inside the watchers' 0.75 s (a node that
+stops beating and is stopped), and the beat is back to 0.1 s as soon as a command comes."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts
@@ -76,6 +96,10 @@ class LinkNodeConfig:
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
     ``RTT_TIMEOUT_FACTOR`` round trips instead of ``link_timeout_s``."""
+    idle_rate_hz: float = IDLE_RATE_HZ
+    """Poll rate while idle (see the module's "Idle polling"); at least 1/``idle_after_s``
+    is sensible, never above ``rate_hz``."""
+    idle_after_s: float = IDLE_AFTER_S
     min_link_timeout_s: float = 0.25
     """Lower bound of the adapted per-try timeout. Not lower: the tries of one request
     (``link_retries`` + 1, each with its resync) must outlast a robot's reboot (≈ 1 s), so its
@@ -91,7 +115,8 @@ class _CommandSlot:
     lock: threading.Lock = field(default_factory=threading.Lock)
     left: float = 0.0
     right: float = 0.0
-    received_ns: int = 0
+    received: float = -math.inf
+    """When it came (the node's clock, seconds)."""
     seq: int = -1
     fresh: bool = False
 
@@ -106,11 +131,20 @@ class LinkNode:
         *,
         link_factory: Callable[..., EpuckLink] = EpuckLink,
         stop_event: threading.Event | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.config = config
         self.bus = bus
         self.link_factory = link_factory
         self.stop_event = stop_event or threading.Event()
+        self._clock = clock
+        self._wake = threading.Event()
+        """Set by a wheel command or a learner's coming or going: ends an idle pause."""
+        self._active_until = -math.inf
+        """The node polls at the full rate until then (the node's clock), and while the robot
+        moves."""
+        self._last_counts: tuple[int, int] | None = None
+        self._attached = False
         self.link: EpuckLink | None = None
         self.firmware: Any = None
         self.dialect: Any = None
@@ -137,13 +171,16 @@ class LinkNode:
         if not (math.isfinite(msg.left) and math.isfinite(msg.right)):
             self.stats["rejected_commands"] += 1
             return
+        now = self._clock()
         with self._slot.lock:
             self._slot.left = msg.left
             self._slot.right = msg.right
             self._slot.seq = msg.seq
-            self._slot.received_ns = time.monotonic_ns()
+            self._slot.received = now
             self._slot.fresh = True
         self.stats["received_commands"] += 1
+        self._active_until = now + self.config.idle_after_s
+        self._wake.set()
 
     def _on_learner_liveliness(self, alive: bool) -> None:
         self._learner_alive = alive
@@ -151,18 +188,20 @@ class LinkNode:
             self._learner_seen = True
             # a learner that just came up missed the last link/status: repeat it next cycle
             self._status_due = True
-        else:
-            # stop at once from this thread's point of view: the control loop sends S next cycle
-            with self._slot.lock:
-                driving = self._slot.left != 0 or self._slot.right != 0
-                self._slot.left = self._slot.right = 0.0
-                self._slot.fresh = False
-            driving = driving or self._applied != (0, 0)
-            self.stats["learner_lost"] += 1
-            # a learner that leaves a standing robot is an orderly stop (its liveliness change
-            # is in the log), one that leaves it driving is a fault
-            if driving:
-                self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
+            self._wake.set()
+            return
+        # stop at once from this thread's point of view: the control loop sends S next cycle
+        with self._slot.lock:
+            driving = self._slot.left != 0 or self._slot.right != 0
+            self._slot.left = self._slot.right = 0.0
+            self._slot.fresh = False
+        driving = driving or self._applied != (0, 0)
+        self.stats["learner_lost"] += 1
+        self._wake.set()
+        # a learner that leaves a standing robot is an orderly stop (its liveliness change
+        # is in the log), one that leaves it driving is a fault
+        if driving:
+            self.bus.publish_fault("learner_lost", "learner liveliness lost: robot stopped")
 
     def _on_transaction(self, tx: Transaction) -> None:
         self.cycles += 1
@@ -211,7 +250,7 @@ class LinkNode:
         with self._slot.lock:
             self._slot.left = self._slot.right = 0.0
             self._slot.fresh = False
-            self._slot.received_ns = 0
+            self._slot.received = -math.inf
 
     def publish_status(self, state: str) -> None:
         """Publish ``link/status`` with the link's counters."""
@@ -238,16 +277,16 @@ class LinkNode:
 
     # ------------------------------------------------------------------------------ robot side
 
-    def _desired_speeds(self, now_ns: int) -> tuple[int, int]:
+    def _desired_speeds(self, now: float) -> tuple[int, int]:
         """The speeds to apply this cycle: the newest command unless a safety rule says stop."""
         with self._slot.lock:
-            left, right, received = self._slot.left, self._slot.right, self._slot.received_ns
+            left, right, received = self._slot.left, self._slot.right, self._slot.received
         if not self._learner_alive:
             return (0, 0)
         turning = left != 0 or right != 0
-        if turning and now_ns - received > self.config.command_timeout_s * NS_PER_S:
+        if turning and now - received > self.config.command_timeout_s:
             with self._slot.lock:
-                if self._slot.received_ns == received:
+                if self._slot.received == received:
                     self._slot.left = self._slot.right = 0.0
             self.stats["command_timeouts"] += 1
             self.bus.publish_fault(
@@ -384,7 +423,7 @@ class LinkNode:
 
     def _cycle(self) -> None:
         assert self.link is not None
-        desired = self._desired_speeds(time.monotonic_ns())
+        desired = self._desired_speeds(self._clock())
         apply = self._needs_apply(desired)
         if apply and desired != (0, 0):
             # one round trip per cycle: binary −D l r −Q in one packet (ASCII D + Q would be two)
@@ -398,13 +437,50 @@ class LinkNode:
             confirmed = desired == (0, 0) or self.link.last_commanded == desired
             self._applied = desired if confirmed else None
             self.stats["applied_commands"] += 1
+        counts = (reading.left, reading.right)
+        if counts != self._last_counts:  # the wheels turned (or the first reading)
+            self._last_counts = counts
+            self._active_until = max(self._active_until, self._clock() + self.config.idle_after_s)
         self._publish_reading(reading)
         if self._status_due or time.monotonic() - self._status_sent >= STATUS_PERIOD_S:
             self.publish_status(self._state)
 
+    def idle(self, now: float | None = None) -> bool:
+        """True while the robot stands and nothing asks for the full poll rate: the wheels were
+        last set to 0 (and the robot confirmed it), no command is pending, the counters have
+        not moved and no command came for ``idle_after_s`` (see the module's "Idle polling")."""
+        now = self._clock() if now is None else now
+        with self._slot.lock:
+            pending = self._slot.left != 0 or self._slot.right != 0
+        return self._applied == (0, 0) and not pending and now >= self._active_until
+
+    def poll_period(self, now: float | None = None) -> float:
+        """Seconds from one control cycle to the next: ``1 / rate_hz``, or ``1 / idle_rate_hz``
+        while :meth:`idle`."""
+        fast = 1.0 / self.config.rate_hz
+        if not self.idle(now):
+            return fast
+        return max(fast, 1.0 / self.config.idle_rate_hz)
+
+    def _pause(self, delay: float, *, wakeable: bool) -> bool:
+        """Wait ``delay`` s for the next cycle, or less when stopped; when ``wakeable`` (idle) a
+        wheel command or a learner's change ends it too (and a stop, which the heartbeat thread
+        passes on within its period). True if a command or learner so woke it."""
+        if not wakeable:
+            self.stop_event.wait(delay)
+            return False
+        return self._wake.wait(delay) and not self.stop_event.is_set()
+
+    def heartbeat_period(self, now: float | None = None) -> float:
+        """:data:`HEARTBEAT_PERIOD_S`, or :data:`HEARTBEAT_IDLE_PERIOD_S` while :meth:`idle`."""
+        return HEARTBEAT_IDLE_PERIOD_S if self.idle(now) else HEARTBEAT_PERIOD_S
+
     def _heartbeat_loop(self, done: threading.Event) -> None:
-        """Publish ``link/heartbeat`` every :data:`HEARTBEAT_PERIOD_S` until ``done``."""
-        while not done.wait(HEARTBEAT_PERIOD_S):
+        """Publish ``link/heartbeat`` every :meth:`heartbeat_period` until ``done``; pass a
+        stop on to an idle control loop (its pause waits for a wake only)."""
+        while not done.wait(self.heartbeat_period()):
+            if self.stop_event.is_set():
+                self._wake.set()
             if self.config.heartbeat_fd is not None:
                 with contextlib.suppress(OSError):  # the watchdog is gone: nobody to tell
                     os.write(self.config.heartbeat_fd, b".")
@@ -415,10 +491,18 @@ class LinkNode:
             except Exception:  # a closed session at shutdown
                 return
 
-    def run(self) -> int:
-        """Connect, run the control loop until stopped, stop the robot; return an exit code."""
+    def attach(self) -> None:
+        """Subscribe to ``cmd/wheels`` and follow the learner's liveliness (once; :meth:`run`
+        does it)."""
+        if self._attached:
+            return
+        self._attached = True
         self.bus.subscribe_typed("cmd/wheels", self._on_command)
         self.bus.watch_liveliness(self.config.learner_name, self._on_learner_liveliness)
+
+    def run(self) -> int:
+        """Connect, run the control loop until stopped, stop the robot; return an exit code."""
+        self.attach()
         self.publish_status("connecting")
         try:
             self._connect()
@@ -431,12 +515,12 @@ class LinkNode:
         heart = threading.Thread(target=self._heartbeat_loop, args=(beating,),
                                  name="link-heartbeat", daemon=True)
         heart.start()
-        period = 1.0 / self.config.rate_hz
-        next_t = time.monotonic()
+        next_t = self._clock()
         code = exitcodes.OK
         try:
             while not self.stop_event.is_set():
                 self.cycles += 1
+                self._wake.clear()  # what comes from here on is seen by this cycle or wakes
                 if parent_gone(self.config.parent_pid):
                     self.bus.publish_fault("supervisor_lost", "supervisor gone: robot stopped")
                     code = exitcodes.JOB_FAILED
@@ -446,13 +530,16 @@ class LinkNode:
                 except LinkError as err:
                     self._applied = None  # unknown: re-apply after the reconnect
                     self._reconnect(err)
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    self.stop_event.wait(delay)
-                else:
+                now = self._clock()
+                idle = self.idle(now)
+                next_t += self.poll_period(now)
+                delay = next_t - now
+                if delay <= 0:
                     self.stats["overruns"] += 1
-                    next_t = time.monotonic()
+                    next_t = now
+                elif self._pause(delay, wakeable=idle):
+                    self.stats["idle_wakes"] += 1
+                    next_t = self._clock()  # a command for a standing robot goes out now
         except LinkError as err:
             self.bus.publish_fault("link_lost", f"robot unreachable: {err}")
             code = exitcodes.JOB_FAILED
