@@ -3,7 +3,8 @@
 The node runs in a thread against ``epucksim://`` (the simulated robot in this process, instant
 wire); a :class:`~epuck_hil.memory_bus.MemoryBus` on the same network plays the learner. What
 the robot does is read from the simulator itself (its commanded and actual speeds), what the
-node says from its faults.
+node says from its faults. The idle polling's decisions are read on a fake clock; that a
+command wakes an idle node is shown with an idle pause far longer than the test waits.
 """
 
 from __future__ import annotations
@@ -17,8 +18,11 @@ from typing import Any
 import pytest
 
 from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
-from epuck_hil.messages import Fault, WheelCommand
+from epuck_hil.messages import Encoders, Fault, WheelCommand
+from epuck_hil.nodes.learner import LearnerNode, LearnerNodeConfig
 from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
+from firmware_protocol.constants import DIALECTS
+from tests.helpers.clock import FakeClock
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -69,13 +73,15 @@ class Rig:
         return [f.kind for f in list(self.faults)]
 
 
-def start(command_timeout_s: float = 30.0, max_speed: int | None = None) -> tuple[Rig, Any]:
-    """A running link node and the learner's bus (with its liveliness token)."""
+def start(command_timeout_s: float = 30.0, max_speed: int | None = None,
+          **settings: Any) -> tuple[Rig, Any]:
+    """A running link node and the learner's bus (with its liveliness token); ``settings``
+    are more :class:`LinkNodeConfig` fields."""
     network = MemoryNetwork()
     link_bus = MemoryBus(network, source="link")
     learner = MemoryBus(network, source="learner")
     config = LinkNodeConfig(port=INSTANT_SIM, rate_hz=50.0, command_timeout_s=command_timeout_s,
-                            max_speed=max_speed)
+                            max_speed=max_speed, **settings)
     node = LinkNode(config, link_bus)
     rig = Rig(node, learner, threading.Thread())
     watcher = MemoryBus(network, source="watch")  # stays when the learner leaves
@@ -169,3 +175,127 @@ def test_replayed_and_non_finite_commands_never_reach_the_wheels(rig_factory: An
     assert rig.node.stats["received_commands"] == 0
     assert rig.actual() == [0.0, 0.0]
     assert rig.node.bus.replayed_ignored == 10  # type: ignore[attr-defined]
+
+
+# ------------------------------------------------------------------------------ idle polling
+
+
+def idle_node(clock: FakeClock) -> tuple[LinkNode, MemoryBus, MemoryNetwork]:
+    """A link node on a fake clock, not running (its decisions are read, no robot needed)."""
+    network = MemoryNetwork()
+    node = LinkNode(LinkNodeConfig(port=INSTANT_SIM, rate_hz=20.0, idle_rate_hz=2.0,
+                                   idle_after_s=5.0), MemoryBus(network, source="link"),
+                    clock=clock)
+    node.attach()
+    return node, MemoryBus(network, source="learner"), network
+
+
+def test_a_standing_robot_is_polled_at_the_idle_rate_until_a_command_comes() -> None:
+    """No command for ``idle_after_s`` and the wheels at 0: the idle period (and the slower
+    heartbeat). A command makes it the full rate at once, for ``idle_after_s`` after the last
+    one; a command that drives keeps it so for as long as the wheels are to turn."""
+    clock = FakeClock()
+    node, learner, network = idle_node(clock)
+    try:
+        assert node.idle() and node.poll_period() == pytest.approx(0.5)
+        assert node.heartbeat_period() == pytest.approx(0.25)
+        learner.publish("cmd/wheels", WheelCommand(t_ns=1, seq=0, left=0.0, right=0.0))
+        network.settle()
+        assert not node.idle() and node.poll_period() == pytest.approx(0.05)
+        assert node.heartbeat_period() == pytest.approx(0.1)
+        clock.advance(4.9)
+        assert node.poll_period() == pytest.approx(0.05)
+        clock.advance(0.2)
+        assert node.idle() and node.poll_period() == pytest.approx(0.5)
+        learner.publish("cmd/wheels", WheelCommand(t_ns=2, seq=1, left=200.0, right=200.0))
+        network.settle()
+        clock.advance(60.0)  # not applied yet, or not confirmed: never idle while it may drive
+        assert not node.idle() and node.poll_period() == pytest.approx(0.05)
+    finally:
+        node.bus.close()
+        learner.close()
+        network.stop()
+
+
+def idle_rig(rig_factory: Any, **kwargs: Any) -> Rig:
+    """A running node whose idle pause (100 s) is far longer than any test waits: what happens
+    within a test's time happens because a command woke it."""
+    rig: Rig = rig_factory(idle_rate_hz=0.01, idle_after_s=0.3, **kwargs)
+    assert wait_until(lambda: rig.node.idle()), "the node never went idle"
+    time.sleep(0.05)  # into its idle pause
+    return rig
+
+
+def test_a_command_wakes_an_idle_node_and_is_applied_at_once(rig_factory: Any) -> None:
+    """A wheel command for a standing robot polled every 100 s ends the pause: the robot gets
+    it in the next cycle (``idle_wakes`` counts it), not 100 s later."""
+    rig = idle_rig(rig_factory)
+    rig.command(300, 300)
+    assert wait_until(lambda: rig.commanded() == [300.0, 300.0]), rig.commanded()
+    assert rig.node.stats["idle_wakes"] >= 1
+
+
+def test_the_command_timeout_stops_a_robot_woken_from_idle(rig_factory: Any) -> None:
+    """Woken by one command and then left without any: stopped after ``command_timeout_s``
+    (checked at the full rate while it drives), a ``command_timeout`` fault, then idle again."""
+    rig = idle_rig(rig_factory, command_timeout_s=0.3)
+    rig.command(400, 400)
+    assert wait_until(lambda: rig.commanded() == [400.0, 400.0]), rig.commanded()
+    assert wait_until(lambda: rig.actual() == [0.0, 0.0], 5.0), "still driving"
+    assert wait_until(lambda: "command_timeout" in rig.kinds()), rig.kinds()
+    assert wait_until(lambda: rig.node.idle()), "not idle after the stop"
+
+
+def test_the_learner_leaving_an_idle_robot_stops_nothing_and_a_stop_ends_the_pause(
+        rig_factory: Any) -> None:
+    """An idle node whose learner leaves records no fault (the robot stands); stopping the
+    node ends its 100 s pause (the heartbeat thread passes the stop on) and the robot is
+    stopped on the way out."""
+    rig = idle_rig(rig_factory)
+    rig.learner.close()
+    assert wait_until(lambda: rig.node.stats["learner_lost"] == 1)
+    rig.learner.network.settle()
+    assert rig.kinds() == [], rig.faults
+    rig.node.stop_event.set()
+    rig.thread.join(5.0)
+    assert not rig.thread.is_alive(), "the idle pause outlived the stop"
+    assert rig.node.stats["stops_shutdown"] == 1
+
+
+def test_the_learner_measures_the_link_period_after_waking_it() -> None:
+    """Before a drive the learner sends a zero command (waking a link that polls a standing
+    robot every 0.5 s) and sizes its speed from the readings that follow, leaving out the one
+    interval across the switch: 0.05 s readings give the full top speed, as from a link that
+    never slept."""
+    network = MemoryNetwork()
+    learner_bus = MemoryBus(network, source="learner")
+    link_bus = MemoryBus(network, source="link")
+    node = LearnerNode(LearnerNodeConfig(max_speed=600.0), learner_bus)
+    learner_bus.subscribe_typed("link/encoders", node._on_encoders)
+    t = [0.0]
+    commands: list[WheelCommand] = []
+
+    def reading(dt: float) -> None:
+        t[0] += dt
+        link_bus.publish("link/encoders", Encoders(t_ns=int(t[0] * 1e9), seq=len(commands),
+                                                   left=0, right=0, raw_left=0, raw_right=0))
+
+    def on_command(command: WheelCommand) -> None:
+        commands.append(command)
+        reading(0.3)  # the reading that ends the idle pause
+        for _ in range(5):
+            reading(0.05)
+
+    try:
+        for _ in range(6):
+            reading(0.5)  # idle polling before the job
+        network.settle()
+        link_bus.subscribe_typed("cmd/wheels", on_command)
+        speed, _lookahead = node._adapt(DIALECTS["epuck1"])
+        assert [(c.left, c.right) for c in commands] == [(0.0, 0.0)]
+        assert node.adapted["period_s"] == pytest.approx(0.1)
+        assert speed == pytest.approx(600.0)
+    finally:
+        learner_bus.close()
+        link_bus.close()
+        network.stop()
