@@ -10,13 +10,15 @@ process from ``/proc/<pid>/stat`` and reports, per process kind, the share of on
   robot's share is taken over its own drive (first ``exec/pose`` to ``exec/result``), from
   samples every 0.1 s.
 
-Where it goes: per process kind the CPU of each thread (Python's own threads show as
+Where it goes: per process kind the CPU of each thread (Python's threads, the ones Zenoh runs
+subscribers' callbacks on included, show as
 ``python``; Zenoh's runtime threads by their names: ``rx-0``, ``tx-0``, ``net-0``, …), and with
 ``--profile`` (needs ``py-spy`` on the PATH) the functions that take the most samples in one
-robot's processes. It also reports the link rate while driving (``exec/pose`` per second: one
-per step-counter reading), the largest gap between two ``link/heartbeat`` of one robot, any
-liveliness token that disappeared while its process ran (a lease that did not hold), the jobs'
-outcomes and faults.
+robot's processes. It also reports the link rate while driving (``link/encoders`` per
+second), the largest gap between two ``link/heartbeat`` of one robot (both
+read from the daemons' logs afterwards: the bench's own client takes only the rare messages, so
+it adds no traffic to what it measures), any liveliness token that disappeared while its
+process ran (a lease that did not hold), the jobs' outcomes and faults.
 
     .venv/bin/python benchmarks/bench_idle.py                 # 8 robots
     .venv/bin/python benchmarks/bench_idle.py --robots 1 --robots 8 --idle-s 15
@@ -49,7 +51,8 @@ sys.path.insert(0, str(REPO))
 
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port  # noqa: E402
 from epuck_hil.jobs import build_job  # noqa: E402
-from epuck_hil.messages import ExecResult, Fault, Heartbeat, LearnerResult, Pose  # noqa: E402
+from epuck_hil.logs.reader import open_log  # noqa: E402
+from epuck_hil.messages import ExecResult, Fault, LearnerResult  # noqa: E402
 from tests.helpers.daemon import alive, node_pids  # noqa: E402
 
 IDLE_TARGET = 3.0
@@ -60,6 +63,8 @@ KINDS = ("supervisor", "link", "learner")
 """The daemon's processes per robot; the simulator is reported apart."""
 TICK = os.sysconf("SC_CLK_TCK")
 SAMPLE_S = 0.1
+DRIVE_START_S = 1.0
+"""After its ``learner/result`` a robot is driving (the link's period measured first)."""
 
 
 def cpu_s(pid: int) -> float:
@@ -100,6 +105,7 @@ class Robot:
     tokens_lost: list[str] = field(default_factory=list)
     poses: list[float] = field(default_factory=list)
     beats: list[float] = field(default_factory=list)
+    readings: list[float] = field(default_factory=list)
     learned_at: float | None = None
     result: ExecResult | None = None
     result_at: float | None = None
@@ -107,26 +113,36 @@ class Robot:
     stderr_path: Path | None = None
 
     def watch(self) -> None:
-        """Join the robot's hub as a client and follow its progress."""
+        """Join the robot's hub as a client and follow its jobs (only the rare messages: the
+        poses and heartbeats are read from the logs afterwards, so the bench adds no traffic
+        to measure)."""
         self.bus = Bus.open(Endpoint(self.locator).client_config(), self.name, source="bench")
-        self.bus.subscribe_typed("exec/pose", self._on_pose)
         self.bus.subscribe_typed("exec/result", self._on_result)
         self.bus.subscribe_typed("learner/result", self._on_learned)
-        self.bus.subscribe_typed("link/heartbeat", self._on_beat)
         self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.watch_liveliness_all(self._on_alive)
 
-    def _on_pose(self, _msg: Pose) -> None:
-        self.poses.append(time.monotonic())
-
     def _on_result(self, msg: ExecResult) -> None:
-        self.result, self.result_at = msg, time.monotonic()
+        self.result, self.result_at = msg, time.time()
 
     def _on_learned(self, _msg: LearnerResult) -> None:
-        self.learned_at = time.monotonic()
+        self.learned_at = time.time()
 
-    def _on_beat(self, _msg: Heartbeat) -> None:
-        self.beats.append(time.monotonic())
+    def read_logs(self, log_dir: Path) -> None:
+        """``exec/pose``, ``link/heartbeat`` and ``link/encoders`` receipt times (wall clock,
+        s) from its logs."""
+        for path in sorted(log_dir.glob(f"*-{self.name}.mcap")):
+            with contextlib.suppress(Exception):
+                for msg in open_log(path, allow_incomplete=True).iter_messages():
+                    if msg.topic.endswith("/exec/pose"):
+                        self.poses.append(msg.log_time / 1e9)
+                    elif msg.topic.endswith("/link/heartbeat"):
+                        self.beats.append(msg.log_time / 1e9)
+                    elif msg.topic.endswith("/link/encoders"):
+                        self.readings.append(msg.log_time / 1e9)
+        self.poses.sort()
+        self.beats.sort()
+        self.readings.sort()
 
     def _on_fault(self, msg: Fault) -> None:
         self.faults[msg.kind] += 1
@@ -153,7 +169,7 @@ class Sampler:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            self.samples.append((time.monotonic(), {p: cpu_s(p) for p in self.pids}))
+            self.samples.append((time.time(), {p: cpu_s(p) for p in self.pids}))
             self._stop.wait(SAMPLE_S)
 
     def __enter__(self) -> Sampler:
@@ -318,18 +334,19 @@ def run_one(n: int, args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         time.sleep(args.settle_s)  # kernels loaded, first status and log written
         pids = [p for r in robots for p in r.all_pids().values()]
         with Sampler(pids) as sampler:
-            idle_t0 = time.monotonic()
+            idle_t0 = time.time()
             idle_threads = threads_during(robots, args.idle_s)
-            idle_t1 = time.monotonic()
+            idle_t1 = time.time()
             idle_profile = profile(robots[0], args.profile_s, out_dir, f"n{n}-idle") \
                 if args.profile else {}
-            beats_idle = {r.name: list(r.beats) for r in robots}
             submit_jobs(robots, args.generations)
             deadline = time.monotonic() + args.job_timeout_s
             drive_threads: dict[str, dict[str, float]] = {}
             drive_profile: dict[str, list[str]] = {}
             while time.monotonic() < deadline and any(r.result is None for r in robots):
-                driving = [r for r in robots if r.poses and r.result is None]
+                now = time.time()
+                driving = [r for r in robots if r.learned_at is not None
+                           and now - r.learned_at > DRIVE_START_S and r.result is None]
                 if not drive_threads and len(driving) == n:
                     drive_threads = threads_during(robots, 3.0)
                     if args.profile:
@@ -341,18 +358,19 @@ def run_one(n: int, args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
                 for kind in ("sim", *KINDS)}
         drive: dict[str, list[float | None]] = {kind: [] for kind in ("sim", *KINDS)}
         rates: list[float] = []
-        for robot in robots:
-            if not robot.poses or robot.result_at is None:
-                continue
-            t0, t1 = robot.poses[0] + 0.3, robot.result_at - 0.1
-            for kind in drive:
-                drive[kind].append(sampler.share(robot.all_pids()[kind], t0, t1))
-            inside = [t for t in robot.poses if t0 <= t <= t1]
-            if len(inside) >= 2:
-                rates.append((len(inside) - 1) / (inside[-1] - inside[0]))
     finally:
         stop_robots(robots)
-        shutil.rmtree(log_dir, ignore_errors=True)
+    for robot in robots:
+        robot.read_logs(log_dir)
+        if not robot.poses or robot.result_at is None:
+            continue
+        t0, t1 = robot.poses[0] + 0.3, robot.result_at - 0.1
+        for kind in drive:
+            drive[kind].append(sampler.share(robot.all_pids()[kind], t0, t1))
+        inside = [t for t in robot.readings if t0 <= t <= t1]
+        if len(inside) >= 2:
+            rates.append((len(inside) - 1) / (inside[-1] - inside[0]))
+    shutil.rmtree(log_dir, ignore_errors=True)
 
     def mean(values: list[float | None]) -> float | None:
         known = [v for v in values if v is not None]
@@ -368,9 +386,10 @@ def run_one(n: int, args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
         faults.update(r.faults)
     gaps = []
     for r in robots:
-        beats = [t for t in r.beats if r.result_at is None or t <= r.result_at]
+        beats = [t for t in r.beats if idle_t0 <= t and (r.result_at is None or t <= r.result_at)]
         gaps += [b - a for a, b in itertools.pairwise(beats)]
-    idle_gaps = [b - a for r in robots for a, b in itertools.pairwise(beats_idle[r.name])]
+    idle_gaps = [b - a for r in robots for a, b in itertools.pairwise(
+        [t for t in r.beats if idle_t0 <= t <= idle_t1])]
     fitness = [r.result.fitness for r in robots if r.result and r.result.fitness is not None]
     lost = [f"{r.name}:{t}" for r in robots for t in r.tokens_lost]
 

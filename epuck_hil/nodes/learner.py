@@ -5,8 +5,9 @@ A job (``job/request``) is learned with :func:`learner.eda.learn`, publishing on
 floor by the job's ``scale`` (metres per unit), rotated so it starts along the robot's heading, and
 executed: each ``link/encoders`` reading updates the odometry (unwrapped step counters and the
 dialect's constants), the path follower answers with a ``cmd/wheels`` command, and the pose goes
-out on ``exec/pose``. At the goal the robot is stopped and ``exec/result`` carries the executed path
-(odometry) scored against the demonstration by the learner's own fitness.
+out on ``exec/pose`` (at most every ``POSE_PERIOD_S``). At the goal the robot is stopped and
+``exec/result`` carries the executed path (odometry) scored against the demonstration by the
+learner's own fitness.
 
 Jobs run one at a time; a request during a running job is queued (up to ``MAX_QUEUED_JOBS``).
 Every request is checked by :func:`epuck_hil.jobs.check_job` first, and every job ends with an
@@ -95,6 +96,10 @@ ADAPT_MIN_INTERVALS = 4
 """Step-counter intervals the follower waits for before it sizes its speed to the link."""
 ADAPT_WAIT_S = 3.0
 """Longest wait for them (then it goes with what it has, else the nominal period)."""
+POSE_PERIOD_S = 0.1
+"""``exec/pose`` at most this often (reading time), and the last one: the live view and the
+log's trail need no more, and every message costs its receivers; ``exec/result`` has the
+executed path of every reading."""
 DRIVE_PERIOD_FACTOR = 2.0
 """While driving each cycle is a D and a Q (two round trips); idle it is a Q alone."""
 
@@ -481,6 +486,8 @@ class LearnerNode:
         budget_s = 30.0 + 3.0 * length_m / max(top_speed_m_s, 1e-6)
         pose = odometry.update(reading.left, reading.right, reading.t_ns)
         executed.add(pose)
+        posed_ns = -POSE_PERIOD_S * NS_PER_S  # reading time of the last exec/pose
+        pose_msg: PoseMessage | None = None  # the newest pose not published
         while True:
             follower.observe_counters(reading.left, reading.right, reading.t_ns)
             wheels = follower.command(pose, time.time_ns())
@@ -506,9 +513,13 @@ class LearnerNode:
             executed.add(pose)
             share = follower.progress_m / follower.total_length_m \
                 if follower.total_length_m > 0 else 0.0
-            self.bus.publish("exec/pose", PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y,
-                                                     theta=pose.theta,
-                                                     progress=min(1.0, max(0.0, share))))
+            pose_msg = PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y, theta=pose.theta,
+                                   progress=min(1.0, max(0.0, share)))
+            if reading.t_ns - posed_ns >= POSE_PERIOD_S * NS_PER_S:
+                self.bus.publish("exec/pose", pose_msg)
+                posed_ns, pose_msg = reading.t_ns, None
+        if pose_msg is not None:  # the last pose goes out whatever its time
+            self.bus.publish("exec/pose", pose_msg)
         executed.finish(pose)
         points_m = executed.points
         final_error = float(np.hypot(*(points_m[-1] - path_m[-1])))
