@@ -5,8 +5,9 @@ A job (``job/request``) is learned with :func:`learner.eda.learn`, publishing on
 floor by the job's ``scale`` (metres per unit), rotated so it starts along the robot's heading, and
 executed: each ``link/encoders`` reading updates the odometry (unwrapped step counters and the
 dialect's constants), the path follower answers with a ``cmd/wheels`` command, and the pose goes
-out on ``exec/pose``. At the goal the robot is stopped and ``exec/result`` carries the executed path
-(odometry) scored against the demonstration by the learner's own fitness.
+out on ``exec/pose`` (at most every ``POSE_PERIOD_S``). At the goal the robot is stopped and
+``exec/result`` carries the executed path (odometry) scored against the demonstration by the
+learner's own fitness.
 
 Jobs run one at a time; a request during a running job is queued (up to ``MAX_QUEUED_JOBS``).
 Every request is checked by :func:`epuck_hil.jobs.check_job` first, and every job ends with an
@@ -95,6 +96,10 @@ ADAPT_MIN_INTERVALS = 4
 """Step-counter intervals the follower waits for before it sizes its speed to the link."""
 ADAPT_WAIT_S = 3.0
 """Longest wait for them (then it goes with what it has, else the nominal period)."""
+POSE_PERIOD_S = 0.1
+"""``exec/pose`` at most this often (reading time), and the last one: the live view and the
+log's trail need no more, and every message costs its receivers; ``exec/result`` has the
+executed path of every reading."""
 DRIVE_PERIOD_FACTOR = 2.0
 """While driving each cycle is a D and a Q (two round trips); idle it is a Q alone."""
 
@@ -141,6 +146,8 @@ class LearnerNode:
         self._last_wheels: tuple[int, int] = (0, 0)
         self._reset_until = 0.0
         self._intervals: deque[float] = deque(maxlen=30)
+        self._skip_interval = False
+        """The next interval straddles the link's switch from its idle poll rate: not kept."""
         self.outcomes: list[str] = []
         self.adapted: dict[str, float] = {}
         """How the follower was adapted to the link for the last job (speed, look-ahead)."""
@@ -199,7 +206,10 @@ class LearnerNode:
         with self._reading_cv:
             previous = self._reading
             if previous is not None and reading.t_ns > previous.t_ns:
-                self._intervals.append((reading.t_ns - previous.t_ns) / NS_PER_S)
+                if self._skip_interval:
+                    self._skip_interval = False
+                else:
+                    self._intervals.append((reading.t_ns - previous.t_ns) / NS_PER_S)
             self._reading = reading
             self._reading_cv.notify_all()
 
@@ -222,7 +232,6 @@ class LearnerNode:
         self.bus.subscribe_typed("job/request", self._on_job, on_malformed=self._on_bad_job)
         self.bus.subscribe_typed("job/cancel", self._on_cancel)
         self.bus.subscribe_typed("link/status", self._on_status)
-        self.bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
         self.bus.subscribe_typed("link/encoders", self._on_encoders)
         self.bus.subscribe_typed("fault", self._on_fault)
         self.bus.declare_liveliness("learner")
@@ -323,6 +332,9 @@ class LearnerNode:
             generations=len(result.history), parameters=result.parameters.to_dict(),
             seed=int(result.seed), mean_distance=float(result.mean_distance)))
         executed = ExecutedPath()
+        # the link's heartbeat matters while driving only (a gap in the counters with the link
+        # alive is a retried request): no need to decode it ten times a second between drives
+        beats = self.bus.subscribe_typed("link/heartbeat", self._on_heartbeat)
         try:
             return self.execute(job, best_path, demos, executed)
         except JobFailed as err:
@@ -342,6 +354,8 @@ class LearnerNode:
             # the result tells a waiting `teach` (serve mode) and the log that the job is over
             self._publish_exec(job, so_far, None, error, duration, outcome, str(err))
             return outcome
+        finally:
+            beats.undeclare()
 
     # ------------------------------------------------------------------------------ driving
 
@@ -418,14 +432,20 @@ class LearnerNode:
     def _adapt(self, dialect: DialectSpec) -> tuple[float, float]:
         """Top speed and look-ahead for the link's measured period (the follower adapts).
 
-        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean idle step-counter
-        period measured before the drive (retries of lost replies included). On a slow link
+        The period while driving is about ``DRIVE_PERIOD_FACTOR`` × the mean step-counter
+        period of a standing robot polled at the link's full rate, measured before the drive
+        (retries of lost replies included): a zero wheel command first wakes a link that polls
+        a standing robot at its idle rate, and the interval across that switch is left out.
+        On a slow link
         (Bluetooth latency 80 ± 40 ms: ≈ 0.4 s per cycle) pure pursuit at full speed
         over-steers between readings and oscillates: the top speed is scaled by
         ``nominal_period_s / period`` (not below ``min_speed_fraction``) and the look-ahead
         grows to the distance covered in 1.5 periods.
         """
-        # a job learned fast may start before the link's period is known: measure it first
+        with self._reading_cv:
+            self._intervals.clear()
+            self._skip_interval = True
+        self._command(0, 0)  # the link polls at its full rate from its next cycle
         deadline = time.monotonic() + ADAPT_WAIT_S
         with self._reading_cv:
             while len(self._intervals) < ADAPT_MIN_INTERVALS and time.monotonic() < deadline:
@@ -466,6 +486,8 @@ class LearnerNode:
         budget_s = 30.0 + 3.0 * length_m / max(top_speed_m_s, 1e-6)
         pose = odometry.update(reading.left, reading.right, reading.t_ns)
         executed.add(pose)
+        posed_ns = -POSE_PERIOD_S * NS_PER_S  # reading time of the last exec/pose
+        pose_msg: PoseMessage | None = None  # the newest pose not published
         while True:
             follower.observe_counters(reading.left, reading.right, reading.t_ns)
             wheels = follower.command(pose, time.time_ns())
@@ -491,9 +513,13 @@ class LearnerNode:
             executed.add(pose)
             share = follower.progress_m / follower.total_length_m \
                 if follower.total_length_m > 0 else 0.0
-            self.bus.publish("exec/pose", PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y,
-                                                     theta=pose.theta,
-                                                     progress=min(1.0, max(0.0, share))))
+            pose_msg = PoseMessage(t_ns=reading.t_ns, x=pose.x, y=pose.y, theta=pose.theta,
+                                   progress=min(1.0, max(0.0, share)))
+            if reading.t_ns - posed_ns >= POSE_PERIOD_S * NS_PER_S:
+                self.bus.publish("exec/pose", pose_msg)
+                posed_ns, pose_msg = reading.t_ns, None
+        if pose_msg is not None:  # the last pose goes out whatever its time
+            self.bus.publish("exec/pose", pose_msg)
         executed.finish(pose)
         points_m = executed.points
         final_error = float(np.hypot(*(points_m[-1] - path_m[-1])))
