@@ -30,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "view": "view",
     "record": "record",
     "status": "status",
+    "fleet": "fleet",
 }
 
 
