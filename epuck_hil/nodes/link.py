@@ -469,6 +469,7 @@ class LinkNode:
         if not wakeable:
             self.stop_event.wait(delay)
             return False
+        self.stats["idle_pauses"] += 1
         return self._wake.wait(delay) and not self.stop_event.is_set()
 
     def heartbeat_period(self, now: float | None = None) -> float:

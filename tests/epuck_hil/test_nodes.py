@@ -221,8 +221,8 @@ def idle_rig(rig_factory: Any, **kwargs: Any) -> Rig:
     """A running node whose idle pause (100 s) is far longer than any test waits: what happens
     within a test's time happens because a command woke it."""
     rig: Rig = rig_factory(idle_rate_hz=0.01, idle_after_s=0.3, **kwargs)
-    assert wait_until(lambda: rig.node.idle()), "the node never went idle"
-    time.sleep(0.05)  # into its idle pause
+    # from its first idle pause on, only a wake (or the stop) makes the node cycle again
+    assert wait_until(lambda: rig.node.stats["idle_pauses"] >= 1), "the node never went idle"
     return rig
 
 
