@@ -111,6 +111,7 @@ class Robot:
     result_at: float | None = None
     faults: collections.Counter[str] = field(default_factory=collections.Counter)
     stderr_path: Path | None = None
+    details: dict[str, str] = field(default_factory=dict)
 
     def watch(self) -> None:
         """Join the robot's hub as a client and follow its jobs (only the rare messages: the
@@ -146,6 +147,7 @@ class Robot:
 
     def _on_fault(self, msg: Fault) -> None:
         self.faults[msg.kind] += 1
+        self.details.setdefault(msg.kind, f"{self.name} {time.time():.1f}: {msg.detail}")
 
     def _on_alive(self, name: str, up: bool) -> None:
         if not up and self.alive.get(name) and self.daemon is not None \
@@ -410,6 +412,12 @@ def run_one(n: int, args: argparse.Namespace, out_dir: Path) -> dict[str, Any]:
     print(f"heartbeat gaps: idle max {max(idle_gaps, default=0):.2f} s, whole run max "
           f"{max(gaps, default=0):.2f} s (period 0.1 s, lease 1 s); tokens lost: "
           f"{lost or 'none'}; faults: {dict(faults) or 'none'}")
+    for kind in sorted({k for r in robots for k in r.details}):
+        first = min((r.details[kind] for r in robots if kind in r.details),
+                    key=lambda d: d.split(": ", 1)[0].split()[1])
+        print(f"first {kind}: {first}")
+    print(f"idle window {idle_t0:.1f}–{idle_t1:.1f}; learned at "
+          f"{', '.join(f'{r.learned_at:.1f}' for r in robots if r.learned_at)}")
     for label, table in (("idle", idle_threads), ("driving", drive_threads)):
         for kind in ("sim", *KINDS):
             threads = table.get(kind, {})
