@@ -18,10 +18,8 @@ and null figures. ``job/cancel`` cancels a queued job at once and a running one 
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import os
 import queue
 import sys
 import threading
@@ -315,8 +313,7 @@ class LearnerNode:
                 excluded=stats.excluded))
 
         try:
-            result = learn_niced(demos, arena, params, seed=job.seed,
-                                 on_generation=on_generation)
+            result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
         except JobAborted as err:
             outcome = "cancelled" if isinstance(err, JobCancelled) else "aborted"
             if outcome == "aborted":
@@ -552,37 +549,6 @@ class LearnerNode:
         return {"node": "learner", "published": dict(self.bus.published),
                 "malformed": self.bus.malformed, "outcomes": list(self.outcomes),
                 "adapted": dict(self.adapted)}
-
-
-LEARN_NICE = 10
-"""Niceness the thread that learns adds to the node's: a fleet's learning (a core's worth
-while it lasts) yields the CPU to the hubs, the link nodes and the robots that drive."""
-
-
-def learn_niced(*args: Any, **kwargs: Any) -> Any:
-    """:func:`learner.eda.learn` on a thread of its own, :data:`LEARN_NICE` nicer than the node
-    (Linux gives each thread its own niceness; elsewhere it runs as it is); its result or error
-    is this call's. The caller waits, so a job is learned and driven in turn as before; the
-    driving keeps the node's priority."""
-    outcome: list[tuple[bool, Any]] = []
-
-    def work() -> None:
-        with contextlib.suppress(OSError, AttributeError):
-            me = threading.get_native_id()
-            os.setpriority(os.PRIO_PROCESS, me,
-                           min(19, os.getpriority(os.PRIO_PROCESS, me) + LEARN_NICE))
-        try:
-            outcome.append((True, learn(*args, **kwargs)))
-        except BaseException as err:  # handed to the caller, raised there
-            outcome.append((False, err))
-
-    thread = threading.Thread(target=work, name="learn", daemon=True)
-    thread.start()
-    thread.join()
-    ok, value = outcome[0]
-    if not ok:
-        raise value
-    return value
 
 
 def _warm_kernels(quiet: bool = False) -> None:

@@ -9,7 +9,6 @@ command wakes an idle node is shown with an idle pause far longer than the test 
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Iterator
@@ -20,8 +19,7 @@ import pytest
 
 from epuck_hil.memory_bus import MemoryBus, MemoryNetwork
 from epuck_hil.messages import Encoders, Fault, WheelCommand
-from epuck_hil.nodes import learner as learner_node
-from epuck_hil.nodes.learner import JobCancelled, LearnerNode, LearnerNodeConfig
+from epuck_hil.nodes.learner import LearnerNode, LearnerNodeConfig
 from epuck_hil.nodes.link import LinkNode, LinkNodeConfig
 from firmware_protocol.constants import DIALECTS
 from tests.helpers.clock import FakeClock
@@ -301,26 +299,3 @@ def test_the_learner_measures_the_link_period_after_waking_it() -> None:
         learner_bus.close()
         link_bus.close()
         network.stop()
-
-
-def test_learning_runs_niced_and_its_result_or_error_comes_back(monkeypatch: Any) -> None:
-    """``learn_niced`` learns on a thread of its own at ``LEARN_NICE`` above the caller (the
-    caller, who drives, keeps its priority); the result and an error (a cancel raised from the
-    generation callback) come back to the caller as they are."""
-    seen: list[tuple[int, int]] = []
-    caller = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-
-    def fake_learn(value: int) -> int:
-        seen.append((os.getpriority(os.PRIO_PROCESS, threading.get_native_id()),
-                     threading.get_native_id()))
-        if value < 0:
-            raise JobCancelled("cancelled on job/cancel")
-        return value * 2
-
-    monkeypatch.setattr(learner_node, "learn", fake_learn)
-    assert learner_node.learn_niced(21) == 42
-    with pytest.raises(JobCancelled, match="cancelled"):
-        learner_node.learn_niced(-1)
-    assert [nice for nice, _ in seen] == [min(19, caller + learner_node.LEARN_NICE)] * 2
-    assert all(tid != threading.get_native_id() for _, tid in seen)
-    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == caller
