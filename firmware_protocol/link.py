@@ -1,9 +1,8 @@
-"""Host side of the e-puck link: request/response over any pyserial port (docs/protocol.md §5, §7).
+"""Host side of the e-puck link: request/response over any pyserial port (docs/protocol.md §5).
 
-:class:`EpuckLink` owns the port, the handshake, deadlines, the retry state machine (markers,
-resyncs, reconnects) and the zero-byte padding that brings the firmware back from a cut-short
-binary command. Step-counter plausibility and unwrapping are :mod:`firmware_protocol.counters`;
-the byte-level work (encoding, framing, parsing) is :mod:`firmware_protocol.codec`.
+:class:`EpuckLink` owns the port, the handshake, the retry state machine and the zero-byte
+padding that ends a cut-short binary command; :mod:`firmware_protocol.counters` judges the step
+counters, :mod:`firmware_protocol.codec` does the bytes. docs/architecture.md lists the rules.
 """
 
 from __future__ import annotations
@@ -19,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import TracebackType
-from typing import Any, Protocol
+from typing import Any, TypeVar
 
 import serial
 
@@ -56,88 +55,44 @@ __all__ = [
     "PortFactory",
     "ResetEvent",
     "RttEstimator",
-    "SerialLike",
     "Transaction",
     "open_serial_port",
     "send_emergency_stop",
 ]
 
 _WELCOME = b"WELCOME to the SerCom protocol"
-_REPLY_FIELDS = {"Q": 2, "E": 2, "N": 8, "A": 3, "C": 1}
-"""Comma-separated values in the one-line reply of these commands (``q,left,right``)."""
-_MIN_REPLY_LEN = {"V": 12, "K": 10, **{c: 1 + 2 * n + 2 for c, n in _REPLY_FIELDS.items()}}
-"""Shortest possible reply per command incl. CRLF: lets a read ask for that many bytes at once."""
-_Q_ASCII = codec.encode_get_steps()
-_Q_BINARY = codec.encode_binary_query("Q")
 _BYTE_S = 10.0 / BAUD
-"""Wire time of one byte at 115200 8N1 (the e-puck's UART; the floor of every exchange)."""
-_SYNC_MARKERS = ("C", "E", "A", "N")
-"""Commands of the marker exchange (:meth:`EpuckLink._sync`): harmless queries, tried in order,
-skipping any whose reply letter an unaccounted try may still produce."""
-_MARKER_VALUE = {"C": rb"[0-9]{1,2}"}
-"""Digits of one value of a marker reply (default: a signed integer of up to 10 digits)."""
+"""Wire time of one byte at 115200 8N1 (the e-puck's UART)."""
+_MARKER_FIELDS = {"C": 1, "E": 2, "A": 3, "N": 8}
+"""Marker commands (harmless queries, tried in order) and the values in their reply."""
 _MARKER_REPLY = {
-    letter: re.compile(
-        # not preceded by a value byte: a corrupted stale reply ("q,123c,4") is no marker; any
-        # other byte may precede it (a late binary reply has no line end of its own)
-        rb"(?<![0-9,\-])"
-        + letter.lower().encode()
-        + (rb"," + _MARKER_VALUE.get(letter, rb"-?[0-9]{1,10}")) * _REPLY_FIELDS[letter]
-        + rb"\r\n"
-    )
-    for letter in _SYNC_MARKERS
+    # not after a value byte (a corrupted stale reply "q,123c,4" is no marker); any other byte
+    # may precede it (a late binary reply has no line end of its own)
+    c: re.compile(rb"(?<![0-9,\-])" + c.lower().encode()
+                  + (rb"," + (rb"[0-9]{1,2}" if c == "C" else rb"-?[0-9]{1,10}")) * n + rb"\r\n")
+    for c, n in _MARKER_FIELDS.items()
 }
-"""The whole reply line of each marker command, as it is found in the raw bytes."""
 _MARKER_WIRE_BYTES = 2 + 6
-"""Wire bytes a marker adds to an exchange (``C\r``, ``c,NN\r\n``): its share of a deadline."""
+"""Wire bytes a marker adds to an exchange (``C\\r``, ``c,NN\\r\\n``)."""
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0
 """Gains of the smoothed RTT and of its mean deviation (RFC 6298)."""
 _POWER_SAVE_BELOW = 601
 """e-puck1 wheel speeds (steps/s) below which the motors' power save applies (``e_motors.c``)."""
-_BINARY_KIND = "binary"
-"""The unaccounted-try kind of every binary request (its reply has no letter)."""
+_BINARY = "binary"
+"""The kind of every binary request (its reply has no letter)."""
+_R = TypeVar("_R")
 
-
-class SerialLike(Protocol):
-    """The part of a pyserial port the link uses (lets tests pass a scripted fake)."""
-
-    @property
-    def in_waiting(self) -> int:
-        """Bytes ready to read without blocking."""
-        ...
-
-    def read(self, size: int = 1) -> bytes:
-        """Read up to ``size`` bytes, blocking at most the port's timeout."""
-        ...
-
-    def write(self, data: bytes, /) -> int | None:
-        """Write all bytes."""
-        ...
-
-    def reset_input_buffer(self) -> None:
-        """Discard received, unread bytes."""
-        ...
-
-    def close(self) -> None:
-        """Close the port."""
-        ...
-
-
-PortFactory = Callable[[str, float], SerialLike]
-"""Opens ``url`` with a read timeout (seconds) and returns the port; raises PortError."""
+PortFactory = Callable[[str, float], Any]
+"""Opens ``url`` with a read timeout (seconds) and returns a pyserial-like port; raises
+PortError. The link uses ``in_waiting``, ``read``, ``write``, ``reset_input_buffer``, ``close``."""
 
 
 @dataclass(slots=True)
 class RttEstimator:
-    """Round-trip time of one kind of exchange, estimated as TCP does (RFC 6298).
+    """Round-trip time of one kind of exchange beyond its wire time, as TCP does (RFC 6298).
 
-    Samples are the time a first try took beyond the wire time of its bytes at 115200 baud (so
-    one estimator serves a command whatever the length of its arguments and reply); retried
-    requests are never sampled (Karn's rule: their reply may belong to an earlier try).
-    ``srtt_s`` is the smoothed excess, ``rttvar_s`` its mean deviation; ``bound_s`` =
-    ``srtt_s + 4 * rttvar_s`` is the excess a reply may take before it counts as lost.
-    ``rx_bytes`` is the length of the last reply (for the wire time of the next one) and
-    ``deadline_s`` the per-try deadline last derived from this estimate.
+    Only first tries are sampled (Karn's rule). ``bound_s`` = ``srtt_s + 4 * rttvar_s``;
+    ``rx_bytes`` is the last reply's length, ``deadline_s`` the deadline last derived.
     """
 
     srtt_s: float = 0.0
@@ -149,8 +104,7 @@ class RttEstimator:
     def add(self, excess_s: float, rx_bytes: int) -> None:
         """Add one sample: a first try took ``excess_s`` beyond its wire time."""
         if self.samples == 0:
-            self.srtt_s = excess_s
-            self.rttvar_s = abs(excess_s) / 2.0
+            self.srtt_s, self.rttvar_s = excess_s, abs(excess_s) / 2.0
         else:
             self.rttvar_s += _RTT_BETA * (abs(self.srtt_s - excess_s) - self.rttvar_s)
             self.srtt_s += _RTT_ALPHA * (excess_s - self.srtt_s)
@@ -165,12 +119,10 @@ class RttEstimator:
 
 @dataclass
 class LinkStats:
-    """Counters of what the link had to do to keep the conversation going.
+    """What the link had to do to keep the conversation going.
 
-    ``early_timeouts`` counts first tries that ended at the adaptive reply deadline (shorter than
-    ``timeout``); ``syncs`` the marker exchanges that proved no late reply was still on its way
-    (:meth:`EpuckLink._sync`). ``reply_deadline_s`` is the per-try deadline of the last request's
-    first try and ``rtt`` the round-trip estimator per kind of exchange (transaction label).
+    ``early_timeouts``: first tries that ended at the adaptive deadline; ``syncs``: marker
+    exchanges; ``reply_deadline_s``: the last first try's deadline; ``rtt``: per label.
     """
 
     transactions: int = 0
@@ -191,11 +143,8 @@ class LinkStats:
 
 @dataclass(frozen=True)
 class Transaction:
-    """One wire exchange (one attempt): what was sent, what came back, how long it took.
-
-    ``retries`` is the attempt number within its request (0 for the first try); ``command`` is the
-    command letter, ``"-Q"`` for binary Q, ``"handshake"`` or ``"resync"``.
-    """
+    """One try on the wire. ``retries``: its number within the request; ``command``: the
+    letter, ``-Q``/``-D-Q`` for binary, ``handshake``, ``resync``, ``sync`` or ``drive``."""
 
     t_ns: int
     tx: bytes
@@ -213,38 +162,39 @@ class _Status(Enum):
     NOT_FOUND = "not found"
     REJECTED = "rejected"
     UNCONFIRMED = "unconfirmed"  # a first reading, read again to confirm it (not a retry)
-    RESYNCED = "resynced"  # a marker could not be sent: resynced instead, nothing sent
+    RESYNCED = "resynced"  # no marker could be sent: resynced instead, nothing sent
 
 
-@dataclass(frozen=True)
-class _NextTry:
-    """How the next try of a request goes out after a lost or garbled reply."""
+@dataclass(slots=True)
+class _Outcome:
+    status: _Status
+    rx: bytes
+    reply: Any = None
+    detail: str = ""
 
-    adaptive: bool
-    """It waits as long as round trips suggest (else the per-try timeout)."""
-    free: bool
-    """Ending at that adaptive deadline does not count against the retries."""
-    marker: bool | None
-    """A marker goes ahead of it; None after a resync: as the request needed from the start."""
+
+_Reader = Callable[[float], _Outcome]
+"""Reads and parses one reply by its deadline (link clock)."""
+_Build = Callable[[], tuple[bytes, str, _Reader]]
+"""The next try of a request: its bytes, its label and its reader."""
+_Judge = Callable[[_Outcome, float, float, float], _Outcome]
 
 
 @dataclass
 class _Retry:
-    """The state of one request's retry loop (:meth:`EpuckLink._exchange`).
+    """One request's retry state (:meth:`EpuckLink._exchange`).
 
-    ``attempt`` counts the tries charged to the retries, ``number`` every try; ``answered`` the
-    garbled or rejected replies (a budget of their own: the robot is answering); ``failures``
-    the tries in a row whose reply was lost or garbled. ``unsynced``: the next try needs a
-    marker; ``needs_marker``: the request needed one from the start. ``quick``: the next try has
-    the adaptive deadline, ``free``: ending at it is not charged. ``confirming``: the last try's
-    reading is read again (the link's first reading). The rest describes the current try.
+    Budgets: ``attempt`` (tries charged to lost replies) and ``answered`` (garbled or rejected
+    ones). ``failures``: lost or garbled in a row. ``unsynced``: the next try needs a marker,
+    ``needs_marker``: the request needed one from the start. ``quick``: the next try has the
+    adaptive deadline, ``free``: ending at it is not charged. ``confirming``: read the first
+    reading again. ``pad``: the first try goes behind the padding and a CR.
     """
 
     attempts: int
     per_try: float
-    sample: bool
-    """The request has the default timeout: its first try samples the RTT, and with
-    ``adaptive_deadline`` its tries may have the adaptive deadline."""
+    sample: bool  # the default timeout: first tries sample the RTT, tries may be adaptive
+    pad: bool = False
     attempt: int = 0
     number: int = 0
     answered: int = 0
@@ -257,7 +207,7 @@ class _Retry:
     confirming: bool = False
     t_first: float | None = None
     problems: list[str] = field(default_factory=list)
-    kind: str = ""
+    kind: str = ""  # the current try:
     label: str = ""
     tx: bytes = b""
     t0: float = 0.0
@@ -267,73 +217,35 @@ class _Retry:
     early: bool = False
 
     def more(self) -> bool:
-        """True while both budgets (lost replies, garbled or rejected ones) last."""
+        """True while both budgets last."""
         return self.attempt < self.attempts and self.answered < self.attempts
 
-    def try_started(self, kind: str, label: str, tx: bytes, t0: float, t_ns: int) -> None:
-        """A new try of ``kind`` goes out."""
-        self.kind, self.label, self.tx, self.t0, self.t_ns = kind, label, tx, t0, t_ns
-        self.heard = self.early = False
-        self.free_try = self.free
 
-
-class _Synced(Enum):
-    OK = "ok"
-    LOST = "lost"
-    RESYNCED = "resynced"
-
-
-@dataclass(slots=True)
-class _Outcome:
-    status: _Status
-    rx: bytes
-    reply: Any = None
-    detail: str = ""
-
-
-_Reader = Callable[[float], _Outcome]
-"""A reply reader: reads and parses one reply by its deadline (link clock)."""
-
-
+_NO_DEVICE = "no such device"
+_DENIED = "permission denied (is the user in the dialout group?)"
+_BUSY = "busy (another program has it open)"
 _REASONS = {
-    errno.ENOENT: "no such device",
-    errno.ENODEV: "no such device",
-    errno.ENXIO: "no such device",
-    errno.EACCES: "permission denied (is the user in the dialout group?)",
-    errno.EPERM: "permission denied (is the user in the dialout group?)",
-    errno.EBUSY: "busy (another program has it open)",
-    errno.EAGAIN: "busy (another program has it open)",
-    errno.ECONNREFUSED: "connection refused",
-    errno.EHOSTUNREACH: "host unreachable",
+    errno.ENOENT: _NO_DEVICE, errno.ENODEV: _NO_DEVICE, errno.ENXIO: _NO_DEVICE,
+    errno.EACCES: _DENIED, errno.EPERM: _DENIED, errno.EBUSY: _BUSY, errno.EAGAIN: _BUSY,
+    errno.ECONNREFUSED: "connection refused", errno.EHOSTUNREACH: "host unreachable",
 }
 
 
 def _reason(err: BaseException) -> str:
-    code = getattr(err, "errno", None)
     text = str(err).splitlines()[0] if str(err) else type(err).__name__
-    if isinstance(code, int) and code in _REASONS:
-        return f"{_REASONS[code]} ({text})"
-    return text
+    reason = _REASONS.get(getattr(err, "errno", None) or 0)
+    return f"{reason} ({text})" if reason else text
 
 
-def open_serial_port(url: str, timeout: float) -> SerialLike:
-    """Open ``url`` through ``serial.serial_for_url`` at 115200 8N1, exclusively where supported.
-
-    Raises PortError naming the port and the reason (missing, permission, busy, bad URL).
-    """
-    kwargs: dict[str, Any] = {
-        "baudrate": BAUD,
-        "bytesize": serial.EIGHTBITS,
-        "parity": serial.PARITY_NONE,
-        "stopbits": serial.STOPBITS_ONE,
-        "timeout": timeout,
-        "write_timeout": max(1.0, timeout),
-    }
+def open_serial_port(url: str, timeout: float) -> Any:
+    """Open ``url`` with ``serial.serial_for_url`` at 115200 8N1, exclusively where supported;
+    raises PortError naming the port and the reason (missing, permission, busy, bad URL)."""
     try:
-        try:
-            return serial.serial_for_url(url, exclusive=True, **kwargs)  # type: ignore[no-any-return]
-        except TypeError:  # a handler whose constructor does not know 'exclusive'
-            return serial.serial_for_url(url, **kwargs)  # type: ignore[no-any-return]
+        return serial.serial_for_url(
+            url, baudrate=BAUD, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE, timeout=timeout, write_timeout=max(1.0, timeout),
+            exclusive=True,
+        )
     except (serial.SerialException, OSError, ValueError) as err:
         raise PortError(f"{url}: cannot open: {_reason(err)}") from err
 
@@ -365,7 +277,7 @@ class LinkSettings:
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
     poll_s: float = 0.01
-    """Read timeout of the port (at most ``timeout``): how often a blocked read looks again."""
+    """Read timeout of the port (at most ``timeout``)."""
     adaptive_deadline: bool = True
     """First tries wait SRTT + 4·RTTVAR beyond their wire time (RFC 6298), not ``timeout``."""
     deadline_floor_s: float = 0.05
@@ -373,18 +285,11 @@ class LinkSettings:
     deadline_samples: int = 8
     """Round trips sampled before the adaptive deadline applies."""
     power_save: str = "rate"
-    """e-puck1 only: every D re-arms the motors' power-save cycle below 601 steps/s and delays
-    the next step (docs/protocol.md, addendum). ``rate``: ``drive_and_read`` sends at most
-    ``power_save_rate_hz`` Ds per second while a wheel is below 601 steps/s (reading the
-    counters alone in between); ``deadband``: no D while no wheel speed changed by more than
-    ``power_save_deadband``; ``off``: a D every cycle. On the modelled robot 10 Hz brings the
-    sine's executed fitness from 0.97 back to 0.98–0.99 (``benchmarks/bench_power_save.py``) and
-    does nothing when the link cycles slower than that (high latency); a 50 steps/s deadband
-    does as well there but makes the follower oscillate at 80 ± 40 ms of latency."""
-    power_save_deadband: int = 50
-    """steps/s (``power_save`` ``deadband``)."""
+    """e-puck1: every D below 601 steps/s re-arms the motors' power save and delays the next
+    step. ``rate``: ``drive_and_read`` sends at most ``power_save_rate_hz`` Ds a second while a
+    wheel is below 601 (reading the counters alone in between); ``off``: a D every cycle
+    (``benchmarks/bench_power_save.py``)."""
     power_save_rate_hz: float = 10.0
-    """(``power_save`` ``rate``)."""
 
     def __post_init__(self) -> None:
         if self.expected_dialect is not None and self.expected_dialect not in DIALECTS:
@@ -393,26 +298,21 @@ class LinkSettings:
             raise ValueError("retries must be >= 0 and timeout > 0")
         if self.deadline_floor_s < 0 or self.deadline_samples < 1:
             raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
-        if self.power_save not in ("off", "deadband", "rate"):
-            raise ValueError(f"power_save {self.power_save!r}: off, deadband or rate")
+        if self.power_save not in ("off", "rate"):
+            raise ValueError(f"power_save {self.power_save!r}: off or rate")
 
 
 def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) -> None:
-    """Open ``port_url``, write :func:`codec.emergency_stop_bytes` ``repeat`` times without
-    waiting for replies, close it.
+    """Open ``port_url``, write :func:`codec.emergency_stop_bytes` ``repeat`` times (each one
+    whole on its own) without awaiting replies, close it: the stop of whoever has no link.
 
-    For whoever must stop the robot without a link (the supervisor when the link node died):
-    the padding ends any binary command the dead link left cut short. Each repetition stands on
-    its own, so one that a full e-puck1 receive ring garbled is followed by a whole one.
     Raises PortError when the port cannot be opened, LinkError when writing fails.
     """
-    data = codec.emergency_stop_bytes(dialect) * max(1, repeat)
     port = open_serial_port(port_url, 0.05)
     try:
-        port.write(data)
-        flush = getattr(port, "flush", None)
-        if callable(flush):
-            flush()  # (a real port: until the bytes have left)
+        port.write(codec.emergency_stop_bytes(dialect) * max(1, repeat))
+        with contextlib.suppress(AttributeError):
+            port.flush()  # (a real port: until the bytes have left)
         time.sleep(0.05)
     except (serial.SerialException, OSError) as err:
         raise LinkError(f"{port_url}: emergency stop failed: {_reason(err)}") from err
@@ -425,21 +325,9 @@ class EpuckLink:
     """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
 
     ``open()`` does the §5.2 handshake (padded, the robot stopped first) and detects the
-    dialect. Every operation is a request (:meth:`_exchange`) with a per-try deadline, up to
-    ``retries`` retries after lost replies (and as many after garbled or rejected ones: the
-    robot is answering), markers or the padding and a CR ahead of retries, a resync every third
-    failure in a row, and validation (the right reply letter; step counters judged by the
-    :class:`CounterChecker`). I/O failure reconnects (``auto_reconnect``), then raises
-    :class:`LinkLostError`. Settings are one :class:`LinkSettings`; clocks, sleep and the port
-    factory are injectable so tests run on a fake clock without sleeping.
-
-    With ``adaptive_deadline`` the first try of a request waits only as long as the round trips
-    of that kind of exchange suggest (RFC 6298's SRTT + 4·RTTVAR, sampled from first tries only:
-    Karn's rule), at least its wire time plus ``deadline_floor_s``, at most ``timeout``; ending
-    there does not count against ``retries``. A reply that was only late may then arrive during
-    a later try: the link tracks which kinds of reply may still be on their way (``_suspect``),
-    never reads a binary reply (which has no letter) while any may, and makes a marker exchange
-    (:meth:`_sync`) before a request whose reply could be confused with a late one.
+    dialect. Every operation is a request (:meth:`_exchange`) with per-try deadlines, retries,
+    markers, resyncs and validation; I/O failure reconnects (``auto_reconnect``), then raises
+    :class:`LinkLostError`. Clocks, sleep and the port factory are injectable for tests.
     """
 
     def __init__(
@@ -457,7 +345,7 @@ class EpuckLink:
     ) -> None:
         self.url = url
         self.settings = replace(settings or LinkSettings(), **changes)
-        """The link's settings (:class:`LinkSettings`; keyword arguments change single ones)."""
+        """The link's settings (keyword arguments change single ones)."""
         self.on_transaction = on_transaction
         self.on_reset = on_reset
         self._port_factory: PortFactory = port_factory or open_serial_port
@@ -465,30 +353,30 @@ class EpuckLink:
         self._wall_ns = wall_clock_ns
         self._sleep = sleep
         self._lock = threading.RLock()
-        self._port: SerialLike | None = None
+        self._port: Any = None
         self._framer = LineFramer()
         self._lines: deque[bytes] = deque()
-        self._pushback = b""  # read after a marker reply: the start of the next reply
+        self._pushback = b""  # read after a marker's reply: the start of the next reply
+        self._banner_tail = b""
         self._info: FirmwareInfo | None = None
         self._spec: DialectSpec | None = None
         self._in_handshake = False
         self._deadline: float | None = None  # the caller's bound on a handshake (link clock)
         self._binary_safe = False
-        # kinds (ASCII letter, or _BINARY_KIND) of tries whose reply never came or came garbled
-        # and may still be on its way; empty once a reply no such try can send has arrived
+        # kinds (a letter, or _BINARY) of tries whose reply never came or came garbled and may
+        # still be on its way; emptied once a reply no such try can send has come
         self._suspect: set[str] = set()
-        self.stats = LinkStats()
-        self.last_commanded: tuple[int, int] = (0, 0)
-        self._checker = CounterChecker(clock, wall_clock_ns)
-        self._banner_tail = b""
-        self._last_drive = -math.inf  # when drive_and_read last sent speeds
         # a try failed since the last valid reply: the firmware may be inside a cut-short
         # binary command, so a stop goes behind the padding
         self._faulted = True
+        self._last_drive = -math.inf  # when drive_and_read last sent speeds
+        self._checker = CounterChecker(clock, wall_clock_ns)
+        self.stats = LinkStats()
+        self.last_commanded: tuple[int, int] = (0, 0)
 
     @property
     def timeout(self) -> float:
-        """``settings.timeout``: the per-try reply deadline (the link node adapts it)."""
+        """``settings.timeout`` (the link node adapts it)."""
         return self.settings.timeout
 
     @timeout.setter
@@ -503,11 +391,6 @@ class EpuckLink:
     @resync_drain_s.setter
     def resync_drain_s(self, value: float) -> None:
         self.settings.resync_drain_s = value
-
-    def _poll_s(self) -> float:
-        return min(self.settings.poll_s, self.settings.timeout)
-
-    # ------------------------------------------------------------------ lifecycle
 
     @property
     def info(self) -> FirmwareInfo | None:
@@ -527,23 +410,26 @@ class EpuckLink:
         return self._port is not None
 
     @property
-    def port(self) -> SerialLike | None:
+    def port(self) -> Any:
         """The underlying port object (e.g. ``port.simulator`` for ``epucksim://``)."""
         return self._port
 
-    def open(self, *, deadline: float | None = None) -> FirmwareInfo:
-        """Open the port and do the handshake; returns the detected firmware.
+    @property
+    def last_reading(self) -> OdometerReading | None:
+        """The last accepted odometer reading."""
+        return self._checker.last_reading
 
-        ``deadline`` (the link's clock, ``time.monotonic`` by default) bounds the whole
-        handshake: past it the link gives up (NotAnEpuckError) whatever its retries.
-        """
+    # ------------------------------------------------------------------ lifecycle
+
+    def open(self, *, deadline: float | None = None) -> FirmwareInfo:
+        """Open the port and do the handshake; ``deadline`` (link clock) bounds all of it."""
         with self._lock:
             if self._port is not None:
                 assert self._info is not None
                 return self._info
             self._port = self._port_factory(self.url, self._poll_s())
             try:
-                info = self._bounded_handshake(deadline)
+                info = self._handshake(deadline)
             except BaseException:
                 self._close_port()
                 raise
@@ -560,19 +446,16 @@ class EpuckLink:
         return self
 
     def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
+        self, exc_type: type[BaseException] | None, exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
         self.close()
 
     def reconnect(self, *, deadline: float | None = None) -> FirmwareInfo:
-        """Close, reopen and handshake again (``reconnect_attempts`` tries), re-basing odometry.
+        """Close, reopen and handshake again (``reconnect_attempts`` tries), odometry re-based.
 
-        ``deadline`` (the link's clock) bounds every attempt, handshakes included: no attempt
-        starts after it and none outlasts it by more than one port read. Raises LinkLostError
-        when every attempt failed or the deadline passed.
+        No attempt starts after ``deadline`` (link clock) and none outlasts it by more than a
+        port read. Raises LinkLostError when every attempt failed or the deadline passed.
         """
         with self._lock:
             last_error: Exception | None = None
@@ -591,7 +474,7 @@ class EpuckLink:
                 try:
                     self._port = self._port_factory(self.url, self._poll_s())
                     self._checker.rebase_pending = True
-                    info = self._bounded_handshake(deadline)
+                    info = self._handshake(deadline)
                 except LinkError as err:
                     last_error = err
                     continue
@@ -606,13 +489,8 @@ class EpuckLink:
         self._flush_events()
         return info
 
-    def _bounded_handshake(self, deadline: float | None) -> FirmwareInfo:
-        """:meth:`_handshake` with every request and drain of it ending by ``deadline``."""
-        self._deadline = deadline
-        try:
-            return self._handshake()
-        finally:
-            self._deadline = None
+    def _poll_s(self) -> float:
+        return min(self.settings.poll_s, self.settings.timeout)
 
     def _flush_events(self) -> None:
         """Call ``on_reset`` for queued events, outside any read in progress."""
@@ -623,76 +501,57 @@ class EpuckLink:
 
     def _close_port(self) -> None:
         port, self._port = self._port, None
-        self._framer.clear()
-        self._lines.clear()
+        self._clear_lines()
         self._binary_safe = False
         self._suspect.clear()
-        self._pushback = b""
         if port is not None:
             with contextlib.suppress(Exception):  # closing a dead port must not raise
                 port.close()
 
     # ------------------------------------------------------------------ handshake
 
-    def _handshake(self) -> FirmwareInfo:
-        """§5.2: drain, ``\\r``, drain, ``V\\r``, read 1 or 2 lines, detect the dialect."""
-        self._in_handshake = True
+    def _handshake(self, deadline: float | None) -> FirmwareInfo:
+        """§5.2 padded: zeros, ``\\r`` (and ``S\\r``), a drain, ``V\\r`` until a version reply
+        comes, then S confirmed; everything ends by ``deadline``."""
+        self._deadline, self._in_handshake = deadline, True
         try:
-            info = self._handshake_exchange()
+            info = self._hello()
+            expected = self.settings.expected_dialect
+            if expected is not None and info.dialect != expected:
+                raise NotAnEpuckError(f"{self.url}: expected an {expected} but the firmware is "
+                                      f"{info.version_text!r} ({info.dialect})")
+            self._info, spec = info, DIALECTS[info.dialect]
+            bits = 16 if self.settings.binary_steps else spec.ascii_counter_bits
+            self._checker.configure(spec, bits)
+            self._spec = spec
+            self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
+            if self.settings.stop_on_connect:
+                try:
+                    self.stop()
+                except LinkError as err:
+                    raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            return info
         except (serial.SerialException, OSError) as err:
             raise PortError(f"{self.url}: port failed during handshake: {_reason(err)}") from err
         finally:
-            self._in_handshake = False
-        expected = self.settings.expected_dialect
-        if expected is not None and info.dialect != expected:
-            raise NotAnEpuckError(
-                f"{self.url}: expected an {expected} but the firmware is "
-                f"{info.version_text!r} ({info.dialect})"
-            )
-        self._info = info
-        spec = DIALECTS[info.dialect]
-        self._checker.configure(spec, 16 if self.settings.binary_steps else spec.ascii_counter_bits)
-        self._spec = spec
-        self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
-        if self.settings.stop_on_connect:
-            self._in_handshake = True
-            try:
-                self.stop()
-            except LinkError as err:  # (before OSError: a LinkTimeoutError is one too)
-                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
-            except (serial.SerialException, OSError) as err:
-                raise PortError(
-                    f"{self.url}: port failed during handshake: {_reason(err)}"
-                ) from err
-            finally:
-                self._in_handshake = False
-        return info
+            self._deadline, self._in_handshake = None, False
 
-    def _handshake_exchange(self) -> FirmwareInfo:
-        """§5.2 with the padding first: zeros (end any cut-short binary command), ``\r`` and,
-        with ``stop_on_connect``, ``S\r`` (the robot stops before anything else), a drain, then
-        ``V\r`` until a version reply comes.
-
-        A V reply that comes late (after its try's deadline) is taken by a later try: the tries
-        after the first are sent without draining, behind the padding and a ``\r``, and the
-        reader keeps what it has read of the reply across tries.
-        """
+    def _hello(self) -> FirmwareInfo:
+        """The opening bytes and the V tries. A late V reply is taken by a later try: those go
+        without drains, behind the padding and a CR, and keep what came of the reply."""
         port = self._require_port()
         with contextlib.suppress(serial.SerialException, OSError):
             if port.in_waiting:
-                self._read_chunk(0)  # notes a banner waiting there (a reset) before we drop it
+                self._read_chunk()  # notes a banner waiting there (a reset) before it goes
         with contextlib.suppress(AttributeError, NotImplementedError):
             port.reset_input_buffer()
-        self._framer.clear()
-        self._lines.clear()
-        t0 = self._clock()
-        t_ns = self._wall_ns()
-        stop = codec.encode_stop() if self.settings.stop_on_connect else b""
-        opening = self._padding() + b"\r" + stop
+        self._clear_lines()
+        t0, t_ns = self._clock(), self._wall_ns()
+        opening = self._padding() + b"\r" + (codec.encode_stop()
+                                            if self.settings.stop_on_connect else b"")
         self._write(opening)
         self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
-        self._framer.clear()
-        self._lines.clear()
+        self._clear_lines()
         self._suspect.clear()
         received = bytearray()
         problem = "no reply"
@@ -702,11 +561,8 @@ class EpuckLink:
             if self._past_deadline():
                 problem = "deadline passed"
                 break
-            tx = codec.encode_version()
-            if attempts > 1:
-                tx = self._padding() + b"\r" + tx
-            t0 = self._clock()
-            t_ns = self._wall_ns()
+            tx = (self._padding() + b"\r" if attempts > 1 else b"") + codec.encode_version()
+            t0, t_ns = self._clock(), self._wall_ns()
             self._write(tx)
             outcome = self._read_version(self._try_deadline(t0 + self.settings.timeout), first)
             received += outcome.rx
@@ -719,75 +575,58 @@ class EpuckLink:
             problem = outcome.detail or outcome.status.value
             if outcome.status is _Status.GARBAGE:
                 first.clear()
-        shown = bytes(received[:48])
-        got = f"; got {shown!r}" + ("…" if len(received) > 48 else "") if received else ""
+        got = f"; got {bytes(received[:48])!r}" + ("…" if len(received) > 48 else "")
         raise NotAnEpuckError(
-            f"{self.url} does not answer like an e-puck ({problem} to V after "
-            f"{attempts} attempt{'s' if attempts != 1 else ''}{got})"
+            f"{self.url} does not answer like an e-puck ({problem} to V after {attempts} "
+            f"attempt{'s' if attempts != 1 else ''}{got if received else ''})"
         )
 
     def _read_version(self, deadline: float, first: list[bytes]) -> _Outcome:
-        """Read a V reply by ``deadline``; ``first`` holds its first line once read (a reply
-        that straddles two tries is completed by the second)."""
+        """A V reply by ``deadline``; ``first`` keeps its first line (a reply that straddles
+        two tries is completed by the second)."""
         rx = bytearray()
+        final = False
         while True:
             while self._lines:
                 line = self._lines.popleft()
                 if codec.is_banner_line(line) or codec.is_command_not_found(line):
                     continue
-                if not first:
-                    if line.startswith(b"v,"):
-                        try:
-                            info = codec.detect_dialect([line])
-                        except ProtocolError as err:
-                            return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        first.append(line)
-                        if info.reply_lines == 1:
-                            self._finish_line(rx, deadline)
-                            return _Outcome(_Status.OK, bytes(rx), info)
-                        continue
-                    if _looks_like_reply(line) or line.startswith(b"HW version"):
-                        continue  # a late reply to something else, or an earlier V's end
-                    return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
-                if line.startswith(b"v,"):  # a second V reply (an earlier try's): start again
-                    first[:] = [line]
-                    continue
                 try:
-                    info = codec.detect_dialect([first[0], line])
+                    if line.startswith(b"v,"):  # (a second one, an earlier try's: start again)
+                        first[:] = [line]
+                        info = codec.detect_dialect(first)
+                        if info.reply_lines > 1:
+                            continue
+                    elif not first:
+                        if _looks_like_reply(line) or line.startswith(b"HW version"):
+                            continue  # a late reply to something else, or an earlier V's end
+                        return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                    else:
+                        info = codec.detect_dialect([first[0], line])
                 except ProtocolError as err:
                     return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
                 self._finish_line(rx, deadline)
                 return _Outcome(_Status.OK, bytes(rx), info)
             if self._clock() >= deadline:
-                return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no reply")
-            want = _bytes_still_due(
-                self._framer.pending,
-                rx[-1:] == b"\r",
-                b"v",
-                0,
-                _MIN_REPLY_LEN["V"] if not first else 3,
-            )
-            chunk = self._read_chunk(want)
-            rx += chunk
-            self._lines.extend(self._framer.feed(chunk))
+                if final or not self._waiting():
+                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no reply")
+                final = True
+            self._feed(rx, self._read_chunk())
+
+    # ------------------------------------------------------------------ transport
 
     def _padding(self) -> bytes:
-        """:func:`codec.padding` of the connected dialect (before the handshake: the expected
-        one, else the longest of both)."""
+        """:func:`codec.padding` of the connected dialect (else the expected one, else both)."""
         spec = self._spec
         return codec.padding(spec.name if spec is not None else self.settings.expected_dialect)
 
     def _past_deadline(self) -> bool:
-        """True once the caller's deadline on a handshake or reconnect has passed."""
         return self._deadline is not None and self._clock() >= self._deadline
 
     def _try_deadline(self, deadline: float) -> float:
-        """A try's own deadline, no later than the caller's (:meth:`_bounded_handshake`)."""
         return deadline if self._deadline is None else min(deadline, self._deadline)
 
-    # ------------------------------------------------------------------ transport helpers
-
-    def _require_port(self) -> SerialLike:
+    def _require_port(self) -> Any:
         if self._port is None:
             raise LinkError(f"{self.url}: link is not open")
         return self._port
@@ -796,85 +635,72 @@ class EpuckLink:
         self._require_port().write(data)
         self.stats.bytes_sent += len(data)
 
-    def _read_chunk(self, want: int, *, exact: bool = False) -> bytes:
-        """Read what is waiting, or block (≤ poll_s) for at least ``want`` bytes; with
-        ``exact`` (and ``want`` > 0) just block for ``want`` bytes, without asking the port what
-        is waiting (a system call on a real port): for a reply of a known length, whatever
-        follows it is left for the discard before the next request."""
-        if self._pushback:  # already read (and looked at for the banner) with a marker reply
+    def _waiting(self) -> bool:
+        return bool(self._pushback) or bool(self._require_port().in_waiting)
+
+    def _read_chunk(self, want: int = 0) -> bytes:
+        """``want`` bytes (blocking ≤ poll_s), else what is waiting or at least one byte;
+        notes every banner, also one split across reads."""
+        if self._pushback:
             data, self._pushback = self._pushback, b""
             return data
         port = self._require_port()
-        size = want if exact and want > 0 else max(port.in_waiting, want, 1)
-        data = port.read(size)
+        data = bytes(port.read(want if want > 0 else max(port.in_waiting, 1)))
         if data:
             self.stats.bytes_received += len(data)
-            # look for the banner across chunk boundaries, once per occurrence; the marker has
-            # one "W", its first byte: a marker split by a chunk boundary starts at the last W
-            # of the kept tail, and a chunk without a W can only continue one
-            tail = self._banner_tail
-            if tail or b"W" in data:
-                tail += data
-                if _WELCOME in tail:
-                    self._note_reset("banner")
-                    tail = tail[tail.rindex(_WELCOME) + len(_WELCOME) :]
-                tail = tail[-len(_WELCOME) :]
-                start = tail.rfind(b"W")
-                self._banner_tail = tail[start:] if start >= 0 else b""
-        return bytes(data)
+            seen = self._banner_tail + data
+            if _WELCOME in seen:
+                self._note_reset("banner")
+                seen = seen[seen.rindex(_WELCOME) + len(_WELCOME) :]
+            self._banner_tail = seen[1 - len(_WELCOME) :]
+        return data
+
+    def _feed(self, rx: bytearray, chunk: bytes) -> None:
+        rx += chunk
+        self._lines.extend(self._framer.feed(chunk))
+
+    def _clear_lines(self) -> None:
+        self._framer.clear()
+        self._lines.clear()
+        self._pushback = b""
 
     def _finish_line(self, rx: bytearray, deadline: float) -> None:
-        """The reply's last line ended in ``\r``: read its ``\n`` too (one byte time later).
-
-        Then the reply is whole in ``rx`` and nothing of it is still arriving when the next
-        request goes out. A device that ends lines with a bare ``\r`` costs one port timeout.
-        """
+        """The last line ended in ``\\r``: read its ``\\n`` too, so nothing of the reply is
+        still arriving when the next request goes out."""
         if rx[-1:] == b"\r" and self._clock() < deadline:
-            chunk = self._read_chunk(1)
-            rx += chunk
-            self._lines.extend(self._framer.feed(chunk))
+            self._feed(rx, self._read_chunk())
 
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
         received = bytearray()
         end = self._try_deadline(self._clock() + duration)
         port = self._require_port()
-        while True:
-            remaining = end - self._clock()
-            if remaining <= 0:
-                return bytes(received)
+        while (remaining := end - self._clock()) > 0:
             if port.in_waiting:
-                received += self._read_chunk(0)
+                received += self._read_chunk()
             else:  # poll: a blocking read could overshoot a short drain by the port timeout
                 self._sleep(min(remaining, 0.001))
+        return bytes(received)
 
-    def _resync(self, duration: float, *, count: bool = True, label: str = "resync") -> None:
-        """Drain, send the padding and a single ``\\r`` (end any cut-short binary command and
-        any half-received ASCII line), drain again."""
-        t0 = self._clock()
-        t_ns = self._wall_ns()
+    def _resync(self, duration: float) -> None:
+        """Drain, send the padding and a bare ``\\r`` (ending any cut-short binary command and
+        half-received line), drain again; binary is unsafe after it (§5.1)."""
+        t0, t_ns = self._clock(), self._wall_ns()
         rx = self._drain(duration)
         tx = self._padding() + b"\r"
         self._write(tx)
-        rx += self._drain(duration)
-        self._framer.clear()
-        self._lines.clear()
-        self._pushback = b""
-        # after a bare \r the firmware takes the next byte as the start of an ASCII line (§5.1)
         self._binary_safe = False
-        if count:
-            self.stats.resyncs += 1
-        self._emit(label, tx, rx, t_ns, t0, 0, True)
+        rx += self._drain(duration)
+        self._clear_lines()
+        self.stats.resyncs += 1
+        self._emit("resync", tx, rx, t_ns, t0, 0, True)
 
     def _discard_stale(self) -> None:
         """Before a request: drop leftover lines and bytes (late replies); note banners."""
-        port = self._require_port()
         self._pushback = b""
-        if port.in_waiting:
-            self._read_chunk(0)
-        if self._lines:
-            self._lines.clear()
-        self._framer.clear()
+        if self._require_port().in_waiting:
+            self._read_chunk()
+        self._clear_lines()
 
     def _emit(
         self, command: str, tx: bytes, rx: bytes, t_ns: int, t0: float, attempt: int, ok: bool
@@ -886,24 +712,16 @@ class EpuckLink:
     # ------------------------------------------------------------------ the retry state machine
 
     def _exchange(
-        self,
-        command: str,
-        build: Callable[[], tuple[bytes, str, _Reader]],
-        *,
-        timeout: float | None = None,
-        judge: Callable[[_Outcome, float, float, float], _Outcome] | None = None,
+        self, command: str, build: _Build, *, timeout: float | None = None,
+        judge: _Judge | None = None, pad: bool = False,
     ) -> Any:
-        """Run one request with deadlines, retries, markers, resyncs and reconnects; return the
-        reply (validated by ``judge(outcome, t_attempt, t_first, t_rx)`` when given).
-
-        Each turn of the loop is one try (:meth:`_try`); what it came to moves the request's
-        :class:`_Retry` state on (:meth:`_after_try`), which decides how the next try goes out.
-        """
+        """One request: tries (:meth:`_try`) until a valid reply, each failure moving the
+        :class:`_Retry` state on (:meth:`_after_try`); port failures reconnect."""
         try:
             with self._lock:
                 self._require_port()
                 per_try = self.settings.timeout if timeout is None else timeout
-                state = _Retry(self.settings.retries + 1, per_try, timeout is None)
+                state = _Retry(self.settings.retries + 1, per_try, timeout is None, pad)
                 while state.more() and not self._past_deadline():
                     try:
                         outcome = self._try(state, build, judge)
@@ -917,48 +735,41 @@ class EpuckLink:
                     self._after_try(state, outcome)
                 self.stats.transactions += 1
                 if state.not_found == state.attempts:
-                    raise ProtocolError(
-                        f"{self.url}: firmware does not know {command}", b"z,Command not found"
-                    )
+                    raise ProtocolError(f"{self.url}: firmware does not know {command}",
+                                        b"z,Command not found")
                 raise LinkTimeoutError(
                     f"{self.url}: no valid reply to {command} after {state.number} attempts "
                     f"({', '.join(state.problems)})"
                 )
         finally:
-            if self._checker.events:
-                self._flush_events()
+            self._flush_events()
 
-    def _try(
-        self,
-        state: _Retry,
-        build: Callable[[], tuple[bytes, str, _Reader]],
-        judge: Callable[[_Outcome, float, float, float], _Outcome] | None,
-    ) -> _Outcome:
-        """One try of a request: write it (behind a marker, or the padding and a CR, as
-        ``state`` says), read its reply by the try's deadline, judge it, record it."""
+    def _try(self, state: _Retry, build: _Build, judge: _Judge | None) -> _Outcome:
+        """One try: written behind a marker, or the padding and a CR, or alone, as ``state``
+        says; its reply read by the try's deadline, judged and recorded."""
         if state.number and not state.confirming:
             self.stats.retries += 1
         plain, state.confirming = state.confirming, False
         tx, label, reader = build()
-        kind = _BINARY_KIND if label[0] == "-" else label
+        kind = _BINARY if label[0] == "-" else label
         if state.number == 0:  # a late reply to an earlier request could pass for its own
-            state.unsynced = state.needs_marker = bool(self._suspect) and kind in self._suspect
+            state.unsynced = state.needs_marker = kind in self._suspect
         t0 = self._clock()
         state.t_first = t0 if state.t_first is None else state.t_first
-        state.try_started(kind, label, tx, t0, self._wall_ns())
-        marked = bool(self._suspect) and (state.unsynced or kind == _BINARY_KIND)
+        state.kind, state.label, state.tx, state.t0 = kind, label, tx, t0
+        state.t_ns, state.heard, state.early = self._wall_ns(), False, False
+        state.free_try = state.free
+        marked = bool(self._suspect) and (state.unsynced or kind == _BINARY)
         wire = len(tx) + (_MARKER_WIRE_BYTES + len(self._padding()) if marked else 0)
         deadline = self._try_deadline(t0 + self._deadline_s(state, label, wire))
+        padded = (state.failures % 3 or state.pad) and kind != _BINARY and not plain
+        state.pad = False
         if marked:
             synced, state.heard = self._sync(deadline, tx)
-            if synced is _Synced.RESYNCED:
-                return _Outcome(_Status.RESYNCED, b"", detail="resynced")
-            if synced is _Synced.LOST:
-                return _Outcome(_Status.TIMEOUT, b"", detail="no marker reply")
+            if synced is not _Status.OK:
+                return _Outcome(synced, b"", detail="no marker reply")
             state.unsynced = state.needs_marker = False
-        elif state.failures % 3 and kind != _BINARY_KIND and not plain:  # (3rd: resynced)
-            # an ASCII retry: the padding and a bare CR end any cut-short binary command and
-            # any half-received line first (§5.2), in the same write (no drains)
+        elif padded:  # the padding and a bare CR first, in the same write (§5.2), no drains
             self._discard_stale()
             resync = self._padding() + b"\r"
             self._write(resync + tx)
@@ -975,16 +786,17 @@ class EpuckLink:
                 estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
             if judge is not None:
                 outcome = judge(outcome, t0, state.t_first, self._clock())
-            self._account(kind)
+            if self._suspect and kind not in self._suspect:
+                # the firmware answers in order: earlier tries' replies have come or are lost
+                self._suspect.clear()
         ok = outcome.status is _Status.OK
         self._emit(label, tx, outcome.rx, state.t_ns, t0, state.number, ok)
-        if ok and kind != _BINARY_KIND:
+        if ok and kind != _BINARY:
             self._binary_safe = True  # the firmware's parser is idle again
         return outcome
 
     def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
-        """A try's reply deadline (seconds after it starts): the adaptive one while ``state``
-        allows it (:meth:`_reply_deadline`), else the per-try timeout."""
+        """A try's reply deadline: adaptive while ``state`` allows it, else the per-try one."""
         deadline_s = state.per_try
         if state.quick:
             estimator = self.stats.rtt.get(label)
@@ -995,18 +807,34 @@ class EpuckLink:
         state.early = deadline_s < state.per_try
         return deadline_s
 
+    def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
+        """Wire time + SRTT + 4·RTTVAR, within [wire + ``deadline_floor_s``, ``timeout``];
+        ``timeout`` until ``deadline_samples`` samples."""
+        if estimator.samples < self.settings.deadline_samples:
+            return timeout
+        wire = (tx_bytes + estimator.rx_bytes) * _BYTE_S
+        deadline = min(timeout, wire + max(self.settings.deadline_floor_s, estimator.bound_s))
+        estimator.deadline_s = deadline
+        return deadline
+
     def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
-        """Move the retry state on after a try that brought no valid reply."""
+        """Move the retry state on after a try that brought no valid reply.
+
+        Lost or garbled: retried at once, binary behind a marker, ASCII behind the padding and
+        a CR; the first retry adaptive and free, later ones adaptive while the robot talks.
+        Every third failure in a row, and any later one while the robot is silent, resyncs.
+        """
         status = outcome.status
-        lost = (_Status.TIMEOUT, _Status.GARBAGE, _Status.RESYNCED)
-        self._faulted = self._faulted or status in lost
+        self._faulted = self._faulted or status in (_Status.TIMEOUT, _Status.GARBAGE,
+                                                    _Status.RESYNCED)
+        state.number += 1
         if status is _Status.RESYNCED:  # nothing was sent: not a try of the retries
             state.problems.append("no marker reply")
             state.quick = state.free = False
-            state.number += 1
             return
         state.problems.append(outcome.detail or status.value)
-        if status is _Status.TIMEOUT or status is _Status.GARBAGE:
+        state.attempt += 1
+        if status in (_Status.TIMEOUT, _Status.GARBAGE):
             if status is _Status.TIMEOUT:
                 self.stats.timeouts += 1
                 if state.early:  # retried with the full timeout, not counted as a retry
@@ -1018,25 +846,24 @@ class EpuckLink:
                 state.attempt -= 1
             self._suspect.add(state.kind)
             state.failures += 1
-            state.heard = state.heard or bool(outcome.rx)
-            plan = self._next_try(state.failures, state.heard, state.kind)
-            state.quick, state.free = plan.adaptive, plan.free
-            state.unsynced = state.needs_marker if plan.marker is None else (
-                state.unsynced or plan.marker
-            )
-        else:
-            state.quick = state.free = False
-            if status is _Status.REJECTED:
-                self.stats.rejected_replies += 1
-                state.answered += 1
-                state.attempt -= 1
-            elif status is _Status.UNCONFIRMED:
-                state.attempt -= 1
-                state.confirming = True
-            elif status is _Status.NOT_FOUND:
-                state.not_found += 1
-        state.attempt += 1
-        state.number += 1
+            failures, heard = state.failures, state.heard or bool(outcome.rx)
+            if failures % 3 == 0 or (failures > 1 and not heard):
+                self._resync(self.settings.resync_drain_s)
+                state.quick, state.free, state.unsynced = heard, False, state.needs_marker
+            else:
+                state.quick, state.free = failures == 1 or heard, failures == 1
+                state.unsynced = state.unsynced or state.kind == _BINARY
+            return
+        state.quick = state.free = False
+        if status is _Status.REJECTED:
+            self.stats.rejected_replies += 1
+            state.answered += 1
+            state.attempt -= 1
+        elif status is _Status.UNCONFIRMED:
+            state.attempt -= 1
+            state.confirming = True
+        elif status is _Status.NOT_FOUND:
+            state.not_found += 1
 
     def _on_port_error(self, state: _Retry, err: BaseException) -> None:
         """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
@@ -1053,136 +880,67 @@ class EpuckLink:
         state.attempt += 1
         state.number += 1
 
-    def _next_try(self, failures: int, heard: bool, kind: str) -> _NextTry:
-        """How the next try of a request goes out after ``failures`` tries in a row lost or
-        garbled their reply (of ``kind``).
-
-        The retry goes at once, without the resync's drains: a binary one right behind a marker
-        (one write, one round trip; a binary reply has no letter to tell a late one by), an ASCII
-        one right behind the padding and a bare CR (a late reply to an earlier try of the same
-        request may serve it; the next request of that kind is preceded by a marker). The first
-        retry waits as long as round trips suggest and ending early does not count (a silent
-        robot is still waited for as long as before); later ones have the adaptive deadline only
-        while the robot is talking (bytes came). Every third failure in a row, and any later one
-        while the robot is silent (a reboot, an outage), resyncs (§5.2: drains, padding and a
-        bare CR; binary is unsafe after it, so the tries after it are ASCII).
-        """
-        if failures % 3 == 0 or (failures > 1 and not heard):
-            self._resync(self.settings.resync_drain_s)
-            return _NextTry(adaptive=heard, free=False, marker=None)
-        return _NextTry(adaptive=failures == 1 or heard, free=failures == 1,
-                        marker=kind == _BINARY_KIND)
-
-    def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
-        """Per-try reply deadline (seconds after the write) of a first try of the estimator's
-        kind of exchange, sending ``tx_bytes``.
-
-        SRTT + 4·RTTVAR of this kind of exchange beyond its wire time, within [wire time +
-        ``deadline_floor_s``, ``timeout``]; ``timeout`` until ``deadline_samples`` samples.
-        """
-        if estimator.samples < self.settings.deadline_samples:
-            return timeout
-        wire = (tx_bytes + estimator.rx_bytes) * _BYTE_S
-        deadline = min(timeout, wire + max(self.settings.deadline_floor_s, estimator.bound_s))
-        estimator.deadline_s = deadline
-        return deadline
-
-    def _account(self, kind: str) -> None:
-        """A reply of ``kind`` came: replies to earlier tries have come or are lost (the firmware
-        answers in order), unless an earlier try of the same kind is unaccounted (it may be its
-        reply, and then this try's is still on its way)."""
-        if self._suspect and kind not in self._suspect:
-            self._suspect.clear()
-
-    def _sync(self, deadline: float, request: bytes = b"") -> tuple[_Synced, bool]:
-        """Marker exchange: a query whose reply letter no unaccounted try can produce.
-
-        Everything before its reply is stale and skipped; once it came, every earlier reply has
-        come or is lost (the firmware answers in order). Runs before a request whose reply a
-        late one could pass for (a binary request, or an ASCII one of a kind still unaccounted),
-        as one of its tries. ``request`` goes out in the same write, right behind the marker:
-        the bytes after the marker's reply are the start of its reply (left for its reader),
-        and the pair costs one round trip. Returns ``OK`` when synchronised, ``LOST`` when the
-        marker's reply did not come by ``deadline`` (``request`` was sent), ``RESYNCED`` when
-        every marker letter was suspect (resynced instead, ``request`` not sent); and whether any
-        bytes came.
-        """
-        letter = next((c for c in _SYNC_MARKERS if c not in self._suspect), None)
-        if letter is None:  # every marker may have a late reply on its way: start over,
-            # draining for as long as a reply may be late (the full per-try timeout)
+    def _sync(self, deadline: float, request: bytes) -> tuple[_Status, bool]:
+        """Marker exchange, ``request`` right behind it in the same write: a query whose reply
+        letter no unaccounted try can produce; once its reply came, every earlier one has come
+        or is lost. OK, TIMEOUT (the marker's reply did not come), or RESYNCED (every marker
+        suspect: resynced instead, ``request`` not sent); and whether any bytes came."""
+        letter = next((c for c in _MARKER_FIELDS if c not in self._suspect), None)
+        if letter is None:  # drain for as long as a reply may be late
             self._resync(max(self.settings.drain_s, self.settings.timeout))
             self._suspect.clear()
-            return _Synced.RESYNCED, False
-        tx = codec.encode_ascii(letter)
-        t0 = self._clock()
-        t_ns = self._wall_ns()
+            return _Status.RESYNCED, False
+        t0, t_ns = self._clock(), self._wall_ns()
         self._discard_stale()
-        tx = self._padding() + tx  # a binary try before it may have been cut short
+        tx = self._padding() + codec.encode_ascii(letter)  # a binary try may have been cut
         self._write(tx + request)
-        outcome = self._read_marker(letter, deadline)
-        ok = outcome.status is _Status.OK
-        self._emit("sync", tx, outcome.rx, t_ns, t0, 0, ok)
-        if ok:
-            self.stats.syncs += 1
-            self._suspect.clear()
-            return _Synced.OK, True
-        self._suspect.add(letter)
-        return _Synced.LOST, bool(outcome.rx)
-
-    def _read_marker(self, letter: str, deadline: float) -> _Outcome:
-        """Read raw bytes until the reply line of the marker ``letter``; everything before it is
-        stale (skipped, one rejected reply per line), everything after it is left in
-        ``_pushback`` for the reader of the request that followed the marker."""
         pattern = _MARKER_REPLY[letter]
         rx = bytearray()
-        last_look = False
-        want = 5  # the shortest marker reply, c,N\r\n
-        while True:
+        final = False
+        match = None
+        while match is None:  # a marker reply is at most 2 + 11 * 8 + 2 bytes long
             if self._clock() >= deadline:
-                if last_look or not self._require_port().in_waiting:
-                    stale = bytes(rx)
-                    self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
-                    return _Outcome(_Status.TIMEOUT, stale, detail="no marker reply")
-                last_look, want = True, 0  # what came by the deadline still counts
+                if final or not self._waiting():
+                    break
+                final = True
             seen = len(rx)
-            rx += self._read_chunk(want)
-            # a marker reply is at most 2 + 11 * fields + 2 bytes: look where a new one can be
+            rx += self._read_chunk()
             match = pattern.search(rx, max(0, seen - 96))
-            if match is not None:
-                stale = bytes(rx[: match.start()])
-                self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
-                self._pushback = bytes(rx[match.end() :])
-                self._lines.clear()
-                self._framer.clear()
-                return _Outcome(_Status.OK, bytes(rx[: match.end()]))
+        stale = bytes(rx[: match.start()] if match else rx)
+        self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
+        self._emit("sync", tx, bytes(rx[: match.end()] if match else rx), t_ns, t0, 0, bool(match))
+        if match is None:
+            self._suspect.add(letter)
+            return _Status.TIMEOUT, bool(rx)
+        self._clear_lines()
+        self._pushback = bytes(rx[match.end() :])  # the start of the request's reply
+        self.stats.syncs += 1
+        self._suspect.clear()
+        return _Status.OK, True
 
     def _ascii_reader(self, command: str, n_lines: int) -> _Reader:
-        """The reader of the ``n_lines``-line ASCII reply to ``command``: skips banner lines
-        and late replies to other commands, reads until the last line has ended."""
+        """The ``n_lines``-line reply to ``command``: banner lines and late replies to other
+        commands are skipped, the last line read to its end."""
         letter = command.lower().encode()
-        min_len = _MIN_REPLY_LEN.get(command, 3)
-        fields = _REPLY_FIELDS.get(command, 0) if n_lines == 1 else 0
         dialect = self._info.dialect if self._info is not None else None
-        lines = self._lines
 
         def read(deadline: float) -> _Outcome:
             rx = bytearray()
             got: list[bytes] = []
-            last_look = False
+            final = False
             while True:
-                while lines:
-                    line = lines.popleft()
+                while self._lines:
+                    line = self._lines.popleft()
                     if codec.is_banner_line(line):
                         continue
-                    if not got:
-                        if codec.is_command_not_found(line):
-                            self._finish_line(rx, deadline)
-                            return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
-                        if line[:1] != letter or line[1:2] not in (b"", b","):
-                            if _looks_like_reply(line):
-                                self.stats.rejected_replies += 1
-                                continue  # a late reply to an earlier command
-                            return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                    if not got and codec.is_command_not_found(line):
+                        self._finish_line(rx, deadline)
+                        return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
+                    if not got and (line[:1] != letter or line[1:2] not in (b"", b",")):
+                        if _looks_like_reply(line):
+                            self.stats.rejected_replies += 1
+                            continue  # a late reply to an earlier command
+                        return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
                     got.append(line)
                     if len(got) == n_lines:
                         try:
@@ -1191,55 +949,57 @@ class EpuckLink:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
                         self._finish_line(rx, deadline)
                         return _Outcome(_Status.OK, bytes(rx), reply)
-                if self._clock() < deadline:
-                    # ask for all the reply must still contain: one wake-up, not one per byte
-                    want = _bytes_still_due(
-                        self._framer.pending, rx[-1:] == b"\r", letter,
-                        fields if not got else 0, min_len if not got else 3,
-                    )
-                elif last_look or not (self._pushback or self._require_port().in_waiting):
-                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
-                else:  # bytes that came by the deadline count (the caller may have been late)
-                    last_look, want = True, 0
-                chunk = self._read_chunk(want)
-                rx += chunk
-                lines.extend(self._framer.feed(chunk))
+                if self._clock() >= deadline:  # bytes that came by the deadline still count
+                    if final or not self._waiting():
+                        return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
+                    final = True
+                self._feed(rx, self._read_chunk())
 
         return read
 
     def _binary_reader(self, size: int) -> _Reader:
-        """The reader of a fixed-size binary reply: exactly ``size`` bytes by the deadline."""
+        """A fixed-size binary reply: exactly ``size`` bytes by the deadline."""
 
         def read(deadline: float) -> _Outcome:
             rx = b""
-            last_look = False
+            final = False
             while len(rx) < size:
                 want = size - len(rx)
                 if self._clock() >= deadline:
-                    if last_look or not (self._pushback or self._require_port().in_waiting):
+                    if final or not self._waiting():
                         return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
-                    last_look, want = True, 0  # bytes that came by the deadline count
-                rx += self._read_chunk(want, exact=True)
+                    final, want = True, 0
+                rx += self._read_chunk(want)
             if len(rx) > size or _WELCOME in rx:
                 return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
             return _Outcome(_Status.OK, rx, rx)
 
         return read
 
-    # ------------------------------------------------------------------ public requests
+    # ------------------------------------------------------------------ requests
 
     def request(self, command: str, *args: int, timeout: float | None = None) -> Reply:
         """Send one ASCII command and return its validated reply (retried, resynced).
 
         Raises LinkTimeoutError when no valid reply came within the retries, ProtocolError when
-        the firmware answered every attempt with ``z,Command not found``.
+        the firmware answered every try with ``z,Command not found``.
         """
+        return self._request(command, args, timeout)
+
+    def _request(
+        self, command: str, args: tuple[int, ...], timeout: float | None, pad: bool = False
+    ) -> Reply:
         tx = codec.encode_ascii(command, *args)
-        n_lines = codec.expected_reply_lines(command, self._info)
         if command == "K" and timeout is None:
             timeout = self.settings.calibrate_timeout
-        reader = self._ascii_reader(command, n_lines)
-        reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout)
+        reader = self._ascii_reader(command, codec.expected_reply_lines(command, self._info))
+        reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout,
+                                      pad=pad)
+        return reply
+
+    def _ask(self, command: str, kind: type[_R]) -> _R:
+        reply = self.request(command)
+        assert isinstance(reply, kind)
         return reply
 
     def _clamp_speeds(self, left: float, right: float) -> tuple[int, int]:
@@ -1247,64 +1007,65 @@ class EpuckLink:
         limit = self.spec.speed_limit
         if self.settings.max_speed is not None:
             limit = min(limit, abs(int(self.settings.max_speed)))
-        if type(left) is int and type(right) is int and -limit <= left <= limit >= right >= -limit:
-            return (left, right)  # what the rounding and clamping below give for these
-        return (
-            int(max(-limit, min(limit, round(left)))),
-            int(max(-limit, min(limit, round(right)))),
-        )
+        return (int(max(-limit, min(limit, round(left)))),
+                int(max(-limit, min(limit, round(right)))))
+
+    def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
+        """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
+        with self._lock:
+            either = self._checker.either(speeds)
+            t0 = self._clock()
+            try:
+                self._request(command, speeds if command == "D" else (), None, pad)
+            except BaseException:
+                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
+                raise
+            self._checker.note_speeds(t0, self._clock(), speeds)
+            self.last_commanded = speeds
 
     def set_speeds(self, left: float, right: float) -> None:
         """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
-        clamped = self._clamp_speeds(left, right)
-        self._commanded("D", clamped)
-        self.last_commanded = clamped
+        self._commanded("D", self._clamp_speeds(left, right))
+
+    def stop(self) -> None:
+        """S: both motors to 0, confirmed by ``s``; after a fault behind the padding and a CR
+        (whatever state the fault left the firmware's parser in), and so every retry."""
+        self._commanded("S", (0, 0), pad=self._faulted)
 
     def drive_and_read(self, left: float, right: float) -> OdometerReading:
         """Set the wheel speeds and read the step counters in **one** round trip.
 
-        One binary packet ``−D l r −Q 0x00`` (as ROS1 and the Webots plugin do) answered by the
-        4-byte counters: a control cycle costs one link latency instead of two. The counters are
-        validated like :meth:`read_steps`. A lost or garbled reply is retried with the same
-        packet right behind a marker (:meth:`_sync`, one write); only after a full resync (a bare
-        CR, after which binary would be swallowed, §5.1: every third failure in a row) is the
-        retry an ASCII ``Q``, and the speeds then count as old or new until the next cycle sends
-        them again; with binary unsafe from the start it falls back to ASCII ``D`` then ``Q``.
+        One binary packet ``−D l r −Q 0x00`` answered by the 4-byte counters, validated like
+        :meth:`read_steps`, retried with the same packet behind a marker; after a resync
+        (binary unsafe) the retry is an ASCII ``Q`` and the speeds count as old or new. With
+        binary unsafe from the start: ASCII ``D`` then ``Q``.
         """
         clamped = self._clamp_speeds(left, right)
         with self._lock:
             if self._keeps_speeds(clamped):
-                return self._exchange("-Q", self._build_binary_steps, judge=self._judge_steps)
+                return self._read_steps(binary=True)
             self._last_drive = self._clock()
             if not self._binary_safe:
                 self._commanded("D", clamped)
-                self.last_commanded = clamped
                 return self.read_steps()
-            set_speed = codec.binary_command("D", codec.pack_int16_pair(*clamped))
-            binary_tx = codec.encode_binary(set_speed, codec.binary_command("Q"))
+            packet = codec.encode_binary(codec.binary_command("D", codec.pack_int16_pair(*clamped)),
+                                         codec.binary_command("Q"))
             binary_reader = self._binary_reader(4)
-            ascii_tx = codec.encode_get_steps()
-            ascii_reader = self._ascii_reader("Q", 1)
+            ascii_tx, ascii_reader = codec.encode_get_steps(), self._ascii_reader("Q", 1)
+            either = self._checker.either(clamped)
             labels: list[str] = []
+            t0 = self._clock()
 
             def build() -> tuple[bytes, str, _Reader]:
-                if labels:
-                    # a retry: an earlier try's D may have been executed (its reply lost or
-                    # rejected), so since t0 the wheels turn at the old or at the new speeds;
-                    # judging the retry's counters by the old ones alone rejects true readings
+                if labels:  # a retry: the lost try's D may have run, the speeds are old or new
                     self._checker.note_speeds(t0, self._clock(), either)
-                label = "-D-Q" if self._binary_safe else "Q"
-                labels.append(label)
-                if label == "Q":
-                    return ascii_tx, label, ascii_reader
-                return binary_tx, label, binary_reader
+                labels.append("-D-Q" if self._binary_safe else "Q")
+                if labels[-1] == "Q":
+                    return ascii_tx, "Q", ascii_reader
+                return packet, "-D-Q", binary_reader
 
-            either = self._checker.either(clamped)
-            t0 = self._clock()
             try:
-                reading: OdometerReading = self._exchange(
-                    "-D-Q", build, judge=self._judge_steps
-                )
+                reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
             except BaseException:
                 self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
@@ -1315,203 +1076,71 @@ class EpuckLink:
             return reading
 
     def _keeps_speeds(self, wanted: tuple[int, int]) -> bool:
-        """True when ``drive_and_read`` leaves the speeds as they are, for the e-puck1's power
-        save (``settings.power_save``): some wheel below 601 steps/s, no start or stop."""
-        answer = self.settings.power_save
+        """``drive_and_read`` leaves the speeds as they are (``settings.power_save``): an
+        e-puck1, a wheel below 601 steps/s, no start or stop, a D sent too recently."""
         sent = self.last_commanded
-        if answer == "off" or self._spec is None or self._spec.name != "epuck1":
+        if self.settings.power_save == "off" or self._spec is None or self._spec.name != "epuck1":
             return False
         if wanted == sent or 0 in wanted or 0 in sent or not self._binary_safe:
             return False
         if min(abs(v) for v in (*wanted, *sent)) >= _POWER_SAVE_BELOW:
             return False
-        if answer == "deadband":
-            band = self.settings.power_save_deadband
-            return all(abs(w - s) <= band for w, s in zip(wanted, sent, strict=True))
         return self._clock() - self._last_drive < 1.0 / self.settings.power_save_rate_hz
 
-    def _build_binary_steps(self) -> tuple[bytes, str, _Reader]:
-        if self._binary_safe:
-            return _Q_BINARY, "-Q", self._binary_reader(4)
-        return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
+    def read_steps(self) -> OdometerReading:
+        """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
+        return self._read_steps(binary=self.settings.binary_steps)
 
-    def stop(self) -> None:
-        """S: both motors to 0 (and the ring LEDs off), confirmed by the robot's ``s``.
+    def _read_steps(self, *, binary: bool) -> OdometerReading:
+        def build() -> tuple[bytes, str, _Reader]:
+            if binary and self._binary_safe:
+                return codec.encode_binary_query("Q"), "-Q", self._binary_reader(4)
+            return codec.encode_get_steps(), "Q", self._ascii_reader("Q", 1)
 
-        ``S`` goes out at once, behind the padding and a ``\\r`` after a fault (whatever state
-        it left the firmware's parser in), and again so padded every reply deadline without
-        waiting for the earlier ones' replies, until an ``s`` comes
-        (:meth:`_stop_until_confirmed`): a lost reply delays the confirmation, never the stop.
-        Raises LinkTimeoutError when no ``s`` came within ``timeout`` × (``retries`` + 1).
-        """
-        with self._lock:
-            either = self._checker.either((0, 0))
-            t0 = self._clock()
-            try:
-                self._stop_until_confirmed()
-            except BaseException:
-                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
-                raise
-            finally:
-                if self._checker.events:
-                    self._flush_events()
-            self._checker.note_speeds(t0, self._clock(), (0, 0))
-        self.last_commanded = (0, 0)
-
-    def _stop_until_confirmed(self) -> None:
-        """Write S (padded first), re-send it every reply deadline, return at the first ``s``."""
-        try:
-            port = self._require_port()
-            self._discard_stale()
-            estimator = self.stats.rtt.get("S")
-            stop = codec.encode_stop()
-            interval = self.settings.timeout
-            if self.settings.adaptive_deadline and estimator is not None:
-                interval = self._reply_deadline(estimator, len(stop), self.settings.timeout)
-            t0 = self._clock()
-            t_ns = self._wall_ns()
-            end = self._try_deadline(t0 + self.settings.timeout * (self.settings.retries + 1))
-            tx = bytearray((self._padding() + b"\r" if self._faulted else b"") + stop)
-            self._write(bytes(tx))
-            sends, next_send = 1, t0 + interval
-            rx = bytearray()
-            while True:
-                chunk = self._read_chunk(3)
-                rx += chunk
-                if any(line == b"s" for line in self._framer.feed(chunk)):
-                    self._finish_line(rx, end)  # its \n too: nothing of it left unread
-                    break
-                now = self._clock()
-                if now >= end and (not port.in_waiting or now >= end + self.settings.timeout):
-                    self._faulted = True
-                    self.stats.timeouts += 1
-                    self._suspect.add("S")
-                    self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, False)
-                    raise LinkTimeoutError(
-                        f"{self.url}: no reply to S after {sends} S sent in "
-                        f"{now - t0:.2f} s"
-                    )
-                if now >= next_send:  # no s yet: the padding first (a cut command may eat S)
-                    again = self._padding() + b"\r" + stop
-                    self._write(again)
-                    tx += again
-                    sends, next_send = sends + 1, now + interval
-        except LinkError:
-            raise  # (a LinkTimeoutError is an OSError too: not a port failure)
-        except (serial.SerialException, OSError) as err:
-            if self._in_handshake:
-                raise
-            if not self.settings.auto_reconnect:
-                raise LinkError(f"{self.url}: port failed: {_reason(err)}") from err
-            self.reconnect()  # its handshake stops the robot (and confirms it)
-            return
-        self._lines.clear()
-        self._framer.clear()
-        self._account("S")
-        self._faulted = False
-        self._binary_safe = True  # the parser is idle after a line (later S lines: markers)
-        if sends == 1:  # Karn: a round trip only from a reply that can be told apart
-            if estimator is None:
-                estimator = self.stats.rtt["S"] = RttEstimator()
-            estimator.add(self._clock() - t0 - (len(tx) + len(rx)) * _BYTE_S, len(rx))
-        else:
-            self.stats.retries += sends - 1
-            self._suspect.add("S")  # the other S's replies may still come
-        self.stats.transactions += 1
-        self._emit("S", bytes(tx), bytes(rx), t_ns, t0, sends - 1, True)
-
-    def _commanded(self, command: str, speeds: tuple[int, int]) -> None:
-        """Send D or S and note when the wheels took the new speeds (for reply validation)."""
-        with self._lock:
-            either = self._checker.either(speeds)
-            t0 = self._clock()
-            try:
-                if command == "D":
-                    self.request("D", *speeds)
-                else:
-                    self.request("S")
-            except BaseException:
-                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
-                raise
-            self._checker.note_speeds(t0, self._clock(), speeds)
-
-    def read_speeds(self) -> Speeds:
-        """E: the last commanded speeds as the firmware remembers them."""
-        reply = self.request("E")
-        assert isinstance(reply, Speeds)
-        return reply
-
-    def version(self) -> FirmwareInfo:
-        """V: ask the firmware version again."""
-        reply = self.request("V")
-        assert isinstance(reply, Version)
-        return reply.info
-
-    def read_proximity(self) -> Proximity:
-        """N: the eight IR proximity values."""
-        reply = self.request("N")
-        assert isinstance(reply, Proximity)
-        return reply
-
-    def read_accelerometer(self) -> Accelerometer:
-        """A: accelerometer counts x, y, z."""
-        reply = self.request("A")
-        assert isinstance(reply, Accelerometer)
-        return reply
-
-    def read_selector(self) -> int:
-        """C: selector position 0–15."""
-        reply = self.request("C")
-        assert isinstance(reply, Selector)
-        return reply.position
-
-    def calibrate(self) -> Calibration:
-        """K: calibrate the IR sensors (keep the robot unobstructed; takes about a second)."""
-        reply = self.request("K")
-        assert isinstance(reply, Calibration)
-        return reply
+        reading: OdometerReading = self._exchange("Q", build, judge=self._judge_steps)
+        return reading
 
     def zero_steps(self) -> None:
         """P,0,0: zero the step counters; the unwrapped counters restart at 0 too."""
         with self._lock:
             t0 = self._clock()
             self.request("P", 0, 0)
-            t1 = self._clock()
-            self._checker.zeroed(t0, t1)
+            self._checker.zeroed(t0, self._clock())
 
-    def read_steps(self) -> OdometerReading:
-        """Q (ASCII, or binary −Q with ``binary_steps``): validated, unwrapped step counters."""
-        reading: OdometerReading = self._exchange(
-            "Q", self._build_steps, judge=self._judge_steps
-        )
-        return reading
+    def read_speeds(self) -> Speeds:
+        """E: the last commanded speeds as the firmware remembers them."""
+        return self._ask("E", Speeds)
 
-    def _build_steps(self) -> tuple[bytes, str, _Reader]:
-        if self.settings.binary_steps and self._binary_safe:
-            return _Q_BINARY, "-Q", self._binary_reader(4)
-        return _Q_ASCII, "Q", self._ascii_reader("Q", 1)
+    def version(self) -> FirmwareInfo:
+        """V: ask the firmware version again."""
+        return self._ask("V", Version).info
 
-    @property
-    def last_reading(self) -> OdometerReading | None:
-        """The last accepted odometer reading."""
-        return self._checker.last_reading
+    def read_proximity(self) -> Proximity:
+        """N: the eight IR proximity values."""
+        return self._ask("N", Proximity)
 
-    # ------------------------------------------------------------------ odometry
+    def read_accelerometer(self) -> Accelerometer:
+        """A: accelerometer counts x, y, z."""
+        return self._ask("A", Accelerometer)
+
+    def read_selector(self) -> int:
+        """C: selector position 0–15."""
+        return self._ask("C", Selector).position
+
+    def calibrate(self) -> Calibration:
+        """K: calibrate the IR sensors (keep the robot unobstructed; takes about a second)."""
+        return self._ask("K", Calibration)
 
     def _judge_steps(
         self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
     ) -> _Outcome:
-        """Judge a step-counter reply by the :class:`CounterChecker` (the reader's outcome
-        becomes the accepted reading, or a rejection)."""
-        reply = outcome.reply
-        if isinstance(reply, bytes):
+        """A step-counter reply judged by the :class:`CounterChecker`."""
+        reply, low16 = outcome.reply, isinstance(outcome.reply, bytes)
+        if low16:
             try:
                 reply = codec.decode_binary_steps(reply)
             except ProtocolError as err:
                 return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
-            low16 = True
-        else:
-            low16 = False
         assert isinstance(reply, StepCounters)
         verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
                                       t_to=t_rx, t_earliest=t_first - self.settings.timeout)
@@ -1525,28 +1154,6 @@ class EpuckLink:
     def _note_reset(self, reason: str) -> None:
         self._checker.note_reset(reason, booting=self._in_handshake)
         self.stats.resets_detected = self._checker.resets
-
-
-def _bytes_still_due(
-    pending: bytes, after_cr: bool, letter: bytes, fields: int, next_line_min: int
-) -> int:
-    """A lower bound on the reply bytes still to come, so one read can ask for all of them.
-
-    ``pending`` is the unterminated line received so far, ``after_cr`` whether the last byte was
-    a ``\r`` (its ``\n`` is still due), ``letter`` the expected reply letter, ``fields`` how many
-    comma-separated values its line has (0: unknown), ``next_line_min`` the shortest line that
-    is still expected when nothing of it has arrived. Exact for the shortest well-formed reply
-    and never more than any well-formed reply has; a read asking for more than a malformed
-    reply sends merely waits out the port timeout, and the reply is then rejected as usual.
-    """
-    if not pending:
-        return next_line_min + after_cr
-    need = 2  # the \r\n that ends the line
-    if fields and pending[:1] == letter:
-        need += 2 * max(0, fields - pending.count(b","))  # ",v" per value not yet started
-        if pending[-1:] == b",":
-            need += 1  # the value after that comma has no digit yet
-    return need
 
 
 def _looks_like_reply(line: bytes) -> bool:

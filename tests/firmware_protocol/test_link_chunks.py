@@ -1,7 +1,7 @@
 """The link's read strategy on ports that hand replies over in arbitrary pieces.
 
-The link asks a port for everything a reply must still contain (exact length for binary replies,
-a lower bound for ASCII lines). These tests run it against a scripted port that delivers bytes
+The link asks a port for exactly the rest of a binary reply, and for what is waiting (at least
+one byte) of an ASCII one. These tests run it against a scripted port that delivers bytes
 in random chunks or one at a time, with blocking (pyserial-like) or short (socket-like) reads, on
 a fake clock: results, resync and reset detection must not depend on the chunking, and a
 well-formed reply must never make a read wait for the port timeout (asking for more than the
@@ -15,16 +15,8 @@ from collections import deque
 from collections.abc import Callable
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from firmware_protocol.codec import LineFramer
-from firmware_protocol.link import (
-    _MIN_REPLY_LEN,
-    _REPLY_FIELDS,
-    EpuckLink,
-    _bytes_still_due,
-)
+from firmware_protocol.link import EpuckLink
 from tests.firmware_protocol.test_link import BANNER, FakeClock, FakeEpuck, fake_clock_options
 
 BYTE_S = 10 / 115200
@@ -233,7 +225,7 @@ def test_rejected_first_reply_reads_its_newline_before_the_retry(chunking: str) 
 
 
 def test_reply_lines_ending_in_a_bare_cr_still_read() -> None:
-    """A device that ends its lines with \r alone: each reply costs two port read timeouts
+    """A device that ends its lines with \r alone: each reply costs one port read timeout
     (waiting for a \n that does not come), and the reading is taken."""
     link, robot, ports = make_chunk_link("random", seed=19)
     link.open()
@@ -243,56 +235,5 @@ def test_reply_lines_ending_in_a_bare_cr_still_read() -> None:
     assert link.read_steps().left == 0
     assert link.read_steps().left == 0
     assert link.stats.retries == link.stats.rejected_replies == 0
-    # per reply: one read asks for the \n of the shortest well-formed reply, one for the \n
-    assert robot.violations == [] and ports[-1].over_asks - over_asks == 4
-
-
-# ---------------------------------------------------------------- the lower bound itself
-
-
-def _reply_lines(command: str, values: list[int]) -> bytes:
-    return (command.lower() + "".join(f",{v}" for v in values) + "\r\n").encode()
-
-
-@settings(max_examples=300, deadline=None)
-@given(
-    command=st.sampled_from(sorted(_REPLY_FIELDS)),
-    data=st.data(),
-)
-def test_bytes_still_due_never_exceeds_what_a_well_formed_reply_has_left(
-    command: str, data: st.DataObject
-) -> None:
-    fields = _REPLY_FIELDS[command]
-    values = data.draw(st.lists(st.integers(-(1 << 31), (1 << 31) - 1), min_size=fields,
-                                max_size=fields))
-    reply = _reply_lines(command, values)
-    letter = command.lower().encode()
-    for cut in range(len(reply) - 1):  # once the \r is in, the line is complete
-        framer = LineFramer()
-        framer.feed(reply[:cut])
-        due = _bytes_still_due(
-            framer.pending, reply[:cut].endswith(b"\r"), letter, fields, _MIN_REPLY_LEN[command]
-        )
-        assert 1 <= due <= len(reply) - cut, (reply, cut, due)
-
-
-@pytest.mark.parametrize("command", sorted(_REPLY_FIELDS))
-def test_bytes_still_due_is_exact_for_the_shortest_reply(command: str) -> None:
-    fields = _REPLY_FIELDS[command]
-    reply = _reply_lines(command, [0] * fields)
-    assert len(reply) == _MIN_REPLY_LEN[command]
-    letter = command.lower().encode()
-    cut = 0
-    while cut < len(reply):  # each read asks for exactly the rest: one read for the whole reply
-        framer = LineFramer()
-        framer.feed(reply[:cut])
-        due = _bytes_still_due(framer.pending, False, letter, fields, _MIN_REPLY_LEN[command])
-        assert due == len(reply) - cut
-        cut += due
-
-
-def test_bytes_still_due_after_other_lines() -> None:
-    assert _bytes_still_due(b"", True, b"q", 2, 7) == 8  # the \n of a finished line, then q,0,0
-    assert _bytes_still_due(b"z,Command", False, b"q", 2, 7) == 2  # any line ends with \r\n
-    assert _bytes_still_due(b"q,1,2", False, b"q", 2, 7) == 2
-    assert _bytes_still_due(b"v,Version", False, b"v", 0, 12) == 2
+    # per reply: one read asks for the \n that does not come
+    assert robot.violations == [] and ports[-1].over_asks - over_asks == 2

@@ -14,25 +14,6 @@ def _drives(records: list[Transaction]) -> list[bytes]:
     return [r.tx for r in records if r.ok and r.command in ("-D-Q", "-Q")]
 
 
-def test_deadband_skips_small_changes_below_601_and_sends_the_rest() -> None:
-    records: list[Transaction] = []
-    settings = LinkSettings(power_save="deadband", power_save_deadband=25)
-    with EpuckLink(URL.format(dialect="epuck1"), settings, on_transaction=records.append) as link:
-        sim = link.port.simulator  # type: ignore[union-attr]
-        link.drive_and_read(300, 200)  # a start: always sent
-        records.clear()
-        link.drive_and_read(310, 190)  # within the band: counters only
-        assert _drives(records) == [b"\xaf\x00"] and sim.clamped_speeds == (300, 200)
-        assert link.last_commanded == (300, 200)
-        link.drive_and_read(330, 190)  # 30 from what was sent: sent
-        assert sim.clamped_speeds == (330, 190) and link.last_commanded == (330, 190)
-        link.drive_and_read(700, 650)  # leaves the power-save range: sent
-        link.drive_and_read(710, 660)  # both at 601 and above: sent (no power save there)
-        assert sim.clamped_speeds == (710, 660)
-        link.drive_and_read(0, 0)  # a stop: always sent
-        assert sim.clamped_speeds == (0, 0)
-
-
 def test_rate_sends_at_most_so_many_ds_per_second() -> None:
     clock = [100.0]
     settings = LinkSettings(power_save="rate", power_save_rate_hz=5.0)
@@ -47,11 +28,18 @@ def test_rate_sends_at_most_so_many_ds_per_second() -> None:
         clock[0] += 0.15
         link.drive_and_read(400, 100)  # 0.25 s: sent
         assert sim.clamped_speeds == (400, 100)
+        link.drive_and_read(700, 650)  # 601 and above, but from a slow wheel: not yet
+        assert sim.clamped_speeds == (400, 100)
+        clock[0] += 0.25
+        link.drive_and_read(700, 650)
+        link.drive_and_read(710, 660)  # both at 601 and above: sent (no power save there)
+        assert sim.clamped_speeds == (710, 660)
+        link.drive_and_read(0, 0)  # a stop: always sent
+        assert sim.clamped_speeds == (0, 0)
 
 
-@pytest.mark.parametrize("answer", ["deadband", "rate"])
-def test_no_answer_on_the_e_puck2(answer: str) -> None:
-    settings = LinkSettings(power_save=answer)
+def test_no_answer_on_the_e_puck2() -> None:
+    settings = LinkSettings(power_save="rate")
     with EpuckLink(URL.format(dialect="epuck2"), settings) as link:
         link.drive_and_read(300, 200)
         link.drive_and_read(301, 201)
