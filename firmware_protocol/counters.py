@@ -1,15 +1,13 @@
-"""Plausibility of the robot's step counters: are these readings what the commanded speeds allow?
+"""Plausibility of the step counters: did they move as the acknowledged speed commands allow?
 
-Neither the ASCII nor the binary replies carry a checksum (docs/protocol.md §3), so the link
-judges every step-counter reading by physics: since the previous reading the counters may have
-moved only as the acknowledged speed commands (each known to have taken effect within a time
-window) allow. :class:`CounterChecker` keeps that timeline and the last good sample, unwraps the
-wrapping counters (:mod:`firmware_protocol.unwrap`), notices resets (banner, counters back near
-0) and keeps the unwrapped totals continuous across them. It does no I/O.
+No reply carries a checksum (docs/protocol.md §3), so every reading is judged by physics against
+a timeline of speed commands (each known to have run within a time window). Also unwraps the
+counters, notices resets and keeps the totals continuous across them. No I/O.
 """
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from collections.abc import Callable
@@ -26,8 +24,7 @@ STEP_SLACK = 3
 """Steps of slack (counter phase, e-puck2 microstep rounding)."""
 
 Speeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
-"""Speeds of a timeline entry: one pair, a choice of pairs (a command that may or may not have
-run), or None (unknown)."""
+"""A timeline entry's speeds: a pair, a choice of pairs (may or may not have run), None."""
 
 
 @dataclass(frozen=True)
@@ -52,12 +49,8 @@ class ResetEvent:
 
 @dataclass(frozen=True)
 class _Sample:
-    """A counter sample and the window [t_from, t_to] (link clock) in which it was taken.
-
-    ``t_from`` is the start of the try that got the reply; ``t_earliest`` allows for a reply
-    that came late from an earlier try of the same request (only used to decide whether a jump
-    confirmed by a second reading is real motion).
-    """
+    """A sample taken within [t_from, t_to] (link clock); ``t_earliest`` allows for a late
+    reply to an earlier try (only to tell whether a confirmed jump is real motion)."""
 
     left: int
     right: int
@@ -68,8 +61,8 @@ class _Sample:
 
 @dataclass(frozen=True)
 class Verdict:
-    """What :meth:`CounterChecker.judge` made of a reading: ``reading`` when accepted, else
-    ``unconfirmed`` (the very first reading, to be read again) or a rejection (``reason``)."""
+    """A judged reading: accepted (``reading``), ``unconfirmed`` (the first one: read it
+    again) or rejected (``reason``)."""
 
     reading: OdometerReading | None
     unconfirmed: bool = False
@@ -77,11 +70,7 @@ class Verdict:
 
 
 class CounterChecker:
-    """Judges step-counter readings against the commanded speeds and unwraps them.
-
-    ``resets`` and ``discontinuities`` count what it noticed; ``events`` holds the resets not
-    yet reported (the link hands them to its ``on_reset``).
-    """
+    """Judges and unwraps step-counter readings; ``events``: resets not yet reported."""
 
     def __init__(self, clock: Callable[[], float], wall_clock_ns: Callable[[], int]) -> None:
         self._clock = clock
@@ -127,15 +116,14 @@ class CounterChecker:
 
     def note_speeds(self, t_from: float, t_to: float, speeds: Speeds) -> None:
         """The wheels took ``speeds`` at some time within [``t_from``, ``t_to``]."""
-        timeline = self.timeline
-        timeline.append((t_from, t_to, speeds))
+        timeline = self.timeline  # in the order the commands were sent (and so ran)
+        bisect.insort(timeline, (t_from, t_to, speeds), key=lambda entry: entry[0])
         keep_after = self.last_good.t_from if self.last_good is not None else t_from
         while len(timeline) > 2 and timeline[1][1] <= keep_after:  # the last settled one stays
             timeline.pop(0)
 
     def note_reset(self, reason: str, *, booting: bool = False) -> None:
-        """A reset was seen (``reason``); ``booting``: during a handshake (a banner before any
-        reading is just the robot starting up)."""
+        """A reset was seen; ``booting``: in a handshake (before any reading: a start-up)."""
         if booting and self.last_good is None:
             return
         self.reset_pending = True
@@ -160,8 +148,8 @@ class CounterChecker:
         self, raw_left: int, raw_right: int, *, low16: bool, t_from: float, t_to: float,
         t_earliest: float,
     ) -> Verdict:
-        """Judge counters read by a try in [``t_from``, ``t_to``]; ``low16``: the low 16 bits of
-        wider counters (e-puck2 binary), extended from the last known full ones."""
+        """Judge counters read within [``t_from``, ``t_to``]; ``low16``: the low 16 bits of
+        wider counters (e-puck2 binary), extended from the last full ones."""
         bits = self.bits
         prev = self.last_good
         if low16 and bits > 16:
@@ -204,9 +192,8 @@ class CounterChecker:
         self.unwrap[1].update(sample.right)
 
     def _rebase(self, prev: _Sample | None, sample: _Sample) -> None:
-        """After a reconnect: the counters moved as the acknowledged commands allow (not just by
-        a plausible magnitude: counters back near 0 while driving forward are a reset whose
-        banner was lost during the outage or the boot)."""
+        """After a reconnect: moved as the commands allow, or a reset (back near 0 while driving
+        forward: its banner was lost), or an unknown gap."""
         if prev is not None and self.reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
         elif prev is not None and _at_origin(sample) and not _at_origin(prev):
@@ -224,8 +211,7 @@ class CounterChecker:
             self._restart(sample)
 
     def _confirmed_jump(self, prev: _Sample, candidate: _Sample) -> None:
-        """A jump the next reading confirmed: real motion (the TV remote drove the wheels, or
-        the last sample was a late reply), a reset, or a discontinuity."""
+        """A confirmed jump: real motion (the TV remote, a late reply), a reset, or a gap."""
         if self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
             self._update(candidate)
         elif self._near_zero(prev, candidate):
@@ -274,8 +260,7 @@ class CounterChecker:
         )
 
     def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
-        """The counters moved as the acknowledged speed commands predict (else: as physics
-        allows), and never against the direction of every possible speed."""
+        """Moved as the speed commands predict (or, unknown, as physics allows)."""
         if not self._consistent(prev, sample):
             return False
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
@@ -288,8 +273,8 @@ class CounterChecker:
     def _motion_bounds(
         self, a0: float, a1: float, b0: float, b1: float
     ) -> list[tuple[float, float]] | None:
-        """Per wheel, the range of steps made between a sample taken in [a0, a1] and one in
-        [b0, b1], from the acknowledged speed commands; None when a speed was unknown."""
+        """Per wheel, the steps possible between samples in [a0, a1] and [b0, b1]; None when a
+        speed was unknown."""
         assert self.spec is not None
         rate = self.spec.quantise
         timeline = self.timeline
@@ -330,9 +315,8 @@ def _candidates(speeds: Speeds) -> tuple[tuple[int, int], ...]:
 
 
 def _within(delta: int, low: float, high: float) -> bool:
-    """``delta`` steps fit [low, high] up to the rate tolerance and the step slack, and never
-    against the direction of every possible speed: a wheel that can only have turned forward (or
-    stood still) has not gone back a single step (the slack is for the magnitude)."""
+    """``delta`` fits [low, high] up to tolerance and slack, and not one step against the
+    direction of every possible speed."""
     margin = max(abs(low), abs(high)) * (RATE_TOLERANCE - 1.0) + STEP_SLACK
     if (delta < 0 and low >= 0.0) or (delta > 0 and high <= 0.0):
         return False

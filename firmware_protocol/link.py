@@ -23,19 +23,7 @@ from typing import Any, TypeVar
 import serial
 
 from firmware_protocol import codec
-from firmware_protocol.codec import (
-    Accelerometer,
-    Calibration,
-    CommandNotFound,
-    FirmwareInfo,
-    LineFramer,
-    Proximity,
-    Reply,
-    Selector,
-    Speeds,
-    StepCounters,
-    Version,
-)
+from firmware_protocol.codec import FirmwareInfo, Reply
 from firmware_protocol.constants import BAUD, DIALECTS, DialectSpec
 from firmware_protocol.counters import CounterChecker, OdometerReading, ResetEvent
 from firmware_protocol.errors import (
@@ -48,16 +36,8 @@ from firmware_protocol.errors import (
 )
 
 __all__ = [
-    "EpuckLink",
-    "LinkSettings",
-    "LinkStats",
-    "OdometerReading",
-    "PortFactory",
-    "ResetEvent",
-    "RttEstimator",
-    "Transaction",
-    "open_serial_port",
-    "send_emergency_stop",
+    "EpuckLink", "LinkSettings", "LinkStats", "OdometerReading", "PortFactory", "ResetEvent",
+    "RttEstimator", "Transaction", "open_serial_port", "send_emergency_stop",
 ]
 
 _WELCOME = b"WELCOME to the SerCom protocol"
@@ -252,43 +232,40 @@ def open_serial_port(url: str, timeout: float) -> Any:
 
 @dataclass
 class LinkSettings:
-    """Everything that tunes an :class:`EpuckLink` (times in seconds)."""
+    """Everything that tunes an :class:`EpuckLink` (times in seconds).
+
+    ``timeout``: per-try reply deadline (the longest); ``retries``: tries after lost replies
+    (and as many after garbled or rejected ones); ``expected_dialect``: refuse the other one;
+    ``max_speed``: clamp below the dialect's limit; ``binary_steps``: ``read_steps`` uses −Q
+    (16-bit counters); ``drain_s``: after the handshake's opening bytes; ``resync_drain_s``: each
+    of a resync's two drains; ``calibrate_timeout``: K's per-try deadline; ``stop_on_connect``:
+    the handshake stops the robot; ``auto_reconnect``: a failed port reconnects
+    (``reconnect_attempts``, ``reconnect_delay_s`` apart) instead of raising; ``poll_s``: the
+    port's read timeout. ``adaptive_deadline``: first tries wait SRTT + 4·RTTVAR beyond their
+    wire time (RFC 6298), at least ``deadline_floor_s`` more, once ``deadline_samples`` round
+    trips were sampled. ``power_save`` (e-puck1, whose every D below 601 steps/s re-arms the
+    motors' power save and delays the next step): ``rate`` sends at most ``power_save_rate_hz``
+    Ds a second from ``drive_and_read`` while a wheel is below 601 (reading the counters alone
+    in between), ``off`` a D every cycle (``benchmarks/bench_power_save.py``).
+    """
 
     timeout: float = 0.5
-    """Per-try reply deadline (the longest; see ``adaptive_deadline``)."""
     retries: int = 3
-    """Tries after lost replies (and as many after garbled or rejected ones)."""
     expected_dialect: str | None = None
-    """Refuse a robot of the other dialect (``epuck1``/``epuck2``)."""
     max_speed: int | None = None
-    """Clamp wheel speeds below the dialect's limit."""
     binary_steps: bool = False
-    """``read_steps`` uses binary −Q (16-bit counters) instead of ASCII Q."""
     drain_s: float = 0.5
-    """Drain after the handshake's opening bytes (§5.2)."""
     resync_drain_s: float = 0.1
-    """Each of the two drains of a resync."""
     calibrate_timeout: float = 3.0
-    """Per-try deadline of K (calibration blocks the firmware)."""
     stop_on_connect: bool = True
-    """The handshake stops the robot (before V, and confirmed after it)."""
     auto_reconnect: bool = True
-    """A failed port reconnects (``reconnect_attempts``) instead of raising."""
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
     poll_s: float = 0.01
-    """Read timeout of the port (at most ``timeout``)."""
     adaptive_deadline: bool = True
-    """First tries wait SRTT + 4·RTTVAR beyond their wire time (RFC 6298), not ``timeout``."""
     deadline_floor_s: float = 0.05
-    """The adaptive deadline is at least the wire time plus this."""
     deadline_samples: int = 8
-    """Round trips sampled before the adaptive deadline applies."""
     power_save: str = "rate"
-    """e-puck1: every D below 601 steps/s re-arms the motors' power save and delays the next
-    step. ``rate``: ``drive_and_read`` sends at most ``power_save_rate_hz`` Ds a second while a
-    wheel is below 601 (reading the counters alone in between); ``off``: a D every cycle
-    (``benchmarks/bench_power_save.py``)."""
     power_save_rate_hz: float = 10.0
 
     def __post_init__(self) -> None:
@@ -352,9 +329,10 @@ class EpuckLink:
         self._clock = clock
         self._wall_ns = wall_clock_ns
         self._sleep = sleep
-        self._lock = threading.RLock()
+        self._lock = threading.RLock()  # one request at a time
+        self._wlock = threading.Lock()  # one write at a time (drive_now writes during requests)
         self._port: Any = None
-        self._framer = LineFramer()
+        self._framer = codec.LineFramer()
         self._lines: deque[bytes] = deque()
         self._pushback = b""  # read after a marker's reply: the start of the next reply
         self._banner_tail = b""
@@ -369,7 +347,10 @@ class EpuckLink:
         # a try failed since the last valid reply: the firmware may be inside a cut-short
         # binary command, so a stop goes behind the padding
         self._faulted = True
-        self._last_drive = -math.inf  # when drive_and_read last sent speeds
+        self._last_drive = -math.inf  # when speeds were last sent
+        self._setting = False  # a D or S request is in flight
+        self._drives = 0  # drive_now packets sent
+        self._drive_times: list[tuple[float, tuple[int, int]]] = []  # ... not yet in the checker
         self._checker = CounterChecker(clock, wall_clock_ns)
         self.stats = LinkStats()
         self.last_commanded: tuple[int, int] = (0, 0)
@@ -500,9 +481,10 @@ class EpuckLink:
                 self.on_reset(event)
 
     def _close_port(self) -> None:
-        port, self._port = self._port, None
+        with self._wlock:
+            port, self._port = self._port, None
+            self._binary_safe = False
         self._clear_lines()
-        self._binary_safe = False
         self._suspect.clear()
         if port is not None:
             with contextlib.suppress(Exception):  # closing a dead port must not raise
@@ -631,9 +613,12 @@ class EpuckLink:
             raise LinkError(f"{self.url}: link is not open")
         return self._port
 
-    def _write(self, data: bytes) -> None:
-        self._require_port().write(data)
-        self.stats.bytes_sent += len(data)
+    def _write(self, data: bytes, *, idle: bool = True) -> None:
+        """Write ``data``; ``idle``: it leaves the firmware's parser ready for binary."""
+        with self._wlock:
+            self._require_port().write(data)
+            self.stats.bytes_sent += len(data)
+            self._binary_safe = self._binary_safe and idle
 
     def _waiting(self) -> bool:
         return bool(self._pushback) or bool(self._require_port().in_waiting)
@@ -688,8 +673,7 @@ class EpuckLink:
         t0, t_ns = self._clock(), self._wall_ns()
         rx = self._drain(duration)
         tx = self._padding() + b"\r"
-        self._write(tx)
-        self._binary_safe = False
+        self._write(tx, idle=False)
         rx += self._drain(duration)
         self._clear_lines()
         self.stats.resyncs += 1
@@ -935,7 +919,7 @@ class EpuckLink:
                         continue
                     if not got and codec.is_command_not_found(line):
                         self._finish_line(rx, deadline)
-                        return _Outcome(_Status.NOT_FOUND, bytes(rx), CommandNotFound())
+                        return _Outcome(_Status.NOT_FOUND, bytes(rx), codec.CommandNotFound())
                     if not got and (line[:1] != letter or line[1:2] not in (b"", b",")):
                         if _looks_like_reply(line):
                             self.stats.rejected_replies += 1
@@ -1013,13 +997,17 @@ class EpuckLink:
     def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
         """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
         with self._lock:
+            self._note_drives(self._clock(), self._clock() + self.settings.timeout)
             either = self._checker.either(speeds)
             t0 = self._clock()
+            self._setting = True
             try:
                 self._request(command, speeds if command == "D" else (), None, pad)
             except BaseException:
                 self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
+            finally:
+                self._setting = False
             self._checker.note_speeds(t0, self._clock(), speeds)
             self.last_commanded = speeds
 
@@ -1052,16 +1040,21 @@ class EpuckLink:
                                          codec.binary_command("Q"))
             binary_reader = self._binary_reader(4)
             ascii_tx, ascii_reader = codec.encode_get_steps(), self._ascii_reader("Q", 1)
+            self._note_drives(self._clock(), self._clock() + self.settings.timeout)
             either = self._checker.either(clamped)
             labels: list[str] = []
-            t0 = self._clock()
+            t0, drives = self._clock(), self._drives
 
             def build() -> tuple[bytes, str, _Reader]:
                 if labels:  # a retry: the lost try's D may have run, the speeds are old or new
                     self._checker.note_speeds(t0, self._clock(), either)
-                labels.append("-D-Q" if self._binary_safe else "Q")
-                if labels[-1] == "Q":
+                if not self._binary_safe:
+                    labels.append("Q")
                     return ascii_tx, "Q", ascii_reader
+                if self._drives != drives:  # drive_now sent newer speeds: keep them
+                    labels.append("-Q")
+                    return codec.encode_binary_query("Q"), "-Q", binary_reader
+                labels.append("-D-Q")
                 return packet, "-D-Q", binary_reader
 
             try:
@@ -1071,9 +1064,39 @@ class EpuckLink:
                 raise
             sent = labels[-1] == "-D-Q"
             self._checker.note_speeds(t0, self._clock(), clamped if sent else either)
-            if sent:
+            if sent and self._drives == drives:
                 self.last_commanded = clamped
             return reading
+
+    def drive_now(self, left: float, right: float) -> bool:
+        """Send new speeds to a moving robot at once, also while a request waits for its reply.
+
+        One binary ``−D l r 0x00``, which has no reply: the request's reply and the firmware's
+        order are unaffected, and a retry of a ``drive_and_read`` in flight reads the counters
+        without re-sending its older speeds. Sent only while the firmware's parser is known idle
+        between writes, no D or S request is in flight, the robot is moving (a start or a stop
+        goes through the control cycle) and the power save allows it; returns whether it was
+        sent (if not, the next ``drive_and_read`` carries the speeds).
+        """
+        with self._wlock:
+            if (self._port is None or self._spec is None or self._in_handshake or self._setting
+                    or not self._binary_safe or self.last_commanded == (0, 0)):
+                return False
+            clamped = self._clamp_speeds(left, right)
+            if clamped == self.last_commanded or 0 in clamped or self._keeps_speeds(clamped):
+                return False
+            tx = codec.encode_binary_set_speed(*clamped)
+            t0, t_ns = self._clock(), self._wall_ns()
+            try:
+                self._port.write(tx)
+            except (serial.SerialException, OSError):
+                return False  # the control cycle finds the port failed
+            self.stats.bytes_sent += len(tx)
+            self._drive_times.append((t0, clamped))
+            self._drives += 1
+            self.last_commanded, self._last_drive = clamped, t0
+        self._emit("drive", tx, b"", t_ns, t0, 0, True)
+        return True
 
     def _keeps_speeds(self, wanted: tuple[int, int]) -> bool:
         """``drive_and_read`` leaves the speeds as they are (``settings.power_save``): an
@@ -1107,29 +1130,29 @@ class EpuckLink:
             self.request("P", 0, 0)
             self._checker.zeroed(t0, self._clock())
 
-    def read_speeds(self) -> Speeds:
+    def read_speeds(self) -> codec.Speeds:
         """E: the last commanded speeds as the firmware remembers them."""
-        return self._ask("E", Speeds)
+        return self._ask("E", codec.Speeds)
 
     def version(self) -> FirmwareInfo:
         """V: ask the firmware version again."""
-        return self._ask("V", Version).info
+        return self._ask("V", codec.Version).info
 
-    def read_proximity(self) -> Proximity:
+    def read_proximity(self) -> codec.Proximity:
         """N: the eight IR proximity values."""
-        return self._ask("N", Proximity)
+        return self._ask("N", codec.Proximity)
 
-    def read_accelerometer(self) -> Accelerometer:
+    def read_accelerometer(self) -> codec.Accelerometer:
         """A: accelerometer counts x, y, z."""
-        return self._ask("A", Accelerometer)
+        return self._ask("A", codec.Accelerometer)
 
     def read_selector(self) -> int:
         """C: selector position 0–15."""
-        return self._ask("C", Selector).position
+        return self._ask("C", codec.Selector).position
 
-    def calibrate(self) -> Calibration:
+    def calibrate(self) -> codec.Calibration:
         """K: calibrate the IR sensors (keep the robot unobstructed; takes about a second)."""
-        return self._ask("K", Calibration)
+        return self._ask("K", codec.Calibration)
 
     def _judge_steps(
         self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
@@ -1141,7 +1164,8 @@ class EpuckLink:
                 reply = codec.decode_binary_steps(reply)
             except ProtocolError as err:
                 return _Outcome(_Status.GARBAGE, outcome.rx, detail=_short(err))
-        assert isinstance(reply, StepCounters)
+        assert isinstance(reply, codec.StepCounters)
+        self._note_drives(t_attempt, t_rx)
         verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
                                       t_to=t_rx, t_earliest=t_first - self.settings.timeout)
         self.stats.resets_detected = self._checker.resets
@@ -1150,6 +1174,15 @@ class EpuckLink:
             return _Outcome(_Status.OK, outcome.rx, verdict.reading)
         status = _Status.UNCONFIRMED if verdict.unconfirmed else _Status.REJECTED
         return _Outcome(status, outcome.rx, detail=verdict.reason)
+
+    def _note_drives(self, before: float, ran_by: float) -> None:
+        """drive_now's speeds sent before ``before`` ran by ``ran_by`` (the firmware runs its
+        input in order): into the checker's timeline, from this thread."""
+        with self._wlock:
+            done = [d for d in self._drive_times if d[0] <= before]
+            self._drive_times = [d for d in self._drive_times if d[0] > before]
+        for t_sent, speeds in done:
+            self._checker.note_speeds(t_sent, ran_by, speeds)
 
     def _note_reset(self, reason: str) -> None:
         self._checker.note_reset(reason, booting=self._in_handshake)
