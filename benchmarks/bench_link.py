@@ -16,6 +16,7 @@ baud:
   the node as it is (a command waits for the round trip in flight, under jitter up to 1.5 R,
   and for the retry of a lost reply), and with ``EpuckLink.drive_now`` called from its
   command handler (:class:`DrivingNode`: the speeds go out at once as a ``−D l r`` packet).
+  Measured after ``WARM_UP_S`` of commands (the start from standstill is a cycle's business).
 
 The same on zero latency (and no loss) against the wire limit (bytes × 10 / 115200 s), for
 reference (no target). The link sends a D every cycle here (``power_save="off"``): its default
@@ -50,6 +51,9 @@ ROUND_TRIPS_MS = (10.0, 20.0, 40.0)
 LOSS = 0.01
 PACKET_BYTES = 7 + 4
 """``−D l r −Q 0x00`` and its 4-byte reply."""
+WARM_UP_S = 0.3
+"""Commands before the latency is measured: the robot starts from standstill through the
+control cycle (``drive_now`` moves only a moving robot), by design."""
 
 
 def sim_url(dialect: str, rtt_ms: float, loss: float, seed: int) -> str:
@@ -118,11 +122,12 @@ class DrivingNode(LinkNode):
         if (link is not None and self._learner_alive and self._state == "connected"
                 and math.isfinite(msg.left) and math.isfinite(msg.right)):
             with contextlib.suppress(LinkError):
-                link.drive_now(msg.left, msg.right)
+                self.stats["drive_now" if link.drive_now(msg.left, msg.right)
+                           else "drive_now_refused"] += 1
 
 
 def command_latency(url: str, seconds: float, node_class: type[LinkNode] = LinkNode
-                    ) -> tuple[float, float, float, int]:
+                    ) -> tuple[float, float, float, int, dict[str, int]]:
     """The link node under a ``cmd/wheels`` every 10 ms: latency p50, p99 (ms) from a command's
     delivery to the start of the first write that carries it or a newer command (the node
     applies the newest only), the mean cycle time (ms), and how many commands were measured."""
@@ -155,16 +160,22 @@ def command_latency(url: str, seconds: float, node_class: type[LinkNode] = LinkN
     while "cmd/wheels" not in bus.handlers or node.link is None or not node.link.is_open:
         time.sleep(0.01)
     time.sleep(0.5)
-    end = time.monotonic() + seconds
+    start = time.monotonic()
+    end = start + WARM_UP_S + seconds
     seq = 0
     while time.monotonic() < end:
         left, right = speeds(seq)
         seq_of[(left, right)] = seq
-        deliveries.append((time.time_ns(), seq))
+        if time.monotonic() >= start + WARM_UP_S:  # (the start from standstill is not counted)
+            deliveries.append((time.time_ns(), seq))
         bus.handlers["cmd/wheels"](WheelCommand(t_ns=time.time_ns(), seq=seq, left=left,
                                                 right=right))
         seq += 1
         time.sleep(0.01)
+    stats = node.link.stats if node.link is not None else None
+    faults = {name: getattr(stats, name, 0) for name in ("timeouts", "rejected_replies",
+                                                          "resyncs", "reconnects")}
+    faults.update({k: v for k, v in node.stats.items() if k.startswith("drive_now")})
     node.stop_event.set()
     runner.join(timeout=10)
     latencies: list[float] = []
@@ -177,7 +188,8 @@ def command_latency(url: str, seconds: float, node_class: type[LinkNode] = LinkN
     writes.sort()
     starts = sorted(set(cycles))
     cycle_ms = statistics.mean(b - a for a, b in itertools.pairwise(starts)) / 1e6
-    return _percentile(latencies, 50), _percentile(latencies, 99), cycle_ms, len(latencies)
+    return (_percentile(latencies, 50), _percentile(latencies, 99), cycle_ms, len(latencies),
+            faults)
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -214,11 +226,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             ratios = []
             cells = []
             for node_class in (LinkNode, DrivingNode):
-                p50, p99, cycle_ms, count = command_latency(
+                p50, p99, cycle_ms, _, node_faults = command_latency(
                     sim_url(dialect, rtt_ms, LOSS, seed=4), args.seconds, node_class)
                 ratios.append(p99 / cycle_ms)
-                cells.append(f"{p50:5.1f}/{p99:5.1f} {cycle_ms:5.1f} {p99 / cycle_ms:5.2f}"
-                             f" ({count})")
+                cells.append(f"{p50:5.1f}/{p99:5.1f} {cycle_ms:5.1f} {p99 / cycle_ms:5.2f}")
+                faults[node_class.__name__] = node_faults  # type: ignore[assignment]
             results.append((rtt_ms, rate / limit, ratios[1]))
             print(f"{dialect:8} {rtt_ms:5.0f} {rate:9.1f} {limit:6.1f} {rate / limit:6.1%}  "
                   f"{cells[0]} | {cells[1]};  {faults}")

@@ -4,7 +4,6 @@ Every D re-arms the e-puck1 motors' power-save cycle below 601 steps/s, delaying
 by 1.5–18.5 ms; the simulator models it (``power_save`` option, on by default). For each seed
 this runs ``epuck-hil run --demo sine`` on ``epucksim://`` with the model off (the ideal robot),
 and with it on under each ``LinkSettings.power_save`` answer (``off``: a D every cycle;
-``deadband``: no D while no wheel changed by more than ``power_save_deadband`` steps/s;
 ``rate``, the default at 10 Hz: at most ``power_save_rate_hz`` Ds per second), and prints the
 executed fitness.
 The daemon's nodes are processes of their own; the answer reaches the link node through a
@@ -32,33 +31,27 @@ _init = _link.EpuckLink.__init__
 
 def _with_answer(self, url, settings=None, **changes):
     changes.setdefault("power_save", {answer!r})
-    changes.setdefault("power_save_deadband", {deadband!r})
     changes.setdefault("power_save_rate_hz", {rate!r})
     _init(self, url, settings, **changes)
 
 
 _link.EpuckLink.__init__ = _with_answer
 '''
-CASES = [  # (label, simulator power_save, answer, deadband, rate)
-    ("model off, D every cycle", 0, "off", 0, 0.0),
-    ("model off, deadband 50", 0, "deadband", 50, 0.0),
-    ("model on, D every cycle", 1, "off", 0, 0.0),
-    ("model on, deadband 10", 1, "deadband", 10, 0.0),
-    ("model on, deadband 25", 1, "deadband", 25, 0.0),
-    ("model on, deadband 50", 1, "deadband", 50, 0.0),
-    ("model on, deadband 100", 1, "deadband", 100, 0.0),
-    ("model on, rate 10 Hz", 1, "rate", 0, 10.0),
-    ("model on, rate 5 Hz", 1, "rate", 0, 5.0),
+CASES = [  # (label, simulator power_save, answer, rate)
+    ("model off, D every cycle", 0, "off", 0.0),
+    ("model on, D every cycle", 1, "off", 0.0),
+    ("model on, rate 10 Hz", 1, "rate", 10.0),
+    ("model on, rate 5 Hz", 1, "rate", 5.0),
 ]
 
 
-def executed_fitness(seed: int, power_save: int, answer: str, deadband: int,
-                     rate: float, work: Path) -> float:
+def executed_fitness(seed: int, power_save: int, answer: str, rate: float,
+                     work: Path) -> float:
     """One ``epuck-hil run --demo sine``: its executed fitness."""
-    site = work / f"site-{answer}-{deadband}-{rate:g}"
+    site = work / f"site-{answer}-{rate:g}"
     site.mkdir(exist_ok=True)
     (site / "sitecustomize.py").write_text(
-        SITECUSTOMIZE.format(answer=answer, deadband=deadband, rate=rate or 5.0))
+        SITECUSTOMIZE.format(answer=answer, rate=rate or 5.0))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         [str(site), *filter(None, [os.environ.get("PYTHONPATH")])])}
     port = f"epucksim://?power_save={power_save}&seed={seed}"
@@ -82,8 +75,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"{'case':28} " + " ".join(f"{'seed ' + str(s):>7}" for s in seeds) + f" {'mean':>7}")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        for label, power_save, answer, deadband, rate in CASES:
-            values = [executed_fitness(seed, power_save, answer, deadband, rate, work)
+        for label, power_save, answer, rate in CASES:
+            values = [executed_fitness(seed, power_save, answer, rate, work)
                       for seed in seeds]
             print(f"{label:28} " + " ".join(f"{v:7.3f}" for v in values)
                   + f" {statistics.mean(values):7.3f}", flush=True)

@@ -247,6 +247,8 @@ class LinkSettings:
     motors' power save and delays the next step): ``rate`` sends at most ``power_save_rate_hz``
     Ds a second from ``drive_and_read`` while a wheel is below 601 (reading the counters alone
     in between), ``off`` a D every cycle (``benchmarks/bench_power_save.py``).
+    ``drive_interval_s``: ``drive_now`` sends at most one packet per this, besides the control
+    cycle's (a flood of wheel commands cannot fill the e-puck1's 64-byte receive ring).
     """
 
     timeout: float = 0.5
@@ -267,6 +269,7 @@ class LinkSettings:
     deadline_samples: int = 8
     power_save: str = "rate"
     power_save_rate_hz: float = 10.0
+    drive_interval_s: float = 0.008
 
     def __post_init__(self) -> None:
         if self.expected_dialect is not None and self.expected_dialect not in DIALECTS:
@@ -347,7 +350,7 @@ class EpuckLink:
         # a try failed since the last valid reply: the firmware may be inside a cut-short
         # binary command, so a stop goes behind the padding
         self._faulted = True
-        self._last_drive = -math.inf  # when speeds were last sent
+        self._last_drive = self._last_drive_now = -math.inf  # when speeds were last sent
         self._setting = False  # a D or S request is in flight
         self._drives = 0  # drive_now packets sent
         self._drive_times: list[tuple[float, tuple[int, int]]] = []  # ... not yet in the checker
@@ -1075,18 +1078,21 @@ class EpuckLink:
         order are unaffected, and a retry of a ``drive_and_read`` in flight reads the counters
         without re-sending its older speeds. Sent only while the firmware's parser is known idle
         between writes, no D or S request is in flight, the robot is moving (a start or a stop
-        goes through the control cycle) and the power save allows it; returns whether it was
-        sent (if not, the next ``drive_and_read`` carries the speeds).
+        goes through the control cycle), ``drive_interval_s`` has passed since the last one and
+        the power save allows it; returns whether it was sent (if not, the next
+        ``drive_and_read`` carries the speeds).
         """
         with self._wlock:
             if (self._port is None or self._spec is None or self._in_handshake or self._setting
                     or not self._binary_safe or self.last_commanded == (0, 0)):
                 return False
             clamped = self._clamp_speeds(left, right)
-            if clamped == self.last_commanded or 0 in clamped or self._keeps_speeds(clamped):
+            t0 = self._clock()
+            if (clamped == self.last_commanded or 0 in clamped or self._keeps_speeds(clamped)
+                    or t0 - self._last_drive_now < self.settings.drive_interval_s):
                 return False
             tx = codec.encode_binary_set_speed(*clamped)
-            t0, t_ns = self._clock(), self._wall_ns()
+            t_ns = self._wall_ns()
             try:
                 self._port.write(tx)
             except (serial.SerialException, OSError):
@@ -1095,6 +1101,7 @@ class EpuckLink:
             self._drive_times.append((t0, clamped))
             self._drives += 1
             self.last_commanded, self._last_drive = clamped, t0
+            self._last_drive_now = t0
         self._emit("drive", tx, b"", t_ns, t0, 0, True)
         return True
 

@@ -12,7 +12,7 @@ from epuck_hil import exitcodes
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register the ``sim`` sub-command."""
-    from firmware_protocol.simulator import FIRMWARES, TRANSPORTS
+    from firmware_protocol.sim_options import FIRMWARES, TRANSPORTS
 
     parser = subparsers.add_parser(
         "sim",
@@ -60,7 +60,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     """Serve until interrupted; exit code 130 when stopped by SIGINT/SIGTERM."""
     from firmware_protocol.pty_server import serve
-    from firmware_protocol.simulator import SimOptions
+    from firmware_protocol.sim_options import SimOptions
 
     try:
         options = SimOptions.from_mapping(

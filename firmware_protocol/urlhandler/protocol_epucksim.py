@@ -1,7 +1,8 @@
 """pyserial URL handler ``epucksim://[NAME]?dialect=epuck2&latency_ms=20&drop=0.05&seed=3…``.
 
 Serves a :class:`~firmware_protocol.simulator.SimulatedEpuck` on ``time.monotonic``. Query
-parameters: ``dialect``, ``seed`` and every :class:`~firmware_protocol.simulator.SimOptions` field.
+parameters: ``dialect``, ``seed`` and every :class:`~firmware_protocol.sim_options.SimOptions`
+field.
 An optional NAME (``epucksim://robot1?…``) shares one simulated robot between every port opened
 with that name in this process, so a link that closes and reopens its port finds the same robot.
 A read waits on a condition until the simulator's next delivery time (or a write from another
@@ -19,7 +20,8 @@ from typing import Any
 
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
-from firmware_protocol.simulator import SimulatedEpuck, parse_sim_query
+from firmware_protocol.sim_options import parse_sim_query
+from firmware_protocol.simulator import SimulatedEpuck
 
 _IDLE_WAIT_S = 0.05
 """Longest wait while nothing is pending (to notice a close or a scheduled link loss)."""

@@ -114,6 +114,7 @@ def test_not_sent_to_a_standing_robot_nor_during_a_stop_nor_after_a_resync() -> 
     assert not link.drive_now(500, 500) and sim.clamped_speeds == (300, 300)
     link.read_steps()  # an ASCII reply: the parser is idle again
     assert link.drive_now(500, 500)
+    assert not link.drive_now(520, 520)  # a flood: one packet per drive_interval_s at most
     link.read_steps()
     assert sim.clamped_speeds == (500, 500)
     link.stop()
