@@ -194,20 +194,20 @@ class CounterChecker:
     def _rebase(self, prev: _Sample | None, sample: _Sample) -> None:
         """After a reconnect: moved as the commands allow, or a reset (back near 0 while driving
         forward: its banner was lost), or an unknown gap."""
-        if prev is not None and self.reset_pending and self._near_zero(prev, sample):
+        if prev is None:  # a new robot: keep the totals
+            self._restart(sample)
+        elif self.reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
-        elif prev is not None and _at_origin(sample) and not _at_origin(prev):
+        elif _at_origin(sample) and not _at_origin(prev):
             self._counted_reset(sample, from_banner=False)  # back at 0: it reset meanwhile
-        elif prev is not None and self._plausible(prev, sample):
+        elif self._plausible(prev, sample):
             self._update(sample)
-        elif prev is not None and self.reset_pending:
+        elif self.reset_pending:
             self._counted_reset(sample, from_banner=True)
-        elif prev is not None and not self._ambiguous(prev, sample) and self._near_zero(
-            prev, sample
-        ):
+        elif not self._ambiguous(prev, sample) and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=False)
-        else:  # unknown gap (new robot, long outage): keep the totals, lose the gap
-            self.discontinuities += prev is not None
+        else:  # unknown gap (a long outage): keep the totals, lose the gap
+            self.discontinuities += 1
             self._restart(sample)
 
     def _confirmed_jump(self, prev: _Sample, candidate: _Sample) -> None:

@@ -24,7 +24,7 @@ import serial
 
 from firmware_protocol import codec
 from firmware_protocol.codec import FirmwareInfo, Reply
-from firmware_protocol.constants import BAUD, DIALECTS, DialectSpec
+from firmware_protocol.constants import BAUD, BYTE_TIME_S, DIALECTS, DialectSpec
 from firmware_protocol.counters import CounterChecker, OdometerReading, ResetEvent
 from firmware_protocol.errors import (
     LinkError,
@@ -41,8 +41,6 @@ __all__ = [
 ]
 
 _WELCOME = b"WELCOME to the SerCom protocol"
-_BYTE_S = 10.0 / BAUD
-"""Wire time of one byte at 115200 8N1 (the e-puck's UART)."""
 _MARKER_FIELDS = {"C": 1, "E": 2, "A": 3, "N": 8}
 """Marker commands (harmless queries, tried in order) and the values in their reply."""
 _MARKER_REPLY = {
@@ -113,8 +111,6 @@ class LinkStats:
     rejected_replies: int = 0
     resets_detected: int = 0
     discontinuities: int = 0
-    bytes_sent: int = 0
-    bytes_received: int = 0
     early_timeouts: int = 0
     syncs: int = 0
     reply_deadline_s: float = 0.0
@@ -164,8 +160,9 @@ _Judge = Callable[[_Outcome, float, float, float], _Outcome]
 class _Retry:
     """One request's retry state (:meth:`EpuckLink._exchange`).
 
-    Budgets: ``attempt`` (tries charged to lost replies) and ``answered`` (garbled or rejected
-    ones). ``failures``: lost or garbled in a row. ``unsynced``: the next try needs a marker,
+    Budgets: ``attempt`` (tries charged to lost replies), ``answered`` (garbled or rejected
+    ones), ``unconfirmed`` (readings read again: a robot resetting in every reply confirms none).
+    ``failures``: lost or garbled in a row. ``unsynced``: the next try needs a marker,
     ``needs_marker``: the request needed one from the start. ``quick``: the next try has the
     adaptive deadline, ``free``: ending at it is not charged. ``confirming``: read the first
     reading again. ``pad``: the first try goes behind the padding and a CR.
@@ -178,6 +175,7 @@ class _Retry:
     attempt: int = 0
     number: int = 0
     answered: int = 0
+    unconfirmed: int = 0
     failures: int = 0
     not_found: int = 0
     unsynced: bool = False
@@ -197,8 +195,8 @@ class _Retry:
     early: bool = False
 
     def more(self) -> bool:
-        """True while both budgets last."""
-        return self.attempt < self.attempts and self.answered < self.attempts
+        """True while the three budgets last (one more confirmation: the first reading's)."""
+        return max(self.attempt, self.answered, self.unconfirmed - 1) < self.attempts
 
 
 _NO_DEVICE = "no such device"
@@ -620,7 +618,6 @@ class EpuckLink:
         """Write ``data``; ``idle``: it leaves the firmware's parser ready for binary."""
         with self._wlock:
             self._require_port().write(data)
-            self.stats.bytes_sent += len(data)
             self._binary_safe = self._binary_safe and idle
 
     def _waiting(self) -> bool:
@@ -635,7 +632,6 @@ class EpuckLink:
         port = self._require_port()
         data = bytes(port.read(want if want > 0 else max(port.in_waiting, 1)))
         if data:
-            self.stats.bytes_received += len(data)
             seen = self._banner_tail + data
             if _WELCOME in seen:
                 self._note_reset("banner")
@@ -770,7 +766,7 @@ class EpuckLink:
             if state.number == 0 and state.sample and not marked:  # Karn: first tries only
                 estimator = self.stats.rtt.setdefault(label, RttEstimator())
                 rx_bytes = len(outcome.rx)
-                estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * _BYTE_S, rx_bytes)
+                estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * BYTE_TIME_S, rx_bytes)
             if judge is not None:
                 outcome = judge(outcome, t0, state.t_first, self._clock())
             if self._suspect and kind not in self._suspect:
@@ -799,7 +795,7 @@ class EpuckLink:
         ``timeout`` until ``deadline_samples`` samples."""
         if estimator.samples < self.settings.deadline_samples:
             return timeout
-        wire = (tx_bytes + estimator.rx_bytes) * _BYTE_S
+        wire = (tx_bytes + estimator.rx_bytes) * BYTE_TIME_S
         deadline = min(timeout, wire + max(self.settings.deadline_floor_s, estimator.bound_s))
         estimator.deadline_s = deadline
         return deadline
@@ -847,6 +843,7 @@ class EpuckLink:
             state.answered += 1
             state.attempt -= 1
         elif status is _Status.UNCONFIRMED:
+            state.unconfirmed += 1
             state.attempt -= 1
             state.confirming = True
         elif status is _Status.NOT_FOUND:
@@ -1097,7 +1094,6 @@ class EpuckLink:
                 self._port.write(tx)
             except (serial.SerialException, OSError):
                 return False  # the control cycle finds the port failed
-            self.stats.bytes_sent += len(tx)
             self._drive_times.append((t0, clamped))
             self._drives += 1
             self.last_commanded, self._last_drive = clamped, t0
