@@ -135,29 +135,8 @@ HELP_BTCOM = (
     '"V"         Version of SerCom\r\n',
 )
 
-HELP_WEBOTS = (
-    "\n",
-    '"A"         Accelerometer\r\n',
-    '"B,#"       Body led 0=off 1=on 2=inverse\r\n',
-    '"C"         Selector position\r\n',
-    '"D,#,#"     Set motor speed left,right\r\n',
-    '"E"         Get motor speed left,right\r\n',
-    '"F,#"       Front led 0=off 1=on 2=inverse\r\n',
-    '"G"         IR receiver\r\n',
-    '"H"\t     Help\r\n',
-    '"I"         Get camera parameter\r\n',
-    '"J,#,#,#,#" Set camera parameter mode,width,heigth,zoom(1,4 or 8)\r\n',
-    '"K"         Calibrate proximity sensors\r\n',
-    '"L,#,#"     Led number,0=off 1=on 2=inverse\r\n',
-    '"M"         Floor sensors\r\n',
-    '"N"         Proximity\r\n',
-    '"O"         Light sensors\r\n',
-    '"P,#,#"     Set motor position left,right\r\n',
-    '"Q"         Get motor position left,right\r\n',
-    '"R"         Reset e-puck\r\n',
-    '"S"         Stop e-puck and turn off leds\r\n',
-    '"U"         Get microphone amplitude\r\n',
-    '"V"         Version of SerCom\r\n',
-)
+HELP_WEBOTS = (*HELP_BTCOM[:13], '"M"         Floor sensors\r\n', *HELP_BTCOM[13:19],
+               *HELP_BTCOM[20:])
+"""The Webots firmware's: BTcom's with M and without T."""
 HELP_LINES = {"asercom": HELP_ASERCOM, "btcom": HELP_BTCOM, "webots": HELP_WEBOTS}
 """The lines of each firmware's ``H`` reply (its help text), as the firmware prints them."""
