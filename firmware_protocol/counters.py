@@ -117,7 +117,10 @@ class CounterChecker:
     def note_speeds(self, t_from: float, t_to: float, speeds: Speeds) -> None:
         """The wheels took ``speeds`` at some time within [``t_from``, ``t_to``]."""
         timeline = self.timeline  # in the order the commands were sent (and so ran)
-        bisect.insort(timeline, (t_from, t_to, speeds), key=lambda entry: entry[0])
+        if t_from >= timeline[-1][0]:
+            timeline.append((t_from, t_to, speeds))
+        else:  # sent before the last one (``EpuckLink.drive_now`` noted after its request)
+            bisect.insort(timeline, (t_from, t_to, speeds), key=lambda entry: entry[0])
         keep_after = self.last_good.t_from if self.last_good is not None else t_from
         while len(timeline) > 2 and timeline[1][1] <= keep_after:  # the last settled one stays
             timeline.pop(0)
