@@ -171,6 +171,13 @@ class Generation:
     elapsed_ms: float
     excluded: str = ""
     """Why the generation's fittest path is not the one returned ("" when it is)."""
+    population: list[list[list[float]]] | None = None
+    """A bounded sample of the generation's paths, each a few points (demonstration units)."""
+    best_path: list[list[float]] | None = None
+    """The path the learner would return now, the one ``best`` scores (demonstration units)."""
+    area_outline: list[list[list[float]]] | None = None
+    """The distribution area the next generation is drawn from, as closed rings (demonstration
+    units; coarsened: the rings enclose the area)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -51,7 +51,14 @@ from learner.params import LearnerParameters
 from learner.prrt import PlanOptions, plan_paths
 from learner.smoothing import max_turn_deg, self_crossings, smooth_paths
 
-__all__ = ["GenerationStats", "LearnResult", "default_arena", "generate_paths", "learn"]
+__all__ = [
+    "GenerationSnapshot",
+    "GenerationStats",
+    "LearnResult",
+    "default_arena",
+    "generate_paths",
+    "learn",
+]
 
 
 @dataclass(frozen=True)
@@ -76,6 +83,22 @@ class GenerationStats:
     def to_dict(self) -> dict[str, Any]:
         """As a plain dict (the ``learner/generation`` payload fields)."""
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class GenerationSnapshot:
+    """One generation as it stands when it ends, for a live view (not kept by :func:`learn`).
+
+    ``population``: the generation's paths (N, R, m); ``best_path``: the path :func:`learn` would
+    return now (None until one qualifies); ``area``: the distribution area estimated from the
+    generation's selected paths, the one the next generation is sampled from. The arrays belong to
+    the loop: copy what outlives the callback.
+    """
+
+    stats: GenerationStats
+    population: np.ndarray
+    best_path: np.ndarray | None
+    area: DistributionArea
 
 
 @dataclass
@@ -483,10 +506,12 @@ def learn(
     *,
     seed: int = 0,
     on_generation: Callable[[GenerationStats], None] | None = None,
+    on_snapshot: Callable[[GenerationSnapshot], None] | None = None,
 ) -> LearnResult:
     """Learn a path that imitates the demonstration(s); see the module docstring.
 
-    ``on_generation`` is called after every generation with its :class:`GenerationStats`. Raises
+    ``on_generation`` is called after every generation with its :class:`GenerationStats`, then
+    ``on_snapshot`` with its :class:`GenerationSnapshot` (its paths and area). Raises
     :class:`~learner.errors.LearnerInputError` for bad input, :class:`~learner.errors.NoRoomError`
     if the body does not fit, :class:`~learner.errors.PlanningError` if PRRT-Connect fails.
     """
@@ -619,6 +644,8 @@ def learn(
         history.append(stats)
         if on_generation is not None:
             on_generation(stats)
+        if on_snapshot is not None:
+            on_snapshot(GenerationSnapshot(stats, population, best_path, area))
         if p.target_fitness is not None and best_fit >= p.target_fitness:
             break
         if p.stall is not None and stall >= p.stall:

@@ -293,18 +293,24 @@ class LearnerNode:
         demos, arena = checked.demos, checked.arena
         params = learner_parameters_for(checked)
 
-        def on_generation(stats: Any) -> None:
+        from epuck_hil.viz.learning import GenerationDrawer
+
+        drawer = GenerationDrawer()
+
+        def on_generation(snapshot: Any) -> None:
+            """Publish one ``learner/generation``, now and then with what a live view draws."""
             self._check_abort()  # an orphaned or stopped node does not finish learning
+            stats = snapshot.stats
             self.bus.publish("learner/generation", Generation(
                 job=job.job, generation=int(stats.generation),
                 best=None if math.isnan(stats.best_so_far) else float(stats.best_so_far),
                 mean_selected=float(stats.mean_selected),
                 mean_population=float(stats.mean_population),
                 area_fraction=float(stats.area_fraction), elapsed_ms=float(stats.elapsed_ms),
-                excluded=stats.excluded))
+                excluded=stats.excluded, **drawer.fields(snapshot)))
 
         try:
-            result = learn(demos, arena, params, seed=job.seed, on_generation=on_generation)
+            result = learn(demos, arena, params, seed=job.seed, on_snapshot=on_generation)
         except JobAborted as err:
             outcome = "cancelled" if isinstance(err, JobCancelled) else "aborted"
             if outcome == "aborted":

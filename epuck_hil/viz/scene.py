@@ -492,8 +492,8 @@ class VizListener:
     (metres; demonstration units become ``(p - origin) * scale``, origin the demonstration's
     first point), holds: ``obstacles`` and, when the job carries the body's
     radius (``robot_radius_m``), ``obstacles_grown``; ``demonstration``; per generation the
-    ``population`` (faint), ``best_path`` and ``distribution_area`` when the generation message
-    carries them (fields ``population``, ``best_path``, ``area_outline``, demonstration units);
+    ``population`` (faint), ``best_path`` and ``distribution_area`` (its outline) from the
+    generations that carry them (:mod:`epuck_hil.viz.learning`);
     ``learned_path``; the executed path growing in pieces (``executed_path/N``, one every
     :data:`EXECUTED_PIECE_NS` of log time from ``exec/pose``), replaced by the final
     ``executed_path`` of ``exec/result``. A scene update carries every entity that changed but
@@ -643,20 +643,20 @@ class VizListener:
                 self._log(log_time, log_time, INFO, text, "job")]
 
     def _generation(self, msg: messages.Generation, log_time: int) -> list[VizMessage]:
+        """The population, best path and distribution area of a generation that carries them
+        (a generation without them leaves the scene as it is)."""
         entities = []
-        population = getattr(msg, "population", None)
-        if population:
+        if msg.population:
             entities.append(self._entity("population", log_time,
-                                         [self._to_floor(p) for p in population],
+                                         [self._to_floor(p) for p in msg.population],
                                          POPULATION_COLOR, 0.002))
-        best = getattr(msg, "best_path", None)
-        if best:
-            entities.append(self._entity("best_path", log_time, [self._to_floor(best)],
+        if msg.best_path:
+            entities.append(self._entity("best_path", log_time, [self._to_floor(msg.best_path)],
                                          BEST_COLOR))
-        area = getattr(msg, "area_outline", None)
-        if area:
+        if msg.area_outline:
             entities.append(self._entity("distribution_area", log_time,
-                                         [self._to_floor(p) for p in area], AREA_COLOR, 0.002))
+                                         [self._to_floor(p) for p in msg.area_outline],
+                                         AREA_COLOR, 0.002))
         return self._scene(log_time, entities) if entities else []
 
     def _grow_trail(self, point: list[float], log_time: int) -> list[VizMessage]:

@@ -172,15 +172,6 @@ T0 = 1_800_000_000_000_000_000
 SCHEMA_CHECKERS = {name: jsonschema.Draft202012Validator(doc) for name, doc in viz.SCHEMAS.items()}
 
 
-@dataclass(frozen=True, slots=True)
-class GenerationWithPaths(m.Generation):
-    """A generation message carrying the population, its best path and the area's outline."""
-
-    population: list[list[list[float]]] | None = None
-    best_path: list[list[float]] | None = None
-    area_outline: list[list[list[float]]] | None = None
-
-
 ARENA = {"bounds": [[-1.0, 7.0], [-2.0, 2.0]],
          "obstacles": [{"circle": {"center": [1.5, 1.2], "radius": 0.3}},
                        {"box": {"min": [3.0, -1.8], "max": [3.4, -1.2]}},
@@ -258,8 +249,8 @@ def test_a_reflex_corner_is_grown_to_the_meeting_point_of_its_edges() -> None:
 def test_generation_paths_learned_path_and_the_executed_path_growing() -> None:
     listener = viz.VizListener(executed_piece_ns=100)
     checked(listener.on_message(job(), T0))
-    generation = GenerationWithPaths(
-        **dataclasses.asdict(SAMPLES["learner/generation"]),
+    generation = dataclasses.replace(
+        SAMPLES["learner/generation"],
         population=[[[0, 0], [1, 1], [2, 0]], [[0, 0], [1, -1], [2, 0]]],
         best_path=[[0, 0], [1, 1], [2, 0]], area_outline=[[[0, 0], [2, 0], [1, 1], [0, 0]]])
     (scene,) = checked(listener.on_message(generation, T0 + 1))
