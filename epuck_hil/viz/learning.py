@@ -7,7 +7,8 @@ most :data:`POPULATION_PATHS` of the generation's paths, evenly spread over it, 
 :data:`BEST_POINTS` points) and ``area_outline`` (the distribution area's cells, coarsened to at
 most :data:`AREA_CELLS` a side, traced into closed outlines of at most :data:`OUTLINE_POINTS`
 points in all). Coordinates are demonstration units (the first two dimensions), rounded to a
-hundredth of the learner's grid cell; the payload stays under 16 kB whatever the job (8 kB on the sine).
+hundredth of the learner's grid cell; the payload stays under 16 kB whatever the job (8 kB on
+the sine).
 
 Building and validating them costs about a millisecond, more than a tenth of a fast generation:
 :class:`GenerationDrawer` (the learner node's) adds them to the first generation and then to one
@@ -126,7 +127,11 @@ def _coarsen(mask: np.ndarray, factor: int) -> np.ndarray:
     nx, ny = (math.ceil(n / factor) for n in mask.shape)
     padded = np.zeros((nx * factor, ny * factor), dtype=bool)
     padded[: mask.shape[0], : mask.shape[1]] = mask
-    return padded.reshape(nx, factor, ny, factor).any(axis=(1, 3))
+    return np.asarray(padded.reshape(nx, factor, ny, factor).any(axis=(1, 3)))
+
+
+def _left_turn(heading: tuple[int, int], here: tuple[int, int], to: tuple[int, int]) -> int:
+    return heading[0] * (to[1] - here[1]) - heading[1] * (to[0] - here[0])
 
 
 def _trace(mask: np.ndarray) -> list[list[tuple[int, int]]]:
@@ -152,8 +157,8 @@ def _trace(mask: np.ndarray) -> list[list[tuple[int, int]]]:
         while True:
             choices = out[here]
             # where two cells touch only at this corner, turn left: each keeps its own ring
-            nxt = max(choices, key=lambda p, h=here, d=heading:
-                      d[0] * (p[1] - h[1]) - d[1] * (p[0] - h[0]))
+            nxt = choices[0] if len(choices) == 1 else max(
+                choices, key=lambda p: _left_turn(heading, here, p))
             choices.remove(nxt)
             if not choices:
                 del out[here]

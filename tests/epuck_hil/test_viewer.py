@@ -18,12 +18,22 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema
+import numpy as np
 import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from epuck_hil import messages as m
 from epuck_hil.logs.recorder import Recorder
 from epuck_hil.viz import scene as viz
+from epuck_hil.viz.learning import (
+    BEST_POINTS,
+    OUTLINE_POINTS,
+    POPULATION_PATHS,
+    POPULATION_POINTS,
+    GenerationDrawer,
+    area_outline,
+    generation_fields,
+)
 from epuck_hil.viz.viewer import (
     SUBPROTOCOL as SERVED_SUBPROTOCOL,
 )
@@ -285,6 +295,80 @@ def test_generation_paths_learned_path_and_the_executed_path_growing() -> None:
     (snapshot,) = checked([listener.snapshot(T0 + 2000)])
     assert snapshot["deletions"][0]["type"] == 1
     assert {e["id"] for e in snapshot["entities"]} == ids
+
+
+def _ring_area(ring: list[list[float]]) -> float:
+    return 0.5 * sum(a[0] * b[1] - b[0] * a[1] for a, b in itertools.pairwise(ring))
+
+
+def test_the_area_outline_traces_every_cell_with_holes_running_clockwise() -> None:
+    rng = np.random.default_rng(3)
+    mask = rng.random((30, 20)) < 0.45
+    mask[5:12, 5:12], mask[7:10, 7:10] = True, False  # a square with a hole
+    rings = area_outline(mask, (-1.0, 2.0), 0.5, max_cells=64, max_points=10**6)
+    assert all(r[0] == r[-1] for r in rings)
+    # the signed areas add up to the cells' (outer rings count, holes subtract)
+    assert sum(_ring_area(r) for r in rings) == pytest.approx(mask.sum() * 0.25)
+    assert any(_ring_area(r) < 0 for r in rings), "holes run clockwise"
+    corners = {(x, y) for r in rings for x, y in r}
+    assert min(corners) >= (-1.0, 2.0) and max(corners) <= (-1.0 + 15.0, 2.0 + 10.0)
+
+
+def test_a_large_or_ragged_area_is_coarsened_to_the_bounds_and_still_enclosed() -> None:
+    rng = np.random.default_rng(4)
+    mask = rng.random((300, 170)) < 0.5
+    rings = area_outline(mask, (0.0, 0.0), 0.025)
+    assert sum(len(r) for r in rings) <= OUTLINE_POINTS
+    assert sum(_ring_area(r) for r in rings) >= mask.sum() * 0.025 ** 2
+
+
+@pytest.fixture(scope="module")
+def snapshots() -> list[Any]:
+    from learner.demos import builtin_demo
+    from learner.eda import learn
+    from learner.params import LearnerParameters
+
+    seen: list[Any] = []
+    learn(builtin_demo("sine"), None, LearnerParameters(generations=2, population=20),
+          seed=1, on_snapshot=seen.append)
+    return seen
+
+
+def test_generation_fields_are_bounded_and_validate_against_the_schema(
+        snapshots: list[Any]) -> None:
+    schema = jsonschema.Draft202012Validator(m.SCHEMAS[m.schema_name(m.Generation)])
+    snapshot = snapshots[-1]
+    fields = generation_fields(snapshot)
+    assert len(fields["population"]) == POPULATION_PATHS
+    assert {len(p) for p in fields["population"]} == {POPULATION_POINTS}
+    assert 2 <= len(fields["best_path"]) <= BEST_POINTS
+    assert fields["best_path"][0] == pytest.approx(snapshot.best_path[0, :2].tolist(), abs=1e-3)
+    assert fields["area_outline"] and all(r[0] == r[-1] for r in fields["area_outline"])
+    # the outline encloses the area: its rings' signed areas cover the area's cells
+    cells = snapshot.area.mask.sum() * snapshot.area.grid.cell ** 2
+    assert sum(_ring_area(r) for r in fields["area_outline"]) >= cells * 0.999
+    message = dataclasses.replace(SAMPLES["learner/generation"], **fields)
+    data = m.encode(message)
+    schema.validate(json.loads(data))
+    assert m.decode(m.Generation, data) == message
+    assert len(data) < 16_000
+    # a ragged area spanning the grid still makes a bounded message
+    ragged = dataclasses.replace(snapshot, area=type(snapshot.area)(
+        snapshot.area.grid, np.random.default_rng(5).random(snapshot.area.mask.shape) < 0.5,
+        snapshot.area.window, snapshot.area.impedance))
+    data = m.encode(dataclasses.replace(message, **generation_fields(ragged)))
+    schema.validate(json.loads(data))
+    assert len(data) < 16_000
+
+
+def test_the_drawer_adds_the_fields_at_most_once_an_interval(snapshots: list[Any]) -> None:
+    now = [100.0]
+    drawer = GenerationDrawer(0.1, clock=lambda: now[0])
+    assert set(drawer.fields(snapshots[0])) == {"population", "best_path", "area_outline"}
+    now[0] += 0.05
+    assert drawer.fields(snapshots[1]) == {}
+    now[0] += 0.06
+    assert drawer.fields(snapshots[1])["population"]
 
 
 def test_link_changes_faults_and_liveliness_are_log_lines() -> None:

@@ -19,9 +19,13 @@ from tests.helpers.daemon import (
     ProcessTracker,
     _read_table,
     _socket_inodes,
+    children_of,
+    cmdline,
     epuck_hil_argv,
+    multicast_groups,
     node_pids,
     read_log,
+    socket_kinds,
     socket_violations,
     wait_for,
 )
@@ -32,6 +36,7 @@ ROBOT = "epuck"
 SMALL_EDA = ("--generations", "12", "--population", "40")
 SHORT_DRIVE = ("--scale", "0.03")
 ENCODERS = m.key(ROBOT, "link/encoders")
+GENERATION = m.key(ROBOT, "learner/generation")
 
 
 def listening_addresses(pid: int) -> list[str]:
@@ -43,6 +48,30 @@ def listening_addresses(pid: int) -> list[str]:
             if inode in inodes and state == "0A":  # TCP_LISTEN
                 found.append(local)
     return found
+
+
+def assert_loopback_only(pid: int, port: int, baseline: set[str], samples: int = 10) -> None:
+    """Over ``samples`` looks 0.1 s apart, as the daemon's sockets are checked: the process
+    listens on 127.0.0.1:``port`` alone, every socket is TCP on loopback (or unix), none is UDP
+    or raw, and it joins no multicast group."""
+    for _ in range(samples):  # a count of looks, not a duration
+        assert listening_addresses(pid) == [f"0100007F:{port:04X}"]
+        assert not socket_violations(pid)
+        kinds = socket_kinds(pid)
+        assert kinds.get("tcp", 0) + kinds.get("tcp6", 0) > 0, kinds
+        for table in ("udp", "udp6", "udplite", "udplite6", "raw", "raw6"):
+            assert kinds.get(table, 0) == 0, f"{table} socket(s): {kinds}"
+        assert not multicast_groups(pid) - baseline
+        time.sleep(0.1)
+
+
+def viewer_child(supervisor_pid: int) -> int | None:
+    """The ``view`` node a supervisor started (``run --foxglove``), if there is one yet."""
+    for child in children_of(supervisor_pid):
+        argv = cmdline(child)
+        if "epuck_hil" in argv and argv[argv.index("epuck_hil") + 1:][:1] == ["view"]:
+            return child
+    return None
 
 
 def _connect(port: int, proc_stderr: object, timeout: float = 30.0) -> FoxgloveClient:
@@ -67,6 +96,7 @@ def _wait_viewer(tracker: ProcessTracker, argv: list[str], port: int) -> tuple[o
 
 def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTracker,
                                                           tmp_path: Path) -> None:
+    baseline = multicast_groups()
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     daemon = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
                                           str(tmp_path / "logs")))
@@ -83,10 +113,9 @@ def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTrack
     client = _connect(port, viewer)
     try:
         assert client.subprotocol == "foxglove.sdk.v1"
-        assert listening_addresses(viewer_pid) == [f"0100007F:{port:04X}"]
-        assert not socket_violations(viewer_pid)
+        assert_loopback_only(viewer_pid, port, baseline)
         assert client.wait_for(lambda c: {viz.SCENE_TOPIC, ENCODERS} <= set(c.topics()), 10.0)
-        client.subscribe([viz.SCENE_TOPIC, ENCODERS, viz.POSE_TOPIC, viz.LOG_TOPIC])
+        client.subscribe([viz.SCENE_TOPIC, ENCODERS, viz.POSE_TOPIC, viz.LOG_TOPIC, GENERATION])
         time.sleep(0.3)
         teach = tracker.start(epuck_hil_argv("teach", "--connect", locator, "--demo", "sine",
                                              *SMALL_EDA, *SHORT_DRIVE))
@@ -99,6 +128,11 @@ def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTrack
             client.validate(received)
         ids = {e["id"] for r in client.of(viz.SCENE_TOPIC) for e in r.value["entities"]}
         assert {"demonstration", "learned_path", "executed_path"} <= ids
+        # the learning drawn while it happens, from the generations that carry it
+        assert {"population", "best_path", "distribution_area"} <= ids
+        drawn = [r.value for r in client.of(GENERATION) if r.value.get("population")]
+        assert drawn and all(g["area_outline"] for g in drawn)
+        assert client.of(GENERATION)
         assert any(i.startswith("executed_path/") for i in ids), "the path grows while driving"
         assert any("reached" in r.value["message"] for r in client.of(viz.LOG_TOPIC))
     finally:
@@ -119,7 +153,7 @@ def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTrack
                                                 "--foxglove", f"127.0.0.1:{port}"], port)
     client = _connect(port, player)
     try:
-        assert listening_addresses(player_pid) == [f"0100007F:{port:04X}"]
+        assert_loopback_only(player_pid, port, baseline)
         assert client.wait_for(lambda c: {viz.SCENE_TOPIC, ENCODERS} <= set(c.topics()), 10.0)
         assert client.server_info["dataStartTime"] == viz.timestamp(start)
         client.subscribe([viz.SCENE_TOPIC, ENCODERS])
@@ -159,8 +193,9 @@ def _has_option(command: str, option: str) -> bool:
 
 @pytest.mark.skipif(not _has_option("run", "--foxglove"), reason="run --foxglove not wired")
 def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Path) -> None:
-    """``run --foxglove`` starts the viewer as one more node; ``replay LOG --foxglove`` plays the
-    log with a seek."""
+    """``run --foxglove`` starts the viewer as one more node, loopback only; ``replay LOG
+    --foxglove`` plays the log with a seek, loopback only."""
+    baseline = multicast_groups()
     port = free_tcp_port()
     run = tracker.start(epuck_hil_argv("run", "--demo", "sine", "--foxglove", f":{port}",
                                        "--log-dir", str(tmp_path / "logs"), *SMALL_EDA,
@@ -170,7 +205,11 @@ def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Pa
     try:
         assert client.wait_for(lambda c: ENCODERS in c.topics(), 10.0)
         tracker.track_children(run.pid)
+        node = viewer_child(run.pid)
+        assert node is not None
+        tracker.pids.add(node)
         client.subscribe([viz.SCENE_TOPIC, ENCODERS])
+        assert_loopback_only(node, port, baseline)
         assert client.wait_for(lambda c: c.of(ENCODERS) and c.of(viz.SCENE_TOPIC), 120.0), \
             run.stderr
         for received in client.received:
@@ -186,6 +225,7 @@ def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Pa
     replay.start_readers()
     client = _connect(port, replay)
     try:
+        assert_loopback_only(replay.pid, port, baseline)
         assert client.wait_for(lambda c: ENCODERS in c.topics(), 10.0)
         client.subscribe([viz.SCENE_TOPIC, ENCODERS])
         time.sleep(0.3)
