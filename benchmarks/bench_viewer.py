@@ -18,8 +18,9 @@ Target: with the viewer, no figure more than 10 % worse.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import itertools
 import json
-import multiprocessing
 import os
 import signal
 import statistics
@@ -28,22 +29,21 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _latency import SPAWN, EchoHub, one_way_line, ratio_line, spawn
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
 
-SPAWN = multiprocessing.get_context("spawn")
 ROBOT = "epuck"
 REPO = Path(__file__).resolve().parents[1]
 COMMAND_PERIOD_S = 0.02
 """Wheel commands at 50 Hz: faster than the follower sends them (one per step-counter reading)."""
-
-
-def _percentile(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
+LAYOUT = REPO / "docs" / "foxglove-layout.json"
 
 
 def _epuck_hil(*args: str, **kwargs: Any) -> subprocess.Popen[bytes]:
@@ -51,8 +51,30 @@ def _epuck_hil(*args: str, **kwargs: Any) -> subprocess.Popen[bytes]:
                             stdin=subprocess.DEVNULL, **kwargs)
 
 
-def foxglove_client(port: int, ready: Any, stop: Any, counts: Any) -> None:
-    """Spawn target: a Foxglove WebSocket client subscribed to every advertised channel."""
+def layout_topics() -> set[str]:
+    """The topics the layout's panels show (what the Foxglove app subscribes to with it)."""
+    found: set[str] = set()
+
+    def walk(node: Any) -> None:
+        items = node.items() if isinstance(node, dict) else enumerate(node) \
+            if isinstance(node, list) else ()
+        for k, v in items:
+            for text in (k, v):
+                if isinstance(text, str) and text.startswith(("/viz/", "epuck/")):
+                    found.add(text if text.startswith("/viz/") else
+                              "/".join(text.split("/")[:2]) + "/"
+                              + "/".join(text.split("/")[2:]).split(".")[0])
+            if isinstance(v, (dict, list)):
+                walk(v)
+
+    walk(json.loads(LAYOUT.read_text()))
+    return found
+
+
+def foxglove_client(port: int, topics: list[str] | None, ready: Any, stop: Any,
+                    counts: Any) -> None:
+    """Spawn target: a Foxglove WebSocket client subscribed to ``topics`` (None: every
+    advertised channel)."""
     from websockets.sync.client import connect
 
     deadline = time.monotonic() + 60
@@ -74,7 +96,8 @@ def foxglove_client(port: int, ready: Any, stop: Any, counts: Any) -> None:
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
-                    new = [c["id"] for c in msg["channels"] if c["id"] not in subscribed]
+                    new = [c["id"] for c in msg["channels"] if c["id"] not in subscribed
+                           and (topics is None or c["topic"] in topics)]
                     subscribed.update(new)
                     ws.send(json.dumps({"op": "subscribe", "subscriptions": [
                         {"id": cid, "channelId": cid} for cid in new]}))
@@ -83,11 +106,11 @@ def foxglove_client(port: int, ready: Any, stop: Any, counts: Any) -> None:
                 counts.value += 1
 
 
-def plain_subscriber(locator: str, ready: Any, stop: Any) -> None:
-    """Spawn target: a client of the hub subscribed to ``epuck/<robot>/**`` doing nothing (what
-    any extra subscriber costs the hub: the peer of the viewer)."""
+def plain_subscriber(locator: str, glob: str, ready: Any, stop: Any) -> None:
+    """Spawn target: a client of the hub subscribed to ``epuck/<robot>/<glob>`` doing nothing
+    (what any extra subscriber costs the hub: the peer of the viewer)."""
     with B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="plain") as bus:
-        bus.subscribe("**", lambda _key, _data: None)
+        bus.subscribe(glob, lambda _key, _data: None)
         ready.set()
         while not stop.is_set():
             time.sleep(0.05)
@@ -96,10 +119,9 @@ def plain_subscriber(locator: str, ready: Any, stop: Any) -> None:
 class PlainSubscriber:
     """:func:`plain_subscriber` in a process, for a ``with`` block."""
 
-    def __init__(self, locator: str) -> None:
+    def __init__(self, locator: str, glob: str = "**") -> None:
         self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
-        self.process = SPAWN.Process(target=plain_subscriber, args=(locator, self.ready,
-                                                                     self.stop), daemon=True)
+        self.process = spawn(plain_subscriber, locator, glob, self.ready, self.stop)
 
     def __enter__(self) -> PlainSubscriber:
         self.process.start()
@@ -114,28 +136,35 @@ class PlainSubscriber:
 
 
 class Viewer:
-    """``epuck-hil view`` on the hub plus a Foxglove client process, for a ``with`` block."""
+    """``epuck-hil view`` on the hub plus a Foxglove client process subscribed to ``topics``
+    (None: every channel; no client with ``client=False``), for a ``with`` block."""
 
-    def __init__(self, locator: str) -> None:
+    def __init__(self, locator: str, topics: set[str] | None = None, client: bool = True) -> None:
         self.locator = locator
+        self.topics = sorted(topics) if topics is not None else None
+        self.with_client = client
         self.frames = SPAWN.Value("q", 0)
+        self.report = ""
 
     def __enter__(self) -> Viewer:
         port = B.free_tcp_port()
         self.proc = _epuck_hil("view", "--connect", self.locator, "--foxglove", f":{port}",
-                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+                               "--robot", ROBOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.DEVNULL)
         self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
-        self.client = SPAWN.Process(target=foxglove_client,
-                                    args=(port, self.ready, self.stop, self.frames), daemon=True)
-        self.client.start()
-        if not self.ready.wait(60):
-            raise RuntimeError("the Foxglove client did not connect to the viewer")
-        time.sleep(1.0)  # the viewer's session settles on the hub
+        self.client = spawn(foxglove_client, port, self.topics, self.ready, self.stop,
+                            self.frames)
+        if self.with_client:
+            self.client.start()
+            if not self.ready.wait(60):
+                raise RuntimeError("the Foxglove client did not connect to the viewer")
+        time.sleep(2.0)  # the viewer's session settles on the hub
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop.set()
-        self.client.join(10)
+        if self.with_client:
+            self.client.join(10)
         self.proc.send_signal(signal.SIGINT)
         out, _ = self.proc.communicate(timeout=15)
         self.report = out.decode().strip()
@@ -150,58 +179,53 @@ def _encoder_traffic(bus: B.Bus, stop: threading.Event) -> None:
         seq += 1
 
 
-def latency_blocks(n: int, blocks: int) -> tuple[dict[str, list[float]], str]:
-    """One-way latencies (s) by condition (nothing more, a plain subscriber, the viewer and its
-    client), in alternating blocks; and the viewer's own report."""
-    endpoint = B.Endpoint.tcp()
-    ready, stop = SPAWN.Event(), SPAWN.Event()
-    echo = SPAWN.Process(target=B.echo_node, args=(endpoint.locator, ROBOT, "cmd/wheels",
-                                                   "echo/wheels", ready, stop), daemon=True)
-    results: dict[str, list[float]] = {"without": [], "plain": [], "viewer": []}
+CONDITIONS: dict[str, Callable[[str], Any]] = {
+    "without": lambda _locator: contextlib.nullcontext(),
+    "plain": lambda locator: PlainSubscriber(locator),
+    "plain-off-path": lambda locator: PlainSubscriber(locator, "learner/**"),
+    "viewer-alone": lambda locator: Viewer(locator, client=False),
+    "viewer-layout": lambda locator: Viewer(locator, layout_topics()),
+    "viewer": lambda locator: Viewer(locator),
+}
+"""What runs beside the hub and the echo in each condition: nothing more; a plain subscriber of
+``**`` (the peer); one of ``learner/**`` only (off the commands' path); the viewer without a
+client; with a client of the layout's topics; with a client of every channel."""
+LABELS = {
+    "without": "without viewer",
+    "plain": "plain subscriber (peer)",
+    "plain-off-path": "plain, learner/** only",
+    "viewer-alone": "viewer, no client",
+    "viewer-layout": "viewer + layout client",
+    "viewer": "viewer + client (all)",
+}
+
+
+def latency_blocks(n: int, blocks: int, conditions: list[str]) -> tuple[dict[str, list[float]],
+                                                                         str]:
+    """Round-trip times (s) by condition, in alternating blocks; and the viewer's own report."""
+    results: dict[str, list[float]] = {name: [] for name in conditions}
     report = ""
-    with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as bus:
-        echo.start()
+    with EchoHub(B.Endpoint.tcp(), robot=ROBOT) as hub:
         traffic_stop = threading.Event()
-        traffic = threading.Thread(target=_encoder_traffic, args=(bus, traffic_stop), daemon=True)
+        traffic = threading.Thread(target=_encoder_traffic, args=(hub.bus, traffic_stop),
+                                   daemon=True)
+        traffic.start()
         try:
-            got = threading.Event()
-            bus.subscribe("echo/wheels", lambda _k, _d: got.set())
-            pub = bus.publisher("cmd/wheels")
-            if not ready.wait(30) or not B.wait_for_subscriber(pub, 10):
-                raise RuntimeError("echo process did not come up")
-            traffic.start()
-
-            def block(out: list[float], count: int, warmup: int = 100) -> None:
-                for i in range(warmup + count):
-                    data = m.encode(m.WheelCommand(t_ns=time.time_ns(), seq=i, left=512.0,
-                                                   right=-512.0))
-                    got.clear()
-                    t0 = time.perf_counter()
-                    pub.put(data)
-                    if not got.wait(5):
-                        raise RuntimeError(f"echo {i} lost")
-                    if i >= warmup:
-                        out.append((time.perf_counter() - t0) / 2)
-                    time.sleep(COMMAND_PERIOD_S)
-
             for _ in range(blocks):
-                block(results["without"], n // blocks)
-                with PlainSubscriber(endpoint.locator):
-                    block(results["plain"], n // blocks)
-                with Viewer(endpoint.locator) as viewer:
-                    block(results["viewer"], n // blocks)
-                report = viewer.report
+                for name in conditions:
+                    with CONDITIONS[name](hub.locator) as beside:
+                        results[name] += hub.round_trips(n // blocks, warmup=100,
+                                                         period_s=COMMAND_PERIOD_S)
+                    report = getattr(beside, "report", "") or report
         finally:
             traffic_stop.set()
-            stop.set()
-            echo.join(10)
-            if echo.is_alive():
-                echo.kill()
     return results, report
 
 
-def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
-    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``)."""
+def learner_job(logs: Path, generations: int, viewer: bool) -> tuple[list[float], list[float]]:
+    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``),
+    and the log-time gaps (ms) between consecutive generations (their wall time, publishing
+    included)."""
     locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
     daemon = _epuck_hil("run", "--serve", "--quiet", "--listen", locator, "--log-dir", str(logs),
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -229,13 +253,16 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
         daemon.wait(60)
     from epuck_hil.logs.reader import open_log
 
-    elapsed = []
+    elapsed: list[float] = []
+    walls: list[float] = []
     for path in sorted(logs.glob("*.mcap")):
-        for msg in open_log(path).typed("learner/generation"):
-            elapsed.append(msg.elapsed_ms)
+        generations_logged = open_log(path).by_suffix("learner/generation")
+        elapsed += [json.loads(g.data)["elapsed_ms"] for g in generations_logged]
+        walls += [(b.log_time - a.log_time) / 1e6
+                  for a, b in itertools.pairwise(generations_logged)]
     if not elapsed:
         raise RuntimeError(f"no generations logged in {logs}")
-    return elapsed
+    return elapsed, walls
 
 
 def main() -> None:
@@ -245,37 +272,42 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=2, help="alternating blocks per condition")
     parser.add_argument("--generations", type=int, default=30, help="EDA generations per job")
     parser.add_argument("--jobs", type=int, default=2, help="jobs per condition, alternating")
+    parser.add_argument("--conditions", default="without,plain,viewer-layout,viewer",
+                        help=f"latency conditions, comma-separated, of {', '.join(CONDITIONS)}")
+    parser.add_argument("--no-learner", action="store_true", help="latency only")
     args = parser.parse_args()
-    print(f"{os.cpu_count()} CPUs; wheel-command latency: {args.n} commands per condition in "
-          f"{args.blocks} alternating blocks, step counters at 20 Hz")
-    results, report = latency_blocks(args.n, args.blocks)
-    without, with_viewer = results["without"], results["viewer"]
-    for name, values in (("without viewer", without),
-                         ("plain subscriber (peer)", results["plain"]),
-                         ("with viewer + client", with_viewer)):
-        us = [v * 1e6 for v in values]
-        print(f"  {name:<24} one way p50 {_percentile(us, 0.5):7.1f} µs  "
-              f"p99 {_percentile(us, 0.99):7.1f} µs  (n={len(us)})")
-    p50 = _percentile(with_viewer, 0.5) / _percentile(without, 0.5)
-    p99 = _percentile(with_viewer, 0.99) / _percentile(without, 0.99)
-    print(f"  ratio with/without: p50 {p50:.3f}  p99 {p99:.3f}")
-    plain50 = _percentile(results["plain"], 0.5) / _percentile(without, 0.5)
-    plain99 = _percentile(results["plain"], 0.99) / _percentile(without, 0.99)
-    print(f"  ratio plain subscriber/without: p50 {plain50:.3f}  p99 {plain99:.3f}")
+    conditions = args.conditions.split(",")
+    unknown = set(conditions) - set(CONDITIONS)
+    if unknown or "without" not in conditions:
+        parser.error(f"--conditions: need 'without' and some of {', '.join(CONDITIONS)}")
+    print(f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; wheel-command latency: "
+          f"{args.n} commands per condition in {args.blocks} alternating blocks, step counters "
+          "at 20 Hz")
+    results, report = latency_blocks(args.n, args.blocks, conditions)
+    for name in conditions:
+        print(one_way_line(LABELS[name], results[name]))
+    for name in conditions[1:]:
+        print(ratio_line(f"{LABELS[name]} / without", results[name], results["without"]))
     print(f"  viewer: {report}")
+    if args.no_learner:
+        return
     times: dict[bool, list[float]] = {False: [], True: []}
+    walls: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory(prefix="ehv") as d:
         for k in range(args.jobs):
             for viewer in (False, True):
                 logs = Path(d) / f"{k}-{viewer}"
-                times[viewer] += learner_job(logs, args.generations, viewer)
-    base, n_base = statistics.median(times[False]), len(times[False])
-    seen, n_seen = statistics.median(times[True]), len(times[True])
+                elapsed, wall = learner_job(logs, args.generations, viewer)
+                times[viewer] += elapsed
+                walls[viewer] += wall
     print(f"learner (sine, {args.generations} generations, {args.jobs} jobs per condition, "
-          "run --serve + teach):")
-    print(f"  without viewer        median {base:7.1f} ms/generation (n={n_base})")
-    print(f"  with viewer + client  median {seen:7.1f} ms/generation (n={n_seen})")
-    print(f"  ratio with/without: {seen / base:.3f}")
+          "run --serve + teach; the generations' own elapsed_ms / the log times between them):")
+    for viewer, name in ((False, "without viewer"), (True, "with viewer + client")):
+        print(f"  {name:<22} median {statistics.median(times[viewer]):7.1f} ms/generation, "
+              f"wall {statistics.median(walls[viewer]):7.1f} ms (n={len(times[viewer])})")
+    ratio = statistics.median(times[True]) / statistics.median(times[False])
+    wall = statistics.median(walls[True]) / statistics.median(walls[False])
+    print(f"  ratio with/without: {ratio:.3f}, wall {wall:.3f}")
 
 
 if __name__ == "__main__":

@@ -338,6 +338,14 @@ DRAWN_POINTS = 500
 CIRCLE_SEGMENTS = 48
 
 
+DRAWN_TYPES: tuple[type[Any], ...] = (
+    messages.JobRequest, messages.Generation, messages.LearnerResult, messages.Pose,
+    messages.ExecResult, messages.Fault, messages.LinkStatus,
+)
+"""The bus messages the ``/viz`` channels are derived from (:meth:`VizListener.on_message`
+returns nothing for the others)."""
+
+
 @dataclass(frozen=True, slots=True)
 class VizMessage:
     """One derived Foxglove message: ``topic`` (``/viz/…``), its schema name, its JSON bytes."""

@@ -1,19 +1,24 @@
 """The Foxglove viewer: a robot's bus, live or from a log, served over Foxglove's WebSocket.
 
-:class:`LiveViewer` subscribes to ``epuck/<robot>/**`` like the recorder and serves, with the
-``foxglove-sdk`` server (``foxglove.start_server``), the same channels as the log: every bus key
-with its ``epuck_hil.<Type>`` JSON Schema, and ``/viz/scene``, ``/viz/pose``, ``/viz/log`` built by
-:class:`epuck_hil.viz.scene.VizListener`, the recorder's own source. :class:`LogPlayer` serves a
-finished log with Foxglove's playback controls (play, pause, seek, speed) over the log's time
-range; it reads the log with mcap's indexed reader, one chunk at a time, and a seek finds its
-chunks through the chunk index: its memory follows the chunks, not the log's length.
+:class:`LiveViewer` subscribes to the robot's keys like the recorder and serves, with the
+``foxglove-sdk`` server (``foxglove.start_server``), the same channels as the log: every key of
+the catalogue with its ``epuck_hil.<Type>`` JSON Schema, and ``/viz/scene``, ``/viz/pose``,
+``/viz/log`` built by :class:`epuck_hil.viz.scene.VizListener`, the recorder's own source.
+:class:`LogPlayer` serves a finished log with Foxglove's playback controls (play, pause, seek,
+speed) over the log's time range; it reads the log with mcap's indexed reader, one chunk at a
+time, and a seek finds its chunks through the chunk index: its memory follows the chunks, not the
+log's length.
 
-The viewer never slows the link or the learner: it runs in its own process with its own session
-(the daemon starts it as one more node), its Zenoh callback only appends to a bounded queue
-(:data:`QUEUE_SIZE` messages; when the worker falls behind the oldest are dropped and counted)
-that a worker empties every :data:`BATCH_S`, and the SDK keeps at most :data:`MESSAGE_BACKLOG`
-outgoing messages per client, dropping the oldest for a slow client. The server listens on
-127.0.0.1 unless another host is given.
+The viewer never slows the link or the learner. It runs in its own process with its own session
+(the daemon starts it as one more node) and subscribes only to what it uses: the keys the scene is
+drawn from (:data:`DRAWN_KEYS`, always; their Zenoh callback only appends to a bounded queue of
+:data:`QUEUE_SIZE` messages, the oldest dropped and counted when the worker falls behind), and each
+other key (the wheel commands, the step counters, …: :data:`RELAYED_KEYS`) only while a client
+subscribes to its channel, into a Zenoh ring of :data:`RING_SIZE` samples that keeps the newest,
+with no Python on the receiving path. A worker takes what is queued every :data:`BATCH_S`; the SDK
+keeps at most :data:`MESSAGE_BACKLOG` outgoing messages per client, dropping the oldest for a slow
+client. Keys outside the catalogue are not served. The server listens on 127.0.0.1 unless another
+host is given.
 """
 
 from __future__ import annotations
@@ -47,6 +52,12 @@ MESSAGE_BACKLOG = 1024
 """Outgoing messages the server keeps per client; it drops the oldest for a slow client."""
 SUBPROTOCOL = "foxglove.sdk.v1"
 """The WebSocket subprotocol the SDK's server speaks (a client must ask for it)."""
+RING_SIZE = 256
+"""Samples of a relayed key waiting for the worker; beyond this the oldest are dropped."""
+DRAWN_KEYS: tuple[str, ...] = tuple(messages.SUFFIX_OF[cls] for cls in viz.DRAWN_TYPES)
+"""Keys the scene and the log lines are drawn from: always subscribed, in arrival order."""
+RELAYED_KEYS: tuple[str, ...] = tuple(k for k in messages.KEYS if k not in DRAWN_KEYS)
+"""Keys only passed on to clients: subscribed while a client subscribes to their channel."""
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 """Playback speeds a :class:`LogPlayer` accepts (requests outside are clamped)."""
 
@@ -177,6 +188,10 @@ class LiveViewer:
         self._clock_ns = clock_ns
         self._listener = viz.VizListener()
         self._queue: deque[tuple[str, Any, Any, int]] = deque()
+        self._control: list[tuple[str, int]] = []  # (relayed suffix, +1 or -1 client)
+        self._relay_clients: Counter[str] = Counter()
+        self._relays: dict[str, Any] = {}  # relayed suffix -> its ring subscriber
+        self._bus: Any = None
         self._queue_size = int(queue_size)
         self._batch_s = float(batch_s)
         self._busy = False
@@ -192,7 +207,8 @@ class LiveViewer:
         try:
             self._server = sdk.start_server(
                 name=f"epuck-hil {robot}", host=host, port=port, context=self._context,
-                server_listener=_SubscribeListener(self._on_client_subscribe),
+                server_listener=_SubscribeListener(self._on_client_subscribe,
+                                                   self._on_client_unsubscribe),
                 message_backlog_size=message_backlog)
         except Exception as err:  # address in use, not an address of this machine
             raise ViewerError(f"cannot serve Foxglove on {host}:{port}: {err}") from err
@@ -206,12 +222,20 @@ class LiveViewer:
         return int(self._server.port)
 
     def attach(self, bus: Any) -> None:
-        """Subscribe to the robot's keys and liveliness tokens on ``bus`` (plain callbacks that
-        only queue)."""
+        """Subscribe to the keys the scene is drawn from and the liveliness tokens on ``bus``
+        (an :class:`epuck_hil.bus.Bus`; plain callbacks that only queue), and from then on to
+        each relayed key while a client subscribes to it."""
         if bus.robot != self.robot:
             raise ValueError(f"bus robot {bus.robot!r} is not the viewer's {self.robot!r}")
-        self._subscriptions.append(bus.subscribe("**", self._on_bus_message, replayed=True))
+        with self._cv:
+            self._bus = bus
+        for suffix in DRAWN_KEYS:
+            self._subscriptions.append(bus.subscribe(suffix, self._on_bus_message,
+                                                     replayed=True))
         self._subscriptions.append(bus.watch_liveliness_all(self._on_liveliness))
+        with self._cv:
+            self._control.append(("", 0))  # clients that subscribed before: declare theirs
+            self._cv.notify_all()
 
     # ------------------------------------------------------------------- producer side
 
@@ -233,6 +257,17 @@ class LiveViewer:
     def _on_client_subscribe(self, topic: str) -> None:
         if topic == viz.SCENE_TOPIC:
             self._put(("snapshot", None, None, self._clock_ns()))
+        self._count_client(topic, 1)
+
+    def _on_client_unsubscribe(self, topic: str) -> None:
+        self._count_client(topic, -1)
+
+    def _count_client(self, topic: str, delta: int) -> None:
+        suffix = topic[len(self._prefix):] if topic.startswith(self._prefix) else ""
+        if suffix in RELAYED_KEYS:
+            with self._cv:
+                self._control.append((suffix, delta))
+                self._cv.notify_all()
 
     def feed(self, key: str, data: bytes, t_ns: int | None = None) -> None:
         """Queue one bus payload as if it came from the bus (tests, benchmarks)."""
@@ -243,58 +278,99 @@ class LiveViewer:
     def _work(self) -> None:
         while True:
             with self._cv:
-                self._cv.wait(self._batch_s)  # close() notifies
+                if not self._control:
+                    self._cv.wait(self._batch_s)  # close() and client subscriptions notify
                 if self._closed:
                     return
                 batch = list(self._queue)
                 self._queue.clear()
-                self._busy = bool(batch)
+                control, self._control = self._control, []
+                self._busy = bool(batch or control or self._relays)
+            if control:
+                self._follow_clients(control)
             for kind, key, data, t_ns in batch:
                 try:
                     self._handle(kind, key, data, t_ns)
                 except Exception:  # one bad message must not stop the viewer
                     log.exception("viewer failed on %s %s", kind, key)
+            self._relay()
             with self._cv:
                 self._busy = False
 
-    def _handle(self, kind: str, key: Any, data: Any, t_ns: int) -> None:
+    def _follow_clients(self, control: list[tuple[str, int]]) -> None:
+        """Declare the ring subscriber of a relayed key when its first client subscribes,
+        undeclare it when its last one leaves."""
+        for suffix, delta in control:
+            if suffix:
+                self._relay_clients[suffix] = max(0, self._relay_clients[suffix] + delta)
+        bus = self._bus
+        if bus is None:
+            return
+        import zenoh
+
+        for suffix in RELAYED_KEYS:
+            wanted = self._relay_clients[suffix] > 0
+            if wanted and suffix not in self._relays:
+                self._relays[suffix] = bus.session.declare_subscriber(
+                    bus.key(suffix), zenoh.handlers.RingChannel(RING_SIZE))
+            elif not wanted and suffix in self._relays:
+                with contextlib.suppress(Exception):
+                    self._relays.pop(suffix).undeclare()
+
+    def _relay(self) -> None:
+        """Pass on what the ring subscribers hold, each message at its own time (``t_ns``)."""
+        import zenoh
+
+        from epuck_hil.bus import MAX_MESSAGE_BYTES
+
+        for ring in list(self._relays.values()):
+            while (sample := ring.try_recv()) is not None:
+                if sample.kind != zenoh.SampleKind.PUT or len(sample.payload) > MAX_MESSAGE_BYTES:
+                    self.stats.dropped += 1
+                    continue
+                try:
+                    self._handle("bus", str(sample.key_expr), sample.payload.to_bytes(), None)
+                except Exception:
+                    log.exception("viewer failed on %s", sample.key_expr)
+
+    def _handle(self, kind: str, key: Any, data: Any, t_ns: int | None) -> None:
+        """Serve one item: a bus message (relayed ones, ``t_ns`` None, at their own ``t_ns``),
+        a liveliness change, the scene for a new client."""
         if kind == "alive":
-            self.stats.sent += _send(self._channels, self._listener.on_liveliness(key, data, t_ns))
+            self.stats.sent += _send(self._channels, self._listener.on_liveliness(
+                key, data, self._clock_ns() if t_ns is None else t_ns))
             return
         if kind == "snapshot":
             if self._listener.scene.entities:
-                self.stats.sent += _send(self._channels, [self._listener.snapshot(t_ns)])
+                self.stats.sent += _send(self._channels, [self._listener.snapshot(
+                    self._clock_ns() if t_ns is None else t_ns)])
             return
         self.stats.received += 1
         suffix = key[len(self._prefix):] if key.startswith(self._prefix) else None
         cls = messages.KEYS.get(suffix) if suffix is not None else None
-        if cls is None:  # outside the catalogue: shown schema-less when it is JSON
-            try:
-                messages.parse_json(data)
-            except Exception:
-                self.stats.malformed += 1
-                return
-            self._channels.bus(key, None).log(data, log_time=t_ns)
-            self.stats.sent += 1
+        if cls is None:  # outside the catalogue (fed by hand): not served
+            self.stats.malformed += 1
             return
         try:
             msg = messages.decode(cls, data)
         except MessageError as err:
             self.stats.malformed += 1
-            self.stats.sent += _send(self._channels, self._listener.on_malformed(key, str(err),
-                                                                                 t_ns))
+            self.stats.sent += _send(self._channels, self._listener.on_malformed(
+                key, str(err), self._clock_ns() if t_ns is None else t_ns))
             return
-        self._channels.bus(key, cls).log(data, log_time=t_ns)
         publish = messages.publish_time_ns(msg)
+        if t_ns is None:
+            t_ns = publish if publish is not None else self._clock_ns()
+        self._channels.bus(key, cls).log(data, log_time=t_ns)
         self.stats.sent += 1 + _send(self._channels, self._listener.on_message(msg, t_ns,
                                                                                publish))
 
     def wait_idle(self, timeout: float = 5.0) -> bool:
-        """Wait until the queue is empty (tests)."""
+        """Wait until the worker has handled everything queued (tests)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             with self._cv:
-                if not self._queue and not self._busy:
+                if not self._queue and not self._control and not self._busy:
                     return True
             time.sleep(0.005)
         return False
@@ -311,6 +387,10 @@ class LiveViewer:
             self._closed = True
             self._cv.notify_all()
         self._worker.join(timeout=2.0)
+        for ring in self._relays.values():
+            with contextlib.suppress(Exception):
+                ring.undeclare()
+        self._relays.clear()
         with contextlib.suppress(Exception):
             self._server.stop()
         self._channels.close()
@@ -323,13 +403,19 @@ class LiveViewer:
 
 
 class _SubscribeListener:
-    """The SDK's ``ServerListener``: tells the viewer which topic a client subscribed to."""
+    """The SDK's ``ServerListener``: tells the viewer which topic a client subscribed to or left
+    (an unsubscription is also reported when the client disconnects)."""
 
-    def __init__(self, on_subscribe: Callable[[str], None]) -> None:
+    def __init__(self, on_subscribe: Callable[[str], None],
+                 on_unsubscribe: Callable[[str], None]) -> None:
         self._on_subscribe = on_subscribe
+        self._on_unsubscribe = on_unsubscribe
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
         self._on_subscribe(str(channel.topic))
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        self._on_unsubscribe(str(channel.topic))
 
 
 # ------------------------------------------------------------------------------- playback

@@ -460,6 +460,47 @@ def test_a_late_client_gets_the_whole_scene(live: LiveViewer) -> None:
         client.close()
 
 
+def _matching(publisher: Any, wanted: bool, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while publisher.matching_status.matching != wanted:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_relayed_keys_are_subscribed_only_while_a_client_wants_them() -> None:
+    """The scene's keys are always subscribed; the wheel commands only while a client
+    subscribes to their channel (they then arrive at their own time)."""
+    from epuck_hil import bus as B
+    from epuck_hil.viz.viewer import DRAWN_KEYS, RELAYED_KEYS
+
+    assert "cmd/wheels" in RELAYED_KEYS and "link/encoders" in RELAYED_KEYS
+    assert {"job/request", "learner/generation", "exec/pose"} <= set(DRAWN_KEYS)
+    endpoint = B.Endpoint.tcp()
+    with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as hub, \
+            B.open_bus(endpoint.client_config(), ROBOT, source="viewer") as bus, \
+            LiveViewer(ROBOT, "127.0.0.1", 0) as viewer:
+        viewer.attach(bus)
+        wheels, result = hub.publisher("cmd/wheels"), hub.publisher("learner/result")
+        assert _matching(result, True)  # a drawn key: subscribed from the start
+        assert not wheels.matching_status.matching  # no client wants the wheel commands
+        client = _client(viewer.port)
+        try:
+            key = m.key(ROBOT, "cmd/wheels")
+            client.subscribe([key])
+            assert _matching(wheels, True)
+            command = SAMPLES["cmd/wheels"]
+            hub.publish("cmd/wheels", command)
+            assert client.wait_for(lambda c: c.of(key), 10.0)
+            (received,) = client.of(key)
+            client.validate(received)
+            assert received.value == m.to_dict(command) and received.log_time == command.t_ns
+        finally:
+            client.close()
+        assert _matching(wheels, False)  # the last client left: unsubscribed
+
+
 def test_a_viewer_behind_drops_the_oldest_messages_not_the_bus() -> None:
     """The bus callback never waits: with the worker stuck, the queue keeps its newest
     ``queue_size`` messages and counts the rest as dropped."""
