@@ -14,63 +14,28 @@ Run: ``.venv/bin/python benchmarks/bench_bus.py [--n 2000] [--messages 50000]``.
 from __future__ import annotations
 
 import argparse
-import multiprocessing
+import os
 import statistics
+import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _latency import ROBOT, SPAWN, EchoHub, percentile
+from _latency import wheel_command as _command
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
 from epuck_hil.logs.reader import open_log
 from epuck_hil.logs.recorder import Recorder
 
-SPAWN = multiprocessing.get_context("spawn")
-ROBOT = "bench"
-
-
-def _percentile(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))]
-
-
-def _command(seq: int) -> bytes:
-    return m.encode(m.WheelCommand(t_ns=time.time_ns(), seq=seq, left=512.0, right=-512.0))
-
 
 def zenoh_round_trips(endpoint: B.Endpoint, n: int, warmup: int = 200) -> list[float]:
     """Round-trip times (s) of wheel commands echoed by a spawned process over ``endpoint``."""
-    ready, stop = SPAWN.Event(), SPAWN.Event()
-    child = SPAWN.Process(target=B.echo_node,
-                          args=(endpoint.locator, ROBOT, "cmd/wheels", "echo/wheels", ready,
-                                stop),
-                          daemon=True)
-    times: list[float] = []
-    with B.Bus.open(endpoint.listen_config(), ROBOT, source="bench") as bus:
-        child.start()
-        try:
-            got = threading.Event()
-            bus.subscribe("echo/wheels", lambda _k, _d: got.set())
-            if not ready.wait(30) or not B.wait_for_subscriber(bus.publisher("cmd/wheels"), 10):
-                raise RuntimeError("echo process did not come up")
-            pub = bus.publisher("cmd/wheels")
-            for i in range(warmup + n):
-                data = _command(i)
-                got.clear()
-                t0 = time.perf_counter()
-                pub.put(data)
-                if not got.wait(5):
-                    raise RuntimeError(f"echo {i} lost")
-                if i >= warmup:
-                    times.append(time.perf_counter() - t0)
-        finally:
-            stop.set()
-            child.join(10)
-            if child.is_alive():
-                child.kill()
-    return times
+    with EchoHub(endpoint) as hub:
+        return hub.round_trips(n, warmup)
 
 
 def _pipe_echo(conn: Any) -> None:
@@ -162,9 +127,9 @@ def recorder_alone(count: int, directory: Path) -> tuple[float, int]:
 
 def _report(name: str, rtts: list[float]) -> None:
     us = [t * 1e6 for t in rtts]
-    print(f"  {name:<28} round trip p50 {_percentile(us, 0.5):7.1f} µs  "
-          f"p99 {_percentile(us, 0.99):7.1f} µs   one way (rtt/2) p50 "
-          f"{_percentile(us, 0.5) / 2:6.1f} µs  p99 {_percentile(us, 0.99) / 2:6.1f} µs  "
+    print(f"  {name:<28} round trip p50 {percentile(us, 0.5):7.1f} µs  "
+          f"p99 {percentile(us, 0.99):7.1f} µs   one way (rtt/2) p50 "
+          f"{percentile(us, 0.5) / 2:6.1f} µs  p99 {percentile(us, 0.99) / 2:6.1f} µs  "
           f"(mean {statistics.fmean(us):.1f} µs, n={len(us)})")
 
 
@@ -175,7 +140,7 @@ def main() -> None:
     parser.add_argument("--messages", type=int, default=50000, help="recorder flood size")
     args = parser.parse_args()
     print(f"command latency, {len(_command(0))}-byte WheelCommand, {args.n} round trips, "
-          f"{multiprocessing.cpu_count()} CPUs")
+          f"{os.cpu_count()} CPUs")
     pipe = pipe_round_trips(args.n)
     tcp = zenoh_round_trips(B.Endpoint.tcp(), args.n)
     with tempfile.TemporaryDirectory(prefix="ehb") as d:
@@ -183,7 +148,7 @@ def main() -> None:
     _report("multiprocessing.Pipe", pipe)
     _report("zenoh pub/sub tcp loopback", tcp)
     _report("zenoh pub/sub unix socket", unix)
-    ratio = _percentile(tcp, 0.5) / _percentile(pipe, 0.5)
+    ratio = percentile(tcp, 0.5) / percentile(pipe, 0.5)
     print(f"  zenoh tcp / Pipe p50 ratio: {ratio:.1f}x")
     with tempfile.TemporaryDirectory() as d:
         rate, sent, in_file = recorder_over_bus(args.messages, Path(d))

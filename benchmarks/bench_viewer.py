@@ -297,9 +297,9 @@ def main() -> None:
         for k in range(args.jobs):
             for viewer in (False, True):
                 logs = Path(d) / f"{k}-{viewer}"
-                elapsed, wall = learner_job(logs, args.generations, viewer)
+                elapsed, gaps = learner_job(logs, args.generations, viewer)
                 times[viewer] += elapsed
-                walls[viewer] += wall
+                walls[viewer] += gaps
     print(f"learner (sine, {args.generations} generations, {args.jobs} jobs per condition, "
           "run --serve + teach; the generations' own elapsed_ms / the log times between them):")
     for viewer, name in ((False, "without viewer"), (True, "with viewer + client")):

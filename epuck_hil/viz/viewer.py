@@ -629,14 +629,20 @@ def draw_scene(scene: dict[str, Any], output: str | os.PathLike[str],
     plt = pyplot("the scene picture")
     fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
     drawn = 0
+    labelled: set[str] = set()
     for entity in scene["entities"]:
+        name = entity["id"].split("/")[0].replace("_", " ")  # executed_path/N: one label
         for line in entity["lines"]:
             c = line["color"]
             xs = [p["x"] for p in line["points"]]
             ys = [p["y"] for p in line["points"]]
-            ax.plot(xs, ys, color=(c["r"], c["g"], c["b"]), alpha=c["a"],
-                    linewidth=max(0.6, line["thickness"] * 400), solid_capstyle="round")
+            ax.plot(xs, ys, color=(c["r"], c["g"], c["b"]), alpha=max(c["a"], 0.3),
+                    linewidth=max(0.6, line["thickness"] * 400), solid_capstyle="round",
+                    label=None if name in labelled else name)
+            labelled.add(name)
             drawn += 1
+    if labelled:
+        ax.legend(loc="best", fontsize=7)
     ax.set_aspect("equal")
     ax.grid(True, color="#248eff", alpha=0.15)
     ax.set_xlabel(f"x (m, {viz.FRAME_ID})")

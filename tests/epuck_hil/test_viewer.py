@@ -645,3 +645,30 @@ def test_view_draws_a_logs_scene_into_a_picture(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cli.main(["view", "--picture", str(out)]) == 2  # a picture needs a log
     assert cli.main(["view", "--log", str(tmp_path / "none.mcap"), "--picture", str(out)]) == 2
+
+
+def test_the_picture_draws_the_learning(tmp_path: Path, snapshots: list[Any],
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """A log whose generations carry the drawing fields: its scene, and so the picture, holds the
+    population, the best path and the distribution area."""
+    from epuck_hil import cli
+    from epuck_hil.viz.viewer import log_scene
+
+    path = tmp_path / "learning.mcap"
+    generation = dataclasses.replace(SAMPLES["learner/generation"],
+                                     **generation_fields(snapshots[-1]))
+    with Recorder(path, ROBOT, clock_ns=lambda: T0) as rec:
+        rec.record_message(m.key(ROBOT, "job/request"), m.encode(SAMPLES["job/request"]), T0)
+        rec.record_message(m.key(ROBOT, "learner/generation"), m.encode(generation), T0 + 1)
+        rec.record_message(m.key(ROBOT, "learner/result"), m.encode(SAMPLES["learner/result"]),
+                           T0 + 2)
+    entities = {e["id"]: e for e in log_scene(path)["entities"]}
+    assert {"population", "best_path", "distribution_area", "learned_path"} <= set(entities)
+    assert len(entities["population"]["lines"]) == POPULATION_PATHS
+    assert len(entities["distribution_area"]["lines"]) == len(generation.area_outline or [])
+    out = tmp_path / "learning.png"
+    capsys.readouterr()
+    assert cli.main(["view", "--log", str(path), "--picture", str(out)]) == 0
+    lines = sum(len(e["lines"]) for e in entities.values())
+    assert f"{len(entities)} entities, {lines} lines" in capsys.readouterr().out
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
