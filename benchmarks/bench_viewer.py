@@ -265,6 +265,63 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> tuple[list[float]
     return elapsed, walls
 
 
+def payload_figures(generations: int) -> None:
+    """What the drawing fields cost: bytes per generation on the bus and in ``/viz/scene``, the
+    time to build and encode them, and the log's size per generation with and without them
+    (every generation drawn: the learner node draws one every ``DRAW_INTERVAL_S`` at most)."""
+    from epuck_hil.logs.recorder import Recorder
+    from epuck_hil.viz.learning import DRAW_INTERVAL_S, generation_fields
+    from epuck_hil.viz.scene import VizListener
+    from learner.demos import builtin_demo
+    from learner.eda import learn
+    from learner.params import LearnerParameters
+
+    snapshots: list[Any] = []
+    learn(builtin_demo("sine"), None, LearnerParameters(generations=generations), seed=1,
+          on_snapshot=snapshots.append)
+    job = m.JobRequest(job="j", demonstrations=[m.DemoSpec(name="sine")], arena=None,
+                       parameters={}, scale=0.05, seed=1, mode="improved")
+    sizes: dict[bool, int] = {}
+    bus_bytes: list[int] = []
+    scene_bytes: list[int] = []
+    build_ms: list[float] = []
+    plain_ms: list[float] = []
+    with tempfile.TemporaryDirectory(prefix="ehp") as d:
+        for drawn in (False, True):
+            path = Path(d) / f"{drawn}.mcap"
+            listener = VizListener()
+            with Recorder(path, ROBOT) as rec:
+                rec.record_message(m.key(ROBOT, "job/request"), m.encode(job))
+                for snap in snapshots:
+                    stats = snap.stats
+                    t0 = time.perf_counter()
+                    fields = generation_fields(snap) if drawn else {}
+                    data = m.encode(m.Generation(
+                        job="j", generation=stats.generation, best=None,
+                        mean_selected=stats.mean_selected, mean_population=stats.mean_population,
+                        area_fraction=stats.area_fraction, elapsed_ms=stats.elapsed_ms,
+                        excluded=stats.excluded, **fields))
+                    (build_ms if drawn else plain_ms).append((time.perf_counter() - t0) * 1e3)
+                    if drawn:
+                        bus_bytes.append(len(data))
+                        derived = listener.on_message(m.decode(m.Generation, data),
+                                                      time.time_ns())
+                        scene_bytes.append(sum(len(v.data) for v in derived))
+                    rec.record_message(m.key(ROBOT, "learner/generation"), data)
+            sizes[drawn] = path.stat().st_size
+    n = len(snapshots)
+    bare = len(m.encode(m.Generation(job="j", generation=1, best=0.9, mean_selected=0.8,
+                                     mean_population=0.5, area_fraction=0.1, elapsed_ms=15.0)))
+    print(f"generation payload (sine, {n} generations, every one drawn):")
+    print(f"  learner/generation {statistics.median(bus_bytes):,.0f} B (max {max(bus_bytes):,}),"
+          f" /viz/scene {statistics.median(scene_bytes):,.0f} B; without the fields {bare} B")
+    print(f"  build + encode {statistics.median(build_ms):.2f} ms per drawn generation "
+          f"(without the fields {statistics.median(plain_ms):.2f} ms); drawn at most every "
+          f"{DRAW_INTERVAL_S} s")
+    print(f"  log (zstd chunks) {(sizes[True] - sizes[False]) / n / 1024:.1f} kB more per "
+          f"drawn generation ({sizes[False] / 1024:.0f} kB → {sizes[True] / 1024:.0f} kB)")
+
+
 def main() -> None:
     """Run both measurements and print the figures and ratios."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -275,7 +332,12 @@ def main() -> None:
     parser.add_argument("--conditions", default="without,plain,viewer-layout,viewer",
                         help=f"latency conditions, comma-separated, of {', '.join(CONDITIONS)}")
     parser.add_argument("--no-learner", action="store_true", help="latency only")
+    parser.add_argument("--payload", action="store_true",
+                        help="only the generation payload's figures (no bus)")
     args = parser.parse_args()
+    if args.payload:
+        payload_figures(args.generations)
+        return
     conditions = args.conditions.split(",")
     unknown = set(conditions) - set(CONDITIONS)
     if unknown or "without" not in conditions:
