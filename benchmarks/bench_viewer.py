@@ -1,16 +1,22 @@
 """What a connected Foxglove viewer costs the link and the learner: figures with and without it.
 
-Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 2000] [--generations 20]``.
+Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jobs 3]
+[--conditions without,plain,viewer-layout,viewer] [--no-learner] [--payload]``.
 
-1. Wheel-command latency: this process is the hub (as the supervisor is) and publishes a
-   ``WheelCommand`` on ``cmd/wheels`` at 50 Hz; a spawned client (the stand-in for the link node)
-   echoes it. Step counters flow at the link's 20 Hz all along. One-way latency = round trip / 2,
-   measured in blocks alternating: nothing more; a plain Zenoh subscriber of ``epuck/<robot>/**``
-   (the peer: what any extra subscriber costs the hub); ``epuck-hil view`` connected to the hub
-   with a Foxglove WebSocket client (another process) subscribed to every channel.
+1. Wheel-command latency (the harness of ``_latency.py``): this process is the hub (as the
+   supervisor is) and publishes a ``WheelCommand`` on ``cmd/wheels`` at 50 Hz; a spawned client
+   (the stand-in for the link node) echoes it. Step counters flow at the link's 20 Hz all along.
+   One-way latency = round trip / 2, measured in blocks alternating over the conditions
+   (:data:`CONDITIONS`): nothing more; a plain Zenoh subscriber of ``epuck/<robot>/**`` with a
+   Python callback (the peer: what any extra subscriber costs the hub); one of ``learner/**``
+   only (a session off the commands' path); ``epuck-hil view`` on the hub without a client, with
+   a Foxglove WebSocket client (another process) of the layout's topics
+   (``docs/foxglove-layout.json``: the wheel commands among them), or of every channel.
 2. Learner ms/generation: a serving daemon (``run --serve``) runs the sine job from ``teach``
    without and with the viewer and its client, alternately (``--jobs`` each); the figure is the
    median of the generations' own ``elapsed_ms`` in each condition's logs.
+3. ``--payload``: what the generations' drawing fields weigh (bytes on the bus and in
+   ``/viz/scene``, build and encode time, log size), no bus.
 
 Target: with the viewer, no figure more than 10 % worse.
 """
@@ -19,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import itertools
 import json
 import os
 import signal
@@ -222,10 +227,8 @@ def latency_blocks(n: int, blocks: int, conditions: list[str]) -> tuple[dict[str
     return results, report
 
 
-def learner_job(logs: Path, generations: int, viewer: bool) -> tuple[list[float], list[float]]:
-    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``),
-    and the log-time gaps (ms) between consecutive generations (their wall time, publishing
-    included)."""
+def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
+    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``)."""
     locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
     daemon = _epuck_hil("run", "--serve", "--quiet", "--listen", locator, "--log-dir", str(logs),
                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -254,15 +257,11 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> tuple[list[float]
     from epuck_hil.logs.reader import open_log
 
     elapsed: list[float] = []
-    walls: list[float] = []
     for path in sorted(logs.glob("*.mcap")):
-        generations_logged = open_log(path).by_suffix("learner/generation")
-        elapsed += [json.loads(g.data)["elapsed_ms"] for g in generations_logged]
-        walls += [(b.log_time - a.log_time) / 1e6
-                  for a, b in itertools.pairwise(generations_logged)]
+        elapsed += [g.elapsed_ms for g in open_log(path).typed("learner/generation")]
     if not elapsed:
         raise RuntimeError(f"no generations logged in {logs}")
-    return elapsed, walls
+    return elapsed
 
 
 def payload_figures(generations: int) -> None:
@@ -354,22 +353,17 @@ def main() -> None:
     if args.no_learner:
         return
     times: dict[bool, list[float]] = {False: [], True: []}
-    walls: dict[bool, list[float]] = {False: [], True: []}
     with tempfile.TemporaryDirectory(prefix="ehv") as d:
         for k in range(args.jobs):
             for viewer in (False, True):
-                logs = Path(d) / f"{k}-{viewer}"
-                elapsed, gaps = learner_job(logs, args.generations, viewer)
-                times[viewer] += elapsed
-                walls[viewer] += gaps
+                times[viewer] += learner_job(Path(d) / f"{k}-{viewer}", args.generations, viewer)
     print(f"learner (sine, {args.generations} generations, {args.jobs} jobs per condition, "
-          "run --serve + teach; the generations' own elapsed_ms / the log times between them):")
+          f"run --serve + teach, load {os.getloadavg()[0]:.1f}):")
     for viewer, name in ((False, "without viewer"), (True, "with viewer + client")):
-        print(f"  {name:<22} median {statistics.median(times[viewer]):7.1f} ms/generation, "
-              f"wall {statistics.median(walls[viewer]):7.1f} ms (n={len(times[viewer])})")
+        print(f"  {name:<22} median {statistics.median(times[viewer]):7.1f} ms/generation "
+              f"(n={len(times[viewer])})")
     ratio = statistics.median(times[True]) / statistics.median(times[False])
-    wall = statistics.median(walls[True]) / statistics.median(walls[False])
-    print(f"  ratio with/without: {ratio:.3f}, wall {wall:.3f}")
+    print(f"  ratio with/without: {ratio:.3f}")
 
 
 if __name__ == "__main__":
