@@ -627,7 +627,7 @@ def draw_scene(scene: dict[str, Any], output: str | os.PathLike[str],
     from epuck_hil.viz.plotting import pyplot
 
     plt = pyplot("the scene picture")
-    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    fig, ax = plt.subplots(figsize=(8.4, 4.2), dpi=120)
     drawn = 0
     labelled: set[str] = set()
     for entity in scene["entities"]:
@@ -642,7 +642,7 @@ def draw_scene(scene: dict[str, Any], output: str | os.PathLike[str],
             labelled.add(name)
             drawn += 1
     if labelled:
-        ax.legend(loc="best", fontsize=7)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, frameon=False)
     ax.set_aspect("equal")
     ax.grid(True, color="#248eff", alpha=0.15)
     ax.set_xlabel(f"x (m, {viz.FRAME_ID})")
