@@ -10,10 +10,10 @@ points in all). Coordinates are demonstration units (the first two dimensions), 
 hundredth of the learner's grid cell; the payload stays under 16 kB whatever the job (8 kB on
 the sine).
 
-Building and validating them costs about a millisecond, more than a tenth of a fast generation:
+Building, validating and encoding them takes a few milliseconds, a good share of a fast generation:
 :class:`GenerationDrawer` (the learner node's) adds them to the first generation and then to one
-generation every :data:`DRAW_INTERVAL_S` at most (every generation of a slow job), faster than a
-person can follow but a small share of the learner's time.
+generation every :data:`DRAW_INTERVAL_S` at most (every generation of a slow job): as often as
+one can follow, at a small share of the learner's time.
 """
 
 from __future__ import annotations
