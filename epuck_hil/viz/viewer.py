@@ -287,7 +287,10 @@ class LiveViewer:
                 control, self._control = self._control, []
                 self._busy = bool(batch or control or self._relays)
             if control:
-                self._follow_clients(control)
+                try:
+                    self._follow_clients(control)
+                except Exception:  # a session closing under it: serve what it has
+                    log.exception("viewer failed to follow its clients' subscriptions")
             for kind, key, data, t_ns in batch:
                 try:
                     self._handle(kind, key, data, t_ns)
