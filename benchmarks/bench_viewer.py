@@ -240,11 +240,13 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
         time.sleep(3.0)  # the nodes join the hub
 
         def teach() -> None:
-            code = _epuck_hil("teach", "--connect", locator, "--demo", "sine", "--generations",
+            proc = _epuck_hil("teach", "--connect", locator, "--demo", "sine", "--generations",
                               str(generations), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL).wait(600)
-            if code != 0:
-                raise RuntimeError(f"teach exited {code}")
+                              stderr=subprocess.PIPE)
+            _, err = proc.communicate(timeout=600)
+            if proc.returncode != 0:  # the generations are logged all the same
+                last = err.decode(errors="replace").strip().splitlines()[-1:]
+                print(f"  (teach exited {proc.returncode}: {' '.join(last)})", file=sys.stderr)
 
         if viewer:
             with Viewer(locator):
@@ -331,6 +333,7 @@ def main() -> None:
     parser.add_argument("--conditions", default="without,plain,viewer-layout,viewer",
                         help=f"latency conditions, comma-separated, of {', '.join(CONDITIONS)}")
     parser.add_argument("--no-learner", action="store_true", help="latency only")
+    parser.add_argument("--no-latency", action="store_true", help="learner only")
     parser.add_argument("--payload", action="store_true",
                         help="only the generation payload's figures (no bus)")
     args = parser.parse_args()
@@ -344,12 +347,13 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; wheel-command latency: "
           f"{args.n} commands per condition in {args.blocks} alternating blocks, step counters "
           "at 20 Hz")
-    results, report = latency_blocks(args.n, args.blocks, conditions)
-    for name in conditions:
-        print(one_way_line(LABELS[name], results[name]))
-    for name in conditions[1:]:
-        print(ratio_line(f"{LABELS[name]} / without", results[name], results["without"]))
-    print(f"  viewer: {report}")
+    if not args.no_latency:
+        results, report = latency_blocks(args.n, args.blocks, conditions)
+        for name in conditions:
+            print(one_way_line(LABELS[name], results[name]))
+        for name in conditions[1:]:
+            print(ratio_line(f"{LABELS[name]} / without", results[name], results["without"]))
+        print(f"  viewer: {report}")
     if args.no_learner:
         return
     times: dict[bool, list[float]] = {False: [], True: []}
