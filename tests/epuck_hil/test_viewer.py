@@ -18,12 +18,22 @@ from pathlib import Path
 from typing import Any
 
 import jsonschema
+import numpy as np
 import pytest
 from websockets.sync.client import ClientConnection, connect
 
 from epuck_hil import messages as m
 from epuck_hil.logs.recorder import Recorder
 from epuck_hil.viz import scene as viz
+from epuck_hil.viz.learning import (
+    BEST_POINTS,
+    OUTLINE_POINTS,
+    POPULATION_PATHS,
+    POPULATION_POINTS,
+    GenerationDrawer,
+    area_outline,
+    generation_fields,
+)
 from epuck_hil.viz.viewer import (
     SUBPROTOCOL as SERVED_SUBPROTOCOL,
 )
@@ -172,15 +182,6 @@ T0 = 1_800_000_000_000_000_000
 SCHEMA_CHECKERS = {name: jsonschema.Draft202012Validator(doc) for name, doc in viz.SCHEMAS.items()}
 
 
-@dataclass(frozen=True, slots=True)
-class GenerationWithPaths(m.Generation):
-    """A generation message carrying the population, its best path and the area's outline."""
-
-    population: list[list[list[float]]] | None = None
-    best_path: list[list[float]] | None = None
-    area_outline: list[list[list[float]]] | None = None
-
-
 ARENA = {"bounds": [[-1.0, 7.0], [-2.0, 2.0]],
          "obstacles": [{"circle": {"center": [1.5, 1.2], "radius": 0.3}},
                        {"box": {"min": [3.0, -1.8], "max": [3.4, -1.2]}},
@@ -258,8 +259,8 @@ def test_a_reflex_corner_is_grown_to_the_meeting_point_of_its_edges() -> None:
 def test_generation_paths_learned_path_and_the_executed_path_growing() -> None:
     listener = viz.VizListener(executed_piece_ns=100)
     checked(listener.on_message(job(), T0))
-    generation = GenerationWithPaths(
-        **dataclasses.asdict(SAMPLES["learner/generation"]),
+    generation = dataclasses.replace(
+        SAMPLES["learner/generation"],
         population=[[[0, 0], [1, 1], [2, 0]], [[0, 0], [1, -1], [2, 0]]],
         best_path=[[0, 0], [1, 1], [2, 0]], area_outline=[[[0, 0], [2, 0], [1, 1], [0, 0]]])
     (scene,) = checked(listener.on_message(generation, T0 + 1))
@@ -294,6 +295,80 @@ def test_generation_paths_learned_path_and_the_executed_path_growing() -> None:
     (snapshot,) = checked([listener.snapshot(T0 + 2000)])
     assert snapshot["deletions"][0]["type"] == 1
     assert {e["id"] for e in snapshot["entities"]} == ids
+
+
+def _ring_area(ring: list[list[float]]) -> float:
+    return 0.5 * sum(a[0] * b[1] - b[0] * a[1] for a, b in itertools.pairwise(ring))
+
+
+def test_the_area_outline_traces_every_cell_with_holes_running_clockwise() -> None:
+    rng = np.random.default_rng(3)
+    mask = rng.random((30, 20)) < 0.45
+    mask[5:12, 5:12], mask[7:10, 7:10] = True, False  # a square with a hole
+    rings = area_outline(mask, (-1.0, 2.0), 0.5, max_cells=64, max_points=10**6)
+    assert all(r[0] == r[-1] for r in rings)
+    # the signed areas add up to the cells' (outer rings count, holes subtract)
+    assert sum(_ring_area(r) for r in rings) == pytest.approx(mask.sum() * 0.25)
+    assert any(_ring_area(r) < 0 for r in rings), "holes run clockwise"
+    corners = {(x, y) for r in rings for x, y in r}
+    assert min(corners) >= (-1.0, 2.0) and max(corners) <= (-1.0 + 15.0, 2.0 + 10.0)
+
+
+def test_a_large_or_ragged_area_is_coarsened_to_the_bounds_and_still_enclosed() -> None:
+    rng = np.random.default_rng(4)
+    mask = rng.random((300, 170)) < 0.5
+    rings = area_outline(mask, (0.0, 0.0), 0.025)
+    assert sum(len(r) for r in rings) <= OUTLINE_POINTS
+    assert sum(_ring_area(r) for r in rings) >= mask.sum() * 0.025 ** 2
+
+
+@pytest.fixture(scope="module")
+def snapshots() -> list[Any]:
+    from learner.demos import builtin_demo
+    from learner.eda import learn
+    from learner.params import LearnerParameters
+
+    seen: list[Any] = []
+    learn(builtin_demo("sine"), None, LearnerParameters(generations=2, population=20),
+          seed=1, on_snapshot=seen.append)
+    return seen
+
+
+def test_generation_fields_are_bounded_and_validate_against_the_schema(
+        snapshots: list[Any]) -> None:
+    schema = jsonschema.Draft202012Validator(m.SCHEMAS[m.schema_name(m.Generation)])
+    snapshot = snapshots[-1]
+    fields = generation_fields(snapshot)
+    assert len(fields["population"]) == POPULATION_PATHS
+    assert {len(p) for p in fields["population"]} == {POPULATION_POINTS}
+    assert 2 <= len(fields["best_path"]) <= BEST_POINTS
+    assert fields["best_path"][0] == pytest.approx(snapshot.best_path[0, :2].tolist(), abs=1e-3)
+    assert fields["area_outline"] and all(r[0] == r[-1] for r in fields["area_outline"])
+    # the outline encloses the area: its rings' signed areas cover the area's cells
+    cells = snapshot.area.mask.sum() * snapshot.area.grid.cell ** 2
+    assert sum(_ring_area(r) for r in fields["area_outline"]) >= cells * 0.999
+    message = dataclasses.replace(SAMPLES["learner/generation"], **fields)
+    data = m.encode(message)
+    schema.validate(json.loads(data))
+    assert m.decode(m.Generation, data) == message
+    assert len(data) < 16_000
+    # a ragged area spanning the grid still makes a bounded message
+    ragged = dataclasses.replace(snapshot, area=type(snapshot.area)(
+        snapshot.area.grid, np.random.default_rng(5).random(snapshot.area.mask.shape) < 0.5,
+        snapshot.area.window, snapshot.area.impedance))
+    data = m.encode(dataclasses.replace(message, **generation_fields(ragged)))
+    schema.validate(json.loads(data))
+    assert len(data) < 16_000
+
+
+def test_the_drawer_adds_the_fields_at_most_once_an_interval(snapshots: list[Any]) -> None:
+    now = [100.0]
+    drawer = GenerationDrawer(0.1, clock=lambda: now[0])
+    assert set(drawer.fields(snapshots[0])) == {"population", "best_path", "area_outline"}
+    now[0] += 0.05
+    assert drawer.fields(snapshots[1]) == {}
+    now[0] += 0.06
+    assert drawer.fields(snapshots[1])["population"]
 
 
 def test_link_changes_faults_and_liveliness_are_log_lines() -> None:
@@ -383,6 +458,47 @@ def test_a_late_client_gets_the_whole_scene(live: LiveViewer) -> None:
                                                                   "learned_path"}
     finally:
         client.close()
+
+
+def _matching(publisher: Any, wanted: bool, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while publisher.matching_status.matching != wanted:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
+def test_relayed_keys_are_subscribed_only_while_a_client_wants_them() -> None:
+    """The scene's keys are always subscribed; the wheel commands only while a client
+    subscribes to their channel (they then arrive at their own time)."""
+    from epuck_hil import bus as B
+    from epuck_hil.viz.viewer import DRAWN_KEYS, RELAYED_KEYS
+
+    assert "cmd/wheels" in RELAYED_KEYS and "link/encoders" in RELAYED_KEYS
+    assert {"job/request", "learner/generation", "exec/pose"} <= set(DRAWN_KEYS)
+    endpoint = B.Endpoint.tcp()
+    with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as hub, \
+            B.open_bus(endpoint.client_config(), ROBOT, source="viewer") as bus, \
+            LiveViewer(ROBOT, "127.0.0.1", 0) as viewer:
+        viewer.attach(bus)
+        wheels, result = hub.publisher("cmd/wheels"), hub.publisher("learner/result")
+        assert _matching(result, True)  # a drawn key: subscribed from the start
+        assert not wheels.matching_status.matching  # no client wants the wheel commands
+        client = _client(viewer.port)
+        try:
+            key = m.key(ROBOT, "cmd/wheels")
+            client.subscribe([key])
+            assert _matching(wheels, True)
+            command = SAMPLES["cmd/wheels"]
+            hub.publish("cmd/wheels", command)
+            assert client.wait_for(lambda c: c.of(key), 10.0)
+            (received,) = client.of(key)
+            client.validate(received)
+            assert received.value == m.to_dict(command) and received.log_time == command.t_ns
+        finally:
+            client.close()
+        assert _matching(wheels, False)  # the last client left: unsubscribed
 
 
 def test_a_viewer_behind_drops_the_oldest_messages_not_the_bus() -> None:
@@ -529,3 +645,30 @@ def test_view_draws_a_logs_scene_into_a_picture(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert cli.main(["view", "--picture", str(out)]) == 2  # a picture needs a log
     assert cli.main(["view", "--log", str(tmp_path / "none.mcap"), "--picture", str(out)]) == 2
+
+
+def test_the_picture_draws_the_learning(tmp_path: Path, snapshots: list[Any],
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """A log whose generations carry the drawing fields: its scene, and so the picture, holds the
+    population, the best path and the distribution area."""
+    from epuck_hil import cli
+    from epuck_hil.viz.viewer import log_scene
+
+    path = tmp_path / "learning.mcap"
+    generation = dataclasses.replace(SAMPLES["learner/generation"],
+                                     **generation_fields(snapshots[-1]))
+    with Recorder(path, ROBOT, clock_ns=lambda: T0) as rec:
+        rec.record_message(m.key(ROBOT, "job/request"), m.encode(SAMPLES["job/request"]), T0)
+        rec.record_message(m.key(ROBOT, "learner/generation"), m.encode(generation), T0 + 1)
+        rec.record_message(m.key(ROBOT, "learner/result"), m.encode(SAMPLES["learner/result"]),
+                           T0 + 2)
+    entities = {e["id"]: e for e in log_scene(path)["entities"]}
+    assert {"population", "best_path", "distribution_area", "learned_path"} <= set(entities)
+    assert len(entities["population"]["lines"]) == POPULATION_PATHS
+    assert len(entities["distribution_area"]["lines"]) == len(generation.area_outline or [])
+    out = tmp_path / "learning.png"
+    capsys.readouterr()
+    assert cli.main(["view", "--log", str(path), "--picture", str(out)]) == 0
+    lines = sum(len(e["lines"]) for e in entities.values())
+    assert f"{len(entities)} entities, {lines} lines" in capsys.readouterr().out
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
