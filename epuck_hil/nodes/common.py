@@ -1,9 +1,15 @@
-"""What the daemon's nodes and their watchers share: is the parent gone, is a process stopped."""
+"""What the daemon's nodes and their watchers share: is the parent gone, is a process stopped, how
+long a control loop may stand still."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+
+PROGRESS_LOST_S = 10.0
+"""The link node's cycle counter standing still this long: its control loop is wedged (longer
+than any handshake or retried request of the link takes). The supervisor then kills the node;
+the node itself stops feeding its local watchdog, which then does the same."""
 
 
 def parent_gone(parent_pid: int | None) -> bool:

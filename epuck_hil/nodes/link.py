@@ -34,7 +34,7 @@ from typing import Any
 from epuck_hil import exitcodes
 from epuck_hil.bus import BusInterface
 from epuck_hil.messages import Encoders, Heartbeat, LinkStatus, WheelCommand, Wire
-from epuck_hil.nodes.common import parent_gone
+from epuck_hil.nodes.common import PROGRESS_LOST_S, parent_gone
 from firmware_protocol.errors import LinkError, LinkLostError, PortError
 from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 
@@ -91,7 +91,9 @@ class LinkNodeConfig:
     parent_pid: int | None = None
     """Exit (stopping the robot) when this process is gone: the supervisor died."""
     heartbeat_fd: int | None = None
-    """A pipe to the local watchdog (``epuck-hil link``): one byte per heartbeat."""
+    """A pipe to the local watchdog (``epuck-hil link``): one byte per heartbeat, while the
+    control loop's cycles move (none once they stood still ``progress_lost_s``)."""
+    progress_lost_s: float = PROGRESS_LOST_S
     adaptive_timeout: bool = True
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
@@ -480,10 +482,17 @@ class LinkNode:
     def _heartbeat_loop(self, done: threading.Event) -> None:
         """Publish ``link/heartbeat`` every :meth:`heartbeat_period` until ``done``; pass a
         stop on to an idle control loop (its pause waits for a wake only)."""
+        cycles, moved_at = self.cycles, time.monotonic()
         while not done.wait(self.heartbeat_period()):
             if self.stop_event.is_set():
                 self._wake.set()
-            if self.config.heartbeat_fd is not None:
+            now = time.monotonic()
+            if self.cycles != cycles:
+                cycles, moved_at = self.cycles, now
+            # a wedged control loop (its cycles standing still) starves the local watchdog,
+            # which then kills the node and stops the robot like for a frozen one
+            moving = now - moved_at < self.config.progress_lost_s
+            if self.config.heartbeat_fd is not None and moving:
                 with contextlib.suppress(OSError):  # the watchdog is gone: nobody to tell
                     os.write(self.config.heartbeat_fd, b".")
             try:

@@ -52,7 +52,7 @@ from epuck_hil.messages import (
     Pose,
     WheelCommand,
 )
-from epuck_hil.nodes.common import process_stopped
+from epuck_hil.nodes.common import PROGRESS_LOST_S, process_stopped
 from firmware_protocol import send_emergency_stop
 from learner.demos import resample_arc_length
 
@@ -70,9 +70,6 @@ HEARTBEAT_DEAD_S = 3.0
 Longer than :data:`HEARTBEAT_LOST_S`: a running process on a loaded machine (a compile on the
 other core) can miss a second of heartbeats and must not be killed for it."""
 
-PROGRESS_LOST_S = 10.0
-"""The heartbeat's cycle counter standing still this long: the link's control loop is wedged
-(longer than any handshake or retried request of the link takes)."""
 
 PROGRESS_PERIOD_S = 1.0
 """A progress line while driving at most this often."""

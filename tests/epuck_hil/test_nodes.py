@@ -299,3 +299,47 @@ def test_the_learner_measures_the_link_period_after_waking_it() -> None:
         learner_bus.close()
         link_bus.close()
         network.stop()
+
+
+def test_a_wedged_control_loop_starves_the_local_watchdog(rig_factory: Any) -> None:
+    """The heartbeat byte to the local watchdog flows while the control loop's cycles move and
+    stops once they stood still ``progress_lost_s`` (a request stuck in the link): the watchdog
+    then kills the node and stops the robot as for a frozen one."""
+    import os
+
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(read_fd, False)
+
+    def bytes_within(seconds: float) -> int:
+        got, deadline = 0, time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            try:
+                got += len(os.read(read_fd, 4096))
+            except BlockingIOError:
+                time.sleep(0.02)
+        return got
+
+    rig = rig_factory(heartbeat_fd=write_fd, progress_lost_s=1.0)
+    try:
+        assert bytes_within(2.0) > 0, "no heartbeat byte while the loop runs"
+        stuck = threading.Event()
+        link = rig.node.link
+        original = link.read_steps
+
+        def wedged(*args: Any, **kwargs: Any) -> Any:
+            stuck.wait(60.0)
+            return original(*args, **kwargs)
+
+        link.read_steps = wedged  # type: ignore[method-assign]
+        # after the loop stood still for progress_lost_s, a quiet second comes
+        assert wait_until(lambda: bytes_within(1.0) == 0, timeout=20.0), \
+            "the watchdog is still fed by a wedged loop"
+        link.read_steps = original  # type: ignore[method-assign]
+        stuck.set()
+        assert wait_until(lambda: bytes_within(0.5) > 0, timeout=20.0), \
+            "the heartbeat byte did not come back with the loop"
+    finally:
+        rig.node.stop_event.set()  # before the pipe closes: its fd number must not be reused
+        rig.thread.join(10.0)
+        os.close(read_fd)
+        os.close(write_fd)
