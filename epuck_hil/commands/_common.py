@@ -219,6 +219,10 @@ def add_link_options(parser: argparse.ArgumentParser) -> None:
                         help="clamp wheel speeds to this many steps/s (below the dialect's limit)")
     parser.add_argument("--reconnect-budget", type=non_negative_float, default=20.0, metavar="S",
                         help="give up (exit 1) after this long without the robot (default 20)")
+    parser.add_argument("--drive-now", action="store_true",
+                        help="send a new wheel command to a moving robot at once, also while a "
+                             "request waits for its reply (lower command latency; relaxes the "
+                             "one-transaction-in-flight rule for those reply-less packets)")
 
 
 class DaemonUnreachableError(Exception):

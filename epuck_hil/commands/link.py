@@ -32,6 +32,8 @@ def _node_argv(args: argparse.Namespace) -> list[str]:
             "--robot", args.robot]
     if args.max_speed is not None:
         argv += ["--max-speed", str(args.max_speed)]
+    if args.drive_now:
+        argv.append("--drive-now")
     if args.zenoh_config:
         argv += ["--zenoh-config", args.zenoh_config]
     elif args.connect:
@@ -56,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     config = LinkNodeConfig(
         port=args.port, rate_hz=args.rate, command_timeout_s=args.command_timeout,
         max_speed=args.max_speed, reconnect_budget_s=args.reconnect_budget,
+        drive_now=args.drive_now,
         parent_pid=args.parent_pid, heartbeat_fd=args.heartbeat_fd)
     bus = _common.open_node_bus(args, "link")
     node = LinkNode(config, bus, stop_event=stop)

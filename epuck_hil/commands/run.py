@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         robot_radius_m=args.robot_radius,
         parameters=learner_parameters(args), rate_hz=args.rate,
         command_timeout_s=args.command_timeout, max_speed=args.max_speed,
+        drive_now=args.drive_now,
         reconnect_budget_s=args.reconnect_budget, listen=args.listen,
         zenoh_config=args.zenoh_config, quiet=args.quiet, foxglove=args.foxglove,
         log_split_s=args.log_split_minutes * 60.0 if args.log_split_minutes > 0 else None)

@@ -94,6 +94,10 @@ class LinkNodeConfig:
     """A pipe to the local watchdog (``epuck-hil link``): one byte per heartbeat, while the
     control loop's cycles move (none once they stood still ``progress_lost_s``)."""
     progress_lost_s: float = PROGRESS_LOST_S
+    drive_now: bool = False
+    """Send a new command to a moving robot at once (``EpuckLink.drive_now``: one reply-less
+    binary packet, also while a request waits for its reply) instead of with the next cycle.
+    Off by default: it relaxes the one-transaction-in-flight rule for those packets."""
     adaptive_timeout: bool = True
     """Shorten the per-try reply timeout to a few measured round trips (see
     :meth:`LinkNode.adapt_timeout`): a dropped or corrupted reply then costs one retry of about
@@ -183,6 +187,11 @@ class LinkNode:
         self.stats["received_commands"] += 1
         self._active_until = now + self.config.idle_after_s
         self._wake.set()
+        link = self.link
+        if (self.config.drive_now and link is not None and self._learner_alive
+                and self._state == "connected"):
+            with contextlib.suppress(LinkError):  # not sent: the next cycle carries it
+                link.drive_now(self._clamp(msg.left), self._clamp(msg.right))
 
     def _on_learner_liveliness(self, alive: bool) -> None:
         self._learner_alive = alive

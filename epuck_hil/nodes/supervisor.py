@@ -108,6 +108,7 @@ class RunConfig:
     rate_hz: float = 20.0
     command_timeout_s: float = 0.5
     max_speed: int | None = None
+    drive_now: bool = False
     reconnect_budget_s: float = 20.0
     listen: str | None = None
     zenoh_config: str | None = None
@@ -353,6 +354,8 @@ class Supervisor:
                 "--reconnect-budget", str(c.reconnect_budget_s), *common]
         if c.max_speed is not None:
             link += ["--max-speed", str(c.max_speed)]
+        if c.drive_now:
+            link.append("--drive-now")
         learner = ["learner", *common]
         if c.demos:
             learner.append("--once")

@@ -343,3 +343,24 @@ def test_a_wedged_control_loop_starves_the_local_watchdog(rig_factory: Any) -> N
         rig.thread.join(10.0)
         os.close(read_fd)
         os.close(write_fd)
+
+
+def test_drive_now_sends_at_once_within_the_clamps(rig_factory: Any) -> None:
+    """With ``drive_now`` a command to a moving robot goes out from the subscriber at once
+    (when no drive request of the cycle is in flight), and the node's clamp (``max_speed``)
+    still applies to it."""
+    rig = rig_factory(drive_now=True, max_speed=300)
+    rig.command(200, 200)
+    assert wait_until(lambda: rig.commanded() == [200.0, 200.0])
+    sent = rig.node.link._drives  # type: ignore[union-attr]
+    speeds = iter(range(10**6))
+
+    def another_command_sent_at_once() -> bool:
+        n = next(speeds)
+        rig.command(900 + n, -(900 + n) if n % 2 else 250)
+        return rig.node.link._drives > sent  # type: ignore[union-attr]
+
+    assert wait_until(another_command_sent_at_once, timeout=20.0)
+    assert wait_until(lambda: abs(rig.commanded()[0]) == 300.0)
+    history = rig.simulator().commanded_speeds
+    assert all(abs(v) <= 300 for v in history)
