@@ -162,6 +162,9 @@ class _Context:
     grid: Grid
     rng: np.random.Generator
     subgoals: np.ndarray  # (S + 1, m): start, sub-goals, goal
+    at: np.ndarray  # (S + 1,): where each sub-goal sits on a chromosome (point index)
+    blocked: np.ndarray  # (S,): the demonstration's stretch between two sub-goals is blocked
+    planner_margin: float  # the sub-goals' distance from obstacles (the planner's margin)
     turn_limit: float
     crossings_allowed: int
 
@@ -218,9 +221,12 @@ def _generate(
     ell: float,
     guides: np.ndarray | None,
     sigma: float,
+    first: bool = False,
 ) -> np.ndarray:
-    """N chromosomes: PRRT-Connect between consecutive sub-goals, joined, smoothed, kept if
-    clear."""
+    """N chromosomes: PRRT-Connect between consecutive sub-goals, joined (a stretch that fewer
+    planners connected repeats its pieces), smoothed, kept if clear. In the ``first``
+    generation a stretch where the demonstration itself is blocked is planned without the area
+    and the guides (both follow the demonstration into the obstacle)."""
     p = ctx.params
     options = PlanOptions(**{**asdict(ctx.options), "impedance_scale": ell, "bias_sigma": sigma})
     sub = ctx.subgoals
@@ -228,7 +234,8 @@ def _generate(
     r = p.path_points
     pieces: list[list[np.ndarray]] = []
     for k in range(n_seg):
-        span = (round(k / n_seg * (r - 1)), round((k + 1) / n_seg * (r - 1)))
+        span = (int(ctx.at[k]), int(ctx.at[k + 1]))
+        free = not (first and ctx.blocked[k])
         got = plan_paths(
             ctx.arena,
             sub[k],
@@ -236,8 +243,8 @@ def _generate(
             p.population,
             ctx.rng,
             options,
-            area=area,
-            guides=guides,
+            area=area if free else None,
+            guides=guides if free else None,
             guide_span=span,
         )
         if not got and area is not None:  # the area leaves no way round: plan without it
@@ -249,10 +256,12 @@ def _generate(
                 f"{p.max_iterations} iterations"
             )
         pieces.append(got)
-    count = min(len(g) for g in pieces)
     joined = [
-        np.concatenate([pieces[0][j]] + [pieces[k][j][1:] for k in range(1, n_seg)])
-        for j in range(count)
+        np.concatenate(
+            [pieces[0][j % len(pieces[0])]]
+            + [pieces[k][j % len(pieces[k])][1:] for k in range(1, n_seg)]
+        )
+        for j in range(max(len(g) for g in pieces))
     ]
     paths, valid = smooth_paths(
         joined, ctx.arena, length=p.smoothing, points=r, step=p.step, margin=ctx.margin
@@ -268,6 +277,10 @@ _STEP_GAIN = 0.5
 _SUCCESS = 0.2
 _STEP_RANGE = (1e-4, 1.0)
 _BUMP_LOG_WIDTH = (math.log(0.02), math.log(0.15))
+# The refinement's turn limit (× the returned path's) and the fitness it charges per degree
+# beyond it.
+_REFINE_LIMIT = 0.9
+_TURN_PENALTY = 0.02
 
 
 def _offspring_counts(count: int, total: int, share: float) -> np.ndarray:
@@ -305,8 +318,9 @@ def _refine(
     basis[:, [0, -1]] = 0.0
     taper = np.sin(np.pi * t)
     taper[[0, -1]] = 0.0
-    limit = 0.9 * ctx.turn_limit
+    limit = _REFINE_LIMIT * ctx.turn_limit
     bends = compiled.bends(sel)
+    score = fit - _TURN_PENALTY * np.maximum(bends - limit, 0.0)
     total = p.refine_offspring * count
     by_rank = _offspring_counts(count, total, p.refine_share)
     target = 1.0 - (1.0 - _SUCCESS) ** np.sqrt(by_rank)
@@ -319,7 +333,9 @@ def _refine(
         owner = np.repeat(np.arange(count), n_off)
         step = sizes[owner]
         coef = rng.standard_normal((total, m, modes)) * step[:, None, None]
-        delta = (coef.reshape(-1, modes) @ basis).reshape(total, m, r).transpose(0, 2, 1)
+        # (einsum, not BLAS's matmul: its threads spin against the other work on a shared CPU)
+        delta = np.einsum("bk,kr->br", coef.reshape(-1, modes), basis)
+        delta = delta.reshape(total, m, r).transpose(0, 2, 1)
         local = np.flatnonzero(rng.random(total) < p.refine_local)
         if local.size:
             centre = rng.random(local.size)
@@ -334,18 +350,22 @@ def _refine(
         ok = ok[ctx.arena.paths_free(cand[ok], ctx.margin)]
         if ok.size:
             f_c[ok] = ctx.demo_set.evaluate(cand[ok])[0]
-        # (1+λ): the fittest offspring of each path replaces it if fitter.
+        s_c = f_c - _TURN_PENALTY * np.maximum(b_c - limit, 0.0)
+        # (1+λ): the best offspring of each path replaces it if better (fitness less a penalty
+        # per degree beyond the turn limit: a path too sharp to be returned is led to one that
+        # is not).
         starts = np.concatenate(([0], np.cumsum(n_off)[:-1]))
         best = np.array(
             [
-                s + int(np.argmax(f_c[s : s + n])) if n else -1
+                s + int(np.argmax(s_c[s : s + n])) if n else -1
                 for s, n in zip(starts, n_off, strict=True)
             ]
         )
-        improved = (best >= 0) & (f_c[np.maximum(best, 0)] > fit)
+        improved = (best >= 0) & (s_c[np.maximum(best, 0)] > score)
         won = np.flatnonzero(improved)
         taken = best[won]
         sel[won], fit[won], bends[won] = cand[taken], f_c[taken], b_c[taken]
+        score[won] = s_c[taken]
         moved[won] = True
         q = np.empty(count)
         q[order] = target
@@ -357,12 +377,13 @@ def _refine(
         rest[taken] = False
         ri = np.flatnonzero(rest)
         ri = ri[np.argsort(-f_c[ri], kind="stable")[:count]]
-        worst = np.argsort(fit, kind="stable")[: ri.size]
-        n_rep = int(np.count_nonzero(f_c[ri] > fit[worst]))
+        worst = np.argsort(score, kind="stable")[: ri.size]
+        n_rep = int(np.count_nonzero(f_c[ri] > score[worst]))
         if n_rep:
             src, dst = ri[:n_rep], worst[:n_rep]
             inherited = sizes[owner[src]]
             sel[dst], fit[dst], bends[dst], sizes[dst] = cand[src], f_c[src], b_c[src], inherited
+            score[dst] = f_c[src]
             moved[dst] = True
     if moved.any():  # keep the waypoints about equally spaced (points move along the polyline)
         idx = np.flatnonzero(moved)
@@ -390,9 +411,19 @@ def _why_excluded(ctx: _Context, path: np.ndarray) -> str:
     return ""
 
 
+def _follow(ctx: _Context, path: np.ndarray) -> None:
+    """Move the sub-goals onto ``path`` (the fittest selected chromosome) at their places along
+    it, where it keeps the planner's margin from the obstacles: the next population is planned
+    through the fittest path's points, not the demonstration's."""
+    moved = _push_out(ctx, path[None], ctx.planner_margin + 0.02 * ctx.params.step)[0]
+    moved = moved[ctx.at[1:-1]]
+    free = ctx.arena.points_free(moved, ctx.planner_margin)
+    ctx.subgoals[1:-1][free] = moved[free]
+
+
 def _subgoals(
     demo: np.ndarray, p: LearnerParameters, grid: Grid, arena: Arena, margin: float
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Start, sub-goals along the mean demonstration, goal (S + 1, m): at most
     ``subgoal_spacing`` of arc length and 30° of turning apart (so the straight chords between
     them stay close to it); where the body does not fit, the sub-goals are left out and
@@ -407,12 +438,17 @@ def _subgoals(
         n_seg = max(1, math.ceil(measure[-1]))
         at = np.searchsorted(measure, np.linspace(0.0, measure[-1], n_seg + 1)[1:-1])
         sub = np.vstack((demo[0], demo[at], demo[-1]))
+        arc = np.concatenate(([0.0], np.cumsum(seg)))
+        frac = np.concatenate(([0.0], arc[at] / arc[-1], [1.0]))
     else:
         sub = np.stack((demo[0], demo[-1]))
+        frac = np.array([0.0, 1.0])
     keep = np.concatenate(([True], arena.points_free(sub[1:-1], margin), [True]))
-    return sub[keep]
+    index = np.round(frac[keep] * (p.path_points - 1)).astype(np.int64)
+    return sub[keep], index
 
 
+_FOLLOW = 1.0
 _SUBGOAL_TURN = math.radians(20.0)  # the most the demonstration turns between two sub-goals
 
 
@@ -520,10 +556,12 @@ def learn(
     if not bool(arena.points_free(np.stack((start, goal)), margin + _PLAN_EXTRA * p.step).all()):
         margin = p.robot_radius  # the clearance is dropped where the start or goal is closer
     grid = Grid(arena, p.grid, margin)
-    subgoals = _subgoals(demo, p, grid, arena, margin + _PLAN_EXTRA * p.step)
+    subgoals, at = _subgoals(demo, p, grid, arena, margin + _PLAN_EXTRA * p.step)
     if arena.has_obstacles:
         _check_room(grid, subgoals, margin + _PLAN_EXTRA * p.step, arena.source)
     check = resample_arc_length(demo, 200)
+    guide = resample_arc_length(demo, p.path_points)[None]
+    ctx_margin = margin + _PLAN_EXTRA * p.step
     ctx = _Context(
         arena=arena,
         params=p,
@@ -532,14 +570,21 @@ def learn(
         demo_set=DemoSet(demo_list, p.weights, p.resample_points),
         grid=grid,
         rng=np.random.default_rng(seed),
-        subgoals=subgoals,
+        subgoals=subgoals.copy(),
+        at=at,
+        blocked=np.array(
+            [
+                not arena.points_free(guide[0, at[k] : at[k + 1] + 1], ctx_margin).all()
+                for k in range(len(at) - 1)
+            ]
+        ),
+        planner_margin=ctx_margin,
         turn_limit=max(p.max_turn, max_turn_deg(check)),
         crossings_allowed=2 * self_crossings(check) if m == 2 else 0,
     )
     envelope = p.envelope
     if p.improved and (closed or ctx.crossings_allowed):
         envelope = "tube"  # filling between the paths of a loop would fill the loop
-    guide = resample_arc_length(demo, p.path_points)[None]
     area: DistributionArea | None = None
     guides: np.ndarray | None = None
     if p.improved:
@@ -555,7 +600,7 @@ def learn(
     stall = 0
     for gen in range(1, p.generations + 1):
         t0 = time.perf_counter()
-        population = _generate(ctx, area, ell, guides, 0.5 * dilation)
+        population = _generate(ctx, area, ell, guides, 0.5 * dilation, first=gen == 1)
         fit, _ = ctx.demo_set.evaluate(population)
         pool = np.concatenate((elites, population))
         pool_fit = np.concatenate((elite_fit, fit))
@@ -605,6 +650,8 @@ def learn(
                 sel_sizes[:n_elites],
             )
             guides = selected
+            if _FOLLOW:
+                _follow(ctx, selected[0])
         stats = GenerationStats(
             generation=gen,
             best=float(sel_fit[0]),
@@ -660,16 +707,39 @@ def _smoother(ctx: _Context, path: np.ndarray) -> np.ndarray | None:
     return None if _why_excluded(ctx, cand) else cand
 
 
+def _push_out(ctx: _Context, paths: np.ndarray, target: float) -> np.ndarray:
+    """Paths (B, R, m) whose interior points closer than ``target`` to an obstacle are moved out
+    to it along the distance's gradient; a point the move does not clear (a concave corner)
+    stays where it was."""
+    arena = ctx.arena
+    if not arena.has_obstacles:
+        return paths
+    out = paths.copy()
+    inner = out[:, 1:-1].reshape(-1, paths.shape[2])
+    d = arena.distances(inner)
+    close = np.flatnonzero(d < target)
+    if close.size:
+        h = 1e-4
+        base = inner[close]
+        grad = np.stack(
+            [arena.distances(base + h * e) - d[close] for e in np.eye(paths.shape[2])], axis=1
+        )
+        norm = np.linalg.norm(grad, axis=1, keepdims=True)
+        moved = base + (target - d[close])[:, None] * grad / np.where(norm > 0, norm, np.inf)
+        cleared = arena.distances(moved) >= ctx.margin
+        inner[close[cleared]] = moved[cleared]
+        out[:, 1:-1] = inner.reshape(len(paths), -1, paths.shape[2])
+    return out
+
+
 def _ease(ctx: _Context, paths: np.ndarray, limit: float, iterations: int = 20) -> np.ndarray:
     """Ease the corners sharper than ``limit`` (degrees, :func:`compiled.joint_bends`): each
     round moves the points within five of such a corner halfway to the midpoint of their
-    neighbours, and a point that comes closer to an obstacle than the margin is pushed back out
-    along the distance's gradient (so a corner pressed against an obstacle becomes an arc round
-    it); a path is changed only if it stays clear. Local, so the rest of the path does not shrink
-    as a global low-pass would; each round ends with a resampling to equal spacing."""
+    neighbours and resamples the path to equal spacing; then every point closer to an obstacle
+    than the margin is pushed back out (:func:`_push_out`: a corner pressed against an obstacle
+    becomes an arc round it). A path is changed only if it stays clear and its sharpest turn
+    does not grow. Local, so the rest of the path does not shrink as a global low-pass would."""
     out = paths.copy()
-    m = paths.shape[2]
-    arena = ctx.arena
     target = ctx.margin + 0.02 * ctx.params.step
     bends = compiled.joint_bends(out)
     active = np.ones(len(out), dtype=bool)  # paths still getting smoother
@@ -681,29 +751,10 @@ def _ease(ctx: _Context, paths: np.ndarray, limit: float, iterations: int = 20) 
         near = ndimage.binary_dilation(sharp[rows], structure=np.ones((1, 11), dtype=bool))
         new = out[rows].copy()
         mid = 0.5 * (new[:, :-2] + new[:, 2:])
-        moved = np.where(near[:, :, None], 0.5 * (new[:, 1:-1] + mid), new[:, 1:-1])
-        if arena.has_obstacles:
-            idx = np.nonzero(near)
-            points = moved[idx]
-            d = arena.distances(points)
-            close = np.flatnonzero(d < target)
-            if close.size:
-                h = 1e-4
-                grad = np.stack(
-                    [arena.distances(points[close] + h * e) - d[close] for e in np.eye(m)], axis=1
-                )
-                norm = np.linalg.norm(grad, axis=1, keepdims=True)
-                points[close] += (
-                    (target - d[close])[:, None] * grad / np.where(norm > 0, norm, np.inf)
-                )
-                # Where the push did not clear it (a concave corner), the point stays put.
-                still = close[arena.distances(points[close]) < ctx.margin]
-                points[still] = new[:, 1:-1][idx][still]
-                moved[idx] = points
-        new[:, 1:-1] = moved
-        new = resample_batch(new, paths.shape[1])  # equal spacing: the bends are true turns
+        new[:, 1:-1] = np.where(near[:, :, None], 0.5 * (new[:, 1:-1] + mid), new[:, 1:-1])
+        new = _push_out(ctx, resample_batch(new, paths.shape[1]), target)
         new_bends = compiled.joint_bends(new)
-        ok = arena.paths_free(new, ctx.margin)
+        ok = ctx.arena.paths_free(new, ctx.margin)
         old_max, new_max = bends[rows].max(axis=1), new_bends.max(axis=1)
         better = ok & (new_max <= old_max)
         out[rows[better]] = new[better]
