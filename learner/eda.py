@@ -344,6 +344,8 @@ def _refine(
             amp = rng.standard_normal((local.size, m)) * (2.0 * step[local, None])
             delta[local] = bump[:, :, None] * amp[:, None, :]
         cand = sel[owner] + delta
+        if _REPAIR:
+            cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
         f_c = np.full(total, -np.inf)
         ok = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
@@ -449,6 +451,7 @@ def _subgoals(
 
 
 _FOLLOW = 1.0
+_REPAIR = 1.0
 _SUBGOAL_TURN = math.radians(20.0)  # the most the demonstration turns between two sub-goals
 
 
