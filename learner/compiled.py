@@ -162,7 +162,7 @@ def _box_d2(a, b, lo, hi):  # type: ignore[no-untyped-def]
     return best
 
 
-@_njit
+@_inline
 def segment_distance(a, b, geometry, stop):  # type: ignore[no-untyped-def]
     """Smallest distance from segment a–b to the obstacles (0 if it touches one, inf if there
     are none); returns as soon as a distance ≤ ``stop`` is found."""

@@ -164,6 +164,7 @@ class _Context:
     subgoals: np.ndarray  # (S + 1, m): start, sub-goals, goal
     at: np.ndarray  # (S + 1,): where each sub-goal sits on a chromosome (point index)
     blocked: np.ndarray  # (S,): the demonstration's stretch between two sub-goals is blocked
+    follow: bool  # the sub-goals follow the fittest path (see _follow)
     planner_margin: float  # the sub-goals' distance from obstacles (the planner's margin)
     turn_limit: float
     crossings_allowed: int
@@ -344,8 +345,7 @@ def _refine(
             amp = rng.standard_normal((local.size, m)) * (2.0 * step[local, None])
             delta[local] = bump[:, :, None] * amp[:, None, :]
         cand = sel[owner] + delta
-        if _REPAIR:
-            cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
+        cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
         f_c = np.full(total, -np.inf)
         ok = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
@@ -415,12 +415,15 @@ def _why_excluded(ctx: _Context, path: np.ndarray) -> str:
 
 def _follow(ctx: _Context, path: np.ndarray) -> None:
     """Move the sub-goals onto ``path`` (the fittest selected chromosome) at their places along
-    it, where it keeps the planner's margin from the obstacles: the next population is planned
-    through the fittest path's points, not the demonstration's."""
-    moved = _push_out(ctx, path[None], ctx.planner_margin + 0.02 * ctx.params.step)[0]
-    moved = moved[ctx.at[1:-1]]
-    free = ctx.arena.points_free(moved, ctx.planner_margin)
-    ctx.subgoals[1:-1][free] = moved[free]
+    it, where it keeps the planner's margin: the next population is planned through the fittest
+    path's points. Used when the demonstration passes near an obstacle: the body cannot follow
+    it there, and the detour shifts every later point of a fit path along its arc length, so
+    the demonstration's own points stop being the right anchors. (In free space they are the
+    best anchors and stay.)"""
+    moved = _push_out(ctx, path[None], ctx.planner_margin + 0.02 * ctx.params.step)[0][ctx.at]
+    take = ctx.arena.points_free(moved, ctx.planner_margin)
+    take[[0, -1]] = False
+    ctx.subgoals[take] = moved[take]
 
 
 def _subgoals(
@@ -450,8 +453,6 @@ def _subgoals(
     return sub[keep], index
 
 
-_FOLLOW = 1.0
-_REPAIR = 1.0
 _SUBGOAL_TURN = math.radians(20.0)  # the most the demonstration turns between two sub-goals
 
 
@@ -582,6 +583,7 @@ def learn(
             ]
         ),
         planner_margin=ctx_margin,
+        follow=bool((arena.distances(subgoals) < ctx_margin + p.subgoal_spacing).any()),
         turn_limit=max(p.max_turn, max_turn_deg(check)),
         crossings_allowed=2 * self_crossings(check) if m == 2 else 0,
     )
@@ -653,7 +655,7 @@ def learn(
                 sel_sizes[:n_elites],
             )
             guides = selected
-            if _FOLLOW:
+            if ctx.follow:
                 _follow(ctx, selected[0])
         stats = GenerationStats(
             generation=gen,

@@ -33,6 +33,10 @@ def _context(arena: Arena, seed: int = 0, margin: float = 0.05) -> eda._Context:
         grid=Grid(arena, p.grid),
         rng=np.random.default_rng(seed),
         subgoals=np.stack((SINE.start, SINE.goal)),
+        at=np.array([0, p.path_points - 1]),
+        blocked=np.zeros(1, dtype=bool),
+        planner_margin=margin + p.step,
+        follow=False,
         turn_limit=p.max_turn,
         crossings_allowed=0,
     )
