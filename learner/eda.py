@@ -12,7 +12,9 @@ consecutive ones, the pieces joined and smoothed as one path. So a demonstration
 (start = goal), cross itself, spiral or go round walls. The first area is the demonstration's own
 neighbourhood; then the loop adds elitism, an area whose dilation follows the spread of the
 selected, Rand_Config biased toward the selected paths, and a gene-level refinement of the
-selected chromosomes (a (1+λ) evolution strategy over smooth waypoint perturbations).
+selected chromosomes (a (1+λ) evolution strategy over smooth waypoint perturbations). Near
+obstacles the sub-goals follow the fittest path (:func:`_follow`), and a stretch where the
+demonstration runs into an obstacle is planned freely in the first generation.
 
 Every path is planned, smoothed and refined in the configuration space: farther than the robot's
 radius plus the clearance from every obstacle. The path returned (and reported as ``best_so_far``
@@ -303,9 +305,11 @@ def _refine(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``refine_steps`` rounds of a (1+λ) evolution strategy per selected path (M, R, m) over
     waypoint moves (sine modes of the arc length, or a local Gaussian bump), with (M + λ)
-    replacement of the least fit by offspring within the turn limit. Offspring that turn more
-    than the limit (and their parent) or come within the margin of an obstacle are dropped
-    before scoring; endpoints never move.
+    replacement of the least fit by offspring within the turn limit. An offspring's points
+    closer to an obstacle than the margin are pushed out to it (:func:`_push_out`); offspring
+    that turn more than the limit (and their parent) or still come within the margin are
+    dropped before scoring. A path is compared by its fitness less ``_TURN_PENALTY`` per degree
+    beyond the limit; endpoints never move.
     Returns (paths, fitness, step sizes)."""
     p = ctx.params
     if p.refine_steps == 0 or len(sel) == 0:
