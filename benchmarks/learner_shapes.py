@@ -292,7 +292,7 @@ def main() -> None:
     print(f"learner_shapes: {args.seeds} seeds, robot radius {ROBOT_RADIUS:.2f} units, load {load}")
     header = (
         f"{'shape':13s} {'kind':9s} {'fitness':>7s} {'target':>6s} {'clear':>5s} {'gap':>6s} "
-        f"{'turn':>5s} {'demo':>5s} {'cross':>5s} {'s/learn':>7s} {'evals':>6s} "
+        f"{'turn':>5s} {'demo':>5s} {'cross':>5s} {'s/learn':>7s} {'cpu s':>6s} {'evals':>6s} "
         f"{'CMA line':>8s} {'CMA demo':>8s}  verdict"
     )
     print(header)

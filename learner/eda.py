@@ -84,6 +84,7 @@ class GenerationStats:
 class LearnResult:
     """The outcome of :func:`learn`; ``clearance``: the smallest distance between the robot's body
     (radius ``parameters.robot_radius``, centred on the path) and an obstacle, in units;
+    ``subgoals``: start, sub-goals and goal the last population was planned through;
     ``evaluations``: how many paths were scored (every fitness evaluation counts)."""
 
     best_path: np.ndarray
@@ -704,7 +705,7 @@ def learn(
         max_turn_deg=max_turn_deg(check),
         self_intersecting=bool(m == 2 and self_crossings(check) > 0),
         clearance=arena.clearance(best_path) - p.robot_radius,
-        subgoals=subgoals,
+        subgoals=ctx.subgoals,
         evaluations=ctx.demo_set.evaluations,
         elapsed_s=time.perf_counter() - t_start,
     )

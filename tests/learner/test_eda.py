@@ -190,3 +190,21 @@ def test_self_intersection_check_is_exhaustive():
         assert (self_crossings(path) > 0) == expected
         found += expected
     assert 20 < found < 140
+
+
+def test_subgoals_follow_the_fittest_path_only_near_obstacles():
+    demo = builtin_demo("sine")
+    dense = resample_arc_length(demo.points, 20_000)
+
+    def off_demo(points: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(points[:, None] - dense[None], axis=2).min(axis=1)
+
+    params = LearnerParameters(generations=4)
+    free = learn(demo, params=params, seed=0)
+    assert off_demo(free.subgoals).max() < 1e-3  # in free space the demonstration's points stay
+    disc = Circle(np.array([np.pi / 2, 0.9]), 0.3)
+    arena = Arena(demo.arena_bounds, [disc])
+    near = learn(demo, arena, params, seed=0)
+    assert np.array_equal(near.subgoals[[0, -1]], free.subgoals[[0, -1]])
+    assert off_demo(near.subgoals).max() > 0.02  # they moved onto the fittest path
+    assert arena.distances(near.subgoals).min() > params.clearance + params.step  # planner margin
