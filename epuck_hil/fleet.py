@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from epuck_hil.nodes.common import to_stderr, to_stdout
+
 if TYPE_CHECKING:
     from epuck_hil.nodes.supervisor import NodeProcess
 
@@ -495,12 +497,12 @@ def run_hub(path: str) -> int:
         config, locator, credentials, extra = hub_config(spec)
         session = open_session(config, user_config=spec.bus.zenoh_config is not None)
     except (FleetFileError, BusError, AccessControlError) as err:
-        _to_stderr(f"epuck-hil fleet: the hub cannot start: {err}")
+        to_stderr(f"epuck-hil fleet: the hub cannot start: {err}")
         if credentials is not None:
             credentials.remove()
         return exitcodes.PORT_ERROR
     try:
-        _to_stdout(json.dumps({"listening": locator}))
+        to_stdout(json.dumps({"listening": locator}))
         while not stop.wait(0.5):
             pass
     finally:
@@ -603,8 +605,8 @@ class Fleet:
                  results: Callable[[str], None] | None = None) -> None:
         self.spec = spec
         self.log_dir = log_dir or spec.log_dir
-        self.out = out or _to_stderr
-        self.results = results or _to_stdout
+        self.out = out or to_stderr
+        self.results = results or to_stdout
         self.robots: dict[str, _Robot] = {}
         self.hub: NodeProcess | None = None
         self.recorder: NodeProcess | None = None
@@ -893,14 +895,6 @@ class Fleet:
             self._say(f"stopped ({len(robots)} robots)")
 
 
-def _to_stdout(text: str) -> None:
-    sys.stdout.write(text + "\n")
-    sys.stdout.flush()
-
-
-def _to_stderr(text: str) -> None:
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
 
 
 def describe_robots(spec: FleetSpec) -> list[str]:

@@ -4,6 +4,7 @@ long a control loop may stand still."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 PROGRESS_LOST_S = 10.0
@@ -26,3 +27,15 @@ def process_stopped(pid: int) -> bool:
         return False
     fields = stat.rpartition(")")[2].split()
     return bool(fields) and fields[0] in ("T", "t")
+
+
+def to_stdout(text: str) -> None:
+    """A result line on stdout, flushed at once."""
+    sys.stdout.write(text + "\n")
+    sys.stdout.flush()
+
+
+def to_stderr(text: str) -> None:
+    """A progress or diagnostic line on stderr (stdout stays free for results), flushed."""
+    sys.stderr.write(text + "\n")
+    sys.stderr.flush()

@@ -52,7 +52,7 @@ from epuck_hil.messages import (
     Pose,
     WheelCommand,
 )
-from epuck_hil.nodes.common import PROGRESS_LOST_S, process_stopped
+from epuck_hil.nodes.common import PROGRESS_LOST_S, process_stopped, to_stderr, to_stdout
 from firmware_protocol import send_emergency_stop
 from learner.demos import resample_arc_length
 
@@ -194,8 +194,8 @@ class Supervisor:
     def __init__(self, config: RunConfig, *, out: Callable[[str], None] | None = None,
                  results: Callable[[str], None] | None = None) -> None:
         self.config = config
-        self.out = out or _to_stderr
-        self.results = results or _to_stdout
+        self.out = out or to_stderr
+        self.results = results or to_stdout
         self.stop_requested = threading.Event()
         self.signal_received: int | None = None
         self._lock = threading.Lock()
@@ -744,16 +744,6 @@ def describe_result(result: ExecResult, driven_m: float | None = None) -> str:
     return f"outcome {result.outcome}{reason}: {driven}"
 
 
-def _to_stdout(text: str) -> None:
-    """Result lines go to stdout."""
-    sys.stdout.write(text + "\n")
-    sys.stdout.flush()
-
-
-def _to_stderr(text: str) -> None:
-    """Progress and outcome lines go to stderr (stdout stays free for machine output)."""
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
 
 
 def describe_exit(code: int, *, exited: bool = False) -> str:

@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from epuck_hil.nodes.common import process_stopped
+from epuck_hil.nodes.common import process_stopped, to_stderr
 from firmware_protocol import send_emergency_stop
 
 HEARTBEAT_LOST_S = 0.75
@@ -49,7 +49,7 @@ class Watchdog:
                  max_restarts: int | None = None) -> None:
         self.argv = list(argv)
         self.port = port
-        self.out = out or _to_stderr
+        self.out = out or to_stderr
         self.max_restarts = max_restarts
         self.restarts = 0
         self.stops_sent = 0
@@ -150,7 +150,3 @@ class Watchdog:
             for s, handler in previous.items():
                 signal.signal(s, handler)
 
-
-def _to_stderr(text: str) -> None:
-    sys.stderr.write(text + "\n")
-    sys.stderr.flush()
