@@ -187,6 +187,9 @@ class SimOptions:
     """Seconds after the disconnect at which the link is back; None = never."""
     reset_at: float | None = None
     """Seconds after start at which the robot resets (counters and speeds to 0, banner)."""
+    faults_from_motion: bool = False
+    """Count ``disconnect_at`` and ``reset_at`` from the moment the wheels first turn, not from
+    start (a fault in the driving phase however long the host takes to start driving)."""
     rx_buffer: int | None = None
     """Firmware receive buffer size; None = the firmware's: the e-puck1's 64-byte ring, which
     overwrites unread bytes when it overflows, the e-puck2's 128-byte Bluetooth queue, which
@@ -288,6 +291,7 @@ _OPTION_PARSERS: dict[str, Callable[[str, str], Any]] = {
     "disconnect_at": _opt_optional_float,
     "reconnect_after": _opt_optional_float,
     "reset_at": _opt_optional_float,
+    "faults_from_motion": _opt_bool,
     "rx_buffer": _opt_optional_int,
     "boot_s": _opt_float,
     "transport": _opt_str,

@@ -357,6 +357,7 @@ class SimulatedEpuck:
         self._boot_until = -math.inf  # e-puck1: bootloader listening; e-puck2: booting
         self._scheduled: list[tuple[float, int, str]] = []
         self._sched_seq = 0
+        self._faults_due = opts.faults_from_motion  # scheduled when the wheels first turn
 
         # robot (pose is physical: a reset does not move it)
         x, y, theta = opts.start_pose
@@ -374,10 +375,16 @@ class SimulatedEpuck:
         self._firmware = self._firmware_loop()
         next(self._firmware)
 
-        if opts.disconnect_at is not None:
-            self._schedule(self.start_time + opts.disconnect_at, "disconnect")
-        if opts.reset_at is not None:
-            self._schedule(self.start_time + opts.reset_at, "hardware_reset")
+        if not opts.faults_from_motion:
+            self._schedule_faults(self.start_time)
+
+    def _schedule_faults(self, origin: float) -> None:
+        """Schedule the optional disconnect and reset, their times counted from ``origin``."""
+        self._faults_due = False
+        if self.options.disconnect_at is not None:
+            self._schedule(origin + self.options.disconnect_at, "disconnect")
+        if self.options.reset_at is not None:
+            self._schedule(origin + self.options.reset_at, "hardware_reset")
 
     # ---------------------------------------------------------------- public API: wire
 
@@ -818,6 +825,8 @@ class SimulatedEpuck:
         clamped = [spec.clamp(left), spec.clamp(right)]
         rates = [spec.quantise(clamped[0]), spec.quantise(clamped[1])]
         changed = clamped != self._clamped or rates != self._rates
+        if self._faults_due and any(rates):  # faults_from_motion: the wheels turn first now
+            self._schedule_faults(t)
         self._checkpoint(t)
         self._clamped = clamped
         self._rates = rates

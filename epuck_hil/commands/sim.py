@@ -38,6 +38,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--disconnect-at", type=float, default=None, metavar="S")
     parser.add_argument("--reconnect-after", type=float, default=None, metavar="S")
     parser.add_argument("--reset-at", type=float, default=None, metavar="S")
+    parser.add_argument("--faults-from-motion", action="store_true",
+                        help="count --disconnect-at and --reset-at from the wheels' first turn")
     parser.add_argument(
         "--rx-buffer", type=int, default=None, help="receive ring size (default: dialect's)"
     )
@@ -77,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
                     "disconnect_at": args.disconnect_at,
                     "reconnect_after": args.reconnect_after,
                     "reset_at": args.reset_at,
+                    "faults_from_motion": args.faults_from_motion,
                     "rx_buffer": args.rx_buffer,
                     "arena": args.arena,
                     "power_save": "on" if args.power_save else "off",

@@ -204,7 +204,7 @@ def test_disconnect_and_back_after_2s(tracker: ProcessTracker, pty_sim: Any,
     events): the robot keeps driving during the outage (as a real one does), the link stops it
     on reconnect, the follower continues from the odometry pose and the job completes; the
     outage shows on ``link/status`` (reconnecting → connected)."""
-    sim = pty_sim("--disconnect-at", "7", "--reconnect-after", "2")
+    sim = pty_sim("--disconnect-at", "2", "--reconnect-after", "2", "--faults-from-motion")
     code, stderr, log = run_job(tracker, tmp_path / "logs", sim.path)
     sim.stop()
     events = read_events(sim.events)
@@ -248,7 +248,8 @@ def test_disconnect_for_good_fails_after_the_budget(tracker: ProcessTracker,
     """The link drops and never comes back: exit 1 after the reconnect budget (3 s), a message
     saying the robot is lost, ``link/status`` ends lost, the log finished."""
     started = time.monotonic()
-    code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?disconnect_at=4",
+    code, stderr, log = run_job(tracker, tmp_path / "logs",
+                                "epucksim://?disconnect_at=1&faults_from_motion=1",
                                 "--reconnect-budget", "3")
     elapsed = time.monotonic() - started
     assert code == 1, stderr
@@ -270,7 +271,8 @@ def test_disconnect_for_good_fails_after_the_budget(tracker: ProcessTracker,
 def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
     """The robot resets while driving (banner, counters and speeds to 0): the link reports
     ``robot_reset``, keeps the unwrapped counters continuous, the job completes at the goal."""
-    code, stderr, log = run_job(tracker, tmp_path / "logs", "epucksim://?reset_at=5")
+    code, stderr, log = run_job(tracker, tmp_path / "logs",
+                                "epucksim://?reset_at=2&faults_from_motion=1")
     assert code == 0, stderr
     assert faults(log, "robot_reset"), "reset not detected"
     encoders = log.values(topic("link/encoders"))

@@ -390,6 +390,22 @@ def test_reset_at_hardware_reset() -> None:
     assert sim.step_counters == (0, 0)
 
 
+def test_faults_from_motion_count_from_the_wheels_first_turn() -> None:
+    """With ``faults_from_motion`` the reset comes ``reset_at`` after the first D that turns a
+    wheel, however long the robot stood before it."""
+    sim, clock = make(reset_at=2.0, boot_s=0.5, faults_from_motion=True)
+    tx(sim, b"D,0,0\r")
+    clock.advance(10.0)
+    assert tx(sim, b"Q\r").startswith(b"q,")  # no reset while it stands
+    tx(sim, b"D,500,500\r")
+    clock.advance(1.5)
+    assert sim.step_counters != (0, 0)
+    sim.read()
+    clock.advance(1.1)
+    assert sim.read() == SELECTOR + BANNER
+    assert sim.step_counters == (0, 0)
+
+
 # ------------------------------------------------------------------ wire and faults
 
 
