@@ -26,7 +26,9 @@ for run in $(seq 1 "$runs"); do
     if [ "$code" -ne 0 ]; then
         failed=1
         grep -E "^(FAILED|ERROR)" "$out" | head -20
+        echo "run $run: whole output kept in $out"
+    else
+        rm -f "$out"
     fi
-    rm -f "$out"
 done
 exit "$failed"
