@@ -204,9 +204,11 @@ class LinkNode:
         # stop at once from this thread's point of view: the control loop sends S next cycle
         with self._slot.lock:
             driving = self._slot.left != 0 or self._slot.right != 0
+            # its last word was a stop the loop may not have sent yet: an orderly end
+            told_to_stop = self._slot.seq >= 0 and not driving
             self._slot.left = self._slot.right = 0.0
             self._slot.fresh = False
-        driving = driving or self._applied != (0, 0)
+        driving = driving or (self._applied != (0, 0) and not told_to_stop)
         self.stats["learner_lost"] += 1
         self._wake.set()
         # a learner that leaves a standing robot is an orderly stop (its liveliness change
