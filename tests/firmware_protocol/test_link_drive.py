@@ -7,6 +7,7 @@ import time
 import pytest
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol.counters import RATE_TOLERANCE
 from firmware_protocol.link import EpuckLink, Transaction
 
 FAST = {"timeout": 0.03, "drain_s": 0.02, "resync_drain_s": 0.003, "reconnect_delay_s": 0.05}
@@ -44,10 +45,16 @@ def test_clamped_to_the_dialect_limit() -> None:
 
 
 @pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
-def test_faults_are_retried_and_readings_stay_true(dialect: str) -> None:
-    with EpuckLink(sim_url(dialect, "drop=0.05&corrupt=0.01&seed=11"), retries=8,
+@pytest.mark.parametrize("faults", ["drop=0.05", "drop=0.05&corrupt=0.01"])
+def test_faults_are_retried_and_readings_stay_true(dialect: str, faults: str) -> None:
+    """Lost bytes are retried and every reading is the robot's own count. A corrupted byte (no
+    reply has a checksum) can only pass within what the wheels could have driven since the
+    previous reading: all physics lets the link check, however long the calls take."""
+    corrupt = "corrupt" in faults
+    with EpuckLink(sim_url(dialect, f"{faults}&seed=11"), retries=8,
                    **FAST) as link:  # type: ignore[arg-type]
         truth = link.port.simulator  # type: ignore[union-attr]
+        fastest = link.spec.speed_limit * RATE_TOLERANCE
         speeds = [(400, 300), (500, 200), (300, 450), (0, 0)]
         previous = None
         t_prev = time.monotonic()
@@ -56,15 +63,21 @@ def test_faults_are_retried_and_readings_stay_true(dialect: str) -> None:
             t_call = time.monotonic()
             reading = link.drive_and_read(*speeds[i % len(speeds)])
             after = truth.step_counters
-            assert before[0] - SLACK <= reading.left <= after[0] + SLACK
-            assert before[1] - SLACK <= reading.right <= after[1] + SLACK
+            since_previous = time.monotonic() - t_prev
+            window = fastest * since_previous if corrupt else 0.0
+            for side in (0, 1):
+                got = (reading.left, reading.right)[side]
+                assert before[side] - SLACK - window <= got <= after[side] + SLACK + window
             if previous is not None:
-                allowed = 1000 * 1.05 * (time.monotonic() - t_prev) + 2 * SLACK
-                assert 0 <= reading.left - previous.left <= allowed
+                allowed = fastest * since_previous + 2 * SLACK
+                assert -2 * window <= reading.left - previous.left <= allowed + window
             previous, t_prev = reading, t_call
         assert link.stats.retries > 0 and link.stats.timeouts > 0
         link.stop()
         assert tuple(truth.actual_speeds) == (0.0, 0.0)
+        final = link.read_steps()
+        assert abs(final.left - truth.step_counters[0]) <= SLACK, "the count drifted"
+        assert abs(final.right - truth.step_counters[1]) <= SLACK, "the count drifted"
 
 
 def test_reset_during_an_outage_keeps_counters_continuous() -> None:
