@@ -26,6 +26,7 @@ import pytest
 from epuck_hil import messages
 from epuck_hil.bus import Bus, Endpoint, free_tcp_port
 from firmware_protocol.codec import decode_drive_command
+from firmware_protocol.constants import EPUCK1
 from learner.demos import builtin_demo
 from tests.conftest import PtySim
 from tests.faults.conftest import run_cli
@@ -288,11 +289,29 @@ def test_robot_reset_mid_run(tracker: ProcessTracker, tmp_path: Path) -> None:
     result = result_of(log)
     assert result["outcome"] == "reached"
     assert robot_stopped_at_end(log)
-    assert true_error(log) <= GOAL_TOLERANCE_M
+    blind_m = unseen_motion_m(log, before)
+    assert true_error(log) <= GOAL_TOLERANCE_M + blind_m
     report("reset", raw_before=(before["raw_left"], before["raw_right"]),
            raw_after=(after["raw_left"], after["raw_right"]),
            unwrapped=(before["left"], after["left"]), fitness=result["fitness"],
-           true_error_m=true_error(log))
+           true_error_m=true_error(log), unseen_motion_m=blind_m)
+
+
+def unseen_motion_m(log: LogContents, last_before: dict[str, Any]) -> float:
+    """How far the wheels can have driven between the last reading before a reset and the reset:
+    the counters restart from 0, so those steps are seen by nobody. The reset falls between the
+    last reading's request (its counters were sampled after it was sent) and the arrival of the
+    first reply that failed; the wheels ran at most at the fastest speed commanded then."""
+    wires = log.values(topic("link/wire"))
+    t_before = last_before["t_ns"]
+    sent = [w for w in wires if w["t_ns"] <= t_before and w["ok"]]
+    failed = [w for w in wires if w["t_ns"] > t_before and not w["ok"]]
+    assert sent and failed, "no failed transaction after the last reading before the reset"
+    start = sent[-1]["t_ns"] / 1e9
+    end = failed[0]["t_ns"] / 1e9 + failed[0]["rtt_ms"] / 1e3
+    commands = [c for c in log.values(topic("cmd/wheels")) if c["t_ns"] <= failed[0]["t_ns"]]
+    fastest = max(abs(v) for c in commands[-3:] for v in (c["left"], c["right"]))
+    return fastest * (end - start) * EPUCK1.metres_per_step
 
 
 # ------------------------------------------------------------------------- processes
