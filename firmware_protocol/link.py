@@ -18,14 +18,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import Any
 
 import serial
 
 from firmware_protocol import codec
 from firmware_protocol.codec import FirmwareInfo, Reply
 from firmware_protocol.constants import BAUD, BYTE_TIME_S, DIALECTS, DialectSpec
-from firmware_protocol.counters import CounterChecker, OdometerReading, ResetEvent
+from firmware_protocol.counters import CounterChecker, OdometerReading, ResetEvent, Speeds
 from firmware_protocol.errors import (
     LinkError,
     LinkLostError,
@@ -43,41 +43,29 @@ __all__ = [
 _WELCOME = b"WELCOME to the SerCom protocol"
 _MARKER_FIELDS = {"C": 1, "E": 2, "A": 3, "N": 8}
 """Marker commands (harmless queries, tried in order) and the values in their reply."""
-_MARKER_REPLY = {
-    # not after a value byte (a corrupted stale reply "q,123c,4" is no marker); any other byte
-    # may precede it (a late binary reply has no line end of its own)
+_MARKER_REPLY = {  # not after a value byte (a corrupted stale reply "q,123c,4" is no marker)
     c: re.compile(rb"(?<![0-9,\-])" + c.lower().encode()
                   + (rb"," + (rb"[0-9]{1,2}" if c == "C" else rb"-?[0-9]{1,10}")) * n + rb"\r\n")
     for c, n in _MARKER_FIELDS.items()
 }
-_MARKER_WIRE_BYTES = 2 + 6
-"""Wire bytes a marker adds to an exchange (``C\\r``, ``c,NN\\r\\n``)."""
-_RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0
-"""Gains of the smoothed RTT and of its mean deviation (RFC 6298)."""
-_POWER_SAVE_BELOW = 601
-"""e-puck1 wheel speeds (steps/s) below which the motors' power save applies (``e_motors.c``)."""
-_BINARY = "binary"
-"""The kind of every binary request (its reply has no letter)."""
-_R = TypeVar("_R")
+_MARKER_WIRE_BYTES = 2 + 6  # ``C\r``, ``c,NN\r\n``
+_RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0  # RFC 6298's gains
+_POWER_SAVE_BELOW = 601  # e-puck1 speeds (steps/s) below which the motors' power save applies
+_BINARY = "binary"  # the kind of every binary request (its reply has no letter)
 
 PortFactory = Callable[[str, float], Any]
-"""Opens ``url`` with a read timeout (seconds) and returns a pyserial-like port; raises
-PortError. The link uses ``in_waiting``, ``read``, ``write``, ``reset_input_buffer``, ``close``."""
+"""Opens ``url`` with a read timeout (s), returns a pyserial-like port; raises PortError."""
 
 
 @dataclass(slots=True)
 class RttEstimator:
-    """Round-trip time of one kind of exchange beyond its wire time, as TCP does (RFC 6298).
-
-    Only first tries are sampled (Karn's rule). ``bound_s`` = ``srtt_s + 4 * rttvar_s``;
-    ``rx_bytes`` is the last reply's length, ``deadline_s`` the deadline last derived.
-    """
+    """Round-trip time of one kind of exchange beyond its wire time (RFC 6298, first tries)."""
 
     srtt_s: float = 0.0
     rttvar_s: float = 0.0
     samples: int = 0
-    rx_bytes: int = 0
-    deadline_s: float = 0.0
+    rx_bytes: int = 0  # the last reply's length
+    deadline_s: float = 0.0  # the deadline last derived
 
     def add(self, excess_s: float, rx_bytes: int) -> None:
         """Add one sample: a first try took ``excess_s`` beyond its wire time."""
@@ -97,11 +85,7 @@ class RttEstimator:
 
 @dataclass
 class LinkStats:
-    """What the link had to do to keep the conversation going.
-
-    ``early_timeouts``: first tries that ended at the adaptive deadline; ``syncs``: marker
-    exchanges; ``reply_deadline_s``: the last first try's deadline; ``rtt``: per label.
-    """
+    """What the link had to do to keep the conversation going (``rtt`` per label)."""
 
     transactions: int = 0
     retries: int = 0
@@ -111,16 +95,16 @@ class LinkStats:
     rejected_replies: int = 0
     resets_detected: int = 0
     discontinuities: int = 0
-    early_timeouts: int = 0
-    syncs: int = 0
-    reply_deadline_s: float = 0.0
+    early_timeouts: int = 0  # first tries that ended at the adaptive deadline
+    syncs: int = 0  # marker exchanges
+    reply_deadline_s: float = 0.0  # the last first try's deadline
     rtt: dict[str, RttEstimator] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class Transaction:
-    """One try on the wire. ``retries``: its number within the request; ``command``: the
-    letter, ``-Q``/``-D-Q`` for binary, ``handshake``, ``resync``, ``sync`` or ``drive``."""
+    """One try on the wire; ``command``: the letter, ``-Q``/``-D-Q``, ``handshake``,
+    ``resync``, ``sync`` or ``drive``; ``retries``: the try's number within its request."""
 
     t_ns: int
     tx: bytes
@@ -149,40 +133,31 @@ class _Outcome:
     detail: str = ""
 
 
-_Reader = Callable[[float], _Outcome]
-"""Reads and parses one reply by its deadline (link clock)."""
-_Build = Callable[[], tuple[bytes, str, _Reader]]
-"""The next try of a request: its bytes, its label and its reader."""
+_Reader = Callable[[float], _Outcome]  # reads and parses one reply by its deadline
+_Build = Callable[[], tuple[bytes, str, _Reader]]  # the next try: bytes, label, reader
 _Judge = Callable[[_Outcome, float, float, float], _Outcome]
 
 
 @dataclass
 class _Retry:
-    """One request's retry state (:meth:`EpuckLink._exchange`).
-
-    Budgets: ``attempt`` (tries charged to lost replies), ``answered`` (garbled or rejected
-    ones), ``unconfirmed`` (readings read again: a robot resetting in every reply confirms none).
-    ``failures``: lost or garbled in a row. ``unsynced``: the next try needs a marker,
-    ``needs_marker``: the request needed one from the start. ``quick``: the next try has the
-    adaptive deadline, ``free``: ending at it is not charged. ``confirming``: read the first
-    reading again. ``pad``: the first try goes behind the padding and a CR.
-    """
+    """One request's retry state (:meth:`EpuckLink._exchange`); three budgets: ``attempt``
+    (lost replies), ``answered`` (garbled or rejected), ``unconfirmed`` (readings read again)."""
 
     attempts: int
     per_try: float
     sample: bool  # the default timeout: first tries sample the RTT, tries may be adaptive
-    pad: bool = False
+    pad: bool = False  # the first try goes behind the padding and a CR
     attempt: int = 0
     number: int = 0
     answered: int = 0
     unconfirmed: int = 0
-    failures: int = 0
+    failures: int = 0  # lost or garbled in a row
     not_found: int = 0
-    unsynced: bool = False
-    needs_marker: bool = False
-    quick: bool = True
-    free: bool = True
-    confirming: bool = False
+    unsynced: bool = False  # the next try needs a marker
+    needs_marker: bool = False  # the request needed one from the start
+    quick: bool = True  # the next try has the adaptive deadline
+    free: bool = True  # ending at it is not charged
+    confirming: bool = False  # read the first reading again
     t_first: float | None = None
     problems: list[str] = field(default_factory=list)
     kind: str = ""  # the current try:
@@ -199,14 +174,12 @@ class _Retry:
         return max(self.attempt, self.answered, self.unconfirmed - 1) < self.attempts
 
 
-_NO_DEVICE = "no such device"
-_DENIED = "permission denied (is the user in the dialout group?)"
-_BUSY = "busy (another program has it open)"
-_REASONS = {
-    errno.ENOENT: _NO_DEVICE, errno.ENODEV: _NO_DEVICE, errno.ENXIO: _NO_DEVICE,
-    errno.EACCES: _DENIED, errno.EPERM: _DENIED, errno.EBUSY: _BUSY, errno.EAGAIN: _BUSY,
-    errno.ECONNREFUSED: "connection refused", errno.EHOSTUNREACH: "host unreachable",
-}
+_NO_DEVICE, _DENIED = "no such device", "permission denied (is the user in the dialout group?)"
+_REASONS = {errno.ENOENT: _NO_DEVICE, errno.ENODEV: _NO_DEVICE, errno.ENXIO: _NO_DEVICE,
+            errno.EACCES: _DENIED, errno.EPERM: _DENIED, errno.EBUSY: "busy (another program "
+            "has it open)", errno.ECONNREFUSED: "connection refused",
+            errno.EHOSTUNREACH: "host unreachable"}
+_REASONS[errno.EAGAIN] = _REASONS[errno.EBUSY]
 
 
 def _reason(err: BaseException) -> str:
@@ -216,8 +189,7 @@ def _reason(err: BaseException) -> str:
 
 
 def open_serial_port(url: str, timeout: float) -> Any:
-    """Open ``url`` with ``serial.serial_for_url`` at 115200 8N1, exclusively where supported;
-    raises PortError naming the port and the reason (missing, permission, busy, bad URL)."""
+    """Open ``url`` at 115200 8N1, exclusively where supported; PortError names the reason."""
     try:
         return serial.serial_for_url(
             url, baudrate=BAUD, bytesize=serial.EIGHTBITS, parity=serial.PARITY_NONE,
@@ -230,44 +202,27 @@ def open_serial_port(url: str, timeout: float) -> Any:
 
 @dataclass
 class LinkSettings:
-    """Everything that tunes an :class:`EpuckLink` (times in seconds).
+    """Everything that tunes an :class:`EpuckLink` (times in seconds)."""
 
-    ``timeout``: per-try reply deadline (the longest); ``retries``: tries after lost replies
-    (and as many after garbled or rejected ones); ``expected_dialect``: refuse the other one;
-    ``max_speed``: clamp below the dialect's limit; ``binary_steps``: ``read_steps`` uses −Q
-    (16-bit counters); ``drain_s``: after the handshake's opening bytes; ``resync_drain_s``: each
-    of a resync's two drains; ``calibrate_timeout``: K's per-try deadline; ``stop_on_connect``:
-    the handshake stops the robot; ``auto_reconnect``: a failed port reconnects
-    (``reconnect_attempts``, ``reconnect_delay_s`` apart) instead of raising; ``poll_s``: the
-    port's read timeout. ``adaptive_deadline``: first tries wait SRTT + 4·RTTVAR beyond their
-    wire time (RFC 6298), at least ``deadline_floor_s`` more, once ``deadline_samples`` round
-    trips were sampled. ``power_save`` (e-puck1, whose every D below 601 steps/s re-arms the
-    motors' power save and delays the next step): ``rate`` sends at most ``power_save_rate_hz``
-    Ds a second from ``drive_and_read`` while a wheel is below 601 (reading the counters alone
-    in between), ``off`` a D every cycle (``benchmarks/bench_power_save.py``).
-    ``drive_interval_s``: ``drive_now`` sends at most one packet per this, besides the control
-    cycle's (a flood of wheel commands cannot fill the e-puck1's 64-byte receive ring).
-    """
-
-    timeout: float = 0.5
-    retries: int = 3
-    expected_dialect: str | None = None
-    max_speed: int | None = None
-    binary_steps: bool = False
-    drain_s: float = 0.5
-    resync_drain_s: float = 0.1
-    calibrate_timeout: float = 3.0
-    stop_on_connect: bool = True
-    auto_reconnect: bool = True
+    timeout: float = 0.5  # per-try reply deadline (the longest)
+    retries: int = 3  # tries after lost replies (and as many after garbled or rejected ones)
+    expected_dialect: str | None = None  # refuse the other one
+    max_speed: int | None = None  # clamp below the dialect's limit
+    binary_steps: bool = False  # read_steps uses −Q (16-bit counters)
+    drain_s: float = 0.5  # after the handshake's opening bytes
+    resync_drain_s: float = 0.1  # each of a resync's two drains
+    calibrate_timeout: float = 3.0  # K's per-try deadline
+    stop_on_connect: bool = True  # the handshake stops the robot
+    auto_reconnect: bool = True  # a failed port reconnects instead of raising
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
-    poll_s: float = 0.01
-    adaptive_deadline: bool = True
-    deadline_floor_s: float = 0.05
-    deadline_samples: int = 8
-    power_save: str = "rate"
-    power_save_rate_hz: float = 10.0
-    drive_interval_s: float = 0.008
+    poll_s: float = 0.01  # the port's read timeout
+    adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
+    deadline_floor_s: float = 0.05  # at least wire time + this,
+    deadline_samples: int = 8  # once this many round trips were sampled
+    power_save: str = "rate"  # e-puck1: "rate" (at most power_save_rate_hz Ds a second while a
+    power_save_rate_hz: float = 10.0  # wheel is below 601 steps/s) or "off" (a D every cycle)
+    drive_interval_s: float = 0.008  # drive_now: at most one packet per this
 
     def __post_init__(self) -> None:
         if self.expected_dialect is not None and self.expected_dialect not in DIALECTS:
@@ -281,11 +236,8 @@ class LinkSettings:
 
 
 def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) -> None:
-    """Open ``port_url``, write :func:`codec.emergency_stop_bytes` ``repeat`` times (each one
-    whole on its own) without awaiting replies, close it: the stop of whoever has no link.
-
-    Raises PortError when the port cannot be opened, LinkError when writing fails.
-    """
+    """Write :func:`codec.emergency_stop_bytes` ``repeat`` times to ``port_url``, no replies
+    awaited (the stop of whoever has no link); PortError, or LinkError when writing fails."""
     port = open_serial_port(port_url, 0.05)
     try:
         port.write(codec.emergency_stop_bytes(dialect) * max(1, repeat))
@@ -302,10 +254,9 @@ def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) 
 class EpuckLink:
     """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
 
-    ``open()`` does the §5.2 handshake (padded, the robot stopped first) and detects the
-    dialect. Every operation is a request (:meth:`_exchange`) with per-try deadlines, retries,
-    markers, resyncs and validation; I/O failure reconnects (``auto_reconnect``), then raises
-    :class:`LinkLostError`. Clocks, sleep and the port factory are injectable for tests.
+    ``open()`` does the padded handshake (the robot stopped first) and detects the dialect;
+    every operation is a request (:meth:`_exchange`) with deadlines, retries, markers, resyncs
+    and validation; a failed port reconnects (``auto_reconnect``), else LinkLostError.
     """
 
     def __init__(
@@ -323,13 +274,9 @@ class EpuckLink:
     ) -> None:
         self.url = url
         self.settings = replace(settings or LinkSettings(), **changes)
-        """The link's settings (keyword arguments change single ones)."""
-        self.on_transaction = on_transaction
-        self.on_reset = on_reset
+        self.on_transaction, self.on_reset = on_transaction, on_reset
         self._port_factory: PortFactory = port_factory or open_serial_port
-        self._clock = clock
-        self._wall_ns = wall_clock_ns
-        self._sleep = sleep
+        self._clock, self._wall_ns, self._sleep = clock, wall_clock_ns, sleep
         self._lock = threading.RLock()  # one request at a time
         self._wlock = threading.Lock()  # one write at a time (drive_now writes during requests)
         self._port: Any = None
@@ -341,13 +288,11 @@ class EpuckLink:
         self._spec: DialectSpec | None = None
         self._in_handshake = False
         self._deadline: float | None = None  # the caller's bound on a handshake (link clock)
-        self._binary_safe = False
+        self._binary_safe = False  # the firmware's parser is known idle: binary may go
         # kinds (a letter, or _BINARY) of tries whose reply never came or came garbled and may
         # still be on its way; emptied once a reply no such try can send has come
         self._suspect: set[str] = set()
-        # a try failed since the last valid reply: the firmware may be inside a cut-short
-        # binary command, so a stop goes behind the padding
-        self._faulted = True
+        self._faulted = True  # a try failed since the last valid reply: a stop goes padded
         self._last_drive = self._last_drive_now = -math.inf  # when speeds were last sent
         self._setting = False  # a D or S request is in flight
         self._drives = 0  # drive_now packets sent
@@ -355,24 +300,6 @@ class EpuckLink:
         self._checker = CounterChecker(clock, wall_clock_ns)
         self.stats = LinkStats()
         self.last_commanded: tuple[int, int] = (0, 0)
-
-    @property
-    def timeout(self) -> float:
-        """``settings.timeout`` (the link node adapts it)."""
-        return self.settings.timeout
-
-    @timeout.setter
-    def timeout(self, value: float) -> None:
-        self.settings.timeout = value
-
-    @property
-    def resync_drain_s(self) -> float:
-        """``settings.resync_drain_s`` (the link node adapts it)."""
-        return self.settings.resync_drain_s
-
-    @resync_drain_s.setter
-    def resync_drain_s(self, value: float) -> None:
-        self.settings.resync_drain_s = value
 
     @property
     def info(self) -> FirmwareInfo | None:
@@ -409,12 +336,7 @@ class EpuckLink:
             if self._port is not None:
                 assert self._info is not None
                 return self._info
-            self._port = self._port_factory(self.url, self._poll_s())
-            try:
-                info = self._handshake(deadline)
-            except BaseException:
-                self._close_port()
-                raise
+            info = self._connect(deadline)
         self._flush_events()
         return info
 
@@ -434,13 +356,10 @@ class EpuckLink:
         self.close()
 
     def reconnect(self, *, deadline: float | None = None) -> FirmwareInfo:
-        """Close, reopen and handshake again (``reconnect_attempts`` tries), odometry re-based.
-
-        No attempt starts after ``deadline`` (link clock) and none outlasts it by more than a
-        port read. Raises LinkLostError when every attempt failed or the deadline passed.
-        """
+        """Close, reopen and handshake again (``reconnect_attempts`` tries, none started after
+        ``deadline``), odometry re-based; LinkLostError when every attempt failed."""
         with self._lock:
-            last_error: Exception | None = None
+            error: Exception | None = None
             info: FirmwareInfo | None = None
             attempt = 0
             for attempt in range(max(1, self.settings.reconnect_attempts)):
@@ -453,26 +372,51 @@ class EpuckLink:
                         self._sleep(delay)
                 if deadline is not None and self._clock() >= deadline:
                     break
+                self._checker.rebase_pending = True
                 try:
-                    self._port = self._port_factory(self.url, self._poll_s())
-                    self._checker.rebase_pending = True
-                    info = self._handshake(deadline)
+                    info = self._connect(deadline)
                 except LinkError as err:
-                    last_error = err
+                    error = err
                     continue
                 self.stats.reconnects += 1
                 break
             if info is None:
-                self._close_port()
                 raise LinkLostError(
                     f"{self.url}: robot unreachable after {attempt + 1} reconnect "
-                    f"attempt{'s' if attempt else ''}: {last_error or 'deadline passed'}"
-                ) from last_error
+                    f"attempt{'s' if attempt else ''}: {error or 'deadline passed'}"
+                ) from error
         self._flush_events()
         return info
 
-    def _poll_s(self) -> float:
-        return min(self.settings.poll_s, self.settings.timeout)
+    def _connect(self, deadline: float | None) -> FirmwareInfo:
+        """Open the port and handshake (padded: zeros, ``\\r`` and ``S\\r``, a drain, ``V\\r``
+        until a version reply, then S confirmed), all by ``deadline``; closed if it fails."""
+        self._port = self._port_factory(self.url, min(self.settings.poll_s, self.settings.timeout))
+        self._deadline, self._in_handshake = deadline, True
+        try:
+            info = self._hello()
+            expected = self.settings.expected_dialect
+            if expected is not None and info.dialect != expected:
+                raise NotAnEpuckError(f"{self.url}: expected an {expected} but the firmware is "
+                                      f"{info.version_text!r} ({info.dialect})")
+            self._info, self._spec = info, DIALECTS[info.dialect]
+            bits = 16 if self.settings.binary_steps else self._spec.ascii_counter_bits
+            self._checker.configure(self._spec, bits)
+            self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
+            if self.settings.stop_on_connect:
+                try:
+                    self.stop()
+                except LinkError as err:
+                    raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            return info
+        except (serial.SerialException, OSError) as err:
+            self._close_port()
+            raise PortError(f"{self.url}: port failed during handshake: {_reason(err)}") from err
+        except BaseException:
+            self._close_port()
+            raise
+        finally:
+            self._deadline, self._in_handshake = None, False
 
     def _flush_events(self) -> None:
         """Call ``on_reset`` for queued events, outside any read in progress."""
@@ -483,45 +427,16 @@ class EpuckLink:
 
     def _close_port(self) -> None:
         with self._wlock:
-            port, self._port = self._port, None
-            self._binary_safe = False
+            port, self._port, self._binary_safe = self._port, None, False
         self._clear_lines()
         self._suspect.clear()
         if port is not None:
             with contextlib.suppress(Exception):  # closing a dead port must not raise
                 port.close()
 
-    # ------------------------------------------------------------------ handshake
-
-    def _handshake(self, deadline: float | None) -> FirmwareInfo:
-        """§5.2 padded: zeros, ``\\r`` (and ``S\\r``), a drain, ``V\\r`` until a version reply
-        comes, then S confirmed; everything ends by ``deadline``."""
-        self._deadline, self._in_handshake = deadline, True
-        try:
-            info = self._hello()
-            expected = self.settings.expected_dialect
-            if expected is not None and info.dialect != expected:
-                raise NotAnEpuckError(f"{self.url}: expected an {expected} but the firmware is "
-                                      f"{info.version_text!r} ({info.dialect})")
-            self._info, spec = info, DIALECTS[info.dialect]
-            bits = 16 if self.settings.binary_steps else spec.ascii_counter_bits
-            self._checker.configure(spec, bits)
-            self._spec = spec
-            self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
-            if self.settings.stop_on_connect:
-                try:
-                    self.stop()
-                except LinkError as err:
-                    raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
-            return info
-        except (serial.SerialException, OSError) as err:
-            raise PortError(f"{self.url}: port failed during handshake: {_reason(err)}") from err
-        finally:
-            self._deadline, self._in_handshake = None, False
-
     def _hello(self) -> FirmwareInfo:
-        """The opening bytes and the V tries. A late V reply is taken by a later try: those go
-        without drains, behind the padding and a CR, and keep what came of the reply."""
+        """The opening bytes and the V tries; a late V reply is taken by a later try (those
+        go without drains, behind the padding and a CR, and keep what came of the reply)."""
         port = self._require_port()
         with contextlib.suppress(serial.SerialException, OSError):
             if port.in_waiting:
@@ -536,10 +451,8 @@ class EpuckLink:
         self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
         self._clear_lines()
         self._suspect.clear()
-        received = bytearray()
-        problem = "no reply"
+        received, problem, attempts = bytearray(), "no reply", 0
         first: list[bytes] = []  # the reply's first line, once read (kept across tries)
-        attempts = 0
         for attempts in range(1, self.settings.retries + 2):
             if self._past_deadline():
                 problem = "deadline passed"
@@ -547,7 +460,10 @@ class EpuckLink:
             tx = (self._padding() + b"\r" if attempts > 1 else b"") + codec.encode_version()
             t0, t_ns = self._clock(), self._wall_ns()
             self._write(tx)
-            outcome = self._read_version(self._try_deadline(t0 + self.settings.timeout), first)
+            deadline = self._try_deadline(t0 + self.settings.timeout)
+            outcome = self._read(
+                deadline, lambda rx, end=deadline: self._version_line(rx, end, first),
+                lost="no reply")
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
@@ -564,37 +480,28 @@ class EpuckLink:
             f"attempt{'s' if attempts != 1 else ''}{got if received else ''})"
         )
 
-    def _read_version(self, deadline: float, first: list[bytes]) -> _Outcome:
-        """A V reply by ``deadline``; ``first`` keeps its first line (a reply that straddles
-        two tries is completed by the second)."""
-        rx = bytearray()
-        final = False
-        while True:
-            while self._lines:
-                line = self._lines.popleft()
-                if codec.is_banner_line(line) or codec.is_command_not_found(line):
-                    continue
-                try:
-                    if line.startswith(b"v,"):  # (a second one, an earlier try's: start again)
-                        first[:] = [line]
-                        info = codec.detect_dialect(first)
-                        if info.reply_lines > 1:
-                            continue
-                    elif not first:
-                        if _looks_like_reply(line) or line.startswith(b"HW version"):
-                            continue  # a late reply to something else, or an earlier V's end
-                        return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
-                    else:
-                        info = codec.detect_dialect([first[0], line])
-                except ProtocolError as err:
-                    return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                self._finish_line(rx, deadline)
-                return _Outcome(_Status.OK, bytes(rx), info)
-            if self._clock() >= deadline:
-                if final or not self._waiting():
-                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail="no reply")
-                final = True
-            self._feed(rx, self._read_chunk())
+    def _version_line(self, rx: bytearray, deadline: float, first: list[bytes]) -> _Outcome | None:
+        """Parse the lines that came of a V reply; ``first`` keeps its first line."""
+        while self._lines:
+            line = self._lines.popleft()
+            if codec.is_banner_line(line) or codec.is_command_not_found(line):
+                continue
+            try:
+                if line.startswith(b"v,"):  # (a second one, an earlier try's: start again)
+                    first[:] = [line]
+                    info = codec.detect_dialect(first)
+                    if info.reply_lines > 1:
+                        continue
+                elif not first:
+                    if _looks_like_reply(line) or line.startswith(b"HW version"):
+                        continue  # a late reply to something else, or an earlier V's end
+                    return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+                else:
+                    info = codec.detect_dialect([first[0], line])
+            except ProtocolError as err:
+                return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+            return self._finish_line(rx, deadline, _Status.OK, info)
+        return None
 
     # ------------------------------------------------------------------ transport
 
@@ -634,25 +541,46 @@ class EpuckLink:
         if data:
             seen = self._banner_tail + data
             if _WELCOME in seen:
-                self._note_reset("banner")
+                self._checker.note_reset("banner", booting=self._in_handshake)
+                self.stats.resets_detected = self._checker.resets
                 seen = seen[seen.rindex(_WELCOME) + len(_WELCOME) :]
             self._banner_tail = seen[1 - len(_WELCOME) :]
         return data
 
-    def _feed(self, rx: bytearray, chunk: bytes) -> None:
-        rx += chunk
-        self._lines.extend(self._framer.feed(chunk))
+    def _read(
+        self, deadline: float, parse: Callable[[bytearray], _Outcome | None], *, size: int = 0,
+        lines: bool = True, lost: str = "timeout",
+    ) -> _Outcome:
+        """Read until ``parse`` (given what came) returns an outcome, or TIMEOUT at the
+        deadline (bytes waiting by then still count); ``size``: a binary reply's (read exactly);
+        ``lines``: into the line framer."""
+        rx = bytearray()
+        final = False
+        while (outcome := parse(rx)) is None:
+            want = size - len(rx)
+            if self._clock() >= deadline:
+                if final or not self._waiting():
+                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail=lost)
+                final, want = True, 0
+            chunk = self._read_chunk(want)
+            rx += chunk
+            if lines:
+                self._lines.extend(self._framer.feed(chunk))
+        return outcome
 
     def _clear_lines(self) -> None:
         self._framer.clear()
         self._lines.clear()
         self._pushback = b""
 
-    def _finish_line(self, rx: bytearray, deadline: float) -> None:
-        """The last line ended in ``\\r``: read its ``\\n`` too, so nothing of the reply is
-        still arriving when the next request goes out."""
+    def _finish_line(self, rx: bytearray, deadline: float, status: _Status, reply: Any) -> _Outcome:
+        """The outcome, once the ``\\n`` of a last line that ended in ``\\r`` is read too (so
+        nothing of the reply is still arriving when the next request goes out)."""
         if rx[-1:] == b"\r" and self._clock() < deadline:
-            self._feed(rx, self._read_chunk())
+            chunk = self._read_chunk()
+            rx += chunk
+            self._lines.extend(self._framer.feed(chunk))
+        return _Outcome(status, bytes(rx), reply)
 
     def _drain(self, duration: float) -> bytes:
         """Read and keep everything that arrives during ``duration`` seconds."""
@@ -752,15 +680,13 @@ class EpuckLink:
             if synced is not _Status.OK:
                 return _Outcome(synced, b"", detail="no marker reply")
             state.unsynced = state.needs_marker = False
-        elif padded:  # the padding and a bare CR first, in the same write (§5.2), no drains
-            self._discard_stale()
-            resync = self._padding() + b"\r"
-            self._write(resync + tx)
-            self.stats.resyncs += 1
-            self._emit("resync", resync, b"", state.t_ns, t0, 0, True)
         else:
             self._discard_stale()
-            self._write(tx)
+            resync = self._padding() + b"\r" if padded else b""  # in the same write, no drains
+            self._write(resync + tx)
+            if padded:
+                self.stats.resyncs += 1
+                self._emit("resync", resync, b"", state.t_ns, t0, 0, True)
         outcome = reader(deadline)
         if outcome.status is _Status.OK:
             if state.number == 0 and state.sample and not marked:  # Karn: first tries only
@@ -779,26 +705,20 @@ class EpuckLink:
         return outcome
 
     def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
-        """A try's reply deadline: adaptive while ``state`` allows it, else the per-try one."""
+        """A try's reply deadline: wire time + SRTT + 4·RTTVAR within [wire +
+        ``deadline_floor_s``, per-try] once sampled enough and while ``state`` allows it."""
         deadline_s = state.per_try
-        if state.quick:
-            estimator = self.stats.rtt.get(label)
-            if self.settings.adaptive_deadline and state.sample and estimator is not None:
-                deadline_s = self._reply_deadline(estimator, wire_bytes, state.per_try)
-            if state.number == 0:
-                self.stats.reply_deadline_s = deadline_s
+        estimator = self.stats.rtt.get(label)
+        if (state.quick and self.settings.adaptive_deadline and state.sample
+                and estimator is not None and estimator.samples >= self.settings.deadline_samples):
+            wire = (wire_bytes + estimator.rx_bytes) * BYTE_TIME_S
+            deadline_s = min(deadline_s, wire + max(self.settings.deadline_floor_s,
+                                                    estimator.bound_s))
+            estimator.deadline_s = deadline_s
+        if state.quick and state.number == 0:
+            self.stats.reply_deadline_s = deadline_s
         state.early = deadline_s < state.per_try
         return deadline_s
-
-    def _reply_deadline(self, estimator: RttEstimator, tx_bytes: int, timeout: float) -> float:
-        """Wire time + SRTT + 4·RTTVAR, within [wire + ``deadline_floor_s``, ``timeout``];
-        ``timeout`` until ``deadline_samples`` samples."""
-        if estimator.samples < self.settings.deadline_samples:
-            return timeout
-        wire = (tx_bytes + estimator.rx_bytes) * BYTE_TIME_S
-        deadline = min(timeout, wire + max(self.settings.deadline_floor_s, estimator.bound_s))
-        estimator.deadline_s = deadline
-        return deadline
 
     def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
         """Move the retry state on after a try that brought no valid reply.
@@ -879,25 +799,25 @@ class EpuckLink:
         tx = self._padding() + codec.encode_ascii(letter)  # a binary try may have been cut
         self._write(tx + request)
         pattern = _MARKER_REPLY[letter]
-        rx = bytearray()
-        final = False
-        match = None
-        while match is None:  # a marker reply is at most 2 + 11 * 8 + 2 bytes long
-            if self._clock() >= deadline:
-                if final or not self._waiting():
-                    break
-                final = True
-            seen = len(rx)
-            rx += self._read_chunk()
-            match = pattern.search(rx, max(0, seen - 96))
-        stale = bytes(rx[: match.start()] if match else rx)
+        found: list[re.Match[bytes]] = []
+
+        def parse(rx: bytearray) -> _Outcome | None:
+            match = pattern.search(rx)
+            if match is None:
+                return None
+            found.append(match)
+            return _Outcome(_Status.OK, bytes(rx))
+
+        rx = self._read(deadline, parse, lines=False).rx
+        match = found[0] if found else None
+        stale = rx[: match.start()] if match else rx
         self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
-        self._emit("sync", tx, bytes(rx[: match.end()] if match else rx), t_ns, t0, 0, bool(match))
+        self._emit("sync", tx, rx[: match.end()] if match else rx, t_ns, t0, 0, bool(match))
         if match is None:
             self._suspect.add(letter)
             return _Status.TIMEOUT, bool(rx)
         self._clear_lines()
-        self._pushback = bytes(rx[match.end() :])  # the start of the request's reply
+        self._pushback = rx[match.end() :]  # the start of the request's reply
         self.stats.syncs += 1
         self._suspect.clear()
         return _Status.OK, True
@@ -909,17 +829,16 @@ class EpuckLink:
         dialect = self._info.dialect if self._info is not None else None
 
         def read(deadline: float) -> _Outcome:
-            rx = bytearray()
             got: list[bytes] = []
-            final = False
-            while True:
+
+            def parse(rx: bytearray) -> _Outcome | None:
                 while self._lines:
                     line = self._lines.popleft()
                     if codec.is_banner_line(line):
                         continue
                     if not got and codec.is_command_not_found(line):
-                        self._finish_line(rx, deadline)
-                        return _Outcome(_Status.NOT_FOUND, bytes(rx), codec.CommandNotFound())
+                        return self._finish_line(rx, deadline, _Status.NOT_FOUND,
+                                                 codec.CommandNotFound())
                     if not got and (line[:1] != letter or line[1:2] not in (b"", b",")):
                         if _looks_like_reply(line):
                             self.stats.rejected_replies += 1
@@ -931,59 +850,39 @@ class EpuckLink:
                             reply = codec.parse_reply(command, got, dialect=dialect)
                         except ProtocolError as err:
                             return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        self._finish_line(rx, deadline)
-                        return _Outcome(_Status.OK, bytes(rx), reply)
-                if self._clock() >= deadline:  # bytes that came by the deadline still count
-                    if final or not self._waiting():
-                        return _Outcome(_Status.TIMEOUT, bytes(rx), detail="timeout")
-                    final = True
-                self._feed(rx, self._read_chunk())
+                        return self._finish_line(rx, deadline, _Status.OK, reply)
+                return None
+
+            return self._read(deadline, parse)
 
         return read
 
     def _binary_reader(self, size: int) -> _Reader:
         """A fixed-size binary reply: exactly ``size`` bytes by the deadline."""
 
-        def read(deadline: float) -> _Outcome:
-            rx = b""
-            final = False
-            while len(rx) < size:
-                want = size - len(rx)
-                if self._clock() >= deadline:
-                    if final or not self._waiting():
-                        return _Outcome(_Status.TIMEOUT, rx, detail="timeout")
-                    final, want = True, 0
-                rx += self._read_chunk(want)
+        def parse(rx: bytearray) -> _Outcome | None:
+            if len(rx) < size:
+                return None
             if len(rx) > size or _WELCOME in rx:
-                return _Outcome(_Status.GARBAGE, rx, detail="binary reply too long")
-            return _Outcome(_Status.OK, rx, rx)
+                return _Outcome(_Status.GARBAGE, bytes(rx), detail="binary reply too long")
+            return _Outcome(_Status.OK, bytes(rx), bytes(rx))
 
-        return read
+        return lambda deadline: self._read(deadline, parse, size=size, lines=False)
 
     # ------------------------------------------------------------------ requests
 
-    def request(self, command: str, *args: int, timeout: float | None = None) -> Reply:
-        """Send one ASCII command and return its validated reply (retried, resynced).
-
-        Raises LinkTimeoutError when no valid reply came within the retries, ProtocolError when
-        the firmware answered every try with ``z,Command not found``.
-        """
-        return self._request(command, args, timeout)
-
-    def _request(
-        self, command: str, args: tuple[int, ...], timeout: float | None, pad: bool = False
+    def request(
+        self, command: str, *args: int, timeout: float | None = None, pad: bool = False
     ) -> Reply:
+        """Send one ASCII command and return its validated reply (retried, resynced; ``pad``:
+        behind the padding and a CR). LinkTimeoutError when no valid reply came within the
+        retries, ProtocolError when every try was answered ``z,Command not found``."""
         tx = codec.encode_ascii(command, *args)
         if command == "K" and timeout is None:
             timeout = self.settings.calibrate_timeout
         reader = self._ascii_reader(command, codec.expected_reply_lines(command, self._info))
         reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout,
                                       pad=pad)
-        return reply
-
-    def _ask(self, command: str, kind: type[_R]) -> _R:
-        reply = self.request(command)
-        assert isinstance(reply, kind)
         return reply
 
     def _clamp_speeds(self, left: float, right: float) -> tuple[int, int]:
@@ -994,22 +893,33 @@ class EpuckLink:
         return (int(max(-limit, min(limit, round(left)))),
                 int(max(-limit, min(limit, round(right)))))
 
-    def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
-        """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
+    def _setting_speeds(self, speeds: tuple[int, int], run: Callable[[Speeds, float], Any]) -> Any:
+        """``run(either, t0)`` a request that sets ``speeds``: ``either`` (old or new) go into
+        the checker's timeline if it fails, else what it returns with the reply (sent or not)."""
         with self._lock:
             self._note_drives(self._clock(), self._clock() + self.settings.timeout)
-            either = self._checker.either(speeds)
-            t0 = self._clock()
-            self._setting = True
+            either, t0 = self._checker.either(speeds), self._clock()
             try:
-                self._request(command, speeds if command == "D" else (), None, pad)
+                reply, took = run(either, t0)
             except BaseException:
                 self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
                 raise
+            self._checker.note_speeds(t0, self._clock(), took)
+            return reply
+
+    def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
+        """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
+
+        def run(_either: Speeds, _t0: float) -> tuple[None, Speeds]:
+            self._setting = True
+            try:
+                self.request(command, *(speeds if command == "D" else ()), pad=pad)
             finally:
                 self._setting = False
-            self._checker.note_speeds(t0, self._clock(), speeds)
             self.last_commanded = speeds
+            return None, speeds
+
+        self._setting_speeds(speeds, run)
 
     def set_speeds(self, left: float, right: float) -> None:
         """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
@@ -1023,10 +933,9 @@ class EpuckLink:
     def drive_and_read(self, left: float, right: float) -> OdometerReading:
         """Set the wheel speeds and read the step counters in **one** round trip.
 
-        One binary packet ``−D l r −Q 0x00`` answered by the 4-byte counters, validated like
-        :meth:`read_steps`, retried with the same packet behind a marker; after a resync
-        (binary unsafe) the retry is an ASCII ``Q`` and the speeds count as old or new. With
-        binary unsafe from the start: ASCII ``D`` then ``Q``.
+        One binary packet ``−D l r −Q 0x00`` answered by the 4-byte counters, retried behind a
+        marker; after a resync (binary unsafe) the retry is an ASCII ``Q`` and the speeds count
+        as old or new. With binary unsafe from the start: ASCII ``D`` then ``Q``.
         """
         clamped = self._clamp_speeds(left, right)
         with self._lock:
@@ -1038,46 +947,39 @@ class EpuckLink:
                 return self.read_steps()
             packet = codec.encode_binary(codec.binary_command("D", codec.pack_int16_pair(*clamped)),
                                          codec.binary_command("Q"))
-            binary_reader = self._binary_reader(4)
-            ascii_tx, ascii_reader = codec.encode_get_steps(), self._ascii_reader("Q", 1)
-            self._note_drives(self._clock(), self._clock() + self.settings.timeout)
-            either = self._checker.either(clamped)
-            labels: list[str] = []
-            t0, drives = self._clock(), self._drives
+            drives = self._drives
 
-            def build() -> tuple[bytes, str, _Reader]:
-                if labels:  # a retry: the lost try's D may have run, the speeds are old or new
-                    self._checker.note_speeds(t0, self._clock(), either)
-                if not self._binary_safe:
-                    labels.append("Q")
-                    return ascii_tx, "Q", ascii_reader
-                if self._drives != drives:  # drive_now sent newer speeds: keep them
-                    labels.append("-Q")
-                    return codec.encode_binary_query("Q"), "-Q", binary_reader
-                labels.append("-D-Q")
-                return packet, "-D-Q", binary_reader
+            def run(either: Speeds, t0: float) -> tuple[OdometerReading, Speeds]:
+                labels: list[str] = []
 
-            try:
-                reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
-            except BaseException:
-                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
-                raise
-            sent = labels[-1] == "-D-Q"
-            self._checker.note_speeds(t0, self._clock(), clamped if sent else either)
-            if sent and self._drives == drives:
-                self.last_commanded = clamped
+                def build() -> tuple[bytes, str, _Reader]:
+                    if labels:  # a retry: the lost try's D may have run: old or new speeds
+                        self._checker.note_speeds(t0, self._clock(), either)
+                    if not self._binary_safe:
+                        labels.append("Q")
+                        return codec.encode_get_steps(), "Q", self._ascii_reader("Q", 1)
+                    if self._drives != drives:  # drive_now sent newer speeds: keep them
+                        labels.append("-Q")
+                        return codec.encode_binary_query("Q"), "-Q", self._binary_reader(4)
+                    labels.append("-D-Q")
+                    return packet, "-D-Q", self._binary_reader(4)
+
+                reading = self._exchange("-D-Q", build, judge=self._judge_steps)
+                sent = labels[-1] == "-D-Q"
+                if sent and self._drives == drives:
+                    self.last_commanded = clamped
+                return reading, clamped if sent else either
+
+            reading: OdometerReading = self._setting_speeds(clamped, run)
             return reading
 
     def drive_now(self, left: float, right: float) -> bool:
-        """Send new speeds to a moving robot at once, also while a request waits for its reply.
+        """Send new speeds to a moving robot at once (``−D l r 0x00``, no reply), also while a
+        request waits; returns whether it went (else the next ``drive_and_read`` carries them).
 
-        One binary ``−D l r 0x00``, which has no reply: the request's reply and the firmware's
-        order are unaffected, and a retry of a ``drive_and_read`` in flight reads the counters
-        without re-sending its older speeds. Sent only while the firmware's parser is known idle
-        between writes, no D or S request is in flight, the robot is moving (a start or a stop
-        goes through the control cycle), ``drive_interval_s`` has passed since the last one and
-        the power save allows it; returns whether it was sent (if not, the next
-        ``drive_and_read`` carries the speeds).
+        Refused unless the firmware's parser is known idle, no D or S request is in flight, the
+        robot moves and keeps moving, ``drive_interval_s`` passed since the last one and the
+        power save allows it. A retry of a ``drive_and_read`` in flight then keeps its speeds.
         """
         with self._wlock:
             if (self._port is None or self._spec is None or self._in_handshake or self._setting
@@ -1096,14 +998,14 @@ class EpuckLink:
                 return False  # the control cycle finds the port failed
             self._drive_times.append((t0, clamped))
             self._drives += 1
-            self.last_commanded, self._last_drive = clamped, t0
-            self._last_drive_now = t0
+            self.last_commanded = clamped
+            self._last_drive = self._last_drive_now = t0
         self._emit("drive", tx, b"", t_ns, t0, 0, True)
         return True
 
     def _keeps_speeds(self, wanted: tuple[int, int]) -> bool:
-        """``drive_and_read`` leaves the speeds as they are (``settings.power_save``): an
-        e-puck1, a wheel below 601 steps/s, no start or stop, a D sent too recently."""
+        """The power save holds the speeds: an e-puck1, a wheel below 601 steps/s, no start or
+        stop, a D sent less than 1 / ``power_save_rate_hz`` ago."""
         sent = self.last_commanded
         if self.settings.power_save == "off" or self._spec is None or self._spec.name != "epuck1":
             return False
@@ -1132,30 +1034,6 @@ class EpuckLink:
             t0 = self._clock()
             self.request("P", 0, 0)
             self._checker.zeroed(t0, self._clock())
-
-    def read_speeds(self) -> codec.Speeds:
-        """E: the last commanded speeds as the firmware remembers them."""
-        return self._ask("E", codec.Speeds)
-
-    def version(self) -> FirmwareInfo:
-        """V: ask the firmware version again."""
-        return self._ask("V", codec.Version).info
-
-    def read_proximity(self) -> codec.Proximity:
-        """N: the eight IR proximity values."""
-        return self._ask("N", codec.Proximity)
-
-    def read_accelerometer(self) -> codec.Accelerometer:
-        """A: accelerometer counts x, y, z."""
-        return self._ask("A", codec.Accelerometer)
-
-    def read_selector(self) -> int:
-        """C: selector position 0–15."""
-        return self._ask("C", codec.Selector).position
-
-    def calibrate(self) -> codec.Calibration:
-        """K: calibrate the IR sensors (keep the robot unobstructed; takes about a second)."""
-        return self._ask("K", codec.Calibration)
 
     def _judge_steps(
         self, outcome: _Outcome, t_attempt: float, t_first: float, t_rx: float
@@ -1186,10 +1064,6 @@ class EpuckLink:
             self._drive_times = [d for d in self._drive_times if d[0] > before]
         for t_sent, speeds in done:
             self._checker.note_speeds(t_sent, ran_by, speeds)
-
-    def _note_reset(self, reason: str) -> None:
-        self._checker.note_reset(reason, booting=self._in_handshake)
-        self.stats.resets_detected = self._checker.resets
 
 
 def _looks_like_reply(line: bytes) -> bool:

@@ -254,8 +254,8 @@ class LinkNode:
                           max(cfg.min_link_timeout_s, RTT_TIMEOUT_FACTOR * slowest))
             drain = min(RESYNC_DRAIN_S, max(MIN_RESYNC_DRAIN_S, 0.6 * slowest))
         if self.link is not None:
-            self.link.timeout = timeout
-            self.link.resync_drain_s = drain
+            self.link.settings.timeout = timeout
+            self.link.settings.resync_drain_s = drain
         return timeout
 
     def _drop_command(self) -> None:

@@ -344,11 +344,11 @@ def test_every_ascii_command_has_one_cr_and_no_lf() -> None:
         link.set_speeds(100, 100)
         link.read_steps()
         link.zero_steps()
-        link.version()
-        link.read_proximity()
-        link.read_accelerometer()
-        assert link.read_selector() == 3
-        link.read_speeds()
+        link.request("V")
+        link.request("N")
+        link.request("A")
+        assert link.request("C").position == 3
+        link.request("E")
         link.stop()
     for tx in rig.port.written:
         if tx.startswith(padding()):  # the padded stop: ``\rS\r``
@@ -531,7 +531,7 @@ def test_zero_steps_rebases() -> None:
 def test_calibrate_reads_two_lines() -> None:
     link, _ = make_link()
     with link:
-        assert link.calibrate().lines[1] == "k, Calibration finished"
+        assert link.request("K").lines[1] == "k, Calibration finished"
 
 
 def test_binary_q_is_used_when_safe_and_ascii_after_resync() -> None:
@@ -673,7 +673,7 @@ def test_persistent_garbage_gives_link_timeout() -> None:
         rig.robot.override("E", b"garbage\r\n", b"garbage\r\n", b"garbage\r\n")
         start = rig.clock.now
         with pytest.raises(LinkTimeoutError, match="fake://robot"):
-            link.read_speeds()
+            link.request("E")
         assert link.stats.retries == 2
         assert rig.clock.now - start < 2.0
 
@@ -682,10 +682,10 @@ def test_command_not_found_is_retried_then_reported() -> None:
     link, rig = make_link()
     with link:
         rig.robot.override("N", b"z,Command not found\r\n")
-        assert link.read_proximity().values[7] == 666
+        assert link.request("N").values[7] == 666
         rig.robot.override("C", *[b"z,Command not found\r\n"] * 4)
         with pytest.raises(ProtocolError, match="does not know C"):
-            link.read_selector()
+            link.request("C")
 
 
 # ---------------------------------------------------------------- resets
@@ -793,7 +793,7 @@ def test_concurrent_callers_never_overlap_transactions() -> None:
         threads = [
             threading.Thread(target=worker, args=(link.read_steps,)),
             threading.Thread(target=worker, args=(lambda: link.set_speeds(10, 10),)),
-            threading.Thread(target=worker, args=(link.read_proximity,)),
+            threading.Thread(target=worker, args=(lambda: link.request("N"),)),
         ]
         for thread in threads:
             thread.start()

@@ -144,10 +144,10 @@ def test_every_reply_is_read_whole_without_waiting_for_the_timeout(
         robot.clock.sleep(0.37)  # counters of varying length and sign
         readings.append(link.read_steps())
     assert readings[-1].left == int(robot.left_counter)  # as the robot counted when asked
-    assert link.read_proximity().values == (313, 113, 391, 178, 127, 198, 108, 666)
-    assert link.read_accelerometer().x == 1892
-    assert link.read_selector() == 3
-    assert link.read_speeds().left == 700
+    assert link.request("N").values == (313, 113, 391, 178, 127, 198, 108, 666)
+    assert link.request("A").x == 1892
+    assert link.request("C").position == 3
+    assert link.request("E").left == 700
     link.stop()
     assert robot.violations == []
     assert port.over_asks == 0  # no read asked for more than a reply held

@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 import firmware_protocol  # noqa: F401  (registers epucksim://)
+from firmware_protocol import codec
 from firmware_protocol.link import EpuckLink, OdometerReading, ResetEvent, Transaction
 
 try:
@@ -179,7 +180,7 @@ def test_handshake_identifies_the_robot(transport: Transport) -> None:
             assert info.dialect == transport.dialect
         assert info.version_text.startswith("Version ")
         assert link.spec.speed_limit in (1000, 1100)
-        assert link.version() == info
+        assert link.request("V").info == info
     # single-\r ASCII everywhere: the handshake's padded \rS\r, V\r, S\r, V\r
     sent = [r.tx.lstrip(b"\x00") for r in records if r.command != "resync"]
     assert sent[:3] == [b"\rS\r", b"V\r", b"S\r"]
@@ -202,7 +203,7 @@ def test_drive_count_and_stop(transport: Transport) -> None:
         assert moved.left >= 300 * 0.15 * 0.5  # at least half of what 150 ms should give
         still = link.read_steps()
         assert (still.left, still.right) == (moved.left, moved.right)
-        assert link.read_speeds() == type(link.read_speeds())(300, -300)  # E is not cleared by S
+        assert link.request("E") == codec.Speeds(300, -300)  # E is not cleared by S
         truth = _truth(link)
         if truth is not None:
             assert truth.actual_speeds == (0.0, 0.0)
@@ -211,11 +212,11 @@ def test_drive_count_and_stop(transport: Transport) -> None:
 
 def test_sensors(transport: Transport) -> None:
     with transport.link() as link:
-        proximity = link.read_proximity()
+        proximity = link.request("N")
         assert len(proximity.values) == 8 and all(0 <= v <= 4095 for v in proximity.values)
-        accel = link.read_accelerometer()
+        accel = link.request("A")
         assert all(-32768 <= v <= 32767 for v in (accel.x, accel.y, accel.z))
-        assert 0 <= link.read_selector() <= 15
+        assert 0 <= link.request("C").position <= 15
 
 
 def test_speeds_are_clamped_to_the_dialect(transport: Transport) -> None:
@@ -223,7 +224,7 @@ def test_speeds_are_clamped_to_the_dialect(transport: Transport) -> None:
         link.set_speeds(5000, -5000)
         limit = link.spec.speed_limit
         assert link.last_commanded == (limit, -limit)
-        assert link.read_speeds() == type(link.read_speeds())(limit, -limit)
+        assert link.request("E") == codec.Speeds(limit, -limit)
         link.stop()
 
 

@@ -96,7 +96,7 @@ def test_deadline_never_exceeds_the_configured_timeout() -> None:
     with link:
         for _ in range(10):
             link.read_steps()
-        link.timeout = 0.01  # shorter than the floor: the configured timeout wins
+        link.settings.timeout = 0.01  # shorter than the floor: the configured timeout wins
         link.read_steps()
         assert link.stats.reply_deadline_s == 0.01
 
@@ -150,7 +150,7 @@ def test_a_silent_robot_is_waited_for_as_long_as_without_adaptation() -> None:
             t0 = clock.now
             with pytest.raises(LinkTimeoutError):
                 link.read_steps()
-            assert clock.now - t0 >= (link.settings.retries + 1) * link.timeout
+            assert clock.now - t0 >= (link.settings.retries + 1) * link.settings.timeout
 
 
 # ---------------------------------------------------------------- late replies
@@ -282,7 +282,7 @@ def test_spiky_latency_read_steps_readings_stay_true(binary_steps: bool) -> None
         assert link.stats.early_timeouts > 0 and link.stats.syncs > 0
         est = link.stats.rtt["-Q" if binary_steps else "Q"]
         assert est.samples > 0 and math.isfinite(est.bound_s)
-        assert 0 < link.stats.reply_deadline_s <= link.timeout
+        assert 0 < link.stats.reply_deadline_s <= link.settings.timeout
         link.stop()
 
 
