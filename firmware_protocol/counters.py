@@ -1,9 +1,5 @@
-"""Plausibility of the step counters: did they move as the acknowledged speed commands allow?
-
-No reply carries a checksum (docs/protocol.md §3), so every reading is judged by physics against
-a timeline of speed commands (each known to have run within a time window). Also unwraps the
-counters, notices resets and keeps the totals continuous across them. No I/O.
-"""
+"""Plausibility of the step counters against a timeline of acknowledged speed commands (no
+reply carries a checksum, docs/protocol.md §3); unwrapping, resets, continuous totals. No I/O."""
 
 from __future__ import annotations
 
@@ -18,11 +14,8 @@ from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
 
 __all__ = ["CounterChecker", "OdometerReading", "ResetEvent", "Verdict"]
 
-RATE_TOLERANCE = 1.05
-"""Allowed excess over the quantised speed (clock differences between host and robot)."""
-STEP_SLACK = 3
-"""Steps of slack (counter phase, e-puck2 microstep rounding)."""
-
+RATE_TOLERANCE = 1.05  # allowed excess over the quantised speed (host and robot clocks)
+STEP_SLACK = 3  # steps of slack (counter phase, e-puck2 microstep rounding)
 Speeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
 """A timeline entry's speeds: a pair, a choice of pairs (may or may not have run), None."""
 
@@ -49,8 +42,7 @@ class ResetEvent:
 
 @dataclass(frozen=True)
 class _Sample:
-    """A sample taken within [t_from, t_to] (link clock); ``t_earliest`` allows for a late
-    reply to an earlier try (only to tell whether a confirmed jump is real motion)."""
+    """Counters read within [t_from, t_to]; ``t_earliest``: a late reply to an earlier try's."""
 
     left: int
     right: int
@@ -61,8 +53,7 @@ class _Sample:
 
 @dataclass(frozen=True)
 class Verdict:
-    """A judged reading: accepted (``reading``), ``unconfirmed`` (the first one: read it
-    again) or rejected (``reason``)."""
+    """Accepted (``reading``), ``unconfirmed`` (the first one: read again) or rejected."""
 
     reading: OdometerReading | None
     unconfirmed: bool = False
@@ -98,11 +89,6 @@ class CounterChecker:
             self.last_good = None
         self.spec = spec
         self.candidate = None
-
-    @property
-    def bits(self) -> int:
-        """Width of the counters being judged (16, or 32 for e-puck2 ASCII)."""
-        return self.unwrap[0].bits
 
     # ------------------------------------------------------------------ the speed timeline
 
@@ -153,7 +139,7 @@ class CounterChecker:
     ) -> Verdict:
         """Judge counters read within [``t_from``, ``t_to``]; ``low16``: the low 16 bits of
         wider counters (e-puck2 binary), extended from the last full ones."""
-        bits = self.bits
+        bits = self.unwrap[0].bits
         prev = self.last_good
         if low16 and bits > 16:
             sample = _Sample(raw_left, raw_right, t_from, t_to, t_earliest)
@@ -194,6 +180,13 @@ class CounterChecker:
         self.unwrap[0].update(sample.left)
         self.unwrap[1].update(sample.right)
 
+    def _restart(self, sample: _Sample, *, origin: bool = False) -> None:
+        """Keep the totals: from the sample on (a gap lost), or from 0 (a counters' restart)."""
+        for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
+            unwrapper.reset(0 if origin else value, unwrapped=unwrapper.value)
+            if origin:
+                unwrapper.update(value)
+
     def _rebase(self, prev: _Sample | None, sample: _Sample) -> None:
         """After a reconnect: moved as the commands allow, or a reset (back near 0 while driving
         forward: its banner was lost), or an unknown gap."""
@@ -223,17 +216,11 @@ class CounterChecker:
             self.discontinuities += 1
             self._restart(candidate)
 
-    def _restart(self, sample: _Sample) -> None:
-        for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
-            unwrapper.reset(value, unwrapped=unwrapper.value)
-
     def _counted_reset(self, sample: _Sample, *, from_banner: bool) -> None:
         """Counters restarted from 0: continue the totals from where they were."""
         if not from_banner:
             self.note_reset("counters")
-        for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
-            unwrapper.reset(0, unwrapped=unwrapper.value)
-            unwrapper.update(value)
+        self._restart(sample, origin=True)
 
     # ------------------------------------------------------------------ the bounds
 
@@ -244,7 +231,7 @@ class CounterChecker:
 
     def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
         """True when the robot could have driven half the counter range in between."""
-        return self._max_steps(since.t_from, sample.t_to) >= 1 << (self.bits - 1)
+        return self._max_steps(since.t_from, sample.t_to) >= 1 << (self.unwrap[0].bits - 1)
 
     def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
         t_from = since.t_from if since is not None else sample.t_from
@@ -253,7 +240,7 @@ class CounterChecker:
 
     def _consistent(self, before: _Sample, after: _Sample) -> bool:
         """The counters moved no more than the speed limit allows in between."""
-        bits = self.bits
+        bits = self.unwrap[0].bits
         allowed = self._max_steps(before.t_from, after.t_to)
         if allowed >= 1 << (bits - 1):  # a wrap cannot be told apart: only "did not move"
             allowed = STEP_SLACK
@@ -269,8 +256,8 @@ class CounterChecker:
         bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
         if bounds is None:
             return True
-        d_left = wrap_delta(prev.left, sample.left, self.bits)
-        d_right = wrap_delta(prev.right, sample.right, self.bits)
+        d_left = wrap_delta(prev.left, sample.left, self.unwrap[0].bits)
+        d_right = wrap_delta(prev.right, sample.right, self.unwrap[0].bits)
         return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
 
     def _motion_bounds(

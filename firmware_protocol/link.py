@@ -1,14 +1,12 @@
-"""Host side of the e-puck link: request/response over any pyserial port (docs/protocol.md §5).
-
-:class:`EpuckLink` owns the port, the handshake, the retry state machine and the zero-byte
-padding that ends a cut-short binary command; :mod:`firmware_protocol.counters` judges the step
-counters, :mod:`firmware_protocol.codec` does the bytes. docs/architecture.md lists the rules.
-"""
+"""Host side of the e-puck link over any pyserial port (docs/protocol.md §5): the handshake, the
+retry state machine, the zero-byte padding that ends a cut-short binary command (the counters'
+checks in :mod:`firmware_protocol.counters`, the bytes in :mod:`firmware_protocol.codec`)."""
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import math
 import re
 import threading
@@ -252,12 +250,9 @@ def send_emergency_stop(port_url: str, dialect: str | None, *, repeat: int = 3) 
 
 
 class EpuckLink:
-    """Request/response link to one e-puck over any pyserial URL (one transaction in flight).
-
-    ``open()`` does the padded handshake (the robot stopped first) and detects the dialect;
-    every operation is a request (:meth:`_exchange`) with deadlines, retries, markers, resyncs
-    and validation; a failed port reconnects (``auto_reconnect``), else LinkLostError.
-    """
+    """Request/response link to one e-puck (one transaction in flight): a padded handshake that
+    stops the robot and detects the dialect, then requests (:meth:`_exchange`) with deadlines,
+    retries, markers, resyncs and validation; a failed port reconnects (``auto_reconnect``)."""
 
     def __init__(
         self,
@@ -461,9 +456,9 @@ class EpuckLink:
             t0, t_ns = self._clock(), self._wall_ns()
             self._write(tx)
             deadline = self._try_deadline(t0 + self.settings.timeout)
-            outcome = self._read(
-                deadline, lambda rx, end=deadline: self._version_line(rx, end, first),
-                lost="no reply")
+            outcome = self._read(deadline, functools.partial(self._version_line,
+                                                             deadline=deadline, first=first),
+                                 lost="no reply")
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
@@ -721,12 +716,9 @@ class EpuckLink:
         return deadline_s
 
     def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
-        """Move the retry state on after a try that brought no valid reply.
-
-        Lost or garbled: retried at once, binary behind a marker, ASCII behind the padding and
-        a CR; the first retry adaptive and free, later ones adaptive while the robot talks.
-        Every third failure in a row, and any later one while the robot is silent, resyncs.
-        """
+        """After a try without a valid reply. Lost or garbled: retried at once (binary behind a
+        marker, ASCII behind the padding and a CR), the first retry adaptive and free, later ones
+        adaptive while the robot talks; every third failure in a row, or while silent, resyncs."""
         status = outcome.status
         self._faulted = self._faulted or status in (_Status.TIMEOUT, _Status.GARBAGE,
                                                     _Status.RESYNCED)
@@ -785,10 +777,9 @@ class EpuckLink:
         state.number += 1
 
     def _sync(self, deadline: float, request: bytes) -> tuple[_Status, bool]:
-        """Marker exchange, ``request`` right behind it in the same write: a query whose reply
-        letter no unaccounted try can produce; once its reply came, every earlier one has come
-        or is lost. OK, TIMEOUT (the marker's reply did not come), or RESYNCED (every marker
-        suspect: resynced instead, ``request`` not sent); and whether any bytes came."""
+        """A marker (a query no unaccounted try's reply can pass for: once it came, every earlier
+        reply came or is lost), ``request`` behind it in one write: OK, TIMEOUT or RESYNCED (all
+        markers suspect: resynced, ``request`` not sent); and whether any bytes came."""
         letter = next((c for c in _MARKER_FIELDS if c not in self._suspect), None)
         if letter is None:  # drain for as long as a reply may be late
             self._resync(max(self.settings.drain_s, self.settings.timeout))
@@ -931,12 +922,10 @@ class EpuckLink:
         self._commanded("S", (0, 0), pad=self._faulted)
 
     def drive_and_read(self, left: float, right: float) -> OdometerReading:
-        """Set the wheel speeds and read the step counters in **one** round trip.
+        """Set the wheel speeds and read the step counters in one round trip (``−D l r −Q``).
 
-        One binary packet ``−D l r −Q 0x00`` answered by the 4-byte counters, retried behind a
-        marker; after a resync (binary unsafe) the retry is an ASCII ``Q`` and the speeds count
-        as old or new. With binary unsafe from the start: ASCII ``D`` then ``Q``.
-        """
+        Retried behind a marker; after a resync (binary unsafe) as an ASCII ``Q``, the speeds old
+        or new. With binary unsafe from the start: ASCII ``D`` then ``Q``."""
         clamped = self._clamp_speeds(left, right)
         with self._lock:
             if self._keeps_speeds(clamped):
@@ -974,13 +963,10 @@ class EpuckLink:
             return reading
 
     def drive_now(self, left: float, right: float) -> bool:
-        """Send new speeds to a moving robot at once (``−D l r 0x00``, no reply), also while a
-        request waits; returns whether it went (else the next ``drive_and_read`` carries them).
-
-        Refused unless the firmware's parser is known idle, no D or S request is in flight, the
-        robot moves and keeps moving, ``drive_interval_s`` passed since the last one and the
-        power save allows it. A retry of a ``drive_and_read`` in flight then keeps its speeds.
-        """
+        """Send new speeds to a moving robot at once (``−D l r``, no reply), also while a request
+        waits; False (the next ``drive_and_read`` carries them) unless the parser is known idle,
+        no D or S request is in flight, the robot moves and keeps moving, ``drive_interval_s``
+        passed and the power save allows it. A ``drive_and_read`` retried then keeps them."""
         with self._wlock:
             if (self._port is None or self._spec is None or self._in_handshake or self._setting
                     or not self._binary_safe or self.last_commanded == (0, 0)):
