@@ -139,8 +139,7 @@ class CounterChecker:
     ) -> Verdict:
         """Judge counters read within [``t_from``, ``t_to``]; ``low16``: the low 16 bits of
         wider counters (e-puck2 binary), extended from the last full ones."""
-        bits = self.unwrap[0].bits
-        prev = self.last_good
+        bits, prev, rebase = self.unwrap[0].bits, self.last_good, self.rebase_pending
         if low16 and bits > 16:
             sample = _Sample(raw_left, raw_right, t_from, t_to, t_earliest)
             if not (self.reset_pending and self._near_zero(prev, sample)):  # a reset: near 0
@@ -156,12 +155,21 @@ class CounterChecker:
                 return Verdict(None, unconfirmed=True, reason="first reading")
             for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
                 unwrapper.reset(value)
-        elif prev is None or self.rebase_pending:
-            self._rebase(prev, sample)
+        elif prev is None:  # a new robot (after a reconnect): keep the totals
+            self._restart(sample)
         elif self.reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
+        elif rebase and _at_origin(sample) and not _at_origin(prev):
+            self._counted_reset(sample, from_banner=False)  # back at 0: it reset meanwhile
         elif self._plausible(prev, sample):
             self._update(sample)
+        elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen,
+            self._counted_reset(sample, from_banner=True)
+        elif rebase and not self._ambiguous(prev, sample) and self._near_zero(prev, sample):
+            self._counted_reset(sample, from_banner=False)  # or lost,
+        elif rebase:  # or an unknown gap (a long outage): keep the totals, lose the gap
+            self.discontinuities += 1
+            self._restart(sample)
         elif self.candidate is not None and self._consistent(self.candidate, sample):
             self._confirmed_jump(prev, self.candidate)
             self._update(sample)
@@ -186,25 +194,6 @@ class CounterChecker:
             unwrapper.reset(0 if origin else value, unwrapped=unwrapper.value)
             if origin:
                 unwrapper.update(value)
-
-    def _rebase(self, prev: _Sample | None, sample: _Sample) -> None:
-        """After a reconnect: moved as the commands allow, or a reset (back near 0 while driving
-        forward: its banner was lost), or an unknown gap."""
-        if prev is None:  # a new robot: keep the totals
-            self._restart(sample)
-        elif self.reset_pending and self._near_zero(prev, sample):
-            self._counted_reset(sample, from_banner=True)
-        elif _at_origin(sample) and not _at_origin(prev):
-            self._counted_reset(sample, from_banner=False)  # back at 0: it reset meanwhile
-        elif self._plausible(prev, sample):
-            self._update(sample)
-        elif self.reset_pending:
-            self._counted_reset(sample, from_banner=True)
-        elif not self._ambiguous(prev, sample) and self._near_zero(prev, sample):
-            self._counted_reset(sample, from_banner=False)
-        else:  # unknown gap (a long outage): keep the totals, lose the gap
-            self.discontinuities += 1
-            self._restart(sample)
 
     def _confirmed_jump(self, prev: _Sample, candidate: _Sample) -> None:
         """A confirmed jump: real motion (the TV remote, a late reply), a reset, or a gap."""
