@@ -63,7 +63,6 @@ class RttEstimator:
     rttvar_s: float = 0.0
     samples: int = 0
     rx_bytes: int = 0  # the last reply's length
-    deadline_s: float = 0.0  # the deadline last derived
 
     def add(self, excess_s: float, rx_bytes: int) -> None:
         """Add one sample: a first try took ``excess_s`` beyond its wire time."""
@@ -709,7 +708,6 @@ class EpuckLink:
             wire = (wire_bytes + estimator.rx_bytes) * BYTE_TIME_S
             deadline_s = min(deadline_s, wire + max(self.settings.deadline_floor_s,
                                                     estimator.bound_s))
-            estimator.deadline_s = deadline_s
         if state.quick and state.number == 0:
             self.stats.reply_deadline_s = deadline_s
         state.early = deadline_s < state.per_try

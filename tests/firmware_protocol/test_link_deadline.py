@@ -88,7 +88,6 @@ def test_configured_timeout_until_enough_samples_then_clamped() -> None:
         # the fake answers at once: the deadline is the floor above the wire time of "Q\r" + reply
         wire = (2 + est.rx_bytes) * WIRE_BYTE_S
         assert link.stats.reply_deadline_s == pytest.approx(wire + FLOOR_S)
-        assert est.deadline_s == link.stats.reply_deadline_s
 
 
 def test_deadline_never_exceeds_the_configured_timeout() -> None:
