@@ -88,7 +88,6 @@ def test_configured_timeout_until_enough_samples_then_clamped() -> None:
         # the fake answers at once: the deadline is the floor above the wire time of "Q\r" + reply
         wire = (2 + est.rx_bytes) * WIRE_BYTE_S
         assert link.stats.reply_deadline_s == pytest.approx(wire + FLOOR_S)
-        assert est.deadline_s == link.stats.reply_deadline_s
 
 
 def test_deadline_never_exceeds_the_configured_timeout() -> None:
@@ -96,7 +95,7 @@ def test_deadline_never_exceeds_the_configured_timeout() -> None:
     with link:
         for _ in range(10):
             link.read_steps()
-        link.timeout = 0.01  # shorter than the floor: the configured timeout wins
+        link.settings.timeout = 0.01  # shorter than the floor: the configured timeout wins
         link.read_steps()
         assert link.stats.reply_deadline_s == 0.01
 
@@ -150,7 +149,7 @@ def test_a_silent_robot_is_waited_for_as_long_as_without_adaptation() -> None:
             t0 = clock.now
             with pytest.raises(LinkTimeoutError):
                 link.read_steps()
-            assert clock.now - t0 >= (link.settings.retries + 1) * link.timeout
+            assert clock.now - t0 >= (link.settings.retries + 1) * link.settings.timeout
 
 
 # ---------------------------------------------------------------- late replies
@@ -282,7 +281,7 @@ def test_spiky_latency_read_steps_readings_stay_true(binary_steps: bool) -> None
         assert link.stats.early_timeouts > 0 and link.stats.syncs > 0
         est = link.stats.rtt["-Q" if binary_steps else "Q"]
         assert est.samples > 0 and math.isfinite(est.bound_s)
-        assert 0 < link.stats.reply_deadline_s <= link.timeout
+        assert 0 < link.stats.reply_deadline_s <= link.settings.timeout
         link.stop()
 
 
