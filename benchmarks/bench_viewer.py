@@ -43,6 +43,7 @@ from _latency import SPAWN, EchoHub, one_way_line, ratio_line, spawn
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
+from epuck_hil.viz.viewer import NICE_INCREMENT
 
 ROBOT = "epuck"
 REPO = Path(__file__).resolve().parents[1]
@@ -140,23 +141,80 @@ class PlainSubscriber:
         self.process.join(10)
 
 
+def ring_session(locator: str, suffixes: list[str], increment: int, ready: Any,
+                 stop: Any) -> None:
+    """Spawn target: a session receiving ``suffixes`` into Zenoh rings drained every
+    ``BATCH_S`` (no Python per message), ``increment`` below its parent's priority: what one
+    more session receiving each wheel command costs, without the viewer's work."""
+    import zenoh
+
+    from epuck_hil.viz.viewer import BATCH_S, RING_SIZE
+
+    if increment:
+        os.nice(increment)
+    with B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="ring") as bus:
+        rings = [bus.session.declare_subscriber(bus.key(s), zenoh.handlers.RingChannel(RING_SIZE))
+                 for s in suffixes]
+        ready.set()
+        while not stop.wait(BATCH_S):
+            for ring in rings:
+                while (sample := ring.try_recv()) is not None:
+                    sample.payload.to_bytes()
+
+
+class RingSession(PlainSubscriber):
+    """:func:`ring_session` of the wheel commands in a process, for a ``with`` block."""
+
+    def __init__(self, locator: str, increment: int = 0) -> None:
+        self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
+        self.process = spawn(ring_session, locator, ["cmd/wheels"], increment, self.ready,
+                             self.stop)
+
+
+def viewer_at_parent_priority(locator: str, port: int, ready: Any, stop: Any) -> None:
+    """Spawn target: the live viewer as ``epuck-hil view`` runs it, but without
+    :func:`~epuck_hil.viz.viewer.yield_to_nodes` (the peer that shows what yielding buys)."""
+    from epuck_hil.viz.viewer import LiveViewer
+
+    with LiveViewer(ROBOT, "127.0.0.1", port) as viewer, \
+            B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="viewer") as bus:
+        viewer.attach(bus)
+        bus.declare_liveliness("viewer")
+        ready.set()
+        while not stop.wait(0.2):
+            pass
+
+
 class Viewer:
     """``epuck-hil view`` on the hub plus a Foxglove client process subscribed to ``topics``
-    (None: every channel; no client with ``client=False``), for a ``with`` block."""
+    (None: every channel; no client with ``client=False``), for a ``with`` block;
+    ``yielding=False``: the viewer at the hub's priority (:func:`viewer_at_parent_priority`)."""
 
-    def __init__(self, locator: str, topics: set[str] | None = None, client: bool = True) -> None:
+    def __init__(self, locator: str, topics: set[str] | None = None, client: bool = True,
+                 yielding: bool = True) -> None:
         self.locator = locator
         self.topics = sorted(topics) if topics is not None else None
         self.with_client = client
+        self.yielding = yielding
         self.frames = SPAWN.Value("q", 0)
         self.report = ""
 
     def __enter__(self) -> Viewer:
         port = B.free_tcp_port()
-        self.proc = _epuck_hil("view", "--connect", self.locator, "--foxglove", f":{port}",
-                               "--robot", ROBOT, stdout=subprocess.PIPE,
-                               stderr=subprocess.DEVNULL)
         self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
+        self.proc: Any = None
+        self.unyielded: Any = None
+        if self.yielding:
+            self.proc = _epuck_hil("view", "--connect", self.locator, "--foxglove", f":{port}",
+                                   "--robot", ROBOT, stdout=subprocess.PIPE,
+                                   stderr=subprocess.DEVNULL)
+        else:
+            self.served = SPAWN.Event()
+            self.unyielded = spawn(viewer_at_parent_priority, self.locator, port, self.served,
+                                   self.stop)
+            self.unyielded.start()
+            if not self.served.wait(60):
+                raise RuntimeError("the viewer did not come up")
         self.client = spawn(foxglove_client, port, self.topics, self.ready, self.stop,
                             self.frames)
         if self.with_client:
@@ -170,6 +228,9 @@ class Viewer:
         self.stop.set()
         if self.with_client:
             self.client.join(10)
+        if self.unyielded is not None:
+            self.unyielded.join(15)
+            return
         self.proc.send_signal(signal.SIGINT)
         out, _ = self.proc.communicate(timeout=15)
         self.report = out.decode().strip()
@@ -191,10 +252,15 @@ CONDITIONS: dict[str, Callable[[str], Any]] = {
     "viewer-alone": lambda locator: Viewer(locator, client=False),
     "viewer-layout": lambda locator: Viewer(locator, layout_topics()),
     "viewer": lambda locator: Viewer(locator),
+    "viewer-unyielding": lambda locator: Viewer(locator, yielding=False),
+    "ring": lambda locator: RingSession(locator),
+    "ring-yielding": lambda locator: RingSession(locator, NICE_INCREMENT),
 }
 """What runs beside the hub and the echo in each condition: nothing more; a plain subscriber of
 ``**`` (the peer); one of ``learner/**`` only (off the commands' path); the viewer without a
-client; with a client of the layout's topics; with a client of every channel."""
+client; with a client of the layout's topics; with a client of every channel; the same at the
+hub's priority (not yielding); a bare session receiving the wheel commands into a Zenoh ring, at
+the hub's priority and at the viewer's."""
 LABELS = {
     "without": "without viewer",
     "plain": "plain subscriber (peer)",
@@ -202,6 +268,9 @@ LABELS = {
     "viewer-alone": "viewer, no client",
     "viewer-layout": "viewer + layout client",
     "viewer": "viewer + client (all)",
+    "viewer-unyielding": "same, not yielding",
+    "ring": "ring session of wheels",
+    "ring-yielding": "same, yielding",
 }
 
 

@@ -55,7 +55,14 @@ def _parent_gone(pid: int | None) -> bool:
 
 def run(args: argparse.Namespace) -> int:
     """Serve until interrupted."""
-    from epuck_hil.viz.viewer import LiveViewer, ViewerError, is_loopback, parse_address, serve_log
+    from epuck_hil.viz.viewer import (
+        LiveViewer,
+        ViewerError,
+        is_loopback,
+        parse_address,
+        serve_log,
+        yield_to_nodes,
+    )
 
     try:
         host, port = parse_address(args.foxglove)
@@ -64,6 +71,8 @@ def run(args: argparse.Namespace) -> int:
         return exitcodes.BAD_INPUT
     if args.picture:
         return _picture(args)
+    if not args.log:
+        yield_to_nodes()  # before the SDK's and Zenoh's threads: they inherit it
     stop = _common.stop_on_signals()
     watchdog = threading.Thread(target=_watch_parent, args=(args.parent_pid, stop), daemon=True)
     watchdog.start()

@@ -19,6 +19,12 @@ with no Python on the receiving path. A worker takes what is queued every :data:
 keeps at most :data:`MESSAGE_BACKLOG` outgoing messages per client, dropping the oldest for a slow
 client. Keys outside the catalogue are not served. The server listens on 127.0.0.1 unless another
 host is given.
+
+The live viewer's process runs :data:`NICE_INCREMENT` below its parent's priority
+(:func:`yield_to_nodes`, called before any of its threads starts): a watcher, it gives way to the
+link, the learner and the hub whenever they want a CPU it is using. Each wheel command it relays
+still wakes its Zenoh thread; at a lower priority that thread waits for the link's instead of
+delaying it. On a saturated machine the viewer then falls behind and drops, the robot does not.
 """
 
 from __future__ import annotations
@@ -58,6 +64,8 @@ DRAWN_KEYS: tuple[str, ...] = tuple(messages.SUFFIX_OF[cls] for cls in viz.DRAWN
 """Keys the scene and the log lines are drawn from: always subscribed, in arrival order."""
 RELAYED_KEYS: tuple[str, ...] = tuple(k for k in messages.KEYS if k not in DRAWN_KEYS)
 """Keys only passed on to clients: subscribed while a client subscribes to their channel."""
+NICE_INCREMENT = 10
+"""How far below its parent's scheduling priority the live viewer runs (``os.nice``)."""
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 """Playback speeds a :class:`LogPlayer` accepts (requests outside are clamped)."""
 
@@ -108,6 +116,14 @@ def parse_address(text: str | None) -> tuple[str, int]:
 def is_loopback(host: str) -> bool:
     """True for localhost and the loopback addresses."""
     return host == "localhost" or ipaddress.ip_address(host).is_loopback
+
+
+def yield_to_nodes(increment: int = NICE_INCREMENT) -> int:
+    """Lower this process's scheduling priority by ``increment`` (``os.nice``; capped at 19 by
+    the system); returns the new niceness. Call it before any thread starts: on Linux each thread
+    has its own niceness and a new thread inherits its creator's, so the Zenoh and the SDK
+    threads started afterwards all run at the lower priority."""
+    return os.nice(increment)
 
 
 # ------------------------------------------------------------------------------- channels

@@ -4,7 +4,9 @@ the viewer's sockets are loopback only."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import time
 from pathlib import Path
@@ -14,6 +16,7 @@ import pytest
 from epuck_hil import messages as m
 from epuck_hil.bus import free_tcp_port
 from epuck_hil.viz import scene as viz
+from epuck_hil.viz.viewer import NICE_INCREMENT
 from tests.epuck_hil.test_viewer import PLAY, FoxgloveClient
 from tests.helpers.daemon import (
     ProcessTracker,
@@ -65,6 +68,23 @@ def assert_loopback_only(pid: int, port: int, baseline: set[str], samples: int =
         time.sleep(0.1)
 
 
+def thread_niceness(pid: int) -> list[int]:
+    """The niceness of each thread of ``pid`` (field 19 of ``/proc/<pid>/task/*/stat``)."""
+    found = []
+    for stat in Path(f"/proc/{pid}/task").glob("*/stat"):
+        with contextlib.suppress(OSError):  # a thread that ended meanwhile
+            found.append(int(stat.read_text().rsplit(")", 1)[1].split()[16]))
+    return found
+
+
+def assert_yields(pid: int) -> None:
+    """Every thread of the viewer (its Zenoh and SDK threads too) runs ``NICE_INCREMENT``
+    below this process's priority."""
+    expected = min(19, os.nice(0) + NICE_INCREMENT)
+    niceness = thread_niceness(pid)
+    assert len(niceness) > 2 and set(niceness) == {expected}, niceness
+
+
 def viewer_child(supervisor_pid: int) -> int | None:
     """The ``view`` node a supervisor started (``run --foxglove``), if there is one yet."""
     for child in children_of(supervisor_pid):
@@ -114,6 +134,7 @@ def test_live_viewer_during_a_job_then_the_log_with_a_seek(tracker: ProcessTrack
     try:
         assert client.subprotocol == "foxglove.sdk.v1"
         assert_loopback_only(viewer_pid, port, baseline)
+        assert_yields(viewer_pid)
         assert client.wait_for(lambda c: {viz.SCENE_TOPIC, ENCODERS} <= set(c.topics()), 10.0)
         client.subscribe([viz.SCENE_TOPIC, ENCODERS, viz.POSE_TOPIC, viz.LOG_TOPIC, GENERATION])
         time.sleep(0.3)
@@ -210,6 +231,7 @@ def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Pa
         tracker.pids.add(node)
         client.subscribe([viz.SCENE_TOPIC, ENCODERS])
         assert_loopback_only(node, port, baseline)
+        assert_yields(node)
         assert client.wait_for(lambda c: c.of(ENCODERS) and c.of(viz.SCENE_TOPIC), 120.0), \
             run.stderr
         for received in client.received:
