@@ -1,7 +1,8 @@
 """What a connected Foxglove viewer costs the link and the learner: figures with and without it.
 
 Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jobs 3]
-[--conditions without,plain,viewer-layout,viewer] [--no-learner] [--payload]``.
+[--conditions without,plain,viewer-layout,viewer,viewer-unyielding,ring,ring-yielding]
+[--no-learner] [--payload]``.
 
 1. Wheel-command latency (the harness of ``_latency.py``): this process is the hub (as the
    supervisor is) and publishes a ``WheelCommand`` on ``cmd/wheels`` at 50 Hz; a spawned client
@@ -11,7 +12,11 @@ Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jo
    Python callback (the peer: what any extra subscriber costs the hub); one of ``learner/**``
    only (a session off the commands' path); ``epuck-hil view`` on the hub without a client, with
    a Foxglove WebSocket client (another process) of the layout's topics
-   (``docs/foxglove-layout.json``: the wheel commands among them), or of every channel.
+   (``docs/foxglove-layout.json``: the wheel commands among them), or of every channel; the
+   viewer with that client at the hub's priority (``viewer-unyielding``: the viewer without
+   ``yield_to_nodes``); a bare session receiving the wheel commands into a Zenoh ring, no
+   Python per command (``ring``; ``ring-yielding`` at the viewer's priority): what one more
+   receiver of each command costs by itself.
 2. Learner ms/generation: a serving daemon (``run --serve``) runs the sine job from ``teach``
    without and with the viewer and its client, alternately (``--jobs`` each); the figure is the
    median of the generations' own ``elapsed_ms`` in each condition's logs.
@@ -81,6 +86,7 @@ def foxglove_client(port: int, topics: list[str] | None, ready: Any, stop: Any,
                     counts: Any) -> None:
     """Spawn target: a Foxglove WebSocket client subscribed to ``topics`` (None: every
     advertised channel)."""
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     deadline = time.monotonic() + 60
@@ -99,6 +105,8 @@ def foxglove_client(port: int, topics: list[str] | None, ready: Any, stop: Any,
                 frame = ws.recv(timeout=0.1)
             except TimeoutError:
                 continue
+            except ConnectionClosed:  # the viewer stopped first
+                return
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "advertise":
@@ -176,8 +184,8 @@ def viewer_at_parent_priority(locator: str, port: int, ready: Any, stop: Any) ->
     :func:`~epuck_hil.viz.viewer.yield_to_nodes` (the peer that shows what yielding buys)."""
     from epuck_hil.viz.viewer import LiveViewer
 
-    with LiveViewer(ROBOT, "127.0.0.1", port) as viewer, \
-            B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="viewer") as bus:
+    with B.open_bus(B.Endpoint(locator).client_config(), ROBOT, source="viewer") as bus, \
+            LiveViewer(ROBOT, "127.0.0.1", port) as viewer:  # closed before its bus, as in view
         viewer.attach(bus)
         bus.declare_liveliness("viewer")
         ready.set()

@@ -342,8 +342,15 @@ class LiveViewer:
 
         from epuck_hil.bus import MAX_MESSAGE_BYTES
 
-        for ring in list(self._relays.values()):
-            while (sample := ring.try_recv()) is not None:
+        for suffix, ring in list(self._relays.items()):
+            while True:
+                try:
+                    sample = ring.try_recv()
+                except zenoh.ZError:  # its session closed under it: nothing more will come
+                    self._relays.pop(suffix, None)
+                    break
+                if sample is None:
+                    break
                 if sample.kind != zenoh.SampleKind.PUT or len(sample.payload) > MAX_MESSAGE_BYTES:
                     self.stats.dropped += 1
                     continue

@@ -35,14 +35,15 @@ from epuck_hil.viz.learning import (
     generation_fields,
 )
 from epuck_hil.viz.viewer import (
-    SUBPROTOCOL as SERVED_SUBPROTOCOL,
-)
-from epuck_hil.viz.viewer import (
+    BATCH_S,
     LiveViewer,
     LogPlayer,
     ViewerError,
     is_loopback,
     parse_address,
+)
+from epuck_hil.viz.viewer import (
+    SUBPROTOCOL as SERVED_SUBPROTOCOL,
 )
 from tests.epuck_hil.test_messages import SAMPLES
 
@@ -499,6 +500,30 @@ def test_relayed_keys_are_subscribed_only_while_a_client_wants_them() -> None:
         finally:
             client.close()
         assert _matching(wheels, False)  # the last client left: unsubscribed
+
+
+def test_a_session_closed_under_the_relays_leaves_the_viewer_serving() -> None:
+    """The bus closing while a relayed key is subscribed (its ring gone) does not stop the
+    worker: what is fed afterwards is still served."""
+    from epuck_hil import bus as B
+
+    endpoint = B.Endpoint.tcp()
+    with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as hub, \
+            LiveViewer(ROBOT, "127.0.0.1", 0) as viewer:
+        bus = B.open_bus(endpoint.client_config(), ROBOT, source="viewer")
+        viewer.attach(bus)
+        client = _client(viewer.port)
+        try:
+            wheels, status = m.key(ROBOT, "cmd/wheels"), m.key(ROBOT, "link/status")
+            client.subscribe([wheels, status])
+            assert _matching(hub.publisher("cmd/wheels"), True)
+            bus.close()  # the rings are deleted with their session
+            time.sleep(3 * BATCH_S)
+            viewer.feed(status, m.encode(SAMPLES["link/status"]))
+            assert client.wait_for(lambda c: c.of(status), 10.0)
+            assert viewer._worker.is_alive()
+        finally:
+            client.close()
 
 
 def test_a_viewer_behind_drops_the_oldest_messages_not_the_bus() -> None:
