@@ -510,7 +510,7 @@ def test_a_session_closed_under_the_relays_leaves_the_viewer_serving() -> None:
     endpoint = B.Endpoint.tcp()
     with B.Bus.open(endpoint.listen_config(), ROBOT, source="hub") as hub, \
             LiveViewer(ROBOT, "127.0.0.1", 0) as viewer:
-        bus = B.open_bus(endpoint.client_config(), ROBOT, source="viewer")
+        bus = B.Bus.open(endpoint.client_config(), ROBOT, source="viewer")
         viewer.attach(bus)
         client = _client(viewer.port)
         try:
