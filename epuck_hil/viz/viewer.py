@@ -21,7 +21,7 @@ client. Keys outside the catalogue are not served. The server listens on 127.0.0
 host is given.
 
 The live viewer's process runs :data:`NICE_INCREMENT` below its parent's priority
-(:func:`yield_to_nodes`, called before any of its threads starts): a watcher, it gives way to the
+(:func:`yield_to_nodes`, called before its session and server start): a watcher, it gives way to the
 link, the learner and the hub whenever they want a CPU it is using. Each wheel command it relays
 still wakes its Zenoh thread; at a lower priority that thread waits for the link's instead of
 delaying it. On a saturated machine the viewer then falls behind and drops, the robot does not.
@@ -120,10 +120,15 @@ def is_loopback(host: str) -> bool:
 
 def yield_to_nodes(increment: int = NICE_INCREMENT) -> int:
     """Lower this process's scheduling priority by ``increment`` (``os.nice``; capped at 19 by
-    the system); returns the new niceness. Call it before any thread starts: on Linux each thread
-    has its own niceness and a new thread inherits its creator's, so the Zenoh and the SDK
-    threads started afterwards all run at the lower priority."""
-    return os.nice(increment)
+    the system); returns the new niceness. On Linux each thread has its own niceness: the threads
+    already running are lowered one by one (``/proc/self/task``), and the ones started afterwards
+    (Zenoh's, the SDK's) inherit it from their creator."""
+    niceness = os.nice(increment)
+    with contextlib.suppress(OSError):  # no /proc: the calling thread alone
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
+    return niceness
 
 
 # ------------------------------------------------------------------------------- channels
