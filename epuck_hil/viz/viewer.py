@@ -19,6 +19,12 @@ with no Python on the receiving path. A worker takes what is queued every :data:
 keeps at most :data:`MESSAGE_BACKLOG` outgoing messages per client, dropping the oldest for a slow
 client. Keys outside the catalogue are not served. The server listens on 127.0.0.1 unless another
 host is given.
+
+The live viewer's process runs :data:`NICE_INCREMENT` below its parent's priority
+(:func:`yield_to_nodes`, called before its session and server start): a watcher, it gives way to the
+link, the learner and the hub whenever they want a CPU it is using. Each wheel command it relays
+still wakes its Zenoh thread; at a lower priority that thread waits for the link's instead of
+delaying it. On a saturated machine the viewer then falls behind and drops, the robot does not.
 """
 
 from __future__ import annotations
@@ -58,6 +64,8 @@ DRAWN_KEYS: tuple[str, ...] = tuple(messages.SUFFIX_OF[cls] for cls in viz.DRAWN
 """Keys the scene and the log lines are drawn from: always subscribed, in arrival order."""
 RELAYED_KEYS: tuple[str, ...] = tuple(k for k in messages.KEYS if k not in DRAWN_KEYS)
 """Keys only passed on to clients: subscribed while a client subscribes to their channel."""
+NICE_INCREMENT = 10
+"""How far below its parent's scheduling priority the live viewer runs (``os.nice``)."""
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 """Playback speeds a :class:`LogPlayer` accepts (requests outside are clamped)."""
 
@@ -108,6 +116,19 @@ def parse_address(text: str | None) -> tuple[str, int]:
 def is_loopback(host: str) -> bool:
     """True for localhost and the loopback addresses."""
     return host == "localhost" or ipaddress.ip_address(host).is_loopback
+
+
+def yield_to_nodes(increment: int = NICE_INCREMENT) -> int:
+    """Lower this process's scheduling priority by ``increment`` (``os.nice``; capped at 19 by
+    the system); returns the new niceness. On Linux each thread has its own niceness: the threads
+    already running are lowered one by one (``/proc/self/task``), and the ones started afterwards
+    (Zenoh's, the SDK's) inherit it from their creator."""
+    niceness = os.nice(increment)
+    with contextlib.suppress(OSError):  # no /proc: the calling thread alone
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
+    return niceness
 
 
 # ------------------------------------------------------------------------------- channels
@@ -326,8 +347,15 @@ class LiveViewer:
 
         from epuck_hil.bus import MAX_MESSAGE_BYTES
 
-        for ring in list(self._relays.values()):
-            while (sample := ring.try_recv()) is not None:
+        for suffix, ring in list(self._relays.items()):
+            while True:
+                try:
+                    sample = ring.try_recv()
+                except zenoh.ZError:  # its session closed under it: nothing more will come
+                    self._relays.pop(suffix, None)
+                    break
+                if sample is None:
+                    break
                 if sample.kind != zenoh.SampleKind.PUT or len(sample.payload) > MAX_MESSAGE_BYTES:
                     self.stats.dropped += 1
                     continue
