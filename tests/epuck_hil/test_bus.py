@@ -232,7 +232,7 @@ def test_drain_waits_until_a_slow_subscriber_has_everything(pair: tuple[B.Bus, B
     assert B.wait_for_subscriber(a.publisher("link/encoders"))
     for i in range(2000):
         a.publish_raw("link/encoders", b'{"i":%d}' % i)
-    assert a.drain(20)
+    assert a.drain(120)  # only a deadlock guard: a starved subscriber sleeps far longer
     assert len(got) == 2000
     assert not a.drain(0.2, name="nobody")
 

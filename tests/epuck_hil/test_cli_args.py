@@ -118,7 +118,8 @@ def test_sigint_at_any_moment_exits_130(delay_s: float, tmp_path: Path) -> None:
             proc.wait()
     assert proc.returncode in (130, -signal.SIGINT), err
     assert not _traceback_of_ours(err), err
-    assert "Traceback" not in err or "<frozen site>" in err, err
+    frames = [line for line in err.splitlines() if line.lstrip().startswith('File "')]
+    assert all('File "<frozen ' in line for line in frames), err  # CPython's start-up only
 
 
 def test_teach_with_no_daemon_is_one_line_and_exit_3() -> None:

@@ -168,16 +168,22 @@ def test_ctrl_c_on_teach_cancels_its_job_and_stops_the_robot(tracker: ProcessTra
 
 def test_teach_cancel_of_a_queued_job(tracker: ProcessTracker, serving: Serving) -> None:
     """``teach --cancel JOB`` on a job waiting behind another: it is answered ``cancelled`` at
-    once, never runs, and the running job is untouched."""
-    first = serving.teach(tracker)
-    job_id_of(first)
+    once, never runs, and the running job is untouched. (The running job learns long enough
+    that the second one is still waiting however slowly the clients start.)"""
+    first = serving.teach(tracker, "--generations", "10000")
+    first_id = job_id_of(first)
     second = serving.teach(tracker)
     second_id = job_id_of(second)
     cancel = run_cli("teach", "--connect", serving.locator, "--cancel", second_id, timeout=60.0)
     assert cancel.code == 1, cancel.stderr
     assert "outcome cancelled (cancelled before it started)" in cancel.stdout, cancel.stdout
     assert second.wait(30.0) == 1, second.stderr
-    assert first.wait(120.0) == 0, first.stderr
+    assert first.popen.poll() is None, first.stderr  # still running
+    stop_first = run_cli("teach", "--connect", serving.locator, "--cancel", first_id,
+                         timeout=60.0)
+    assert stop_first.code == 1, stop_first.stderr
+    assert first.wait(60.0) == 1, first.stderr
+    assert "outcome cancelled" in first.stdout, first.stdout
     serving.stop()
 
 

@@ -229,9 +229,11 @@ def test_speeds_are_clamped_to_the_dialect(transport: Transport) -> None:
 
 
 def test_clean_run_needs_no_retries(transport: Transport) -> None:
+    """Nothing on a clean line makes the link retry. (The adaptive deadline is off: it retries
+    early on purpose when a reply is late, as it is from a simulator starved of CPU.)"""
     if not transport.simulated:
         pytest.skip("a real Bluetooth link may legitimately retry")
-    with transport.link() as link:
+    with transport.link(adaptive_deadline=False) as link:
         for i in range(100):
             link.set_speeds(100 + i, 100)
             link.read_steps()
