@@ -194,6 +194,7 @@ class _Context:
     planner_margin: float  # the sub-goals' distance from obstacles (the planner's margin)
     turn_limit: float
     crossings_allowed: int
+    target: np.ndarray  # (R, m): the mean demonstration at the chromosome's points
 
 
 # The planner keeps this many steps more from obstacles than the paths must: room for smoothing.
@@ -306,7 +307,7 @@ _STEP_RANGE = (1e-4, 1.0)
 _BUMP_LOG_WIDTH = (math.log(0.02), math.log(0.15))
 # The refinement's turn limit (× the returned path's) and the fitness it charges per degree
 # beyond it.
-_REFINE_LIMIT = 0.9
+_REFINE_LIMIT = 0.99
 _TURN_PENALTY = 0.02
 
 
@@ -372,6 +373,13 @@ def _refine(
             bump = np.exp(-0.5 * ((t[None] - centre[:, None]) / width[:, None]) ** 2) * taper
             amp = rng.standard_normal((local.size, m)) * (2.0 * step[local, None])
             delta[local] = bump[:, :, None] * amp[:, None, :]
+        pull = np.flatnonzero(rng.random(total) < p.refine_pull)
+        if pull.size:  # part of the way toward the demonstration, over a random stretch
+            centre = rng.random(pull.size)
+            width = np.exp(rng.uniform(_BUMP_LOG_WIDTH[0], 0.0, pull.size))
+            bump = np.exp(-0.5 * ((t[None] - centre[:, None]) / width[:, None]) ** 2)
+            amount = rng.random(pull.size)[:, None, None] * bump[:, :, None]
+            delta[pull] = amount * (ctx.target[None] - sel[owner[pull]])
         cand = sel[owner] + delta
         cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
@@ -616,6 +624,7 @@ def learn(
         follow=bool((arena.distances(subgoals) < ctx_margin + p.subgoal_spacing).any()),
         turn_limit=max(p.max_turn, max_turn_deg(check)),
         crossings_allowed=2 * self_crossings(check) if m == 2 else 0,
+        target=guide[0],
     )
     envelope = p.envelope
     if p.improved and (closed or ctx.crossings_allowed):
