@@ -79,25 +79,24 @@ class LearnerParameters:
     - ``min_dilation`` = 0.05 units.
     - ``bias`` = 0.5: probability that q_rand is a point of a selected path just ahead of the
       growing tree, plus N(0, (dilation/2)²) (see learner.prrt).
-    - ``refine_steps`` = 8, ``refine_offspring`` λ = 3, ``refine_share`` = 0.8, ``refine_modes`` K
-      = 12, ``refine_sigma`` = 0.1 units, ``refine_local`` = 0.5, ``refine_pull`` = 0.25: the
-      gene-level refinement of the
-      selected chromosomes, ``refine_steps`` rounds of a (1+λ) evolution strategy per selected path
-      on its waypoints. Each round draws λ·M offspring: ``refine_share`` of them perturb the fittest
-      selected path, the rest the others in proportion to M − rank. Offspring are smooth
-      perturbations (sine modes 1…K of the arc length, amplitude ∝ 1/k) or, with probability
-      ``refine_local``, local moves (a Gaussian bump of random centre and width 2–15 % of the path)
-      or, with probability ``refine_pull``, pulls toward the demonstration (each point a random
-      fraction of the way to the demonstration's point at the same arc length, over a Gaussian
-      stretch of random centre and width 2–100 % of the path; the fitness compares exactly
-      those points). An offspring whose largest turn (each joint's turn rescaled to equal
-      spacing) exceeds ``max_turn`` × 0.99 and its parent's, or that touches an obstacle, is
-      dropped before it is scored (it costs no fitness evaluation); the fittest remaining
-      offspring of a path replaces it if fitter, then the other offspring replace the least fit selected paths they beat ((M +
-      λ) selection). The per-path step size starts at ``refine_sigma`` and follows a success rule:
-      × e^{(1 − p)/2} after a round in which the path improved, × e^{−p/2} otherwise, with p = 1 −
-      0.8^√n for its n offspring (the 1/5 rule at n = 1): it settles where the path improves in a
-      fraction p of the rounds.
+    - ``refine_steps`` = 8, ``refine_offspring`` λ = 3, ``refine_share`` = 0.8, ``refine_modes`` K =
+      12, ``refine_sigma`` = 0.1 units, ``refine_local`` = 0.5, ``refine_pull`` = 0.25: the
+      gene-level refinement of the selected chromosomes, ``refine_steps`` rounds of a (1+λ)
+      evolution strategy per selected path on its waypoints. Each round draws λ·M offspring:
+      ``refine_share`` of them perturb the fittest selected path, the rest the others in proportion
+      to M − rank. Offspring are smooth perturbations (sine modes 1…K of the arc length, amplitude ∝
+      1/k) or, with probability ``refine_local``, local moves (a Gaussian bump of random centre and
+      width 2–15 % of the path) or, with probability ``refine_pull``, pulls toward the demonstration
+      (each point a random fraction of the way to the demonstration's point at the same arc length,
+      over a Gaussian stretch of random centre and width 2–100 % of the path; the fitness compares
+      exactly those points). An offspring whose largest turn (each joint's turn rescaled to equal
+      spacing) exceeds ``max_turn`` × 0.99 and its parent's, or that touches an obstacle, is dropped
+      before it is scored (it costs no fitness evaluation); the fittest remaining offspring of a
+      path replaces it if fitter, then the other offspring replace the least fit selected paths they
+      beat ((M + λ) selection). The per-path step size starts at ``refine_sigma`` and follows a
+      success rule: × e^{(1 − p)/2} after a round in which the path improved, × e^{−p/2} otherwise,
+      with p = 1 − 0.8^√n for its n offspring (the 1/5 rule at n = 1): it settles where the path
+      improves in a fraction p of the rounds.
     """
 
     mode: str = "improved"
