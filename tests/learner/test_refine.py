@@ -19,11 +19,13 @@ from learner.smoothing import max_turn_deg
 
 SINE = builtin_demo("sine")
 DISC = Circle(np.array([math.pi / 2, 0.9]), 0.3)
-LIMIT = LearnerParameters().max_turn * 0.9
+LIMIT = LearnerParameters().max_turn * eda._REFINE_LIMIT
 
 
-def _context(arena: Arena, seed: int = 0, margin: float = 0.05) -> eda._Context:
-    p = LearnerParameters()
+def _context(
+    arena: Arena, seed: int = 0, margin: float = 0.05, p: LearnerParameters | None = None
+) -> eda._Context:
+    p = p if p is not None else LearnerParameters()
     return eda._Context(
         arena=arena,
         params=p,
@@ -39,6 +41,7 @@ def _context(arena: Arena, seed: int = 0, margin: float = 0.05) -> eda._Context:
         follow=False,
         turn_limit=p.max_turn,
         crossings_allowed=0,
+        target=resample_arc_length(SINE.points, p.path_points),
     )
 
 
@@ -91,6 +94,15 @@ def test_refinement_keeps_the_margin_round_the_disc():
     assert fit.max() > 0.9  # from 0.750
 
 
+def test_pulls_toward_the_demonstration_reach_it_in_free_space():
+    arena = Arena(SINE.arena_bounds, [])
+    pulls = LearnerParameters(refine_pull=1.0)
+    _, fit = _refine_rounds(_context(arena, p=pulls), 3)
+    assert fit.max() > 0.995  # from 0.750: the demonstration itself is clear and smooth
+    _, without = _refine_rounds(_context(arena, p=LearnerParameters(refine_pull=0.0)), 3)
+    assert without.max() < fit.max()
+
+
 def test_refinement_is_deterministic_per_seed():
     arena = Arena(SINE.arena_bounds, [DISC])
     a, fa = _refine_rounds(_context(arena, seed=3), 2)
@@ -120,9 +132,11 @@ def test_bends_match_turns_on_equal_spacing_and_see_bunched_corners():
     assert compiled.bends(path)[0] > 15.0
 
 
-def test_refine_share_is_validated():
+def test_refine_share_and_pull_are_validated():
     with pytest.raises(ParameterError, match=r"refine_share: must be in \[0, 1\]"):
         LearnerParameters(refine_share=1.5)
+    with pytest.raises(ParameterError, match=r"refine_pull: must be in \[0, 1\]"):
+        LearnerParameters(refine_pull=-0.1)
 
 
 def test_paper_mode_never_refines(monkeypatch):
