@@ -329,12 +329,13 @@ def _refine(
     ctx: _Context, sel: np.ndarray, fit: np.ndarray, sizes: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``refine_steps`` rounds of a (1+λ) evolution strategy per selected path (M, R, m) over
-    waypoint moves (sine modes of the arc length, or a local Gaussian bump), with (M + λ)
-    replacement of the least fit by offspring within the turn limit. An offspring's points
-    closer to an obstacle than the margin are pushed out to it (:func:`_push_out`); offspring
-    that turn more than the limit (and their parent) or still come within the margin are
-    dropped before scoring. A path is compared by its fitness less ``_TURN_PENALTY`` per degree
-    beyond the limit; endpoints never move.
+    waypoint moves (sine modes of the arc length, a local Gaussian bump, or a pull of a stretch
+    toward the demonstration's points at the same arc length), with (M + λ) replacement of the
+    least fit by offspring within the turn limit. An offspring's points closer to an obstacle
+    than the margin are pushed out to it (:func:`_push_out`); an offspring that turns more than
+    the limit (and its parent) has its corners eased once (:func:`_ease`); offspring that still
+    turn more or come within the margin are dropped before scoring. A path is compared by its
+    fitness less ``_TURN_PENALTY`` per degree beyond the limit; endpoints never move.
     Returns (paths, fitness, step sizes)."""
     p = ctx.params
     if p.refine_steps == 0 or len(sel) == 0:
@@ -383,6 +384,12 @@ def _refine(
         cand = sel[owner] + delta
         cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
+        # An offspring sharper than the limit has its corners eased once before it is judged:
+        # the fittest paths lie on the turn bound, where most moves would otherwise be lost.
+        sharp = np.flatnonzero(b_c > np.maximum(limit, bends[owner]))
+        if sharp.size:
+            cand[sharp] = _ease(ctx, cand[sharp], limit, iterations=1)
+            b_c[sharp] = compiled.bends(cand[sharp])
         f_c = np.full(total, -np.inf)
         ok = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
         ok = ok[ctx.arena.paths_free(cand[ok], ctx.margin)]
