@@ -333,9 +333,10 @@ def _refine(
     toward the demonstration's points at the same arc length), with (M + λ) replacement of the
     least fit by offspring within the turn limit. An offspring's points closer to an obstacle
     than the margin are pushed out to it (:func:`_push_out`); an offspring that turns more than
-    the limit (and its parent) has its corners eased once (:func:`_ease`); offspring that still
-    turn more or come within the margin are dropped before scoring. A path is compared by its
-    fitness less ``_TURN_PENALTY`` per degree beyond the limit; endpoints never move.
+    the limit (and its parent) has its corners eased once (:func:`_ease`, round obstacles);
+    offspring that still turn more or come within the margin are dropped before scoring. A path
+    is compared by its fitness less ``_TURN_PENALTY`` per degree beyond the limit; endpoints
+    never move.
     Returns (paths, fitness, step sizes)."""
     p = ctx.params
     if p.refine_steps == 0 or len(sel) == 0:
@@ -384,10 +385,11 @@ def _refine(
         cand = sel[owner] + delta
         cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
-        # An offspring sharper than the limit has its corners eased once before it is judged:
-        # the fittest paths lie on the turn bound, where most moves would otherwise be lost.
+        # Round obstacles an offspring sharper than the limit has its corners eased once before
+        # it is judged: the fittest paths lie on the turn bound there (the body cannot follow
+        # the demonstration), where most moves would otherwise be lost.
         sharp = np.flatnonzero(b_c > np.maximum(limit, bends[owner]))
-        if sharp.size:
+        if sharp.size and ctx.arena.has_obstacles:
             cand[sharp] = _ease(ctx, cand[sharp], limit, iterations=1)
             b_c[sharp] = compiled.bends(cand[sharp])
         f_c = np.full(total, -np.inf)

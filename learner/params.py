@@ -90,13 +90,14 @@ class LearnerParameters:
       (each point a random fraction of the way to the demonstration's point at the same arc length,
       over a Gaussian stretch of random centre and width 2–100 % of the path; the fitness compares
       exactly those points). An offspring whose largest turn (each joint's turn rescaled to equal
-      spacing) exceeds ``max_turn`` × 0.99 and its parent's has its corners eased once; if it still
-      does, or touches an obstacle, it is dropped before it is scored (it costs no fitness
-      evaluation); the fittest remaining offspring of a path replaces it if fitter, then the other
-      offspring replace the least fit selected paths they beat ((M + λ) selection). The per-path
-      step size starts at ``refine_sigma`` and follows a success rule: × e^{(1 − p)/2} after a round
-      in which the path improved, × e^{−p/2} otherwise, with p = 1 − 0.8^√n for its n offspring (the
-      1/5 rule at n = 1): it settles where the path improves in a fraction p of the rounds.
+      spacing) exceeds ``max_turn`` × 0.99 and its parent's has its corners eased once (round
+      obstacles); if it still does, or touches an obstacle, it is dropped before it is scored (it
+      costs no fitness evaluation); the fittest remaining offspring of a path replaces it if fitter,
+      then the other offspring replace the least fit selected paths they beat ((M + λ) selection).
+      The per-path step size starts at ``refine_sigma`` and follows a success rule: × e^{(1 − p)/2}
+      after a round in which the path improved, × e^{−p/2} otherwise, with p = 1 − 0.8^√n for its n
+      offspring (the 1/5 rule at n = 1): it settles where the path improves in a fraction p of the
+      rounds.
     """
 
     mode: str = "improved"
