@@ -194,6 +194,7 @@ class _Context:
     planner_margin: float  # the sub-goals' distance from obstacles (the planner's margin)
     turn_limit: float
     crossings_allowed: int
+    target: np.ndarray  # (R, m): the mean demonstration at the chromosome's points
 
 
 # The planner keeps this many steps more from obstacles than the paths must: room for smoothing.
@@ -306,7 +307,7 @@ _STEP_RANGE = (1e-4, 1.0)
 _BUMP_LOG_WIDTH = (math.log(0.02), math.log(0.15))
 # The refinement's turn limit (× the returned path's) and the fitness it charges per degree
 # beyond it.
-_REFINE_LIMIT = 0.9
+_REFINE_LIMIT = 0.99
 _TURN_PENALTY = 0.02
 
 
@@ -328,12 +329,14 @@ def _refine(
     ctx: _Context, sel: np.ndarray, fit: np.ndarray, sizes: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``refine_steps`` rounds of a (1+λ) evolution strategy per selected path (M, R, m) over
-    waypoint moves (sine modes of the arc length, or a local Gaussian bump), with (M + λ)
-    replacement of the least fit by offspring within the turn limit. An offspring's points
-    closer to an obstacle than the margin are pushed out to it (:func:`_push_out`); offspring
-    that turn more than the limit (and their parent) or still come within the margin are
-    dropped before scoring. A path is compared by its fitness less ``_TURN_PENALTY`` per degree
-    beyond the limit; endpoints never move.
+    waypoint moves (sine modes of the arc length, a local Gaussian bump, or a pull of a stretch
+    toward the demonstration's points at the same arc length), with (M + λ) replacement of the
+    least fit by offspring within the turn limit. An offspring's points closer to an obstacle
+    than the margin are pushed out to it (:func:`_push_out`); an offspring that turns more than
+    the limit (and its parent) has its corners eased once (:func:`_ease`, round obstacles);
+    offspring that still turn more or come within the margin are dropped before scoring. A path
+    is compared by its fitness less ``_TURN_PENALTY`` per degree beyond the limit; endpoints
+    never move.
     Returns (paths, fitness, step sizes)."""
     p = ctx.params
     if p.refine_steps == 0 or len(sel) == 0:
@@ -372,9 +375,23 @@ def _refine(
             bump = np.exp(-0.5 * ((t[None] - centre[:, None]) / width[:, None]) ** 2) * taper
             amp = rng.standard_normal((local.size, m)) * (2.0 * step[local, None])
             delta[local] = bump[:, :, None] * amp[:, None, :]
+        pull = np.flatnonzero(rng.random(total) < p.refine_pull)
+        if pull.size:  # part of the way toward the demonstration, over a random stretch
+            centre = rng.random(pull.size)
+            width = np.exp(rng.uniform(_BUMP_LOG_WIDTH[0], 0.0, pull.size))
+            bump = np.exp(-0.5 * ((t[None] - centre[:, None]) / width[:, None]) ** 2)
+            amount = rng.random(pull.size)[:, None, None] * bump[:, :, None]
+            delta[pull] = amount * (ctx.target[None] - sel[owner[pull]])
         cand = sel[owner] + delta
         cand = _push_out(ctx, cand, ctx.margin + 0.01 * p.step)
         b_c = compiled.bends(cand)
+        # Round obstacles an offspring sharper than the limit has its corners eased once before
+        # it is judged: the fittest paths lie on the turn bound there (the body cannot follow
+        # the demonstration), where most moves would otherwise be lost.
+        sharp = np.flatnonzero(b_c > np.maximum(limit, bends[owner]))
+        if sharp.size and ctx.arena.has_obstacles:
+            cand[sharp] = _ease(ctx, cand[sharp], limit, iterations=1)
+            b_c[sharp] = compiled.bends(cand[sharp])
         f_c = np.full(total, -np.inf)
         ok = np.flatnonzero(b_c <= np.maximum(limit, bends[owner]))
         ok = ok[ctx.arena.paths_free(cand[ok], ctx.margin)]
@@ -616,6 +633,7 @@ def learn(
         follow=bool((arena.distances(subgoals) < ctx_margin + p.subgoal_spacing).any()),
         turn_limit=max(p.max_turn, max_turn_deg(check)),
         crossings_allowed=2 * self_crossings(check) if m == 2 else 0,
+        target=guide[0],
     )
     envelope = p.envelope
     if p.improved and (closed or ctx.crossings_allowed):
