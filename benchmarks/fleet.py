@@ -1,9 +1,11 @@
 """Fleet capacity (not in CI): K simulated robots under one ``epuck-hil fleet``, concurrent jobs.
 
 For every K (default 1, 2, 4, 8, 12) it starts K ``epuck-hil sim`` pty simulators (their CPU
-measured apart from the fleet's), one fleet over them, waits until every link is connected,
-measures the fleet idle, then submits one sine job per robot at once (``epuck-hil teach
---robot rN``) and measures until every job ended. Printed per K:
+measured apart from the fleet's), one fleet over them, waits until every link is connected
+and the start-up work has ended (no robot's process above 3 % of a core over a second: the
+learners have loaded their kernels, the links poll at their idle rate; its CPU is printed
+apart, per robot), measures the fleet idle, then submits one sine job per robot at once
+(``epuck-hil teach --robot rN``) and measures until every job ended. Printed per K:
 
 * jobs ok (``teach`` exit 0, outcome ``reached``) and the executed fitness range (``exec/result``
   in the logs);
@@ -14,7 +16,7 @@ measures the fleet idle, then submits one sine job per robot at once (``epuck-hi
   (utime + stime) of every process sampled every 0.5 s: a robot's own processes (link node, its
   watchdog, learner) over its own window, plus its share (1/K) of the shared ones (hub,
   recorder, the fleet process) over the same span; the simulators and the ``teach`` clients
-  are counted apart;
+  are counted apart; ``--verbose`` splits both by process;
 * log gaps: messages missing by sequence number (``epuck_hil.logs.reader``), every log.
 
 Targets (2-core machine): 8 robots with every job ok, every link ≥ 90 % of its achievable rate,
@@ -165,6 +167,27 @@ def _at(series: list[tuple[float, int]], t: float) -> float:
 
 SHARED = ("fleet", "hub", "record")
 
+SETTLED_PCT = 3.0
+"""The fleet has settled once no robot's process (link, watchdog, learner) used more than this
+% of a core over 1 s."""
+
+
+def settle(sampler: Sampler, fleet_pid: int, extra: dict[int, str], limit_s: float) -> float:
+    """Sample until no robot's process used more than :data:`SETTLED_PCT` of a core over the
+    last second (start-up done: imports, kernels loaded, links at their idle poll rate), at
+    most ``limit_s``; the wall time it settled."""
+    deadline = time.time() + limit_s
+    while True:
+        sampler.sample(fleet_pid, extra)
+        now = time.time()
+        if now - 1.0 >= min((s[0][0] for s in sampler.series.values()), default=now):
+            busiest = max((100.0 * sampler.cpu_s(pid, now - 1.0, now)
+                           for pid, role in sampler.roles.items()
+                           if role.startswith("r") and role != "record"), default=0.0)
+            if busiest <= SETTLED_PCT or now >= deadline:
+                return now
+        time.sleep(SAMPLE_S)
+
 
 # ------------------------------------------------------------------------------------ logs
 
@@ -311,7 +334,14 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
         sampler = Sampler()
         if not wait_lines(fleet_err, [f"{n}: link connected" for n in sims], 120, fleet):
             raise RuntimeError("links not connected:\n" + "".join(fleet_err[-20:]))
-        time.sleep(2.0)  # start-up work settles (imports, first status)
+        # the start-up work (imports, each learner loading its kernels, the links' first
+        # seconds at the full poll rate) is measured apart: the idle window opens once it is done
+        spawned = time.time()
+        settled = settle(sampler, fleet.pid, sim_roles, args.settle_s)
+        startup_s = sum(sampler.cpu_s(pid, 0.0, settled) for pid, role in sampler.roles.items()
+                        if not role.startswith("sim")) / k
+        result.detail.append(f"start-up: {startup_s:.2f} CPU-s per robot until settled "
+                             f"{settled - spawned:.1f} s after every link connected")
         idle_start = time.time()
         while time.time() - idle_start < args.idle_s:
             sampler.sample(fleet.pid, sim_roles)
@@ -351,6 +381,7 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
             if any(word in line for word in ("gone", "restarting", "fault", "lost", "refused")):
                 result.detail.append("fleet said: " + line.strip())
         infos = {name: read_robot_logs(log_dir, name, args.rate) for name in sims}
+        drive_parts: dict[str, list[float]] = {"link": [], "watchdog": [], "learner": []}
         windows = [(i.start, i.end) for i in infos.values() if i.start and i.end]
         span = (min(w[0] for w in windows), max(w[1] for w in windows)) if windows else None
         for name, info in infos.items():
@@ -364,6 +395,9 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
                 own = sampler.share(lambda r, n=name: r.split(" ")[0] == n, info.start, info.end)
                 shared = sampler.share(lambda r: r in SHARED, span[0], span[1]) / k
                 result.driving.append(own + shared)
+                for kind in ("link", "watchdog", "learner"):
+                    drive_parts[kind].append(sampler.share(
+                        lambda r, n=name, kind=kind: r == f"{n} {kind}", info.start, info.end))
             result.detail.append(
                 f"{name}: {info.outcome or 'no result'}, fitness "
                 f"{info.fitness if info.fitness is None else round(info.fitness, 3)}, "
@@ -375,6 +409,13 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
                    if info.missing else ""))
         if span is not None:
             result.sims = sampler.share(lambda r: r.startswith("sim"), span[0], span[1]) / k
+            result.detail.append(
+                "driving: own (mean per robot over its drive) "
+                + ", ".join(f"{kind} {statistics.mean(v):.1f} %" for kind, v in drive_parts.items()
+                            if v)
+                + "; shared over every drive, in all: "
+                + ", ".join(f"{kind} {sampler.share(lambda r, kind=kind: r == kind, *span):.1f} %"
+                            for kind in SHARED))
         for name, (p, _out, err) in teach.items():
             if p.returncode != 0:
                 result.detail.append(f"{name}: teach exit {p.returncode}: "
@@ -403,6 +444,8 @@ def main() -> int:
     parser.add_argument("--robots", default="1,2,4,8,12", help="comma-separated K values")
     parser.add_argument("--idle-s", type=float, default=15.0, help="idle measuring window")
     parser.add_argument("--rate", type=float, default=20.0, help="link rate of every robot")
+    parser.add_argument("--settle-s", type=float, default=60.0,
+                        help="longest wait for the start-up work to end before the idle window")
     parser.add_argument("--job-timeout", type=float, default=600.0)
     parser.add_argument("--set", dest="sets", action="append", default=[],
                         metavar="NAME=VALUE", help="learner parameter for every job (teach --set)")
