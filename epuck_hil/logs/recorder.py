@@ -7,8 +7,10 @@ has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene`
 (``foxglove.PoseInFrame``) and ``/viz/log`` (``foxglove.Log``: faults, link state changes,
 liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
 
-Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` + ``os.fsync`` every 0.1 s, so a
-``kill -9`` loses at most the last ~0.1 s; :func:`epuck_hil.logs.recover.recover` salvages such a file.
+Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` every 0.1 s, so a ``kill -9``
+loses at most the last ~0.1 s (what was written survives the process in the page cache), and
+``os.fsync`` at most every :data:`FSYNC_INTERVAL_S`, so an OS crash or a power cut loses at most
+~1 s; :func:`epuck_hil.logs.recover.recover` salvages such a file.
 A clean :meth:`Recorder.close` writes the summary and footer. Writes are serialised by one lock
 (Zenoh callbacks run on their own threads); nothing is ever dropped.
 
@@ -45,8 +47,8 @@ from mcap.writer import CompressionType, Writer
 
 import epuck_hil
 from epuck_hil import messages
-from epuck_hil.viz import scene as foxglove
 from epuck_hil.messages import MessageError
+from epuck_hil.viz import scene as foxglove
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +62,13 @@ CHUNK_SIZE = 64 * 1024
 """Chunk size: small enough that a chunk is never more than a fraction of a second of traffic."""
 
 FLUSH_INTERVAL_S = 0.1
-"""Period of the flush + fsync thread: what a ``kill -9`` loses, with margin under 0.25 s."""
+"""Period of the flush thread: what a ``kill -9`` loses, with margin under 0.25 s."""
+
+FSYNC_INTERVAL_S = 1.0
+"""Shortest time between two ``os.fsync`` of a file by the flush thread (the summary at close
+is always synced): what an OS crash or a power cut loses. A kill -9 needs no fsync (the page
+cache keeps what was written). Each fsync costs ~0.3 ms of CPU: every 0.1 s on each of a
+fleet's eight files it was 3 % of a core, idle or not."""
 
 MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 """Channel metadata flag of a channel holding payloads that failed validation."""
@@ -203,6 +211,8 @@ class Recorder:
         self._channels: dict[tuple[str, str], int] = {}
         self._sequences: Counter[int] = Counter()
         self._opened_mono = time.monotonic()
+        self._synced_mono = -float("inf")  # the first flush syncs
+        self._unsynced = False  # written out since the last fsync
         self._dirty = True  # written since the last flush (a flush with nothing new is skipped)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)
@@ -344,18 +354,26 @@ class Recorder:
             time.sleep(0.001)
 
     def flush(self) -> None:
-        """Finish the chunk in progress, write it out and ``fsync`` the file (nothing to do when
-        nothing was written since the last flush)."""
+        """Finish the chunk in progress and write it out, and ``fsync`` the file unless it was
+        synced less than :data:`FSYNC_INTERVAL_S` ago (nothing to do when nothing was written
+        since the last flush and fsync)."""
         with self._lock:
-            if self._closed or self.error is not None or not self._dirty:
+            if self._closed or self.error is not None:
                 return
-            self._dirty = False
-            try:
-                self._writer.flush()
-                self._file.flush()
-            except OSError as err:
-                self._fail(err)
+            if self._dirty:
+                self._dirty = False
+                self._unsynced = True
+                try:
+                    self._writer.flush()
+                    self._file.flush()
+                except OSError as err:
+                    self._fail(err)
+                    return
+            now = time.monotonic()
+            if not self._unsynced or now - self._synced_mono < FSYNC_INTERVAL_S:
                 return
+            self._unsynced = False
+            self._synced_mono = now
             fd = self._file.fileno()
         try:  # fsync outside the lock: writers keep going
             os.fsync(fd)
