@@ -519,13 +519,20 @@ def run_hub(path: str) -> int:
 
 PR_SET_PDEATHSIG = 1
 
+LEARNER_NICE = 5
+"""Learners run this much nicer than the fleet's other processes. Learning is CPU-bound
+(several robots learning at once fill every core); the hub routes every message, the links
+carry the safety rules and the step-counter rate, the recorder must keep up with both: they
+win the CPU whenever they need it, and the learners use what is left. Lowering a priority
+needs no privilege; the hub and the links keep the fleet's own."""
+
 
 def child_main(argv: Sequence[str]) -> int:
     """Entry of every fleet child: ``PARENT_PID hub FILE`` or ``PARENT_PID COMMAND ARGS…``.
 
     The child gets SIGTERM when the fleet process dies (``PR_SET_PDEATHSIG``; an ``epuck-hil
     link`` watchdog passes it to its node, which stops the robot), then runs the hub or the
-    ``epuck-hil`` command.
+    ``epuck-hil`` command (a learner :data:`LEARNER_NICE` nicer).
     """
     parent = int(argv[0])
     with contextlib.suppress(OSError, AttributeError):
@@ -536,6 +543,9 @@ def child_main(argv: Sequence[str]) -> int:
     rest = list(argv[1:])
     if rest[:1] == ["hub"]:
         return run_hub(rest[1])
+    if rest[:1] == ["learner"]:
+        with contextlib.suppress(OSError):
+            os.nice(LEARNER_NICE)
     from epuck_hil.cli import main
 
     return main(rest)

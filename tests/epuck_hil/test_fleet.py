@@ -22,6 +22,7 @@ from epuck_hil import cli
 from epuck_hil.bus import free_tcp_port
 from epuck_hil.fleet import (
     DEFAULT_LISTEN,
+    LEARNER_NICE,
     FleetFileError,
     diff_fleets,
     load_fleet,
@@ -290,6 +291,15 @@ def test_two_robots_concurrent_jobs_one_log_each(tracker: ProcessTracker,
     fleet = RunningFleet(tracker, path, port, fleet_dir / "logs")
     for robot in ("r1", "r2"):
         fleet.wait_said(f"{robot}: link connected")
+    # the learners are nicer than the hub and the links: learning never starves them
+    nodes = wait_for(lambda: (p := fleet.pids("r1")).keys() == {"watchdog", "link", "learner"}
+                     and p, 30.0)
+    assert nodes, fleet.pids("r1")
+    base = os.getpriority(os.PRIO_PROCESS, fleet.proc.pid)
+    hubs = [c for c in children_of(fleet.proc.pid) if "hub" in cmdline(c)]
+    assert [os.getpriority(os.PRIO_PROCESS, p) for p in hubs] == [base], hubs
+    assert os.getpriority(os.PRIO_PROCESS, nodes["link"]) == base
+    assert os.getpriority(os.PRIO_PROCESS, nodes["learner"]) == min(19, base + LEARNER_NICE)
     jobs = {robot: teach(tracker, fleet, robot, seed) for seed, robot in enumerate(("r1", "r2"))}
     for robot, proc in jobs.items():
         assert proc.wait(240) == 0, f"{robot}: {proc.stderr}"
