@@ -19,7 +19,8 @@ from mcap.reader import make_reader
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
-from epuck_hil.logs.recorder import PROFILE, Recorder
+from epuck_hil.logs import recorder as recorder_module
+from epuck_hil.logs.recorder import FSYNC_INTERVAL_S, PROFILE, Recorder
 from epuck_hil.logs.recover import recover
 from epuck_hil.viz import scene as foxglove
 from tests.epuck_hil.test_messages import SAMPLES
@@ -432,3 +433,30 @@ def test_rotate_refuses_a_path_already_written(tmp_path: Path) -> None:
         assert rec.rotate(tmp_path / "b.mcap") == tmp_path / "b.mcap"
     assert [p.name for p in rec.paths] == ["a.mcap", "b.mcap"]
     assert _metadata_of(tmp_path / "a.mcap")["next_log"] == "b.mcap"
+
+
+def test_flush_writes_every_time_and_fsyncs_at_most_once_per_interval(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A flush writes the chunk out (what a kill -9 keeps); the fsync (what a power cut keeps)
+    comes at most every FSYNC_INTERVAL_S, and also for a file nothing was written to since."""
+    synced: list[int] = []
+    monkeypatch.setattr(recorder_module.os, "fsync", synced.append)
+    now = [1000.0]
+    monkeypatch.setattr(recorder_module.time, "monotonic", lambda: now[0])
+    path = tmp_path / "a.mcap"
+    beat = m.encode(m.Heartbeat(t_ns=1, cycles=1, state="connected"))
+    with Recorder(path, flush_interval=3600) as rec:
+        rec.record_message("link/heartbeat", beat)
+        rec.flush()
+        assert len(synced) == 1
+        size = path.stat().st_size
+        rec.record_message("link/heartbeat", beat)
+        rec.flush()
+        assert path.stat().st_size > size  # written out at once…
+        assert len(synced) == 1  # …synced later
+        now[0] += FSYNC_INTERVAL_S
+        rec.flush()
+        assert len(synced) == 2  # nothing new, but the last write was not synced yet
+        now[0] += FSYNC_INTERVAL_S
+        rec.flush()
+        assert len(synced) == 2
