@@ -7,7 +7,8 @@ after every (re)connect, on shutdown, on any unhandled error, when no wheel comm
 (a fault only when it leaves the robot driving: a learner leaving a standing robot is an orderly
 stop). Replayed ``cmd/wheels`` never reach it (the bus leaves them out). ``link/heartbeat`` goes
 out every 0.1 s with a counter of control cycles, so the supervisor can tell a frozen or wedged
-node and stop the robot from outside.
+node and stop the robot from outside (under its local watchdog, ``epuck-hil link``, the
+watchdog gets a byte on a pipe at that period and the bus beat comes every 0.2 s).
 
 Idle polling: while the robot stands (stopped and confirmed so, its counters still) and no wheel
 command came for ``idle_after_s``, the node polls at ``idle_rate_hz`` instead of ``rate_hz``
@@ -68,6 +69,13 @@ IDLE_AFTER_S = 5.0
 HEARTBEAT_IDLE_PERIOD_S = 0.25
 """``link/heartbeat`` period while idle: still 3 beats inside the watchers' 0.75 s (a node that
 stops beating and is stopped), and the beat is back to 0.1 s as soon as a command comes."""
+
+WATCHED_BUS_HEARTBEAT_PERIOD_S = 0.2
+"""``link/heartbeat`` period on the bus of a node under its local watchdog (``heartbeat_fd``),
+driving or not: the watchdog gets its byte on the pipe every :meth:`LinkNode.heartbeat_period`
+as before, and nobody on the bus stops the robot on a missed beat (the learner and ``status``
+look 1.5 s back); without a local watchdog (``run``: its supervisor watches the bus) every beat
+goes on the bus."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts
@@ -490,11 +498,21 @@ class LinkNode:
         """:data:`HEARTBEAT_PERIOD_S`, or :data:`HEARTBEAT_IDLE_PERIOD_S` while :meth:`idle`."""
         return HEARTBEAT_IDLE_PERIOD_S if self.idle(now) else HEARTBEAT_PERIOD_S
 
+    def bus_heartbeat_due(self, since_last_s: float, period_s: float) -> bool:
+        """Whether this beat also goes on the bus, ``since_last_s`` after the last one there,
+        beating every ``period_s``: always without a local watchdog, else once
+        :data:`WATCHED_BUS_HEARTBEAT_PERIOD_S` is (within half a beat) reached."""
+        if self.config.heartbeat_fd is None:
+            return True
+        return since_last_s + period_s / 2 >= WATCHED_BUS_HEARTBEAT_PERIOD_S
+
     def _heartbeat_loop(self, done: threading.Event) -> None:
-        """Publish ``link/heartbeat`` every :meth:`heartbeat_period` until ``done``; pass a
-        stop on to an idle control loop (its pause waits for a wake only)."""
+        """Beat every :meth:`heartbeat_period` until ``done``: a byte to the local watchdog, and
+        ``link/heartbeat`` when :meth:`bus_heartbeat_due`; pass a stop on to an idle control
+        loop (its pause waits for a wake only)."""
         cycles, moved_at = self.cycles, time.monotonic()
-        while not done.wait(self.heartbeat_period()):
+        on_bus = -math.inf
+        while not done.wait(period := self.heartbeat_period()):
             if self.stop_event.is_set():
                 self._wake.set()
             now = time.monotonic()
@@ -506,6 +524,9 @@ class LinkNode:
             if self.config.heartbeat_fd is not None and moving:
                 with contextlib.suppress(OSError):  # the watchdog is gone: nobody to tell
                     os.write(self.config.heartbeat_fd, b".")
+            if not self.bus_heartbeat_due(now - on_bus, period):
+                continue
+            on_bus = now
             try:
                 self.bus.publish("link/heartbeat", Heartbeat(t_ns=time.time_ns(),
                                                              cycles=self.cycles,

@@ -9,6 +9,7 @@ command wakes an idle node is shown with an idle pause far longer than the test 
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Iterator
@@ -364,3 +365,16 @@ def test_drive_now_sends_at_once_within_the_clamps(rig_factory: Any) -> None:
     assert wait_until(lambda: abs(rig.commanded()[0]) == 300.0)
     history = rig.simulator().commanded_speeds
     assert all(abs(v) <= 300 for v in history)
+
+
+def test_under_a_local_watchdog_the_bus_heartbeat_comes_every_0_2_s() -> None:
+    """The watchdog's pipe byte keeps the heartbeat's period; the bus beat, which nothing stops
+    the robot on there, thins to every 0.2 s (every beat without a watchdog: the supervisor)."""
+    plain = LinkNode(LinkNodeConfig(port=INSTANT_SIM), MemoryBus(MemoryNetwork(), source="link"))
+    watched = LinkNode(LinkNodeConfig(port=INSTANT_SIM, heartbeat_fd=99),
+                       MemoryBus(MemoryNetwork(), source="link"))
+    assert plain.bus_heartbeat_due(0.1, 0.1) and plain.bus_heartbeat_due(0.0, 0.25)
+    assert not watched.bus_heartbeat_due(0.1, 0.1)  # driving: every second beat
+    assert watched.bus_heartbeat_due(0.2, 0.1)
+    assert watched.bus_heartbeat_due(0.25, 0.25)  # idle: every beat (0.25 s)
+    assert watched.bus_heartbeat_due(math.inf, 0.1)  # the first one
