@@ -67,8 +67,8 @@ FLUSH_INTERVAL_S = 0.1
 FSYNC_INTERVAL_S = 1.0
 """Shortest time between two ``os.fsync`` of a file by the flush thread (the summary at close
 is always synced): what an OS crash or a power cut loses. A kill -9 needs no fsync (the page
-cache keeps what was written). Each fsync costs ~0.3 ms of CPU: every 0.1 s on each of a
-fleet's eight files it was 3 % of a core, idle or not."""
+cache keeps what was written). Each fsync costs 0.1–0.4 ms of CPU: every 0.1 s on each of a
+fleet's eight files, idle or not, that was 80 a second."""
 
 MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 """Channel metadata flag of a channel holding payloads that failed validation."""
