@@ -1,7 +1,7 @@
 """The epuck-hil MCAP log format: the constants and the file lock its writer and readers share.
 
-The writer (:mod:`epuck_hil.logs.recorder`), the reader (:mod:`epuck_hil.logs.reader`) and the salvager
-(:mod:`epuck_hil.logs.recover`) import these names from here and nowhere else.
+The writer (:mod:`epuck_hil.logs.recorder`), the reader (:mod:`epuck_hil.logs.reader`) and the
+salvager (:mod:`epuck_hil.logs.recover`) import these names from here and nowhere else.
 
 A log being written is locked: the writer holds an exclusive ``fcntl.flock`` on the file for as
 long as it writes it (:func:`lock_for_writing`); a reader that cannot take a shared lock without
@@ -26,7 +26,13 @@ CHUNK_SIZE = 64 * 1024
 """Chunk size: small enough that a chunk is never more than a fraction of a second of traffic."""
 
 FLUSH_INTERVAL_S = 0.1
-"""Period of the writer's flush + fsync: what a ``kill -9`` loses, with margin under 0.25 s."""
+"""Period of the writer's flush: what a ``kill -9`` loses, with margin under 0.25 s."""
+
+FSYNC_INTERVAL_S = 1.0
+"""Shortest time between two ``os.fsync`` of a file by the flush thread (the summary at close
+is always synced): what an OS crash or a power cut loses. A kill -9 needs no fsync (the page
+cache keeps what was written). Each fsync costs 0.1–0.4 ms of CPU: every 0.1 s on each of a
+fleet's eight files, idle or not, that was 80 a second."""
 
 MALFORMED_METADATA_KEY = "epuck_hil.malformed"
 """Channel metadata flag of a channel holding payloads that failed validation."""

@@ -47,31 +47,19 @@ from mcap.writer import CompressionType, Writer
 
 import epuck_hil
 from epuck_hil import messages
+from epuck_hil.logs.format import (
+    CHUNK_SIZE,
+    FLUSH_INTERVAL_S,
+    FSYNC_INTERVAL_S,
+    MALFORMED_METADATA_KEY,
+    METADATA_NAME,
+    PROFILE,
+)
 from epuck_hil.messages import MessageError
 from epuck_hil.viz import scene as foxglove
 
 log = logging.getLogger(__name__)
 
-PROFILE = "epuck_hil"
-"""MCAP header profile of our logs (the reader refuses others)."""
-
-METADATA_NAME = "epuck_hil"
-"""Name of the metadata records."""
-
-CHUNK_SIZE = 64 * 1024
-"""Chunk size: small enough that a chunk is never more than a fraction of a second of traffic."""
-
-FLUSH_INTERVAL_S = 0.1
-"""Period of the flush thread: what a ``kill -9`` loses, with margin under 0.25 s."""
-
-FSYNC_INTERVAL_S = 1.0
-"""Shortest time between two ``os.fsync`` of a file by the flush thread (the summary at close
-is always synced): what an OS crash or a power cut loses. A kill -9 needs no fsync (the page
-cache keeps what was written). Each fsync costs 0.1–0.4 ms of CPU: every 0.1 s on each of a
-fleet's eight files, idle or not, that was 80 a second."""
-
-MALFORMED_METADATA_KEY = "epuck_hil.malformed"
-"""Channel metadata flag of a channel holding payloads that failed validation."""
 
 PATHS_KEPT = 64
 """Files a recorder remembers in ``paths`` (the newest; a serve-mode daemon writes one per job)."""

@@ -40,9 +40,9 @@ from typing import Any
 import numpy as np
 
 from epuck_hil import messages
+from epuck_hil.logs.reader import LogMessage, RunLog
 from epuck_hil.nodes.controller import Odometry, floor_frame
 from epuck_hil.nodes.controller import Pose as OdometryPose
-from epuck_hil.logs.reader import LogMessage, RunLog
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.constants import DIALECTS, DialectSpec
 
