@@ -167,6 +167,8 @@ class CounterChecker:
             self._counted_reset(sample, from_banner=True)
         elif rebase and not self._ambiguous(prev, sample) and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=False)  # or lost,
+        elif rebase and self._consistent(prev, sample):  # or moved as physics allows, if not
+            self._update(sample)  # as the commands we know of predict: the robot's count wins
         elif rebase:  # or an unknown gap (a long outage): keep the totals, lose the gap
             self.discontinuities += 1
             self._restart(sample)

@@ -91,3 +91,25 @@ def test_wrap_delta_is_the_smallest_difference(a: int, b: int) -> None:
     delta = wrap_delta(a, b, 16)
     assert -32768 <= delta < 32768
     assert (a + delta - b) % 65536 == 0
+
+
+def test_after_a_reconnect_the_robots_count_wins_over_the_known_commands() -> None:
+    """The robot stopped during an outage earlier than the commands the link knows of predict
+    (an ``S`` whose acknowledgement was lost): the counters moved less, but as physics allows,
+    so the motion is kept, not lost as an unknown gap."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    now = [0.0]
+    checker = CounterChecker(lambda: now[0], lambda: int(now[0] * 1e9))
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (1000, 1000))
+    first = checker.judge(5000, 5000, low16=False, t_from=5.0, t_to=5.0, t_earliest=5.0).reading
+    assert first is not None and first.left == 5000
+    checker.rebase_pending = True  # the link reconnected; its S is acknowledged at 6.0 s
+    checker.note_speeds(6.0, 6.0, (0, 0))
+    after = checker.judge(5200, 5200, low16=False, t_from=6.05, t_to=6.05,
+                          t_earliest=6.05).reading
+    assert after is not None and (after.left, after.right) == (5200, 5200)
+    assert checker.discontinuities == 0
