@@ -237,9 +237,7 @@ def test_redrive_the_simulator_with_a_simulator_log(
         # each command leaves on time (virtual clock): it shares its round trip with a reading,
         # and polls never hold it up (a separate D then Q would put it a round trip late)
         assert run.max_command_late_s < 0.005, run.max_command_late_s
-        # within the must-show's 1 % all along: the recorded run's own timing (when its
-        # simulator took each command, on a loaded machine) is not in its log to reproduce
-        assert max(w.max_difference_pct for w in divergence.wheels) < 1.0, divergence
+        assert max(w.max_difference_pct for w in divergence.wheels) < 0.5, divergence
         assert divergence.fitness_demo_units is not None
         assert divergence.fitness_demo_units >= 0.99, divergence
         assert divergence.final_distance_m < 0.005
