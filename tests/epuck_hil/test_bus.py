@@ -331,7 +331,9 @@ def test_free_tcp_port_is_bindable() -> None:
 
 def test_echo_node_is_picklable_target() -> None:
     # the spawn context pickles the target by reference: it must be a module-level function
-    assert B.echo_node.__module__ == "epuck_hil.bus"
+    import pickle
+
+    assert pickle.loads(pickle.dumps(B.echo_node)) is B.echo_node
     ev = threading.Event()
     assert not ev.is_set()
 
