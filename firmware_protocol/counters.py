@@ -150,7 +150,7 @@ class CounterChecker:
         sample = _Sample(_to_width(raw_left, bits), _to_width(raw_right, bits),
                          t_from, t_to, t_earliest)
         if self.fresh:
-            if self.candidate is None or not self._consistent(self.candidate, sample):
+            if self.candidate is None or not self._plausible(self.candidate, sample):
                 self.candidate = sample
                 return Verdict(None, unconfirmed=True, reason="first reading")
             for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):

@@ -17,7 +17,7 @@ import pytest
 import firmware_protocol  # noqa: F401  (registers epucksim://)
 from firmware_protocol.codec import padding
 from firmware_protocol.errors import LinkTimeoutError
-from firmware_protocol.link import EpuckLink, RttEstimator, Transaction
+from firmware_protocol.link import EpuckLink, LinkSettings, RttEstimator, Transaction
 from firmware_protocol.simulator import SimOptions, SimulatedEpuck
 from tests.firmware_protocol.test_link import (
     FakeClock,
@@ -29,7 +29,7 @@ from tests.firmware_protocol.test_link import (
 SLACK = 4
 """Steps a reading may differ from ground truth: the link's rate-invariant slack plus rounding."""
 WIRE_BYTE_S = 10.0 / 115200
-FLOOR_S = 0.05
+FLOOR_S = LinkSettings().deadline_floor_s
 
 
 class LatePort(FakePort):
@@ -236,7 +236,7 @@ def _spiky_url(dialect: str, seed: int, spike: float, extra: str = "") -> str:
 
 
 SPIKY = {"timeout": 0.25, "drain_s": 0.02, "resync_drain_s": 0.003, "retries": 4}
-"""Spikes of 120 ms: well past the adaptive deadline (wire time + the 50 ms floor here) and the
+"""Spikes of 120 ms: well past the adaptive deadline (wire time + the floor here) and the
 resync drains, well short of the timeout."""
 
 

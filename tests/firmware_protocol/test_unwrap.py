@@ -113,3 +113,23 @@ def test_after_a_reconnect_the_robots_count_wins_over_the_known_commands() -> No
                           t_earliest=6.05).reading
     assert after is not None and (after.left, after.right) == (5200, 5200)
     assert checker.discontinuities == 0
+
+
+def test_the_first_reading_is_confirmed_against_the_known_commands() -> None:
+    """The first two readings after a connect agree within the speed limit but not with the
+    handshake's acknowledged S (a corrupted 41 against a true 0 within an 87 ms try): not
+    confirmed; the true counters are."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 1.0, lambda: 1_000_000_000)
+    checker.configure(EPUCK1, 16)
+    checker.note_speeds(0.0, 0.01, (0, 0))  # the handshake's S, acknowledged by 0.01 s
+    first = checker.judge(0, 0, low16=False, t_from=0.02, t_to=0.03, t_earliest=0.02)
+    assert first.unconfirmed
+    corrupted = checker.judge(41, 0, low16=False, t_from=0.03, t_to=0.117, t_earliest=0.03)
+    assert corrupted.reading is None
+    verdicts = [checker.judge(0, 0, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in (0.12, 0.14)]
+    accepted = [v.reading for v in verdicts if v.reading is not None]
+    assert accepted and (accepted[0].raw_left, accepted[0].raw_right) == (0, 0)
