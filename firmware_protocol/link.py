@@ -50,6 +50,7 @@ _MARKER_WIRE_BYTES = 2 + 6  # ``C\r``, ``c,NN\r\n``
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0  # RFC 6298's gains
 _POWER_SAVE_BELOW = 601  # e-puck1 speeds (steps/s) below which the motors' power save applies
 _BINARY = "binary"  # the kind of every binary request (its reply has no letter)
+_POLL_S = 0.01  # the port's read timeout
 
 PortFactory = Callable[[str, float], Any]
 """Opens ``url`` with a read timeout (s), returns a pyserial-like port; raises PortError."""
@@ -208,12 +209,9 @@ class LinkSettings:
     binary_steps: bool = False  # read_steps uses −Q (16-bit counters)
     drain_s: float = 0.5  # after the handshake's opening bytes
     resync_drain_s: float = 0.1  # each of a resync's two drains
-    calibrate_timeout: float = 3.0  # K's per-try deadline
-    stop_on_connect: bool = True  # the handshake stops the robot
     auto_reconnect: bool = True  # a failed port reconnects instead of raising
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
-    poll_s: float = 0.01  # the port's read timeout
     adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
     deadline_floor_s: float = 0.02  # at least wire time + this (two host time slices),
     deadline_samples: int = 8  # once this many round trips were sampled
@@ -385,7 +383,7 @@ class EpuckLink:
     def _connect(self, deadline: float | None) -> FirmwareInfo:
         """Open the port and handshake (padded: zeros, ``\\r`` and ``S\\r``, a drain, ``V\\r``
         until a version reply, then S confirmed), all by ``deadline``; closed if it fails."""
-        self._port = self._port_factory(self.url, min(self.settings.poll_s, self.settings.timeout))
+        self._port = self._port_factory(self.url, min(_POLL_S, self.settings.timeout))
         self._deadline, self._in_handshake = deadline, True
         try:
             info = self._hello()
@@ -397,11 +395,10 @@ class EpuckLink:
             bits = 16 if self.settings.binary_steps else self._spec.ascii_counter_bits
             self._checker.configure(self._spec, bits)
             self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
-            if self.settings.stop_on_connect:
-                try:
-                    self.stop()
-                except LinkError as err:
-                    raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            try:
+                self.stop()
+            except LinkError as err:
+                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
             return info
         except (serial.SerialException, OSError) as err:
             self._close_port()
@@ -439,8 +436,7 @@ class EpuckLink:
             port.reset_input_buffer()
         self._clear_lines()
         t0, t_ns = self._clock(), self._wall_ns()
-        opening = self._padding() + b"\r" + (codec.encode_stop()
-                                            if self.settings.stop_on_connect else b"")
+        opening = self._padding() + b"\r" + codec.encode_stop()
         self._write(opening)
         self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
         self._clear_lines()
@@ -525,7 +521,7 @@ class EpuckLink:
         return bool(self._pushback) or bool(self._require_port().in_waiting)
 
     def _read_chunk(self, want: int = 0) -> bytes:
-        """``want`` bytes (blocking ≤ poll_s), else what is waiting or at least one byte;
+        """``want`` bytes (blocking ≤ _POLL_S), else what is waiting or at least one byte;
         notes every banner, also one split across reads."""
         if self._pushback:
             data, self._pushback = self._pushback, b""
@@ -867,8 +863,6 @@ class EpuckLink:
         behind the padding and a CR). LinkTimeoutError when no valid reply came within the
         retries, ProtocolError when every try was answered ``z,Command not found``."""
         tx = codec.encode_ascii(command, *args)
-        if command == "K" and timeout is None:
-            timeout = self.settings.calibrate_timeout
         reader = self._ascii_reader(command, codec.expected_reply_lines(command, self._info))
         reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout,
                                       pad=pad)
