@@ -410,7 +410,10 @@ class EpuckLink:
             self._deadline, self._in_handshake = None, False
 
     def _flush_events(self) -> None:
-        """Call ``on_reset`` for queued events, outside any read in progress."""
+        """Call ``on_reset`` for queued events, outside any read in progress; the checker's
+        counts into ``stats``."""
+        self.stats.resets_detected = self._checker.resets
+        self.stats.discontinuities = self._checker.discontinuities
         while self._checker.events:
             event = self._checker.events.pop(0)
             if self.on_reset is not None:
@@ -532,7 +535,6 @@ class EpuckLink:
             seen = self._banner_tail + data
             if _WELCOME in seen:
                 self._checker.note_reset("banner", booting=self._in_handshake)
-                self.stats.resets_detected = self._checker.resets
                 seen = seen[seen.rindex(_WELCOME) + len(_WELCOME) :]
             self._banner_tail = seen[1 - len(_WELCOME) :]
         return data
@@ -722,17 +724,20 @@ class EpuckLink:
             state.quick = state.free = False
             return
         state.problems.append(outcome.detail or status.value)
-        state.attempt += 1
+        if status is _Status.TIMEOUT:
+            self.stats.timeouts += 1
+            self.stats.early_timeouts += state.early
+            state.attempt += not (state.early and state.free_try)  # an early end may be free
+        elif status in (_Status.GARBAGE, _Status.REJECTED):
+            self.stats.rejected_replies += 1
+            state.answered += 1
+        elif status is _Status.UNCONFIRMED:
+            state.unconfirmed += 1
+            state.confirming = True
+        else:
+            state.not_found += 1
+            state.attempt += 1
         if status in (_Status.TIMEOUT, _Status.GARBAGE):
-            if status is _Status.TIMEOUT:
-                self.stats.timeouts += 1
-                if state.early:  # retried with the full timeout, not counted as a retry
-                    self.stats.early_timeouts += 1
-                    state.attempt -= state.free_try
-            else:
-                self.stats.rejected_replies += 1
-                state.answered += 1
-                state.attempt -= 1
             self._suspect.add(state.kind)
             state.failures += 1
             failures, heard = state.failures, state.heard or bool(outcome.rx)
@@ -744,16 +749,6 @@ class EpuckLink:
                 state.unsynced = state.unsynced or state.kind == _BINARY
             return
         state.quick = state.free = False
-        if status is _Status.REJECTED:
-            self.stats.rejected_replies += 1
-            state.answered += 1
-            state.attempt -= 1
-        elif status is _Status.UNCONFIRMED:
-            state.unconfirmed += 1
-            state.attempt -= 1
-            state.confirming = True
-        elif status is _Status.NOT_FOUND:
-            state.not_found += 1
 
     def _on_port_error(self, state: _Retry, err: BaseException) -> None:
         """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
@@ -784,17 +779,13 @@ class EpuckLink:
         tx = self._padding() + codec.encode_ascii(letter)  # a binary try may have been cut
         self._write(tx + request)
         pattern = _MARKER_REPLY[letter]
-        found: list[re.Match[bytes]] = []
 
         def parse(rx: bytearray) -> _Outcome | None:
             match = pattern.search(rx)
-            if match is None:
-                return None
-            found.append(match)
-            return _Outcome(_Status.OK, bytes(rx))
+            return None if match is None else _Outcome(_Status.OK, bytes(rx), match)
 
-        rx = self._read(deadline, parse, lines=False).rx
-        match = found[0] if found else None
+        outcome = self._read(deadline, parse, lines=False)
+        rx, match = outcome.rx, outcome.reply
         stale = rx[: match.start()] if match else rx
         self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
         self._emit("sync", tx, rx[: match.end()] if match else rx, t_ns, t0, 0, bool(match))
@@ -1027,8 +1018,6 @@ class EpuckLink:
         self._note_drives(t_attempt, t_rx)
         verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
                                       t_to=t_rx, t_earliest=t_first - self.settings.timeout)
-        self.stats.resets_detected = self._checker.resets
-        self.stats.discontinuities = self._checker.discontinuities
         if verdict.reading is not None:
             return _Outcome(_Status.OK, outcome.rx, verdict.reading)
         status = _Status.UNCONFIRMED if verdict.unconfirmed else _Status.REJECTED
