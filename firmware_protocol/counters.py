@@ -149,14 +149,10 @@ class CounterChecker:
                 raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
         sample = _Sample(_to_width(raw_left, bits), _to_width(raw_right, bits),
                          t_from, t_to, t_earliest)
-        # the first reading after a (re)connect that the known commands do not predict is
-        # confirmed by a second that agrees with it (a corrupted byte within physics' bounds)
-        if ((self.fresh or rebase or prev is None)
-                and not (prev is not None and self._plausible(prev, sample))
-                and not (self.candidate is not None and self._plausible(self.candidate, sample))):
-            self.candidate = sample
-            return Verdict(None, unconfirmed=True, reason="first reading")
         if self.fresh:
+            if self.candidate is None or not self._plausible(self.candidate, sample):
+                self.candidate = sample
+                return Verdict(None, unconfirmed=True, reason="first reading")
             for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
                 unwrapper.reset(value)
         elif prev is None:  # a new robot (after a reconnect): keep the totals

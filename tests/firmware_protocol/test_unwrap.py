@@ -109,32 +109,10 @@ def test_after_a_reconnect_the_robots_count_wins_over_the_known_commands() -> No
     assert first is not None and first.left == 5000
     checker.rebase_pending = True  # the link reconnected; its S is acknowledged at 6.0 s
     checker.note_speeds(6.0, 6.0, (0, 0))
-    first_after = checker.judge(5200, 5200, low16=False, t_from=6.05, t_to=6.05, t_earliest=6.05)
-    assert first_after.unconfirmed  # not what the commands predict: read again
-    after = checker.judge(5200, 5200, low16=False, t_from=6.1, t_to=6.1, t_earliest=6.1).reading
+    after = checker.judge(5200, 5200, low16=False, t_from=6.05, t_to=6.05,
+                          t_earliest=6.05).reading
     assert after is not None and (after.left, after.right) == (5200, 5200)
     assert checker.discontinuities == 0
-
-
-def test_after_a_reconnect_a_corrupted_first_reading_is_not_taken() -> None:
-    """After a reconnect, counters that physics allows but the commands do not predict are
-    taken only once a second reading agrees: a corrupted byte (5041 against a true 5000, the
-    wheels stopped) is not."""
-    from firmware_protocol.constants import EPUCK1
-    from firmware_protocol.counters import CounterChecker
-
-    checker = CounterChecker(lambda: 7.0, lambda: 7_000_000_000)
-    checker.configure(EPUCK1, 16)
-    checker.zeroed(0.0, 0.0)
-    checker.note_speeds(0.0, 0.0, (1000, 1000))
-    checker.note_speeds(4.9, 4.9, (0, 0))
-    assert checker.judge(5000, 5000, low16=False, t_from=5.0, t_to=5.0, t_earliest=5.0).reading
-    checker.rebase_pending = True  # reconnected; its S acknowledged at 6.0 s
-    checker.note_speeds(6.0, 6.0, (0, 0))
-    assert checker.judge(5041, 5000, low16=False, t_from=6.05, t_to=6.137,
-                         t_earliest=6.05).reading is None
-    reading = checker.judge(5000, 5000, low16=False, t_from=6.14, t_to=6.15, t_earliest=6.14)
-    assert reading.reading is not None and reading.reading.left == 5000
 
 
 def test_the_first_reading_is_confirmed_against_the_known_commands() -> None:
