@@ -50,6 +50,7 @@ _MARKER_WIRE_BYTES = 2 + 6  # ``C\r``, ``c,NN\r\n``
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0  # RFC 6298's gains
 _POWER_SAVE_BELOW = 601  # e-puck1 speeds (steps/s) below which the motors' power save applies
 _BINARY = "binary"  # the kind of every binary request (its reply has no letter)
+_POLL_S = 0.01  # the port's read timeout
 
 PortFactory = Callable[[str, float], Any]
 """Opens ``url`` with a read timeout (s), returns a pyserial-like port; raises PortError."""
@@ -208,14 +209,11 @@ class LinkSettings:
     binary_steps: bool = False  # read_steps uses −Q (16-bit counters)
     drain_s: float = 0.5  # after the handshake's opening bytes
     resync_drain_s: float = 0.1  # each of a resync's two drains
-    calibrate_timeout: float = 3.0  # K's per-try deadline
-    stop_on_connect: bool = True  # the handshake stops the robot
     auto_reconnect: bool = True  # a failed port reconnects instead of raising
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
-    poll_s: float = 0.01  # the port's read timeout
     adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
-    deadline_floor_s: float = 0.05  # at least wire time + this,
+    deadline_floor_s: float = 0.02  # at least wire time + this (two host time slices),
     deadline_samples: int = 8  # once this many round trips were sampled
     power_save: str = "rate"  # e-puck1: "rate" (at most power_save_rate_hz Ds a second while a
     power_save_rate_hz: float = 10.0  # wheel is below 601 steps/s) or "off" (a D every cycle)
@@ -385,7 +383,7 @@ class EpuckLink:
     def _connect(self, deadline: float | None) -> FirmwareInfo:
         """Open the port and handshake (padded: zeros, ``\\r`` and ``S\\r``, a drain, ``V\\r``
         until a version reply, then S confirmed), all by ``deadline``; closed if it fails."""
-        self._port = self._port_factory(self.url, min(self.settings.poll_s, self.settings.timeout))
+        self._port = self._port_factory(self.url, min(_POLL_S, self.settings.timeout))
         self._deadline, self._in_handshake = deadline, True
         try:
             info = self._hello()
@@ -397,11 +395,10 @@ class EpuckLink:
             bits = 16 if self.settings.binary_steps else self._spec.ascii_counter_bits
             self._checker.configure(self._spec, bits)
             self._binary_safe = not self._suspect  # a late V line may follow: no binary yet
-            if self.settings.stop_on_connect:
-                try:
-                    self.stop()
-                except LinkError as err:
-                    raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            try:
+                self.stop()
+            except LinkError as err:
+                raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
             return info
         except (serial.SerialException, OSError) as err:
             self._close_port()
@@ -413,7 +410,10 @@ class EpuckLink:
             self._deadline, self._in_handshake = None, False
 
     def _flush_events(self) -> None:
-        """Call ``on_reset`` for queued events, outside any read in progress."""
+        """Call ``on_reset`` for queued events, outside any read in progress; the checker's
+        counts into ``stats``."""
+        self.stats.resets_detected = self._checker.resets
+        self.stats.discontinuities = self._checker.discontinuities
         while self._checker.events:
             event = self._checker.events.pop(0)
             if self.on_reset is not None:
@@ -439,8 +439,7 @@ class EpuckLink:
             port.reset_input_buffer()
         self._clear_lines()
         t0, t_ns = self._clock(), self._wall_ns()
-        opening = self._padding() + b"\r" + (codec.encode_stop()
-                                            if self.settings.stop_on_connect else b"")
+        opening = self._padding() + b"\r" + codec.encode_stop()
         self._write(opening)
         self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
         self._clear_lines()
@@ -525,7 +524,7 @@ class EpuckLink:
         return bool(self._pushback) or bool(self._require_port().in_waiting)
 
     def _read_chunk(self, want: int = 0) -> bytes:
-        """``want`` bytes (blocking ≤ poll_s), else what is waiting or at least one byte;
+        """``want`` bytes (blocking ≤ _POLL_S), else what is waiting or at least one byte;
         notes every banner, also one split across reads."""
         if self._pushback:
             data, self._pushback = self._pushback, b""
@@ -536,7 +535,6 @@ class EpuckLink:
             seen = self._banner_tail + data
             if _WELCOME in seen:
                 self._checker.note_reset("banner", booting=self._in_handshake)
-                self.stats.resets_detected = self._checker.resets
                 seen = seen[seen.rindex(_WELCOME) + len(_WELCOME) :]
             self._banner_tail = seen[1 - len(_WELCOME) :]
         return data
@@ -726,17 +724,20 @@ class EpuckLink:
             state.quick = state.free = False
             return
         state.problems.append(outcome.detail or status.value)
-        state.attempt += 1
+        if status is _Status.TIMEOUT:
+            self.stats.timeouts += 1
+            self.stats.early_timeouts += state.early
+            state.attempt += not (state.early and state.free_try)  # an early end may be free
+        elif status in (_Status.GARBAGE, _Status.REJECTED):
+            self.stats.rejected_replies += 1
+            state.answered += 1
+        elif status is _Status.UNCONFIRMED:
+            state.unconfirmed += 1
+            state.confirming = True
+        else:
+            state.not_found += 1
+            state.attempt += 1
         if status in (_Status.TIMEOUT, _Status.GARBAGE):
-            if status is _Status.TIMEOUT:
-                self.stats.timeouts += 1
-                if state.early:  # retried with the full timeout, not counted as a retry
-                    self.stats.early_timeouts += 1
-                    state.attempt -= state.free_try
-            else:
-                self.stats.rejected_replies += 1
-                state.answered += 1
-                state.attempt -= 1
             self._suspect.add(state.kind)
             state.failures += 1
             failures, heard = state.failures, state.heard or bool(outcome.rx)
@@ -748,16 +749,6 @@ class EpuckLink:
                 state.unsynced = state.unsynced or state.kind == _BINARY
             return
         state.quick = state.free = False
-        if status is _Status.REJECTED:
-            self.stats.rejected_replies += 1
-            state.answered += 1
-            state.attempt -= 1
-        elif status is _Status.UNCONFIRMED:
-            state.unconfirmed += 1
-            state.attempt -= 1
-            state.confirming = True
-        elif status is _Status.NOT_FOUND:
-            state.not_found += 1
 
     def _on_port_error(self, state: _Retry, err: BaseException) -> None:
         """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
@@ -788,17 +779,13 @@ class EpuckLink:
         tx = self._padding() + codec.encode_ascii(letter)  # a binary try may have been cut
         self._write(tx + request)
         pattern = _MARKER_REPLY[letter]
-        found: list[re.Match[bytes]] = []
 
         def parse(rx: bytearray) -> _Outcome | None:
             match = pattern.search(rx)
-            if match is None:
-                return None
-            found.append(match)
-            return _Outcome(_Status.OK, bytes(rx))
+            return None if match is None else _Outcome(_Status.OK, bytes(rx), match)
 
-        rx = self._read(deadline, parse, lines=False).rx
-        match = found[0] if found else None
+        outcome = self._read(deadline, parse, lines=False)
+        rx, match = outcome.rx, outcome.reply
         stale = rx[: match.start()] if match else rx
         self.stats.rejected_replies += stale.count(b"\n") or bool(stale)
         self._emit("sync", tx, rx[: match.end()] if match else rx, t_ns, t0, 0, bool(match))
@@ -867,8 +854,6 @@ class EpuckLink:
         behind the padding and a CR). LinkTimeoutError when no valid reply came within the
         retries, ProtocolError when every try was answered ``z,Command not found``."""
         tx = codec.encode_ascii(command, *args)
-        if command == "K" and timeout is None:
-            timeout = self.settings.calibrate_timeout
         reader = self._ascii_reader(command, codec.expected_reply_lines(command, self._info))
         reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout,
                                       pad=pad)
@@ -1033,8 +1018,6 @@ class EpuckLink:
         self._note_drives(t_attempt, t_rx)
         verdict = self._checker.judge(reply.left, reply.right, low16=low16, t_from=t_attempt,
                                       t_to=t_rx, t_earliest=t_first - self.settings.timeout)
-        self.stats.resets_detected = self._checker.resets
-        self.stats.discontinuities = self._checker.discontinuities
         if verdict.reading is not None:
             return _Outcome(_Status.OK, outcome.rx, verdict.reading)
         status = _Status.UNCONFIRMED if verdict.unconfirmed else _Status.REJECTED
