@@ -28,6 +28,7 @@ hour. What the recorder keeps across files is bounded too: the newest :data:`PAT
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import errno
 import fcntl
@@ -35,8 +36,11 @@ import json
 import logging
 import os
 import platform
+import re
 import threading
 import time
+import types
+import typing
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata as _importlib_metadata
@@ -65,6 +69,93 @@ PATHS_KEPT = 64
 """Files a recorder remembers in ``paths`` (the newest; a serve-mode daemon writes one per job)."""
 
 _OCTET_STREAM = "application/octet-stream"
+
+
+_INT = rb"-?(?:0|[1-9][0-9]{0,29})"
+_NATURAL = rb"(?:0|[1-9][0-9]{0,29})"
+_FLOAT = rb"-?(?:0|[1-9][0-9]{0,19})(?:\.[0-9]{1,30})?(?:[eE][-+]?[0-9]{1,2})?"
+_STRING = rb'"(?:[\x20\x21\x23-\x5b\x5d-\x7e]|\\["\\/bfnrt])*"'
+_BOOL = rb"(?:true|false)"
+
+
+class CanonicalForm:
+    """A fast acceptance test of one flat payload class's bytes as our encoder writes them.
+
+    :func:`epuck_hil.messages.encode` writes every field, in the class's order, compact, with
+    plain numbers and ASCII strings. For a class whose fields are all ``int`` (at most a
+    ``minimum`` of 0), ``float``, ``bool``, ``str`` or optional ones, the bytes of that shape are
+    matched by one regular expression that accepts nothing the validator would refuse: every
+    field present once and in order, no unknown field, integers without a fraction, finite
+    numbers (at most 20 integer digits and a two-digit exponent), printable-ASCII strings with
+    the simple escapes only. Bytes it does not match (another encoder's field order, spaces,
+    ``\\u`` escapes, huge numbers, or a malformed payload) go through the full validation, which
+    decides. :meth:`of` is None for a class outside that shape.
+    """
+
+    def __init__(self, cls: type[Any], pattern: re.Pattern[bytes],
+                 converters: list[tuple[str, Callable[[Any], Any]]]) -> None:
+        self.cls = cls
+        self.pattern = pattern
+        self._converters = converters
+
+    @classmethod
+    def of(cls, payload: type[Any]) -> CanonicalForm | None:
+        """The canonical form of ``payload``'s class, or None if it has none."""
+        if getattr(payload, "_check", None) is not None:
+            return None
+        hints = typing.get_type_hints(payload)
+        parts: list[bytes] = []
+        converters: list[tuple[str, Callable[[Any], Any]]] = []
+        for f in dataclasses.fields(payload):
+            tp, meta = hints[f.name], dict(f.metadata)
+            optional = False
+            args = typing.get_args(tp)
+            if typing.get_origin(tp) in (typing.Union, types.UnionType) \
+                    and len(args) == 2 and type(None) in args:
+                optional, tp = True, next(a for a in args if a is not type(None))
+            if tp is int and meta in ({}, {"minimum": 0}):
+                value, convert = (_NATURAL if meta else _INT), int
+            elif tp is float and not meta:
+                value, convert = _FLOAT, float
+            elif tp is bool and not meta:
+                value, convert = _BOOL, bool
+            elif tp is str and not meta:
+                value, convert = _STRING, str
+            else:
+                return None
+            if optional:
+                value = b"(?:null|" + value + b")"
+            name = re.escape(json.dumps(f.name).encode())
+            group = b"(" + value + b")" if f.name == "t_ns" else value
+            parts.append(name + b":" + group)
+            converters.append((f.name, _nullable(convert) if optional else convert))
+        pattern = re.compile(rb"\{" + b",".join(parts) + rb"\}")
+        return cls(payload, pattern, converters)
+
+    def match(self, data: bytes) -> re.Match[bytes] | None:
+        """The match of ``data`` when it is a canonical (hence valid) payload, else None."""
+        return self.pattern.fullmatch(data)
+
+    def build(self, data: bytes) -> Any:
+        """The message of canonical bytes (:meth:`match` said so): no further checks needed."""
+        obj = json.loads(data)
+        return self.cls(**{name: convert(obj[name]) for name, convert in self._converters})
+
+
+def _nullable(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    return lambda value: None if value is None else convert(value)
+
+
+CANONICAL: dict[type[Any], CanonicalForm] = {
+    cls: form for cls in messages.KEYS.values() if (form := CanonicalForm.of(cls)) is not None}
+"""The payload classes with a :class:`CanonicalForm`."""
+
+RAW_TYPES: frozenset[type[Any]] = frozenset(
+    cls for cls in CANONICAL
+    if cls not in foxglove.DRAWN_TYPES
+    and cls not in (messages.JobRequest, messages.ExecResult, messages.LinkStatus))
+"""Canonical payloads written as received, not even parsed (nothing is drawn from them and they
+steer no file): only their ``t_ns`` is read, for the publish time."""
 
 
 class RecorderError(Exception):
@@ -513,8 +604,16 @@ class Recorder:
                 kind = "malformed"
             self._write(key, kind, data, log_time, log_time)
             return None
+        form = CANONICAL.get(cls)
+        canonical = form.match(data) if form is not None else None
+        if canonical is not None and cls in RAW_TYPES:
+            t_ns = int(canonical.group(1)) if canonical.re.groups else -1
+            self._write(key, messages.schema_name(cls), data, log_time,
+                        t_ns if t_ns >= 0 else log_time)
+            return None
         try:
-            msg: Any = messages.decode(cls, data)
+            msg: Any = form.build(data) if canonical is not None and form is not None \
+                else messages.decode(cls, data)
         except MessageError as err:
             self.malformed += 1
             self._write(key, "malformed", data, log_time, log_time)

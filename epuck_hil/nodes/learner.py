@@ -116,6 +116,16 @@ class JobCancelled(JobAborted):
     """The job was cancelled on ``job/cancel``."""
 
 
+PARENT_CHECK_S = 1.0
+"""Between jobs, how often the node looks whether its supervisor is gone (a stop or a job wakes
+it at once)."""
+
+STOP_WATCH_S = 5.0
+"""The stop watcher's wait, after which it looks whether the node still runs."""
+
+_STOP: Any = object()
+"""Put in the job queue when the node is stopped."""
+
 MAX_QUEUED_JOBS = 16
 """Jobs waiting behind the running one; a request beyond them fails at once ("busy")."""
 
@@ -240,13 +250,35 @@ class LearnerNode:
         threading.Thread(target=_warm_kernels, args=(self.config.quiet,), name="warm-kernels",
                          daemon=True).start()
         code = 0
+        running = threading.Event()
+        running.set()
+        threading.Thread(target=self._wake_on_stop, args=(running,), name="learner-stop",
+                         daemon=True).start()
+        try:
+            code = self._serve()
+        finally:
+            running.clear()
+        return code
+
+    def _wake_on_stop(self, running: threading.Event) -> None:
+        """Hand a stop to the job loop at once: it sleeps in the queue, not on a timer."""
+        while running.is_set():
+            if self.stop_event.wait(STOP_WATCH_S):
+                self.jobs.put(_STOP)
+                return
+
+    def _serve(self) -> int:
+        """The job loop of :meth:`run`."""
+        code = 0
         while not self.stop_event.is_set():
             if self.parent_gone():
                 break
             try:
-                job = self.jobs.get(timeout=0.2)
+                job = self.jobs.get(timeout=PARENT_CHECK_S)
             except queue.Empty:
                 continue
+            if job is _STOP:
+                break
             with self._jobs_lock:
                 if self._queued[job.job] <= 0:  # cancelled while queued: already answered
                     self._queued.pop(job.job, None)

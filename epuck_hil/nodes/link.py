@@ -8,7 +8,7 @@ after every (re)connect, on shutdown, on any unhandled error, when no wheel comm
 stop). Replayed ``cmd/wheels`` never reach it (the bus leaves them out). ``link/heartbeat`` goes
 out every 0.1 s with a counter of control cycles, so the supervisor can tell a frozen or wedged
 node and stop the robot from outside (under its local watchdog, ``epuck-hil link``, the
-watchdog gets a byte on a pipe at that period and the bus beat comes every 0.2 s).
+watchdog gets a byte on a pipe at that period and the bus beat comes every 0.5 s).
 
 Idle polling: while the robot stands (stopped and confirmed so, its counters still) and no wheel
 command came for ``idle_after_s``, the node polls at ``idle_rate_hz`` instead of ``rate_hz``
@@ -70,12 +70,12 @@ HEARTBEAT_IDLE_PERIOD_S = 0.25
 """``link/heartbeat`` period while idle: still 3 beats inside the watchers' 0.75 s (a node that
 stops beating and is stopped), and the beat is back to 0.1 s as soon as a command comes."""
 
-WATCHED_BUS_HEARTBEAT_PERIOD_S = 0.2
+WATCHED_BUS_HEARTBEAT_PERIOD_S = 0.5
 """``link/heartbeat`` period on the bus of a node under its local watchdog (``heartbeat_fd``),
 driving or not: the watchdog gets its byte on the pipe every :meth:`LinkNode.heartbeat_period`
 as before, and nobody on the bus stops the robot on a missed beat (the learner and ``status``
-look 1.5 s back); without a local watchdog (``run``: its supervisor watches the bus) every beat
-goes on the bus."""
+look 1.5 s back: three beats); without a local watchdog (``run``: its supervisor watches the
+bus) every beat goes on the bus."""
 
 STATUS_PERIOD_S = 1.0
 """``link/status`` is repeated this often (and whenever a learner appears): a node that starts

@@ -39,6 +39,10 @@ handshake, which stops the robot), a node starting on a busy machine is given th
 FIRST_BACKOFF_S = 0.5
 MAX_BACKOFF_S = 10.0
 
+CHECK_S = 0.05
+"""How often a silent node (no byte for :data:`HEARTBEAT_LOST_S`) or one that closed its pipe
+is looked at again."""
+
 
 class Watchdog:
     """Runs the link node ``argv`` (without the heartbeat option) under watch; :meth:`run`
@@ -85,11 +89,25 @@ class Watchdog:
         self.out(f"epuck-hil link: the link node {why}; emergency stop sent on {self.port}")
 
     def _watch(self, child: subprocess.Popen[bytes], read_fd: int) -> str | None:
-        """Follow one node until it exits (None) or must be killed (the reason)."""
+        """Follow one node until it exits (None) or must be killed (the reason).
+
+        It sleeps until a heartbeat byte comes, the pipe closes (the node is gone: its end of
+        the pipe closes with it) or the next check is due (:data:`HEARTBEAT_LOST_S` after the
+        last byte, then every :data:`CHECK_S` while the node stays silent): a healthy node
+        wakes it once per beat, not on a timer."""
         last = time.monotonic()
         limit = STARTUP_GRACE_S  # HEARTBEAT_DEAD_S from the first heartbeat on
+        pipe_open = True
         while True:
-            ready, _, _ = select.select([read_fd], [], [], 0.05)
+            silent = time.monotonic() - last
+            timeout = CHECK_S if silent >= HEARTBEAT_LOST_S or not pipe_open else \
+                HEARTBEAT_LOST_S - silent + CHECK_S / 5
+            if pipe_open:
+                ready, _, _ = select.select([read_fd], [], [], timeout)
+            else:  # the node closed the pipe (it is exiting): wait for its exit, not the fd
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    child.wait(timeout)
+                ready = []
             if ready:
                 try:
                     data = os.read(read_fd, 4096)
@@ -98,6 +116,8 @@ class Watchdog:
                 if data:
                     last = time.monotonic()
                     limit = HEARTBEAT_DEAD_S
+                else:
+                    pipe_open = False
             if child.poll() is not None:
                 return None
             if self._signal is not None:

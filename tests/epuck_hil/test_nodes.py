@@ -367,14 +367,15 @@ def test_drive_now_sends_at_once_within_the_clamps(rig_factory: Any) -> None:
     assert all(abs(v) <= 300 for v in history)
 
 
-def test_under_a_local_watchdog_the_bus_heartbeat_comes_every_0_2_s() -> None:
+def test_under_a_local_watchdog_the_bus_heartbeat_comes_every_0_5_s() -> None:
     """The watchdog's pipe byte keeps the heartbeat's period; the bus beat, which nothing stops
-    the robot on there, thins to every 0.2 s (every beat without a watchdog: the supervisor)."""
+    the robot on there, thins to every 0.5 s (every beat without a watchdog: the supervisor)."""
     plain = LinkNode(LinkNodeConfig(port=INSTANT_SIM), MemoryBus(MemoryNetwork(), source="link"))
     watched = LinkNode(LinkNodeConfig(port=INSTANT_SIM, heartbeat_fd=99),
                        MemoryBus(MemoryNetwork(), source="link"))
     assert plain.bus_heartbeat_due(0.1, 0.1) and plain.bus_heartbeat_due(0.0, 0.25)
-    assert not watched.bus_heartbeat_due(0.1, 0.1)  # driving: every second beat
-    assert watched.bus_heartbeat_due(0.2, 0.1)
-    assert watched.bus_heartbeat_due(0.25, 0.25)  # idle: every beat (0.25 s)
+    assert not watched.bus_heartbeat_due(0.4, 0.1)  # driving: every fifth beat
+    assert watched.bus_heartbeat_due(0.5, 0.1)
+    assert not watched.bus_heartbeat_due(0.25, 0.25)  # idle: every second beat (0.25 s)
+    assert watched.bus_heartbeat_due(0.5, 0.25)
     assert watched.bus_heartbeat_due(math.inf, 0.1)  # the first one
