@@ -16,7 +16,9 @@ apart, per robot), measures the fleet idle, then submits one sine job per robot 
   (utime + stime) of every process sampled every 0.5 s: a robot's own processes (link node, its
   watchdog, learner) over its own window, plus its share (1/K) of the shared ones (hub,
   recorder, the fleet process) over the same span; the simulators and the ``teach`` clients
-  are counted apart; ``--verbose`` splits both by process;
+  are counted apart; ``--verbose`` splits both by process. The shared processes' span of the
+  drives includes other robots' learning (the recorder validating and drawing generations):
+  ``--verbose`` also gives the driving figure over the part of that span when no robot learns;
 * log gaps: messages missing by sequence number (``epuck_hil.logs.reader``), every log.
 
 Targets (2-core machine): 8 robots with every job ok, every link ≥ 90 % of its achievable rate,
@@ -200,6 +202,8 @@ class RobotLog:
     outcome: str | None = None
     start: float | None = None
     end: float | None = None
+    learning: tuple[float, float] | None = None
+    """First ``learner/generation`` to ``learner/result`` (log times)."""
     encoders: list[float] = field(default_factory=list)
     rtts: list[float] = field(default_factory=list)
     rate_hz: float | None = None
@@ -225,8 +229,15 @@ def read_robot_logs(log_dir: Path, robot: str, rate: float) -> RobotLog:
             suffix = msg.topic.split("/", 2)[-1]
             if suffix in ("cmd/wheels", "exec/result", "link/encoders", "link/wire"):
                 events.append((msg.log_time / 1e9, suffix, json.loads(msg.data)))
+            elif suffix in ("learner/generation", "learner/result"):
+                events.append((msg.log_time / 1e9, suffix, {}))
     events.sort(key=lambda e: e[0])
+    learn_start = None
     for t, suffix, value in events:
+        if suffix == "learner/generation" and learn_start is None:
+            learn_start = t
+        elif suffix == "learner/result" and learn_start is not None and info.learning is None:
+            info.learning = (learn_start, t)
         if suffix == "cmd/wheels" and info.start is None and (value["left"] or value["right"]):
             info.start = t
         elif suffix == "exec/result" and info.start is not None and info.end is None:
@@ -243,6 +254,21 @@ def read_robot_logs(log_dir: Path, robot: str, rate: float) -> RobotLog:
     if len(info.encoders) > 1:
         info.rate_hz = (len(info.encoders) - 1) / (info.encoders[-1] - info.encoders[0])
     return info
+
+
+def without(span: tuple[float, float], holes: list[tuple[float, float]]
+            ) -> list[tuple[float, float]]:
+    """The parts of ``span`` outside every interval of ``holes``."""
+    parts, t = [], span[0]
+    for a, b in sorted(holes):
+        if b <= t or a >= span[1]:
+            continue
+        if a > t:
+            parts.append((t, a))
+        t = max(t, b)
+    if t < span[1]:
+        parts.append((t, span[1]))
+    return parts
 
 
 def achievable_hz(info: RobotLog, rate: float) -> float | None:
@@ -266,6 +292,8 @@ class Result:
     shares: list[float] = field(default_factory=list)
     idle: float = float("nan")
     driving: list[float] = field(default_factory=list)
+    driving_only: float | None = None
+    """Per driving robot while no robot learned (own mean + shared / K), if such time was."""
     sims: float = float("nan")
     missing: int = 0
     detail: list[str] = field(default_factory=list)
@@ -408,6 +436,22 @@ def run_k(k: int, args: argparse.Namespace, workdir: Path) -> Result:
                 + (f" ({', '.join(f'{t} {n}' for t, n in sorted(info.missing_by_topic.items()))})"
                    if info.missing else ""))
         if span is not None:
+            # the shared processes over the drives, apart: while some robot still learns (the
+            # recorder validates and draws its generations) and while none does
+            quiet = without(span, [i.learning for i in infos.values() if i.learning])
+            quiet_s = sum(b - a for a, b in quiet)
+            if quiet_s > 0:
+                def shared_pct(kind: str) -> float:
+                    return sum(sampler.share(lambda r: r == kind, a, b) * (b - a)
+                               for a, b in quiet) / quiet_s
+                own_mean = statistics.mean(sum(v[j] for v in drive_parts.values())
+                                           for j in range(len(drive_parts["link"])))
+                result.driving_only = own_mean + sum(shared_pct(kind) for kind in SHARED) / k
+                result.detail.append(
+                    f"driving while no robot learns ({quiet_s:.1f} s of the "
+                    f"{span[1] - span[0]:.1f} s of drives): shared in all "
+                    + ", ".join(f"{kind} {shared_pct(kind):.1f} %" for kind in SHARED)
+                    + f"; per driving robot {result.driving_only:.1f} % (own mean + shared / K)")
             result.sims = sampler.share(lambda r: r.startswith("sim"), span[0], span[1]) / k
             result.detail.append(
                 "driving: own (mean per robot over its drive) "
@@ -495,7 +539,10 @@ def main() -> int:
               f"{verdict(r8.idle <= TARGET_IDLE)}")
         worst = max(r8.driving) if r8.driving else float("nan")
         print(f"#   driving <= 10 % of a core per robot: worst {worst:.1f} % "
-              f"{verdict(bool(r8.driving) and worst <= TARGET_DRIVING)}")
+              f"{verdict(bool(r8.driving) and worst <= TARGET_DRIVING)} (the shared processes "
+              "over every drive, other robots' learning included)")
+        if r8.driving_only is not None:
+            print(f"#   (while no robot learned: {r8.driving_only:.1f} % per driving robot)")
     return 0
 
 

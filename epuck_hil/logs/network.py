@@ -9,6 +9,9 @@ is attached to a :class:`RobotTap`: the per-robot view of the shared subscriptio
 channels, ``/viz`` messages and metadata ``run`` writes (``command: record``), and each robot's
 ``sync/recorder`` is served for the nodes that drain before they close.
 
+One thread flushes every robot's file every ``flush_interval`` (0.1 s; :meth:`Recorder.tick`),
+not a thread per robot: a standing fleet's recorder wakes ten times a second whatever its size.
+
 A write error (disk full) of any robot's file is reported once through ``on_error``; the
 recorder of that robot stops writing (what reached its file stays recoverable), the others go on
 until :meth:`NetworkRecorder.close`, which finishes every file and raises the first error.
@@ -24,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from epuck_hil.bus import NetworkBusInterface
+from epuck_hil.logs.format import FLUSH_INTERVAL_S
 from epuck_hil.logs.recorder import Recorder, RecorderError, default_log_path
 
 log = logging.getLogger(__name__)
@@ -117,6 +121,9 @@ class NetworkRecorder:
         self._on_open = on_open
         self._on_error = on_error
         self._options = dict(recorder_options or {})
+        self._flush_interval = float(self._options.pop("flush_interval", FLUSH_INTERVAL_S))
+        self._stop = threading.Event()
+        self._flusher: threading.Thread | None = None
         self._lock = threading.RLock()
         self._recorders: dict[str, Recorder] = {}
         self._taps: dict[str, RobotTap] = {}
@@ -168,7 +175,7 @@ class NetworkRecorder:
             path = default_log_path(self.log_dir, robot)
             try:
                 recorder = Recorder(
-                    path, robot, self.metadata, split_jobs=True,
+                    path, robot, self.metadata, split_jobs=True, flush_interval=None,
                     path_factory=lambda: default_log_path(self.log_dir, robot),
                     on_rotate=lambda _old, new: self._opened(robot, new),
                     on_error=self._failed_write, **self._options)
@@ -181,8 +188,22 @@ class NetworkRecorder:
             recorder.attach(tap)
             self._recorders[robot] = recorder
             self._taps[robot] = tap
+            if self._flusher is None:
+                self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush",
+                                                 daemon=True)
+                self._flusher.start()
         self._opened(robot, path)
         return tap
+
+    def _flush_loop(self) -> None:
+        """Every robot's periodic flush, from one thread, until :meth:`close`."""
+        done: set[str] = set()  # robots whose recorder failed: not flushed again
+        while not self._stop.wait(self._flush_interval):
+            with self._lock:
+                recorders = [(r, rec) for r, rec in self._recorders.items() if r not in done]
+            for robot, recorder in recorders:
+                if not recorder.tick():
+                    done.add(robot)
 
     def _opened(self, robot: str, path: Path) -> None:
         if self._on_open is not None:
@@ -232,6 +253,10 @@ class NetworkRecorder:
         with self._lock:
             self._closed = True
             recorders = list(self._recorders.values())
+            flusher = self._flusher
+        self._stop.set()
+        if flusher is not None and flusher is not threading.current_thread():
+            flusher.join(timeout=2.0)
         for recorder in recorders:
             try:
                 if summary is not None:

@@ -7,7 +7,9 @@ has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene`
 (``foxglove.PoseInFrame``) and ``/viz/log`` (``foxglove.Log``: faults, link state changes,
 liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
 
-Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` every 0.1 s, so a ``kill -9``
+Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` every 0.1 s (``flush_interval``;
+None: the owner calls :meth:`Recorder.tick` that often, as one thread does for every robot of
+:class:`~epuck_hil.logs.network.NetworkRecorder`), so a ``kill -9``
 loses at most the last ~0.1 s (what was written survives the process in the page cache), and
 ``os.fsync`` at most every :data:`FSYNC_INTERVAL_S`, so an OS crash or a power cut loses at most
 ~1 s; :func:`epuck_hil.logs.recover.recover` salvages such a file.
@@ -213,7 +215,7 @@ class Recorder:
         metadata: Mapping[str, Any] | None = None,
         *,
         chunk_size: int = CHUNK_SIZE,
-        flush_interval: float = FLUSH_INTERVAL_S,
+        flush_interval: float | None = FLUSH_INTERVAL_S,
         compression: str = "zstd",
         clock_ns: Callable[[], int] = time.time_ns,
         split_jobs: bool = False,
@@ -271,10 +273,12 @@ class Recorder:
             self._discard_file()
             raise RecorderError(_describe_os_error(self.path, err)) from err
         self._stop = threading.Event()
-        self._flusher = threading.Thread(
-            target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
-        )
-        self._flusher.start()
+        self._flusher: threading.Thread | None = None
+        if flush_interval is not None:
+            self._flusher = threading.Thread(
+                target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
+            )
+            self._flusher.start()
 
     # ------------------------------------------------------------------------------ lifecycle
 
@@ -461,15 +465,22 @@ class Recorder:
                 with self._lock:
                     self._fail(err)
 
+    def tick(self) -> bool:
+        """The periodic work (:meth:`flush`, and a split by age when due); False once it should
+        not be called again (a write failed, or the file is gone)."""
+        try:
+            self.flush()
+            self._maybe_split_by_age()
+        except RecorderError:
+            return False  # on_error was told
+        except Exception:  # the file may be gone; keep the daemon alive, say so once
+            log.exception("periodic MCAP flush failed")
+            return False
+        return True
+
     def _flush_loop(self, interval: float) -> None:
         while not self._stop.wait(interval):
-            try:
-                self.flush()
-                self._maybe_split_by_age()
-            except RecorderError:
-                return  # on_error was told
-            except Exception:  # the file may be gone; keep the daemon alive, say so once
-                log.exception("periodic MCAP flush failed")
+            if not self.tick():
                 return
 
     def close(self) -> None:
@@ -479,7 +490,7 @@ class Recorder:
         file is closed all the same, and what reached the disk is recoverable.
         """
         self._stop.set()
-        if threading.current_thread() is not self._flusher:
+        if self._flusher is not None and threading.current_thread() is not self._flusher:
             self._flusher.join(timeout=2.0)
         for sub in self._subscriptions:
             with contextlib.suppress(Exception):

@@ -379,3 +379,72 @@ def test_under_a_local_watchdog_the_bus_heartbeat_comes_every_0_5_s() -> None:
     assert not watched.bus_heartbeat_due(0.25, 0.25)  # idle: every second beat (0.25 s)
     assert watched.bus_heartbeat_due(0.5, 0.25)
     assert watched.bus_heartbeat_due(math.inf, 0.1)  # the first one
+
+
+def test_a_stop_ends_an_idle_learner_at_once_not_at_its_next_check(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Between jobs the learner sleeps in its job queue: a stop reaches it at once, even with
+    the supervisor check (its only timer) an hour away."""
+    import epuck_hil.nodes.learner as learner_module
+
+    monkeypatch.setattr(learner_module, "PARENT_CHECK_S", 3600.0)
+    network = MemoryNetwork()
+    node = LearnerNode(LearnerNodeConfig(quiet=True), MemoryBus(network, source="learner"))
+    codes: list[int] = []
+    thread = threading.Thread(target=lambda: codes.append(node.run()), daemon=True)
+    thread.start()
+    try:
+        time.sleep(0.2)  # in its queue by now (or soon: the stop is seen either way)
+        node.stop_event.set()
+        thread.join(timeout=10.0)
+        assert not thread.is_alive() and codes == [0]
+    finally:
+        node.stop_event.set()
+        network.stop()
+
+
+def test_the_local_watchdog_wakes_per_heartbeat_and_sees_a_node_that_dies(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The watchdog sleeps until a byte comes or the pipe closes: over a second of beats every
+    0.25 s it looks a handful of times (a 0.05 s timer would be 20), and the node's exit (its
+    end of the pipe closing) ends the watch without waiting for a timeout."""
+    import os
+    import select as select_module
+    import subprocess
+    import sys
+
+    from epuck_hil.nodes import watchdog as watchdog_module
+
+    read_fd, write_fd = os.pipe()
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    calls = 0
+    real_select = select_module.select
+
+    def counting_select(*args: Any) -> Any:
+        nonlocal calls
+        calls += 1
+        return real_select(*args)
+
+    monkeypatch.setattr(watchdog_module.select, "select", counting_select)
+    result: list[str | None] = []
+    dog = watchdog_module.Watchdog(["link"], "epucksim://", out=lambda _text: None)
+    watcher = threading.Thread(target=lambda: result.append(dog._watch(child, read_fd)),
+                               daemon=True)
+    try:
+        watcher.start()
+        for _ in range(5):
+            os.write(write_fd, b".")
+            time.sleep(0.25)
+        assert calls <= 12, calls
+        os.close(write_fd)
+        write_fd = -1
+        child.kill()
+        watcher.join(timeout=10.0)
+        assert not watcher.is_alive() and result == [None]
+    finally:
+        if write_fd >= 0:
+            os.close(write_fd)
+        if child.poll() is None:
+            child.kill()
+        child.wait()
+        os.close(read_fd)
