@@ -78,6 +78,29 @@ _NATURAL = rb"(?:0|[1-9][0-9]{0,29})"
 _FLOAT = rb"-?(?:0|[1-9][0-9]{0,19})(?:\.[0-9]{1,30})?(?:[eE][-+]?[0-9]{1,2})?"
 _STRING = rb'"(?:[\x20\x21\x23-\x5b\x5d-\x7e]|\\["\\/bfnrt])*"'
 _BOOL = rb"(?:true|false)"
+_FLOAT_ITEM = (rb"-?(?:0|[1-9][0-9]{0,19})"
+               rb"(?:\.[0-9]{1,30}(?:[eE][-+]?[0-9]{1,2})?|[eE][-+]?[0-9]{1,2})")
+"""A float as ``json.dumps`` writes one (a fraction or an exponent): it parses as a float, so an
+array of them needs no conversion."""
+
+
+def _float_array(tp: Any) -> bytes | None:
+    """The pattern of ``list[float]``, ``list[list[float]]``, … (None for other item types)."""
+    (item,) = typing.get_args(tp) or (None,)
+    if item is float:
+        inner = _FLOAT_ITEM
+    elif typing.get_origin(item) is list:
+        found = _float_array(item)
+        if found is None:
+            return None
+        inner = found
+    else:
+        return None
+    return rb"\[(?:" + inner + rb"(?:," + inner + rb")*)?\]"
+
+
+def _same(value: Any) -> Any:
+    return value
 
 
 class CanonicalForm:
@@ -123,6 +146,9 @@ class CanonicalForm:
                 value, convert = _BOOL, bool
             elif tp is str and not meta:
                 value, convert = _STRING, str
+            elif typing.get_origin(tp) is list and not meta \
+                    and (array := _float_array(tp)) is not None:
+                value, convert = array, _same
             else:
                 return None
             if optional:
@@ -158,6 +184,20 @@ RAW_TYPES: frozenset[type[Any]] = frozenset(
     and cls not in (messages.JobRequest, messages.ExecResult, messages.LinkStatus))
 """Canonical payloads written as received, not even parsed (nothing is drawn from them and they
 steer no file): only their ``t_ns`` is read, for the publish time."""
+
+
+_warming = threading.Lock()
+_warm_started = False
+
+
+def _warm_drawing_once() -> None:
+    """Start :func:`epuck_hil.viz.scene.warm_drawing` in a thread, once per process."""
+    global _warm_started
+    with _warming:
+        if _warm_started:
+            return
+        _warm_started = True
+    threading.Thread(target=foxglove.warm_drawing, name="warm-drawing", daemon=True).start()
 
 
 class RecorderError(Exception):
@@ -272,6 +312,7 @@ class Recorder:
         except OSError as err:  # disk full at start: no empty file left claiming to be a log
             self._discard_file()
             raise RecorderError(_describe_os_error(self.path, err)) from err
+        _warm_drawing_once()  # before the first job's demonstration must be drawn
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
         if flush_interval is not None:

@@ -461,6 +461,15 @@ def _drawn(points: Sequence[Sequence[float]]) -> list[list[float]]:
             resample_arc_length(np.asarray(pts), DRAWN_POINTS).tolist()]
 
 
+def warm_drawing() -> None:
+    """Load what drawing a long polyline or a built-in demonstration needs (the learner's
+    resampling kernel: seconds the first time in a process, on a busy machine more), so the
+    first job's drawing does not stall the thread that draws it (a recorder's bus callbacks:
+    the hub closes a session that takes nothing for 5 s, and what it queued is lost)."""
+    _drawn([[float(i), 0.0] for i in range(DRAWN_POINTS + 2)])
+    _builtin_points("sine")
+
+
 def _builtin_points(name: str | None) -> list[list[float]] | None:
     """The points of a built-in demonstration named in a job (the job carries only the name)."""
     from learner.demos import BUILTIN_DEMOS, builtin_demo

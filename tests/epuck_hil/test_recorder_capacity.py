@@ -17,7 +17,17 @@ from epuck_hil.logs.network import NetworkRecorder
 from epuck_hil.logs.reader import open_log
 from epuck_hil.logs.recorder import CANONICAL, RAW_TYPES, Recorder
 from epuck_hil.memory_bus import MemoryBus, MemoryNetwork, MemoryNetworkBus
-from epuck_hil.messages import Encoders, Fault, Heartbeat, LinkStatus, Pose, WheelCommand, Wire
+from epuck_hil.messages import (
+    Encoders,
+    ExecResult,
+    Fault,
+    Generation,
+    Heartbeat,
+    LinkStatus,
+    Pose,
+    WheelCommand,
+    Wire,
+)
 
 T = 1_700_000_000_123_456_789
 
@@ -32,6 +42,12 @@ SAMPLES = [
           seq=1),
     LinkStatus(connected=True, port="/dev/pts/3", dialect=None, firmware="asercom", retries=0,
                timeouts=1, reconnects=0, resyncs=0, transactions=9, state="connected", t_ns=T),
+    Generation(job="j1", generation=4, best=None, mean_selected=0.5, mean_population=0.25,
+               area_fraction=0.125, elapsed_ms=12.0, excluded="",
+               population=[[[0.0, 1.5], [2.25, -3e-05]], [[1e+16, 0.5]]],
+               best_path=[[0.0, 0.0], [1.0, 2.0]], area_outline=None),
+    ExecResult(job="j1", executed_path=[[0.0, 0.0], [0.012, -0.5]], fitness=0.97,
+               final_error_m=0.004, duration_s=9.5, outcome="reached", detail=None),
 ]
 
 
@@ -63,6 +79,14 @@ def _mutations(data: bytes, rng: random.Random) -> list[bytes]:
                 del b[i]
         out.append(bytes(b))
     return out
+
+
+def test_an_integer_in_an_array_of_floats_is_left_to_the_validator() -> None:
+    """Arrays of floats are taken as parsed only when every item is written as a float."""
+    form = CANONICAL[Generation]
+    data = m.encode(SAMPLES[-2]).replace(b"[1.0,2.0]", b"[1,2.0]")
+    assert form.match(data) is None
+    assert m.decode(Generation, data).best_path == [[0.0, 0.0], [1.0, 2.0]]
 
 
 def test_the_canonical_forms_accept_nothing_the_validator_refuses() -> None:
@@ -146,5 +170,5 @@ def test_one_flush_thread_for_every_robot_and_files_are_flushed(tmp_path: Path) 
 @pytest.mark.parametrize("cls", sorted(set(m.KEYS.values()) - set(CANONICAL),
                                        key=lambda c: c.__name__))
 def test_nested_payloads_have_no_canonical_form(cls: type) -> None:
-    """Requests, generations, results: nested, always fully validated."""
+    """Requests and learned results (their free-form parameters): always fully validated."""
     assert cls not in RAW_TYPES
