@@ -138,6 +138,7 @@ class CanonicalForm:
             if typing.get_origin(tp) in (typing.Union, types.UnionType) \
                     and len(args) == 2 and type(None) in args:
                 optional, tp = True, next(a for a in args if a is not type(None))
+            convert: Callable[[Any], Any]
             if tp is int and meta in ({}, {"minimum": 0}):
                 value, convert = (_NATURAL if meta else _INT), int
             elif tp is float and not meta:
@@ -659,9 +660,9 @@ class Recorder:
         form = CANONICAL.get(cls)
         canonical = form.match(data) if form is not None else None
         if canonical is not None and cls in RAW_TYPES:
-            t_ns = int(canonical.group(1)) if canonical.re.groups else -1
+            stamp = int(canonical.group(1)) if canonical.re.groups else -1
             self._write(key, messages.schema_name(cls), data, log_time,
-                        t_ns if t_ns >= 0 else log_time)
+                        stamp if stamp >= 0 else log_time)
             return None
         try:
             msg: Any = form.build(data) if canonical is not None and form is not None \
