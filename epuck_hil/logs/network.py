@@ -28,7 +28,12 @@ from typing import Any
 
 from epuck_hil.bus import NetworkBusInterface
 from epuck_hil.logs.format import FLUSH_INTERVAL_S
-from epuck_hil.logs.recorder import Recorder, RecorderError, default_log_path
+from epuck_hil.logs.recorder import (
+    Recorder,
+    RecorderError,
+    default_log_path,
+    warm_drawing_once,
+)
 
 log = logging.getLogger(__name__)
 
@@ -138,6 +143,7 @@ class NetworkRecorder:
 
     def attach(self, net: NetworkBusInterface) -> None:
         """Subscribe to the robots' messages and liveliness on ``net``."""
+        warm_drawing_once(0.0)
         self.net = net
         self._subscriptions += list(net.watch_robots(self._on_liveliness, self.robots))
         self._subscriptions += list(net.subscribe_robots(self._on_message, self.robots))
