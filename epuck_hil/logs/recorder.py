@@ -7,7 +7,9 @@ has one, a per-channel sequence number. Derived Foxglove channels: ``/viz/scene`
 (``foxglove.PoseInFrame``) and ``/viz/log`` (``foxglove.Log``: faults, link state changes,
 liveliness). Metadata records named ``epuck_hil`` hold the job, parameters, seed and versions.
 
-Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` every 0.1 s, so a ``kill -9``
+Crash safety: 64 KiB chunks, and a thread that calls ``flush()`` every 0.1 s (``flush_interval``;
+None: the owner calls :meth:`Recorder.tick` that often, as one thread does for every robot of
+:class:`~epuck_hil.logs.network.NetworkRecorder`), so a ``kill -9``
 loses at most the last ~0.1 s (what was written survives the process in the page cache), and
 ``os.fsync`` at most every :data:`FSYNC_INTERVAL_S`, so an OS crash or a power cut loses at most
 ~1 s; :func:`epuck_hil.logs.recover.recover` salvages such a file.
@@ -28,6 +30,7 @@ hour. What the recorder keeps across files is bounded too: the newest :data:`PAT
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import errno
 import fcntl
@@ -35,8 +38,11 @@ import json
 import logging
 import os
 import platform
+import re
 import threading
 import time
+import types
+import typing
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from importlib import metadata as _importlib_metadata
@@ -65,6 +71,145 @@ PATHS_KEPT = 64
 """Files a recorder remembers in ``paths`` (the newest; a serve-mode daemon writes one per job)."""
 
 _OCTET_STREAM = "application/octet-stream"
+
+
+_INT = rb"-?(?:0|[1-9][0-9]{0,29})"
+_NATURAL = rb"(?:0|[1-9][0-9]{0,29})"
+_FLOAT = rb"-?(?:0|[1-9][0-9]{0,19})(?:\.[0-9]{1,30})?(?:[eE][-+]?[0-9]{1,2})?"
+_STRING = rb'"(?:[\x20\x21\x23-\x5b\x5d-\x7e]|\\["\\/bfnrt])*"'
+_BOOL = rb"(?:true|false)"
+_FLOAT_ITEM = (rb"-?(?:0|[1-9][0-9]{0,19})"
+               rb"(?:\.[0-9]{1,30}(?:[eE][-+]?[0-9]{1,2})?|[eE][-+]?[0-9]{1,2})")
+"""A float as ``json.dumps`` writes one (a fraction or an exponent): it parses as a float, so an
+array of them needs no conversion."""
+
+
+def _float_array(tp: Any) -> bytes | None:
+    """The pattern of ``list[float]``, ``list[list[float]]``, … (None for other item types)."""
+    (item,) = typing.get_args(tp) or (None,)
+    if item is float:
+        inner = _FLOAT_ITEM
+    elif typing.get_origin(item) is list:
+        found = _float_array(item)
+        if found is None:
+            return None
+        inner = found
+    else:
+        return None
+    return rb"\[(?:" + inner + rb"(?:," + inner + rb")*)?\]"
+
+
+def _same(value: Any) -> Any:
+    return value
+
+
+class CanonicalForm:
+    """A fast acceptance test of one flat payload class's bytes as our encoder writes them.
+
+    :func:`epuck_hil.messages.encode` writes every field, in the class's order, compact, with
+    plain numbers and ASCII strings. For a class whose fields are all ``int`` (at most a
+    ``minimum`` of 0), ``float``, ``bool``, ``str`` or optional ones, the bytes of that shape are
+    matched by one regular expression that accepts nothing the validator would refuse: every
+    field present once and in order, no unknown field, integers without a fraction, finite
+    numbers (at most 20 integer digits and a two-digit exponent), printable-ASCII strings with
+    the simple escapes only. Bytes it does not match (another encoder's field order, spaces,
+    ``\\u`` escapes, huge numbers, or a malformed payload) go through the full validation, which
+    decides. :meth:`of` is None for a class outside that shape.
+    """
+
+    def __init__(self, cls: type[Any], pattern: re.Pattern[bytes],
+                 converters: list[tuple[str, Callable[[Any], Any]]]) -> None:
+        self.cls = cls
+        self.pattern = pattern
+        self._converters = converters
+
+    @classmethod
+    def of(cls, payload: type[Any]) -> CanonicalForm | None:
+        """The canonical form of ``payload``'s class, or None if it has none."""
+        if getattr(payload, "_check", None) is not None:
+            return None
+        hints = typing.get_type_hints(payload)
+        parts: list[bytes] = []
+        converters: list[tuple[str, Callable[[Any], Any]]] = []
+        for f in dataclasses.fields(payload):
+            tp, meta = hints[f.name], dict(f.metadata)
+            optional = False
+            args = typing.get_args(tp)
+            if typing.get_origin(tp) in (typing.Union, types.UnionType) \
+                    and len(args) == 2 and type(None) in args:
+                optional, tp = True, next(a for a in args if a is not type(None))
+            convert: Callable[[Any], Any]
+            if tp is int and meta in ({}, {"minimum": 0}):
+                value, convert = (_NATURAL if meta else _INT), int
+            elif tp is float and not meta:
+                value, convert = _FLOAT, float
+            elif tp is bool and not meta:
+                value, convert = _BOOL, bool
+            elif tp is str and not meta:
+                value, convert = _STRING, str
+            elif typing.get_origin(tp) is list and not meta \
+                    and (array := _float_array(tp)) is not None:
+                value, convert = array, _same
+            else:
+                return None
+            if optional:
+                value = b"(?:null|" + value + b")"
+            name = re.escape(json.dumps(f.name).encode())
+            group = b"(" + value + b")" if f.name == "t_ns" else value
+            parts.append(name + b":" + group)
+            converters.append((f.name, _nullable(convert) if optional else convert))
+        pattern = re.compile(rb"\{" + b",".join(parts) + rb"\}")
+        return cls(payload, pattern, converters)
+
+    def match(self, data: bytes) -> re.Match[bytes] | None:
+        """The match of ``data`` when it is a canonical (hence valid) payload, else None."""
+        return self.pattern.fullmatch(data)
+
+    def build(self, data: bytes) -> Any:
+        """The message of canonical bytes (:meth:`match` said so): no further checks needed."""
+        obj = json.loads(data)
+        return self.cls(**{name: convert(obj[name]) for name, convert in self._converters})
+
+
+def _nullable(convert: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    return lambda value: None if value is None else convert(value)
+
+
+CANONICAL: dict[type[Any], CanonicalForm] = {
+    cls: form for cls in messages.KEYS.values() if (form := CanonicalForm.of(cls)) is not None}
+"""The payload classes with a :class:`CanonicalForm`."""
+
+RAW_TYPES: frozenset[type[Any]] = frozenset(
+    cls for cls in CANONICAL
+    if cls not in foxglove.DRAWN_TYPES
+    and cls not in (messages.JobRequest, messages.ExecResult, messages.LinkStatus))
+"""Canonical payloads written as received, not even parsed (nothing is drawn from them and they
+steer no file): only their ``t_ns`` is read, for the publish time."""
+
+
+_warming = threading.Lock()
+_warm_started = False
+
+
+WARM_DELAY_S = 5.0
+"""The drawing kernel is loaded this long after the first recorder of a process starts: after
+the start-up of the nodes started with it (its second of CPU would slow theirs), before a job
+usually comes (one that comes first is drawn in its callback, loading it there)."""
+
+
+def warm_drawing_once(delay_s: float = WARM_DELAY_S) -> None:
+    """Run :func:`epuck_hil.viz.scene.warm_drawing` in a thread ``delay_s`` from now, once per
+    process (the first call decides: ``record`` warms at once, its nodes are other processes
+    started with the fleet)."""
+    global _warm_started
+    with _warming:
+        if _warm_started:
+            return
+        _warm_started = True
+    timer = threading.Timer(delay_s, foxglove.warm_drawing)
+    timer.name = "warm-drawing"
+    timer.daemon = True
+    timer.start()
 
 
 class RecorderError(Exception):
@@ -122,7 +267,7 @@ class Recorder:
         metadata: Mapping[str, Any] | None = None,
         *,
         chunk_size: int = CHUNK_SIZE,
-        flush_interval: float = FLUSH_INTERVAL_S,
+        flush_interval: float | None = FLUSH_INTERVAL_S,
         compression: str = "zstd",
         clock_ns: Callable[[], int] = time.time_ns,
         split_jobs: bool = False,
@@ -179,11 +324,14 @@ class Recorder:
         except OSError as err:  # disk full at start: no empty file left claiming to be a log
             self._discard_file()
             raise RecorderError(_describe_os_error(self.path, err)) from err
+        warm_drawing_once()  # before the first job's demonstration must be drawn
         self._stop = threading.Event()
-        self._flusher = threading.Thread(
-            target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
-        )
-        self._flusher.start()
+        self._flusher: threading.Thread | None = None
+        if flush_interval is not None:
+            self._flusher = threading.Thread(
+                target=self._flush_loop, args=(flush_interval,), name="mcap-flush", daemon=True
+            )
+            self._flusher.start()
 
     # ------------------------------------------------------------------------------ lifecycle
 
@@ -370,15 +518,22 @@ class Recorder:
                 with self._lock:
                     self._fail(err)
 
+    def tick(self) -> bool:
+        """The periodic work (:meth:`flush`, and a split by age when due); False once it should
+        not be called again (a write failed, or the file is gone)."""
+        try:
+            self.flush()
+            self._maybe_split_by_age()
+        except RecorderError:
+            return False  # on_error was told
+        except Exception:  # the file may be gone; keep the daemon alive, say so once
+            log.exception("periodic MCAP flush failed")
+            return False
+        return True
+
     def _flush_loop(self, interval: float) -> None:
         while not self._stop.wait(interval):
-            try:
-                self.flush()
-                self._maybe_split_by_age()
-            except RecorderError:
-                return  # on_error was told
-            except Exception:  # the file may be gone; keep the daemon alive, say so once
-                log.exception("periodic MCAP flush failed")
+            if not self.tick():
                 return
 
     def close(self) -> None:
@@ -388,7 +543,7 @@ class Recorder:
         file is closed all the same, and what reached the disk is recoverable.
         """
         self._stop.set()
-        if threading.current_thread() is not self._flusher:
+        if self._flusher is not None and threading.current_thread() is not self._flusher:
             self._flusher.join(timeout=2.0)
         for sub in self._subscriptions:
             with contextlib.suppress(Exception):
@@ -513,8 +668,16 @@ class Recorder:
                 kind = "malformed"
             self._write(key, kind, data, log_time, log_time)
             return None
+        form = CANONICAL.get(cls)
+        canonical = form.match(data) if form is not None else None
+        if canonical is not None and cls in RAW_TYPES:
+            stamp = int(canonical.group(1)) if canonical.re.groups else -1
+            self._write(key, messages.schema_name(cls), data, log_time,
+                        stamp if stamp >= 0 else log_time)
+            return None
         try:
-            msg: Any = messages.decode(cls, data)
+            msg: Any = form.build(data) if canonical is not None and form is not None \
+                else messages.decode(cls, data)
         except MessageError as err:
             self.malformed += 1
             self._write(key, "malformed", data, log_time, log_time)
