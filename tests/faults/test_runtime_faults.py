@@ -438,6 +438,8 @@ def vm_rss_kb(pid: int) -> int:
 FLOOD_COUNT = 20_000
 """Wheel commands the stray publisher sends, as fast as it can (a count, not a rate: how fast
 depends on the machine)."""
+FLOOD_BURST = 1_000
+"""Commands per burst of the flood (see the test: the hub's backlog stays one burst)."""
 RSS_BOUND_KB = 30_000
 """Growth of the link node's RSS allowed by the flood (it keeps only the newest command)."""
 
@@ -453,7 +455,11 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
     every command but applies only the newest (the last D equals the flood's last command, far
     fewer D than commands), its RSS stays within a bound, the command timeout stops the robot
     afterwards, and the recorder logs every one of the flood's messages in a finished log
-    after SIGINT. Counts only: nothing here depends on how fast the machine is."""
+    after SIGINT. Counts and order only: the flood comes in bursts of 1 000 at full speed, each
+    ending in a command of speeds of its own; the next burst starts once the link has driven
+    that one (one publisher's messages keep their order), so the hub's backlog stays one burst
+    however slow the machine. Zenoh closes a transport whose blocking sends wait 5 s, losing
+    what it queued: a backlog of 20 000 on a starved machine would measure the machine."""
     locator = f"tcp/127.0.0.1:{free_tcp_port()}"
     server = tracker.start(epuck_hil_argv("run", "--serve", "--listen", locator, "--log-dir",
                                           str(tmp_path / "logs")))
@@ -465,12 +471,30 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
     bus = Bus.open(Endpoint(locator).client_config(), ROBOT, source="stray")
     readings = [0]
     flooding = threading.Event()
+    bursts = FLOOD_COUNT // FLOOD_BURST
+    ends = [(20 + 4 * b, 20 + 4 * b) for b in range(bursts)]  # the others are 100..399 steps/s
+    final = ends[-1]
+    driven: set[tuple[int, int]] = set()
+    final_sent, stopped_after = threading.Event(), threading.Event()
 
     def on_reading(_msg: Any) -> None:
         if flooding.is_set():
             readings[0] += 1
 
+    def on_wire(wire: Any) -> None:
+        speeds = _drive_command(wire.tx)
+        if speeds is not None:
+            driven.add(speeds)
+            if speeds == final:
+                final_sent.set()
+
+    def on_fault(fault: Any) -> None:
+        if fault.kind == "command_timeout" and final_sent.is_set():
+            stopped_after.set()
+
     bus.subscribe_typed("link/encoders", on_reading)
+    bus.subscribe_typed("link/wire", on_wire)
+    bus.subscribe_typed("fault", on_fault)
     try:
         time.sleep(1.0)
         rss_before = vm_rss_kb(roles["link"])
@@ -478,18 +502,24 @@ def test_flood_of_wheel_commands(tracker: ProcessTracker, tmp_path: Path) -> Non
         last = (0, 0)
         flooding.set()
         for n in range(FLOOD_COUNT):
-            left, right = 100 + n % 300, 100 + (7 * n) % 300
+            burst, last_of_burst = divmod(n, FLOOD_BURST)
+            left, right = (ends[burst] if last_of_burst == FLOOD_BURST - 1
+                           else (100 + n % 300, 100 + (7 * n) % 300))
             bus.publish("cmd/wheels", messages.WheelCommand(
                 t_ns=time.time_ns(), seq=n, left=float(left), right=float(right)))
             last = (left, right)
-            if n % 100 == 99:
+            if last_of_burst == FLOOD_BURST - 1:
+                assert wait_for(lambda end=last: end in driven, 60.0), (burst, sorted(driven)[:5])
+            elif n % 100 == 99:
                 time.sleep(0.01)  # at most ~10 kHz: a flood, not a test of Zenoh's queues
         # the link has read the counters while the flood was on (a few readings at least)
         assert wait_for(lambda: readings[0] >= 5, 30.0), readings
         flooding.clear()
         rss_after = vm_rss_kb(roles["link"])
         sup_after = vm_rss_kb(server.pid)
-        time.sleep(1.5)  # the command timeout stops the robot, the recorder catches up
+        # every command reached the hub (one publisher's messages keep their order): the link
+        # drove the last one, then its command timeout stopped the robot
+        assert wait_for(stopped_after.is_set, 120.0), (final_sent.is_set(), readings)
     finally:
         bus.close()
     server.popen.send_signal(signal.SIGINT)
