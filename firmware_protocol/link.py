@@ -213,7 +213,7 @@ class LinkSettings:
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
     adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
-    deadline_floor_s: float = 0.02  # at least wire time + this (two host time slices),
+    deadline_floor_s: float = 0.05  # at least wire time + this,
     deadline_samples: int = 8  # once this many round trips were sampled
     power_save: str = "rate"  # e-puck1: "rate" (at most power_save_rate_hz Ds a second while a
     power_save_rate_hz: float = 10.0  # wheel is below 601 steps/s) or "off" (a D every cycle)
