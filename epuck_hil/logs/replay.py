@@ -342,6 +342,10 @@ class CounterSample:
     offset_s: float
     left: int
     right: int
+    slack_s: float = 0.0
+    """How much earlier than ``offset_s`` the robot may have read them: the reading is stamped
+    when its reply arrived, and a round trip longer than the run's median (the host late to
+    read the reply) leaves the moment the robot answered unknown within that excess."""
 
 
 @dataclass(frozen=True)
@@ -411,6 +415,22 @@ def _wire_commands(log: RunLog, after_ns: int) -> list[tuple[int, float, float]]
     return out
 
 
+def _stamp_slack(log: RunLog, encoders: Sequence[Any]) -> list[float]:
+    """Per reading, its transaction's round trip beyond the median of the run's (seconds; 0 when
+    the transaction is not in the log). A reading is stamped when its reply arrived
+    (``link/wire``'s ``t_ns`` + ``rtt_ms``)."""
+    arrivals = {}
+    for wire in log.typed("link/wire"):
+        if wire.ok:
+            arrivals[round(wire.t_ns / 1e6 + wire.rtt_ms)] = wire.rtt_ms / 1000.0
+    rtts = [arrivals.get(round(e.t_ns / 1e6)) for e in encoders]
+    known = [r for r in rtts if r is not None]
+    if not known:
+        return [0.0] * len(encoders)
+    median = statistics.median(known)
+    return [max(0.0, r - median) if r is not None else 0.0 for r in rtts]
+
+
 def redrive_plan(
     log: RunLog, *, rate_hz: float | None = None, timing: str = "auto"
 ) -> RedrivePlan:
@@ -442,8 +462,9 @@ def redrive_plan(
     t0 = commands[0][0]
     plan_commands = [((t - t0) / NS_PER_S, left, right) for t, left, right in commands]
     base = encoders[0]
-    recorded = [CounterSample((e.t_ns - t0) / NS_PER_S, e.left - base.left, e.right - base.right)
-                for e in encoders]
+    slack = _stamp_slack(log, encoders)
+    recorded = [CounterSample((e.t_ns - t0) / NS_PER_S, e.left - base.left, e.right - base.right,
+                              slack_s=s) for e, s in zip(encoders, slack, strict=True)]
     if rate_hz is not None:
         period = 1.0 / rate_hz
     elif len(encoders) >= 2:
@@ -783,14 +804,20 @@ def compare(plan: RedrivePlan, run: RedriveRun) -> Divergence:
     rec = plan.recorded
     new = run.counters
     rec_t = np.array([s.offset_s for s in rec])
+    slack = np.array([s.slack_s for s in rec])
     new_t = np.array([s.offset_s for s in new])
     wheels = []
     for name in ("left", "right"):
         rec_v = np.array([getattr(s, name) for s in rec], dtype=float)
         new_v = np.array([getattr(s, name) for s in new], dtype=float)
-        # compare at the new readings' times, inside the span both runs cover
-        inside = (new_t >= rec_t[0]) & (new_t <= rec_t[-1])
-        diffs = new_v[inside] - np.interp(new_t[inside], rec_t, rec_v)
+        # each recorded reading against the re-drive's counters over the moments the robot may
+        # have read it (its stamp back to its slack), inside the span both runs cover
+        inside = (rec_t >= new_t[0]) & (rec_t <= new_t[-1])
+        late = np.interp(rec_t, new_t, new_v)
+        early = np.interp(rec_t - slack, new_t, new_v)
+        low, high = np.minimum(early, late), np.maximum(early, late)
+        diffs = np.maximum(low - rec_v, 0.0) - np.maximum(rec_v - high, 0.0)
+        diffs = diffs[inside]
         final = int(new_v[-1] - rec_v[-1])
         max_diff = max(abs(final), int(np.max(np.abs(diffs))) if diffs.size else 0)
         travel = _travel(rec_v)

@@ -4,6 +4,7 @@ against the simulator (virtual time and real time), and ``info`` on real run log
 from __future__ import annotations
 
 import codecs
+import dataclasses
 import json
 import threading
 import time
@@ -20,7 +21,9 @@ from epuck_hil.logs.reader import open_log
 from epuck_hil.logs.recorder import Recorder
 from epuck_hil.logs.recover import recover
 from epuck_hil.logs.replay import (
+    CounterSample,
     RedriveRecorder,
+    RedriveRun,
     Replayer,
     ReplayError,
     bus_messages,
@@ -585,3 +588,33 @@ def test_bad_log_messages_exact(kind: str, sample: Path, tmp_path: Path,
         assert cli.main(command) == 2
         expected = BAD_LOG_MESSAGES[kind].format(path=path)
         assert capsys.readouterr().err == f"epuck-hil {command[0]}: {expected}\n"
+
+
+def test_a_reading_whose_reply_came_late_is_compared_over_when_it_may_have_been_read(
+        run_log: Path) -> None:
+    """A reading is stamped when its reply arrives; a round trip 80 ms over the run's median (the
+    host late to read the reply) leaves the moment the robot answered unknown within those 80 ms.
+    The comparison takes the re-drive's counters over that window: the same counters stamped
+    late are no divergence, and counters outside the window still are."""
+    plan = redrive_plan(open_log(run_log))
+    assert all(s.slack_s >= 0.0 for s in plan.recorded)
+    speed = 500.0  # steps/s, both wheels, for 2 s
+    samples = [CounterSample(t, round(speed * t), round(speed * t)) for t in
+               [0.05 * i for i in range(41)]]
+    run = RedriveRun(counters=samples, commands_sent=1, transactions_sent=41, started_ns=0,
+                     duration_s=2.0, interrupted=False, max_command_late_s=0.0)
+    read_at, stamped = 1.0, 1.08  # the robot answered at 1.0 s, the host read the reply at 1.08 s
+    late = CounterSample(stamped, round(speed * read_at), round(speed * read_at), slack_s=0.08)
+    recorded = [s for s in samples if s.offset_s < read_at - 1e-9] + [late] + [
+        s for s in samples if s.offset_s > stamped + 1e-9]
+    synthetic = dataclasses.replace(plan, recorded=recorded)
+    worst = max(w.max_difference for w in compare(synthetic, run).wheels)
+    assert worst <= 1, worst
+    unslacked = dataclasses.replace(late, slack_s=0.0)
+    recorded[recorded.index(late)] = unslacked
+    worst = max(w.max_difference for w in compare(synthetic, run).wheels)
+    assert worst >= 0.08 * speed - 1, worst  # without the window: 40 steps "behind"
+    too_early = dataclasses.replace(late, left=late.left - 30, right=late.right - 30)
+    recorded[recorded.index(unslacked)] = too_early
+    worst = max(w.max_difference for w in compare(synthetic, run).wheels)
+    assert worst >= 29, worst  # outside even the window: still a divergence
