@@ -102,11 +102,49 @@ MODES = ("peer", "client")
 peers without gossip do not route between the other peers connected to them."""
 
 
+@dataclass(frozen=True)
+class WatcherLink:
+    """A second listener of the hub for a watcher (the viewer): on its link the keys of
+    ``rates_hz`` (suffixes after ``epuck/<robot>/``) leave the hub at most that often (Zenoh's
+    egress ``downsampling`` for that link protocol), so the watcher is not one more receiver of
+    each wheel command. Its protocol differs from every other endpoint of the hub: no node's link
+    is ever downsampled."""
+
+    locator: str
+    rates_hz: tuple[tuple[str, float], ...]
+
+
+def watcher_locator(hub_locator: str, folder: str | os.PathLike[str] | None = None) -> str:
+    """A locator for a :class:`WatcherLink` of the hub on ``hub_locator``, of the other protocol:
+    a unix socket in ``folder`` (default :func:`runtime_dir`) beside a tcp hub, a free loopback
+    tcp port beside a unix-socket hub."""
+    if _check_endpoint(hub_locator) == UNIX:
+        return f"tcp/127.0.0.1:{free_tcp_port()}"
+    name = f"watch-{os.getpid()}-{secrets.token_hex(3)}.sock"
+    return f"{UNIX}/{unix_socket_path(folder if folder is not None else runtime_dir(), name)}"
+
+
+def _watcher_section(watcher: WatcherLink, others: Sequence[str]) -> tuple[str, dict[str, Any]]:
+    """The watcher's protocol and its ``downsampling`` item; refused when another endpoint of
+    the session uses the same protocol (its link would be downsampled too)."""
+    proto = _check_endpoint(watcher.locator)
+    if any(_check_endpoint(e) == proto for e in others):
+        raise BusConfigError(f"watcher endpoint {watcher.locator!r}: the hub's other endpoints "
+                             f"use {proto} too; the watcher's link needs a protocol of its own")
+    rules = [{"key_expr": f"{messages.KEY_ROOT}/*/{suffix}", "freq": float(hz)}
+             for suffix, hz in watcher.rates_hz]
+    if not rules or not all(hz > 0 for _, hz in watcher.rates_hz):
+        raise BusConfigError("watcher link: give at least one key and positive rates")
+    return proto, {"id": "watcher", "link_protocols": [proto], "flows": ["egress"],
+                   "messages": ["put"], "rules": rules}
+
+
 def loopback_document(
     listen_port: int | None = None,
     connect: Sequence[str | int] = (),
     unix_socket: str | os.PathLike[str] | None = None,
     mode: str = "peer",
+    watcher: WatcherLink | None = None,
 ) -> dict[str, Any]:
     """The explicit config document of :func:`loopback_config` (a plain dict, for inspection)."""
     if mode not in MODES:
@@ -120,7 +158,13 @@ def loopback_document(
     protocols = sorted({_check_endpoint(e) for e in listen + connects}) or [TCP]
     if len(protocols) > 1:
         raise BusConfigError("mixing tcp and unix-socket endpoints in one session is not supported")
-    return {
+    downsampling: list[dict[str, Any]] = []
+    if watcher is not None:
+        proto, item = _watcher_section(watcher, listen + connects)
+        listen.append(watcher.locator)
+        protocols = sorted({*protocols, proto})
+        downsampling.append(item)
+    doc: dict[str, Any] = {
         "mode": mode,
         "scouting": {
             "multicast": {"enabled": False, "listen": False},
@@ -132,6 +176,9 @@ def loopback_document(
                                "rx": {"max_message_size": MAX_TRANSPORT_MESSAGE_BYTES}}},
         "adminspace": {"enabled": False},
     }
+    if downsampling:
+        doc["downsampling"] = downsampling
+    return doc
 
 
 def loopback_config(
@@ -139,15 +186,17 @@ def loopback_config(
     connect: Sequence[str | int] = (),
     unix_socket: str | os.PathLike[str] | None = None,
     mode: str = "peer",
+    watcher: WatcherLink | None = None,
 ) -> zenoh.Config:
     """Build the loopback-only Zenoh config.
 
     ``listen_port`` listens on ``tcp/127.0.0.1:PORT``; ``unix_socket`` listens on that socket path
     instead (``unixsock-stream``, no IP socket at all); ``connect`` lists endpoints to connect to
     (``"tcp/127.0.0.1:PORT"``, ``"unixsock-stream/PATH"`` or a bare port number). With neither
-    listen option the listen list is an explicit ``[]``.
+    listen option the listen list is an explicit ``[]``. ``watcher`` adds its listener of the
+    other protocol and its egress downsampling (:class:`WatcherLink`).
     """
-    doc = loopback_document(listen_port, connect, unix_socket, mode)
+    doc = loopback_document(listen_port, connect, unix_socket, mode, watcher)
     config = zenoh.Config.from_json5(json.dumps(doc))
     check_loopback(config)
     return config
@@ -177,8 +226,14 @@ def check_loopback(config: zenoh.Config) -> None:
         if got != want:
             raise BusConfigError(f"zenoh config {path} reads {got!r}, must be {want!r}")
     protocols = _read(config, "transport/link/protocols")
-    if protocols not in ([TCP], [UNIX]):
+    downsampling = _read(config, "downsampling") or []
+    both = sorted([TCP, UNIX])
+    if protocols not in ([TCP], [UNIX], both) or (protocols == both and len(downsampling) != 1):
         raise BusConfigError(f"zenoh config transport/link/protocols reads {protocols!r}")
+    for item in downsampling:  # only a watcher's link: egress, on one protocol of its own
+        if item.get("flows") != ["egress"] or len(item.get("link_protocols") or []) != 1:
+            raise BusConfigError(f"zenoh config downsampling reads {item!r}: only a watcher "
+                                 "link's egress on one protocol is built here")
     for path in ("listen/endpoints", "connect/endpoints"):
         endpoints = _read(config, path)
         if not isinstance(endpoints, list):
@@ -663,20 +718,22 @@ class Endpoint:
         """A unix-socket endpoint at ``path`` (keep it short: sun_path holds ~107 bytes)."""
         return cls(f"{UNIX}/{os.fspath(path)}")
 
-    def listen_config(self, credentials: Credentials | None = None) -> zenoh.Config:
+    def listen_config(self, credentials: Credentials | None = None,
+                      watcher: WatcherLink | None = None) -> zenoh.Config:
         """Config for the session that listens on this endpoint; with ``credentials`` only
-        sessions that present them may join."""
+        sessions that present them may join; ``watcher`` adds that :class:`WatcherLink`."""
         proto = _check_endpoint(self.locator)
         if proto == UNIX:
-            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
+            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :], watcher=watcher)
         else:
-            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]),
+                                     watcher=watcher)
         if credentials is not None:
             _with_auth(config, {"dictionary_file": str(credentials.dictionary_path)})
         return config
 
-    def _join(self, config: zenoh.Config) -> zenoh.Config:
-        creds = Credentials.find(self.locator)
+    def _join(self, config: zenoh.Config, hub: str | None = None) -> zenoh.Config:
+        creds = Credentials.find(hub or self.locator)
         if creds is not None:
             _with_auth(config, {"user": creds.user, "password": creds.password})
         return config
@@ -686,10 +743,11 @@ class Endpoint:
         with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
         return self._join(loopback_config(connect=[self.locator]))
 
-    def client_config(self) -> zenoh.Config:
+    def client_config(self, hub: str | None = None) -> zenoh.Config:
         """Config for a node of the daemon: a client of the hub listening on this endpoint,
-        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
-        return self._join(loopback_config(connect=[self.locator], mode="client"))
+        with the daemon's credentials when it has some (:meth:`Credentials.find`; those of the
+        hub's main endpoint ``hub`` when this is its :class:`WatcherLink`)."""
+        return self._join(loopback_config(connect=[self.locator], mode="client"), hub)
 
 
 # ---------------------------------------------------------------------------------------- Bus

@@ -36,6 +36,11 @@ def add_parser(subparsers: Any) -> None:
                         help="with --log: draw the log's scene at its end (as the 3D panel shows "
                              "it from above) into PNG and exit (needs the plot extra)")
     _common.add_bus(parser, default_connect=DEFAULT_CONNECT)
+    parser.add_argument("--via", metavar="LOCATOR", default=None,
+                        help="join the hub of --connect through this other endpoint of it, with "
+                             "its credentials: the watcher link a daemon opens for its own "
+                             "viewer (run --foxglove), where the control-rate keys arrive "
+                             "downsampled")
     _common.add_robot(parser)
     _common.add_node_common(parser)
     parser.set_defaults(func=run)
@@ -94,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"epuck-hil view: {err}", file=sys.stderr)
         return exitcodes.BAD_INPUT
     try:
-        bus = _common.open_node_bus(args, "viewer")
+        bus = _open_bus(args)
     except Exception:
         viewer.close()
         raise
@@ -116,6 +121,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"received {stats.received} bus messages, sent {stats.sent}, dropped "
               f"{stats.dropped} (viewer behind), malformed {stats.malformed}")
     return exitcodes.OK if _parent_gone(args.parent_pid) else exitcodes.INTERRUPTED
+
+
+def _open_bus(args: argparse.Namespace) -> Any:
+    """The viewer's bus: on the hub's watcher link (``--via``) or as any node's."""
+    if args.via is None or args.zenoh_config:
+        return _common.open_node_bus(args, "viewer")
+    from epuck_hil.bus import Endpoint
+
+    return _common.open_client_bus(Endpoint(args.via).client_config(hub=args.connect),
+                                   args.robot, command="viewer", where=args.via)
 
 
 def _watch_parent(pid: int | None, stop: threading.Event) -> None:

@@ -223,6 +223,7 @@ class Supervisor:
         self.log_count = 0
         self.nodes: dict[str, NodeProcess] = {}
         self.viewer: NodeProcess | None = None  # not a node the job depends on
+        self._watcher: Any = None  # the hub's bus.WatcherLink for the viewer
         self.summary: dict[str, Any] = {}
         self._estopped = False
         self._bus: Bus | None = None
@@ -590,7 +591,11 @@ class Supervisor:
                 # the hub takes only sessions that show this secret: its own nodes, and teach
                 # or replay of the same user (they read the file); nobody else on the machine
                 credentials = Credentials.create(locator)
-                hub_config = Endpoint(locator).listen_config(credentials)
+                if c.foxglove is not None:  # the viewer's own link, control-rate keys thinned
+                    from epuck_hil.viz.viewer import watcher_link
+
+                    self._watcher = watcher_link(locator)
+                hub_config = Endpoint(locator).listen_config(credentials, self._watcher)
             bus = Bus.open(hub_config, c.robot, source="supervisor",
                            user_config=c.zenoh_config is not None)
         except BaseException:
@@ -629,7 +634,9 @@ class Supervisor:
             if c.foxglove is not None:
                 from epuck_hil.viz.viewer import viewer_argv
 
-                self.viewer = NodeProcess("viewer", viewer_argv(endpoint, c.robot, c.foxglove, pid))
+                self.viewer = NodeProcess("viewer", viewer_argv(
+                    endpoint, c.robot, c.foxglove, pid,
+                    via=self._watcher.locator if self._watcher is not None else None))
                 if not c.quiet:
                     self.out(f"epuck-hil run: Foxglove viewer on ws://{c.foxglove} "
                              "(layout: docs/foxglove-layout.json)")

@@ -66,6 +66,12 @@ RELAYED_KEYS: tuple[str, ...] = tuple(k for k in messages.KEYS if k not in DRAWN
 """Keys only passed on to clients: subscribed while a client subscribes to their channel."""
 NICE_INCREMENT = 10
 """How far below its parent's scheduling priority the live viewer runs (``os.nice``)."""
+DOWNSAMPLED_HZ: dict[str, float] = {"cmd/wheels": 10.0, "link/encoders": 10.0,
+                                    "link/wire": 10.0}
+"""The keys published at the link's control rate (20 Hz) and the most a daemon's viewer gets of
+each per second (its own link to the hub, :func:`watcher_link`): the Plot and Raw Messages
+panels of the wheel commands, step counters and wire transactions show every other one or so.
+The scene (``exec/pose``, 10 Hz from the learner) is drawn from every message."""
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 """Playback speeds a :class:`LogPlayer` accepts (requests outside are clamped)."""
 
@@ -696,10 +702,23 @@ def _websocket() -> Any:
 # ------------------------------------------------------------------------ for the daemon
 
 
+def watcher_link(hub_locator: str) -> Any:
+    """The :class:`epuck_hil.bus.WatcherLink` a daemon's hub on ``hub_locator`` opens for its
+    viewer: a listener of the other protocol on whose link the keys of :data:`DOWNSAMPLED_HZ`
+    leave the hub at most that often. The hub then sends each wheel command to the link node
+    and only about every other one to the viewer, whose process mostly sleeps through them."""
+    from epuck_hil import bus
+
+    return bus.WatcherLink(bus.watcher_locator(hub_locator), tuple(DOWNSAMPLED_HZ.items()))
+
+
 def viewer_argv(connect: str, robot: str, address: str | None = None,
-                parent_pid: int | None = None) -> list[str]:
-    """The arguments after ``python -m epuck_hil`` that start the live viewer as a node."""
+                parent_pid: int | None = None, via: str | None = None) -> list[str]:
+    """The arguments after ``python -m epuck_hil`` that start the live viewer as a node (on the
+    hub's watcher link ``via`` when it has one, :func:`watcher_link`)."""
     argv = ["view", "--connect", connect, "--robot", robot, "--report"]
+    if via:
+        argv += ["--via", via]
     if address:
         argv += ["--foxglove", address]
     if parent_pid is not None:

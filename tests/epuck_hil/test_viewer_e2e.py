@@ -214,7 +214,8 @@ def _has_option(command: str, option: str) -> bool:
 
 @pytest.mark.skipif(not _has_option("run", "--foxglove"), reason="run --foxglove not wired")
 def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Path) -> None:
-    """``run --foxglove`` starts the viewer as one more node, loopback only; ``replay LOG
+    """``run --foxglove`` starts the viewer as one more node, loopback only, on the hub's
+    watcher link (its own unix socket: the step counters arrive downsampled); ``replay LOG
     --foxglove`` plays the log with a seek, loopback only."""
     baseline = multicast_groups()
     port = free_tcp_port()
@@ -229,6 +230,8 @@ def test_run_foxglove_then_replay_foxglove(tracker: ProcessTracker, tmp_path: Pa
         node = viewer_child(run.pid)
         assert node is not None
         tracker.pids.add(node)
+        argv = cmdline(node)  # on the hub's watcher link, where the control-rate keys thin out
+        assert argv[argv.index("--via") + 1].startswith("unixsock-stream/"), argv
         client.subscribe([viz.SCENE_TOPIC, ENCODERS])
         assert_loopback_only(node, port, baseline)
         assert_yields(node)
