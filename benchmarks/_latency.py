@@ -1,12 +1,20 @@
-"""The wheel-command latency harness the bus benchmarks share.
+"""The wheel-command latency harnesses the bus benchmarks share.
 
-This process is the hub (as the supervisor is): it publishes a ``WheelCommand`` on ``cmd/wheels``
-and a spawned client (the stand-in for the link node, :func:`epuck_hil.bus.echo_node`) sends the
-same bytes back on ``echo/wheels``. One-way latency is reported as round trip / 2.
+:class:`EchoHub`: this process is the hub (as the supervisor is): it publishes a ``WheelCommand``
+on ``cmd/wheels`` and a spawned client (the stand-in for the link node,
+:func:`epuck_hil.bus.echo_node`) sends the same bytes back on ``echo/wheels``. One-way latency is
+reported as round trip / 2.
 
     with EchoHub(endpoint) as hub:
         rtts = hub.round_trips(2000)
     print(one_way_line("plain", rtts))
+
+:class:`ControlLoop`: the wheel command on its real path. A spawned hub (the supervisor's
+stand-in: a peer listening on loopback, with the viewer's watcher link, subscribed to every key as
+its recorder is), a spawned link stand-in (a client of the hub publishing step counters at the
+link's 20 Hz and echoing each wheel command), and this process as the learner (a client of the
+hub answering each step-counter reading with a wheel command, as the path follower does). The
+time is from the command's put to its echo: learner → hub → link → hub → learner.
 """
 
 from __future__ import annotations
@@ -116,3 +124,105 @@ def ratio_line(name: str, rtts: list[float], base: list[float]) -> str:
 def spawn(target: Any, *args: Any) -> Any:
     """A daemon process of ``target(*args)`` in the spawn context (not started)."""
     return SPAWN.Process(target=target, args=args, daemon=True)
+
+
+LINK_PERIOD_S = 0.05
+"""The link's control cycle (20 Hz): one step-counter reading, one wheel command."""
+
+
+def hub_stand_in(locator: str, robot: str, watcher: B.WatcherLink | None, ready: Any,
+                 stop: Any) -> None:
+    """Spawn target: the supervisor's stand-in, the hub session listening on ``locator`` (and
+    on ``watcher``'s link), subscribed to every key of ``robot`` as the recorder is."""
+    with B.open_bus(B.Endpoint(locator).listen_config(None, watcher), robot,
+                    source="hub") as bus:
+        bus.subscribe("**", lambda _key, _data: None)
+        ready.set()
+        while not stop.wait(0.05):
+            pass
+
+
+def link_stand_in(locator: str, robot: str, period_s: float, ready: Any, stop: Any) -> None:
+    """Spawn target: the link node's stand-in, a client of the hub: a step-counter reading on
+    ``link/encoders`` every ``period_s``, each ``cmd/wheels`` sent back on ``echo/wheels``."""
+    with B.open_bus(B.Endpoint(locator).client_config(), robot, source="link") as bus:
+        echo = bus.publisher("echo/wheels")
+        bus.subscribe("cmd/wheels", lambda _key, data: echo.put(data))
+        encoders = bus.publisher("link/encoders")
+        bus.declare_liveliness("link")
+        ready.set()
+        seq = 0
+        while not stop.wait(period_s):
+            encoders.put(m.encode(m.Encoders(t_ns=time.time_ns(), seq=seq, left=seq,
+                                             right=-seq, raw_left=seq, raw_right=seq)))
+            seq += 1
+
+
+class ControlLoop:
+    """The wheel command on its real path (see the module's docstring), for a ``with`` block:
+    :attr:`locator` is the hub's endpoint, :attr:`watcher` its watcher link (None without)."""
+
+    def __init__(self, watcher: bool = True, robot: str = ROBOT,
+                 period_s: float = LINK_PERIOD_S) -> None:
+        from epuck_hil.viz.viewer import watcher_link
+
+        self.locator = B.Endpoint.tcp().locator
+        self.robot = robot
+        self.watcher = watcher_link(self.locator) if watcher else None
+        self._stop = SPAWN.Event()
+        self._hub_ready, self._link_ready = SPAWN.Event(), SPAWN.Event()
+        self._hub = spawn(hub_stand_in, self.locator, robot, self.watcher, self._hub_ready,
+                          self._stop)
+        self._link = spawn(link_stand_in, self.locator, robot, period_s, self._link_ready,
+                           self._stop)
+        self._reading = threading.Event()
+        self._echoed = threading.Event()
+
+    def __enter__(self) -> ControlLoop:
+        try:
+            self._hub.start()
+            if not self._hub_ready.wait(60):
+                raise RuntimeError("the hub stand-in did not come up")
+            self._link.start()
+            if not self._link_ready.wait(60):
+                raise RuntimeError("the link stand-in did not come up")
+            self.bus = B.Bus.open(B.Endpoint(self.locator).client_config(), self.robot,
+                                  source="learner")
+            self.bus.subscribe("link/encoders", lambda _k, _d: self._reading.set())
+            self.bus.subscribe("echo/wheels", lambda _k, _d: self._echoed.set())
+            self._pub = self.bus.publisher("cmd/wheels")
+            if not B.wait_for_subscriber(self._pub, 10):
+                raise RuntimeError("the link stand-in does not subscribe to cmd/wheels")
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def round_trips(self, n: int, warmup: int = 20) -> list[float]:
+        """Times (s) from a wheel command's put to its echo, one command per step-counter
+        reading, ``n`` after ``warmup`` more."""
+        times: list[float] = []
+        for i in range(warmup + n):
+            self._reading.clear()
+            if not self._reading.wait(5):
+                raise RuntimeError("no step-counter reading for 5 s")
+            data = wheel_command(i)
+            self._echoed.clear()
+            t0 = time.perf_counter()
+            self._pub.put(data)
+            if not self._echoed.wait(5):
+                raise RuntimeError(f"echo {i} lost")
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+        return times
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        bus = getattr(self, "bus", None)
+        if bus is not None:
+            bus.close()
+        for proc in (self._link, self._hub):
+            if proc.pid is not None:
+                proc.join(10)
+                if proc.is_alive():
+                    proc.kill()

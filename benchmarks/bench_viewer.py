@@ -1,24 +1,23 @@
 """What a connected Foxglove viewer costs the link and the learner: figures with and without it.
 
-Run: ``.venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jobs 3]
-[--conditions without,plain,viewer-layout,viewer,viewer-unyielding,ring,ring-yielding]
-[--no-learner] [--payload]``.
+Run: ``nice -n 10 .venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jobs 3]
+[--conditions without,viewer,viewer-direct,...] [--no-learner] [--no-latency] [--payload]``.
 
-1. Wheel-command latency (the harness of ``_latency.py``): this process is the hub (as the
-   supervisor is) and publishes a ``WheelCommand`` on ``cmd/wheels`` at 50 Hz; a spawned client
-   (the stand-in for the link node) echoes it. Step counters flow at the link's 20 Hz all along.
-   One-way latency = round trip / 2, measured in blocks alternating over the conditions
-   (:data:`CONDITIONS`): nothing more; a plain Zenoh subscriber of ``epuck/<robot>/**`` with a
-   Python callback (the peer: what any extra subscriber costs the hub); one of ``learner/**``
-   only (a session off the commands' path); ``epuck-hil view`` on the hub without a client, with
-   a Foxglove WebSocket client (another process) of the layout's topics
-   (``docs/foxglove-layout.json``: the wheel commands among them), or of every channel; the
-   viewer with that client at the hub's priority (``viewer-unyielding``: the viewer without
-   ``yield_to_nodes``); a bare session receiving the wheel commands into a Zenoh ring, no
-   Python per command (``ring``; ``ring-yielding`` at the viewer's priority): what one more
-   receiver of each command costs by itself.
-2. Learner ms/generation: a serving daemon (``run --serve``) runs the sine job from ``teach``
-   without and with the viewer and its client, alternately (``--jobs`` each); the figure is the
+1. Wheel-command latency on its real path (``_latency.ControlLoop``): a spawned hub (the
+   supervisor's stand-in, with the viewer's watcher link), a spawned link stand-in publishing step
+   counters at 20 Hz and echoing each wheel command, and this process as the learner answering
+   each reading with a command; the time is the command's put to its echo (learner -> hub -> link
+   -> hub -> learner), one way = half of it. Measured in blocks alternating over the conditions
+   (:data:`CONDITIONS`): nothing more; ``epuck-hil view`` as ``run --foxglove`` starts it, on the
+   hub's watcher link (the control-rate keys at most ``DOWNSAMPLED_HZ``), with a Foxglove
+   WebSocket client (another process) of every channel, of the layout's topics
+   (``docs/foxglove-layout.json``), or none; the peers on the hub's node endpoint, every message:
+   the viewer with that client (``viewer-direct``), the same at the hub's priority
+   (``viewer-unyielding``), a plain Zenoh subscriber of ``epuck/<robot>/**`` with a Python
+   callback, one of ``learner/**`` only, a bare session receiving the wheel commands into a Zenoh
+   ring (``ring``; ``ring-yielding`` at the viewer's priority).
+2. Learner ms/generation: a serving daemon runs the sine job from ``teach`` without and with
+   ``--foxglove`` and a client of every channel, alternately (``--jobs`` each); the figure is the
    median of the generations' own ``elapsed_ms`` in each condition's logs.
 3. ``--payload``: what the generations' drawing fields weigh (bytes on the bus and in
    ``/viz/scene``, build and encode time, log size), no bus.
@@ -37,23 +36,20 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _latency import SPAWN, EchoHub, one_way_line, ratio_line, spawn
+from _latency import SPAWN, ControlLoop, one_way_line, ratio_line, spawn
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
-from epuck_hil.viz.viewer import NICE_INCREMENT
+from epuck_hil.viz.viewer import DOWNSAMPLED_HZ, NICE_INCREMENT
 
 ROBOT = "epuck"
 REPO = Path(__file__).resolve().parents[1]
-COMMAND_PERIOD_S = 0.02
-"""Wheel commands at 50 Hz: faster than the follower sends them (one per step-counter reading)."""
 LAYOUT = REPO / "docs" / "foxglove-layout.json"
 
 
@@ -193,28 +189,50 @@ def viewer_at_parent_priority(locator: str, port: int, ready: Any, stop: Any) ->
             pass
 
 
+class Client:
+    """A Foxglove client process of the viewer on ``port`` subscribed to ``topics`` (None: every
+    channel), for a ``with`` block."""
+
+    def __init__(self, port: int, topics: list[str] | None = None) -> None:
+        self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
+        self.frames = SPAWN.Value("q", 0)
+        self.process = spawn(foxglove_client, port, topics, self.ready, self.stop, self.frames)
+
+    def __enter__(self) -> Client:
+        self.process.start()
+        if not self.ready.wait(60):
+            raise RuntimeError("the Foxglove client did not connect to the viewer")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.process.join(10)
+
+
 class Viewer:
     """``epuck-hil view`` on the hub plus a Foxglove client process subscribed to ``topics``
-    (None: every channel; no client with ``client=False``), for a ``with`` block;
-    ``yielding=False``: the viewer at the hub's priority (:func:`viewer_at_parent_priority`)."""
+    (None: every channel; no client with ``client=False``), for a ``with`` block. With ``via``
+    it joins on the hub's watcher link as ``run --foxglove`` starts it, else on the nodes'
+    endpoint; ``yielding=False``: at the hub's priority (:func:`viewer_at_parent_priority`)."""
 
     def __init__(self, locator: str, topics: set[str] | None = None, client: bool = True,
-                 yielding: bool = True) -> None:
+                 yielding: bool = True, via: str | None = None) -> None:
         self.locator = locator
+        self.via = via
         self.topics = sorted(topics) if topics is not None else None
         self.with_client = client
         self.yielding = yielding
-        self.frames = SPAWN.Value("q", 0)
         self.report = ""
 
     def __enter__(self) -> Viewer:
         port = B.free_tcp_port()
-        self.ready, self.stop = SPAWN.Event(), SPAWN.Event()
+        self.stop = SPAWN.Event()
         self.proc: Any = None
         self.unyielded: Any = None
         if self.yielding:
-            self.proc = _epuck_hil("view", "--connect", self.locator, "--foxglove", f":{port}",
-                                   "--robot", ROBOT, stdout=subprocess.PIPE,
+            via = ["--via", self.via] if self.via else []
+            self.proc = _epuck_hil("view", "--connect", self.locator, *via, "--foxglove",
+                                   f":{port}", "--robot", ROBOT, stdout=subprocess.PIPE,
                                    stderr=subprocess.DEVNULL)
         else:
             self.served = SPAWN.Event()
@@ -223,19 +241,16 @@ class Viewer:
             self.unyielded.start()
             if not self.served.wait(60):
                 raise RuntimeError("the viewer did not come up")
-        self.client = spawn(foxglove_client, port, self.topics, self.ready, self.stop,
-                            self.frames)
+        self.client = Client(port, self.topics)
         if self.with_client:
-            self.client.start()
-            if not self.ready.wait(60):
-                raise RuntimeError("the Foxglove client did not connect to the viewer")
+            self.client.__enter__()
         time.sleep(2.0)  # the viewer's session settles on the hub
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop.set()
         if self.with_client:
-            self.client.join(10)
+            self.client.__exit__()
         if self.unyielded is not None:
             self.unyielded.join(15)
             return
@@ -244,71 +259,65 @@ class Viewer:
         self.report = out.decode().strip()
 
 
-def _encoder_traffic(bus: B.Bus, stop: threading.Event) -> None:
-    """Step counters at the link's 20 Hz (what the viewer relays all the time)."""
-    seq = 0
-    while not stop.wait(0.05):
-        bus.publish("link/encoders", m.Encoders(t_ns=time.time_ns(), seq=seq, left=seq,
-                                                right=-seq, raw_left=seq, raw_right=seq))
-        seq += 1
+def _via(loop: ControlLoop) -> str | None:
+    return loop.watcher.locator if loop.watcher is not None else None
 
 
-CONDITIONS: dict[str, Callable[[str], Any]] = {
-    "without": lambda _locator: contextlib.nullcontext(),
-    "plain": lambda locator: PlainSubscriber(locator),
-    "plain-off-path": lambda locator: PlainSubscriber(locator, "learner/**"),
-    "viewer-alone": lambda locator: Viewer(locator, client=False),
-    "viewer-layout": lambda locator: Viewer(locator, layout_topics()),
-    "viewer": lambda locator: Viewer(locator),
-    "viewer-unyielding": lambda locator: Viewer(locator, yielding=False),
-    "ring": lambda locator: RingSession(locator),
-    "ring-yielding": lambda locator: RingSession(locator, NICE_INCREMENT),
+CONDITIONS: dict[str, Callable[[ControlLoop], Any]] = {
+    "without": lambda _loop: contextlib.nullcontext(),
+    "viewer": lambda loop: Viewer(loop.locator, via=_via(loop)),
+    "viewer-layout": lambda loop: Viewer(loop.locator, layout_topics(), via=_via(loop)),
+    "viewer-alone": lambda loop: Viewer(loop.locator, client=False, via=_via(loop)),
+    "viewer-direct": lambda loop: Viewer(loop.locator),
+    "viewer-unyielding": lambda loop: Viewer(loop.locator, yielding=False),
+    "plain": lambda loop: PlainSubscriber(loop.locator),
+    "plain-off-path": lambda loop: PlainSubscriber(loop.locator, "learner/**"),
+    "ring": lambda loop: RingSession(loop.locator),
+    "ring-yielding": lambda loop: RingSession(loop.locator, NICE_INCREMENT),
 }
-"""What runs beside the hub and the echo in each condition: nothing more; a plain subscriber of
-``**`` (the peer); one of ``learner/**`` only (off the commands' path); the viewer without a
-client; with a client of the layout's topics; with a client of every channel; the same at the
-hub's priority (not yielding); a bare session receiving the wheel commands into a Zenoh ring, at
-the hub's priority and at the viewer's."""
+"""What runs beside the control loop in each condition: nothing more; the viewer on the hub's
+watcher link with a client of every channel, of the layout's topics, or none; on the nodes'
+endpoint (every wheel command reaches it) with a client of every channel, the same at the hub's
+priority; a plain subscriber of ``**``; one of ``learner/**`` only; a bare session receiving the
+wheel commands into a Zenoh ring, at the hub's priority and at the viewer's."""
 LABELS = {
     "without": "without viewer",
+    "viewer": "viewer + client (all)",
+    "viewer-layout": "viewer + layout client",
+    "viewer-alone": "viewer, no client",
+    "viewer-direct": "same, every message",
+    "viewer-unyielding": "same, not yielding",
     "plain": "plain subscriber (peer)",
     "plain-off-path": "plain, learner/** only",
-    "viewer-alone": "viewer, no client",
-    "viewer-layout": "viewer + layout client",
-    "viewer": "viewer + client (all)",
-    "viewer-unyielding": "same, not yielding",
     "ring": "ring session of wheels",
     "ring-yielding": "same, yielding",
 }
 
 
-def latency_blocks(n: int, blocks: int, conditions: list[str]) -> tuple[dict[str, list[float]],
-                                                                         str]:
-    """Round-trip times (s) by condition, in alternating blocks; and the viewer's own report."""
+def latency_blocks(n: int, blocks: int, conditions: list[str]
+                   ) -> tuple[dict[str, list[float]], dict[str, str]]:
+    """Command-to-echo times (s) by condition, in alternating blocks; each viewer's report of
+    its last block (what it received)."""
     results: dict[str, list[float]] = {name: [] for name in conditions}
-    report = ""
-    with EchoHub(B.Endpoint.tcp(), robot=ROBOT) as hub:
-        traffic_stop = threading.Event()
-        traffic = threading.Thread(target=_encoder_traffic, args=(hub.bus, traffic_stop),
-                                   daemon=True)
-        traffic.start()
-        try:
-            for _ in range(blocks):
-                for name in conditions:
-                    with CONDITIONS[name](hub.locator) as beside:
-                        results[name] += hub.round_trips(n // blocks, warmup=100,
-                                                         period_s=COMMAND_PERIOD_S)
-                    report = getattr(beside, "report", "") or report
-        finally:
-            traffic_stop.set()
-    return results, report
+    reports: dict[str, str] = {}
+    with ControlLoop(robot=ROBOT) as loop:
+        for _ in range(blocks):
+            for name in conditions:
+                with CONDITIONS[name](loop) as beside:
+                    results[name] += loop.round_trips(n // blocks)
+                if getattr(beside, "report", ""):
+                    reports[name] = beside.report
+    return results, reports
 
 
 def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
-    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``)."""
+    """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``),
+    with ``viewer`` its ``--foxglove`` viewer and a client of every channel."""
     locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
+    port = B.free_tcp_port()
+    foxglove = ["--foxglove", f"127.0.0.1:{port}"] if viewer else []
     daemon = _epuck_hil("run", "--serve", "--quiet", "--listen", locator, "--log-dir", str(logs),
-                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                        *foxglove, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         deadline = time.monotonic() + 60
@@ -326,7 +335,7 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
                 print(f"  (teach exited {proc.returncode}: {' '.join(last)})", file=sys.stderr)
 
         if viewer:
-            with Viewer(locator):
+            with Client(port):
                 teach()
         else:
             teach()
@@ -400,6 +409,10 @@ def payload_figures(generations: int) -> None:
           f"drawn generation ({sizes[False] / 1024:.0f} kB → {sizes[True] / 1024:.0f} kB)")
 
 
+def _load() -> str:
+    return " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def main() -> None:
     """Run both measurements and print the figures and ratios."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -407,7 +420,7 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=2, help="alternating blocks per condition")
     parser.add_argument("--generations", type=int, default=30, help="EDA generations per job")
     parser.add_argument("--jobs", type=int, default=2, help="jobs per condition, alternating")
-    parser.add_argument("--conditions", default="without,plain,viewer-layout,viewer",
+    parser.add_argument("--conditions", default="without,viewer,viewer-direct",
                         help=f"latency conditions, comma-separated, of {', '.join(CONDITIONS)}")
     parser.add_argument("--no-learner", action="store_true", help="latency only")
     parser.add_argument("--no-latency", action="store_true", help="learner only")
@@ -421,16 +434,19 @@ def main() -> None:
     unknown = set(conditions) - set(CONDITIONS)
     if unknown or "without" not in conditions:
         parser.error(f"--conditions: need 'without' and some of {', '.join(CONDITIONS)}")
-    print(f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; wheel-command latency: "
-          f"{args.n} commands per condition in {args.blocks} alternating blocks, step counters "
-          "at 20 Hz")
+    rates = ", ".join(f"{k} {hz:g} Hz" for k, hz in DOWNSAMPLED_HZ.items())
+    print(f"{os.cpu_count()} CPUs, load {_load()}; wheel-command latency on its real path "
+          f"(learner -> hub -> link): {args.n} commands per condition in {args.blocks} "
+          f"alternating blocks, one per step-counter reading at 20 Hz; watcher link: {rates}")
     if not args.no_latency:
-        results, report = latency_blocks(args.n, args.blocks, conditions)
+        results, reports = latency_blocks(args.n, args.blocks, conditions)
+        print(f"  (load after: {_load()})")
         for name in conditions:
             print(one_way_line(LABELS[name], results[name]))
         for name in conditions[1:]:
             print(ratio_line(f"{LABELS[name]} / without", results[name], results["without"]))
-        print(f"  viewer: {report}")
+        for name, report in reports.items():
+            print(f"  {LABELS[name]}, its last block of {args.n // args.blocks} commands: {report}")
     if args.no_learner:
         return
     times: dict[bool, list[float]] = {False: [], True: []}
@@ -439,8 +455,8 @@ def main() -> None:
             for viewer in (False, True):
                 times[viewer] += learner_job(Path(d) / f"{k}-{viewer}", args.generations, viewer)
     print(f"learner (sine, {args.generations} generations, {args.jobs} jobs per condition, "
-          f"run --serve + teach, load {os.getloadavg()[0]:.1f}):")
-    for viewer, name in ((False, "without viewer"), (True, "with viewer + client")):
+          f"run --serve [--foxglove] + teach, load after {_load()}):")
+    for viewer, name in ((False, "without viewer"), (True, "--foxglove + client")):
         print(f"  {name:<22} median {statistics.median(times[viewer]):7.1f} ms/generation "
               f"(n={len(times[viewer])})")
     ratio = statistics.median(times[True]) / statistics.median(times[False])

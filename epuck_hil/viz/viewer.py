@@ -22,9 +22,16 @@ host is given.
 
 The live viewer's process runs :data:`NICE_INCREMENT` below its parent's priority
 (:func:`yield_to_nodes`, called before its session and server start): a watcher, it gives way to the
-link, the learner and the hub whenever they want a CPU it is using. Each wheel command it relays
-still wakes its Zenoh thread; at a lower priority that thread waits for the link's instead of
-delaying it. On a saturated machine the viewer then falls behind and drops, the robot does not.
+link, the learner and the hub whenever they want a CPU it is using. On a saturated machine the
+viewer then falls behind and drops, the robot does not.
+
+A daemon's viewer (``run --foxglove``) joins the hub on a link of its own (:func:`watcher_link`,
+``view --via``), where the keys published at the control rate (:data:`DOWNSAMPLED_HZ`: wheel
+commands, step counters, wire transactions) leave the hub at most 10 Hz (Zenoh's egress
+downsampling for that link): the hub does not send it every wheel command, and its process does not
+wake at each. Those channels are downsampled in that viewer (about every other message at the
+link's 20 Hz); the scene's keys and everything else arrive in full. ``view --connect`` alone gets
+every message.
 """
 
 from __future__ import annotations
