@@ -1,7 +1,8 @@
 """What a connected Foxglove viewer costs the link and the learner: figures with and without it.
 
 Run: ``nice -n 10 .venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--blocks 6] [--jobs 3]
-[--conditions without,viewer,viewer-direct,...] [--no-learner] [--no-latency] [--payload]``.
+[--conditions without,viewer,viewer-direct,...] [--harness real|hub] [--no-learner]
+[--no-latency] [--payload]``.
 
 1. Wheel-command latency on its real path (``_latency.ControlLoop``): a spawned hub (the
    supervisor's stand-in, with the viewer's watcher link), a spawned link stand-in publishing step
@@ -15,7 +16,9 @@ Run: ``nice -n 10 .venv/bin/python benchmarks/bench_viewer.py [--n 3000] [--bloc
    the viewer with that client (``viewer-direct``), the same at the hub's priority
    (``viewer-unyielding``), a plain Zenoh subscriber of ``epuck/<robot>/**`` with a Python
    callback, one of ``learner/**`` only, a bare session receiving the wheel commands into a Zenoh
-   ring (``ring``; ``ring-yielding`` at the viewer's priority).
+   ring (``ring``; ``ring-yielding`` at the viewer's priority). ``--harness hub``: this process
+   is the hub and times its own puts to an echo at 50 Hz (:class:`HubLoop`), where one more
+   receiver of each command shows most.
 2. Learner ms/generation: a serving daemon runs the sine job from ``teach`` without and with
    ``--foxglove`` and a client of every channel, alternately (``--jobs`` each); the figure is the
    median of the generations' own ``elapsed_ms`` in each condition's logs.
@@ -36,13 +39,14 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _latency import SPAWN, ControlLoop, one_way_line, ratio_line, spawn
+from _latency import SPAWN, ControlLoop, EchoHub, one_way_line, ratio_line, spawn
 
 from epuck_hil import bus as B
 from epuck_hil import messages as m
@@ -259,11 +263,52 @@ class Viewer:
         self.report = out.decode().strip()
 
 
-def _via(loop: ControlLoop) -> str | None:
+class HubLoop:
+    """The hub-side harness (``--harness hub``): this process is the hub, with the watcher link,
+    publishing a wheel command every ``HUB_PERIOD_S`` to an echo (``_latency.EchoHub``), step
+    counters at 20 Hz from a thread; the time is the command's put to its echo. Its commands come
+    faster than the follower sends them, and the hub's own put is timed: where one more receiver
+    of each command shows most."""
+
+    HUB_PERIOD_S = 0.02
+
+    def __init__(self) -> None:
+        from epuck_hil.viz.viewer import watcher_link
+
+        endpoint = B.Endpoint.tcp()
+        self.locator = endpoint.locator
+        self.watcher = watcher_link(self.locator)
+        self._hub = EchoHub(endpoint, endpoint.listen_config(None, self.watcher), robot=ROBOT)
+        self._stop = threading.Event()
+
+    def __enter__(self) -> HubLoop:
+        self._hub.__enter__()
+        self._traffic = threading.Thread(target=self._encoders, daemon=True)
+        self._traffic.start()
+        return self
+
+    def _encoders(self) -> None:
+        seq = 0
+        while not self._stop.wait(0.05):
+            self._hub.bus.publish("link/encoders", m.Encoders(
+                t_ns=time.time_ns(), seq=seq, left=seq, right=-seq, raw_left=seq, raw_right=seq))
+            seq += 1
+
+    def round_trips(self, n: int) -> list[float]:
+        """Command-to-echo times (s) of ``n`` commands."""
+        return self._hub.round_trips(n, warmup=100, period_s=self.HUB_PERIOD_S)
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._traffic.join(5)
+        self._hub.__exit__()
+
+
+def _via(loop: ControlLoop | HubLoop) -> str | None:
     return loop.watcher.locator if loop.watcher is not None else None
 
 
-CONDITIONS: dict[str, Callable[[ControlLoop], Any]] = {
+CONDITIONS: dict[str, Callable[[Any], Any]] = {
     "without": lambda _loop: contextlib.nullcontext(),
     "viewer": lambda loop: Viewer(loop.locator, via=_via(loop)),
     "viewer-layout": lambda loop: Viewer(loop.locator, layout_topics(), via=_via(loop)),
@@ -294,13 +339,14 @@ LABELS = {
 }
 
 
-def latency_blocks(n: int, blocks: int, conditions: list[str]
+def latency_blocks(n: int, blocks: int, conditions: list[str], harness: str = "real"
                    ) -> tuple[dict[str, list[float]], dict[str, str]]:
-    """Command-to-echo times (s) by condition, in alternating blocks; each viewer's report of
+    """Command-to-echo times (s) by condition, in alternating blocks, on the real path
+    (:class:`ControlLoop`) or the hub-side harness (:class:`HubLoop`); each viewer's report of
     its last block (what it received)."""
     results: dict[str, list[float]] = {name: [] for name in conditions}
     reports: dict[str, str] = {}
-    with ControlLoop(robot=ROBOT) as loop:
+    with ControlLoop(robot=ROBOT) if harness == "real" else HubLoop() as loop:
         for _ in range(blocks):
             for name in conditions:
                 with CONDITIONS[name](loop) as beside:
@@ -310,9 +356,31 @@ def latency_blocks(n: int, blocks: int, conditions: list[str]
     return results, reports
 
 
-def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
+def _children(pid: int) -> dict[str, int]:
+    """The ``epuck_hil`` sub-command of each child of ``pid`` → its pid."""
+    found: dict[str, int] = {}
+    with contextlib.suppress(OSError):
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            for child in Path(f"/proc/{pid}/task/{tid}/children").read_text().split():
+                with contextlib.suppress(OSError, ValueError, IndexError):
+                    argv = Path(f"/proc/{child}/cmdline").read_bytes().decode().split("\0")
+                    found[argv[argv.index("epuck_hil") + 1]] = int(child)
+    return found
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (0 when it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def learner_job(logs: Path, generations: int, viewer: bool) -> tuple[list[float], dict[str, float]]:
     """The generations' ``elapsed_ms`` of one sine job on a serving daemon (logs in ``logs``),
-    with ``viewer`` its ``--foxglove`` viewer and a client of every channel."""
+    with ``viewer`` its ``--foxglove`` viewer and a client of every channel; and the CPU seconds
+    of each of the daemon's nodes during the job."""
     locator = f"tcp/127.0.0.1:{B.free_tcp_port()}"
     port = B.free_tcp_port()
     foxglove = ["--foxglove", f"127.0.0.1:{port}"] if viewer else []
@@ -334,11 +402,14 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
                 last = err.decode(errors="replace").strip().splitlines()[-1:]
                 print(f"  (teach exited {proc.returncode}: {' '.join(last)})", file=sys.stderr)
 
+        nodes = _children(daemon.pid)
+        before = {name: _cpu_s(pid) for name, pid in nodes.items()}
         if viewer:
             with Client(port):
                 teach()
         else:
             teach()
+        cpu = {name: _cpu_s(pid) - before[name] for name, pid in nodes.items()}
     finally:
         daemon.send_signal(signal.SIGINT)
         daemon.wait(60)
@@ -349,7 +420,7 @@ def learner_job(logs: Path, generations: int, viewer: bool) -> list[float]:
         elapsed += [g.elapsed_ms for g in open_log(path).typed("learner/generation")]
     if not elapsed:
         raise RuntimeError(f"no generations logged in {logs}")
-    return elapsed
+    return elapsed, cpu
 
 
 def payload_figures(generations: int) -> None:
@@ -422,6 +493,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="jobs per condition, alternating")
     parser.add_argument("--conditions", default="without,viewer,viewer-direct",
                         help=f"latency conditions, comma-separated, of {', '.join(CONDITIONS)}")
+    parser.add_argument("--harness", choices=["real", "hub"], default="real",
+                        help="real: learner -> hub -> link at 20 Hz (default); hub: this "
+                             "process the hub, commands at 50 Hz to an echo")
     parser.add_argument("--no-learner", action="store_true", help="latency only")
     parser.add_argument("--no-latency", action="store_true", help="learner only")
     parser.add_argument("--payload", action="store_true",
@@ -435,11 +509,12 @@ def main() -> None:
     if unknown or "without" not in conditions:
         parser.error(f"--conditions: need 'without' and some of {', '.join(CONDITIONS)}")
     rates = ", ".join(f"{k} {hz:g} Hz" for k, hz in DOWNSAMPLED_HZ.items())
-    print(f"{os.cpu_count()} CPUs, load {_load()}; wheel-command latency on its real path "
-          f"(learner -> hub -> link): {args.n} commands per condition in {args.blocks} "
-          f"alternating blocks, one per step-counter reading at 20 Hz; watcher link: {rates}")
+    path = "on its real path (learner -> hub -> link), one per step-counter reading at 20 Hz" \
+        if args.harness == "real" else "hub -> echo at 50 Hz, step counters at 20 Hz"
+    print(f"{os.cpu_count()} CPUs, load {_load()}; wheel-command latency {path}: {args.n} "
+          f"commands per condition in {args.blocks} alternating blocks; watcher link: {rates}")
     if not args.no_latency:
-        results, reports = latency_blocks(args.n, args.blocks, conditions)
+        results, reports = latency_blocks(args.n, args.blocks, conditions, args.harness)
         print(f"  (load after: {_load()})")
         for name in conditions:
             print(one_way_line(LABELS[name], results[name]))
@@ -453,7 +528,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="ehv") as d:
         for k in range(args.jobs):
             for viewer in (False, True):
-                times[viewer] += learner_job(Path(d) / f"{k}-{viewer}", args.generations, viewer)
+                elapsed, cpu = learner_job(Path(d) / f"{k}-{viewer}", args.generations, viewer)
+                times[viewer] += elapsed
+                print(f"  job {k + 1} {'with' if viewer else 'without'} viewer: median "
+                      f"{statistics.median(elapsed):.1f} ms/generation; CPU s "
+                      + ", ".join(f"{n} {c:.2f}" for n, c in sorted(cpu.items()))
+                      + f"; load {_load()}", flush=True)
     print(f"learner (sine, {args.generations} generations, {args.jobs} jobs per condition, "
           f"run --serve [--foxglove] + teach, load after {_load()}):")
     for viewer, name in ((False, "without viewer"), (True, "--foxglove + client")):
