@@ -120,7 +120,7 @@ def watcher_locator(hub_locator: str, folder: str | os.PathLike[str] | None = No
     tcp port beside a unix-socket hub."""
     if _check_endpoint(hub_locator) == UNIX:
         return f"tcp/127.0.0.1:{free_tcp_port()}"
-    name = f"watch-{os.getpid()}-{secrets.token_hex(3)}.sock"
+    name = f"w{os.getpid()}-{secrets.token_hex(3)}.sock"  # short: sun_path holds ~107 bytes
     return f"{UNIX}/{unix_socket_path(folder if folder is not None else runtime_dir(), name)}"
 
 

@@ -4,6 +4,7 @@ control-rate keys leave the hub downsampled, while every node's link gets every 
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import threading
 import time
@@ -33,20 +34,22 @@ def test_the_downsampled_keys_are_relayed_keys_of_the_catalogue() -> None:
 
 
 def test_a_watcher_link_takes_the_other_protocol_loopback_only(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    runtime = Path(tempfile.mkdtemp(prefix="ehw", dir="/tmp"))  # short: a socket path's limit
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(runtime))
     tcp_hub = B.Endpoint.tcp()
     link = watcher_link(tcp_hub.locator)
-    assert link.locator.startswith(f"{B.UNIX}/{tmp_path / 'epuck-hil'}/")
+    assert link.locator.startswith(f"{B.UNIX}/{runtime / 'epuck-hil'}/")
     config = tcp_hub.listen_config(None, link)
     assert _read(config, "listen/endpoints") == [tcp_hub.locator, link.locator]
     assert _read(config, "transport/link/protocols") == sorted([B.TCP, B.UNIX])
     (item,) = _read(config, "downsampling")  # type: ignore[misc]
     assert item["link_protocols"] == [B.UNIX] and item["flows"] == ["egress"]
     assert {r["key_expr"] for r in item["rules"]} == {f"epuck/*/{k}" for k in DOWNSAMPLED_HZ}
-    unix_hub = B.Endpoint.unix(B.unix_socket_path(tmp_path))
+    unix_hub = B.Endpoint.unix(B.unix_socket_path(runtime))
     assert watcher_link(unix_hub.locator).locator.startswith("tcp/127.0.0.1:")
     assert viewer_argv(tcp_hub.locator, ROBOT, via=link.locator)[-2:] == ["--via", link.locator]
+    shutil.rmtree(runtime)
 
 
 def test_a_watcher_link_on_a_node_protocol_is_refused() -> None:
