@@ -17,6 +17,7 @@ from epuck_hil.bus.config import (
     BusError,
     BusRefusedError,
     BusUnreachableError,
+    WatcherLink,
     add_loopback_listener,
     check_access_control,
     check_endpoint,
@@ -38,6 +39,7 @@ from epuck_hil.bus.endpoint import (
     credentials_path,
     runtime_dir,
     unix_socket_path,
+    watcher_locator,
 )
 from epuck_hil.bus.network import (
     NetworkBus,
@@ -84,6 +86,7 @@ __all__ = [
     "RawHandler",
     "RobotHandler",
     "RobotLivelinessHandler",
+    "WatcherLink",
     "add_loopback_listener",
     "check_access_control",
     "check_endpoint",
@@ -104,5 +107,6 @@ __all__ = [
     "runtime_dir",
     "unix_socket_path",
     "wait_for_subscriber",
+    "watcher_locator",
     "zenoh_reason",
 ]

@@ -17,6 +17,7 @@ from epuck_hil.bus.config import (
     UNIX,
     BusConfigError,
     BusError,
+    WatcherLink,
     check_endpoint,
     free_tcp_port,
     loopback_config,
@@ -165,20 +166,22 @@ class Endpoint:
         """A unix-socket endpoint at ``path`` (keep it short: sun_path holds ~107 bytes)."""
         return cls(f"{UNIX}/{os.fspath(path)}")
 
-    def listen_config(self, credentials: Credentials | None = None) -> zenoh.Config:
+    def listen_config(self, credentials: Credentials | None = None,
+                      watcher: WatcherLink | None = None) -> zenoh.Config:
         """Config for the session that listens on this endpoint; with ``credentials`` only
-        sessions that present them may join."""
+        sessions that present them may join; ``watcher`` adds that :class:`WatcherLink`."""
         proto = check_endpoint(self.locator)
         if proto == UNIX:
-            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :])
+            config = loopback_config(unix_socket=self.locator[len(UNIX) + 1 :], watcher=watcher)
         else:
-            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]))
+            config = loopback_config(listen_port=int(self.locator.rpartition(":")[2]),
+                                     watcher=watcher)
         if credentials is not None:
             _with_auth(config, {"dictionary_file": str(credentials.dictionary_path)})
         return config
 
-    def _join(self, config: zenoh.Config) -> zenoh.Config:
-        creds = Credentials.find(self.locator)
+    def _join(self, config: zenoh.Config, hub: str | None = None) -> zenoh.Config:
+        creds = Credentials.find(hub or self.locator)
         if creds is not None:
             _with_auth(config, {"user": creds.user, "password": creds.password})
         return config
@@ -188,10 +191,11 @@ class Endpoint:
         with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
         return self._join(loopback_config(connect=[self.locator]))
 
-    def client_config(self) -> zenoh.Config:
+    def client_config(self, hub: str | None = None) -> zenoh.Config:
         """Config for a node of the daemon: a client of the hub listening on this endpoint,
-        with the daemon's credentials when it has some (:meth:`Credentials.find`)."""
-        return self._join(loopback_config(connect=[self.locator], mode="client"))
+        with the daemon's credentials when it has some (:meth:`Credentials.find`; those of the
+        hub's main endpoint ``hub`` when this is its :class:`WatcherLink`)."""
+        return self._join(loopback_config(connect=[self.locator], mode="client"), hub)
 
 
 
@@ -203,3 +207,11 @@ def unix_socket_path(directory: str | os.PathLike[str], name: str = "zenoh.sock"
     return path
 
 
+def watcher_locator(hub_locator: str, folder: str | os.PathLike[str] | None = None) -> str:
+    """A locator for a :class:`WatcherLink` of the hub on ``hub_locator``, of the other protocol:
+    a unix socket in ``folder`` (default :func:`runtime_dir`) beside a tcp hub, a free loopback
+    tcp port beside a unix-socket hub."""
+    if check_endpoint(hub_locator) == UNIX:
+        return f"tcp/127.0.0.1:{free_tcp_port()}"
+    name = f"w{os.getpid()}-{secrets.token_hex(3)}.sock"  # short: sun_path holds ~107 bytes
+    return f"{UNIX}/{unix_socket_path(folder if folder is not None else runtime_dir(), name)}"

@@ -22,9 +22,16 @@ host is given.
 
 The live viewer's process runs :data:`NICE_INCREMENT` below its parent's priority
 (:func:`yield_to_nodes`, called before its session and server start): a watcher, it gives way to the
-link, the learner and the hub whenever they want a CPU it is using. Each wheel command it relays
-still wakes its Zenoh thread; at a lower priority that thread waits for the link's instead of
-delaying it. On a saturated machine the viewer then falls behind and drops, the robot does not.
+link, the learner and the hub whenever they want a CPU it is using. On a saturated machine the
+viewer then falls behind and drops, the robot does not.
+
+A daemon's viewer (``run --foxglove``) joins the hub on a link of its own (:func:`watcher_link`,
+``view --via``), where the keys published at the control rate (:data:`DOWNSAMPLED_HZ`: wheel
+commands, step counters, wire transactions) leave the hub at most 10 Hz (Zenoh's egress
+downsampling for that link): the hub does not send it every wheel command, and its process does not
+wake at each. Those channels are downsampled in that viewer (about every other message at the
+link's 20 Hz); the scene's keys and everything else arrive in full. ``view --connect`` alone gets
+every message.
 """
 
 from __future__ import annotations
@@ -66,6 +73,12 @@ RELAYED_KEYS: tuple[str, ...] = tuple(k for k in messages.KEYS if k not in DRAWN
 """Keys only passed on to clients: subscribed while a client subscribes to their channel."""
 NICE_INCREMENT = 10
 """How far below its parent's scheduling priority the live viewer runs (``os.nice``)."""
+DOWNSAMPLED_HZ: dict[str, float] = {"cmd/wheels": 10.0, "link/encoders": 10.0,
+                                    "link/wire": 10.0}
+"""The keys published at the link's control rate (20 Hz) and the most a daemon's viewer gets of
+each per second (its own link to the hub, :func:`watcher_link`): the Plot and Raw Messages
+panels of the wheel commands, step counters and wire transactions show every other one or so.
+The scene (``exec/pose``, 10 Hz from the learner) is drawn from every message."""
 MIN_SPEED, MAX_SPEED = 0.01, 100.0
 """Playback speeds a :class:`LogPlayer` accepts (requests outside are clamped)."""
 
@@ -129,6 +142,15 @@ def yield_to_nodes(increment: int = NICE_INCREMENT) -> int:
             with contextlib.suppress(OSError):  # a thread that ended meanwhile
                 os.setpriority(os.PRIO_PROCESS, int(tid), niceness)
     return niceness
+
+
+def warm_up() -> None:
+    """Draw a built-in job's scene once and throw it away: what the scene needs at a job's start
+    (the demonstrations' module, numba's compiled resampling, ~1-2 CPU s) is loaded now, when the
+    viewer starts, not while the job's learner runs its first generations."""
+    job = messages.JobRequest(job="warm-up", demonstrations=[messages.DemoSpec(name="sine")],
+                              arena=None, parameters={}, scale=0.05, seed=0, mode="improved")
+    viz.VizListener().on_message(job, time.time_ns())
 
 
 # ------------------------------------------------------------------------------- channels
@@ -696,10 +718,23 @@ def _websocket() -> Any:
 # ------------------------------------------------------------------------ for the daemon
 
 
+def watcher_link(hub_locator: str) -> Any:
+    """The :class:`epuck_hil.bus.WatcherLink` a daemon's hub on ``hub_locator`` opens for its
+    viewer: a listener of the other protocol on whose link the keys of :data:`DOWNSAMPLED_HZ`
+    leave the hub at most that often. The hub then sends each wheel command to the link node
+    and only about every other one to the viewer, whose process mostly sleeps through them."""
+    from epuck_hil import bus
+
+    return bus.WatcherLink(bus.watcher_locator(hub_locator), tuple(DOWNSAMPLED_HZ.items()))
+
+
 def viewer_argv(connect: str, robot: str, address: str | None = None,
-                parent_pid: int | None = None) -> list[str]:
-    """The arguments after ``python -m epuck_hil`` that start the live viewer as a node."""
+                parent_pid: int | None = None, via: str | None = None) -> list[str]:
+    """The arguments after ``python -m epuck_hil`` that start the live viewer as a node (on the
+    hub's watcher link ``via`` when it has one, :func:`watcher_link`)."""
     argv = ["view", "--connect", connect, "--robot", robot, "--report"]
+    if via:
+        argv += ["--via", via]
     if address:
         argv += ["--foxglove", address]
     if parent_pid is not None:
