@@ -21,8 +21,8 @@ from epuck_hil import messages
 from epuck_hil.bus import NetworkBusInterface
 
 WINDOW_S = 1.5
-"""How long ``status`` listens: the heartbeat comes every 0.1 s, a link status on changes and
-with the heartbeat's state."""
+"""How long ``status`` listens: the heartbeat comes every 0.1 s (0.5 s from a link node under its
+local watchdog), a link status on changes and with the heartbeat's state."""
 
 RATE_SAMPLES = 64
 """Stamps kept per robot for the rate (the newest)."""
