@@ -603,7 +603,7 @@ def redrive(
     """
     should_stop = stop or (lambda: False)
     spec = link.spec
-    odometry = Odometry(spec, OdometryPose(*plan.start_pose, 0), detect_jumps=False)
+    odometry = Odometry(spec, OdometryPose(*plan.start_pose, 0))
     if recorder is not None:
         recorder.status(link, "connected")
     before = clock()
@@ -772,7 +772,7 @@ def odometry_path(
     start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> np.ndarray:
     """Dead-reckoned positions (n, 2) in metres from relative step counters."""
-    odometry = Odometry(dialect, OdometryPose(*start_pose, 0), detect_jumps=False)
+    odometry = Odometry(dialect, OdometryPose(*start_pose, 0))
     points = []
     for s in samples:
         pose = odometry.update(s.left, s.right, round(s.offset_s * NS_PER_S))
@@ -862,7 +862,7 @@ def compare(plan: RedrivePlan, run: RedriveRun) -> Divergence:
 def _end_pose(
     samples: Sequence[CounterSample], spec: DialectSpec, start: tuple[float, float, float]
 ) -> tuple[float, float, float]:
-    odometry = Odometry(spec, OdometryPose(*start, 0), detect_jumps=False)
+    odometry = Odometry(spec, OdometryPose(*start, 0))
     for s in samples:
         odometry.update(s.left, s.right, round(s.offset_s * NS_PER_S))
     pose = odometry.pose

@@ -102,28 +102,23 @@ class Odometry:
 
     ``update(left, right, t_ns)`` integrates the counter increments since the previous reading with
     :func:`arc_step` (exact when the wheel speeds were constant in between, as with the simulator's
-    kinematics). The first reading only sets the reference counters. A jump larger than the
-    firmware could have driven in the elapsed time (robot reset, ``P,0,0``) is treated as a
-    re-basing: the pose stays where it was and :attr:`discontinuities` counts it.
+    kinematics). The first reading only sets the reference counters. The counters are the link's
+    (``link/encoders``): continuous across wraps and resets, judged by the link against the
+    times its requests left, so every increment is motion. A reading's stamp is when its reply
+    arrived, which a busy host can make late, so the elapsed time between two stamps is no bound
+    on the motion between them.
     """
 
     def __init__(
         self,
         dialect: DialectSpec,
         pose: Pose | None = None,
-        *,
-        detect_jumps: bool = True,
-        jump_margin_steps: int = 50,
     ) -> None:
         self.dialect = dialect
         self._pose = pose if pose is not None else Pose(0.0, 0.0, 0.0, 0)
         self._reference: tuple[int, int] | None = None
         self._last_t_ns: int | None = None
         self._wheel_speeds = (0.0, 0.0)
-        self.detect_jumps = detect_jumps
-        self.jump_margin_steps = jump_margin_steps
-        self.discontinuities = 0
-        """How many counter jumps were absorbed by an automatic :meth:`rebase`."""
 
     @property
     def pose(self) -> Pose:
@@ -153,15 +148,6 @@ class Odometry:
         d_left = left - self._reference[0]
         d_right = right - self._reference[1]
         dt = (t_ns - self._last_t_ns) / NS_PER_S if self._last_t_ns is not None else 0.0
-        if self.detect_jumps and dt > 0.0:
-            limit = 1.5 * self.dialect.speed_limit * dt + self.jump_margin_steps
-            if abs(d_left) > limit or abs(d_right) > limit:
-                self.discontinuities += 1
-                self.rebase(left, right)
-                self._last_t_ns = t_ns
-                self._wheel_speeds = (0.0, 0.0)
-                self._pose = Pose(self._pose.x, self._pose.y, self._pose.theta, t_ns)
-                return self._pose
         mps = self.dialect.metres_per_step
         x, y, theta = arc_step(
             self._pose.x, self._pose.y, self._pose.theta,

@@ -118,21 +118,27 @@ def test_rebase_keeps_pose_continuous() -> None:
     assert (after.x, after.y, after.theta) == pytest.approx((before.x, before.y, before.theta))
     moved = odo.update(100, 100, NS + NS // 10)
     assert moved.x == pytest.approx(before.x + 100 * MPS)
-    assert odo.discontinuities == 0
 
 
-def test_counter_jump_is_detected_and_absorbed() -> None:
+def test_a_reading_stamped_late_is_motion_all_the_same() -> None:
+    """A reply read 430 ms late on a busy host: the next reading, stamped 51 ms after it, holds
+    the 455 ms of driving in between (229 steps). The link's counters are continuous and judged
+    against its requests' times, so the odometry integrates them all: the pose is where the
+    same arc driven in small readings ends."""
+    speeds, late_s = (263.0, 505.0), 0.455
     odo = Odometry(EPUCK2)
     odo.update(0, 0, 0)
-    before = odo.update(40, 40, NS // 20)
-    # A P,-30000,12 (or a reset) between two readings 50 ms apart: impossible to drive, so the
-    # pose is kept and the counters re-based.
-    jumped = odo.update(-30000, 12, 2 * NS // 20)
-    assert odo.discontinuities == 1
-    assert (jumped.x, jumped.y, jumped.theta) == pytest.approx((before.x, before.y, before.theta))
-    later = odo.update(-29950, 62, 3 * NS // 20)
-    assert later.x == pytest.approx(before.x + 50 * EPUCK2.metres_per_step)
-    assert odo.discontinuities == 1
+    odo.update(round(speeds[0] * 0.05), round(speeds[1] * 0.05), NS // 20)  # on time
+    base = (round(speeds[0] * 0.05), round(speeds[1] * 0.05))
+    end = (base[0] + round(speeds[0] * late_s), base[1] + round(speeds[1] * late_s))
+    jumped = odo.update(*end, NS // 20 + NS * 51 // 1000)  # stamped 51 ms later
+    fine = Odometry(EPUCK2)
+    fine.update(0, 0, 0)
+    for k in range(1, 11):
+        fine.update(round(end[0] * k / 10), round(end[1] * k / 10), k * NS // 20)
+    assert (jumped.x, jumped.y, jumped.theta) == pytest.approx(
+        (fine.pose.x, fine.pose.y, fine.pose.theta), abs=2e-4)
+    assert math.hypot(jumped.x, jumped.y) > 0.02  # the 229 steps moved it
 
 
 # ------------------------------------------------------------------------------------------
