@@ -419,16 +419,23 @@ def _stamp_slack(log: RunLog, encoders: Sequence[Any]) -> list[float]:
     """Per reading, its transaction's round trip beyond the median of the run's (seconds; 0 when
     the transaction is not in the log). A reading is stamped when its reply arrived
     (``link/wire``'s ``t_ns`` + ``rtt_ms``)."""
-    arrivals = {}
-    for wire in log.typed("link/wire"):
-        if wire.ok:
-            arrivals[round(wire.t_ns / 1e6 + wire.rtt_ms)] = wire.rtt_ms / 1000.0
-    rtts = [arrivals.get(round(e.t_ns / 1e6)) for e in encoders]
-    known = [r for r in rtts if r is not None]
-    if not known:
+    wires = sorted((w.t_ns / 1e6 + w.rtt_ms, w.rtt_ms / 1000.0)
+                   for w in log.typed("link/wire") if w.ok)
+    if not wires:
         return [0.0] * len(encoders)
-    median = statistics.median(known)
-    return [max(0.0, r - median) if r is not None else 0.0 for r in rtts]
+    arrival_ms = np.array([a for a, _ in wires])
+    rtt_s = np.array([r for _, r in wires])
+    stamps_ms = np.array([e.t_ns / 1e6 for e in encoders])
+    after = np.clip(np.searchsorted(arrival_ms, stamps_ms), 0, len(wires) - 1)
+    before = np.clip(after - 1, 0, len(wires) - 1)  # the closer of the arrivals around a stamp
+    nearest = np.where(np.abs(arrival_ms[before] - stamps_ms)
+                       <= np.abs(arrival_ms[after] - stamps_ms), before, after)
+    matched = np.abs(arrival_ms[nearest] - stamps_ms) < 1.0  # the reading's own transaction
+    if not matched.any():
+        return [0.0] * len(encoders)
+    median = float(np.median(rtt_s[nearest][matched]))
+    return [float(max(0.0, r - median)) if ok else 0.0
+            for r, ok in zip(rtt_s[nearest], matched, strict=True)]
 
 
 def redrive_plan(
