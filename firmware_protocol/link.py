@@ -46,7 +46,7 @@ _MARKER_REPLY = {  # not after a value byte (a corrupted stale reply "q,123c,4" 
                   + (rb"," + (rb"[0-9]{1,2}" if c == "C" else rb"-?[0-9]{1,10}")) * n + rb"\r\n")
     for c, n in _MARKER_FIELDS.items()
 }
-_MARKER_WIRE_BYTES = 2 + 6  # ``C\r``, ``c,NN\r\n``
+_MARKER_WIRE_BYTES = 3 + 6  # ``\rC\r``, ``c,NN\r\n``
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0  # RFC 6298's gains
 _POWER_SAVE_BELOW = 601  # e-puck1 speeds (steps/s) below which the motors' power save applies
 _BINARY = "binary"  # the kind of every binary request (its reply has no letter)
@@ -150,6 +150,7 @@ class _Retry:
     answered: int = 0
     unconfirmed: int = 0
     failures: int = 0  # lost or garbled in a row
+    timeouts: int = 0  # lost: each doubles the adaptive deadline (RFC 6298's back-off)
     not_found: int = 0
     unsynced: bool = False  # the next try needs a marker
     needs_marker: bool = False  # the request needed one from the start
@@ -281,6 +282,9 @@ class EpuckLink:
         self._in_handshake = False
         self._deadline: float | None = None  # the caller's bound on a handshake (link clock)
         self._binary_safe = False  # the firmware's parser is known idle: binary may go
+        # a resync's bare CR was the last byte sent: the parser takes the next byte, a zero too,
+        # as a line's first (§2.2), so the next write goes without the padding
+        self._line_start = False
         # kinds (a letter, or _BINARY) of tries whose reply never came or came garbled and may
         # still be on its way; emptied once a reply no such try can send has come
         self._suspect: set[str] = set()
@@ -422,6 +426,7 @@ class EpuckLink:
     def _close_port(self) -> None:
         with self._wlock:
             port, self._port, self._binary_safe = self._port, None, False
+            self._line_start = False  # what reached the robot of the last write is unknown
         self._clear_lines()
         self._suspect.clear()
         if port is not None:
@@ -499,7 +504,10 @@ class EpuckLink:
     # ------------------------------------------------------------------ transport
 
     def _padding(self) -> bytes:
-        """:func:`codec.padding` of the connected dialect (else the expected one, else both)."""
+        """:func:`codec.padding` of the connected dialect (else the expected one, else both);
+        nothing right after a resync (its zeros would begin a line: ``z,Command not found``)."""
+        if self._line_start:
+            return b""
         spec = self._spec
         return codec.padding(spec.name if spec is not None else self.settings.expected_dialect)
 
@@ -519,6 +527,7 @@ class EpuckLink:
         with self._wlock:
             self._require_port().write(data)
             self._binary_safe = self._binary_safe and idle
+            self._line_start = False
 
     def _waiting(self) -> bool:
         return bool(self._pushback) or bool(self._require_port().in_waiting)
@@ -593,6 +602,7 @@ class EpuckLink:
         rx = self._drain(duration)
         tx = self._padding() + b"\r"
         self._write(tx, idle=False)
+        self._line_start = True
         rx += self._drain(duration)
         self._clear_lines()
         self.stats.resyncs += 1
@@ -698,14 +708,15 @@ class EpuckLink:
 
     def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
         """A try's reply deadline: wire time + SRTT + 4·RTTVAR within [wire +
-        ``deadline_floor_s``, per-try] once sampled enough and while ``state`` allows it."""
+        ``deadline_floor_s``, per-try] once sampled enough and while ``state`` allows it, doubled
+        for every reply of the request that did not come in time (late replies come in runs)."""
         deadline_s = state.per_try
         estimator = self.stats.rtt.get(label)
         if (state.quick and self.settings.adaptive_deadline and state.sample
                 and estimator is not None and estimator.samples >= self.settings.deadline_samples):
             wire = (wire_bytes + estimator.rx_bytes) * BYTE_TIME_S
-            deadline_s = min(deadline_s, wire + max(self.settings.deadline_floor_s,
-                                                    estimator.bound_s))
+            bound_s = max(self.settings.deadline_floor_s, estimator.bound_s)
+            deadline_s = min(deadline_s, wire + bound_s * 2**state.timeouts)
         if state.quick and state.number == 0:
             self.stats.reply_deadline_s = deadline_s
         state.early = deadline_s < state.per_try
@@ -726,6 +737,7 @@ class EpuckLink:
         state.problems.append(outcome.detail or status.value)
         if status is _Status.TIMEOUT:
             self.stats.timeouts += 1
+            state.timeouts += 1
             self.stats.early_timeouts += state.early
             state.attempt += not (state.early and state.free_try)  # an early end may be free
         elif status in (_Status.GARBAGE, _Status.REJECTED):
@@ -776,7 +788,8 @@ class EpuckLink:
             return _Status.RESYNCED, False
         t0, t_ns = self._clock(), self._wall_ns()
         self._discard_stale()
-        tx = self._padding() + codec.encode_ascii(letter)  # a binary try may have been cut
+        # a binary try may have been cut (the padding), an ASCII line too (the CR)
+        tx = self._padding() + b"\r" + codec.encode_ascii(letter)
         self._write(tx + request)
         pattern = _MARKER_REPLY[letter]
 

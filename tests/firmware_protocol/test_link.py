@@ -546,7 +546,7 @@ def test_binary_q_is_used_when_safe_and_ascii_after_resync() -> None:
         assert reading.raw_left == 70000 - 65536
         rig.robot.drop_binary = 1
         once = link.read_steps()
-        marked = padding("epuck2") + b"C\r\xaf\x00"  # padded: the lost try may have been cut
+        marked = padding("epuck2") + b"\rC\r\xaf\x00"  # padded: the lost try may have been cut
         assert rig.port.written[-2:] == [b"\xaf\x00", marked]
         assert once.left == reading.left and link.stats.resyncs == 0
         rig.robot.drop_binary = 3
@@ -579,7 +579,7 @@ def test_garbage_reply_is_retried_at_once_then_resynced() -> None:
         assert [t.ok for t in rig.transactions if t.command == "Q"] == [False, False, True]
         assert any(t.command == "resync" and t.tx == resync for t in rig.transactions)
         link.read_steps()
-        assert rig.port.written[-1] == padding("epuck1") + b"C\rQ\r" and link.stats.syncs == 1
+        assert rig.port.written[-1] == padding("epuck1") + b"\rC\rQ\r" and link.stats.syncs == 1
         rig.robot.override("Q", *[b"q,1\xff34,1029\r\n"] * 3)
         reading = link.read_steps()
         assert (reading.left, reading.right) == (0, 0)

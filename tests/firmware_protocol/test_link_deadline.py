@@ -376,6 +376,27 @@ def test_retried_drive_and_read_accepts_counters_at_the_new_speeds() -> None:
         link.stop()
 
 
+def test_nothing_after_a_resync_begins_a_line_with_zeros() -> None:
+    """A resync's bare CR leaves the parser taking the next byte, a zero too, as a line's first
+    (§2.2): the write after it goes without the padding, so no ``z,Command not found`` answers
+    the link's own zeros and takes the place of a reply."""
+    sim, link, clock = _driving_link(_DroppingSim)
+    records: list[Transaction] = []
+    with link:
+        _drive_at_800(link, clock)
+        link.on_transaction = records.append
+        sim.drop_next = 3
+        reading = link.drive_and_read(100, 100)
+        resyncs = [t.tx for t in records if t.command == "resync"]
+        assert resyncs == [padding("epuck1") + b"\r", b"\r"]
+        assert not any(b"Command not found" in t.rx for t in records)
+        assert [(t.command, t.ok) for t in records][-1] == ("Q", True)
+        truth = sim.step_counters
+        assert truth[0] - SLACK <= reading.raw_left <= truth[0]
+        link.stop()
+        assert tuple(sim.actual_speeds) == (0.0, 0.0)
+
+
 class _TamperingSim(_DroppingSim):
     """The simulator, reporting ``report_left`` as the left counter in its next counter reply."""
 
@@ -446,7 +467,7 @@ def test_lost_drive_and_read_reply_is_retried_in_binary_behind_a_marker() -> Non
         assert [(t.command, t.ok) for t in records] == [
             ("-D-Q", False), ("sync", True), ("-D-Q", True)
         ]
-        assert records[1].tx + records[2].tx == padding("epuck1") + b"C\r" + records[0].tx
+        assert records[1].tx + records[2].tx == padding("epuck1") + b"\rC\r" + records[0].tx
         assert link.stats.resyncs == 0 and link.last_commanded == (100, 100)
         truth = sim.step_counters
         assert truth[0] - SLACK <= reading.raw_left <= truth[0]
