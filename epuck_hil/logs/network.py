@@ -32,7 +32,6 @@ from epuck_hil.logs.recorder import (
     Recorder,
     RecorderError,
     default_log_path,
-    warm_drawing_once,
 )
 
 log = logging.getLogger(__name__)
@@ -143,7 +142,6 @@ class NetworkRecorder:
 
     def attach(self, net: NetworkBusInterface) -> None:
         """Subscribe to the robots' messages and liveliness on ``net``."""
-        warm_drawing_once(0.0)
         self.net = net
         self._subscriptions += list(net.watch_robots(self._on_liveliness, self.robots))
         self._subscriptions += list(net.subscribe_robots(self._on_message, self.robots))

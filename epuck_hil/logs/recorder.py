@@ -187,31 +187,6 @@ RAW_TYPES: frozenset[type[Any]] = frozenset(
 steer no file): only their ``t_ns`` is read, for the publish time."""
 
 
-_warming = threading.Lock()
-_warm_started = False
-
-
-WARM_DELAY_S = 5.0
-"""The drawing kernel is loaded this long after the first recorder of a process starts: after
-the start-up of the nodes started with it (its second of CPU would slow theirs), before a job
-usually comes (one that comes first is drawn in its callback, loading it there)."""
-
-
-def warm_drawing_once(delay_s: float = WARM_DELAY_S) -> None:
-    """Run :func:`epuck_hil.viz.scene.warm_drawing` in a thread ``delay_s`` from now, once per
-    process (the first call decides: ``record`` warms at once, its nodes are other processes
-    started with the fleet)."""
-    global _warm_started
-    with _warming:
-        if _warm_started:
-            return
-        _warm_started = True
-    timer = threading.Timer(delay_s, foxglove.warm_drawing)
-    timer.name = "warm-drawing"
-    timer.daemon = True
-    timer.start()
-
-
 class RecorderError(Exception):
     """The log cannot be written (disk full, file-size limit, I/O error); one line, naming the
     file and the reason."""
@@ -324,7 +299,6 @@ class Recorder:
         except OSError as err:  # disk full at start: no empty file left claiming to be a log
             self._discard_file()
             raise RecorderError(_describe_os_error(self.path, err)) from err
-        warm_drawing_once()  # before the first job's demonstration must be drawn
         self._stop = threading.Event()
         self._flusher: threading.Thread | None = None
         if flush_interval is not None:

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from epuck_hil import messages
+from learner.demos import BUILTIN_DEMOS, builtin_demo
 
 FRAME_ID = "odom"
 """The frame every ``/viz`` message is drawn in: the odometry frame, metres."""
@@ -333,7 +334,7 @@ EXECUTED_PIECE_NS = 250_000_000
 """Log time between two pieces of the executed path drawn while the robot drives."""
 
 DRAWN_POINTS = 500
-"""Demonstration and paths are drawn with at most this many points (resampled by arc length)."""
+"""Demonstration and paths are drawn with at most this many points (every k-th point)."""
 
 CIRCLE_SEGMENTS = 48
 
@@ -449,31 +450,17 @@ def arena_outlines(
 
 
 def _drawn(points: Sequence[Sequence[float]]) -> list[list[float]]:
-    """At most :data:`DRAWN_POINTS` points of a polyline (2-D), resampled by arc length."""
+    """At most :data:`DRAWN_POINTS` points of a polyline (2-D) for display: every k-th point and
+    the last."""
     pts = [[float(p[0]), float(p[1])] for p in points]
     if len(pts) <= DRAWN_POINTS:
         return pts
-    import numpy as np
-
-    from learner.demos import resample_arc_length
-
-    return [[float(x), float(y)] for x, y in
-            resample_arc_length(np.asarray(pts), DRAWN_POINTS).tolist()]
-
-
-def warm_drawing() -> None:
-    """Load what drawing a long polyline or a built-in demonstration needs (the learner's
-    resampling kernel: seconds the first time in a process, on a busy machine more), so the
-    first job's drawing does not stall the thread that draws it (a recorder's bus callbacks:
-    the hub closes a session that takes nothing for 5 s, and what it queued is lost)."""
-    _drawn([[float(i), 0.0] for i in range(DRAWN_POINTS + 2)])
-    _builtin_points("sine")
+    kept = pts[:: math.ceil((len(pts) - 1) / (DRAWN_POINTS - 1))]
+    return kept if kept[-1] is pts[-1] else [*kept, pts[-1]]
 
 
 def _builtin_points(name: str | None) -> list[list[float]] | None:
     """The points of a built-in demonstration named in a job (the job carries only the name)."""
-    from learner.demos import BUILTIN_DEMOS, builtin_demo
-
     if name not in BUILTIN_DEMOS:
         return None
     return [[float(p[0]), float(p[1])] for p in builtin_demo(name).points.tolist()]

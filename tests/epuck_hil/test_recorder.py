@@ -127,6 +127,42 @@ def test_scene_holds_demonstration_learned_and_executed_paths(tmp_path: Path) ->
     assert pose["pose"]["orientation"]["z"] == pytest.approx(0.99978, abs=1e-4)  # sin(3.1/2)
 
 
+def _draw_long_paths(path: str) -> list[str]:
+    """In a fresh process: a job on the built-in sine (1 000 points) and a 3 000-point executed
+    path through a recorder; the numba kernels loaded or compiled by then."""
+    import numba
+
+    robot, t0 = "epuck", 1_800_000_000_000_000_000
+    executed = [[i * 1e-4, 0.01 * (i % 7)] for i in range(3000)]
+    with Recorder(Path(path), robot, {}, clock_ns=lambda: t0) as rec:
+        rec.record_message(m.key(robot, "job/request"), m.encode(SAMPLES["job/request"]), t0)
+        result = dataclasses.replace(SAMPLES["exec/result"], executed_path=executed)
+        rec.record_message(m.key(robot, "exec/result"), m.encode(result), t0 + 1)
+    import learner.compiled as compiled
+
+    return [name for name, f in vars(compiled).items()
+            if isinstance(f, numba.core.registry.CPUDispatcher) and f.signatures]
+
+
+def test_drawing_loads_no_kernel_in_the_recorder(tmp_path: Path) -> None:
+    """A recorder draws in its bus callbacks: a long demonstration or executed path is drawn
+    with every k-th point, so nothing there loads (or, on a fresh install, compiles) a kernel
+    (seconds, on a busy machine more: the hub drops a session that takes nothing for 5 s)."""
+    path = tmp_path / "run.mcap"
+    with SPAWN.Pool(1) as pool:
+        loaded = pool.apply(_draw_long_paths, (str(path),))
+    assert loaded == []
+    msgs, *_ = read_all(path)
+    scenes = [json.loads(msg.data) for _, ch, msg in msgs if ch.topic == "/viz/scene"]
+    last = {e["id"]: e for e in scenes[-1]["entities"]}
+    for name, n_points, end in (("demonstration", 1000, None), ("executed_path", 3000, 0.2999)):
+        points = last[name]["lines"][0]["points"]
+        assert 2 <= len(points) <= foxglove.DRAWN_POINTS < n_points
+        if end is not None:
+            assert points[-1]["x"] == pytest.approx(end)
+            assert points[0]["x"] == 0.0
+
+
 def test_link_status_changes_and_faults_go_to_viz_log(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     status = SAMPLES["link/status"]
