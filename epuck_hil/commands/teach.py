@@ -14,6 +14,10 @@ from epuck_hil.commands.run import add_learner_options, learner_parameters
 CANCEL_WAIT_S = 5.0
 """How long ``teach`` waits for the daemon to confirm a cancel (the job's ``exec/result``)."""
 
+LEARNER_GONE_S = 5.0
+"""How long the learner's liveliness token may be gone before ``teach`` fails the job: on a
+loaded machine a session can miss its lease, and its tokens come back once it reconnects."""
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Register the ``teach`` sub-command."""
@@ -104,15 +108,22 @@ def run(args: argparse.Namespace) -> int:
         bus.publish("job/request", job.request)
         print(f"epuck-hil teach: submitted job {job_id}", file=sys.stderr)
         deadline = time.monotonic() + args.timeout
+        gone_since: float | None = None
         while not done.wait(0.1):
+            now = time.monotonic()
             if stop.is_set():
                 cancel(bus, "interrupted")
                 return exitcodes.INTERRUPTED
-            if time.monotonic() > deadline:
+            if now > deadline:
                 return cancel(bus, f"not done after {args.timeout:.0f} s")
-            if not alive.is_set():
+            if alive.is_set():
+                gone_since = None
+            elif gone_since is None:
+                gone_since = now
+            elif now - gone_since > LEARNER_GONE_S:
                 print(f"epuck-hil teach: the daemon's learner node on {where} went away "
-                      f"before job {job_id} finished", file=sys.stderr)
+                      f"before job {job_id} finished (gone for {LEARNER_GONE_S:.0f} s)",
+                      file=sys.stderr)
                 return exitcodes.JOB_FAILED
         result: ExecResult = outcome["result"]
         learned = outcome.get("learned")
