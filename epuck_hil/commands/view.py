@@ -66,7 +66,6 @@ def run(args: argparse.Namespace) -> int:
         is_loopback,
         parse_address,
         serve_log,
-        warm_up,
         yield_to_nodes,
     )
 
@@ -79,7 +78,6 @@ def run(args: argparse.Namespace) -> int:
         return _picture(args)
     if not args.log:
         yield_to_nodes()  # before the SDK's and Zenoh's threads: they inherit it
-        warm_up()  # before the first job, not during its learning
     stop = _common.stop_on_signals()
     watchdog = threading.Thread(target=_watch_parent, args=(args.parent_pid, stop), daemon=True)
     watchdog.start()

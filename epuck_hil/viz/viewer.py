@@ -144,15 +144,6 @@ def yield_to_nodes(increment: int = NICE_INCREMENT) -> int:
     return niceness
 
 
-def warm_up() -> None:
-    """Draw a built-in job's scene once and throw it away: what the scene needs at a job's start
-    (the demonstrations' module, numba's compiled resampling, ~1-2 CPU s) is loaded now, when the
-    viewer starts, not while the job's learner runs its first generations."""
-    job = messages.JobRequest(job="warm-up", demonstrations=[messages.DemoSpec(name="sine")],
-                              arena=None, parameters={}, scale=0.05, seed=0, mode="improved")
-    viz.VizListener().on_message(job, time.time_ns())
-
-
 # ------------------------------------------------------------------------------- channels
 
 
