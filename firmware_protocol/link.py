@@ -215,7 +215,7 @@ class LinkSettings:
     reconnect_delay_s: float = 0.5
     adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
     deadline_floor_s: float = 0.05  # at least wire time + this,
-    deadline_samples: int = 8  # once this many round trips were sampled
+    deadline_samples: int = 1  # once this many round trips were sampled (RFC 6298: the first)
     power_save: str = "rate"  # e-puck1: "rate" (at most power_save_rate_hz Ds a second while a
     power_save_rate_hz: float = 10.0  # wheel is below 601 steps/s) or "off" (a D every cycle)
     drive_interval_s: float = 0.008  # drive_now: at most one packet per this
