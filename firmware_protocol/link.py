@@ -978,6 +978,7 @@ class EpuckLink:
                 self._port.write(tx)
             except (serial.SerialException, OSError):
                 return False  # the control cycle finds the port failed
+            self._line_start = False
             self._drive_times.append((t0, clamped))
             self._drives += 1
             self.last_commanded = clamped
