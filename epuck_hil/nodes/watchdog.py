@@ -6,9 +6,10 @@ for it. The watchdog is a small parent process that holds no bus and no port: it
 0.1 s from the node's heartbeat thread), and when the node exits by a signal, or sends no
 heartbeat for :data:`HEARTBEAT_LOST_S` while stopped (for :data:`HEARTBEAT_DEAD_S` whatever its
 state), kills it, opens the port and sends the padded ``S`` at once, then starts it again after a
-back-off (doubling up to :data:`MAX_BACKOFF_S`). SIGINT/SIGTERM go to the node, which stops the
-robot on its way out; a node that exits by itself (done, or the port cannot be opened) ends the
-watchdog with its exit code.
+back-off (doubling up to :data:`MAX_BACKOFF_S`). SIGINT/SIGTERM go to the node (also to one
+that was starting when they came), which stops the robot on its way out; one still running
+:data:`STOP_GRACE_S` later is killed and stopped like a frozen one. A node that exits by itself
+(done, or the port cannot be opened) ends the watchdog with its exit code.
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ handshake, which stops the robot), a node starting on a busy machine is given th
 FIRST_BACKOFF_S = 0.5
 MAX_BACKOFF_S = 10.0
 
+STOP_GRACE_S = 10.0
+"""After SIGINT/SIGTERM the node has this long to stop the robot and exit; then it is killed
+and the watchdog sends ``S`` itself."""
+
 CHECK_S = 0.05
 """How often a silent node (no byte for :data:`HEARTBEAT_LOST_S`) or one that closed its pipe
 is looked at again."""
@@ -58,10 +63,11 @@ class Watchdog:
         self.restarts = 0
         self.stops_sent = 0
         self._signal: int | None = None
+        self._signal_t = 0.0
         self._child: subprocess.Popen[bytes] | None = None
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        self._signal = signum
+        self._signal, self._signal_t = signum, time.monotonic()
         if self._child is not None and self._child.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 self._child.send_signal(signal.SIGTERM)
@@ -120,8 +126,12 @@ class Watchdog:
                     pipe_open = False
             if child.poll() is not None:
                 return None
-            if self._signal is not None:
-                continue  # the node is stopping the robot on SIGTERM: let it
+            if self._signal is not None:  # the node is stopping the robot on SIGTERM: let it
+                waited = time.monotonic() - self._signal_t
+                if waited > STOP_GRACE_S:
+                    name = signal.Signals(self._signal).name
+                    return f"had not exited {waited:.1f} s after {name}"
+                continue
             silent = time.monotonic() - last
             if silent > HEARTBEAT_LOST_S and (process_stopped(child.pid)
                                                or silent > limit):
@@ -135,6 +145,9 @@ class Watchdog:
             while True:
                 child, read_fd = self._start()
                 self._child = child
+                if self._signal is not None:  # it came while the node was starting: pass it on
+                    with contextlib.suppress(ProcessLookupError):
+                        child.send_signal(signal.SIGTERM)
                 started = time.monotonic()
                 try:
                     why = self._watch(child, read_fd)
@@ -145,6 +158,8 @@ class Watchdog:
                         child.kill()  # SIGKILL also ends a stopped process
                     child.wait()  # its exit releases the port's lock
                     self.stop_robot(why + ": killed it")
+                    if self._signal is not None:
+                        return 130
                 else:
                     code = child.wait()
                     if self._signal is not None:

@@ -107,10 +107,7 @@ def run_watched(tracker: ProcessTracker, log_dir: Path, *args: str,
                 watched.new_groups |= multicast_groups(pid) - baseline
             watched.samples += 1
         time.sleep(0.1)
-    try:
-        watched.code = proc.wait(max(1.0, deadline - time.monotonic()))
-    except subprocess.TimeoutExpired:
-        pytest.fail(f"epuck-hil run did not finish in {timeout:.0f} s; stderr:\n{proc.stderr}")
+    watched.code = proc.wait(max(1.0, deadline - time.monotonic()))
     watched.duration_s = time.monotonic() - started
     watched.stderr, watched.stdout = proc.stderr, proc.stdout
     return watched

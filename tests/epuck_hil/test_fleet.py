@@ -11,7 +11,6 @@ import json
 import os
 import re
 import signal
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -245,10 +244,7 @@ class RunningFleet:
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 90.0) -> int:
         """Signal the fleet and wait for its exit code."""
         self.proc.popen.send_signal(sig)
-        try:
-            return self.proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"the fleet did not stop; stderr:\n{self.proc.stderr}")
+        return self.proc.wait(timeout)
 
 
 @pytest.fixture

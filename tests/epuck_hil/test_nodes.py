@@ -448,3 +448,83 @@ def test_the_local_watchdog_wakes_per_heartbeat_and_sees_a_node_that_dies(
             child.kill()
         child.wait()
         os.close(read_fd)
+
+
+def _watchdog_on(monkeypatch: pytest.MonkeyPatch, node_code: str, *,
+                 signal_during_start: bool) -> tuple[Any, list[str], list[Any]]:
+    """A :class:`Watchdog` whose node is ``python -c node_code`` (which prints ``ready`` once its
+    signal handlers are set, and never writes its heartbeat pipe);
+    with ``signal_during_start`` a SIGINT reaches the watchdog while the node is being started,
+    before the watchdog knows it (the handler sees no node)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from epuck_hil.nodes import watchdog as watchdog_module
+
+    said: list[str] = []
+    children: list[Any] = []
+    dog = watchdog_module.Watchdog(["link"], "epucksim://", out=said.append)
+
+    def start() -> tuple[Any, int]:
+        read_fd, write_fd = os.pipe()
+        child = subprocess.Popen([sys.executable, "-c", node_code], pass_fds=(write_fd,),
+                                 stdout=subprocess.PIPE)
+        os.close(write_fd)
+        children.append(child)
+        assert child.stdout is not None and child.stdout.readline() == b"ready\n"
+        if signal_during_start:
+            dog._on_signal(signal.SIGINT, None)
+        return child, read_fd
+
+    monkeypatch.setattr(dog, "_start", start)
+    return dog, said, children
+
+
+_NODE_STOPS_ON_SIGTERM = ("import signal, sys, time\n"
+                          "signal.signal(signal.SIGTERM, lambda *a: sys.exit(0))\n"
+                          "print('ready', flush=True)\n"
+                          "time.sleep(60)")
+
+
+def test_the_local_watchdog_passes_on_a_signal_that_came_while_the_node_started(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C right as a restarted node is being started: the node gets its SIGTERM once the
+    watchdog knows it (it waited for the node's exit for ever: the node never heard of it)."""
+    dog, _said, children = _watchdog_on(monkeypatch, _NODE_STOPS_ON_SIGTERM,
+                                        signal_during_start=True)
+    try:
+        assert dog.run() == 130
+        assert children[0].wait(timeout=10) == 0  # it exited by its SIGTERM handler
+        assert dog.stops_sent == 0
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+            child.wait()
+            child.stdout.close()
+
+
+def test_the_local_watchdog_kills_a_node_that_does_not_exit_after_a_signal(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A node that ignores SIGTERM (wedged on its way out) is killed ``STOP_GRACE_S`` after
+    the signal and the robot stopped by the watchdog."""
+    import sys
+
+    ignores = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+               "print('ready', flush=True)\ntime.sleep(60)")
+    dog, said, children = _watchdog_on(monkeypatch, ignores, signal_during_start=True)
+    monkeypatch.setattr(sys.modules[type(dog).__module__], "STOP_GRACE_S", 1.0)
+    try:
+        assert dog.run() == 130
+        assert children[0].wait(timeout=10) < 0  # killed
+        assert len(children) == 1  # not restarted
+        assert any("had not exited" in line and "SIGINT" in line and "killed it" in line
+                   for line in said), said
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+            child.wait()
+            child.stdout.close()

@@ -115,8 +115,13 @@ class Proc:
             self._threads.append(thread)
 
     def wait(self, timeout: float) -> int:
-        """Wait for the exit code and for the output readers to finish."""
-        code = self.popen.wait(timeout)
+        """Wait for the exit code and for the output readers to finish; a process still running
+        after ``timeout`` fails the test with what it wrote on stderr."""
+        try:
+            code = self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"pid {self.popen.pid} still running after {timeout:g} s; "
+                                 f"its stderr:\n{self.stderr[-4000:]}") from None
         for thread in self._threads:
             thread.join(timeout=5.0)
         return code
