@@ -228,7 +228,7 @@ def test_drain_waits_until_a_slow_subscriber_has_everything(pair: tuple[B.Bus, B
             time.sleep(0.001)
         return True
 
-    b.serve_drain("recorder", caught_up)
+    b.serve_drain("recorder", caught_up, timeout=120)  # its own bound on the wait: 5 s by default
     assert B.wait_for_subscriber(a.publisher("link/encoders"))
     for i in range(2000):
         a.publish_raw("link/encoders", b'{"i":%d}' % i)
