@@ -9,6 +9,7 @@ command wakes an idle node is shown with an idle pause far longer than the test 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -450,12 +451,13 @@ def test_the_local_watchdog_wakes_per_heartbeat_and_sees_a_node_that_dies(
         os.close(read_fd)
 
 
+@contextlib.contextmanager
 def _watchdog_on(monkeypatch: pytest.MonkeyPatch, node_code: str, *,
-                 signal_during_start: bool) -> tuple[Any, list[str], list[Any]]:
+                 signal_during_start: bool) -> Iterator[tuple[Any, list[str], list[Any]]]:
     """A :class:`Watchdog` whose node is ``python -c node_code`` (which prints ``ready`` once its
     signal handlers are set, and never writes its heartbeat pipe);
     with ``signal_during_start`` a SIGINT reaches the watchdog while the node is being started,
-    before the watchdog knows it (the handler sees no node)."""
+    before the watchdog knows it (the handler sees no node). Every node is gone afterwards."""
     import os
     import signal
     import subprocess
@@ -479,7 +481,14 @@ def _watchdog_on(monkeypatch: pytest.MonkeyPatch, node_code: str, *,
         return child, read_fd
 
     monkeypatch.setattr(dog, "_start", start)
-    return dog, said, children
+    try:
+        yield dog, said, children
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+            child.wait()
+            child.stdout.close()
 
 
 _NODE_STOPS_ON_SIGTERM = ("import signal, sys, time\n"
@@ -492,18 +501,11 @@ def test_the_local_watchdog_passes_on_a_signal_that_came_while_the_node_started(
         monkeypatch: pytest.MonkeyPatch) -> None:
     """Ctrl-C right as a restarted node is being started: the node gets its SIGTERM once the
     watchdog knows it (it waited for the node's exit for ever: the node never heard of it)."""
-    dog, _said, children = _watchdog_on(monkeypatch, _NODE_STOPS_ON_SIGTERM,
-                                        signal_during_start=True)
-    try:
+    with _watchdog_on(monkeypatch, _NODE_STOPS_ON_SIGTERM,
+                      signal_during_start=True) as (dog, _said, children):
         assert dog.run() == 130
         assert children[0].wait(timeout=10) == 0  # it exited by its SIGTERM handler
         assert dog.stops_sent == 0
-    finally:
-        for child in children:
-            if child.poll() is None:
-                child.kill()
-            child.wait()
-            child.stdout.close()
 
 
 def test_the_local_watchdog_kills_a_node_that_does_not_exit_after_a_signal(
@@ -514,17 +516,10 @@ def test_the_local_watchdog_kills_a_node_that_does_not_exit_after_a_signal(
 
     ignores = ("import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
                "print('ready', flush=True)\ntime.sleep(60)")
-    dog, said, children = _watchdog_on(monkeypatch, ignores, signal_during_start=True)
-    monkeypatch.setattr(sys.modules[type(dog).__module__], "STOP_GRACE_S", 1.0)
-    try:
+    with _watchdog_on(monkeypatch, ignores, signal_during_start=True) as (dog, said, children):
+        monkeypatch.setattr(sys.modules[type(dog).__module__], "STOP_GRACE_S", 1.0)
         assert dog.run() == 130
         assert children[0].wait(timeout=10) < 0  # killed
         assert len(children) == 1  # not restarted
         assert any("had not exited" in line and "SIGINT" in line and "killed it" in line
                    for line in said), said
-    finally:
-        for child in children:
-            if child.poll() is None:
-                child.kill()
-            child.wait()
-            child.stdout.close()
