@@ -167,16 +167,8 @@ class MemoryBus(BusBase):
 
     def __init__(self, network: MemoryNetwork, robot: str = "epuck", *,
                  source: str = "bus") -> None:
-        messages.key(robot, "x")  # validates the robot name
+        super().__init__(robot, source)
         self.network = network
-        self.robot = robot
-        self.source = source
-        self.published: Counter[str] = Counter()
-        self.malformed = 0
-        self.replayed_ignored = 0
-        self._lock = threading.Lock()
-        self._entities: list[Any] = []
-        self._closed = False
 
     def _keep(self, entity: Any) -> Any:
         with self._lock:

@@ -91,15 +91,18 @@ RawHandler = Callable[[str, bytes], None]
 class BusBase:
     """What every bus does the same way on top of its transport's ``publish_raw`` and
     ``subscribe`` (python-can's ``BusABC``): keys, validated publishing, faults, decoded
-    subscriptions, the context manager. Subclasses set ``robot``, ``source``, ``malformed``,
-    ``_lock`` and ``_closed``."""
+    subscriptions, the context manager, and the state they share."""
 
-    robot: str
-    source: str
-    published: Counter[str]
-    malformed: int
-    _lock: threading.Lock
-    _closed: bool
+    def __init__(self, robot: str, source: str) -> None:
+        messages.key(robot, "x")  # validates the robot name
+        self.robot = robot
+        self.source = source
+        self.published: Counter[str] = Counter()
+        self.malformed = 0
+        self.replayed_ignored = 0
+        self._lock = threading.Lock()
+        self._entities: list[Any] = []
+        self._closed = False
 
     def publish_raw(self, suffix: str, data: bytes, *, replayed: bool = False) -> None:
         """Publish bytes as they are (the transport's part)."""
@@ -191,19 +194,11 @@ class Bus(BusBase):
         source: str = "bus",
         owns_session: bool = True,
     ) -> None:
-        messages.key(robot, "x")  # validates the robot name
+        super().__init__(robot, source)
         self.session = session
-        self.robot = robot
-        self.source = source
-        self.published: Counter[str] = Counter()
-        self.malformed = 0
         self.oversized = 0
-        self.replayed_ignored = 0
         self._owns_session = owns_session
-        self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._entities: list[Any] = []
-        self._closed = False
 
     @classmethod
     def open(
