@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import pytest
 import serial
@@ -75,19 +76,39 @@ def test_reset_buffers() -> None:
 
 
 def test_disconnect_raises_then_recovers() -> None:
-    url = f"epucksim://?{INSTANT}&disconnect_at=0.15&reconnect_after=0.2"
+    # a 2 s outage, waited for by polling: no sleep decides whether it has begun or ended
+    url = f"epucksim://?{INSTANT}&disconnect_at=0.05&reconnect_after=2.0"
     with serial.serial_for_url(url, timeout=0.1) as port:
         port.write(b"D,500,500\r")
         assert port.readline() == b"d\r\n"
-        time.sleep(0.2)
+        assert _poll(lambda: not _connected(port)), "never disconnected"
         with pytest.raises(serial.SerialException):
             port.write(b"S\r")
         with pytest.raises(serial.SerialException):
             port.read(1)
-        time.sleep(0.2)
+        assert _poll(lambda: _connected(port)), "never reconnected"
         port.write(b"E\r")
         assert port.readline() == b"e,500,500\r\n"  # kept driving meanwhile
         assert port.simulator.actual_speeds == (500.0, 500.0)
+
+
+def _connected(port: serial.SerialBase) -> bool:
+    """True unless ``in_waiting`` raises (the simulated link is down)."""
+    try:
+        port.in_waiting  # noqa: B018  (the property raises while the link is down)
+    except serial.SerialException:
+        return False
+    return True
+
+
+def _poll(done: Callable[[], bool], timeout: float = 30.0) -> bool:
+    """Call ``done`` every 10 ms until it is true (True) or ``timeout`` passed (False)."""
+    end = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.01)
+    return True
 
 
 def test_named_simulator_survives_reopen() -> None:
