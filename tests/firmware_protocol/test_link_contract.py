@@ -317,19 +317,21 @@ def test_reconnect_after_the_link_drops() -> None:
 
 @pytest.mark.parametrize("trigger", ["R", "reset_at"])
 def test_robot_reset_keeps_odometry_continuous(trigger: str) -> None:
-    query = "baud=0&boot_s=0.05" + ("&reset_at=0.4" if trigger == "reset_at" else "")
+    query = "baud=0&boot_s=0.05" + ("&reset_at=0.4&faults_from_motion=1"
+                                    if trigger == "reset_at" else "")
     url = sim_url("epuck1", query, name=f"contract-reset-{trigger}")
     resets: list[ResetEvent] = []
     with EpuckLink(url, on_reset=resets.append, **FAST) as link:  # type: ignore[arg-type]
         truth = _truth(link)
-        assert truth.now - truth.start_time < 0.3, "handshake too slow for the reset_at test"
         link.set_speeds(300, 300)
         readings = []
         start = time.monotonic()
-        while time.monotonic() < start + 0.7:
+        after = 0  # readings since the reset was reported (the loop ends 40 after it)
+        while after < 40 and time.monotonic() < start + 30.0:
             if trigger == "R" and time.monotonic() > start + 0.3 and not resets:
                 link.request("R")  # e-puck1: replies r, then resets and prints the banner
             readings.append(link.read_steps())
+            after += bool(resets)
             if resets and link.last_commanded == (300, 300):
                 link.set_speeds(300, 301)  # the daemon re-sends its command after a reset
             time.sleep(0.005)
