@@ -142,31 +142,24 @@ class _Retry:
     (lost replies), ``answered`` (garbled or rejected), ``unconfirmed`` (readings read again)."""
 
     attempts: int
-    per_try: float
-    sample: bool  # the default timeout: first tries sample the RTT, tries may be adaptive
     pad: bool = False  # the first try goes behind the padding and a CR
     attempt: int = 0
-    number: int = 0
     answered: int = 0
     unconfirmed: int = 0
-    failures: int = 0  # lost or garbled in a row
+    number: int = 0  # tries so far
+    failures: int = 0  # lost or garbled
     timeouts: int = 0  # lost: each doubles the adaptive deadline (RFC 6298's back-off)
     not_found: int = 0
     unsynced: bool = False  # the next try needs a marker
     needs_marker: bool = False  # the request needed one from the start
     quick: bool = True  # the next try has the adaptive deadline
     free: bool = True  # ending at it is not charged
-    confirming: bool = False  # read the first reading again
+    confirming: bool = False  # the next try reads the first reading again
     t_first: float | None = None
     problems: list[str] = field(default_factory=list)
-    kind: str = ""  # the current try:
-    label: str = ""
-    tx: bytes = b""
-    t0: float = 0.0
-    t_ns: int = 0
-    heard: bool = False
-    free_try: bool = True
-    early: bool = False
+    kind: str = ""  # the last try's kind (a letter, or _BINARY),
+    heard: bool = False  # whether its marker's reply brought bytes,
+    early: bool = False  # whether it had the adaptive deadline
 
     def more(self) -> bool:
         """True while the three budgets last (one more confirmation: the first reading's)."""
@@ -625,16 +618,14 @@ class EpuckLink:
     # ------------------------------------------------------------------ the retry state machine
 
     def _exchange(
-        self, command: str, build: _Build, *, timeout: float | None = None,
-        judge: _Judge | None = None, pad: bool = False,
+        self, command: str, build: _Build, *, judge: _Judge | None = None, pad: bool = False
     ) -> Any:
         """One request: tries (:meth:`_try`) until a valid reply, each failure moving the
         :class:`_Retry` state on (:meth:`_after_try`); port failures reconnect."""
         try:
             with self._lock:
                 self._require_port()
-                per_try = self.settings.timeout if timeout is None else timeout
-                state = _Retry(self.settings.retries + 1, per_try, timeout is None, pad)
+                state = _Retry(self.settings.retries + 1, pad)
                 while state.more() and not self._past_deadline():
                     try:
                         outcome = self._try(state, build, judge)
@@ -662,36 +653,36 @@ class EpuckLink:
         says; its reply read by the try's deadline, judged and recorded."""
         if state.number and not state.confirming:
             self.stats.retries += 1
-        plain, state.confirming = state.confirming, False
         tx, label, reader = build()
-        kind = _BINARY if label[0] == "-" else label
+        kind = state.kind = _BINARY if label[0] == "-" else label
         if state.number == 0:  # a late reply to an earlier request could pass for its own
             state.unsynced = state.needs_marker = kind in self._suspect
-        t0 = self._clock()
-        state.t_first = t0 if state.t_first is None else state.t_first
-        state.kind, state.label, state.tx, state.t0 = kind, label, tx, t0
-        state.t_ns, state.heard, state.early = self._wall_ns(), False, False
-        state.free_try = state.free
         marked = bool(self._suspect) and (state.unsynced or kind == _BINARY)
+        padded = (state.failures % 3 or state.pad) and kind != _BINARY and not state.confirming
+        state.pad = state.confirming = state.heard = False
+        t0, t_ns = self._clock(), self._wall_ns()
+        state.t_first = t0 if state.t_first is None else state.t_first
         wire = len(tx) + (_MARKER_WIRE_BYTES + len(self._padding()) if marked else 0)
         deadline = self._try_deadline(t0 + self._deadline_s(state, label, wire))
-        padded = (state.failures % 3 or state.pad) and kind != _BINARY and not plain
-        state.pad = False
-        if marked:
-            synced, state.heard = self._sync(deadline, tx)
-            if synced is not _Status.OK:
-                return _Outcome(synced, b"", detail="no marker reply")
-            state.unsynced = state.needs_marker = False
-        else:
-            self._discard_stale()
-            resync = self._padding() + b"\r" if padded else b""  # in the same write, no drains
-            self._write(resync + tx)
-            if padded:
-                self.stats.resyncs += 1
-                self._emit("resync", resync, b"", state.t_ns, t0, 0, True)
-        outcome = reader(deadline)
+        try:
+            if marked:
+                synced, state.heard = self._sync(deadline, tx)
+                if synced is not _Status.OK:
+                    return _Outcome(synced, b"", detail="no marker reply")
+                state.unsynced = state.needs_marker = False
+            else:
+                self._discard_stale()
+                resync = self._padding() + b"\r" if padded else b""  # in the same write, no drains
+                self._write(resync + tx)
+                if padded:
+                    self.stats.resyncs += 1
+                    self._emit("resync", resync, b"", t_ns, t0, 0, True)
+            outcome = reader(deadline)
+        except (serial.SerialException, OSError):
+            self._emit(label, tx, b"", t_ns, t0, state.number, False)
+            raise
         if outcome.status is _Status.OK:
-            if state.number == 0 and state.sample and not marked:  # Karn: first tries only
+            if state.number == 0 and not marked:  # Karn: first tries only
                 estimator = self.stats.rtt.setdefault(label, RttEstimator())
                 rx_bytes = len(outcome.rx)
                 estimator.add(self._clock() - t0 - (len(tx) + rx_bytes) * BYTE_TIME_S, rx_bytes)
@@ -701,25 +692,25 @@ class EpuckLink:
                 # the firmware answers in order: earlier tries' replies have come or are lost
                 self._suspect.clear()
         ok = outcome.status is _Status.OK
-        self._emit(label, tx, outcome.rx, state.t_ns, t0, state.number, ok)
+        self._emit(label, tx, outcome.rx, t_ns, t0, state.number, ok)
         if ok and kind != _BINARY:
             self._binary_safe = True  # the firmware's parser is idle again
         return outcome
 
     def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
         """A try's reply deadline: wire time + SRTT + 4·RTTVAR within [wire +
-        ``deadline_floor_s``, per-try] once sampled enough and while ``state`` allows it, doubled
-        for every reply of the request that did not come in time (late replies come in runs)."""
-        deadline_s = state.per_try
+        ``deadline_floor_s``, ``timeout``] once sampled enough and while ``state`` allows it,
+        doubled for every reply of the request that did not come in time (they come in runs)."""
+        deadline_s = self.settings.timeout
         estimator = self.stats.rtt.get(label)
-        if (state.quick and self.settings.adaptive_deadline and state.sample
-                and estimator is not None and estimator.samples >= self.settings.deadline_samples):
+        if (state.quick and self.settings.adaptive_deadline and estimator is not None
+                and estimator.samples >= self.settings.deadline_samples):
             wire = (wire_bytes + estimator.rx_bytes) * BYTE_TIME_S
             bound_s = max(self.settings.deadline_floor_s, estimator.bound_s)
             deadline_s = min(deadline_s, wire + bound_s * 2**state.timeouts)
         if state.quick and state.number == 0:
             self.stats.reply_deadline_s = deadline_s
-        state.early = deadline_s < state.per_try
+        state.early = deadline_s < self.settings.timeout
         return deadline_s
 
     def _after_try(self, state: _Retry, outcome: _Outcome) -> None:
@@ -727,19 +718,18 @@ class EpuckLink:
         marker, ASCII behind the padding and a CR), the first retry adaptive and free, later ones
         adaptive while the robot talks; every third failure in a row, or while silent, resyncs."""
         status = outcome.status
-        self._faulted = self._faulted or status in (_Status.TIMEOUT, _Status.GARBAGE,
-                                                    _Status.RESYNCED)
+        if status in (_Status.TIMEOUT, _Status.GARBAGE, _Status.RESYNCED):
+            self._faulted = True
         state.number += 1
+        state.problems.append(outcome.detail or status.value)
         if status is _Status.RESYNCED:  # nothing was sent: not a try of the retries
-            state.problems.append("no marker reply")
             state.quick = state.free = False
             return
-        state.problems.append(outcome.detail or status.value)
         if status is _Status.TIMEOUT:
             self.stats.timeouts += 1
             state.timeouts += 1
             self.stats.early_timeouts += state.early
-            state.attempt += not (state.early and state.free_try)  # an early end may be free
+            state.attempt += not (state.early and state.free)  # an early end may be free
         elif status in (_Status.GARBAGE, _Status.REJECTED):
             self.stats.rejected_replies += 1
             state.answered += 1
@@ -765,7 +755,6 @@ class EpuckLink:
     def _on_port_error(self, state: _Retry, err: BaseException) -> None:
         """The port failed during a try: reconnect (its handshake stops the robot), or raise."""
         self._faulted = True
-        self._emit(state.label, state.tx, b"", state.t_ns, state.t0, state.number, False)
         if self._in_handshake:
             raise err
         if not self.settings.auto_reconnect:
@@ -860,16 +849,13 @@ class EpuckLink:
 
     # ------------------------------------------------------------------ requests
 
-    def request(
-        self, command: str, *args: int, timeout: float | None = None, pad: bool = False
-    ) -> Reply:
+    def request(self, command: str, *args: int, pad: bool = False) -> Reply:
         """Send one ASCII command and return its validated reply (retried, resynced; ``pad``:
         behind the padding and a CR). LinkTimeoutError when no valid reply came within the
         retries, ProtocolError when every try was answered ``z,Command not found``."""
         tx = codec.encode_ascii(command, *args)
         reader = self._ascii_reader(command, codec.expected_reply_lines(command, self._info))
-        reply: Reply = self._exchange(command, lambda: (tx, command, reader), timeout=timeout,
-                                      pad=pad)
+        reply: Reply = self._exchange(command, lambda: (tx, command, reader), pad=pad)
         return reply
 
     def _clamp_speeds(self, left: float, right: float) -> tuple[int, int]:
@@ -880,33 +866,24 @@ class EpuckLink:
         return (int(max(-limit, min(limit, round(left)))),
                 int(max(-limit, min(limit, round(right)))))
 
-    def _setting_speeds(self, speeds: tuple[int, int], run: Callable[[Speeds, float], Any]) -> Any:
-        """``run(either, t0)`` a request that sets ``speeds``: ``either`` (old or new) go into
-        the checker's timeline if it fails, else what it returns with the reply (sent or not)."""
-        with self._lock:
-            self._note_drives(self._clock(), self._clock() + self.settings.timeout)
-            either, t0 = self._checker.either(speeds), self._clock()
-            try:
-                reply, took = run(either, t0)
-            except BaseException:
-                self._checker.note_speeds(t0, self._clock(), either)  # may or may not have run
-                raise
-            self._checker.note_speeds(t0, self._clock(), took)
-            return reply
+    def _speeds_change(self, speeds: tuple[int, int]) -> tuple[float, Speeds]:
+        """Before a request that sets ``speeds``: drive_now's packets into the checker's
+        timeline; the request's start and what the wheels took if it fails (old or new)."""
+        now = self._clock()
+        self._note_drives(now, now + self.settings.timeout)
+        return self._clock(), self._checker.either(speeds)
 
     def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
         """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
-
-        def run(_either: Speeds, _t0: float) -> tuple[None, Speeds]:
+        with self._lock:
+            t0, took = self._speeds_change(speeds)
             self._setting = True
             try:
                 self.request(command, *(speeds if command == "D" else ()), pad=pad)
+                took = self.last_commanded = speeds
             finally:
                 self._setting = False
-            self.last_commanded = speeds
-            return None, speeds
-
-        self._setting_speeds(speeds, run)
+                self._checker.note_speeds(t0, self._clock(), took)
 
     def set_speeds(self, left: float, right: float) -> None:
         """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
@@ -932,30 +909,28 @@ class EpuckLink:
                 return self.read_steps()
             packet = codec.encode_binary(codec.binary_command("D", codec.pack_int16_pair(*clamped)),
                                          codec.binary_command("Q"))
-            drives = self._drives
+            drives, label = self._drives, ""
+            t0, either = self._speeds_change(clamped)
 
-            def run(either: Speeds, t0: float) -> tuple[OdometerReading, Speeds]:
-                labels: list[str] = []
+            def build() -> tuple[bytes, str, _Reader]:
+                nonlocal label
+                if label:  # a retry: the lost try's D may have run: old or new speeds
+                    self._checker.note_speeds(t0, self._clock(), either)
+                if self._binary_safe and self._drives == drives:  # (else keep drive_now's)
+                    label = "-D-Q"
+                    return packet, label, self._binary_reader(4)
+                tx, label, reader = self._steps_try(binary=True)
+                return tx, label, reader
 
-                def build() -> tuple[bytes, str, _Reader]:
-                    if labels:  # a retry: the lost try's D may have run: old or new speeds
-                        self._checker.note_speeds(t0, self._clock(), either)
-                    if not self._binary_safe:
-                        labels.append("Q")
-                        return codec.encode_get_steps(), "Q", self._ascii_reader("Q", 1)
-                    if self._drives != drives:  # drive_now sent newer speeds: keep them
-                        labels.append("-Q")
-                        return codec.encode_binary_query("Q"), "-Q", self._binary_reader(4)
-                    labels.append("-D-Q")
-                    return packet, "-D-Q", self._binary_reader(4)
-
-                reading = self._exchange("-D-Q", build, judge=self._judge_steps)
-                sent = labels[-1] == "-D-Q"
-                if sent and self._drives == drives:
-                    self.last_commanded = clamped
-                return reading, clamped if sent else either
-
-            reading: OdometerReading = self._setting_speeds(clamped, run)
+            took = either
+            try:
+                reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
+                if label == "-D-Q":
+                    took = clamped
+                    if self._drives == drives:
+                        self.last_commanded = clamped
+            finally:
+                self._checker.note_speeds(t0, self._clock(), took)
             return reading
 
     def drive_now(self, left: float, right: float) -> bool:
@@ -1003,13 +978,15 @@ class EpuckLink:
         return self._read_steps(binary=self.settings.binary_steps)
 
     def _read_steps(self, *, binary: bool) -> OdometerReading:
-        def build() -> tuple[bytes, str, _Reader]:
-            if binary and self._binary_safe:
-                return codec.encode_binary_query("Q"), "-Q", self._binary_reader(4)
-            return codec.encode_get_steps(), "Q", self._ascii_reader("Q", 1)
-
-        reading: OdometerReading = self._exchange("Q", build, judge=self._judge_steps)
+        reading: OdometerReading = self._exchange("Q", lambda: self._steps_try(binary),
+                                                  judge=self._judge_steps)
         return reading
+
+    def _steps_try(self, binary: bool) -> tuple[bytes, str, _Reader]:
+        """A try of a step-counter read: binary −Q while allowed and safe, else ASCII Q."""
+        if binary and self._binary_safe:
+            return codec.encode_binary_query("Q"), "-Q", self._binary_reader(4)
+        return codec.encode_get_steps(), "Q", self._ascii_reader("Q", 1)
 
     def zero_steps(self) -> None:
         """P,0,0: zero the step counters; the unwrapped counters restart at 0 too."""
