@@ -16,8 +16,8 @@ __all__ = ["CounterChecker", "OdometerReading", "ResetEvent", "Verdict"]
 
 RATE_TOLERANCE = 1.05  # allowed excess over the quantised speed (host and robot clocks)
 STEP_SLACK = 3  # steps of slack (counter phase, e-puck2 microstep rounding)
-Speeds = tuple[int, int] | tuple[tuple[int, int], ...] | None
-"""A timeline entry's speeds: a pair, a choice of pairs (may or may not have run), None."""
+Speeds = tuple[tuple[int, int], ...]
+"""A timeline entry's speeds: the pairs the wheels may have taken (none: unknown)."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ class CounterChecker:
         self.events: list[ResetEvent] = []
         self.resets = 0
         self.discontinuities = 0
-        self.timeline: list[tuple[float, float, Speeds]] = [(-math.inf, -math.inf, None)]
+        self.timeline: list[tuple[float, float, Speeds]] = [(-math.inf, -math.inf, ())]
 
     def configure(self, spec: DialectSpec, bits: int) -> None:
         """After a handshake: the dialect's limits and the counters' width (totals carried)."""
@@ -95,13 +95,11 @@ class CounterChecker:
     def either(self, speeds: tuple[int, int]) -> Speeds:
         """The timeline entry of a command that may or may not have run: old or ``speeds``."""
         old = self.timeline[-1][2]
-        if old is None:
-            return None
-        pairs = tuple(dict.fromkeys((*_candidates(old), speeds)))
-        return pairs[0] if len(pairs) == 1 else pairs
+        return tuple(dict.fromkeys((*old, speeds))) if old else ()
 
-    def note_speeds(self, t_from: float, t_to: float, speeds: Speeds) -> None:
-        """The wheels took ``speeds`` at some time within [``t_from``, ``t_to``]."""
+    def note_speeds(self, t_from: float, t_to: float, *speeds: tuple[int, int]) -> None:
+        """The wheels took one of ``speeds`` (none given: unknown ones) at some time within
+        [``t_from``, ``t_to``]."""
         timeline = self.timeline  # in the order the commands were sent (and so ran)
         if t_from >= timeline[-1][0]:
             timeline.append((t_from, t_to, speeds))
@@ -119,7 +117,7 @@ class CounterChecker:
         self.resets += 1
         now = self._clock()
         since = self.last_good.t_from if self.last_good is not None else now
-        self.timeline.append((since, now, (0, 0)))  # a reset stops the wheels
+        self.timeline.append((since, now, ((0, 0),)))  # a reset stops the wheels
         self.events.append(ResetEvent(self._wall_ns(), reason, self.last_reading))
 
     def zeroed(self, t0: float, t1: float) -> None:
@@ -265,7 +263,7 @@ class CounterChecker:
         for x, y in itertools.pairwise(points):
             if y <= x:
                 continue
-            settled: Speeds = None
+            settled: Speeds = ()
             possible: list[Speeds] = []
             for t_from, t_to, entry in timeline:
                 if t_to <= x:
@@ -273,9 +271,9 @@ class CounterChecker:
                 elif t_from < y:
                     possible.append(entry)
             possible.append(settled)
-            if any(p is None for p in possible):
+            if not all(possible):
                 return None
-            known = [q for p in possible for q in _candidates(p)]
+            known = [pair for p in possible for pair in p]
             edge = x < a1 or y > b0  # inside a sample window: may or may not count
             for wheel in (0, 1):
                 rates = [rate(p[wheel]) for p in known]
@@ -285,14 +283,6 @@ class CounterChecker:
                 low[wheel] += lo * (y - x)
                 high[wheel] += hi * (y - x)
         return list(zip(low, high, strict=True))
-
-
-def _candidates(speeds: Speeds) -> tuple[tuple[int, int], ...]:
-    """The speed pairs a known timeline entry allows (one, or the choice)."""
-    assert speeds is not None
-    if isinstance(speeds[0], tuple):
-        return speeds  # type: ignore[return-value]
-    return (speeds,)  # type: ignore[return-value]
 
 
 def _within(delta: int, low: float, high: float) -> bool:

@@ -206,9 +206,8 @@ class LinkSettings:
     auto_reconnect: bool = True  # a failed port reconnects instead of raising
     reconnect_attempts: int = 3
     reconnect_delay_s: float = 0.5
-    adaptive_deadline: bool = True  # first tries wait wire time + SRTT + 4·RTTVAR (RFC 6298),
-    deadline_floor_s: float = 0.05  # at least wire time + this,
-    deadline_samples: int = 1  # once this many round trips were sampled (RFC 6298: the first)
+    adaptive_deadline: bool = True  # sampled first tries wait wire + SRTT + 4·RTTVAR (RFC 6298),
+    deadline_floor_s: float = 0.05  # at least wire time + this
     power_save: str = "rate"  # e-puck1: "rate" (at most power_save_rate_hz Ds a second while a
     power_save_rate_hz: float = 10.0  # wheel is below 601 steps/s) or "off" (a D every cycle)
     drive_interval_s: float = 0.008  # drive_now: at most one packet per this
@@ -218,8 +217,8 @@ class LinkSettings:
             raise ValueError(f"unknown dialect {self.expected_dialect!r}")
         if self.retries < 0 or self.timeout <= 0:
             raise ValueError("retries must be >= 0 and timeout > 0")
-        if self.deadline_floor_s < 0 or self.deadline_samples < 1:
-            raise ValueError("deadline_floor_s must be >= 0 and deadline_samples >= 1")
+        if self.deadline_floor_s < 0:
+            raise ValueError("deadline_floor_s must be >= 0")
         if self.power_save not in ("off", "rate"):
             raise ValueError(f"power_save {self.power_save!r}: off or rate")
 
@@ -347,19 +346,17 @@ class EpuckLink:
     def reconnect(self, *, deadline: float | None = None) -> FirmwareInfo:
         """Close, reopen and handshake again (``reconnect_attempts`` tries, none started after
         ``deadline``), odometry re-based; LinkLostError when every attempt failed."""
+        end = math.inf if deadline is None else deadline
         with self._lock:
             error: Exception | None = None
             info: FirmwareInfo | None = None
             attempt = 0
             for attempt in range(max(1, self.settings.reconnect_attempts)):
                 self._close_port()
-                if attempt:
-                    delay = self.settings.reconnect_delay_s
-                    if deadline is not None:
-                        delay = min(delay, deadline - self._clock())
-                    if delay > 0:
-                        self._sleep(delay)
-                if deadline is not None and self._clock() >= deadline:
+                delay = min(self.settings.reconnect_delay_s, end - self._clock())
+                if attempt and delay > 0:
+                    self._sleep(delay)
+                if self._clock() >= end:
                     break
                 self._checker.rebase_pending = True
                 try:
@@ -452,9 +449,8 @@ class EpuckLink:
             t0, t_ns = self._clock(), self._wall_ns()
             self._write(tx)
             deadline = self._try_deadline(t0 + self.settings.timeout)
-            outcome = self._read(deadline, functools.partial(self._version_line,
-                                                             deadline=deadline, first=first),
-                                 lost="no reply")
+            parse = functools.partial(self._version_line, deadline=deadline, first=first)
+            outcome = self._read(deadline, parse)
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
@@ -462,7 +458,7 @@ class EpuckLink:
                 self._faulted = False
                 return outcome.reply  # type: ignore[no-any-return]
             self._suspect.add("V")  # its reply may still come, during a later try
-            problem = outcome.detail or outcome.status.value
+            problem = outcome.detail or "no reply"
             if outcome.status is _Status.GARBAGE:
                 first.clear()
         got = f"; got {bytes(received[:48])!r}" + ("…" if len(received) > 48 else "")
@@ -543,7 +539,7 @@ class EpuckLink:
 
     def _read(
         self, deadline: float, parse: Callable[[bytearray], _Outcome | None], *, size: int = 0,
-        lines: bool = True, lost: str = "timeout",
+        lines: bool = True,
     ) -> _Outcome:
         """Read until ``parse`` (given what came) returns an outcome, or TIMEOUT at the
         deadline (bytes waiting by then still count); ``size``: a binary reply's (read exactly);
@@ -554,7 +550,7 @@ class EpuckLink:
             want = size - len(rx)
             if self._clock() >= deadline:
                 if final or not self._waiting():
-                    return _Outcome(_Status.TIMEOUT, bytes(rx), detail=lost)
+                    return _Outcome(_Status.TIMEOUT, bytes(rx))
                 final, want = True, 0
             chunk = self._read_chunk(want)
             rx += chunk
@@ -699,12 +695,11 @@ class EpuckLink:
 
     def _deadline_s(self, state: _Retry, label: str, wire_bytes: int) -> float:
         """A try's reply deadline: wire time + SRTT + 4·RTTVAR within [wire +
-        ``deadline_floor_s``, ``timeout``] once sampled enough and while ``state`` allows it,
-        doubled for every reply of the request that did not come in time (they come in runs)."""
+        ``deadline_floor_s``, ``timeout``] once sampled and while ``state`` allows it, doubled
+        for every reply of the request that did not come in time (late replies come in runs)."""
         deadline_s = self.settings.timeout
         estimator = self.stats.rtt.get(label)
-        if (state.quick and self.settings.adaptive_deadline and estimator is not None
-                and estimator.samples >= self.settings.deadline_samples):
+        if state.quick and self.settings.adaptive_deadline and estimator is not None:
             wire = (wire_bytes + estimator.rx_bytes) * BYTE_TIME_S
             bound_s = max(self.settings.deadline_floor_s, estimator.bound_s)
             deadline_s = min(deadline_s, wire + bound_s * 2**state.timeouts)
@@ -880,10 +875,11 @@ class EpuckLink:
             self._setting = True
             try:
                 self.request(command, *(speeds if command == "D" else ()), pad=pad)
-                took = self.last_commanded = speeds
+                self.last_commanded = speeds
+                took = (speeds,)
             finally:
                 self._setting = False
-                self._checker.note_speeds(t0, self._clock(), took)
+                self._checker.note_speeds(t0, self._clock(), *took)
 
     def set_speeds(self, left: float, right: float) -> None:
         """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
@@ -915,7 +911,7 @@ class EpuckLink:
             def build() -> tuple[bytes, str, _Reader]:
                 nonlocal label
                 if label:  # a retry: the lost try's D may have run: old or new speeds
-                    self._checker.note_speeds(t0, self._clock(), either)
+                    self._checker.note_speeds(t0, self._clock(), *either)
                 if self._binary_safe and self._drives == drives:  # (else keep drive_now's)
                     label = "-D-Q"
                     return packet, label, self._binary_reader(4)
@@ -926,11 +922,11 @@ class EpuckLink:
             try:
                 reading: OdometerReading = self._exchange("-D-Q", build, judge=self._judge_steps)
                 if label == "-D-Q":
-                    took = clamped
+                    took = (clamped,)
                     if self._drives == drives:
                         self.last_commanded = clamped
             finally:
-                self._checker.note_speeds(t0, self._clock(), took)
+                self._checker.note_speeds(t0, self._clock(), *took)
             return reading
 
     def drive_now(self, left: float, right: float) -> bool:

@@ -75,16 +75,15 @@ def test_estimator_follows_rfc_6298() -> None:
     assert est.samples == 2 and est.rx_bytes == 9
 
 
-def test_configured_timeout_until_enough_samples_then_clamped() -> None:
-    link, _robot, _clock, _ = fake_link(deadline_samples=8)
+def test_configured_timeout_until_sampled_then_clamped() -> None:
+    link, _robot, _clock, _ = fake_link()
     with link:
-        for _ in range(7):
-            link.read_steps()
-        assert link.stats.reply_deadline_s == 0.2  # 7 samples so far: not enough yet
+        link.read_steps()
+        assert link.stats.reply_deadline_s == 0.2  # no Q sampled before this one
         link.read_steps()
         link.read_steps()
         est = link.stats.rtt["Q"]
-        assert est.samples == 9
+        assert est.samples == 3
         # the fake answers at once: the deadline is the floor above the wire time of "Q\r" + reply
         wire = (2 + est.rx_bytes) * WIRE_BYTE_S
         assert link.stats.reply_deadline_s == pytest.approx(wire + FLOOR_S)
