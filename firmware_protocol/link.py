@@ -796,39 +796,38 @@ class EpuckLink:
         return _Status.OK, True
 
     def _ascii_reader(self, command: str, n_lines: int) -> _Reader:
-        """The ``n_lines``-line reply to ``command``: banner lines and late replies to other
-        commands are skipped, the last line read to its end."""
-        letter = command.lower().encode()
+        """The ``n_lines``-line reply to ``command`` (:meth:`_ascii_lines`)."""
         dialect = self._info.dialect if self._info is not None else None
+        return lambda deadline: self._read(deadline, functools.partial(
+            self._ascii_lines, command, n_lines, dialect, deadline, []))
 
-        def read(deadline: float) -> _Outcome:
-            got: list[bytes] = []
-
-            def parse(rx: bytearray) -> _Outcome | None:
-                while self._lines:
-                    line = self._lines.popleft()
-                    if codec.is_banner_line(line):
-                        continue
-                    if not got and codec.is_command_not_found(line):
-                        return self._finish_line(rx, deadline, _Status.NOT_FOUND,
-                                                 codec.CommandNotFound())
-                    if not got and (line[:1] != letter or line[1:2] not in (b"", b",")):
-                        if _looks_like_reply(line):
-                            self.stats.rejected_replies += 1
-                            continue  # a late reply to an earlier command
-                        return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
-                    got.append(line)
-                    if len(got) == n_lines:
-                        try:
-                            reply = codec.parse_reply(command, got, dialect=dialect)
-                        except ProtocolError as err:
-                            return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
-                        return self._finish_line(rx, deadline, _Status.OK, reply)
-                return None
-
-            return self._read(deadline, parse)
-
-        return read
+    def _ascii_lines(
+        self, command: str, n_lines: int, dialect: str | None, deadline: float,
+        got: list[bytes], rx: bytearray,
+    ) -> _Outcome | None:
+        """Parse the lines that came of a reply to ``command`` (``got``: its lines so far):
+        banner lines and late replies to other commands are skipped, the last line read to its
+        end."""
+        letter = command.lower().encode()
+        while self._lines:
+            line = self._lines.popleft()
+            if codec.is_banner_line(line):
+                continue
+            if not got and codec.is_command_not_found(line):
+                return self._finish_line(rx, deadline, _Status.NOT_FOUND, codec.CommandNotFound())
+            if not got and (line[:1] != letter or line[1:2] not in (b"", b",")):
+                if _looks_like_reply(line):
+                    self.stats.rejected_replies += 1
+                    continue  # a late reply to an earlier command
+                return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
+            got.append(line)
+            if len(got) == n_lines:
+                try:
+                    reply = codec.parse_reply(command, got, dialect=dialect)
+                except ProtocolError as err:
+                    return _Outcome(_Status.GARBAGE, bytes(rx), detail=_short(err))
+                return self._finish_line(rx, deadline, _Status.OK, reply)
+        return None
 
     def _binary_reader(self, size: int) -> _Reader:
         """A fixed-size binary reply: exactly ``size`` bytes by the deadline."""
