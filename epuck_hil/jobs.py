@@ -120,6 +120,9 @@ def _check_points(points: Sequence[Sequence[float]], what: str) -> None:
     if points and not 2 <= len(points[0]) <= MAX_DIMENSIONS:
         raise JobError(f"{what}: {len(points[0])} dimensions, expected 2 to {MAX_DIMENSIONS}")
     for i, point in enumerate(points):
+        if len(point) != len(points[0]):
+            raise JobError(f"{what}[{i}]: {len(point)} coordinates, the first point has "
+                           f"{len(points[0])}")
         for value in point:
             if not abs(value) <= MAX_COORDINATE:
                 raise JobError(f"{what}[{i}]: {value!r} is beyond ±{MAX_COORDINATE:g}")

@@ -9,6 +9,7 @@ import json
 import math
 from typing import Any
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -104,6 +105,14 @@ def boundary(data: bytes) -> str:
 def test_job_documents_are_jobs_or_refused_in_one_line(doc: dict[str, Any]) -> None:
     """Structured documents, fields good and bad: a job, or one line."""
     boundary(payload_of(doc))
+
+
+def test_ragged_points_are_refused_naming_the_point() -> None:
+    """Points of unequal lengths (found by the fuzz test above: numpy raised ValueError)."""
+    doc = {**VALID_JOB, "demonstrations": [{"points": [[0, 0], [1, 1], []]}]}
+    request = messages.decode(messages.JobRequest, payload_of(doc))
+    with pytest.raises(LearnerInputError, match=r"demonstrations\[0\]\.points\[2\]: 0 coordinates"):
+        check_job(request)
 
 
 @settings(max_examples=200, deadline=None)
