@@ -50,6 +50,10 @@ __all__ = [
     "resolve_demonstration",
 ]
 
+MIN_SPAN = 1e-9
+"""A demonstration spans at least this much of its largest coordinate (or of 1): below it its
+arc length underflows or is lost in rounding, and the learner's sub-goals come out NaN."""
+
 
 @dataclass(frozen=True, eq=False)
 class Demonstration:
@@ -109,6 +113,11 @@ def validate_points(points: object, where: str = "demo") -> np.ndarray:
         raise DemoFormatError(f"{where}: point {i} is not finite: {pts[i].tolist()}")
     if not (pts != pts[0]).any():
         raise DemoFormatError(f"{where}: all {pts.shape[0]} points are the same point")
+    span = float(np.ptp(pts, axis=0).max())
+    least = MIN_SPAN * max(1.0, float(np.abs(pts).max()))
+    if span < least:  # (its arc length would underflow, or drown in rounding)
+        raise DemoFormatError(f"{where}: the points span {span:.3g}, too little for a path "
+                              f"(at least {least:.3g})")
     return pts
 
 

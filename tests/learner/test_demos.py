@@ -68,6 +68,8 @@ def test_json(tmp_path):
         ("x,y\n", "no points"),
         ("1,2\n", "only one point"),
         ("1,2\n1,2\n1,2\n", "same point"),
+        ("0,0\n1e-320,0\n", r"span 1e-320, too little for a path"),  # (sub-goals came out NaN)
+        ("1e6,0\n1e6,1e-4\n", r"span 0\.0001, too little for a path \(at least 0\.001\)"),
         ("0,0\n1,abc\n", r"d\.csv line 2: 'abc' is not a number"),
         ("0,0\n1,nan\n", r"line 2: 'nan' is not finite"),
         ("0,0\n1,inf\n", r"line 2: 'inf' is not finite"),
