@@ -322,7 +322,9 @@ class Bus(BusBase):
         50 000 puts delivered 17 596 of them to a slow subscriber). The query carries this bus's
         per-suffix ``published`` counts; the ``epuck/<robot>/sync/<name>`` queryable (see
         :meth:`serve_drain`) replies once its own counts have caught up. Returns False when
-        nobody confirmed within ``timeout``. Call it before :meth:`close` in every node.
+        nobody confirmed within ``timeout``, and at once while no such queryable is known to
+        this session (its declaration takes a moment to arrive after either side connects).
+        Call it before :meth:`close` in every node.
         """
         with self._lock:
             counts = dict(self.published)

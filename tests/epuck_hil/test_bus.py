@@ -230,6 +230,8 @@ def test_drain_waits_until_a_slow_subscriber_has_everything(pair: tuple[B.Bus, B
 
     b.serve_drain("recorder", caught_up, timeout=120)  # its own bound on the wait: 5 s by default
     assert B.wait_for_subscriber(a.publisher("link/encoders"))
+    # a drain before the queryable's declaration reached ``a`` is False at once (seen at load 4)
+    assert _wait(lambda: a.drain(1.0), 30), "the queryable never became known"
     for i in range(2000):
         a.publish_raw("link/encoders", b'{"i":%d}' % i)
     assert a.drain(120)  # only a deadlock guard: a starved subscriber sleeps far longer
