@@ -42,6 +42,7 @@ DEMO_CASES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "csv-header-only": ("header.csv", "x,y\n", ("header.csv", "no points")),
     "csv-one-point": ("one.csv", "1.0,2.0\n", ("one.csv", "one point")),
     "csv-same-point": ("same.csv", "1,2\n1,2\n1,2\n", ("same.csv", "same point")),
+    "csv-tiny-span": ("tiny.csv", "0,0\n1e-320,0\n", ("tiny.csv", "too little for a path")),
     "csv-nan": ("nan.csv", "0,0\n1,nan\n2,2\n", ("nan.csv", "line 2", "not finite")),
     "csv-inf": ("inf.csv", "x,y\n0,0\n1,1\n2,-inf\n", ("inf.csv", "line 4", "not finite")),
     "csv-text": ("text.csv", "0,0\n1,1\n2,abc\n", ("text.csv", "line 3", "'abc'", "not a number")),
