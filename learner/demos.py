@@ -92,7 +92,8 @@ class Demonstration:
 
 
 def validate_points(points: object, where: str = "demo") -> np.ndarray:
-    """``points`` as a finite (n, m) float array with two distinct points at least, or raise."""
+    """``points`` as a finite (n, m) float array with two distinct points at least, spanning
+    :data:`MIN_SPAN` of its largest coordinate (or of 1), or raise."""
     try:
         pts = np.array(points, dtype=float)
     except (TypeError, ValueError) as err:
