@@ -1,6 +1,7 @@
 """``epuck-hil fleet FILE``: many robots on one Zenoh network from one TOML file.
 
-The file format is in ``docs/fleet.md``; the work is done by :mod:`epuck_hil.fleet`.
+The file format is in ``docs/fleet.md``; :mod:`epuck_hil.fleet_file` reads it,
+:mod:`epuck_hil.fleet` runs it.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[
 def run(args: argparse.Namespace) -> int:
     """Run, check or reload the fleet of ``args.file``; a bad file is one line and exit 2."""
     from epuck_hil import exitcodes
-    from epuck_hil.fleet import Fleet, FleetFileError, describe_robots, load_fleet, signal_reload
+    from epuck_hil.fleet import Fleet, describe_robots, signal_reload
+    from epuck_hil.fleet_file import FleetFileError, load_fleet
 
     try:
         spec = load_fleet(args.file)

@@ -19,14 +19,13 @@ import pytest
 
 from epuck_hil import cli
 from epuck_hil.bus import free_tcp_port
-from epuck_hil.fleet import (
+from epuck_hil.fleet import LEARNER_NICE, pid_file
+from epuck_hil.fleet_file import (
     DEFAULT_LISTEN,
-    LEARNER_NICE,
     FleetFileError,
     diff_fleets,
     load_fleet,
     parse_fleet,
-    pid_file,
 )
 from epuck_hil.logs.reader import open_log
 from tests.helpers.daemon import (
