@@ -18,7 +18,8 @@ from epuck_hil import exitcodes
 from epuck_hil.commands import _common
 from epuck_hil.commands._common import log_error_line
 from epuck_hil.logs.reader import LogError, RunLog, open_log
-from epuck_hil.logs.replay import TIMINGS, ReplayError
+from epuck_hil.logs.redrive import TIMINGS
+from epuck_hil.logs.replay import ReplayError
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
 """Where ``replay`` looks for the bus without ``--connect``/``--listen``: the daemon's hub."""
@@ -273,7 +274,7 @@ def _bus_replay(args: argparse.Namespace, log: RunLog, stop: threading.Event) ->
 
 def _redrive(args: argparse.Namespace, log: RunLog, stop: threading.Event) -> int:
     from epuck_hil.logs.recorder import Recorder, default_log_path
-    from epuck_hil.logs.replay import (
+    from epuck_hil.logs.redrive import (
         RedriveRecorder,
         compare,
         record_job,

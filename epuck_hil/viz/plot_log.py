@@ -67,7 +67,7 @@ class FloorMap:
 
 
 def _demonstrations(log: RunLog) -> list[Any]:
-    from epuck_hil.logs.replay import job_demonstrations
+    from epuck_hil.logs.redrive import job_demonstrations
 
     job = log.last("job/request")
     return job_demonstrations(job) if job is not None else []

@@ -20,21 +20,17 @@ from epuck_hil import messages as m
 from epuck_hil.logs.reader import open_log
 from epuck_hil.logs.recorder import Recorder
 from epuck_hil.logs.recover import recover
-from epuck_hil.logs.replay import (
+from epuck_hil.logs.redrive import (
     CounterSample,
     RedriveRecorder,
     RedriveRun,
-    Replayer,
-    ReplayError,
-    bus_messages,
     compare,
-    publish_replay,
     record_job,
     record_result,
     redrive,
     redrive_plan,
-    renamed_key,
 )
+from epuck_hil.logs.replay import Replayer, ReplayError, bus_messages, publish_replay, renamed_key
 from firmware_protocol.codec import decode_drive_command
 from firmware_protocol.errors import LinkError
 from firmware_protocol.simulator import SimOptions
