@@ -147,10 +147,14 @@ class CounterChecker:
                 raw_right = ref_r + wrap_delta(ref_r, raw_right, 16)
         sample = _Sample(_to_width(raw_left, bits), _to_width(raw_right, bits),
                          t_from, t_to, t_earliest)
+        # the first reading after a (re)connect that the known commands do not predict waits
+        # for a second that agrees with it (a corrupted digit can fit the speed limit)
+        if ((self.fresh or rebase or prev is None)
+                and not (prev is not None and self._plausible(prev, sample))
+                and not (self.candidate is not None and self._plausible(self.candidate, sample))):
+            self.candidate = sample
+            return Verdict(None, unconfirmed=True, reason="first reading")
         if self.fresh:
-            if self.candidate is None or not self._plausible(self.candidate, sample):
-                self.candidate = sample
-                return Verdict(None, unconfirmed=True, reason="first reading")
             for unwrapper, value in zip(self.unwrap, (sample.left, sample.right), strict=True):
                 unwrapper.reset(value)
         elif prev is None:  # a new robot (after a reconnect): keep the totals
@@ -163,8 +167,8 @@ class CounterChecker:
             self._update(sample)
         elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen,
             self._counted_reset(sample, from_banner=True)
-        elif rebase and not self._ambiguous(prev, sample) and self._near_zero(prev, sample):
-            self._counted_reset(sample, from_banner=False)  # or lost,
+        elif rebase and self._reset_explains(prev, sample):  # or lost,
+            self._counted_reset(sample, from_banner=False)
         elif rebase and self._consistent(prev, sample):  # or moved as physics allows, if not
             self._update(sample)  # as the commands we know of predict: the robot's count wins
         elif rebase:  # or an unknown gap (a long outage): keep the totals, lose the gap
@@ -221,6 +225,18 @@ class CounterChecker:
     def _ambiguous(self, since: _Sample, sample: _Sample) -> bool:
         """True when the robot could have driven half the counter range in between."""
         return self._max_steps(since.t_from, sample.t_to) >= 1 << (self.unwrap[0].bits - 1)
+
+    def _reset_explains(self, prev: _Sample, sample: _Sample) -> bool:
+        """A restart from 0 explains the counters (no wrap possible in between), and with less
+        motion than moving on from ``prev`` does (or that cannot)."""
+        if self._ambiguous(prev, sample) or not self._near_zero(prev, sample):
+            return False
+        if not self._consistent(prev, sample):
+            return True
+        bits = self.unwrap[0].bits
+        moved = max(abs(wrap_delta(prev.left, sample.left, bits)),
+                    abs(wrap_delta(prev.right, sample.right, bits)))
+        return max(abs(sample.left), abs(sample.right)) < moved
 
     def _near_zero(self, since: _Sample | None, sample: _Sample) -> bool:
         t_from = since.t_from if since is not None else sample.t_from

@@ -282,6 +282,7 @@ class EpuckLink:
         self._suspect: set[str] = set()
         self._faulted = True  # a try failed since the last valid reply: a stop goes padded
         self._last_drive = self._last_drive_now = -math.inf  # when speeds were last sent
+        self._connected_at = -math.inf  # when the last handshake ended
         self._setting = False  # a D or S request is in flight
         self._drives = 0  # drive_now packets sent
         self._drive_times: list[tuple[float, tuple[int, int]]] = []  # ... not yet in the checker
@@ -393,6 +394,7 @@ class EpuckLink:
                 self.stop()
             except LinkError as err:
                 raise NotAnEpuckError(f"{self.url}: no reply to S after V: {err}") from err
+            self._connected_at = self._clock()
             return info
         except (serial.SerialException, OSError) as err:
             self._close_port()
@@ -433,7 +435,8 @@ class EpuckLink:
         with contextlib.suppress(AttributeError, NotImplementedError):
             port.reset_input_buffer()
         self._clear_lines()
-        t0, t_ns = self._clock(), self._wall_ns()
+        t_open = t0 = self._clock()
+        t_ns = self._wall_ns()
         opening = self._padding() + b"\r" + codec.encode_stop()
         self._write(opening)
         self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
@@ -454,7 +457,8 @@ class EpuckLink:
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
-            if ok:
+            if ok:  # the opening S ran before the V
+                self._checker.note_speeds(t_open, self._clock(), *self._checker.either((0, 0)))
                 self._faulted = False
                 return outcome.reply  # type: ignore[no-any-return]
             self._suspect.add("V")  # its reply may still come, during a later try
@@ -867,6 +871,11 @@ class EpuckLink:
         self._note_drives(now, now + self.settings.timeout)
         return self._clock(), self._checker.either(speeds)
 
+    def _took(self, t0: float, *speeds: tuple[int, int]) -> None:
+        """The wheels took one of ``speeds`` since ``t0``, or since the last handshake if later
+        (its S stopped whatever tries before it did)."""
+        self._checker.note_speeds(max(t0, self._connected_at), self._clock(), *speeds)
+
     def _commanded(self, command: str, speeds: tuple[int, int], pad: bool = False) -> None:
         """D or S; the wheels took ``speeds`` within the request (or kept the old ones)."""
         with self._lock:
@@ -878,7 +887,7 @@ class EpuckLink:
                 took = (speeds,)
             finally:
                 self._setting = False
-                self._checker.note_speeds(t0, self._clock(), *took)
+                self._took(t0, *took)
 
     def set_speeds(self, left: float, right: float) -> None:
         """D: set wheel speeds in steps/s, clamped to the dialect's limit and ``max_speed``."""
@@ -910,7 +919,7 @@ class EpuckLink:
             def build() -> tuple[bytes, str, _Reader]:
                 nonlocal label
                 if label:  # a retry: the lost try's D may have run: old or new speeds
-                    self._checker.note_speeds(t0, self._clock(), *either)
+                    self._took(t0, *either)
                 if self._binary_safe and self._drives == drives:  # (else keep drive_now's)
                     label = "-D-Q"
                     return packet, label, self._binary_reader(4)
@@ -925,7 +934,7 @@ class EpuckLink:
                     if self._drives == drives:
                         self.last_commanded = clamped
             finally:
-                self._checker.note_speeds(t0, self._clock(), *took)
+                self._took(t0, *took)
             return reading
 
     def drive_now(self, left: float, right: float) -> bool:

@@ -300,19 +300,32 @@ def test_faulty_pty_run() -> None:
             assert link.stats.retries > 0
 
 
-def test_reconnect_after_the_link_drops() -> None:
-    url = sim_url("epuck1", "baud=0&disconnect_at=0.3&reconnect_after=0.2", name="contract-drop")
-    with EpuckLink(url, reconnect_attempts=20, **FAST) as link:  # type: ignore[arg-type]
-        link.set_speeds(200, 200)
+@pytest.mark.parametrize("dialect", ["epuck1", "epuck2"])
+def test_reconnect_after_the_link_drops(dialect: str) -> None:
+    """The robot drives on through a 0.5 s outage (as a real one does) until the reconnect's
+    handshake stops it: the counters after it are the robot's, not a reset's (no banner, and
+    continuity explains them with less motion than a restart from 0 would)."""
+    url = sim_url(dialect, "baud=0&disconnect_at=0.3&reconnect_after=0.5&faults_from_motion=1",
+                  name=f"contract-drop-{dialect}")
+    settings = {**FAST, "drain_s": 0.5}  # the handshake's drain as it is on a robot
+    with EpuckLink(url, reconnect_attempts=20, **settings) as link:  # type: ignore[arg-type]
+        truth = _truth(link)
         readings = []
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline:
-            readings.append(link.read_steps())
+        after = 0  # readings since the reconnect
+        deadline = time.monotonic() + 30.0
+        while after < 10:
+            assert time.monotonic() < deadline, "no reconnect (test set-up)"
+            readings.append(link.drive_and_read(600, 500))  # (retried across the reconnect)
+            after += link.stats.reconnects > 0
             time.sleep(0.005)
-        assert link.stats.reconnects == 1
         lefts = [r.left for r in readings]
         assert lefts == sorted(lefts)  # continuous: no jump back after the reconnect
         link.stop()
+        final = link.read_steps()
+        assert link.stats.resets_detected == 0
+        assert link.stats.rejected_replies == 0  # no true reading taken for a corrupted one
+        assert abs(final.left - truth.step_counters[0]) <= SLACK, (final, truth.step_counters)
+        assert abs(final.right - truth.step_counters[1]) <= SLACK, (final, truth.step_counters)
 
 
 @pytest.mark.parametrize("trigger", ["R", "reset_at"])

@@ -109,9 +109,55 @@ def test_after_a_reconnect_the_robots_count_wins_over_the_known_commands() -> No
     assert first is not None and first.left == 5000
     checker.rebase_pending = True  # the link reconnected; its S is acknowledged at 6.0 s
     checker.note_speeds(6.0, 6.0, (0, 0))
-    after = checker.judge(5200, 5200, low16=False, t_from=6.05, t_to=6.05,
-                          t_earliest=6.05).reading
+    first_after = checker.judge(5200, 5200, low16=False, t_from=6.05, t_to=6.05, t_earliest=6.05)
+    assert first_after.unconfirmed  # not what the commands predict: read again
+    after = checker.judge(5200, 5200, low16=False, t_from=6.1, t_to=6.1, t_earliest=6.1).reading
     assert after is not None and (after.left, after.right) == (5200, 5200)
+    assert checker.discontinuities == 0
+
+
+def test_after_a_reconnect_counters_that_continuity_explains_are_no_reset() -> None:
+    """The robot drove on through an outage: 956 steps before it, 2001 after the reconnect (no
+    banner). Both a reset (then 2001 steps from 0) and continuity (1045 steps on) fit the speed
+    limit; continuity needs less motion, so the total is 2001, not 956 + 2001."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 5.0, lambda: 5_000_000_000)
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (500, 500))
+    assert checker.judge(956, 956, low16=False, t_from=1.9, t_to=1.91, t_earliest=1.9).reading
+    checker.rebase_pending = True  # reconnected at 4.5 s; the handshake's S stopped it earlier
+    checker.note_speeds(4.5, 4.55, (0, 0))
+    verdicts = [checker.judge(2001, 2001, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in (4.6, 4.65)]
+    reading = next(v.reading for v in verdicts if v.reading is not None)
+    assert (reading.left, reading.right) == (2001, 2001)
+    assert checker.resets == 0 and checker.discontinuities == 0
+
+
+def test_after_a_reconnect_a_corrupted_first_reading_is_not_kept() -> None:
+    """After a 3 s outage, a first reading with a corrupted digit (8000 against a true 5000, the
+    wheels stopped) fits the speed limit but not the known commands: it waits for a second
+    reading, which does not agree, and the true count is kept (no gap lost, no offset)."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 9.0, lambda: 9_000_000_000)
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (1000, 1000))
+    checker.note_speeds(4.9, 4.9, (0, 0))
+    assert checker.judge(5000, 5000, low16=False, t_from=5.0, t_to=5.0, t_earliest=5.0).reading
+    checker.rebase_pending = True  # reconnected; its S acknowledged at 8.0 s
+    checker.note_speeds(8.0, 8.0, (0, 0))
+    assert checker.judge(8000, 5000, low16=False, t_from=8.05, t_to=8.06,
+                         t_earliest=8.05).reading is None
+    verdicts = [checker.judge(5000, 5000, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in (8.1, 8.15, 8.2)]
+    readings = [v.reading for v in verdicts if v.reading is not None]
+    assert readings and all((r.left, r.right) == (5000, 5000) for r in readings)
     assert checker.discontinuities == 0
 
 
