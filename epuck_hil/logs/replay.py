@@ -33,6 +33,7 @@ __all__ = [
     "Replayer",
     "actuating_keys",
     "bus_messages",
+    "drain_within",
     "live_links",
     "publish_replay",
     "renamed_key",
@@ -252,6 +253,20 @@ def actuating_keys(replayer_keys: Iterable[str], robots: Collection[str]) -> lis
     return out
 
 
+def drain_within(bus: Any, name: str, timeout: float, *, poll_s: float = 0.05,
+                 clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> bool:
+    """``bus.drain(name=name)`` asked again until it confirms or ``timeout`` has passed: a
+    drain answers False at once while the ``sync/<name>`` queryable is not yet known to the
+    session (its declaration arrives a moment after either side connects)."""
+    deadline = clock() + timeout
+    while not bus.drain(max(deadline - clock(), poll_s), name=name):
+        if clock() + poll_s >= deadline:
+            return False
+        sleep(poll_s)
+    return True
+
+
 def publish_replay(
     replayer: Replayer,
     bus: Any,
@@ -285,7 +300,7 @@ def publish_replay(
                 on_item(item)
         drained: bool | None = None
         if drain is not None:
-            drained = all(b.drain(drain_timeout, name=drain) for b in buses.values())
+            drained = all(drain_within(b, drain, drain_timeout) for b in buses.values())
     finally:
         for robot, extra in buses.items():
             if robot != bus.robot:

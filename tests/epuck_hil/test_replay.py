@@ -192,6 +192,34 @@ def test_publish_replay_under_another_robot_name(run_log: Path) -> None:
     assert counts == Counter(k for k, _ in expected)
 
 
+def test_drain_within_asks_again_while_the_queryable_is_unknown() -> None:
+    """A drain answers False at once until the subscriber's queryable is known: asked again
+    (here known at the third ask) it confirms; never known, it gives up at the timeout."""
+    from epuck_hil.logs.replay import drain_within
+
+    now = [0.0]
+
+    class Bus:
+        def __init__(self, known_at: int) -> None:
+            self.asks, self.known_at = 0, known_at
+
+        def drain(self, timeout: float, name: str = "recorder") -> bool:
+            assert name == "sink" and timeout > 0
+            self.asks += 1
+            return self.asks >= self.known_at
+
+    def sleep(seconds: float) -> None:
+        now[0] += seconds
+
+    late = Bus(known_at=3)
+    assert drain_within(late, "sink", 10.0, clock=lambda: now[0], sleep=sleep)
+    assert late.asks == 3 and now[0] == pytest.approx(0.1)
+    never = Bus(known_at=10**9)
+    start = now[0]
+    assert not drain_within(never, "sink", 2.0, clock=lambda: now[0], sleep=sleep)
+    assert now[0] - start == pytest.approx(2.0, abs=0.05)
+
+
 # ------------------------------------------------------------------------------- re-drive
 
 
