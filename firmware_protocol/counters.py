@@ -167,6 +167,8 @@ class CounterChecker:
             self._update(sample)
         elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen,
             self._counted_reset(sample, from_banner=True)
+        elif rebase and self._plausible(prev, sample, may_stop=True):  # or stopped early (an S
+            self._update(sample)  # whose reply was lost, a failed handshake's opening S),
         elif rebase and self._reset_explains(prev, sample):  # or lost,
             self._counted_reset(sample, from_banner=False)
         elif rebase and self._consistent(prev, sample):  # or moved as physics allows, if not
@@ -254,11 +256,13 @@ class CounterChecker:
             and abs(wrap_delta(before.right, after.right, bits)) <= allowed
         )
 
-    def _plausible(self, prev: _Sample, sample: _Sample) -> bool:
-        """Moved as the speed commands predict (or, unknown, as physics allows)."""
+    def _plausible(self, prev: _Sample, sample: _Sample, *, may_stop: bool = False) -> bool:
+        """Moved as the speed commands predict (or, unknown, as physics allows); ``may_stop``:
+        or less, the wheels stopped at any time."""
         if not self._consistent(prev, sample):
             return False
-        bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to)
+        bounds = self._motion_bounds(prev.t_from, prev.t_to, sample.t_from, sample.t_to,
+                                     may_stop)
         if bounds is None:
             return True
         d_left = wrap_delta(prev.left, sample.left, self.unwrap[0].bits)
@@ -266,10 +270,10 @@ class CounterChecker:
         return _within(d_left, *bounds[0]) and _within(d_right, *bounds[1])
 
     def _motion_bounds(
-        self, a0: float, a1: float, b0: float, b1: float
+        self, a0: float, a1: float, b0: float, b1: float, may_stop: bool = False
     ) -> list[tuple[float, float]] | None:
-        """Per wheel, the steps possible between samples in [a0, a1] and [b0, b1]; None when a
-        speed was unknown."""
+        """Per wheel, the steps possible between samples in [a0, a1] and [b0, b1] (``may_stop``:
+        the wheels stopped at any time); None when a speed was unknown."""
         assert self.spec is not None
         rate = self.spec.quantise
         timeline = self.timeline
@@ -290,7 +294,7 @@ class CounterChecker:
             if not all(possible):
                 return None
             known = [pair for p in possible for pair in p]
-            edge = x < a1 or y > b0  # inside a sample window: may or may not count
+            edge = may_stop or x < a1 or y > b0  # (inside a sample window: may not count)
             for wheel in (0, 1):
                 rates = [rate(p[wheel]) for p in known]
                 lo, hi = min(rates), max(rates)

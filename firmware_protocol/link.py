@@ -426,8 +426,8 @@ class EpuckLink:
                 port.close()
 
     def _hello(self) -> FirmwareInfo:
-        """The opening bytes and the V tries; a late V reply is taken by a later try (those
-        go without drains, behind the padding and a CR, and keep what came of the reply)."""
+        """The opening bytes (the wheels may stop from their write on, also when the handshake
+        fails: in the checker's timeline), a drain, then the V tries (:meth:`_version`)."""
         port = self._require_port()
         with contextlib.suppress(serial.SerialException, OSError):
             if port.in_waiting:
@@ -435,19 +435,28 @@ class EpuckLink:
         with contextlib.suppress(AttributeError, NotImplementedError):
             port.reset_input_buffer()
         self._clear_lines()
-        t_open = t0 = self._clock()
-        t_ns = self._wall_ns()
+        t0, t_ns = self._clock(), self._wall_ns()
         opening = self._padding() + b"\r" + codec.encode_stop()
-        self._write(opening)
-        self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
-        self._clear_lines()
-        self._suspect.clear()
-        received, problem, attempts = bytearray(), "no reply", 0
+        try:
+            self._write(opening)
+            self._emit("handshake", opening, self._drain(self.settings.drain_s), t_ns, t0, 0, True)
+            self._clear_lines()
+            self._suspect.clear()
+            return self._version()
+        finally:
+            self._checker.note_speeds(t0, self._clock(), *self._checker.either((0, 0)))
+
+    def _version(self) -> FirmwareInfo:
+        """The V tries, ``retries`` + 1 for lost replies and as many for garbled ones; a late V
+        reply is taken by a later try (those go without drains, behind the padding and a CR, and
+        keep what came of the reply)."""
+        received, problem, attempts, garbled = bytearray(), "no reply", 0, 0
         first: list[bytes] = []  # the reply's first line, once read (kept across tries)
-        for attempts in range(1, self.settings.retries + 2):
+        while max(attempts - garbled, garbled) <= self.settings.retries:
             if self._past_deadline():
                 problem = "deadline passed"
                 break
+            attempts += 1
             tx = (self._padding() + b"\r" if attempts > 1 else b"") + codec.encode_version()
             t0, t_ns = self._clock(), self._wall_ns()
             self._write(tx)
@@ -457,13 +466,13 @@ class EpuckLink:
             received += outcome.rx
             ok = outcome.status is _Status.OK
             self._emit("handshake", tx, outcome.rx, t_ns, t0, attempts - 1, ok)
-            if ok:  # the opening S ran before the V
-                self._checker.note_speeds(t_open, self._clock(), *self._checker.either((0, 0)))
+            if ok:
                 self._faulted = False
                 return outcome.reply  # type: ignore[no-any-return]
             self._suspect.add("V")  # its reply may still come, during a later try
             problem = outcome.detail or "no reply"
             if outcome.status is _Status.GARBAGE:
+                garbled += 1
                 first.clear()
         got = f"; got {bytes(received[:48])!r}" + ("…" if len(received) > 48 else "")
         raise NotAnEpuckError(

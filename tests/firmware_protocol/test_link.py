@@ -385,6 +385,18 @@ def test_garbage_device_is_not_an_epuck() -> None:
         link.open()
 
 
+def test_garbled_version_replies_have_a_budget_of_their_own() -> None:
+    """A lossy, noisy link loses one V reply and garbles three (1 % of bytes corrupted garbles
+    ~43 % of an e-puck1's 56-byte V reply): garbled replies do not use up the tries for lost
+    ones, as for every request, and the fifth try opens the link."""
+    link, rig = make_link()
+    garbled = b"v,Ve\xa8sion 1.2.2 August 2008 GCtronic\r\nHW version: FFF7\r\n"
+    rig.robot.override("V", garbled, None, garbled, garbled)
+    info = link.open()
+    assert info.dialect == "epuck1"
+    assert sum(tx.endswith(b"V\r") for tx in rig.port.written) == 5
+
+
 def test_streaming_garbage_device_is_bounded_in_time() -> None:
     link, rig = make_link(stream_garbage=True)
     start = rig.clock.now
@@ -737,6 +749,26 @@ def test_port_loss_reconnects_and_keeps_odometry() -> None:
         # handshake again: the padded S first, V, then the confirmed S
         assert rig.port.written[:3] == [emergency_stop_bytes(), b"V\r", b"S\r"]
         assert after.left == before.left
+
+
+def test_a_failed_handshakes_stop_is_known_to_the_counter_checks() -> None:
+    """The port fails while the robot drives; the reconnect's first handshake gets no V reply,
+    but its opening S stopped the wheels; the second one works. The counters then are what the
+    known commands predict: taken at the first read, no reset, the robot's own count."""
+    link, rig = make_link()
+    with link:
+        link.set_speeds(500, 500)
+        rig.clock.sleep(1.0)
+        before = link.read_steps()
+        rig.port.broken = True
+        rig.robot.override("V", *[None] * 4)  # the first handshake's four V tries: no reply
+        n_before = len(rig.transactions)
+        after = link.read_steps()
+        assert link.stats.reconnects == 1 and len(rig.ports) == 3
+        reads = [t for t in rig.transactions[n_before:] if t.command == "Q" and t.ok]
+        assert len(reads) == 1, reads  # not a first reading to confirm: the commands predict it
+        assert link.stats.resets_detected == 0 and link.stats.discontinuities == 0
+        assert before.left == after.left == rig.robot.counters()[0]  # stopped at the first S
 
 
 def test_explicit_reconnect_rebases_after_a_long_outage() -> None:

@@ -137,6 +137,29 @@ def test_after_a_reconnect_counters_that_continuity_explains_are_no_reset() -> N
     assert checker.resets == 0 and checker.discontinuities == 0
 
 
+def test_after_a_reconnect_counters_of_a_robot_that_stopped_early_are_kept() -> None:
+    """Driving back at (−550, −520), the robot stopped 1.2 s into an outage (an S the checker
+    does not know of); the reconnect's S is known at 5.5 s. It moved less than the commands
+    predict but in their direction: kept, not a reset (which would need 340 steps from 0
+    against 660 moved, but the wrong way for the right wheel)."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 6.0, lambda: 6_000_000_000)
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (500, 200))
+    assert checker.judge(1000, 400, low16=False, t_from=2.0, t_to=2.0, t_earliest=2.0).reading
+    checker.note_speeds(2.01, 2.02, (-550, -520))
+    checker.rebase_pending = True
+    checker.note_speeds(5.4, 5.5, (0, 0))
+    verdicts = [checker.judge(340, -224, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in (5.6, 5.65)]
+    reading = next(v.reading for v in verdicts if v.reading is not None)
+    assert (reading.left, reading.right) == (340, -224)
+    assert checker.resets == 0 and checker.discontinuities == 0
+
+
 def test_after_a_reconnect_a_corrupted_first_reading_is_not_kept() -> None:
     """After a 3 s outage, a first reading with a corrupted digit (8000 against a true 5000, the
     wheels stopped) fits the speed limit but not the known commands: it waits for a second
