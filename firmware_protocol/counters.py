@@ -161,23 +161,14 @@ class CounterChecker:
             self._restart(sample)
         elif self.reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
-        elif rebase and _at_origin(sample) and not _at_origin(prev):
-            self._counted_reset(sample, from_banner=False)  # back at 0: it reset meanwhile
         elif self._plausible(prev, sample):
             self._update(sample)
-        elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen,
+        elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen
             self._counted_reset(sample, from_banner=True)
-        elif rebase and self._plausible(prev, sample, may_stop=True):  # or stopped early (an S
-            self._update(sample)  # whose reply was lost, a failed handshake's opening S),
-        elif rebase and self._reset_explains(prev, sample):  # or lost,
-            self._counted_reset(sample, from_banner=False)
-        elif rebase and self._consistent(prev, sample):  # or moved as physics allows, if not
-            self._update(sample)  # as the commands we know of predict: the robot's count wins
-        elif rebase:  # or an unknown gap (a long outage): keep the totals, lose the gap
-            self.discontinuities += 1
-            self._restart(sample)
-        elif self.candidate is not None and self._consistent(self.candidate, sample):
-            self._confirmed_jump(prev, self.candidate)
+        elif rebase or (self.candidate is not None and self._consistent(self.candidate, sample)):
+            # a jump, confirmed by ``sample``; after a reconnect the first reading is one
+            self._jump(prev if rebase else replace(prev, t_from=prev.t_earliest),
+                       self.candidate or sample)
             self._update(sample)
         else:
             self.candidate = sample
@@ -201,15 +192,28 @@ class CounterChecker:
             if origin:
                 unwrapper.update(value)
 
-    def _confirmed_jump(self, prev: _Sample, candidate: _Sample) -> None:
-        """A confirmed jump: real motion (the TV remote, a late reply), a reset, or a gap."""
-        if self._consistent(replace(prev, t_from=prev.t_earliest), candidate):
-            self._update(candidate)
-        elif self._near_zero(prev, candidate):
-            self._counted_reset(candidate, from_banner=self.reset_pending)
+    def _jump(self, prev: _Sample, sample: _Sample) -> None:
+        """Counters the commands do not predict, confirmed by a second reading. Both back at 0:
+        a reset. Else whichever of moving on from ``prev`` and a restart from 0 (a reset whose
+        banner was lost) fits the commands' direction and extent, the wheels maybe stopped at
+        any time (an S the host does not know ran); both or neither: the one that needs less
+        motion if a restart is possible, else motion the host did not command (the TV remote)
+        if physics allows it, else an unknown gap: the totals kept, the gap lost."""
+        if _at_origin(sample) and not _at_origin(prev):
+            self._counted_reset(sample, from_banner=self.reset_pending)
+            return
+        go_on = self._plausible(prev, sample, may_stop=True)
+        restart = not self._ambiguous(prev, sample) and self._plausible(
+            replace(prev, left=0, right=0), sample, may_stop=True)
+        if go_on == restart:  # both fit, or neither
+            restart = self._reset_explains(prev, sample)
+        if restart:
+            self._counted_reset(sample, from_banner=self.reset_pending)
+        elif go_on or self._consistent(prev, sample):
+            self._update(sample)
         else:
             self.discontinuities += 1
-            self._restart(candidate)
+            self._restart(sample)
 
     def _counted_reset(self, sample: _Sample, *, from_banner: bool) -> None:
         """Counters restarted from 0: continue the totals from where they were."""

@@ -160,6 +160,28 @@ def test_after_a_reconnect_counters_of_a_robot_that_stopped_early_are_kept() -> 
     assert checker.resets == 0 and checker.discontinuities == 0
 
 
+def test_after_a_reconnect_a_reset_whose_banner_was_lost_is_found_by_direction() -> None:
+    """Driving forward at (500, 300), read at (500, 300); after an outage the counters are
+    (400, 240), the banner lost. Moving on would mean driving back, against every command; a
+    restart from 0 and 400 steps forward fits them (e-puck1: commands buffered during the boot
+    run after it), although it needs more motion: a reset, the totals (900, 540)."""
+    from firmware_protocol.constants import EPUCK1
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 6.0, lambda: 6_000_000_000)
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (500, 300))
+    assert checker.judge(500, 300, low16=False, t_from=1.0, t_to=1.0, t_earliest=1.0).reading
+    checker.rebase_pending = True
+    checker.note_speeds(4.9, 5.0, (0, 0))
+    verdicts = [checker.judge(400, 240, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in (5.1, 5.15)]
+    reading = next(v.reading for v in verdicts if v.reading is not None)
+    assert (reading.left, reading.right) == (900, 540)
+    assert checker.resets == 1 and checker.discontinuities == 0
+
+
 def test_after_a_reconnect_a_corrupted_first_reading_is_not_kept() -> None:
     """After a 3 s outage, a first reading with a corrupted digit (8000 against a true 5000, the
     wheels stopped) fits the speed limit but not the known commands: it waits for a second
