@@ -159,16 +159,19 @@ class CounterChecker:
                 unwrapper.reset(value)
         elif prev is None:  # a new robot (after a reconnect): keep the totals
             self._restart(sample)
+        elif rebase:  # a reconnect's first reading (``sample`` confirms it if it needed that)
+            first = self.candidate or sample
+            if self.reset_pending:  # its banner seen
+                self._counted_reset(first, from_banner=True)
+            elif (_at_origin(first) and not _at_origin(prev)) or not self._plausible(prev, sample):
+                self._jump(prev, first)  # (back at 0: a reset, however wide the bounds)
+            self._update(sample)
         elif self.reset_pending and self._near_zero(prev, sample):
             self._counted_reset(sample, from_banner=True)
         elif self._plausible(prev, sample):
             self._update(sample)
-        elif rebase and self.reset_pending:  # after a reconnect: a reset, its banner seen
-            self._counted_reset(sample, from_banner=True)
-        elif rebase or (self.candidate is not None and self._consistent(self.candidate, sample)):
-            # a jump, confirmed by ``sample``; after a reconnect the first reading is one
-            self._jump(prev if rebase else replace(prev, t_from=prev.t_earliest),
-                       self.candidate or sample)
+        elif self.candidate is not None and self._consistent(self.candidate, sample):
+            self._jump(replace(prev, t_from=prev.t_earliest), self.candidate)  # confirmed
             self._update(sample)
         else:
             self.candidate = sample

@@ -493,7 +493,7 @@ class EpuckLink:
                     if info.reply_lines > 1:
                         continue
                 elif not first:
-                    if _looks_like_reply(line) or line.startswith(b"HW version"):
+                    if _looks_like_reply(line):
                         continue  # a late reply to something else, or an earlier V's end
                     return _Outcome(_Status.GARBAGE, bytes(rx), detail="garbage")
                 else:
@@ -638,14 +638,15 @@ class EpuckLink:
                 while state.more() and not self._past_deadline():
                     try:
                         outcome = self._try(state, build, judge)
+                        if outcome.status is not _Status.OK:
+                            self._after_try(state, outcome)  # (its resync reads the port)
+                            continue
                     except (serial.SerialException, OSError) as err:
                         self._on_port_error(state, err)
                         continue
-                    if outcome.status is _Status.OK:
-                        self.stats.transactions += 1
-                        self._faulted = False
-                        return outcome.reply
-                    self._after_try(state, outcome)
+                    self.stats.transactions += 1
+                    self._faulted = False
+                    return outcome.reply
                 self.stats.transactions += 1
                 if state.not_found == state.attempts:
                     raise ProtocolError(f"{self.url}: firmware does not know {command}",
@@ -1038,8 +1039,10 @@ class EpuckLink:
 
 
 def _looks_like_reply(line: bytes) -> bool:
-    """A well-formed reply to some command: lowercase letter, then nothing or a comma."""
-    return len(line) >= 1 and 0x61 <= line[0] <= 0x7A and line[1:2] in (b"", b",")
+    """A well-formed reply to some command (lowercase letter, then nothing or a comma), or the
+    second line of a V reply."""
+    return ((len(line) >= 1 and 0x61 <= line[0] <= 0x7A and line[1:2] in (b"", b","))
+            or line.startswith(b"HW version"))
 
 
 def _short(err: Exception) -> str:

@@ -397,6 +397,18 @@ def test_garbled_version_replies_have_a_budget_of_their_own() -> None:
     assert sum(tx.endswith(b"V\r") for tx in rig.port.written) == 5
 
 
+def test_a_late_version_replys_second_line_is_skipped_like_any_late_reply() -> None:
+    """A V try's reply comes late, after the next request went out: its second line (``HW
+    version: …``, no reply letter) is the end of a late reply, not garbage in the S reply."""
+    link, rig = make_link("epuck2")
+    with link:
+        rig.robot.override("S", lambda normal: V_LINES["epuck2"] + normal)
+        n_before = len(rig.transactions)
+        link.stop()
+        tries = [t for t in rig.transactions[n_before:] if t.command == "S"]
+        assert [t.ok for t in tries] == [True]
+
+
 def test_streaming_garbage_device_is_bounded_in_time() -> None:
     link, rig = make_link(stream_garbage=True)
     start = rig.clock.now
@@ -784,6 +796,32 @@ def test_explicit_reconnect_rebases_after_a_long_outage() -> None:
         assert after.left == before.left  # re-based, no wrap-induced jump backwards
         assert link.stats.discontinuities == 1
         assert link.stats.reconnects == 1
+
+
+@pytest.mark.parametrize("auto_reconnect", [True, False])
+def test_port_failing_during_a_resync_reconnects_or_is_a_link_error(auto_reconnect: bool) -> None:
+    """The robot stops answering; the port fails while the link resyncs after the second lost
+    reply (Bluetooth gone): a reconnect, or a LinkError for the caller that reconnects itself
+    (the link node), never the port's own exception."""
+    link, rig = make_link(auto_reconnect=auto_reconnect)
+    with link:
+        link.read_steps()
+        rig.robot.silent = True
+
+        def on_transaction(transaction: Transaction) -> None:
+            rig.transactions.append(transaction)
+            if transaction.command == "Q" and not transaction.ok and transaction.retries == 1:
+                rig.port.broken = True  # before the resync that follows this try
+
+        link.on_transaction = on_transaction
+        if auto_reconnect:
+            rig.robot.silent = False  # (only the new port's robot answers)
+            rig.robot.override("Q", None, None)
+            link.read_steps()
+            assert link.stats.reconnects == 1
+        else:
+            with pytest.raises(LinkError, match="port failed"):
+                link.read_steps()
 
 
 def test_reconnect_budget_spent_raises_link_lost() -> None:

@@ -182,6 +182,28 @@ def test_after_a_reconnect_a_reset_whose_banner_was_lost_is_found_by_direction()
     assert checker.resets == 1 and checker.discontinuities == 0
 
 
+def test_after_a_reconnect_counters_back_at_0_are_a_reset_however_wide_the_bounds() -> None:
+    """A drive whose reply was lost leaves the speeds unknown between two commands for 2 s, so
+    the bounds after the reconnect allow a return to (0, 0); both counters exactly back at 0
+    (not at 0 before) are a reset all the same, the totals kept."""
+    from firmware_protocol.constants import EPUCK2
+    from firmware_protocol.counters import CounterChecker
+
+    checker = CounterChecker(lambda: 4.0, lambda: 4_000_000_000)
+    checker.configure(EPUCK2, 32)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, (-900, 700))
+    assert checker.judge(-900, 700, low16=False, t_from=1.0, t_to=1.0, t_earliest=1.0).reading
+    checker.note_speeds(1.0, 3.0, (-900, 700), (700, -600))  # old or new: its reply was lost
+    checker.rebase_pending = True
+    checker.note_speeds(3.4, 3.5, (0, 0))
+    verdict = checker.judge(0, 0, low16=False, t_from=3.6, t_to=3.61, t_earliest=3.6)
+    reading = verdict.reading or checker.judge(0, 0, low16=False, t_from=3.65, t_to=3.66,
+                                               t_earliest=3.65).reading
+    assert reading is not None and (reading.left, reading.right) == (-900, 700)
+    assert checker.resets == 1
+
+
 def test_after_a_reconnect_a_corrupted_first_reading_is_not_kept() -> None:
     """After a 3 s outage, a first reading with a corrupted digit (8000 against a true 5000, the
     wheels stopped) fits the speed limit but not the known commands: it waits for a second
