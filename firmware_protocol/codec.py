@@ -103,6 +103,7 @@ _COMMAND_NOT_FOUND_TEXT = "z,Command not found"
 _INT_RE = re.compile(r"-?[0-9]{1,11}")
 _HW_RE = re.compile(r"HW version: (?:0x|0X)?([0-9A-Fa-f]{1,8})")
 _VERSION_RE = re.compile(r"v,Version ([0-9]+)\.([0-9]+)(?:\.([0-9]+))?(?: (.*))?")
+_BTCOM_DATE_RE = re.compile(r"[A-Z][a-z]+ [0-9]{4}")  # BTcom's line ends at its date
 
 
 # --------------------------------------------------------------------------- reply types
@@ -640,7 +641,7 @@ def detect_dialect(version_lines: Sequence[bytes]) -> FirmwareInfo:
         dialect, firmware, reply_lines = "epuck1", "asercom", 2
     elif "GCtronic" in rest and major == "2":
         dialect, firmware, reply_lines = "epuck2", "asercom", 2
-    elif major in ("1", "2"):
+    elif major in ("1", "2") and _BTCOM_DATE_RE.fullmatch(rest):  # (a corrupted vendor: none)
         dialect, firmware, reply_lines = "epuck1", "btcom", 1
     else:
         raise ProtocolError("unknown e-puck firmware version", bytes(lines[0]))

@@ -313,6 +313,10 @@ def test_version_reply_via_parse_reply() -> None:
         [b"v,Version 1.2.2 August 2008 GCtronic", b"HW version: FFF7", b"x"],
         [b"\xff\xfe"],
         [b"v,Version 7.0 2030"],
+        # one printable byte corrupted in the vendor: not taken for BTcom (an e-puck1)
+        [b"v,Version 2.0 January 2018 GCtrOnic"],
+        [b"v,Version 1.2.2 August 2008 GCt\x72onix"],
+        [b"v,Version 1.5.3 November 2016 (Webotz)"],
     ],
 )
 def test_detect_dialect_rejects(lines: list[bytes]) -> None:
