@@ -1,6 +1,8 @@
 """Random fault scenarios on the simulated e-puck: does the link's odometry end where the robot is?
 
-Run: ``.venv/bin/python benchmarks/fuzz_odometry.py [--scenarios 80] [--seed 0] [--resets]``.
+Run: ``.venv/bin/python benchmarks/fuzz_odometry.py [--scenarios 80] [--seed 0] [--resets]``;
+``… --opens 200 [--faults drop=0.05&corrupt=0.01]`` opens the link that many times per dialect on
+a faulty line (zero latency) and counts the handshakes that fail.
 
 Each scenario opens an ``epucksim://`` robot (either dialect, 0–40 ms latency and jitter, and by
 chance replies dropped, bytes corrupted, a 0.1–3 s outage while driving, the power save off and,
@@ -120,6 +122,27 @@ def _reconnect(link: Any) -> None:
     raise SystemExit(f"fuzz_odometry: {link.url}: no reconnect in 60 tries")
 
 
+def opens(n: int, faults: str) -> dict[str, int]:
+    """Per dialect, how many of ``n`` handshakes on a line with ``faults`` fail."""
+    from firmware_protocol.errors import LinkError
+    from firmware_protocol.link import EpuckLink
+
+    failed = {}
+    for dialect in ("epuck1", "epuck2"):
+        failed[dialect] = 0
+        for seed in range(n):
+            link = EpuckLink(f"epucksim://fuzz-open-{seed}-{time.time_ns()}?dialect={dialect}"
+                             f"&latency_ms=0&jitter_ms=0&seed={seed}&{faults}",
+                             auto_reconnect=False)
+            try:
+                link.open()
+            except LinkError:
+                failed[dialect] += 1
+            finally:
+                link.close()
+    return failed
+
+
 def _run(args: tuple[int, bool]) -> dict[str, Any]:
     return scenario(*args)
 
@@ -130,7 +153,14 @@ def main() -> int:
     parser.add_argument("--scenarios", type=int, default=80)
     parser.add_argument("--seed", type=int, default=0, help="the first scenario's seed")
     parser.add_argument("--resets", action="store_true", help="half the scenarios reset")
+    parser.add_argument("--opens", type=int, default=0, help="count failed handshakes instead")
+    parser.add_argument("--faults", default="drop=0.05&corrupt=0.01", help="for --opens")
     args = parser.parse_args()
+    if args.opens:
+        failed = opens(args.opens, args.faults)
+        print(", ".join(f"{d}: {k} of {args.opens} handshakes failed" for d, k in failed.items())
+              + f" ({args.faults})")
+        return 0
     results = []
     with Pool(2) as pool:
         jobs = [(args.seed + i, args.resets) for i in range(args.scenarios)]

@@ -47,6 +47,7 @@ _MARKER_REPLY = {  # not after a value byte (a corrupted stale reply "q,123c,4" 
     for c, n in _MARKER_FIELDS.items()
 }
 _MARKER_WIRE_BYTES = 3 + 6  # ``\rC\r``, ``c,NN\r\n``
+_V_FRAGMENT = re.compile(rb"v,Ver|ersion|HW ver|GCtronic")  # of a garbled e-puck V reply
 _RTT_ALPHA, _RTT_BETA = 1.0 / 8.0, 1.0 / 4.0  # RFC 6298's gains
 _POWER_SAVE_BELOW = 601  # e-puck1 speeds (steps/s) below which the motors' power save applies
 _BINARY = "binary"  # the kind of every binary request (its reply has no letter)
@@ -447,12 +448,14 @@ class EpuckLink:
             self._checker.note_speeds(t0, self._clock(), *self._checker.either((0, 0)))
 
     def _version(self) -> FirmwareInfo:
-        """The V tries, ``retries`` + 1 for lost replies and as many for garbled ones; a late V
-        reply is taken by a later try (those go without drains, behind the padding and a CR, and
-        keep what came of the reply)."""
-        received, problem, attempts, garbled = bytearray(), "no reply", 0, 0
+        """The V tries: ``retries`` + 1 for lost replies, as many for garbage, and three times as
+        many for a V reply garbled on the way (a robot is there; 1 % of bytes corrupted garbles
+        43 % of an e-puck1's); a late V reply is taken by a later try (those go without drains,
+        behind the padding and a CR, and keep what came of the reply)."""
+        received, problem, attempts, lost, garbled = bytearray(), "no reply", 0, 0, 0
         first: list[bytes] = []  # the reply's first line, once read (kept across tries)
-        while max(attempts - garbled, garbled) <= self.settings.retries:
+        budget = self.settings.retries + 1
+        while lost < budget and garbled < 3 * budget:  # (garbled in thirds of a try)
             if self._past_deadline():
                 problem = "deadline passed"
                 break
@@ -472,8 +475,10 @@ class EpuckLink:
             self._suspect.add("V")  # its reply may still come, during a later try
             problem = outcome.detail or "no reply"
             if outcome.status is _Status.GARBAGE:
-                garbled += 1
+                garbled += 1 if _V_FRAGMENT.search(outcome.rx) else 3
                 first.clear()
+            else:
+                lost += 1
         got = f"; got {bytes(received[:48])!r}" + ("…" if len(received) > 48 else "")
         raise NotAnEpuckError(
             f"{self.url} does not answer like an e-puck ({problem} to V after {attempts} "

@@ -386,15 +386,24 @@ def test_garbage_device_is_not_an_epuck() -> None:
 
 
 def test_garbled_version_replies_have_a_budget_of_their_own() -> None:
-    """A lossy, noisy link loses one V reply and garbles three (1 % of bytes corrupted garbles
-    ~43 % of an e-puck1's 56-byte V reply): garbled replies do not use up the tries for lost
-    ones, as for every request, and the fifth try opens the link."""
+    """A lossy, noisy link loses one V reply and garbles eight (1 % of bytes corrupted garbles
+    ~43 % of an e-puck1's 56-byte V reply): a garbled V reply shows a robot is there, so it
+    costs a third of a try and uses none of the tries for lost replies; the tenth try opens."""
     link, rig = make_link()
     garbled = b"v,Ve\xa8sion 1.2.2 August 2008 GCtronic\r\nHW version: FFF7\r\n"
-    rig.robot.override("V", garbled, None, garbled, garbled)
+    rig.robot.override("V", garbled, None, *[garbled] * 7)
     info = link.open()
     assert info.dialect == "epuck1"
-    assert sum(tx.endswith(b"V\r") for tx in rig.port.written) == 5
+    assert sum(tx.endswith(b"V\r") for tx in rig.port.written) == 10
+
+
+def test_garbage_that_is_no_version_reply_has_the_plain_budget() -> None:
+    """A device that answers V with lines of its own (a GPS) is given up after ``retries`` + 1
+    tries, as before."""
+    link, rig = make_link()
+    rig.robot.reply_to_everything = b"$GPGGA,123519,4807.038,N\r\n"
+    with pytest.raises(NotAnEpuckError, match="garbage to V after 4 attempts"):
+        link.open()
 
 
 def test_a_late_version_replys_second_line_is_skipped_like_any_late_reply() -> None:
