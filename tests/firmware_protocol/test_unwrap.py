@@ -6,6 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from firmware_protocol.counters import CounterChecker, OdometerReading
 from firmware_protocol.unwrap import CounterUnwrapper, wrap_delta
 
 
@@ -93,6 +94,36 @@ def test_wrap_delta_is_the_smallest_difference(a: int, b: int) -> None:
     assert (a + delta - b) % 65536 == 0
 
 
+def _reconnected(
+    speeds: tuple[int, int], prev: tuple[int, int], t_prev: float, stop: tuple[float, float], *,
+    timeline: tuple[tuple[float, float, tuple[int, int]], ...] = (),
+) -> CounterChecker:
+    """An e-puck1's checker zeroed at 0 s, driving at ``speeds`` from then, ``prev`` read at
+    ``t_prev`` (further ``timeline`` entries after it), then a reconnect whose S is acknowledged
+    within ``stop``."""
+    from firmware_protocol.constants import EPUCK1
+
+    now = stop[1] + 1.0
+    checker = CounterChecker(lambda: now, lambda: int(now * 1e9))
+    checker.configure(EPUCK1, 16)
+    checker.zeroed(0.0, 0.0)
+    checker.note_speeds(0.0, 0.0, speeds)
+    assert checker.judge(*prev, low16=False, t_from=t_prev, t_to=t_prev, t_earliest=t_prev).reading
+    for t_from, t_to, pair in timeline:
+        checker.note_speeds(t_from, t_to, pair)
+    checker.rebase_pending = True
+    checker.note_speeds(*stop, (0, 0))
+    return checker
+
+
+def _readings(checker: CounterChecker, counters: tuple[int, int],
+              times: tuple[float, ...]) -> list[OdometerReading]:
+    """The readings accepted of ``counters`` read at each of ``times`` (10 ms windows)."""
+    verdicts = [checker.judge(*counters, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
+                for t in times]
+    return [v.reading for v in verdicts if v.reading is not None]
+
+
 def test_after_a_reconnect_the_robots_count_wins_over_the_known_commands() -> None:
     """The robot stopped during an outage earlier than the commands the link knows of predict
     (an ``S`` whose acknowledgement was lost): the counters moved less, but as physics allows,
@@ -120,19 +151,9 @@ def test_after_a_reconnect_counters_that_continuity_explains_are_no_reset() -> N
     """The robot drove on through an outage: 956 steps before it, 2001 after the reconnect (no
     banner). Both a reset (then 2001 steps from 0) and continuity (1045 steps on) fit the speed
     limit; continuity needs less motion, so the total is 2001, not 956 + 2001."""
-    from firmware_protocol.constants import EPUCK1
-    from firmware_protocol.counters import CounterChecker
-
-    checker = CounterChecker(lambda: 5.0, lambda: 5_000_000_000)
-    checker.configure(EPUCK1, 16)
-    checker.zeroed(0.0, 0.0)
-    checker.note_speeds(0.0, 0.0, (500, 500))
-    assert checker.judge(956, 956, low16=False, t_from=1.9, t_to=1.91, t_earliest=1.9).reading
-    checker.rebase_pending = True  # reconnected at 4.5 s; the handshake's S stopped it earlier
-    checker.note_speeds(4.5, 4.55, (0, 0))
-    verdicts = [checker.judge(2001, 2001, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
-                for t in (4.6, 4.65)]
-    reading = next(v.reading for v in verdicts if v.reading is not None)
+    # reconnected at 4.5 s; the handshake's S stopped it earlier
+    checker = _reconnected((500, 500), (956, 956), 1.9, (4.5, 4.55))
+    reading = _readings(checker, (2001, 2001), (4.6, 4.65))[0]
     assert (reading.left, reading.right) == (2001, 2001)
     assert checker.resets == 0 and checker.discontinuities == 0
 
@@ -142,20 +163,9 @@ def test_after_a_reconnect_counters_of_a_robot_that_stopped_early_are_kept() -> 
     does not know of); the reconnect's S is known at 5.5 s. It moved less than the commands
     predict but in their direction: kept, not a reset (which would need 340 steps from 0
     against 660 moved, but the wrong way for the right wheel)."""
-    from firmware_protocol.constants import EPUCK1
-    from firmware_protocol.counters import CounterChecker
-
-    checker = CounterChecker(lambda: 6.0, lambda: 6_000_000_000)
-    checker.configure(EPUCK1, 16)
-    checker.zeroed(0.0, 0.0)
-    checker.note_speeds(0.0, 0.0, (500, 200))
-    assert checker.judge(1000, 400, low16=False, t_from=2.0, t_to=2.0, t_earliest=2.0).reading
-    checker.note_speeds(2.01, 2.02, (-550, -520))
-    checker.rebase_pending = True
-    checker.note_speeds(5.4, 5.5, (0, 0))
-    verdicts = [checker.judge(340, -224, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
-                for t in (5.6, 5.65)]
-    reading = next(v.reading for v in verdicts if v.reading is not None)
+    checker = _reconnected((500, 200), (1000, 400), 2.0, (5.4, 5.5),
+                           timeline=((2.01, 2.02, (-550, -520)),))
+    reading = _readings(checker, (340, -224), (5.6, 5.65))[0]
     assert (reading.left, reading.right) == (340, -224)
     assert checker.resets == 0 and checker.discontinuities == 0
 
@@ -165,19 +175,8 @@ def test_after_a_reconnect_a_reset_whose_banner_was_lost_is_found_by_direction()
     (400, 240), the banner lost. Moving on would mean driving back, against every command; a
     restart from 0 and 400 steps forward fits them (e-puck1: commands buffered during the boot
     run after it), although it needs more motion: a reset, the totals (900, 540)."""
-    from firmware_protocol.constants import EPUCK1
-    from firmware_protocol.counters import CounterChecker
-
-    checker = CounterChecker(lambda: 6.0, lambda: 6_000_000_000)
-    checker.configure(EPUCK1, 16)
-    checker.zeroed(0.0, 0.0)
-    checker.note_speeds(0.0, 0.0, (500, 300))
-    assert checker.judge(500, 300, low16=False, t_from=1.0, t_to=1.0, t_earliest=1.0).reading
-    checker.rebase_pending = True
-    checker.note_speeds(4.9, 5.0, (0, 0))
-    verdicts = [checker.judge(400, 240, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
-                for t in (5.1, 5.15)]
-    reading = next(v.reading for v in verdicts if v.reading is not None)
+    checker = _reconnected((500, 300), (500, 300), 1.0, (4.9, 5.0))
+    reading = _readings(checker, (400, 240), (5.1, 5.15))[0]
     assert (reading.left, reading.right) == (900, 540)
     assert checker.resets == 1 and checker.discontinuities == 0
 
@@ -208,22 +207,11 @@ def test_after_a_reconnect_a_corrupted_first_reading_is_not_kept() -> None:
     """After a 3 s outage, a first reading with a corrupted digit (8000 against a true 5000, the
     wheels stopped) fits the speed limit but not the known commands: it waits for a second
     reading, which does not agree, and the true count is kept (no gap lost, no offset)."""
-    from firmware_protocol.constants import EPUCK1
-    from firmware_protocol.counters import CounterChecker
-
-    checker = CounterChecker(lambda: 9.0, lambda: 9_000_000_000)
-    checker.configure(EPUCK1, 16)
-    checker.zeroed(0.0, 0.0)
-    checker.note_speeds(0.0, 0.0, (1000, 1000))
-    checker.note_speeds(4.9, 4.9, (0, 0))
-    assert checker.judge(5000, 5000, low16=False, t_from=5.0, t_to=5.0, t_earliest=5.0).reading
-    checker.rebase_pending = True  # reconnected; its S acknowledged at 8.0 s
-    checker.note_speeds(8.0, 8.0, (0, 0))
-    assert checker.judge(8000, 5000, low16=False, t_from=8.05, t_to=8.06,
-                         t_earliest=8.05).reading is None
-    verdicts = [checker.judge(5000, 5000, low16=False, t_from=t, t_to=t + 0.01, t_earliest=t)
-                for t in (8.1, 8.15, 8.2)]
-    readings = [v.reading for v in verdicts if v.reading is not None]
+    # stopped at 4.9 s; reconnected, its S acknowledged at 8.0 s
+    checker = _reconnected((1000, 1000), (5000, 5000), 5.0, (8.0, 8.0),
+                           timeline=((4.9, 4.9, (0, 0)),))
+    assert not _readings(checker, (8000, 5000), (8.05,))
+    readings = _readings(checker, (5000, 5000), (8.1, 8.15, 8.2))
     assert readings and all((r.left, r.right) == (5000, 5000) for r in readings)
     assert checker.discontinuities == 0
 
